@@ -1,0 +1,260 @@
+"""The controller as one pure CasADi function: (state, inputs, parameters, t, h) -> (state', outputs).
+
+Macro layer (at each new camera sample): target EE twist xi_T from the phase and mode; EE layer
+(every step): twist interpolated inside the vision period, mapped to joint rates through the
+generalized Jacobian by damped least squares; joint layer: the limiter. Branches are if_else, so
+the generated C has no control flow that depends on data.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import reduce
+
+import casadi as ca
+import numpy as np
+
+from controller import planner as pl
+from controller.kinematics import ee_jacobians
+from controller.limiter import apply_limiter, brake
+from controller.robot_model import RobotModel
+from controller.symbolic import clamp, is_finite, norm, quat_normalize, quat_to_matrix, rotation_about
+from controller.variables import Fault, Mode, Phase, PlannerDefaults, Variable, by_causality, variable_table
+
+
+class Layout:
+    """Named slices of a flat vector (inputs, parameters, outputs or state)."""
+
+    def __init__(self, fields: list[tuple[str, int]]):
+        self.fields = fields
+        self.slices: dict[str, slice] = {}
+        offset = 0
+        for name, size in fields:
+            self.slices[name] = slice(offset, offset + size)
+            offset += size
+        self.size = offset
+
+    def unpack(self, vector: ca.SX) -> dict[str, ca.SX]:
+        return {name: vector[s] for name, s in self.slices.items()}
+
+    def pack(self, values: dict[str, ca.SX]) -> ca.SX:
+        missing = {n for n, _ in self.fields} - values.keys()
+        if missing:
+            raise KeyError(f"missing fields: {sorted(missing)}")
+        return ca.vertcat(*[values[n] for n, _ in self.fields])
+
+
+def state_layout(n: int) -> Layout:
+    return Layout([
+        ("phase", 1), ("fault", 1), ("started", 1),
+        ("vision_seq_last", 1), ("t_vision_seq", 1), ("t_vision_valid", 1),
+        ("global_seq_last", 1), ("t_global", 1), ("t_phase", 1),
+        ("t_plan", 1), ("xi_start", 6), ("zeta", 6), ("qd_prev", n),
+        ("int_ang", 3), ("int_lin", 3),
+    ])
+
+
+def initial_state(n: int) -> np.ndarray:
+    """State at t = 0: SEARCH, no samples yet (sequence counters start at 0, as the inputs do)."""
+    return np.zeros(state_layout(n).size)
+
+
+@dataclass(frozen=True)
+class StepFunction:
+    """The step function and the layouts of its vectors."""
+
+    function: ca.Function
+    table: list[Variable]
+    inputs: Layout
+    params: Layout
+    outputs: Layout
+    state: Layout
+    x0: np.ndarray
+
+
+def _any(flags: ca.SX) -> ca.SX:
+    return reduce(ca.logic_or, [flags[i] for i in range(flags.shape[0])], ca.SX(0))
+
+
+def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str = "grapple_step") -> StepFunction:
+    """Assemble the full planner step as a CasADi Function of (x, u, p, t, h)."""
+    n = robot.n
+    table = variable_table(robot, defaults)
+    lay_u = Layout([(v.name, v.size) for v in by_causality(table, "input")])
+    lay_p = Layout([(v.name, v.size) for v in by_causality(table, "parameter")])
+    lay_y = Layout([(v.name, v.size) for v in by_causality(table, "output")])
+    lay_x = state_layout(n)
+    x_sym, u_sym = ca.SX.sym("x", lay_x.size), ca.SX.sym("u", lay_u.size)
+    p_sym, t, h_in = ca.SX.sym("p", lay_p.size), ca.SX.sym("t"), ca.SX.sym("h")
+    h = ca.fmax(h_in, 1e-9)
+
+    # --- inputs: non-finite values are replaced before anything reads them, and flagged
+    finite = is_finite(u_sym)
+    bad_input = ca.logic_not(reduce(ca.logic_and, [finite[i] for i in range(lay_u.size)], ca.SX(1)))
+    u = lay_u.unpack(ca.if_else(finite, u_sym, 0))
+    p = lay_p.unpack(p_sym)
+    x = lay_x.unpack(x_sym)
+    T = ca.fmax(p["vision_period"], 1e-6)
+    mode, phase = p["mode"], x["phase"]
+
+    # --- kinematics at the measured angles
+    jac = ee_jacobians(robot, u["q"])
+    J = ca.if_else(p["base_fixed"] > 0.5, jac.J_m, jac.J_star)
+    xi_meas = J @ u["qd"]
+    w_ee, v_ee = xi_meas[:3], xi_meas[3:]
+
+    # --- measurements of the capture interface {T} in EE coordinates
+    A = quat_to_matrix(quat_normalize(p["cam_quat_ee"]))
+    P = p["cam_pos_ee"]
+    R_ET_eye = A @ quat_to_matrix(quat_normalize(u["marker_quat_cam"]))
+    p_ET_eye = P + A @ u["marker_pos_cam"]
+    R_BE, p_BE = jac.ee.R, jac.ee.p
+    R_ET_global = R_BE.T @ quat_to_matrix(quat_normalize(u["global_quat_base"]))
+    p_ET_global = R_BE.T @ (u["global_pos_base"] - p_BE)
+
+    # --- sample bookkeeping
+    vision_valid = u["vision_valid"] > 0.5
+    vision_tick = ca.fabs(u["vision_seq"] - x["vision_seq_last"]) > 0.5
+    vision_new = ca.logic_and(vision_tick, vision_valid)
+    global_new = ca.logic_and(ca.fabs(u["global_seq"] - x["global_seq_last"]) > 0.5, u["global_valid"] > 0.5)
+    t_vision_seq = ca.if_else(vision_tick, t, x["t_vision_seq"])
+    t_vision_valid = ca.if_else(vision_new, t, x["t_vision_valid"])
+    t_global = ca.if_else(global_new, t, x["t_global"])
+
+    # --- phase machine (transitions at new samples; faults and timers at every step)
+    searching = phase == Phase.SEARCH
+    use_global = ca.logic_and(searching, ca.logic_not(vision_new))
+    R_ET = ca.if_else(use_global, R_ET_global, R_ET_eye)
+    p_ET = ca.if_else(use_global, p_ET_global, p_ET_eye)
+    R_cap = R_ET @ quat_to_matrix(quat_normalize(p["capture_quat_T"]))
+    capture = p_ET + R_ET @ p["capture_point_T"]
+    tracking = p_ET + R_ET @ p["tracking_point_T"]
+    direction = (capture - tracking) / norm(capture - tracking)
+    line = pl.entry_line(capture, direction)
+    dist_track, dist_capture = norm(tracking), norm(capture)
+    in_phase = t - x["t_phase"]
+    baseline = mode == Mode.BASELINE
+    tol = p["track_tolerance"]
+    sampled = ca.if_else(searching, ca.logic_or(vision_new, global_new), vision_new)
+    planned_next = ca.if_else(
+        searching, ca.if_else(vision_new, Phase.APPROACH, Phase.SEARCH),
+        ca.if_else(phase == Phase.APPROACH,
+                   ca.if_else(baseline, ca.if_else(dist_capture < p["capture_radius"], Phase.CAPTURE, Phase.APPROACH),
+                              ca.if_else(dist_track < tol, Phase.TRACK, Phase.APPROACH)),
+                   ca.if_else(phase == Phase.TRACK,
+                              ca.if_else(dist_track > 3 * tol, Phase.APPROACH,
+                                         ca.if_else(in_phase >= p["track_settle_time"], Phase.ENTER, Phase.TRACK)),
+                              ca.if_else(phase == Phase.ENTER,
+                                         ca.if_else(dist_capture < p["capture_radius"], Phase.CAPTURE, Phase.ENTER),
+                                         phase))))
+    next_phase = ca.if_else(sampled, planned_next, phase)
+    next_phase = ca.if_else(ca.logic_and(next_phase == Phase.CAPTURE, in_phase >= p["gripper_close_time"]),
+                            ca.if_else(phase == Phase.CAPTURE, Phase.HOLD, next_phase), next_phase)
+    guided = ca.logic_and(next_phase >= Phase.APPROACH, next_phase <= Phase.ENTER)
+    vision_stale = ca.logic_and(guided, t - t_vision_valid > p["vision_timeout"])
+    seq_stale = t - t_vision_seq > p["vision_timeout"]
+    global_stale = ca.logic_and(next_phase == Phase.SEARCH, t - t_global > p["global_timeout"])
+    new_fault = ca.if_else(bad_input, Fault.NON_FINITE_INPUT,
+                           ca.if_else(vision_stale, ca.if_else(seq_stale, Fault.VISION_STALE, Fault.MARKER_LOST),
+                                      ca.if_else(global_stale, Fault.GLOBAL_CAMERA_STALE, Fault.NONE)))
+    already_stopped = phase == Phase.SAFE_STOP
+    fault = ca.if_else(already_stopped, x["fault"], new_fault)
+    # a capture that loses the marker while the fingers close just finishes: HOLD
+    next_phase = ca.if_else(ca.logic_and(next_phase == Phase.CAPTURE, t - t_vision_valid > p["vision_timeout"]),
+                            Phase.HOLD, next_phase)
+    next_phase = ca.if_else(ca.logic_or(already_stopped, fault != Fault.NONE), Phase.SAFE_STOP, next_phase)
+    phase_changed = next_phase != phase
+    t_phase = ca.if_else(phase_changed, t, x["t_phase"])
+
+    # --- macro layer: the target twist at this sample
+    int_ang = ca.if_else(phase_changed, ca.SX.zeros(3), x["int_ang"])
+    int_lin = ca.if_else(phase_changed, ca.SX.zeros(3), x["int_lin"])
+    e_theta = pl.pointing_error(p_ET, R_cap)
+    use_twist = ca.logic_and(ca.logic_and(mode == Mode.VELOCITY_FEEDBACK, u["twist_valid"] > 0.5),
+                             ca.logic_not(use_global))
+    w_target = ca.if_else(use_twist, w_ee + A @ u["marker_omega_cam"], 0)
+    v_interface = v_ee + ca.cross(w_ee, p_ET) + A @ u["marker_vel_cam"]
+
+    def point_velocity(point):  # inertial velocity of a point fixed to the target, EE coordinates
+        return ca.if_else(use_twist, v_interface + ca.cross(w_target, point - p_ET), 0)
+
+    # eqs. (1)-(3): PI on the tracking-point error of the camera, in camera coordinates
+    camera_goal = tracking + R_cap @ P
+    e_t = ca.vertcat(A.T @ e_theta, A.T @ (camera_goal - P))
+    gain = ca.if_else(next_phase == Phase.SEARCH, p["search_gain"], 1)
+    u_cam_ang = gain * (p["kp_ang"] * e_t[:3] + p["ki_ang"] * int_ang)
+    u_cam_lin = gain * (p["kp_lin"] * e_t[3:] + p["ki_lin"] * int_lin)
+    w_track, v_track = pl.camera_to_ee_twist(A, P, u_cam_ang, u_cam_lin)
+    xi_track = ca.vertcat(w_track + w_target, v_track + point_velocity(tracking))
+    int_track = (e_t[:3], e_t[3:])
+
+    # eqs. (4)-(6): pose-only entry
+    v_enter, in_corridor = pl.corridor_velocity(line, int_lin, p["kp_lin"], p["ki_lin"], p["corridor_L"])
+    xi_enter = ca.vertcat(p["kp_ang"] * e_theta + p["ki_ang"] * int_ang, v_enter)
+    int_enter = (e_theta, pl.corridor_error(line, in_corridor))
+
+    # eqs. (10)-(16): entry with the target's twist
+    R_lever = R_ET @ (p["capture_point_T"] - p["target_com_T"])
+    V0 = pl.centre_of_mass_velocity(point_velocity(capture), w_target, R_lever)
+    capture_2T = pl.predict_capture_error(capture, V0, w_target, R_lever, T)
+    line_2T = pl.entry_line(capture_2T, rotation_about(w_target, T) @ direction)
+    e_theta_2T = pl.predict_attitude_error(e_theta, w_target, T)
+    int_along_2T = ca.dot(int_lin, line_2T.direction)
+    v_2T = pl.predicted_linear_velocity(line_2T, line.offset, v_ee, int_along_2T, p["kp_lin"], p["ki_lin"],
+                                        p["corridor_L"], T)
+    xi_predict = ca.vertcat(p["k_predict"] * e_theta_2T / T, pl.blend_with_current(v_2T, v_ee))
+    int_predict = (e_theta_2T, ca.if_else(line.offset < p["corridor_L"], line_2T.along, 0) * line_2T.direction)
+
+    # experiment 1: straight for the capture point, camera on the marker
+    xi_baseline = ca.vertcat(p["kp_ang"] * e_theta, p["kp_lin"] * capture)
+
+    entering = ca.logic_or(next_phase == Phase.ENTER, next_phase == Phase.CAPTURE)
+    predicting = ca.logic_and(entering, use_twist)
+    xi_entry = ca.if_else(predicting, xi_predict, xi_enter)
+    xi_T = ca.if_else(baseline, xi_baseline, ca.if_else(entering, xi_entry, xi_track))
+    xi_T = ca.vertcat(pl.bound_norm(xi_T[:3], p["w_ang_max"]), pl.bound_norm(xi_T[3:], p["v_lin_max"]))
+    stopping = next_phase >= Phase.HOLD
+    plan_now = ca.logic_and(sampled, ca.logic_not(stopping))
+
+    # integrators: sum of the errors of the active law, over vision periods (eqs. 2, 4, 5, 14)
+    e_ang = ca.if_else(entering, ca.if_else(predicting, int_predict[0], int_enter[0]), int_track[0])
+    e_lin = ca.if_else(entering, ca.if_else(predicting, int_predict[1], int_enter[1]), int_track[1])
+    limit = p["integral_limit"]
+    grow = ca.logic_and(plan_now, ca.logic_and(ca.logic_not(baseline), next_phase != Phase.SEARCH))
+    int_ang = ca.if_else(grow, clamp(int_ang + e_ang * T, -limit, limit), int_ang)
+    int_lin = ca.if_else(grow, clamp(int_lin + e_lin * T, -limit, limit), int_lin)
+
+    xi_start = ca.if_else(plan_now, xi_meas, x["xi_start"])
+    zeta = ca.if_else(plan_now, (xi_T - xi_meas) / T, x["zeta"])  # eq. (7)
+    t_plan = ca.if_else(plan_now, t, x["t_plan"])
+
+    # --- EE layer: interpolate inside the vision period, then least squares onto the joints
+    tau = clamp(t + h - t_plan, 0, T)
+    xi_cmd = ca.if_else(stopping, ca.SX.zeros(6), xi_start + zeta * tau)
+    qd_ideal = pl.damped_least_squares(J, xi_cmd, p["ang_weight"], p["dls_damping"])
+
+    # --- joint layer: limiter (eqs. 8, 9) or braking
+    qd_prev = ca.if_else(x["started"] > 0.5, x["qd_prev"], u["qd"])
+    qd_lim, qdd_lim = apply_limiter(p["limiter"], qd_ideal, qd_prev, h, u["q"], p["q_min"], p["q_max"],
+                                    p["qd_max"], p["qdd_max"])
+    qd_stop, qdd_stop = brake(qd_prev, h, p["qdd_max"])
+    qd_cmd = ca.if_else(stopping, qd_stop, qd_lim)
+    qdd_cmd = ca.if_else(stopping, qdd_stop, qdd_lim)
+
+    x_next = lay_x.pack({
+        "phase": next_phase, "fault": fault, "started": 1,
+        "vision_seq_last": u["vision_seq"], "t_vision_seq": t_vision_seq, "t_vision_valid": t_vision_valid,
+        "global_seq_last": u["global_seq"], "t_global": t_global, "t_phase": t_phase,
+        "t_plan": t_plan, "xi_start": xi_start, "zeta": zeta, "qd_prev": qd_cmd,
+        "int_ang": int_ang, "int_lin": int_lin,
+    })
+    y = lay_y.pack({
+        "qd_cmd": qd_cmd, "qdd_cmd": qdd_cmd, "q_cmd": u["q"] + qd_cmd * h,
+        "ee_twist_cmd": xi_cmd, "ee_twist_est": xi_meas, "phase": next_phase,
+        "offset": line.offset, "capture_error": dist_capture, "in_corridor": in_corridor,
+        "close_gripper": ca.logic_or(next_phase == Phase.CAPTURE, next_phase == Phase.HOLD),
+        "safe_stop": next_phase == Phase.SAFE_STOP, "fault": fault,
+    })
+    function = ca.Function(name, [x_sym, u_sym, p_sym, t, h_in], [x_next, y],
+                           ["x", "u", "p", "t", "h"], ["x_next", "y"])
+    return StepFunction(function, table, lay_u, lay_p, lay_y, lay_x, initial_state(n))

@@ -1,0 +1,163 @@
+"""The FMU's variable table: one list that the step function, modelDescription.xml and the C wrapper
+all read. Names are a contract (DESIGN.md): add freely, rename never.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import IntEnum
+
+import numpy as np
+import pinocchio as pin
+
+from controller.robot_model import RobotModel
+
+
+class Phase(IntEnum):
+    SEARCH = 0
+    APPROACH = 1
+    TRACK = 2
+    ENTER = 3
+    CAPTURE = 4
+    HOLD = 5
+    SAFE_STOP = 6
+
+
+class Mode(IntEnum):
+    POSE_ONLY = 0  # paper section 2.1
+    VELOCITY_FEEDBACK = 1  # paper section 2.2
+    BASELINE = 2  # paper experiment 1: straight at the interface
+
+
+class Limiter(IntEnum):
+    TABLE1 = 0
+    STRICT = 1
+    DIRECTION = 2
+
+
+class Fault(IntEnum):
+    NONE = 0
+    NON_FINITE_INPUT = 1
+    VISION_STALE = 2
+    GLOBAL_CAMERA_STALE = 3
+    MARKER_LOST = 4
+
+
+@dataclass(frozen=True)
+class Variable:
+    name: str
+    causality: str  # "input", "output", "parameter"
+    kind: str  # "real", "integer", "boolean"
+    start: tuple[float, ...]
+    unit: str
+    description: str
+
+    @property
+    def size(self) -> int:
+        return len(self.start)
+
+
+def _v(name, causality, start, unit="", description="", kind="real") -> Variable:
+    start = tuple(float(s) for s in np.atleast_1d(start))
+    return Variable(name, causality, kind, start, unit, description)
+
+
+@dataclass(frozen=True)
+class PlannerDefaults:
+    """Robot-specific start values of parameters; build.py fills them from robots.toml."""
+
+    tracking_point_T: tuple[float, float, float]
+    capture_point_T: tuple[float, float, float]
+    target_com_T: tuple[float, float, float]
+    corridor_L: float
+    capture_radius: float
+    qdd_max: tuple[float, ...]
+
+
+def variable_table(robot: RobotModel, defaults: PlannerDefaults) -> list[Variable]:
+    """All FMU variables for a robot, in value-reference order: inputs, parameters, outputs."""
+    n = robot.n
+    zeros_n = np.zeros(n)
+    cam = robot.camera_in_ee()
+    cam_quat = pin_quat(cam.rotation)
+    inputs = [
+        _v("q", "input", zeros_n, "rad", "Measured arm joint angles (encoders)"),
+        _v("qd", "input", zeros_n, "rad/s", "Measured arm joint rates"),
+        _v("base_quat", "input", (0, 0, 0, 1), "1", "Base attitude in the inertial frame (x, y, z, w), from the gyros"),
+        _v("base_omega", "input", (0, 0, 0), "rad/s", "Base angular rate in base coordinates (gyros)"),
+        _v("marker_pos_cam", "input", (0, 0, 1), "m", "Capture-interface marker position in the hand-eye camera frame"),
+        _v("marker_quat_cam", "input", (0, 0, 0, 1), "1", "Capture-interface attitude in the hand-eye camera frame (x, y, z, w)"),
+        _v("marker_vel_cam", "input", (0, 0, 0), "m/s", "Rate of change of marker_pos_cam, camera coordinates"),
+        _v("marker_omega_cam", "input", (0, 0, 0), "rad/s", "Angular velocity of the interface relative to the camera, camera coordinates"),
+        _v("vision_valid", "input", 0, "", "Hand-eye camera sees the marker in this sample", "boolean"),
+        _v("twist_valid", "input", 0, "", "marker_vel_cam and marker_omega_cam are measured", "boolean"),
+        _v("vision_seq", "input", 0, "", "Hand-eye sample counter; changes with each new camera sample", "integer"),
+        _v("global_pos_base", "input", (0, 0, 0), "m", "Capture interface position in the base frame, from the global camera"),
+        _v("global_quat_base", "input", (0, 0, 0, 1), "1", "Capture interface attitude in the base frame (x, y, z, w), global camera"),
+        _v("global_valid", "input", 0, "", "Global camera sees the target in this sample", "boolean"),
+        _v("global_seq", "input", 0, "", "Global camera sample counter", "integer"),
+    ]
+    params = [
+        _v("mode", "parameter", int(Mode.POSE_ONLY), "", "0 pose-only planning (2.1), 1 velocity feedback (2.2), 2 unplanned baseline", "integer"),
+        _v("limiter", "parameter", int(Limiter.TABLE1), "", "0 paper Table 1, 1 strict, 2 direction-preserving", "integer"),
+        _v("base_fixed", "parameter", 0, "", "Base held still: use J_m instead of the generalized Jacobian", "boolean"),
+        _v("kp_lin", "parameter", 0.6, "1/s", "Proportional gain on position errors"),
+        _v("ki_lin", "parameter", 0.05, "1/s2", "Integral gain on position errors"),
+        _v("kp_ang", "parameter", 0.8, "1/s", "Proportional gain on attitude errors"),
+        _v("ki_ang", "parameter", 0.05, "1/s2", "Integral gain on attitude errors"),
+        _v("k_predict", "parameter", 0.3, "1", "Fraction of the predicted attitude error removed per period, eq. (13) (1 = paper)"),
+        _v("search_gain", "parameter", 0.5, "1", "Gain factor in SEARCH (coarse global camera guidance)"),
+        _v("corridor_L", "parameter", defaults.corridor_L, "m", "Largest offset from the entry line for advancing, eqs. (5, 6)"),
+        _v("capture_radius", "parameter", defaults.capture_radius, "m", "Capture zone radius around the capture point"),
+        _v("vision_period", "parameter", 0.1, "s", "Hand-eye camera period T"),
+        _v("vision_timeout", "parameter", 0.5, "s", "Age of the last hand-eye sample that triggers SAFE_STOP"),
+        _v("global_timeout", "parameter", 1.0, "s", "Age of the last global-camera sample that triggers SAFE_STOP in SEARCH"),
+        _v("track_tolerance", "parameter", 0.01, "m", "Distance to the tracking point that counts as arrived"),
+        _v("track_settle_time", "parameter", 1.0, "s", "Time held at the tracking point before ENTER"),
+        _v("gripper_close_time", "parameter", 1.0, "s", "Time from close_gripper to HOLD"),
+        _v("v_lin_max", "parameter", 0.05, "m/s", "EE linear speed bound on the planned twist"),
+        _v("w_ang_max", "parameter", 0.3, "rad/s", "EE angular speed bound on the planned twist"),
+        _v("integral_limit", "parameter", 0.2, "", "Bound on each integrator state (m s or rad s)"),
+        _v("dls_damping", "parameter", 0.02, "1", "Damping of the least-squares twist-to-rate map"),
+        _v("ang_weight", "parameter", 0.3, "m", "Weight of angular against linear EE rates in least squares"),
+        _v("qd_max", "parameter", robot.qd_limit, "rad/s", "Joint rate limits"),
+        _v("qdd_max", "parameter", defaults.qdd_max, "rad/s2", "Joint acceleration limits"),
+        _v("q_min", "parameter", robot.q_lower, "rad", "Lower joint position limits"),
+        _v("q_max", "parameter", robot.q_upper, "rad", "Upper joint position limits"),
+        _v("tracking_point_T", "parameter", defaults.tracking_point_T, "m", "Tracking point (EE origin) in the interface frame"),
+        _v("capture_point_T", "parameter", defaults.capture_point_T, "m", "Capture point (EE origin) in the interface frame"),
+        _v("capture_quat_T", "parameter", (0, 0, 1, 0), "1", "EE attitude at capture in the interface frame (x, y, z, w)"),
+        _v("target_com_T", "parameter", defaults.target_com_T, "m", "Target centre of mass in the interface frame, eq. (10)"),
+        _v("cam_pos_ee", "parameter", cam.translation, "m", "Camera optical centre in the EE frame (P of eq. 3)"),
+        _v("cam_quat_ee", "parameter", cam_quat, "1", "Camera attitude in the EE frame (A_c of eq. 3), x, y, z, w"),
+    ]
+    outputs = [
+        _v("qd_cmd", "output", zeros_n, "rad/s", "Commanded joint rates"),
+        _v("qdd_cmd", "output", zeros_n, "rad/s2", "Commanded joint accelerations"),
+        _v("q_cmd", "output", zeros_n, "rad", "Commanded joint angles for the end of the step"),
+        _v("ee_twist_cmd", "output", np.zeros(6), "", "Planned EE twist (omega then v), EE frame (rad/s, m/s)"),
+        _v("ee_twist_est", "output", np.zeros(6), "", "EE twist from the measured joint rates (omega then v), EE frame"),
+        _v("phase", "output", int(Phase.SEARCH), "", "0 SEARCH 1 APPROACH 2 TRACK 3 ENTER 4 CAPTURE 5 HOLD 6 SAFE_STOP", "integer"),
+        _v("offset", "output", 0, "m", "Distance of the EE origin from the entry line"),
+        _v("capture_error", "output", 0, "m", "Distance of the EE origin from the capture point"),
+        _v("in_corridor", "output", 0, "", "offset below corridor_L", "boolean"),
+        _v("close_gripper", "output", 0, "", "Close the fingers", "boolean"),
+        _v("safe_stop", "output", 0, "", "In SAFE_STOP", "boolean"),
+        _v("fault", "output", int(Fault.NONE), "", "0 none, 1 non-finite input, 2 hand-eye stale, 3 global camera stale, 4 marker lost", "integer"),
+    ]
+    return inputs + params + outputs
+
+
+def pin_quat(R: np.ndarray) -> tuple[float, float, float, float]:
+    """(x, y, z, w) of a rotation matrix."""
+    q = pin.Quaternion(np.asarray(R))
+    q.normalize()
+    return (q.x, q.y, q.z, q.w)
+
+
+def by_causality(table: list[Variable], causality: str) -> list[Variable]:
+    return [v for v in table if v.causality == causality]
+
+
+def start_vector(variables: list[Variable]) -> np.ndarray:
+    return np.concatenate([np.array(v.start) for v in variables]) if variables else np.zeros(0)

@@ -1,0 +1,65 @@
+/* Instance bookkeeping shared by the FMI 2.0 and FMI 3.0 wrappers: variable storage, call
+ * sequencing and the call into the generated step function. No control math lives here. */
+#ifndef GRAPPLE_PLANNER_INSTANCE_H
+#define GRAPPLE_PLANNER_INSTANCE_H
+
+#include <stddef.h>
+
+/* Status codes share the numeric values of fmi2Status and fmi3Status. */
+enum { STATUS_OK = 0, STATUS_WARNING = 1, STATUS_DISCARD = 2, STATUS_ERROR = 3, STATUS_FATAL = 4 };
+
+typedef enum { KIND_REAL, KIND_INTEGER, KIND_BOOLEAN } VarKind;
+typedef enum { CAUSALITY_INPUT, CAUSALITY_PARAMETER, CAUSALITY_OUTPUT } VarCausality;
+
+typedef struct {
+    const char *name;
+    int offset; /* first scalar in Instance.values */
+    int size;
+    VarKind kind;
+    VarCausality causality;
+} VarInfo;
+
+typedef enum {
+    MODE_INSTANTIATED,
+    MODE_INITIALIZATION,
+    MODE_STEP,
+    MODE_TERMINATED,
+    MODE_ERROR
+} InstanceMode;
+
+typedef void (*LogFunction)(void *env, const char *instance_name, int status, const char *category,
+                            const char *message);
+
+typedef struct Instance Instance;
+
+Instance *instance_new(const char *name, LogFunction log, void *env);
+void instance_free(Instance *inst);
+int instance_reset(Instance *inst);
+void instance_set_debug_logging(Instance *inst, int on);
+int instance_setup_experiment(Instance *inst, double start_time);
+int instance_enter_initialization(Instance *inst);
+int instance_exit_initialization(Instance *inst);
+int instance_terminate(Instance *inst);
+int instance_do_step(Instance *inst, double current_time, double step_size);
+double instance_time(const Instance *inst);
+
+/* Look up a variable for reading or writing by its index in the variable table (FMI 3 value
+ * references) or by scalar index (FMI 2 value references); checks the kind and whether the
+ * variable may be set now. On success *slot points at its first scalar. */
+int instance_variable(Instance *inst, int var_index, VarKind kind, int for_set, double **slot, int *size,
+                      const char *caller);
+int instance_scalar(Instance *inst, int scalar_index, VarKind kind, int for_set, double **slot,
+                    const char *caller);
+/* Check that a call is allowed in the current mode; logs and returns STATUS_ERROR if not. */
+int instance_require(Instance *inst, unsigned allowed_modes, const char *caller);
+void instance_log(Instance *inst, int status, const char *category, const char *format, ...);
+
+#define ALLOW(mode) (1u << (mode))
+#define ALLOW_ALL_LIVE (ALLOW(MODE_INSTANTIATED) | ALLOW(MODE_INITIALIZATION) | ALLOW(MODE_STEP) | \
+                        ALLOW(MODE_TERMINATED) | ALLOW(MODE_ERROR))
+
+int grapple_variable_count(void);
+int grapple_scalar_count(void);
+const char *grapple_instantiation_token(void);
+
+#endif
