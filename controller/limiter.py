@@ -28,11 +28,17 @@ def table1_acceleration(a0, v0, amax, vmax):
     return ca.if_else(over_a, over_accel, within_accel)
 
 
-def position_rate_bounds(q, q_min, q_max, amax, vmax):
-    """Rate bounds that let each joint brake to rest at its position limits within amax."""
-    hi = ca.fmin(vmax, ca.sqrt(2 * amax * ca.fmax(q_max - q, 0)))
-    lo = ca.fmax(-vmax, -ca.sqrt(2 * amax * ca.fmax(q - q_min, 0)))
-    return lo, hi
+def position_rate_bounds(q, q_min, q_max, amax, vmax, h):
+    """Rate bounds that let each joint brake to rest at its position limits within amax.
+
+    Braking from v in steps of amax h covers v^2 / (2 amax) + v h / 2, hence the discrete bound.
+    """
+    half_step = amax * h / 2
+
+    def bound(distance):
+        return ca.sqrt(half_step**2 + 2 * amax * ca.fmax(distance, 0)) - half_step
+
+    return ca.fmax(-vmax, -bound(q - q_min)), ca.fmin(vmax, bound(q_max - q))
 
 
 def limit_table1(v0, v, h, vmax, amax):
@@ -75,9 +81,9 @@ def brake(v, h, amax):
 
 def apply_limiter(policy, v0, v, h, q, q_min, q_max, vmax, amax):
     """Commanded (rates, accelerations) under a policy id (controller.variables.Limiter)."""
-    lo, hi = position_rate_bounds(q, q_min, q_max, amax, vmax)
+    lo, hi = position_rate_bounds(q, q_min, q_max, amax, vmax, h)
     # Table 1 works on the symmetric rate limit; the position bounds enter through the ideal rate.
-    p_lo, p_hi = position_rate_bounds(q, q_min, q_max, amax, BIG)
+    p_lo, p_hi = position_rate_bounds(q, q_min, q_max, amax, BIG, h)
     vt, at = limit_table1(clamp(v0, p_lo, p_hi), v, h, vmax, amax)
     vs, as_ = limit_strict(v0, v, h, lo, hi, amax)
     vd, ad = limit_direction(v0, v, h, lo, hi, amax)

@@ -1,0 +1,137 @@
+"""The planner FMU as seen by an FMI tool, through fmpy: named, array-valued inputs and outputs for
+either FMI version. The master, the HIL bridge, the tests and the benchmarks all drive it this way.
+"""
+
+from __future__ import annotations
+
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from fmpy import extract, read_model_description
+from fmpy.fmi2 import FMU2Slave
+from fmpy.fmi3 import FMU3Slave
+
+
+@dataclass(frozen=True)
+class FmuVariable:
+    name: str
+    causality: str
+    kind: str  # "real", "integer", "boolean"
+    vrs: tuple[int, ...]  # one per scalar (FMI 2) or one for the whole array (FMI 3)
+    size: int
+
+
+_KINDS = {"Real": "real", "Float64": "real", "Integer": "integer", "Int32": "integer", "Boolean": "boolean"}
+
+
+def _variables(md) -> dict[str, FmuVariable]:
+    grouped: dict[str, list] = {}
+    for v in md.modelVariables:
+        if v.causality == "independent":
+            continue
+        base = v.name.split("[")[0]
+        grouped.setdefault(base, []).append(v)
+    out = {}
+    for base, members in grouped.items():
+        first = members[0]
+        size = len(members) if md.fmiVersion.startswith("2") else int(np.prod([int(d.start) for d in first.dimensions]) or 1)
+        out[base] = FmuVariable(base, first.causality, _KINDS[first.type], tuple(m.valueReference for m in members),
+                                size)
+    return out
+
+
+class PlannerFmu:
+    """One instance of a Grapple planner FMU (FMI 2.0 or 3.0 co-simulation)."""
+
+    def __init__(self, path: str | Path, instance_name: str = "planner", logger=None):
+        self.path = Path(path)
+        self.md = read_model_description(str(self.path))
+        self.version = 2 if self.md.fmiVersion.startswith("2") else 3
+        self.variables = _variables(self.md)
+        self._unzipdir = extract(str(self.path))
+        cls = FMU2Slave if self.version == 2 else FMU3Slave
+        ident = self.md.coSimulation.modelIdentifier
+        self.slave = cls(guid=self.md.guid, unzipDirectory=self._unzipdir, modelIdentifier=ident,
+                         instanceName=instance_name)
+        kwargs = {"loggingOn": False}
+        if logger is not None:
+            kwargs["logger" if self.version == 2 else "logMessage"] = logger
+        self.slave.instantiate(**kwargs)
+        self.time = 0.0
+        self._initialized = False
+
+    @property
+    def n_joints(self) -> int:
+        return self.variables["q"].size
+
+    def _access(self, kind: str, setter: bool):
+        s = self.slave
+        if self.version == 2:
+            return {"real": (s.setReal, s.getReal), "integer": (s.setInteger, s.getInteger),
+                    "boolean": (s.setBoolean, s.getBoolean)}[kind][0 if setter else 1]
+        return {"real": (s.setFloat64, s.getFloat64), "integer": (s.setInt32, s.getInt32),
+                "boolean": (s.setBoolean, s.getBoolean)}[kind][0 if setter else 1]
+
+    def set(self, values: dict) -> None:
+        """Set inputs or parameters by name; arrays as sequences."""
+        for name, value in values.items():
+            var = self.variables.get(name)
+            if var is None:
+                raise KeyError(f"{self.path.name} has no variable {name!r}")
+            flat = np.atleast_1d(np.asarray(value, dtype=float)).ravel()
+            if flat.size != var.size:
+                raise ValueError(f"{name}: expected {var.size} values, got {flat.size}")
+            if var.kind == "boolean":
+                items = [bool(x) for x in flat]
+            elif var.kind == "integer":
+                items = [int(x) for x in flat]
+            else:
+                items = [float(x) for x in flat]
+            self._access(var.kind, True)(list(var.vrs), items)
+
+    def get(self, names: list[str] | None = None) -> dict[str, np.ndarray]:
+        """Outputs (or any variables) by name, as float arrays."""
+        names = names or [n for n, v in self.variables.items() if v.causality == "output"]
+        out = {}
+        for name in names:
+            var = self.variables[name]
+            values = self._access(var.kind, False)(list(var.vrs), **({} if self.version == 2 else {"nValues": var.size}))
+            out[name] = np.asarray(values, dtype=float)
+        return out
+
+    def initialize(self, start_time: float = 0.0, parameters: dict | None = None) -> None:
+        if parameters:
+            self.set(parameters)
+        if self.version == 2:
+            self.slave.setupExperiment(startTime=start_time)
+            self.slave.enterInitializationMode()
+        else:
+            self.slave.enterInitializationMode(startTime=start_time)
+        self.slave.exitInitializationMode()
+        self.time = start_time
+        self._initialized = True
+
+    def step(self, h: float) -> None:
+        self.slave.doStep(currentCommunicationPoint=self.time, communicationStepSize=h)
+        self.time += h
+
+    def reset(self) -> None:
+        self.slave.reset()
+        self.time = 0.0
+        self._initialized = False
+
+    def close(self) -> None:
+        try:
+            if self._initialized:
+                self.slave.terminate()
+        finally:
+            self.slave.freeInstance()
+            shutil.rmtree(self._unzipdir, ignore_errors=True)
+
+    def __enter__(self) -> PlannerFmu:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
