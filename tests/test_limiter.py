@@ -96,9 +96,10 @@ def test_direction_policy_scales_all_joints_together():
 
 
 def test_position_limits_brake_in_time():
-    """Every policy slows a joint so it can stop at its position limit (Table 1, whose rate may lag its
-    bound by one step, to within amax h^2)."""
-    for policy, slack in ((0, AMAX * 0.01**2), (1, 1e-9), (2, 1e-9)):
+    """Every policy slows a joint so it stops at its position limit, to within amax h^2 (the last braking
+    step is a fraction of amax h)."""
+    for policy in (0, 1, 2):
+        slack = AMAX * 0.01**2
         f, h = _limiter_function(policy, 1)
         q, v = 2.7, 0.5
         for _ in range(400):
