@@ -1,0 +1,207 @@
+"""The built FMUs through real FMI tools: fmpy (both versions) and libcosim (FMI 2.0)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fmpy.fmi1 import FMICallException
+from fmpy.validation import validate_fmu
+
+import build
+from grapple.fmu import PlannerFmu
+from tests.fmu_sequence import H, input_sequence, run_fmu
+
+CASES = [(r, v) for r in ("rig", "space") for v in (2, 3)]
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize(("robot", "version"), CASES)
+def test_validates(fmus, robot, version):
+    assert validate_fmu(str(fmus[robot, version])) == []
+
+
+@pytest.mark.parametrize(("robot", "version"), CASES)
+def test_outputs_equal_casadi_step(fmus, steps, robot, version):
+    with PlannerFmu(fmus[robot, version]) as fmu:
+        seq = input_sequence(fmu.n_joints)
+        got = run_fmu(fmu, seq, parameters={"mode": 1})
+    step = steps[robot]
+    ref = _reference(step, seq, {step.params.slices["mode"].start: 1.0})
+    assert {int(y["phase"][0]) for y in got} == {1, 6}  # APPROACH, then SAFE_STOP when the camera stops
+    for g, r in zip(got, ref, strict=True):
+        for name in r:
+            assert np.allclose(g[name], r[name], rtol=0, atol=1e-9), name
+
+
+def _reference(step, sequence, overrides):
+    """The CasADi step function evaluated in Python on the same inputs."""
+    params = np.concatenate([np.array(v.start) for v in step.table if v.causality == "parameter"])
+    for index, value in overrides.items():
+        params[index] = value
+    x, out, t = step.x0.copy(), [], 0.0
+    names = [n for n, _ in step.inputs.fields]
+    for inputs in sequence:
+        u = np.concatenate([np.atleast_1d(np.asarray(inputs[n], dtype=float)) for n in names])
+        x_next, y = step.function(x, u, params, t, H)
+        x, t = np.array(x_next).ravel(), t + H
+        y = np.array(y).ravel()
+        out.append({n: y[s] for n, s in step.outputs.slices.items()})
+    return out
+
+
+@pytest.mark.parametrize(("robot", "version"), CASES)
+def test_two_instances_are_independent_and_reset_works(fmus, robot, version):
+    a, b = PlannerFmu(fmus[robot, version], "a"), PlannerFmu(fmus[robot, version], "b")
+    try:
+        seq_a, seq_b = input_sequence(a.n_joints, 150, seed=1), input_sequence(a.n_joints, 150, seed=2)
+        a.initialize()
+        b.initialize()
+        out_a, out_b = [], []
+        for ia, ib in zip(seq_a, seq_b, strict=True):  # interleaved
+            a.set(ia)
+            b.set(ib)
+            a.step(H)
+            b.step(H)
+            out_a.append(a.get())
+            out_b.append(b.get())
+        alone = PlannerFmu(fmus[robot, version], "alone")
+        solo = run_fmu(alone, seq_a)
+        alone.reset()
+        after_reset = run_fmu(alone, seq_a)
+        alone.close()
+        for x, y, z in zip(out_a, solo, after_reset, strict=True):
+            assert np.array_equal(x["qd_cmd"], y["qd_cmd"])
+            assert np.array_equal(y["qd_cmd"], z["qd_cmd"])
+        assert not all(np.array_equal(x["qd_cmd"], y["qd_cmd"]) for x, y in zip(out_a, out_b, strict=True))
+    finally:
+        a.close()
+        b.close()
+
+
+REAL_INPUTS = ["q", "qd", "base_quat", "base_omega", "marker_pos_cam", "marker_quat_cam", "marker_vel_cam",
+               "marker_omega_cam", "global_pos_base", "global_quat_base"]
+
+
+@pytest.mark.parametrize(("robot", "version"), CASES)
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_input_gives_safe_stop_and_decays_within_limits(fmus, robot, version, bad):
+    for name in REAL_INPUTS:
+        with PlannerFmu(fmus[robot, version]) as fmu:
+            seq = input_sequence(fmu.n_joints, 80)
+            outs = run_fmu(fmu, seq[:60])
+            qd = outs[-1]["qd_cmd"]
+            assert np.linalg.norm(qd) > 0  # moving before the fault
+            qdd_max = np.array(fmu.get(["qdd_max"])["qdd_max"])
+            corrupted = dict(seq[60])
+            value = np.array(corrupted[name], dtype=float)
+            value[-1] = bad
+            corrupted[name] = value
+            fmu.set(corrupted)
+            fmu.step(H)
+            prev = qd
+            for k in range(200):
+                y = fmu.get()
+                assert y["safe_stop"][0] == 1 and y["phase"][0] == 6 and y["fault"][0] == 1, name
+                assert all(np.all(np.isfinite(v)) for v in y.values()), name
+                assert np.all(np.abs(y["qd_cmd"] - prev) <= qdd_max * H + 1e-12), name
+                prev = y["qd_cmd"]
+                fmu.set(seq[61 + k % 19])  # good data again: the stop is latched
+                fmu.step(H)
+            assert np.all(prev == 0), name
+
+
+@pytest.mark.parametrize(("robot", "version"), CASES)
+def test_calls_out_of_order_return_errors(fmus, robot, version):
+    fmu = PlannerFmu(fmus[robot, version])
+    try:
+        with pytest.raises(FMICallException):
+            fmu.step(H)  # before initialization
+        fmu.initialize()
+        with pytest.raises(FMICallException):
+            fmu.set({"qd_cmd": np.zeros(fmu.n_joints)})  # an output
+        with pytest.raises(FMICallException):
+            fmu.set({"kp_lin": 1.0})  # a fixed parameter after initialization
+        fmu.step(H)
+        with pytest.raises(FMICallException):
+            fmu.slave.doStep(currentCommunicationPoint=5.0, communicationStepSize=H)  # wrong time
+        with pytest.raises(FMICallException):
+            fmu.slave.doStep(currentCommunicationPoint=fmu.time, communicationStepSize=-1.0)
+        fmu.step(H)  # still usable
+        assert np.all(np.isfinite(fmu.get()["qd_cmd"]))
+    finally:
+        fmu.close()
+
+
+@pytest.mark.parametrize(("robot", "version"), CASES)
+def test_binary_needs_only_libc_and_libm(fmus, robot, version, tmp_path):
+    with zipfile.ZipFile(fmus[robot, version]) as zf:
+        so = [n for n in zf.namelist() if n.endswith(".so")]
+        assert len(so) == 1
+        zf.extract(so[0], tmp_path)
+    dyn = subprocess.run(["readelf", "-d", str(tmp_path / so[0])], capture_output=True, text=True, check=True).stdout
+    needed = {line.split("[")[1].split("]")[0] for line in dyn.splitlines() if "(NEEDED)" in line}
+    assert needed <= {"libc.so.6", "libm.so.6"}, needed
+    assert "libc.so.6" in needed
+
+
+@pytest.mark.parametrize(("robot", "version"), CASES)
+def test_sources_are_shipped(fmus, robot, version):
+    with zipfile.ZipFile(fmus[robot, version]) as zf:
+        names = set(zf.namelist())
+    for f in ("planner_instance.c", "grapple_step.c", "grapple_model.h", f"fmi{version}_wrapper.c"):
+        assert f"sources/{f}" in names
+    assert not any(n.endswith(("fmi2Functions.h", "fmi3Functions.h")) for n in names)
+
+
+LIBCOSIM_SCRIPT = """
+import sys
+from libcosimpy.CosimExecution import CosimExecution
+from libcosimpy.CosimSlave import CosimLocalSlave
+ex = CosimExecution.from_step_size(step_size=int(1e7))
+idx = ex.add_local_slave(CosimLocalSlave(fmu_path=sys.argv[1], instance_name="planner"))
+names = {v.name.decode(): v.reference for v in ex.slave_variables(idx)}
+ex.real_initial_value(idx, names["marker_pos_cam[3]"], 0.6)
+ex.boolean_initial_value(idx, names["vision_valid"], True)
+ex.integer_initial_value(idx, names["vision_seq"], 1)
+assert ex.simulate_until(target_time=int(2e9))
+status = ex.status()
+print("libcosim ok", status.current_time)
+"""
+
+
+@pytest.mark.parametrize("robot", ["rig", "space"])
+def test_fmi2_runs_under_libcosim(fmus, robot):
+    pytest.importorskip("libcosimpy")
+    result = subprocess.run([sys.executable, "-c", LIBCOSIM_SCRIPT, str(fmus[robot, 2])], capture_output=True,
+                            text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "libcosim ok" in result.stdout
+
+
+def test_sanitizers_run_the_sequence_clean(fmus, tmp_path):
+    """Rebuild the FMU binary with ASan and UBSan and drive it through the FMU test sequence."""
+    for (robot, version), path in fmus.items():
+        work = tmp_path / f"{robot}{version}"
+        with zipfile.ZipFile(path) as zf:
+            zf.extractall(work)
+        so = next(work.rglob("*.so"))
+        build.compile_shared_library(work / "sources", version, so,
+                                     ["-fsanitize=address,undefined", "-fno-sanitize-recover=all", "-g", "-O1"])
+        sanitized = tmp_path / f"{robot}_fmi{version}_asan.fmu"
+        shutil.make_archive(str(sanitized.with_suffix("")), "zip", work)
+        sanitized.with_suffix(".zip").rename(sanitized)
+        libasan = subprocess.run(["gcc", "-print-file-name=libasan.so"], capture_output=True, text=True).stdout.strip()
+        env = dict(os.environ, LD_PRELOAD=libasan, ASAN_OPTIONS="detect_leaks=0:abort_on_error=1",
+                   UBSAN_OPTIONS="print_stacktrace=1:halt_on_error=1", PYTHONPATH=str(ROOT))
+        result = subprocess.run([sys.executable, "-m", "tests.fmu_sequence", str(sanitized)], capture_output=True,
+                                text=True, env=env, cwd=ROOT, timeout=300)
+        assert result.returncode == 0, result.stderr[-3000:]
+        assert "sequence ok" in result.stdout
+        assert "runtime error" not in result.stderr and "AddressSanitizer" not in result.stderr
