@@ -1,0 +1,69 @@
+"""build.py: bad URDFs give clear errors and leave nothing in dist/; unchanged builds are skipped;
+the robot table's derived files are up to date."""
+
+from __future__ import annotations
+
+import pytest
+
+import build
+from plants.models import generate
+
+GOOD_LINK = '<link name="{n}"><inertial><mass value="1"/><inertia ixx="0.1" iyy="0.1" izz="0.1" ixy="0" ixz="0" iyz="0"/></inertial></link>'
+
+
+def _urdf(joints: str, links=("base", "l1", "ee", "cam")) -> str:
+    return "<robot name='r'>" + "".join(GOOD_LINK.format(n=n) for n in links) + joints + "</robot>"
+
+
+def _joint(name, kind, parent, child, axis="0 0 1"):
+    limit = '<limit lower="-1" upper="1" effort="1" velocity="1"/>' if kind in ("revolute", "prismatic") else ""
+    return (f'<joint name="{name}" type="{kind}"><parent link="{parent}"/><child link="{child}"/>'
+            f'<origin xyz="0.1 0 0"/><axis xyz="{axis}"/>{limit}</joint>')
+
+
+ARM = _joint("j1", "revolute", "base", "l1") + _joint("e", "fixed", "l1", "ee") + _joint("c", "fixed", "ee", "cam")
+
+
+@pytest.mark.parametrize(
+    ("text", "args", "message"),
+    [
+        ("<robot name='r'><link", [], "does not parse"),
+        (_urdf(ARM), ["--ee-frame", "tool0"], "frame 'tool0' not found"),
+        (_urdf(ARM), ["--camera-frame", "nope"], "frame 'nope' not found"),
+        (_urdf(ARM), ["--base-joint", "revolute"], "neither 'free-flyer' nor 'planar'"),
+        (_urdf(_joint("w", "revolute", "world", "base") + ARM, links=("world", "base", "l1", "ee", "cam")), [],
+         "base joint 'w' is of type 'revolute'"),
+        (_urdf(_joint("j1", "prismatic", "base", "l1") + _joint("e", "fixed", "l1", "ee")
+               + _joint("c", "fixed", "ee", "cam")), [], "joint 'j1' is JointModelPZ"),
+    ],
+)
+def test_bad_urdf_names_the_problem(tmp_path, capsys, text, args, message):
+    urdf = tmp_path / "robot.urdf"
+    urdf.write_text(text)
+    dist = tmp_path / "dist"
+    code = build.main(["--urdf", str(urdf), "--ee-frame", "ee", "--camera-frame", "cam", "--out", str(dist), *args])
+    assert code == 2
+    assert message in capsys.readouterr().err
+    assert not dist.exists() or not any(dist.iterdir())
+
+
+def test_user_urdf_builds_and_rebuild_is_skipped(tmp_path, capsys):
+    urdf = tmp_path / "mine.urdf"
+    urdf.write_text(_urdf(ARM + _joint("j2", "revolute", "base", "extra"), links=("base", "l1", "ee", "cam", "extra")))
+    dist = tmp_path / "dist"
+    argv = ["--urdf", str(urdf), "--ee-frame", "ee", "--camera-frame", "cam", "--out", str(dist), "--fmi", "3"]
+    assert build.main(argv) == 0
+    assert (dist / "GrapplePlanner_mine_fmi3.fmu").exists()
+    capsys.readouterr()
+    assert build.main(argv) == 0
+    assert "up to date" in capsys.readouterr().out
+
+
+def test_unknown_robot_is_rejected(capsys):
+    assert build.main(["--robot", "moon"]) == 2
+    assert "--robot moon" in capsys.readouterr().err
+
+
+def test_models_and_docs_match_the_table():
+    for path, text in generate.generated_files(generate.load_table()).items():
+        assert path.read_text() == text, f"{path} is stale: run python -m plants.models.generate"
