@@ -125,8 +125,8 @@ def model_header(step: StepFunction, token: str) -> str:
         "#endif", ""])
 
 
-def generate_sources(step: StepFunction, token: str, out: Path) -> list[Path]:
-    """Write the CasADi step function, the model header and the wrappers' sources into `out`."""
+def generate_sources(step: StepFunction, token: str, version: int, out: Path) -> list[Path]:
+    """Write the CasADi step function, the model header and one FMI version's wrapper into `out`."""
     out.mkdir(parents=True, exist_ok=True)
     cwd = os.getcwd()
     try:
@@ -135,7 +135,7 @@ def generate_sources(step: StepFunction, token: str, out: Path) -> list[Path]:
     finally:
         os.chdir(cwd)
     (out / "grapple_model.h").write_text(model_header(step, token))
-    for name in ("planner_instance.c", "planner_instance.h", *WRAPPERS.values()):
+    for name in ("planner_instance.c", "planner_instance.h", WRAPPERS[version]):
         shutil.copy(FMU_SRC / name, out / name)
     return sorted(out.iterdir())
 
@@ -167,7 +167,7 @@ def _variability(var: Variable) -> str:
     return "continuous" if var.kind == "real" and var.causality == "input" else "discrete"
 
 
-def _start_text(var: Variable, value: float, version: int) -> str:
+def _start_text(var: Variable, value: float) -> str:
     if var.kind == "boolean":
         return "true" if value else "false"
     if var.kind == "integer":
@@ -185,7 +185,7 @@ def model_description_fmi2(robot: str, step: StepFunction, token: str, source_fi
             unit = f' unit="{var.unit}"' if var.unit and var.kind == "real" else ""
             lines.append(f'    <ScalarVariable name="{name}" valueReference="{vr}" causality="{var.causality}" '
                          f'variability="{_variability(var)}"{initial} description={quoteattr(var.description)}>'
-                         f'<{fmi2_type[var.kind]} start="{_start_text(var, start, 2)}"{unit}/></ScalarVariable>')
+                         f'<{fmi2_type[var.kind]} start="{_start_text(var, start)}"{unit}/></ScalarVariable>')
             if var.causality == "output":
                 outputs.append(f'      <Unknown index="{index}"/>')
             vr, index = vr + 1, index + 1
@@ -210,7 +210,7 @@ def model_description_fmi3(robot: str, step: StepFunction, token: str) -> str:
              'description="Simulation time"/>']
     outputs = []
     for k, var in enumerate(step.table, start=1):
-        start = " ".join(_start_text(var, s, 3) for s in var.start)
+        start = " ".join(_start_text(var, s) for s in var.start)
         initial = ' initial="exact"' if var.causality != "input" else ""
         unit = f' unit="{var.unit}"' if var.unit and var.kind == "real" else ""
         dim = f'<Dimension start="{var.size}"/>' if var.size > 1 else ""
@@ -235,8 +235,7 @@ def model_description_fmi3(robot: str, step: StepFunction, token: str) -> str:
 
 
 def build_description_fmi3(robot: str, source_files: list[str]) -> str:
-    files = "\n".join(f'      <SourceFile name="{escape(f)}"/>' for f in source_files if f.endswith(".c")
-                      and f != WRAPPERS[2])
+    files = "\n".join(f'      <SourceFile name="{escape(f)}"/>' for f in source_files if f.endswith(".c"))
     return "\n".join([
         '<?xml version="1.0" encoding="UTF-8"?>', '<fmiBuildDescription fmiVersion="3.0">',
         f'  <BuildConfiguration modelIdentifier="{model_identifier(robot)}">',
@@ -282,9 +281,7 @@ def build_fmu(spec: RobotSpec, version: int, dist: Path, force: bool = False, st
     with tempfile.TemporaryDirectory(prefix="grapple-build-") as tmp:
         tmp = Path(tmp)
         sources = tmp / "fmu" / "sources"
-        source_files = [p.name for p in generate_sources(step, token, sources)
-                        if p.name != WRAPPERS[5 - version]]
-        (sources / WRAPPERS[5 - version]).unlink()
+        source_files = [p.name for p in generate_sources(step, token, version, sources)]
         binary = tmp / "fmu" / "binaries" / PLATFORM_DIRS[version] / f"{model_identifier(spec.name)}.so"
         compile_shared_library(sources, version, binary)
         if version == 2:

@@ -15,6 +15,7 @@ from fmpy.fmi1 import FMICallException
 from fmpy.validation import validate_fmu
 
 import build
+from controller.variables import by_causality, start_vector
 from grapple.fmu import PlannerFmu
 from tests.fmu_sequence import H, input_sequence, run_fmu
 
@@ -42,7 +43,7 @@ def test_outputs_equal_casadi_step(fmus, steps, robot, version):
 
 def _reference(step, sequence, overrides):
     """The CasADi step function evaluated in Python on the same inputs."""
-    params = np.concatenate([np.array(v.start) for v in step.table if v.causality == "parameter"])
+    params = start_vector(by_causality(step.table, "parameter"))
     for index, value in overrides.items():
         params[index] = value
     x, out, t = step.x0.copy(), [], 0.0
