@@ -212,6 +212,10 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
     predicting = ca.logic_and(entering, use_twist)
     xi_entry = ca.if_else(predicting, xi_predict, xi_enter)
     xi_T = ca.if_else(baseline, xi_baseline, ca.if_else(entering, xi_entry, xi_track))
+    # conditional integration (anti-windup): an integrator only runs while its twist is not bounded;
+    # else a long approach winds it up and it later holds the EE a steady kp/ki-sized error away
+    ang_free = norm(xi_T[:3]) <= p["w_ang_max"]
+    lin_free = norm(xi_T[3:]) <= p["v_lin_max"]
     xi_T = ca.vertcat(pl.bound_norm(xi_T[:3], p["w_ang_max"]), pl.bound_norm(xi_T[3:], p["v_lin_max"]))
     stopping = next_phase >= Phase.HOLD
     plan_now = ca.logic_and(sampled, ca.logic_not(stopping))
@@ -221,8 +225,8 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
     e_lin = ca.if_else(entering, ca.if_else(predicting, int_predict[1], int_enter[1]), int_track[1])
     limit = p["integral_limit"]
     grow = ca.logic_and(plan_now, ca.logic_and(ca.logic_not(baseline), next_phase != Phase.SEARCH))
-    int_ang = ca.if_else(grow, clamp(int_ang + e_ang * T, -limit, limit), int_ang)
-    int_lin = ca.if_else(grow, clamp(int_lin + e_lin * T, -limit, limit), int_lin)
+    int_ang = ca.if_else(ca.logic_and(grow, ang_free), clamp(int_ang + e_ang * T, -limit, limit), int_ang)
+    int_lin = ca.if_else(ca.logic_and(grow, lin_free), clamp(int_lin + e_lin * T, -limit, limit), int_lin)
 
     xi_start = ca.if_else(plan_now, xi_meas, x["xi_start"])
     zeta = ca.if_else(plan_now, (xi_T - xi_meas) / T, x["zeta"])  # eq. (7)

@@ -4,6 +4,7 @@ either FMI version. The master, the HIL bridge, the tests and the benchmarks all
 
 from __future__ import annotations
 
+import ctypes
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,6 +43,70 @@ def _variables(md) -> dict[str, FmuVariable]:
     return out
 
 
+class FmuCallError(RuntimeError):
+    """An FMI call returned error or fatal."""
+
+
+_C_TYPES = {2: {"real": ctypes.c_double, "integer": ctypes.c_int, "boolean": ctypes.c_int},
+            3: {"real": ctypes.c_double, "integer": ctypes.c_int32, "boolean": ctypes.c_bool}}
+_FUNCTION_KINDS = {2: {"real": "Real", "integer": "Integer", "boolean": "Boolean"},
+                   3: {"real": "Float64", "integer": "Int32", "boolean": "Boolean"}}
+
+
+class VariableBlock:
+    """A fixed set of variables moved in one FMI call per type, through preallocated buffers.
+
+    `values[name]` is a float array view the caller fills (inputs) or reads (outputs); `write()` and
+    `read()` convert and transfer. This is the hot path of the master and the HIL bridge: fmpy's
+    convenience setters rebuild ctypes arrays on every call.
+    """
+
+    def __init__(self, fmu: PlannerFmu, names: list[str]):
+        self._fmu = fmu
+        self._groups = []
+        self.values: dict[str, np.ndarray] = {}
+        kinds = {}
+        for name in names:
+            if name not in fmu.variables:
+                raise KeyError(f"{fmu.path.name} has no variable {name!r}")
+            kinds.setdefault(fmu.variables[name].kind, []).append(fmu.variables[name])
+        for kind, members in kinds.items():
+            vrs = [vr for var in members for vr in var.vrs]
+            n_values = sum(var.size for var in members)
+            ctype = _C_TYPES[fmu.version][kind]
+            buffer = (ctype * n_values)()
+            staging = np.zeros(n_values)
+            offset = 0
+            for var in members:
+                self.values[var.name] = staging[offset: offset + var.size]
+                offset += var.size
+            prefix = f"fmi{fmu.version}"
+            fname = _FUNCTION_KINDS[fmu.version][kind]
+            setter = getattr(fmu.slave.dll, f"{prefix}Set{fname}")
+            getter = getattr(fmu.slave.dll, f"{prefix}Get{fname}")
+            as_numpy = np.ctypeslib.as_array(buffer)
+            self._groups.append(((ctypes.c_uint * len(vrs))(*vrs), len(vrs), buffer, n_values, staging, as_numpy,
+                                 setter, getter, kind))
+
+    def write(self) -> None:
+        component = self._fmu.slave.component
+        for vrs, nvr, buffer, n_values, staging, as_numpy, setter, _, kind in self._groups:
+            as_numpy[:] = np.rint(staging) if kind != "real" else staging
+            status = setter(component, vrs, nvr, buffer) if self._fmu.version == 2 else \
+                setter(component, vrs, nvr, buffer, n_values)
+            if status > 1:
+                raise FmuCallError(f"set {kind} values failed with status {status}")
+
+    def read(self) -> None:
+        component = self._fmu.slave.component
+        for vrs, nvr, buffer, n_values, staging, as_numpy, _, getter, kind in self._groups:
+            status = getter(component, vrs, nvr, buffer) if self._fmu.version == 2 else \
+                getter(component, vrs, nvr, buffer, n_values)
+            if status > 1:
+                raise FmuCallError(f"get {kind} values failed with status {status}")
+            staging[:] = as_numpy
+
+
 class PlannerFmu:
     """One instance of a Grapple planner FMU (FMI 2.0 or 3.0 co-simulation)."""
 
@@ -61,6 +126,7 @@ class PlannerFmu:
         self.slave.instantiate(**kwargs)
         self.time = 0.0
         self._initialized = False
+        self._do_step = None
 
     @property
     def n_joints(self) -> int:
@@ -116,6 +182,25 @@ class PlannerFmu:
     def step(self, h: float) -> None:
         self.slave.doStep(currentCommunicationPoint=self.time, communicationStepSize=h)
         self.time += h
+
+    def block(self, names: list[str]) -> VariableBlock:
+        """A preallocated transfer block for these variables (see VariableBlock)."""
+        return VariableBlock(self, names)
+
+    def fast_step(self, h: float) -> int:
+        """doStep through the raw C function; returns the FMI status (0 ok, 1 warning) or raises."""
+        if self._do_step is None:
+            self._do_step = getattr(self.slave.dll, f"fmi{self.version}DoStep")
+            self._flags = [ctypes.c_bool(False) for _ in range(3)] + [ctypes.c_double(0.0)]
+        c = self.slave.component
+        if self.version == 2:
+            status = self._do_step(c, self.time, h, 1)
+        else:
+            status = self._do_step(c, self.time, h, True, *(ctypes.byref(f) for f in self._flags))
+        if status > 1:
+            raise FmuCallError(f"doStep at t = {self.time:.6f} s failed with status {status}")
+        self.time += h
+        return status
 
     def reset(self) -> None:
         self.slave.reset()

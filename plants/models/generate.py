@@ -16,7 +16,7 @@ MODELS_DIR = Path(__file__).resolve().parent
 TABLE_PATH = MODELS_DIR / "robots.toml"
 DOCS_PATH = MODELS_DIR.parents[1] / "docs" / "robots.md"
 
-# Hand-eye camera axes in the ee frame (optical convention: z forward along the approach axis
+# Hand-eye camera axes in the ee frame before toe-in (optical convention: z forward along the approach axis
 # +x of the ee, x to the right, y down), as roll-pitch-yaw.
 CAMERA_RPY = (-math.pi / 2, 0.0, -math.pi / 2)
 
@@ -95,6 +95,20 @@ MATERIALS = (
 )
 
 
+def camera_rpy(toe_in_deg: float, side: float) -> tuple[float, float, float]:
+    """Camera attitude in the ee frame: optical axis along ee +x, turned toe_in_deg about ee z toward the
+    ee x axis (the camera sits at y = side), so the handle stays in view right up to the capture point."""
+    import pinocchio as pin
+
+    turn = pin.rpy.rpyToMatrix(0.0, 0.0, -math.copysign(math.radians(toe_in_deg), side))
+    return tuple(float(a) for a in pin.rpy.matrixToRpy(turn @ pin.rpy.rpyToMatrix(*CAMERA_RPY)))
+
+
+def finger_travel(end_effector: dict) -> float:
+    """Finger stroke from open to closed: each finger stops 4 mm short of the ee x axis."""
+    return end_effector["finger_gap"] / 2 - 0.004
+
+
 def robot_urdf(name: str, spec: dict) -> str:
     """URDF of a robot: base link, serial revolute arm, ee with V-groove and fingers, camera frame."""
     base = spec["base"]
@@ -124,7 +138,7 @@ def robot_urdf(name: str, spec: dict) -> str:
     parts.append(_link("ee", ee_body))
     parts.append(_joint("ee_mount", "fixed", parent, "ee", origin))
     # fingers: prismatic, closing toward the ee x axis
-    travel = ee["finger_gap"] / 2 - 0.004
+    travel = finger_travel(ee)
     for side, label in ((1, "left"), (-1, "right")):
         fl, ft = ee["finger_length"], ee["finger_thickness"]
         body = _inertial(0.1, (fl / 2, 0, 0), _box_inertia(0.1, (fl, ft, palm_z)))
@@ -136,7 +150,9 @@ def robot_urdf(name: str, spec: dict) -> str:
     camera_body = _inertial(0.2, (0, 0, 0), _box_inertia(0.2, (0.04, 0.03, 0.03)))
     camera_body += _shape("visual", _box((0.04, 0.03, 0.03)), (0, 0, 0), material="black")
     parts.append(_link(spec["camera_frame"], camera_body))
-    parts.append(_joint("camera_mount", "fixed", "ee", spec["camera_frame"], spec["camera"]["position"], CAMERA_RPY))
+    camera = spec["camera"]
+    rpy = camera_rpy(camera["toe_in_deg"], camera["position"][1])
+    parts.append(_joint("camera_mount", "fixed", "ee", spec["camera_frame"], camera["position"], rpy))
     parts.append("</robot>\n")
     return "".join(parts)
 
@@ -190,7 +206,8 @@ def docs_markdown(table: dict) -> str:
         ee, tgt, plan = spec["end_effector"], spec["target"], spec["planner"]
         lines += ["", f"End-effector: {ee['mass']} kg palm {ee['palm_size']} m, fingers {ee['finger_length']} m long "
                   f"with a {ee['finger_gap']} m gap, V-groove {ee['groove_depth']} m deep. Hand-eye camera at "
-                  f"{spec['camera']['position']} m in the ee frame, looking along +x, field of view "
+                  f"{spec['camera']['position']} m in the ee frame, looking along +x turned "
+                  f"{spec['camera']['toe_in_deg']} deg toward the ee x axis, field of view "
                   f"{spec['camera']['fov_deg']} deg.", "",
                   f"Target: {tgt['description']}; {tgt['mass']} kg, box {tgt['size']} m, base joint "
                   f"{tgt['base_joint']}; handle radius {tgt['handle']['radius']} m on a "

@@ -72,5 +72,5 @@
     <inertial><origin xyz="0 0 0" rpy="0 0 0"/><mass value="0.2"/><inertia ixx="3e-05" ixy="0" ixz="0" iyy="4.16666667e-05" iyz="0" izz="4.16666667e-05"/></inertial>
     <visual><origin xyz="0 0 0" rpy="0 0 0"/><geometry><box size="0.04 0.03 0.03"/></geometry><material name="black"/></visual>
   </link>
-  <joint name="camera_mount" type="fixed"><parent link="ee"/><child link="hand_eye_camera"/><origin xyz="0 0.095 0.04" rpy="-1.5707963267949 0 -1.5707963267949"/></joint>
+  <joint name="camera_mount" type="fixed"><parent link="ee"/><child link="hand_eye_camera"/><origin xyz="0 0.095 0.04" rpy="-1.5707963267949 0 -2.0943951023932"/></joint>
 </robot>

@@ -1,0 +1,112 @@
+"""The co-simulation master: steps the planner FMU (through fmpy) alongside a plant.
+
+It is the only place that knows both sides: plant readings go to FMU inputs by name, FMU joint
+commands go back to the plant, and a Recorder keeps what the run folder needs. Deterministic for
+a scenario and seed; as fast as possible unless the scenario (or --realtime) asks for wall-clock pace.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from grapple.fmu import PlannerFmu
+from grapple.records import Recorder, RunRecord
+from grapple.scenario import Scenario, ScenarioError
+from plants import make_plant
+from plants.base import Plant
+
+READING_INPUTS = ("q", "qd", "base_quat", "base_omega", "marker_pos_cam", "marker_quat_cam", "marker_vel_cam",
+                  "marker_omega_cam", "vision_valid", "twist_valid", "vision_seq", "global_pos_base",
+                  "global_quat_base", "global_valid", "global_seq")
+COMMAND_OUTPUTS = ("qd_cmd", "qdd_cmd", "phase", "offset", "capture_error", "in_corridor", "close_gripper",
+                   "safe_stop", "fault", "ee_twist_cmd")
+HOLD, SAFE_STOP = 5, 6
+
+
+def fmu_path(dist: Path, robot: str, version: int) -> Path:
+    return dist / f"GrapplePlanner_{robot}_fmi{version}.fmu"
+
+
+@dataclass
+class Progress:
+    """What a progress callback is told, about every simulated second."""
+
+    sim_time: float
+    duration: float
+    phase: int
+
+
+class CoSimulation:
+    """One run: a scenario, its FMU and its plant."""
+
+    def __init__(self, scenario: Scenario, fmu_file: Path, plant: Plant | None = None):
+        self.scenario = scenario
+        self.fmu = PlannerFmu(fmu_file, instance_name=f"planner_{scenario.name}")
+        params = scenario.fmu_parameters()
+        unknown = [n for n in params if n not in self.fmu.variables or self.fmu.variables[n].causality != "parameter"]
+        if unknown:
+            self.fmu.close()
+            raise ScenarioError(f"controller.parameters.{unknown[0]}: {fmu_file.name} has no such parameter")
+        self.plant = plant or make_plant(scenario.plant)
+        self.plant.reset(scenario.plant_config)
+        self.fmu.initialize(0.0, params)
+        self.inputs = self.fmu.block(list(READING_INPUTS))
+        self.outputs = self.fmu.block(list(COMMAND_OUTPUTS))
+        self.parameters = {n: self.fmu.get([n])[n] for n in ("qd_max", "qdd_max", "capture_point_T",
+                                                             "tracking_point_T", "corridor_L", "capture_radius", "q_min", "q_max")}
+
+    def run(self, progress: Callable[[Progress], None] | None = None, realtime: bool | None = None) -> RunRecord:
+        sc, plant, fmu = self.scenario, self.plant, self.fmu
+        h = sc.timing["communication_step_s"]
+        pace = sc.timing["realtime"] if realtime is None else realtime
+        steps = int(round(sc.duration_s / h))
+        recorder = Recorder(sc, plant, self.parameters, h)
+        values_in, values_out = self.inputs.values, self.outputs.values
+        settle = sc.timing["stop_after_hold_s"]
+        t_done = None
+        wall0 = time.perf_counter()
+        next_report = 0.0
+        for k in range(steps):
+            t = k * h
+            readings = plant.readings()
+            for name in READING_INPUTS:
+                values_in[name][:] = getattr(readings, name)
+            self.inputs.write()
+            fmu.fast_step(h)
+            self.outputs.read()
+            phase = int(values_out["phase"][0])
+            recorder.step(t, readings, values_out)
+            plant.command(values_out["qd_cmd"], bool(values_out["close_gripper"][0]))
+            plant.advance(h)
+            if pace:
+                lag = (t + h) - (time.perf_counter() - wall0)
+                if lag > 0:
+                    time.sleep(lag)
+            if progress is not None and t >= next_report:
+                progress(Progress(t, sc.duration_s, phase))
+                next_report += 1.0
+            finished = (plant.captured and phase >= HOLD) or (phase == SAFE_STOP and not np.any(values_out["qd_cmd"]))
+            if finished and t_done is None:
+                t_done = t
+            if t_done is not None and t - t_done >= settle:
+                break
+        wall = time.perf_counter() - wall0
+        record = recorder.finish(plant.time, wall)
+        if progress is not None:
+            progress(Progress(plant.time, sc.duration_s, int(values_out["phase"][0])))
+        return record
+
+    def close(self) -> None:
+        self.fmu.close()
+        self.plant.close()
+
+    def __enter__(self) -> CoSimulation:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

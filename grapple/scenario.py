@@ -1,0 +1,342 @@
+"""Scenario files (TOML): the schema, the validator and the conversion to a plant configuration.
+
+Every key is declared once below with its type, default, bounds and a line of documentation; the
+validator rejects unknown keys (suggesting the nearest known one), wrong types, out-of-range values
+and missing required keys, naming the key. `python -m grapple.scenario --schema` prints the schema
+as Markdown (docs/scenarios.md is that output).
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from plants import plant_names
+from plants.config import SENSOR_FAULT_KINDS, EncoderModel, GlobalCameraModel, GyroModel, HandEyeCameraModel, PlantConfig, SensorFault
+
+MODES = {"pose_only": 0, "velocity_feedback": 1, "baseline": 2}
+LIMITERS = {"table1": 0, "strict": 1, "direction": 2}
+ROBOTS = ("rig", "space")
+PLANT_ROBOTS = {"rig": "rig", "space": "space"}  # plants that model one robot only
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot run; the message names the file and the key."""
+
+
+@dataclass(frozen=True)
+class Key:
+    kind: type | tuple  # float, int, bool, str, "vec3", ("enum", values)
+    default: Any = None
+    required: bool = False
+    minimum: float | None = None
+    exclusive_minimum: bool = False
+    maximum: float | None = None
+    doc: str = ""
+
+
+def _positive(doc: str, default: float | None = None, required: bool = False) -> Key:
+    return Key(float, default, required, 0.0, True, doc=doc)
+
+
+def _nonneg(doc: str, default: float = 0.0) -> Key:
+    return Key(float, default, minimum=0.0, doc=doc)
+
+
+def _probability(doc: str) -> Key:
+    return Key(float, 0.0, minimum=0.0, maximum=1.0, doc=doc)
+
+
+VEC3 = "vec3"
+VECN = "vector"
+
+SCHEMA: dict[str, dict[str, Key]] = {
+    "scenario": {
+        "name": Key(str, required=True, doc="Short name, used for the run folder"),
+        "description": Key(str, "", doc="What the scenario shows"),
+        "plant": Key(("enum", plant_names()), required=True, doc="Plant model: " + ", ".join(plant_names())),
+        "robot": Key(("enum", ROBOTS), None, doc="Robot of robots.toml; default: the plant's own robot (rig for kinematic)"),
+        "duration_s": _positive("Longest simulated time", required=True),
+        "seed": Key(int, 0, minimum=0, doc="Seed of all sensor noise and dropouts"),
+        "fmi_version": Key(("enum", (2, 3)), 3, doc="Which planner FMU to load"),
+    },
+    "timing": {
+        "communication_step_s": _positive("Master step: FMU doStep size and plant advance", 0.01),
+        "physics_step_s": _positive("Plant integration step (a divisor of the communication step)", 0.005),
+        "record_rate_hz": _positive("Rate of the recorded time series", 50.0),
+        "realtime": Key(bool, False, doc="Pace the run to wall-clock time"),
+        "stop_after_hold_s": _positive("End the run this long after a capture (or a settled safe stop)", 2.0),
+    },
+    "controller": {
+        "mode": Key(("enum", tuple(MODES)), "pose_only", doc="pose_only (paper 2.1), velocity_feedback (2.2), baseline (exp. 1)"),
+        "limiter": Key(("enum", tuple(LIMITERS)), "table1", doc="Joint limiter: table1 (paper), strict, direction"),
+        "parameters": Key(dict, {}, doc="Any FMU parameter by name, overriding its start value"),
+    },
+    "robot": {
+        "base_fixed": Key(bool, False, doc="Hold the robot base still (else it floats and reacts)"),
+        "initial_q": Key(VECN, None, doc="Initial arm joint angles (rad); default: robots.toml"),
+        "base_position": Key(VEC3, (0.0, 0.0, 0.0), doc="Base position (m)"),
+        "base_rpy_deg": Key(VEC3, (0.0, 0.0, 0.0), doc="Base roll, pitch, yaw (deg)"),
+    },
+    "target": {
+        "position": Key(VEC3, required=True, doc="Target body centre (m)"),
+        "rpy_deg": Key(VEC3, (0.0, 0.0, 180.0), doc="Target roll, pitch, yaw (deg); the interface faces +x of the target"),
+        "linear_velocity": Key(VEC3, (0.0, 0.0, 0.0), doc="Initial velocity of the target's centre of mass (m/s)"),
+        "angular_velocity_deg_s": Key(VEC3, (0.0, 0.0, 0.0), doc="Initial angular velocity of the target (deg/s, world axes)"),
+    },
+    "sensors.hand_eye": {
+        "rate_hz": _positive("Frame rate; also sets the FMU's vision_period", 10.0),
+        "latency_s": _nonneg("Delay from exposure to delivery", 0.02),
+        "position_noise_m": _nonneg("Position noise per axis, 1 sigma", 0.0005),
+        "angle_noise_rad": _nonneg("Attitude noise per axis, 1 sigma", 0.002),
+        "velocity_noise_m_s": _nonneg("Marker velocity noise, 1 sigma", 0.0005),
+        "omega_noise_rad_s": _nonneg("Marker angular velocity noise, 1 sigma", 0.002),
+        "dropout": _probability("Probability that a frame is lost"),
+        "fov_deg": Key(float, None, minimum=1.0, maximum=179.0, doc="Field of view (full cone angle); default robots.toml"),
+        "min_range_m": _nonneg("Nearest distance at which the marker is detected", 0.02),
+        "max_range_m": _positive("Farthest distance at which the marker is detected", 2.0),
+        "measures_twist": Key(bool, False, doc="The camera also measures the marker's velocity (twist_valid)"),
+    },
+    "sensors.global_camera": {
+        "rate_hz": _positive("Frame rate", 5.0),
+        "latency_s": _nonneg("Delay from exposure to delivery", 0.05),
+        "position_noise_m": _nonneg("Position noise per axis, 1 sigma", 0.01),
+        "angle_noise_rad": _nonneg("Attitude noise per axis, 1 sigma", 0.02),
+        "dropout": _probability("Probability that a frame is lost"),
+    },
+    "sensors.encoders": {
+        "rate_hz": _positive("Sample rate", 200.0),
+        "resolution_rad": _nonneg("Quantisation step (0: ideal)"),
+        "rate_noise_rad_s": _nonneg("Joint rate noise, 1 sigma"),
+    },
+    "sensors.gyro": {
+        "rate_hz": _positive("Sample rate", 200.0),
+        "rate_noise_rad_s": _nonneg("Rate noise, 1 sigma"),
+    },
+    "faults[]": {
+        "kind": Key(("enum", SENSOR_FAULT_KINDS), required=True, doc="Sensor fault: " + ", ".join(SENSOR_FAULT_KINDS)),
+        "start_s": _nonneg("Start of the fault window", 0.0),
+        "end_s": _positive("End of the fault window", required=True),
+    },
+    "expect": {
+        "captured": Key(bool, None, doc="The run must (true) or must not (false) capture"),
+        "contact_before_capture": Key(bool, None, doc="Contact before capture must (true) or must not (false) happen"),
+        "safe_stop": Key(bool, None, doc="The controller must (true) or must not (false) end in SAFE_STOP"),
+        "reached_tracking_point": Key(bool, None, doc="The EE must reach the tracking point"),
+        "marker_initially_visible": Key(bool, None, doc="The marker is (true) or is not (false) in the hand-eye view at t = 0"),
+        "max_offset_in_entry_m": _positive("Upper bound on the EE's offset from the entry line during ENTER"),
+    },
+}
+
+
+@dataclass(frozen=True)
+class Scenario:
+    path: Path | None
+    name: str
+    description: str
+    plant: str
+    robot: str
+    duration_s: float
+    seed: int
+    fmi_version: int
+    timing: dict
+    controller: dict
+    plant_config: PlantConfig
+    expect: dict = field(default_factory=dict)
+    raw: dict = field(default_factory=dict)
+
+    @property
+    def mode(self) -> str:
+        return self.controller["mode"]
+
+    def fmu_parameters(self) -> dict[str, float]:
+        """FMU parameter values: the scenario's overrides plus what follows from its other keys."""
+        params = {"mode": MODES[self.controller["mode"]], "limiter": LIMITERS[self.controller["limiter"]],
+                  "base_fixed": self.plant_config.base_fixed, "vision_period": 1.0 / self.plant_config.hand_eye.rate_hz}
+        params.update(self.controller["parameters"])
+        return params
+
+    def with_overrides(self, plant: str | None = None, seed: int | None = None) -> Scenario:
+        raw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in self.raw.items()}
+        raw["scenario"] = dict(raw.get("scenario", {}))
+        if plant is not None:
+            raw["scenario"]["plant"] = plant
+        if seed is not None:
+            raw["scenario"]["seed"] = seed
+        return parse_scenario(raw, self.path)
+
+
+def _type_name(kind) -> str:
+    if kind is VEC3:
+        return "array of 3 numbers"
+    if kind is VECN:
+        return "array of numbers"
+    if isinstance(kind, tuple):
+        return "one of " + ", ".join(repr(v) for v in kind[1])
+    return {float: "number", int: "integer", bool: "boolean", str: "string", dict: "table"}[kind]
+
+
+def _check_value(where: str, key: Key, value: Any) -> Any:
+    kind = key.kind
+    if isinstance(kind, tuple):
+        if value not in kind[1] or isinstance(value, bool):
+            raise ScenarioError(f"{where}: must be {_type_name(kind)}, got {value!r}")
+        return value
+    if kind in (VEC3, VECN):
+        if not isinstance(value, list) or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value):
+            raise ScenarioError(f"{where}: must be an {_type_name(kind)}, got {value!r}")
+        if kind is VEC3 and len(value) != 3:
+            raise ScenarioError(f"{where}: must have 3 elements, got {len(value)}")
+        if not all(math.isfinite(v) for v in value):
+            raise ScenarioError(f"{where}: must be finite, got {value!r}")
+        return tuple(float(v) for v in value)
+    if kind is float:
+        if not isinstance(value, int | float) or isinstance(value, bool):
+            raise ScenarioError(f"{where}: must be a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ScenarioError(f"{where}: must be finite, got {value!r}")
+    elif kind is int:
+        if not isinstance(value, int) or isinstance(value, bool):
+            raise ScenarioError(f"{where}: must be an integer, got {value!r}")
+    elif not isinstance(value, kind):
+        raise ScenarioError(f"{where}: must be a {_type_name(kind)}, got {value!r}")
+    if key.minimum is not None and kind in (float, int):
+        low_bad = value <= key.minimum if key.exclusive_minimum else value < key.minimum
+        if low_bad:
+            op = ">" if key.exclusive_minimum else ">="
+            raise ScenarioError(f"{where}: must be {op} {key.minimum:g}, got {value!r}")
+    if key.maximum is not None and kind in (float, int) and value > key.maximum:
+        raise ScenarioError(f"{where}: must be <= {key.maximum:g}, got {value!r}")
+    return value
+
+
+def _check_table(where: str, table: Any, schema: dict[str, Key]) -> dict:
+    if not isinstance(table, dict):
+        raise ScenarioError(f"{where}: must be a table, got {table!r}")
+    for name in table:
+        if name not in schema:
+            near = difflib.get_close_matches(name, list(schema), n=1)
+            hint = f"; did you mean {near[0]!r}?" if near else f"; known keys: {', '.join(schema)}"
+            raise ScenarioError(f"{where}.{name}: unknown key{hint}")
+    out = {}
+    for name, key in schema.items():
+        if name in table:
+            out[name] = _check_value(f"{where}.{name}", key, table[name])
+        elif key.required:
+            raise ScenarioError(f"{where}.{name}: required key is missing ({key.doc})")
+        else:
+            out[name] = key.default
+    return out
+
+
+def _sections(raw: dict) -> dict[str, dict]:
+    """Flatten the nested TOML tables into the schema's section names ('sensors.hand_eye', ...)."""
+    known_top = {s.split(".")[0].removesuffix("[]") for s in SCHEMA}
+    for name in raw:
+        if name not in known_top:
+            near = difflib.get_close_matches(name, sorted(known_top), n=1)
+            hint = f"; did you mean [{near[0]}]?" if near else f"; known tables: {', '.join(sorted(known_top))}"
+            raise ScenarioError(f"[{name}]: unknown table{hint}")
+    sensors = raw.get("sensors", {})
+    if not isinstance(sensors, dict):
+        raise ScenarioError("sensors: must be a table")
+    sensor_names = {s.split(".", 1)[1] for s in SCHEMA if s.startswith("sensors.")}
+    for name in sensors:
+        if name not in sensor_names:
+            near = difflib.get_close_matches(name, sorted(sensor_names), n=1)
+            hint = f"; did you mean [sensors.{near[0]}]?" if near else f"; known: {', '.join(sorted(sensor_names))}"
+            raise ScenarioError(f"[sensors.{name}]: unknown sensor{hint}")
+    out = {}
+    for section, schema in SCHEMA.items():
+        if section == "faults[]":
+            continue
+        if section.startswith("sensors."):
+            out[section] = _check_table(section, sensors.get(section.split(".", 1)[1], {}), schema)
+        else:
+            out[section] = _check_table(section, raw.get(section, {}), schema)
+    faults = raw.get("faults", [])
+    if not isinstance(faults, list):
+        raise ScenarioError("faults: must be an array of tables ([[faults]])")
+    out["faults"] = [_check_table(f"faults[{i}]", f, SCHEMA["faults[]"]) for i, f in enumerate(faults)]
+    return out
+
+
+def parse_scenario(raw: dict, path: Path | None = None) -> Scenario:
+    """Validate a parsed TOML document; ScenarioError names the first bad key."""
+    label = f"{path.name}: " if path else ""
+    try:
+        s = _sections(raw)
+        meta, timing, ctrl, robot, target = s["scenario"], s["timing"], s["controller"], s["robot"], s["target"]
+        robot_name = meta["robot"] or PLANT_ROBOTS.get(meta["plant"], "rig")
+        if meta["plant"] in PLANT_ROBOTS and PLANT_ROBOTS[meta["plant"]] != robot_name:
+            raise ScenarioError(f"scenario.robot: plant {meta['plant']!r} models the {PLANT_ROBOTS[meta['plant']]!r} "
+                                f"robot, not {robot_name!r}")
+        ratio = timing["communication_step_s"] / timing["physics_step_s"]
+        if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+            raise ScenarioError(f"timing.physics_step_s: must divide communication_step_s "
+                                f"({timing['communication_step_s']:g} s), got {timing['physics_step_s']:g} s")
+        for name, value in ctrl["parameters"].items():
+            if isinstance(value, bool) or not isinstance(value, int | float | list):
+                raise ScenarioError(f"controller.parameters.{name}: must be a number or an array of numbers, got {value!r}")
+        for i, f in enumerate(s["faults"]):
+            if f["end_s"] <= f["start_s"]:
+                raise ScenarioError(f"faults[{i}].end_s: must be after start_s ({f['start_s']:g}), got {f['end_s']:g}")
+        eye, glob = s["sensors.hand_eye"], s["sensors.global_camera"]
+        if eye["max_range_m"] <= eye["min_range_m"]:
+            raise ScenarioError("sensors.hand_eye.max_range_m: must exceed min_range_m")
+        config = PlantConfig(
+            robot=robot_name, base_fixed=robot["base_fixed"], initial_q=robot["initial_q"],
+            base_position=robot["base_position"], base_rpy=tuple(math.radians(a) for a in robot["base_rpy_deg"]),
+            target_position=target["position"], target_rpy=tuple(math.radians(a) for a in target["rpy_deg"]),
+            target_linear_velocity=target["linear_velocity"],
+            target_angular_velocity=tuple(math.radians(a) for a in target["angular_velocity_deg_s"]),
+            hand_eye=HandEyeCameraModel(**eye), global_camera=GlobalCameraModel(**glob),
+            encoders=EncoderModel(**s["sensors.encoders"]), gyro=GyroModel(**s["sensors.gyro"]),
+            faults=tuple(SensorFault(**f) for f in s["faults"]), physics_step_s=timing["physics_step_s"],
+            seed=meta["seed"])
+    except ScenarioError as exc:
+        raise ScenarioError(f"{label}{exc}") from None
+    expect = {k: v for k, v in s["expect"].items() if v is not None}
+    return Scenario(path, meta["name"], meta["description"], meta["plant"], robot_name, meta["duration_s"],
+                    meta["seed"], meta["fmi_version"], timing, ctrl, config, expect, raw)
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario file."""
+    path = Path(path)
+    if not path.is_file():
+        raise ScenarioError(f"{path}: no such scenario file")
+    try:
+        with open(path, "rb") as f:
+            raw = tomllib.load(f)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{path.name}: not valid TOML: {exc}") from None
+    return parse_scenario(raw, path)
+
+
+def schema_markdown() -> str:
+    lines = ["# Scenario files", "", "Generated by `python -m grapple.scenario --schema` from `grapple/scenario.py`.", "",
+             "Scenarios are TOML files (see `hil_scenarios/`). Unknown keys are errors.", ""]
+    for section, keys in SCHEMA.items():
+        title = "[[faults]] (array of tables)" if section == "faults[]" else f"[{section}]"
+        lines += [f"## {title}", "", "| key | type | default | meaning |", "|---|---|---|---|"]
+        for name, key in keys.items():
+            default = "required" if key.required else ("—" if key.default is None else f"`{key.default}`")
+            bounds = []
+            if key.minimum is not None:
+                bounds.append(f"{'>' if key.exclusive_minimum else '>='} {key.minimum:g}")
+            if key.maximum is not None:
+                bounds.append(f"<= {key.maximum:g}")
+            kind = _type_name(key.kind) + (f" ({', '.join(bounds)})" if bounds else "")
+            lines.append(f"| `{name}` | {kind} | {default} | {key.doc} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    print(schema_markdown())

@@ -1,0 +1,114 @@
+"""The one plant interface: reset from a PlantConfig, take joint-rate and gripper commands, advance,
+report sensor readings and ground truth. The master drives every plant through this class only.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+
+from plants.config import PlantConfig
+from plants.description import RobotDescription, describe
+from plants.geometry import cross, quat_to_matrix
+from plants.sensors import Readings, SensorSuite
+
+
+@dataclass
+class BodyState:
+    """Pose and velocity of a frame: position and xyzw quaternion, linear velocity of the frame
+    origin and angular velocity, all in world coordinates."""
+
+    position: np.ndarray
+    quat: np.ndarray
+    linear_velocity: np.ndarray
+    angular_velocity: np.ndarray
+
+    @property
+    def rotation(self) -> np.ndarray:
+        return quat_to_matrix(self.quat)
+
+    def point_velocity(self, point: np.ndarray) -> np.ndarray:
+        return self.linear_velocity + cross(self.angular_velocity, point - self.position)
+
+
+@dataclass
+class Truth:
+    """Ground truth at the plant's current time."""
+
+    time: float
+    q: np.ndarray
+    qd: np.ndarray
+    base: BodyState
+    ee: BodyState
+    camera: BodyState
+    interface: BodyState  # the target's capture interface frame
+    target: BodyState  # the target body frame (its centre of mass)
+    captured: bool
+    gripper_closed: float  # 0 open ... 1 closed
+
+    def capture_point(self, offset: float) -> np.ndarray:
+        return self.ee.position + offset * self.ee.rotation[:, 0]
+
+
+class Plant(ABC):
+    """A robot and its target, with sensors. Subclasses implement the physics."""
+
+    name: str = "plant"
+
+    def __init__(self) -> None:
+        self.config: PlantConfig | None = None
+        self.robot: RobotDescription | None = None
+        self.sensors: SensorSuite | None = None
+        self.time = 0.0
+        self.captured = False
+        self.contact_count = 0  # physics steps with robot-target contact before capture
+
+    def reset(self, config: PlantConfig) -> None:
+        """Start over from a configuration (also the first start)."""
+        self.config = config
+        self.robot = describe(config.robot)
+        self.sensors = SensorSuite(config, self.robot, np.random.default_rng(config.seed))
+        self.time = 0.0
+        self.captured = False
+        self.contact_count = 0
+        self._reset_physics()
+
+    @abstractmethod
+    def _reset_physics(self) -> None: ...
+
+    @abstractmethod
+    def command(self, qd_cmd: np.ndarray, close_gripper: bool) -> None:
+        """Joint-rate set points for the arm servos and the gripper command, held until the next call."""
+
+    @abstractmethod
+    def advance(self, dt: float) -> None:
+        """Advance the physics by dt (in the plant's own substeps)."""
+
+    @abstractmethod
+    def truth(self) -> Truth: ...
+
+    @abstractmethod
+    def momentum(self) -> tuple[np.ndarray, np.ndarray]:
+        """Total linear momentum and angular momentum about the world origin of robot and target.
+
+        A planar plant conserves only the in-plane components (x, y linear, z angular): the table
+        takes the rest."""
+
+    @abstractmethod
+    def clearance(self) -> float:
+        """Smallest robot-target distance now (m): 0 when touching, capped at 0.1."""
+
+    def readings(self) -> Readings:
+        """What the sensors deliver at the current time."""
+        return self.sensors.read(self.truth())
+
+    @abstractmethod
+    def close(self) -> None:
+        """Release resources (physics clients)."""
+
+    def in_capture_zone(self, truth: Truth) -> bool:
+        """The handle is inside the capture zone (a sphere around the capture point)."""
+        gap = truth.interface.position - truth.capture_point(self.robot.capture_offset)
+        return float(np.linalg.norm(gap)) < self.robot.capture_radius

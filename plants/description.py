@@ -1,0 +1,52 @@
+"""The robot and target as plants see them, read from plants/models/robots.toml."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from plants.models.generate import finger_travel, load_table, target_urdf_path, urdf_path
+
+
+@dataclass(frozen=True)
+class RobotDescription:
+    name: str
+    urdf: Path
+    target_urdf: Path
+    base_joint: str  # "planar" or "free-flyer"
+    target_base_joint: str
+    ee_link: str
+    camera_link: str
+    interface_link: str
+    arm_joints: tuple[str, ...]
+    finger_joints: tuple[str, ...]
+    finger_travel: float
+    qd_max: np.ndarray
+    effort: np.ndarray
+    initial_q: np.ndarray
+    fov_deg: float
+    capture_offset: float  # capture point: this far along the ee x axis from the ee origin
+    capture_radius: float
+    target_mass: float
+
+
+def describe(robot: str) -> RobotDescription:
+    """The description of a robot of robots.toml; a clear error for an unknown name."""
+    table = load_table()
+    if robot not in table:
+        raise KeyError(f"unknown robot {robot!r}; robots.toml has {sorted(table)}")
+    spec = table[robot]
+    joints = spec["joints"]
+    ee, target, plan = spec["end_effector"], spec["target"], spec["planner"]
+    return RobotDescription(
+        name=robot, urdf=urdf_path(robot), target_urdf=target_urdf_path(robot),
+        base_joint=spec["base_joint"], target_base_joint=target["base_joint"],
+        ee_link=spec["ee_frame"], camera_link=spec["camera_frame"], interface_link=target["interface_frame"],
+        arm_joints=tuple(j["name"] for j in joints), finger_joints=("finger_left_joint", "finger_right_joint"),
+        finger_travel=finger_travel(ee),
+        qd_max=np.array([j["velocity"] for j in joints]), effort=np.array([j["effort"] for j in joints]),
+        initial_q=np.array(spec["initial_q"], dtype=float), fov_deg=spec["camera"]["fov_deg"],
+        capture_offset=plan["capture_offset"], capture_radius=plan["capture_radius"], target_mass=target["mass"],
+    )

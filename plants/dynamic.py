@@ -1,0 +1,117 @@
+"""The pybullet plants: the air-bearing rig replica (`rig`) and the free-floating space robot
+(`space`). Joint velocity servos with torque limits, real contacts, zero gravity (on the table
+the air bearings carry the weight), the capture held by a fixed constraint.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pybullet as pb
+
+from plants.base import Plant, Truth
+from plants.geometry import rpy_to_quat
+from plants.scene import Scene
+
+_FINGER_FORCE = 50.0
+_CLEARANCE_RANGE = 0.1  # m: clearance beyond this is reported as this
+
+
+class PybulletPlant(Plant):
+    """Rigid-body physics of robot and target in pybullet."""
+
+    name = "pybullet"
+    robot_name: str | None = None  # the robot this plant models; None: any
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.scene: Scene | None = None
+        self._truth: Truth | None = None
+        self._close = False
+
+    def _reset_physics(self) -> None:
+        cfg, robot = self.config, self.robot
+        if self.robot_name is not None and cfg.robot != self.robot_name:
+            raise ValueError(f"plant {self.name!r} models the {self.robot_name!r} robot, not {cfg.robot!r}")
+        if self.scene is not None:
+            self.scene.close()
+        free = "planar" if robot.base_joint == "planar" else "free"
+        target_mode = "planar" if robot.target_base_joint == "planar" else "free"
+        self.scene = Scene(robot.urdf, "fixed" if cfg.base_fixed else free, robot.target_urdf, target_mode,
+                           cfg.physics_step_s)
+        q0 = robot.initial_q if cfg.initial_q is None else np.asarray(cfg.initial_q, dtype=float)
+        s = self.scene
+        joints = dict(zip(robot.arm_joints, q0, strict=True)) | dict.fromkeys(robot.finger_joints, 0.0)
+        s.set_pose(s.robot, cfg.base_position, rpy_to_quat(cfg.base_rpy), joints)
+        s.set_pose(s.target, cfg.target_position, rpy_to_quat(cfg.target_rpy), {}, cfg.target_linear_velocity,
+                   cfg.target_angular_velocity)
+        self._arm = [s.robot.joints[n] for n in robot.arm_joints]
+        self._fingers = [s.robot.joints[n] for n in robot.finger_joints]
+        self._close = False
+        self.command(np.zeros(len(self._arm)), False)
+        self._truth = None
+
+    def command(self, qd_cmd: np.ndarray, close_gripper: bool) -> None:
+        s, c = self.scene, self.scene.client
+        pb.setJointMotorControlArray(s.robot.uid, self._arm, pb.VELOCITY_CONTROL, targetVelocities=list(qd_cmd),
+                                     forces=list(self.robot.effort), physicsClientId=c)
+        self._close = self._close or close_gripper  # the gripper, once told to close, stays closed
+        self._latch_capture()
+        target = self.robot.finger_travel if self._close else 0.0
+        pb.setJointMotorControlArray(s.robot.uid, self._fingers, pb.POSITION_CONTROL, targetPositions=[target] * 2,
+                                     forces=[_FINGER_FORCE] * 2, physicsClientId=c)
+
+    def advance(self, dt: float) -> None:
+        substeps = max(1, round(dt / self.config.physics_step_s))
+        for _ in range(substeps):
+            self.scene.step()
+            if not self.captured and self.scene.touching():
+                self.contact_count += 1
+        self.time += dt
+        self._truth = None
+        self._latch_capture()
+
+    def _latch_capture(self) -> None:
+        """While the fingers close, a handle inside the capture zone is caught and held."""
+        if self._close and not self.captured and self.in_capture_zone(self.truth()):
+            self.scene.attach(self.robot.ee_link)
+            self.captured = True
+
+    def truth(self) -> Truth:
+        if self._truth is not None:
+            return self._truth
+        s, robot = self.scene, self.robot
+        q, qd = s.joint_states(s.robot, robot.arm_joints)
+        fingers, _ = s.joint_states(s.robot, robot.finger_joints)
+        self._truth = Truth(
+            time=self.time, q=q, qd=qd, base=s.frame(s.robot, "base_link"), ee=s.frame(s.robot, robot.ee_link),
+            camera=s.frame(s.robot, robot.camera_link), interface=s.frame(s.target, robot.interface_link),
+            target=s.frame(s.target, "target_body"), captured=self.captured,
+            gripper_closed=float(np.mean(fingers) / robot.finger_travel))
+        return self._truth
+
+    def momentum(self) -> tuple[np.ndarray, np.ndarray]:
+        P_r, L_r = self.scene.momentum(self.scene.robot)
+        P_t, L_t = self.scene.momentum(self.scene.target)
+        return P_r + P_t, L_r + L_t
+
+    def clearance(self) -> float:
+        return 0.0 if self.scene.touching() else self.scene.clearance(_CLEARANCE_RANGE)
+
+    def close(self) -> None:
+        if self.scene is not None:
+            self.scene.close()
+            self.scene = None
+
+
+class RigPlant(PybulletPlant):
+    """The air-bearing rig replica: 3-DOF arm on a planar floating base, planar floating target."""
+
+    name = "rig"
+    robot_name = "rig"
+
+
+class SpacePlant(PybulletPlant):
+    """The 6-DOF arm on a free-floating satellite, with a free-floating (tumbling) target."""
+
+    name = "space"
+    robot_name = "space"

@@ -1,0 +1,176 @@
+"""The kinematic plant: ideal joint-rate servos, the base reacting so that the robot's momentum is
+conserved (pinocchio's centroidal map), the target coasting; no contact dynamics, but the same
+collision shapes posed in pybullet give a geometric clearance check. Fast: for tests and campaigns.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+
+from plants.base import BodyState, Plant, Truth
+from plants.geometry import cross, matrix_to_quat, quat_to_matrix, rpy_to_quat
+from plants.scene import Scene
+
+_FINGER_SPEED = 0.1  # m/s
+_CLEARANCE_RANGE = 0.1
+_KINEMATIC_STEP = 0.005  # s: integration step of the base reaction
+
+
+class KinematicPlant(Plant):
+    name = "kinematic"
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.scene: Scene | None = None
+        self._truth: Truth | None = None
+
+    def _reset_physics(self) -> None:
+        cfg, robot = self.config, self.robot
+        root = pin.JointModelPlanar() if robot.base_joint == "planar" else pin.JointModelFreeFlyer()
+        self.model = pin.buildModelFromUrdf(str(robot.urdf), root)
+        self.data = self.model.createData()
+        # a planar base moves in the table's plane at the base's height; momentum normal to it goes to the table
+        self._plane_height = cfg.base_position[2] if robot.base_joint == "planar" else 0.0
+        self._momentum_rows = [0, 1, 5] if robot.base_joint == "planar" else list(range(6))
+        q = pin.neutral(self.model)
+        R0 = quat_to_matrix(rpy_to_quat(cfg.base_rpy))
+        if robot.base_joint == "planar":
+            yaw = np.arctan2(R0[1, 0], R0[0, 0])
+            q[:4] = [cfg.base_position[0], cfg.base_position[1], np.cos(yaw), np.sin(yaw)]
+        else:
+            q[:7] = np.concatenate([cfg.base_position, rpy_to_quat(cfg.base_rpy)])
+        self._arm_v = [self.model.joints[self.model.getJointId(n)].idx_v for n in robot.arm_joints]
+        self._arm_q = [self.model.joints[self.model.getJointId(n)].idx_q for n in robot.arm_joints]
+        self._finger_v = [self.model.joints[self.model.getJointId(n)].idx_v for n in robot.finger_joints]
+        self._finger_q = [self.model.joints[self.model.getJointId(n)].idx_q for n in robot.finger_joints]
+        q0 = robot.initial_q if cfg.initial_q is None else np.asarray(cfg.initial_q, dtype=float)
+        q[self._arm_q] = q0
+        self.q, self.v = q, np.zeros(self.model.nv)
+        self.nb = self.model.joints[1].nv
+        self._frames = {n: self.model.getFrameId(n) for n in ("base_link", robot.ee_link, robot.camera_link)}
+        # the target: its body frame at its centre of mass, coasting; interface placement from its URDF
+        target = pin.buildModelFromUrdf(str(robot.target_urdf))
+        tdata = target.createData()
+        pin.framesForwardKinematics(target, tdata, pin.neutral(target))
+        self._interface_in_target = tdata.oMf[target.getFrameId(robot.interface_link)]
+        self.target_pose = pin.SE3(quat_to_matrix(rpy_to_quat(cfg.target_rpy)), np.array(cfg.target_position, float))
+        self.target_v = np.array(cfg.target_linear_velocity, float)
+        self.target_w = np.array(cfg.target_angular_velocity, float)
+        self._target_body_inertia = self._rigid_inertia(str(robot.target_urdf))
+        self._grip: pin.SE3 | None = None
+        self._qd_cmd = np.zeros(len(self._arm_v))
+        self._close = False
+        if self.scene is None:
+            self.scene = Scene(robot.urdf, "fixed", robot.target_urdf, "fixed", cfg.physics_step_s)
+        self._truth = None
+
+    @staticmethod
+    def _rigid_inertia(urdf: str) -> np.ndarray:
+        """Rotational inertia of the whole target about its body frame origin (body coordinates)."""
+        model = pin.buildModelFromUrdf(urdf)
+        data = model.createData()
+        pin.ccrba(model, data, pin.neutral(model), np.zeros(model.nv))
+        return data.Ig.inertia.copy()
+
+    def command(self, qd_cmd: np.ndarray, close_gripper: bool) -> None:
+        self._qd_cmd = np.asarray(qd_cmd, dtype=float).copy()
+        self._close = self._close or close_gripper  # the gripper, once told to close, stays closed
+        self._latch_capture()
+
+    def _latch_capture(self) -> None:
+        """While the fingers close, a handle inside the capture zone is caught and held."""
+        if not self._close or self.captured:
+            return
+        truth = self.truth()
+        if self.in_capture_zone(truth):
+            self.captured = True
+            self._grip = pin.SE3(truth.ee.rotation, truth.ee.position).actInv(self.target_pose)
+
+    def _base_velocity(self, v_joints: np.ndarray) -> np.ndarray:
+        """Base velocity that keeps the robot's momentum zero (it starts at rest)."""
+        Ag = pin.computeCentroidalMap(self.model, self.data, self.q)[self._momentum_rows]
+        if self.config.base_fixed:
+            return np.zeros(self.nb)
+        return -np.linalg.solve(Ag[:, : self.nb], Ag[:, self.nb:] @ v_joints[self.nb:])
+
+    def advance(self, dt: float) -> None:
+        substeps = max(1, round(dt / _KINEMATIC_STEP))
+        h = dt / substeps
+        travel = self.robot.finger_travel
+        for _ in range(substeps):
+            v = np.zeros(self.model.nv)
+            v[self._arm_v] = self._qd_cmd
+            fingers = self.q[self._finger_q]
+            v[self._finger_v] = np.where(self._close & (fingers < travel), _FINGER_SPEED, 0.0)
+            v[: self.nb] = self._base_velocity(v)
+            self.v = v
+            # midpoint: the base rate at the half step, for second-order accuracy of the reaction
+            q_mid = pin.integrate(self.model, self.q, v * h / 2)
+            q_saved, self.q = self.q, q_mid
+            v[: self.nb] = self._base_velocity(v)
+            self.q = pin.integrate(self.model, q_saved, v * h)
+            self.q[self._finger_q] = np.clip(self.q[self._finger_q], 0, travel)
+            if self._grip is None:
+                self.target_pose = pin.SE3(pin.exp3(self.target_w * h) @ self.target_pose.rotation,
+                                           self.target_pose.translation + self.target_v * h)
+        self.v = v
+        self.time += dt
+        self._truth = None
+        self._latch_capture()
+        if not self.captured and self.clearance() <= 0.0:
+            self.contact_count += 1
+
+    def _frame_state(self, name: str) -> BodyState:
+        fid = self._frames[name]
+        M = self.data.oMf[fid]
+        twist = pin.getFrameVelocity(self.model, self.data, fid, pin.LOCAL_WORLD_ALIGNED)
+        position = M.translation + np.array([0.0, 0.0, self._plane_height])
+        return BodyState(position, matrix_to_quat(M.rotation), twist.linear.copy(), twist.angular.copy())
+
+    def truth(self) -> Truth:
+        if self._truth is not None:
+            return self._truth
+        model, data, robot = self.model, self.data, self.robot
+        self.v[: self.nb] = self._base_velocity(self.v)  # consistent with the current configuration
+        pin.forwardKinematics(model, data, self.q, self.v)
+        pin.updateFramePlacements(model, data)
+        base, ee, cam = (self._frame_state(n) for n in ("base_link", robot.ee_link, robot.camera_link))
+        if self._grip is not None:
+            self.target_pose = pin.SE3(ee.rotation, ee.position) * self._grip
+            self.target_w = ee.angular_velocity
+            self.target_v = ee.point_velocity(self.target_pose.translation)
+        T = self.target_pose
+        target = BodyState(T.translation.copy(), matrix_to_quat(T.rotation), self.target_v, self.target_w)
+        I_T = T * self._interface_in_target
+        interface = BodyState(I_T.translation.copy(), matrix_to_quat(I_T.rotation),
+                              target.point_velocity(I_T.translation), self.target_w)
+        q_arm = self.q[self._arm_q]
+        fingers = self.q[self._finger_q]
+        self._truth = Truth(
+            time=self.time, q=q_arm.copy(), qd=self._qd_cmd.copy(), base=base, ee=ee, camera=cam, interface=interface,
+            target=target, captured=self.captured, gripper_closed=float(np.mean(fingers) / robot.finger_travel))
+        return self._truth
+
+    def momentum(self) -> tuple[np.ndarray, np.ndarray]:
+        """The robot's centroidal momentum (moved to the world origin) plus the coasting target's."""
+        truth = self.truth()
+        h = pin.computeCentroidalMomentum(self.model, self.data, self.q, self.v)
+        com = self.data.com[0] + np.array([0.0, 0.0, self._plane_height])
+        T, m_t = self.target_pose, self.robot.target_mass
+        v_t, w_t = truth.target.linear_velocity, truth.target.angular_velocity
+        spin = T.rotation @ self._target_body_inertia @ T.rotation.T @ w_t
+        return h.linear + m_t * v_t, h.angular + cross(com, h.linear) + cross(T.translation, m_t * v_t) + spin
+
+    def clearance(self) -> float:
+        """The same collision shapes, posed in pybullet."""
+        truth, s, robot = self.truth(), self.scene, self.robot
+        joints = dict(zip(robot.arm_joints + robot.finger_joints, self.q[self._arm_q + self._finger_q], strict=True))
+        s.set_pose(s.robot, truth.base.position, truth.base.quat, joints)
+        s.set_pose(s.target, truth.target.position, truth.target.quat, {})
+        return s.clearance(_CLEARANCE_RANGE)
+
+    def close(self) -> None:
+        if self.scene is not None:
+            self.scene.close()
+            self.scene = None

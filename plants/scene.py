@@ -1,0 +1,195 @@
+"""The robot and target as pybullet bodies: loading (planar, free or fixed base), frame states,
+contacts, clearance, momentum and the capture constraint.
+
+The dynamic plants step this scene; the kinematic plant only poses it to ask for clearance.
+A planar base is a fixed world link carrying an x slider, a y slider and a yaw joint: the
+air-bearing table's three degrees of freedom, frictionless (their motors are switched off).
+"""
+
+from __future__ import annotations
+
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pybullet as pb
+
+from plants.base import BodyState
+from plants.geometry import cross
+
+PLANAR_JOINTS = ("planar_x", "planar_y", "planar_yaw")
+_SLIDER_MASS = 1e-4  # the slider links of a planar base; small next to any real link
+
+
+def planar_urdf(urdf_text: str, root_link: str) -> str:
+    """The URDF with a world link and three planar joints above its root link."""
+    head, sep, rest = urdf_text.partition("  <link ")
+    if not sep:
+        raise ValueError("URDF has no link")
+    inertial = (f'<inertial><mass value="{_SLIDER_MASS}"/>'
+                '<inertia ixx="1e-7" ixy="0" ixz="0" iyy="1e-7" iyz="0" izz="1e-7"/></inertial>')
+    chain = ['  <link name="world"/>\n',
+             f'  <link name="planar_x_link">{inertial}</link>\n', f'  <link name="planar_y_link">{inertial}</link>\n']
+    joints = [("planar_x", "prismatic", "world", "planar_x_link", "1 0 0"),
+              ("planar_y", "prismatic", "planar_x_link", "planar_y_link", "0 1 0"),
+              ("planar_yaw", "continuous", "planar_y_link", root_link, "0 0 1")]
+    for name, kind, parent, child, axis in joints:
+        limit = '<limit lower="-100" upper="100" effort="0" velocity="100"/>' if kind == "prismatic" else ""
+        chain.append(f'  <joint name="{name}" type="{kind}"><parent link="{parent}"/><child link="{child}"/>'
+                     f'<origin xyz="0 0 0" rpy="0 0 0"/><axis xyz="{axis}"/>{limit}</joint>\n')
+    return head + "".join(chain) + sep + rest
+
+
+@dataclass
+class Body:
+    """One multibody and the indices of its named links and joints."""
+
+    uid: int
+    mode: str  # "planar", "free" or "fixed"
+    links: dict[str, int]  # link name -> pybullet link index (-1: the base)
+    joints: dict[str, int]  # joint name -> joint index
+    masses: np.ndarray  # per link index + 1 (base first)
+    inertias: np.ndarray  # local principal inertias, same order
+    root: int  # link index of the URDF root link
+
+    @property
+    def all_links(self) -> list[int]:
+        return list(range(-1, len(self.masses) - 1))
+
+
+class Scene:
+    """A pybullet world (DIRECT, zero gravity) holding the robot and the target."""
+
+    def __init__(self, robot_urdf: Path, robot_mode: str, target_urdf: Path, target_mode: str, step_s: float):
+        self.client = pb.connect(pb.DIRECT)
+        self._tmp = tempfile.TemporaryDirectory(prefix="grapple_scene_")
+        pb.setGravity(0, 0, 0, physicsClientId=self.client)
+        pb.setTimeStep(step_s, physicsClientId=self.client)
+        pb.setPhysicsEngineParameter(numSolverIterations=50, deterministicOverlappingPairs=1, physicsClientId=self.client)
+        self.robot = self._load(robot_urdf, robot_mode, "base_link")
+        self.target = self._load(target_urdf, target_mode, "target_body")
+        self.grasp: int | None = None
+
+    def _load(self, urdf: Path, mode: str, root: str) -> Body:
+        path = urdf
+        if mode == "planar":
+            path = Path(self._tmp.name) / f"planar_{urdf.name}"
+            path.write_text(planar_urdf(urdf.read_text(), root))
+        flags = pb.URDF_USE_INERTIA_FROM_FILE
+        uid = pb.loadURDF(str(path), useFixedBase=mode != "free", flags=flags, physicsClientId=self.client)
+        c = self.client
+        links = {pb.getBodyInfo(uid, physicsClientId=c)[0].decode(): -1}
+        joints = {}
+        for j in range(pb.getNumJoints(uid, physicsClientId=c)):
+            info = pb.getJointInfo(uid, j, physicsClientId=c)
+            joints[info[1].decode()] = j
+            links[info[12].decode()] = j
+        masses, inertias = [], []
+        for link in range(-1, pb.getNumJoints(uid, physicsClientId=c)):
+            pb.changeDynamics(uid, link, linearDamping=0, angularDamping=0, jointDamping=0, lateralFriction=0.3,
+                              physicsClientId=c)
+            info = pb.getDynamicsInfo(uid, link, physicsClientId=c)
+            masses.append(info[0])
+            inertias.append(info[2])
+        # every joint starts free: velocity motors off (servos are switched on by the plant)
+        for j in joints.values():
+            pb.setJointMotorControl2(uid, j, pb.VELOCITY_CONTROL, force=0, physicsClientId=c)
+        return Body(uid, mode, links, joints, np.array(masses), np.array(inertias), links[root])
+
+    # --- state -------------------------------------------------------------------------------
+    def set_pose(self, body: Body, position, quat, joint_positions: dict[str, float],
+                 linear_velocity=(0, 0, 0), angular_velocity=(0, 0, 0)) -> None:
+        """Place a body: root pose and velocity in world coordinates, joint angles by name."""
+        c = self.client
+        if body.mode == "planar":
+            yaw = 2 * np.arctan2(quat[2], quat[3])
+            pb.resetBasePositionAndOrientation(body.uid, [0, 0, position[2]], [0, 0, 0, 1], physicsClientId=c)
+            for name, value, rate in zip(PLANAR_JOINTS, (position[0], position[1], yaw),
+                                         (linear_velocity[0], linear_velocity[1], angular_velocity[2]), strict=True):
+                pb.resetJointState(body.uid, body.joints[name], value, rate, physicsClientId=c)
+        else:  # pybullet places a base by its inertial frame
+            local = pb.getDynamicsInfo(body.uid, -1, physicsClientId=c)[3:5]
+            position, quat = pb.multiplyTransforms(position, quat, *local, physicsClientId=c)
+            pb.resetBasePositionAndOrientation(body.uid, position, quat, physicsClientId=c)
+            pb.resetBaseVelocity(body.uid, linear_velocity, angular_velocity, physicsClientId=c)
+        for name, value in joint_positions.items():
+            pb.resetJointState(body.uid, body.joints[name], value, 0.0, physicsClientId=c)
+
+    def joint_states(self, body: Body, names) -> tuple[np.ndarray, np.ndarray]:
+        states = pb.getJointStates(body.uid, [body.joints[n] for n in names], physicsClientId=self.client)
+        return np.array([s[0] for s in states]), np.array([s[1] for s in states])
+
+    def frame(self, body: Body, link_name: str) -> BodyState:
+        """The URDF frame of a link: its pose and the velocity of its origin."""
+        link = body.links[link_name]
+        c = self.client
+        if link == -1:
+            com, orn = pb.getBasePositionAndOrientation(body.uid, physicsClientId=c)
+            v, w = pb.getBaseVelocity(body.uid, physicsClientId=c)
+            local = pb.getDynamicsInfo(body.uid, -1, physicsClientId=c)[3:5]
+            pos, orn = pb.multiplyTransforms(com, orn, *pb.invertTransform(*local), physicsClientId=c)
+        else:
+            s = pb.getLinkState(body.uid, link, computeLinkVelocity=1, computeForwardKinematics=1, physicsClientId=c)
+            com, pos, orn, v, w = s[0], s[4], s[5], s[6], s[7]
+        w = np.array(w)
+        v_origin = np.array(v) + cross(w, np.array(pos) - np.array(com))
+        return BodyState(np.array(pos), np.array(orn), v_origin, w)
+
+    def momentum(self, body: Body) -> tuple[np.ndarray, np.ndarray]:
+        """Linear momentum and angular momentum about the world origin of all moving links of a body."""
+        c = self.client
+        links = list(range(len(body.masses) - 1))
+        states = pb.getLinkStates(body.uid, links, computeLinkVelocity=1, computeForwardKinematics=1, physicsClientId=c)
+        com = [s[0] for s in states]
+        orn = [s[1] for s in states]
+        vel = [s[6] for s in states]
+        omega = [s[7] for s in states]
+        masses, inertias = body.masses[1:], body.inertias[1:]
+        if body.mode == "free":  # a fixed or planar root's world link carries no momentum
+            base_com, base_orn = pb.getBasePositionAndOrientation(body.uid, physicsClientId=c)
+            base_v, base_w = pb.getBaseVelocity(body.uid, physicsClientId=c)
+            com, orn, vel, omega = [base_com, *com], [base_orn, *orn], [base_v, *vel], [base_w, *omega]
+            masses, inertias = body.masses, body.inertias
+        com, vel, omega = np.array(com), np.array(vel), np.array(omega)
+        R = np.array(pb.getMatrixFromQuaternion(orn[0]) if len(orn) == 1 else [pb.getMatrixFromQuaternion(o) for o in orn])
+        R = R.reshape(-1, 3, 3)
+        p_lin = masses[:, None] * vel
+        spin = np.einsum("kij,kj->ki", R, inertias * np.einsum("kji,kj->ki", R, omega))
+        orbital = np.stack([com[:, 1] * p_lin[:, 2] - com[:, 2] * p_lin[:, 1], com[:, 2] * p_lin[:, 0] - com[:, 0] * p_lin[:, 2],
+                            com[:, 0] * p_lin[:, 1] - com[:, 1] * p_lin[:, 0]], axis=1)
+        return p_lin.sum(axis=0), (orbital + spin).sum(axis=0)
+
+    def touching(self) -> bool:
+        pts = pb.getContactPoints(self.robot.uid, self.target.uid, physicsClientId=self.client)
+        return any(p[8] <= 0.0 for p in pts)
+
+    def clearance(self, max_distance: float) -> float:
+        """Smallest distance between robot and target (0 if they overlap), at most max_distance."""
+        pts = pb.getClosestPoints(self.robot.uid, self.target.uid, max_distance, physicsClientId=self.client)
+        return max(0.0, min((p[8] for p in pts), default=max_distance))
+
+    # --- capture -----------------------------------------------------------------------------
+    def _com_frame(self, body: Body, link: int) -> tuple:
+        if link == -1:
+            return pb.getBasePositionAndOrientation(body.uid, physicsClientId=self.client)
+        return pb.getLinkState(body.uid, link, computeForwardKinematics=1, physicsClientId=self.client)[:2]
+
+    def attach(self, ee_link: str) -> None:
+        """Hold the target rigidly in the hand, where it is now (constraint frames are the links' COM frames)."""
+        c = self.client
+        parent_link, child_link = self.robot.links[ee_link], self.target.root
+        parent = self._com_frame(self.robot, parent_link)
+        child = self._com_frame(self.target, child_link)
+        rel_pos, rel_orn = pb.multiplyTransforms(*pb.invertTransform(*parent), *child)
+        self.grasp = pb.createConstraint(self.robot.uid, parent_link, self.target.uid, child_link, pb.JOINT_FIXED,
+                                         [0, 0, 0], rel_pos, [0, 0, 0], rel_orn, physicsClientId=c)
+        pb.changeConstraint(self.grasp, maxForce=1e4, physicsClientId=c)
+
+    def step(self) -> None:
+        pb.stepSimulation(physicsClientId=self.client)
+
+    def close(self) -> None:
+        if pb.isConnected(self.client):
+            pb.disconnect(self.client)
+        self._tmp.cleanup()

@@ -1,0 +1,179 @@
+"""Sensor models: joint encoders, base gyros, the hand-eye camera and the coarse global camera.
+
+Each sensor samples ground truth at its own rate; cameras deliver a sample `latency_s` after taking
+it and bump their sequence counter on delivery, which is how the FMU recognises a new sample. The
+hand-eye camera sees the capture interface only inside its field of view and range, facing it.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+import pinocchio as pin
+
+from plants.config import PlantConfig
+from plants.geometry import cross, matrix_to_quat
+
+if TYPE_CHECKING:
+    from plants.base import Truth
+    from plants.description import RobotDescription
+
+
+@dataclass
+class Readings:
+    """One set of sensor outputs; field names follow the planner FMU's inputs."""
+
+    q: np.ndarray
+    qd: np.ndarray
+    base_quat: np.ndarray = field(default_factory=lambda: np.array([0.0, 0, 0, 1]))
+    base_omega: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    marker_pos_cam: np.ndarray = field(default_factory=lambda: np.array([0.0, 0, 1]))
+    marker_quat_cam: np.ndarray = field(default_factory=lambda: np.array([0.0, 0, 0, 1]))
+    marker_vel_cam: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    marker_omega_cam: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    vision_valid: bool = False
+    twist_valid: bool = False
+    vision_seq: int = 0
+    global_pos_base: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    global_quat_base: np.ndarray = field(default_factory=lambda: np.array([0.0, 0, 0, 1]))
+    global_valid: bool = False
+    global_seq: int = 0
+    marker_in_view: bool = False  # ground truth of the last hand-eye frame (for records, not for the FMU)
+
+
+@dataclass
+class CameraCounters:
+    frames_taken: int = 0
+    frames_delivered: int = 0
+    frames_dropped: int = 0  # lost (random dropout or a camera_dropout fault)
+    frames_stale: int = 0  # repeated by the driver (stale_samples fault)
+    frames_marker_unseen: int = 0  # delivered with the marker out of view or hidden
+    frames_non_finite: int = 0
+
+
+@dataclass
+class _Sample:
+    deliver_at: float
+    values: dict
+
+
+def _noisy_rotation(R: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
+    return pin.exp3(rng.normal(0.0, sigma, 3)) @ R if sigma > 0 else R
+
+
+class _Periodic:
+    """Sample times k / rate; due(t) is true once per period."""
+
+    def __init__(self, rate_hz: float):
+        self.period = 1.0 / rate_hz
+        self.next = 0.0
+
+    def due(self, t: float) -> bool:
+        if t + 1e-9 < self.next:
+            return False
+        self.next += self.period * max(1, int((t + 1e-9 - self.next) / self.period) + 1)
+        return True
+
+
+class SensorSuite:
+    """All sensors of one plant, with their own random stream (the scenario's seed)."""
+
+    def __init__(self, config: PlantConfig, robot: RobotDescription, rng: np.random.Generator):
+        self.config, self.rng = config, rng
+        self.eye, self.glob = config.hand_eye, config.global_camera
+        self.half_fov = np.radians(self.eye.fov_deg if self.eye.fov_deg is not None else robot.fov_deg) / 2
+        self._enc, self._gyro = _Periodic(config.encoders.rate_hz), _Periodic(config.gyro.rate_hz)
+        self._eye_clock, self._glob_clock = _Periodic(self.eye.rate_hz), _Periodic(self.glob.rate_hz)
+        self._eye_queue: deque[_Sample] = deque()
+        self._glob_queue: deque[_Sample] = deque()
+        self.counters = CameraCounters()
+        self.out: Readings | None = None
+
+    def read(self, truth: Truth) -> Readings:
+        t = truth.time
+        if self.out is None:
+            self.out = Readings(q=truth.q.copy(), qd=truth.qd.copy())
+        out = self.out
+        if self._enc.due(t):
+            enc = self.config.encoders
+            out.q = np.round(truth.q / enc.resolution_rad) * enc.resolution_rad if enc.resolution_rad > 0 else truth.q.copy()
+            out.qd = truth.qd + (self.rng.normal(0, enc.rate_noise_rad_s, truth.qd.shape) if enc.rate_noise_rad_s > 0 else 0)
+        if self._gyro.due(t):
+            R_base = truth.base.rotation
+            out.base_quat = matrix_to_quat(R_base)
+            noise = self.rng.normal(0, self.config.gyro.rate_noise_rad_s, 3) if self.config.gyro.rate_noise_rad_s > 0 else 0
+            out.base_omega = R_base.T @ truth.base.angular_velocity + noise
+        if self._eye_clock.due(t):
+            self._take_hand_eye_frame(truth)
+        if self._glob_clock.due(t):
+            self._take_global_frame(truth)
+        while self._eye_queue and self._eye_queue[0].deliver_at <= t + 1e-9:
+            values = self._eye_queue.popleft().values
+            if self._fault("stale_samples", t):
+                self.counters.frames_stale += 1
+                continue
+            for key, value in values.items():
+                setattr(out, key, value)
+            out.vision_seq += 1
+            self.counters.frames_delivered += 1
+        while self._glob_queue and self._glob_queue[0].deliver_at <= t + 1e-9:
+            for key, value in self._glob_queue.popleft().values.items():
+                setattr(out, key, value)
+            out.global_seq += 1
+        return out
+
+    def _fault(self, kind: str, t: float) -> bool:
+        return any(f.kind == kind and f.active(t) for f in self.config.faults)
+
+    def marker_visible(self, truth: Truth) -> bool:
+        """The capture interface is in the hand-eye camera's field of view and range, facing it."""
+        cam, iface = truth.camera, truth.interface
+        rel = cam.rotation.T @ (iface.position - cam.position)
+        distance = float(np.linalg.norm(rel))
+        in_cone = rel[2] > 0 and np.arctan2(np.hypot(rel[0], rel[1]), rel[2]) < self.half_fov
+        facing = float(iface.rotation[:, 0] @ (cam.position - iface.position)) > 0
+        return bool(in_cone and facing and self.eye.min_range_m <= distance <= self.eye.max_range_m)
+
+    def _take_hand_eye_frame(self, truth: Truth) -> None:
+        t, eye, rng = truth.time, self.eye, self.rng
+        self.counters.frames_taken += 1
+        if self._fault("camera_dropout", t) or (eye.dropout > 0 and rng.random() < eye.dropout):
+            self.counters.frames_dropped += 1
+            return
+        cam, iface = truth.camera, truth.interface
+        Rc = cam.rotation
+        offset = iface.position - cam.position
+        visible = self.marker_visible(truth) and not self._fault("marker_out_of_view", t)
+        values = {"marker_in_view": visible, "vision_valid": visible}
+        if visible:
+            rel_v = Rc.T @ (iface.linear_velocity - cam.linear_velocity - cross(cam.angular_velocity, offset))
+            rel_w = Rc.T @ (iface.angular_velocity - cam.angular_velocity)
+            values.update(
+                marker_pos_cam=Rc.T @ offset + rng.normal(0, eye.position_noise_m, 3),
+                marker_quat_cam=matrix_to_quat(_noisy_rotation(Rc.T @ iface.rotation, eye.angle_noise_rad, rng)),
+                marker_vel_cam=rel_v + rng.normal(0, eye.velocity_noise_m_s, 3),
+                marker_omega_cam=rel_w + rng.normal(0, eye.omega_noise_rad_s, 3),
+                twist_valid=eye.measures_twist,
+            )
+        else:
+            self.counters.frames_marker_unseen += 1
+            values["twist_valid"] = False
+        if self._fault("non_finite", t):
+            self.counters.frames_non_finite += 1
+            values.update(marker_pos_cam=np.full(3, np.nan), vision_valid=True)
+        self._eye_queue.append(_Sample(t + eye.latency_s, values))
+
+    def _take_global_frame(self, truth: Truth) -> None:
+        t, glob, rng = truth.time, self.glob, self.rng
+        if glob.dropout > 0 and rng.random() < glob.dropout:
+            return
+        Rb = truth.base.rotation
+        values = {
+            "global_pos_base": Rb.T @ (truth.interface.position - truth.base.position) + rng.normal(0, glob.position_noise_m, 3),
+            "global_quat_base": matrix_to_quat(_noisy_rotation(Rb.T @ truth.interface.rotation, glob.angle_noise_rad, rng)),
+            "global_valid": True,
+        }
+        self._glob_queue.append(_Sample(t + glob.latency_s, values))
