@@ -205,8 +205,8 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
     xi_predict = ca.vertcat(p["k_predict"] * e_theta_2T / T, pl.blend_with_current(v_2T, v_ee))
     int_predict = (e_theta_2T, ca.if_else(line.offset < p["corridor_L"], line_2T.along, 0) * line_2T.direction)
 
-    # experiment 1: straight for the capture point, camera on the marker
-    xi_baseline = ca.vertcat(p["kp_ang"] * e_theta, p["kp_lin"] * capture)
+    # experiment 1, unplanned: straight for the capture interface itself, the camera kept on the marker
+    xi_baseline = ca.vertcat(p["kp_ang"] * e_theta, p["kp_lin"] * p_ET)
 
     entering = ca.logic_or(next_phase == Phase.ENTER, next_phase == Phase.CAPTURE)
     predicting = ca.logic_and(entering, use_twist)

@@ -1,7 +1,9 @@
 """Run records: what the master keeps during a run, and the run folder it writes.
 
 A run folder holds summary.json (the keys of DESIGN.md plus more), timeseries.csv at the
-scenario's record rate, the figures (grapple.figures) and report.md.
+scenario's record rate, the figures (grapple.figures) and report.md. During the run the Recorder
+keeps cheap per-step maxima and raw rows (poses, joints, FMU outputs); everything derived from
+poses (entry-line offsets, line of sight, attitudes) is computed over the whole series at the end.
 """
 
 from __future__ import annotations
@@ -21,25 +23,22 @@ from plants.sensors import Readings
 PHASES = ("SEARCH", "APPROACH", "TRACK", "ENTER", "CAPTURE", "HOLD", "SAFE_STOP")
 ENTER = 3
 TRACK_REACHED_M = 0.02  # the EE origin this close to the true tracking point counts as reached
+MOMENTUM_PERIOD_S = 0.2  # momentum is a diagnostic, and costs a full pass over the links: sampled at 5 Hz
 WALL_CLOCK_KEYS = ("wall_time_s", "realtime_factor")  # the only summary keys that differ between identical runs
+_FRAMES = ("ee", "interface", "target", "base")  # frames whose poses every row keeps
 
 
-def heading(v: np.ndarray) -> float:
-    """Angle of a vector in the world X-Y plane (deg)."""
-    return math.degrees(math.atan2(v[1], v[0]))
+def _headings(vectors: np.ndarray) -> np.ndarray:
+    """Angles of k x 3 vectors in the world X-Y plane (deg), unwrapped over time."""
+    return np.degrees(np.unwrap(np.arctan2(vectors[:, 1], vectors[:, 0])))
 
 
-def entry_geometry(truth: Truth, capture_T: np.ndarray, tracking_T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """True capture and tracking points in world coordinates."""
-    R, p = truth.interface.rotation, truth.interface.position
-    return p + R @ capture_T, p + R @ tracking_T
-
-
-def line_offset(point: np.ndarray, capture: np.ndarray, tracking: np.ndarray) -> float:
-    d = capture - tracking
-    d = d / np.linalg.norm(d)
-    rel = point - capture
-    return float(np.linalg.norm(rel - (rel @ d) * d))
+def _rotations(quat: np.ndarray) -> np.ndarray:
+    """k x 3 x 3 rotation matrices of k x 4 xyzw quaternions."""
+    x, y, z, w = quat.T
+    return np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+                     np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+                     np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)], 1)
 
 
 @dataclass
@@ -50,7 +49,7 @@ class RunRecord:
 
 
 class Recorder:
-    """Collects per-step maxima and a decimated time series."""
+    """Collects per-step maxima and a time series of raw rows at the record rate."""
 
     def __init__(self, scenario: Scenario, plant: Plant, parameters: dict, h: float):
         self.sc, self.plant, self.h = scenario, plant, h
@@ -60,23 +59,20 @@ class Recorder:
         self.geometry = {"corridor_L": float(parameters["corridor_L"][0]),
                          "capture_radius": float(parameters["capture_radius"][0])}
         self.every = max(1, int(round(1.0 / (scenario.timing["record_rate_hz"] * h))))
-        self.rows: list[dict] = []
+        self.momentum_every = max(1, int(round(MOMENTUM_PERIOD_S / h)))
+        self.n = len(plant.truth().q)
+        self.rows: list[tuple] = []
         self.k = 0
         self.qd_prev: np.ndarray | None = None
         self.rate_ratio = self.accel_ratio = 0.0
         self.limit_margin = math.inf
-        self.max_offset_entry = self.max_offset_entry_fmu = 0.0
-        self.t_capture = self.t_track = self.t_first_view = None
-        self.min_track_distance = math.inf
+        self.max_offset_entry_fmu = 0.0
+        self.t_capture = self.t_first_view = None
         self.safe_stop, self.fault = False, 0
         self.phases_seen: list[int] = []
-        self.min_clearance = math.inf
-        truth = plant.truth()
-        self.marker_initially_visible = plant.sensors.marker_visible(truth)
+        self.marker_initially_visible = plant.sensors.marker_visible(plant.truth())
         self.P0, self.L0 = plant.momentum()
-        self.dP = self.dL = 0.0
         self.planar = plant.robot.base_joint == "planar"
-        self.contact_steps_at_first = None
 
     def step(self, t: float, readings: Readings, out: dict[str, np.ndarray]) -> None:
         plant = self.plant
@@ -84,97 +80,114 @@ class Recorder:
         phase = int(out["phase"][0])
         if not self.phases_seen or self.phases_seen[-1] != phase:
             self.phases_seen.append(phase)
-        qd = truth.qd
-        self.rate_ratio = max(self.rate_ratio, float(np.max(np.abs(qd) / self.qd_max)))
+        qd, q = truth.qd, truth.q
+        self.rate_ratio = max(self.rate_ratio, float((np.abs(qd) / self.qd_max).max()))
         if self.qd_prev is not None:
-            self.accel_ratio = max(self.accel_ratio, float(np.max(np.abs(qd - self.qd_prev) / self.h / self.qdd_max)))
-        self.qd_prev = qd.copy()
-        self.limit_margin = min(self.limit_margin, float(np.min(np.minimum(truth.q - self.q_min, self.q_max - truth.q))))
-        capture, tracking = entry_geometry(truth, self.capture_T, self.tracking_T)
-        offset = line_offset(truth.ee.position, capture, tracking)
-        track_distance = float(np.linalg.norm(truth.ee.position - tracking))
+            self.accel_ratio = max(self.accel_ratio, float((np.abs(qd - self.qd_prev) / self.qdd_max).max()) / self.h)
+        self.qd_prev = qd
+        self.limit_margin = min(self.limit_margin, float(min((q - self.q_min).min(), (self.q_max - q).min())))
         if phase == ENTER:
-            self.max_offset_entry = max(self.max_offset_entry, offset)
             self.max_offset_entry_fmu = max(self.max_offset_entry_fmu, float(out["offset"][0]))
-        if phase < ENTER or self.t_track is None:
-            self.min_track_distance = min(self.min_track_distance, track_distance)
-        if self.t_track is None and track_distance < TRACK_REACHED_M:
-            self.t_track = t
         if self.t_first_view is None and readings.vision_valid:
             self.t_first_view = t
         if self.t_capture is None and plant.captured:
             self.t_capture = t
-        if bool(out["safe_stop"][0]):
+        if out["safe_stop"][0]:
             self.safe_stop = True
-        self.fault = max(self.fault, int(out["fault"][0])) if self.fault == 0 else self.fault
+        if self.fault == 0:
+            self.fault = int(out["fault"][0])
         if self.k % self.every == 0:
-            self._row(t, truth, readings, out, phase, offset, capture, tracking)
+            self._row(t, truth, readings, out, phase)
         self.k += 1
 
-    def _row(self, t, truth: Truth, readings: Readings, out, phase, offset, capture, tracking) -> None:
+    def _row(self, t: float, truth: Truth, readings: Readings, out: dict, phase: int) -> None:
         plant = self.plant
-        P, L = plant.momentum()
-        if self.planar:
-            dP, dL = float(np.linalg.norm((P - self.P0)[:2])), float(abs((L - self.L0)[2]))
-        else:
-            dP, dL = float(np.linalg.norm(P - self.P0)), float(np.linalg.norm(L - self.L0))
-        if not plant.captured and plant.contact_count == 0:
-            self.dP, self.dL = max(self.dP, dP), max(self.dL, dL)
-        clearance = plant.clearance()
-        if not plant.captured:
-            self.min_clearance = min(self.min_clearance, clearance)
-        ee, iface = truth.ee, truth.interface
-        row = {"t": t, "phase": phase, "fault": int(out["fault"][0]), "vision_valid": int(readings.vision_valid),
-               "marker_in_view": int(readings.marker_in_view), "vision_seq": readings.vision_seq}
-        for name, vec in (("ee", ee.position), ("interface", iface.position), ("target", truth.target.position),
-                          ("base", truth.base.position), ("capture_point", capture), ("tracking_point", tracking)):
-            row.update({f"{name}_{a}": float(v) for a, v in zip("xyz", vec, strict=True)})
-        row.update({f"q{i + 1}": float(v) for i, v in enumerate(truth.q)})
-        row.update({f"qd{i + 1}": float(v) for i, v in enumerate(truth.qd)})
-        row.update({f"qd_cmd{i + 1}": float(v) for i, v in enumerate(out["qd_cmd"])})
-        los = iface.position - ee.position
-        row.update({
-            "ee_attitude_deg": heading(ee.rotation[:, 0]), "line_of_sight_deg": heading(los),
-            "interface_attitude_deg": heading(-iface.rotation[:, 0]),
-            "offset_m": offset, "offset_fmu_m": float(out["offset"][0]), "capture_error_m": float(out["capture_error"][0]),
-            "capture_error_true_m": float(np.linalg.norm(ee.position + plant.robot.capture_offset * ee.rotation[:, 0]
-                                                         - iface.position)),
-            "in_corridor": int(out["in_corridor"][0]), "close_gripper": int(out["close_gripper"][0]),
-            "safe_stop": int(out["safe_stop"][0]), "captured": int(plant.captured), "clearance_m": clearance,
-            "contact_steps": plant.contact_count, "momentum_drift_linear": dP, "momentum_drift_angular": dL,
+        momentum = (math.nan,) * 6
+        if self.k % self.momentum_every == 0:
+            P, L = plant.momentum()
+            momentum = (*P, *L)
+        frames = []
+        for name in _FRAMES:
+            f = getattr(truth, name)
+            frames += [*f.position, *f.quat]
+        self.rows.append((t, phase, int(out["fault"][0]), int(readings.vision_valid), int(readings.marker_in_view),
+                          float(out["offset"][0]), float(out["capture_error"][0]), int(out["in_corridor"][0]),
+                          int(out["close_gripper"][0]), int(out["safe_stop"][0]), int(plant.captured),
+                          plant.clearance(), plant.contact_count, *frames, *truth.q, *truth.qd, *out["qd_cmd"],
+                          *momentum))
+
+    def _series(self) -> dict[str, np.ndarray]:
+        names = ["t", "phase", "fault", "vision_valid", "marker_in_view", "offset_fmu_m", "capture_error_fmu_m",
+                 "in_corridor", "close_gripper", "safe_stop", "captured", "clearance_m", "contact_steps"]
+        for frame in _FRAMES:
+            names += [f"{frame}_{a}" for a in ("x", "y", "z", "qx", "qy", "qz", "qw")]
+        names += [f"q{i + 1}" for i in range(self.n)] + [f"qd{i + 1}" for i in range(self.n)]
+        names += [f"qd_cmd{i + 1}" for i in range(self.n)] + ["P_x", "P_y", "P_z", "L_x", "L_y", "L_z"]
+        a = np.array(self.rows, dtype=float)
+        series = {name: a[:, i] for i, name in enumerate(names)}
+        pos = {f: a[:, [names.index(f"{f}_{c}") for c in "xyz"]] for f in _FRAMES}
+        rot = {f: _rotations(a[:, [names.index(f"{f}_{c}") for c in ("qx", "qy", "qz", "qw")]]) for f in _FRAMES}
+        capture = pos["interface"] + rot["interface"] @ self.capture_T
+        tracking = pos["interface"] + rot["interface"] @ self.tracking_T
+        d = capture - tracking
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        rel = pos["ee"] - capture
+        offset = np.linalg.norm(rel - np.sum(rel * d, axis=1, keepdims=True) * d, axis=1)
+        ee_axis = rot["ee"][:, :, 0]
+        capture_gap = pos["ee"] + self.plant.robot.capture_offset * ee_axis - pos["interface"]
+        series.update({f"capture_point_{c}": capture[:, i] for i, c in enumerate("xyz")})
+        series.update({f"tracking_point_{c}": tracking[:, i] for i, c in enumerate("xyz")})
+        series.update({
+            "offset_m": offset, "tracking_point_distance_m": np.linalg.norm(pos["ee"] - tracking, axis=1),
+            "capture_error_m": np.linalg.norm(capture_gap, axis=1),
+            "ee_attitude_deg": _headings(ee_axis), "line_of_sight_deg": _headings(pos["interface"] - pos["ee"]),
+            "interface_attitude_deg": _headings(-rot["interface"][:, :, 0]),
         })
-        row.update({f"P_{a}": float(v) for a, v in zip("xyz", P, strict=True)})
-        row.update({f"L_{a}": float(v) for a, v in zip("xyz", L, strict=True)})
-        self.rows.append(row)
+        P, L = a[:, -6:-3], a[:, -3:]
+        if self.planar:  # the table takes the out-of-plane components
+            dP, dL = np.linalg.norm((P - self.P0)[:, :2], axis=1), np.abs((L - self.L0)[:, 2])
+        else:
+            dP, dL = np.linalg.norm(P - self.P0, axis=1), np.linalg.norm(L - self.L0, axis=1)
+        series["momentum_drift_linear"], series["momentum_drift_angular"] = dP, dL
+        return series
 
     def finish(self, sim_time: float, wall_time: float) -> RunRecord:
         sc, plant = self.sc, self.plant
-        counters = plant.sensors.counters
+        s = self._series()
+        entering = s["phase"] == ENTER
+        untouched = (s["captured"] == 0) & (s["contact_steps"] == 0) & np.isfinite(s["momentum_drift_linear"])
+        reached = np.flatnonzero(s["tracking_point_distance_m"] < TRACK_REACHED_M)
+        before_capture = s["captured"] == 0
+
+        def largest(values: np.ndarray, where: np.ndarray) -> float | None:
+            return float(values[where].max()) if where.any() else None
+
         summary = {
             "scenario": sc.name, "plant": sc.plant, "robot": sc.robot, "mode": sc.mode,
             "limiter": sc.controller["limiter"], "seed": sc.seed, "fmi_version": sc.fmi_version,
             "captured": bool(plant.captured), "contact_before_capture": plant.contact_count > 0,
             "time_to_capture_s": None if self.t_capture is None else round(self.t_capture, 6),
-            "max_offset_in_entry_m": self.max_offset_entry, "max_offset_in_entry_fmu_m": self.max_offset_entry_fmu,
+            "max_offset_in_entry_m": largest(s["offset_m"], entering) or 0.0,
+            "max_offset_in_entry_fmu_m": self.max_offset_entry_fmu,
             "max_joint_rate_ratio": self.rate_ratio, "max_joint_accel_ratio": self.accel_ratio,
             "min_joint_limit_margin_rad": self.limit_margin,
             "safe_stop": self.safe_stop, "fault": self.fault, "final_phase": PHASES[self.phases_seen[-1]],
             "phases": [PHASES[p] for p in self.phases_seen],
-            "reached_tracking_point": self.t_track is not None,
-            "time_to_tracking_point_s": None if self.t_track is None else round(self.t_track, 6),
-            "min_tracking_point_distance_m": self.min_track_distance,
+            "reached_tracking_point": bool(reached.size),
+            "time_to_tracking_point_s": float(s["t"][reached[0]]) if reached.size else None,
+            "min_tracking_point_distance_m": float(s["tracking_point_distance_m"].min()),
             "marker_initially_visible": bool(self.marker_initially_visible),
             "time_marker_first_seen_s": None if self.t_first_view is None else round(self.t_first_view, 6),
-            "min_clearance_before_capture_m": self.min_clearance,
+            "min_clearance_before_capture_m": -largest(-s["clearance_m"], before_capture) if before_capture.any() else None,
             "contact_steps": plant.contact_count,
-            "momentum_drift_linear": self.dP, "momentum_drift_angular": self.dL,
-            "camera": {k: int(v) for k, v in vars(counters).items()},
+            "momentum_drift_linear": largest(s["momentum_drift_linear"], untouched),
+            "momentum_drift_angular": largest(s["momentum_drift_angular"], untouched),
+            "camera": {k: int(v) for k, v in vars(plant.sensors.counters).items()},
             "sim_time_s": round(sim_time, 9), "wall_time_s": wall_time,
             "realtime_factor": sim_time / wall_time if wall_time > 0 else None,
         }
         summary["expectations"] = check_expectations(sc.expect, summary)
-        series = {k: np.array([r[k] for r in self.rows]) for k in self.rows[0]} if self.rows else {}
-        return RunRecord(summary, series, self.geometry)
+        return RunRecord(summary, s, self.geometry)
 
 
 def check_expectations(expect: dict, summary: dict) -> dict:

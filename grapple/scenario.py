@@ -67,7 +67,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
     "timing": {
         "communication_step_s": _positive("Master step: FMU doStep size and plant advance", 0.01),
         "physics_step_s": _positive("Plant integration step (a divisor of the communication step)", 0.005),
-        "record_rate_hz": _positive("Rate of the recorded time series", 50.0),
+        "record_rate_hz": _positive("Rate of the recorded time series", 20.0),
         "realtime": Key(bool, False, doc="Pace the run to wall-clock time"),
         "stop_after_hold_s": _positive("End the run this long after a capture (or a settled safe stop)", 2.0),
     },
@@ -160,13 +160,16 @@ class Scenario:
         params.update(self.controller["parameters"])
         return params
 
-    def with_overrides(self, plant: str | None = None, seed: int | None = None) -> Scenario:
+    def with_overrides(self, plant: str | None = None, seed: int | None = None,
+                       fmi_version: int | None = None) -> Scenario:
+        """The same scenario with another plant, seed or FMI version (validated again)."""
         raw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in self.raw.items()}
         raw["scenario"] = dict(raw.get("scenario", {}))
-        if plant is not None:
-            raw["scenario"]["plant"] = plant
-        if seed is not None:
-            raw["scenario"]["seed"] = seed
+        for key, value in (("plant", plant), ("seed", seed), ("fmi_version", fmi_version)):
+            if value is not None:
+                raw["scenario"][key] = value
+        if plant == "kinematic" and "robot" not in raw["scenario"]:
+            raw["scenario"]["robot"] = self.robot  # the kinematic plant models the scenario's own robot
         return parse_scenario(raw, self.path)
 
 

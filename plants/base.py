@@ -5,7 +5,9 @@ report sensor readings and ground truth. The master drives every plant through t
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -33,20 +35,40 @@ class BodyState:
         return self.linear_velocity + cross(self.angular_velocity, point - self.position)
 
 
-@dataclass
 class Truth:
-    """Ground truth at the plant's current time."""
+    """Ground truth at the plant's current time. Frame states are computed on first use: a step
+    usually needs only a few of them, and each costs a physics-engine query."""
 
-    time: float
-    q: np.ndarray
-    qd: np.ndarray
-    base: BodyState
-    ee: BodyState
-    camera: BodyState
-    interface: BodyState  # the target's capture interface frame
-    target: BodyState  # the target body frame (its centre of mass)
-    captured: bool
-    gripper_closed: float  # 0 open ... 1 closed
+    FRAMES = ("base", "ee", "camera", "interface", "target")
+
+    def __init__(self, time: float, q: np.ndarray, qd: np.ndarray, captured: bool, gripper_closed: float,
+                 frame: Callable[[str], BodyState]):
+        self.time, self.q, self.qd = time, q, qd
+        self.captured = captured
+        self.gripper_closed = gripper_closed  # 0 open ... 1 closed
+        self._frame = frame
+
+    @cached_property
+    def base(self) -> BodyState:
+        return self._frame("base")
+
+    @cached_property
+    def ee(self) -> BodyState:
+        return self._frame("ee")
+
+    @cached_property
+    def camera(self) -> BodyState:
+        return self._frame("camera")
+
+    @cached_property
+    def interface(self) -> BodyState:
+        """The target's capture interface frame."""
+        return self._frame("interface")
+
+    @cached_property
+    def target(self) -> BodyState:
+        """The target body frame (at its centre of mass)."""
+        return self._frame("target")
 
     def capture_point(self, offset: float) -> np.ndarray:
         return self.ee.position + offset * self.ee.rotation[:, 0]

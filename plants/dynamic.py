@@ -46,6 +46,9 @@ class PybulletPlant(Plant):
                    cfg.target_angular_velocity)
         self._arm = [s.robot.joints[n] for n in robot.arm_joints]
         self._fingers = [s.robot.joints[n] for n in robot.finger_joints]
+        self._frame_links = {"base": (s.robot, "base_link"), "ee": (s.robot, robot.ee_link),
+                             "camera": (s.robot, robot.camera_link), "interface": (s.target, robot.interface_link),
+                             "target": (s.target, "target_body")}
         self._close = False
         self.command(np.zeros(len(self._arm)), False)
         self._truth = None
@@ -80,14 +83,16 @@ class PybulletPlant(Plant):
         if self._truth is not None:
             return self._truth
         s, robot = self.scene, self.robot
-        q, qd = s.joint_states(s.robot, robot.arm_joints)
-        fingers, _ = s.joint_states(s.robot, robot.finger_joints)
-        self._truth = Truth(
-            time=self.time, q=q, qd=qd, base=s.frame(s.robot, "base_link"), ee=s.frame(s.robot, robot.ee_link),
-            camera=s.frame(s.robot, robot.camera_link), interface=s.frame(s.target, robot.interface_link),
-            target=s.frame(s.target, "target_body"), captured=self.captured,
-            gripper_closed=float(np.mean(fingers) / robot.finger_travel))
+        states = pb.getJointStates(s.robot.uid, self._arm + self._fingers, physicsClientId=s.client)
+        n = len(self._arm)
+        q, qd = np.array([st[0] for st in states[:n]]), np.array([st[1] for st in states[:n]])
+        fingers = sum(st[0] for st in states[n:]) / (len(states) - n)
+        self._truth = Truth(self.time, q, qd, self.captured, float(fingers / robot.finger_travel), self._frame)
         return self._truth
+
+    def _frame(self, name: str):
+        body, link = self._frame_links[name]
+        return self.scene.frame(body, link)
 
     def momentum(self) -> tuple[np.ndarray, np.ndarray]:
         P_r, L_r = self.scene.momentum(self.scene.robot)

@@ -14,7 +14,7 @@ from plants.scene import Scene
 
 _FINGER_SPEED = 0.1  # m/s
 _CLEARANCE_RANGE = 0.1
-_KINEMATIC_STEP = 0.005  # s: integration step of the base reaction
+_KINEMATIC_STEP = 0.01  # s: integration step of the base reaction
 
 
 class KinematicPlant(Plant):
@@ -147,9 +147,9 @@ class KinematicPlant(Plant):
                               target.point_velocity(I_T.translation), self.target_w)
         q_arm = self.q[self._arm_q]
         fingers = self.q[self._finger_q]
-        self._truth = Truth(
-            time=self.time, q=q_arm.copy(), qd=self._qd_cmd.copy(), base=base, ee=ee, camera=cam, interface=interface,
-            target=target, captured=self.captured, gripper_closed=float(np.mean(fingers) / robot.finger_travel))
+        frames = {"base": base, "ee": ee, "camera": cam, "interface": interface, "target": target}
+        self._truth = Truth(self.time, q_arm.copy(), self._qd_cmd.copy(), self.captured,
+                            float(np.mean(fingers) / robot.finger_travel), frames.__getitem__)
         return self._truth
 
     def momentum(self) -> tuple[np.ndarray, np.ndarray]:

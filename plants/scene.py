@@ -16,7 +16,6 @@ import numpy as np
 import pybullet as pb
 
 from plants.base import BodyState
-from plants.geometry import cross
 
 PLANAR_JOINTS = ("planar_x", "planar_y", "planar_yaw")
 _SLIDER_MASS = 1e-4  # the slider links of a planar base; small next to any real link
@@ -41,6 +40,25 @@ def planar_urdf(urdf_text: str, root_link: str) -> str:
     return head + "".join(chain) + sep + rest
 
 
+def _rotations(quat: np.ndarray) -> np.ndarray:
+    """Rotation matrices of an array of xyzw quaternions (k x 4 -> k x 3 x 3)."""
+    x, y, z, w = quat.T
+    R = np.empty((len(quat), 3, 3))
+    R[:, 0, 0], R[:, 0, 1], R[:, 0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)
+    R[:, 1, 0], R[:, 1, 1], R[:, 1, 2] = 2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)
+    R[:, 2, 0], R[:, 2, 1], R[:, 2, 2] = 2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)
+    return R
+
+
+def _cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise a x b of k x 3 arrays (np.cross is slow on small arrays)."""
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
+
+
 @dataclass
 class Body:
     """One multibody and the indices of its named links and joints."""
@@ -54,8 +72,8 @@ class Body:
     root: int  # link index of the URDF root link
 
     @property
-    def all_links(self) -> list[int]:
-        return list(range(-1, len(self.masses) - 1))
+    def moving_links(self) -> list[int]:
+        return list(range(len(self.masses) - 1))
 
 
 class Scene:
@@ -130,34 +148,30 @@ class Scene:
             local = pb.getDynamicsInfo(body.uid, -1, physicsClientId=c)[3:5]
             pos, orn = pb.multiplyTransforms(com, orn, *pb.invertTransform(*local), physicsClientId=c)
         else:
-            s = pb.getLinkState(body.uid, link, computeLinkVelocity=1, computeForwardKinematics=1, physicsClientId=c)
-            com, pos, orn, v, w = s[0], s[4], s[5], s[6], s[7]
-        w = np.array(w)
-        v_origin = np.array(v) + cross(w, np.array(pos) - np.array(com))
-        return BodyState(np.array(pos), np.array(orn), v_origin, w)
+            st = pb.getLinkState(body.uid, link, computeLinkVelocity=1, computeForwardKinematics=1, physicsClientId=c)
+            com, pos, orn, v, w = st[0], st[4], st[5], st[6], st[7]
+        r = (pos[0] - com[0], pos[1] - com[1], pos[2] - com[2])
+        v_origin = (v[0] + w[1] * r[2] - w[2] * r[1], v[1] + w[2] * r[0] - w[0] * r[2], v[2] + w[0] * r[1] - w[1] * r[0])
+        return BodyState(np.array(pos), np.array(orn), np.array(v_origin), np.array(w))
 
     def momentum(self, body: Body) -> tuple[np.ndarray, np.ndarray]:
         """Linear momentum and angular momentum about the world origin of all moving links of a body."""
         c = self.client
-        links = list(range(len(body.masses) - 1))
-        states = pb.getLinkStates(body.uid, links, computeLinkVelocity=1, computeForwardKinematics=1, physicsClientId=c)
-        com = [s[0] for s in states]
-        orn = [s[1] for s in states]
-        vel = [s[6] for s in states]
-        omega = [s[7] for s in states]
+        states = pb.getLinkStates(body.uid, body.moving_links, computeLinkVelocity=1, computeForwardKinematics=1,
+                                  physicsClientId=c)
+        rows = [(*st[0], *st[1], *st[6], *st[7]) for st in states]
         masses, inertias = body.masses[1:], body.inertias[1:]
         if body.mode == "free":  # a fixed or planar root's world link carries no momentum
-            base_com, base_orn = pb.getBasePositionAndOrientation(body.uid, physicsClientId=c)
-            base_v, base_w = pb.getBaseVelocity(body.uid, physicsClientId=c)
-            com, orn, vel, omega = [base_com, *com], [base_orn, *orn], [base_v, *vel], [base_w, *omega]
+            com, orn = pb.getBasePositionAndOrientation(body.uid, physicsClientId=c)
+            v, w = pb.getBaseVelocity(body.uid, physicsClientId=c)
+            rows.insert(0, (*com, *orn, *v, *w))
             masses, inertias = body.masses, body.inertias
-        com, vel, omega = np.array(com), np.array(vel), np.array(omega)
-        R = np.array(pb.getMatrixFromQuaternion(orn[0]) if len(orn) == 1 else [pb.getMatrixFromQuaternion(o) for o in orn])
-        R = R.reshape(-1, 3, 3)
+        a = np.array(rows)
+        com, quat, vel, omega = a[:, 0:3], a[:, 3:7], a[:, 7:10], a[:, 10:13]
+        R = _rotations(quat)
         p_lin = masses[:, None] * vel
         spin = np.einsum("kij,kj->ki", R, inertias * np.einsum("kji,kj->ki", R, omega))
-        orbital = np.stack([com[:, 1] * p_lin[:, 2] - com[:, 2] * p_lin[:, 1], com[:, 2] * p_lin[:, 0] - com[:, 0] * p_lin[:, 2],
-                            com[:, 0] * p_lin[:, 1] - com[:, 1] * p_lin[:, 0]], axis=1)
+        orbital = _cross_rows(com, p_lin)
         return p_lin.sum(axis=0), (orbital + spin).sum(axis=0)
 
     def touching(self) -> bool:

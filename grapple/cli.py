@@ -1,0 +1,163 @@
+"""The `grapple` command: build the FMUs, validate and run scenarios, run the paper's experiments."""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from grapple.cosim import CoSimulation, fmu_path
+from grapple.records import PHASES, RunRecord, write_run
+from grapple.scenario import Scenario, ScenarioError, load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+DIST = ROOT / "dist"
+SCENARIOS = ROOT / "hil_scenarios"
+PAPER_SCENARIOS = ("paper_exp1_direct", "paper_exp2_tracking_point", "paper_exp3_capture_static",
+                   "paper_exp4_moving_target", "space_tumbling_target")
+console = Console(stderr=True)
+
+
+def build_fmus(args: list[str]) -> int:
+    """`grapple build ...` is `python build.py ...`."""
+    return subprocess.call([sys.executable, str(ROOT / "build.py"), *args], cwd=ROOT)
+
+
+def ensure_fmu(robot: str, version: int) -> Path:
+    """The FMU a scenario needs, built (or refreshed) first: build.py skips unchanged FMUs."""
+    code = subprocess.call([sys.executable, str(ROOT / "build.py"), "--robot", robot, "--fmi", str(version)], cwd=ROOT,
+                           stdout=subprocess.DEVNULL)
+    path = fmu_path(DIST, robot, version)
+    if code != 0 or not path.is_file():
+        raise SystemExit(f"building {path.name} failed (run `grapple build` to see why)")
+    return path
+
+
+def resolve_scenario(name: str) -> Path:
+    """A scenario by path, or by name in hil_scenarios/."""
+    path = Path(name)
+    if path.is_file():
+        return path
+    candidate = SCENARIOS / (name if name.endswith(".toml") else f"{name}.toml")
+    return candidate if candidate.is_file() else path
+
+
+def run_scenario(scenario: Scenario, out_dir: Path, realtime: bool = False, figures: bool = True,
+                 show_progress: bool = True) -> RunRecord:
+    """Run one scenario with a progress bar and write its run folder."""
+    fmu = ensure_fmu(scenario.robot, scenario.fmi_version)
+    with CoSimulation(scenario, fmu) as cosim, Progress(
+            TextColumn(f"[bold]{scenario.name}[/] on {scenario.plant}"), BarColumn(), TextColumn("{task.fields[status]}"),
+            TimeElapsedColumn(), console=console, disable=not show_progress, transient=True) as bar:
+        task = bar.add_task("run", total=scenario.duration_s, status="")
+
+        def progress(p) -> None:
+            bar.update(task, completed=p.sim_time, status=f"t = {p.sim_time:5.1f} s  {PHASES[p.phase]}")
+
+        record = cosim.run(progress=progress, realtime=realtime or None)
+    write_run(record, out_dir, figures=figures)
+    return record
+
+
+def summary_table(records: list[tuple[RunRecord, Path]]) -> Table:
+    table = Table(title="Grapple runs")
+    for col in ("scenario", "plant", "mode", "captured", "contact", "t capture (s)", "max offset (mm)", "safe stop",
+                "expectations", "RTF", "folder"):
+        table.add_column(col)
+    for record, folder in records:
+        s = record.summary
+        exp = s["expectations"]
+        ok = all(e["ok"] for e in exp.values())
+        table.add_row(s["scenario"], s["plant"], s["mode"], "yes" if s["captured"] else "no",
+                      "[red]yes[/]" if s["contact_before_capture"] else "no",
+                      "-" if s["time_to_capture_s"] is None else f"{s['time_to_capture_s']:.1f}",
+                      f"{1000 * s['max_offset_in_entry_m']:.1f}", "yes" if s["safe_stop"] else "no",
+                      ("[green]met[/]" if ok else "[red]NOT MET[/]") if exp else "-", f"{s['realtime_factor']:.0f}",
+                      str(folder))
+    return table
+
+
+def _expectations_met(records) -> bool:
+    return all(e["ok"] for r, _ in records for e in r.summary["expectations"].values())
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    try:
+        scenario = load_scenario(resolve_scenario(args.scenario)).with_overrides(args.plant, args.seed, args.fmi)
+    except ScenarioError as exc:
+        console.print(f"[red]scenario rejected:[/] {exc}")
+        return 2
+    out = args.out or ROOT / "runs" / f"{scenario.name}_{scenario.plant}_seed{scenario.seed}"
+    try:
+        record = run_scenario(scenario, out, realtime=args.realtime, figures=not args.no_figures)
+    except ScenarioError as exc:
+        console.print(f"[red]scenario rejected:[/] {exc}")
+        return 2
+    Console().print(summary_table([(record, out)]))
+    console.print(f"run folder: {out}  (summary.json, timeseries.csv, report.md, figures *.png)")
+    return 0 if _expectations_met([(record, out)]) else 1
+
+
+def cmd_paper(args: argparse.Namespace) -> int:
+    """The paper's four experiments and the tumbling space target, one after the other."""
+    out_root = args.out or ROOT / "runs" / "paper"
+    records = []
+    for name in PAPER_SCENARIOS:
+        scenario = load_scenario(SCENARIOS / f"{name}.toml")
+        if args.plant and not (args.plant == "kinematic" or args.plant == scenario.plant):
+            continue
+        scenario = scenario.with_overrides(plant=args.plant)
+        folder = out_root / scenario.name
+        records.append((run_scenario(scenario, folder, figures=not args.no_figures), folder))
+    Console().print(summary_table(records))
+    console.print(f"figures: {out_root}/<scenario>/path_xy.png, attitudes.png, overview.png; reports: report.md")
+    return 0 if _expectations_met(records) else 1
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    code = 0
+    for name in args.scenarios:
+        try:
+            s = load_scenario(resolve_scenario(name))
+            console.print(f"[green]ok[/] {name}: {s.name} ({s.plant} plant, {s.robot} robot, {s.duration_s:g} s)")
+        except ScenarioError as exc:
+            console.print(f"[red]rejected[/] {exc}")
+            code = 2
+    return code
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["build"]:
+        return build_fmus(argv[1:])
+    parser = argparse.ArgumentParser(prog="grapple", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    sub.add_parser("build", help="build the planner FMUs (same options as python build.py)")
+    run = sub.add_parser("run", help="run one scenario and write its run folder")
+    run.add_argument("scenario", help="scenario file, or a name in hil_scenarios/")
+    run.add_argument("--plant", choices=("kinematic", "rig", "space"), help="override the scenario's plant")
+    run.add_argument("--seed", type=int, help="override the scenario's seed")
+    run.add_argument("--fmi", type=int, choices=(2, 3), help="override the scenario's FMI version")
+    run.add_argument("--out", type=Path, help="run folder (default runs/<scenario>_<plant>_seed<N>)")
+    run.add_argument("--realtime", action="store_true", help="pace the run to wall-clock time")
+    run.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    run.set_defaults(func=cmd_run)
+    paper = sub.add_parser("paper", help="run the paper's experiments 1-4 and the tumbling space target")
+    paper.add_argument("--out", type=Path, help="folder for the run folders (default runs/paper)")
+    paper.add_argument("--plant", choices=("kinematic", "rig", "space"), help="run every scenario on this plant")
+    paper.add_argument("--no-figures", action="store_true")
+    paper.set_defaults(func=cmd_paper)
+    validate = sub.add_parser("validate", help="check scenario files and say what is wrong")
+    validate.add_argument("scenarios", nargs="+")
+    validate.set_defaults(func=cmd_validate)
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,170 @@
+"""The paper's figures for a run (Figs. 4 to 7), plus an overview of the run over time.
+
+path_xy.png: the EE path in the world X-Y plane and relative to the target, with the capture-zone
+circle, the capture interface, the tracking point, the ideal entry line and the max-offset lines.
+attitudes.png: the interface attitude, the EE-to-interface line-of-sight angle and the EE attitude.
+overview.png: phase, offsets against the corridor, capture error, clearance and joint rates.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.patches import Circle  # noqa: E402
+
+from grapple.records import PHASES, RunRecord  # noqa: E402
+
+PHASE_COLOURS = ("#bbbbbb", "#1f77b4", "#2ca02c", "#ff7f0e", "#d62728", "#9467bd", "#000000")
+
+
+def _frames(series: dict, name: str) -> tuple[np.ndarray, np.ndarray]:
+    pos = np.stack([series[f"{name}_{c}"] for c in "xyz"], axis=1)
+    quat = np.stack([series[f"{name}_{c}"] for c in ("qx", "qy", "qz", "qw")], axis=1)
+    return pos, quat
+
+
+def _rotate_into(quat: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+    """R(quat)^T v for each row (world vectors into the frame's coordinates)."""
+    x, y, z, w = quat.T
+    q_vec = np.stack([-x, -y, -z], axis=1)  # the conjugate rotates world into the frame
+    t = 2 * np.cross(q_vec, vectors)
+    return vectors + w[:, None] * t + np.cross(q_vec, t)
+
+
+def _phase_background(ax, t: np.ndarray, phase: np.ndarray) -> None:
+    changes = np.flatnonzero(np.diff(phase)) + 1
+    starts = np.concatenate([[0], changes])
+    ends = np.concatenate([changes, [len(t) - 1]])
+    for s, e in zip(starts, ends, strict=True):
+        ax.axvspan(t[s], t[e], color=PHASE_COLOURS[int(phase[s])], alpha=0.08, lw=0)
+
+
+def _phase_legend(ax, phase: np.ndarray) -> None:
+    seen = sorted({int(p) for p in phase})
+    handles = [plt.Line2D([], [], color=PHASE_COLOURS[p], lw=6, alpha=0.4) for p in seen]
+    ax.legend(handles, [PHASES[p] for p in seen], loc="upper right", fontsize=7, ncol=len(seen))
+
+
+def path_figure(record: RunRecord, path: Path) -> Path:
+    s, geo, summ = record.series, record.geometry, record.summary
+    L, radius = geo["corridor_L"], geo["capture_radius"]
+    ee, _ = _frames(s, "ee")
+    iface, iface_q = _frames(s, "interface")
+    capture = np.stack([s[f"capture_point_{c}"] for c in "xyz"], axis=1)
+    tracking = np.stack([s[f"tracking_point_{c}"] for c in "xyz"], axis=1)
+    phase = s["phase"].astype(int)
+    fig, (ax_w, ax_t) = plt.subplots(1, 2, figsize=(13, 5.6))
+    # (a) world X-Y, with the entry geometry where the target was when the entry began (or at the end)
+    entry = np.flatnonzero(phase >= 3)
+    k = int(entry[0]) if entry.size else len(phase) - 1
+    for p in sorted(set(phase)):
+        m = phase == p
+        ax_w.plot(ee[m, 0], ee[m, 1], ".", ms=2, color=PHASE_COLOURS[p], label=f"EE origin: {PHASES[p]}")
+    ax_w.plot(iface[:, 0], iface[:, 1], "-", color="0.4", lw=1, label="capture interface (path)")
+    d = capture[k] - tracking[k]
+    d /= np.linalg.norm(d)
+    n = np.array([-d[1], d[0], 0.0])
+    ax_w.plot([tracking[k, 0], capture[k, 0]], [tracking[k, 1], capture[k, 1]], "k-", lw=1.2, label="ideal entry line")
+    for side in (1, -1):
+        a, b = tracking[k] + side * L * n, capture[k] + side * L * n
+        ax_w.plot([a[0], b[0]], [a[1], b[1]], "k--", lw=0.8, label="max-offset line" if side == 1 else None)
+    ax_w.add_patch(Circle(capture[k, :2], radius, fill=False, color="tab:red", lw=1.2, label="capture zone"))
+    ax_w.plot(*iface[k, :2], "s", color="tab:red", ms=6, label="capture interface")
+    ax_w.plot(*tracking[k, :2], "^", color="tab:green", ms=7, label="tracking point")
+    ax_w.plot(*ee[0, :2], "o", color="k", ms=5, label="EE start")
+    ax_w.set_aspect("equal", adjustable="datalim")
+    ax_w.set_xlabel("X (m)")
+    ax_w.set_ylabel("Y (m)")
+    ax_w.set_title("EE path, world X-Y")
+    ax_w.legend(fontsize=7, loc="best")
+    ax_w.grid(alpha=0.3)
+    # (b) relative to the target: along the entry line (from the capture point) and across it
+    rel = _rotate_into(iface_q, ee - iface)
+    cap_T = _rotate_into(iface_q, capture - iface)[0]
+    trk_T = _rotate_into(iface_q, tracking - iface)[0]
+    for p in sorted(set(phase)):
+        m = phase == p
+        ax_t.plot(rel[m, 0], rel[m, 1], ".", ms=2, color=PHASE_COLOURS[p])
+    ax_t.plot([trk_T[0], cap_T[0]], [trk_T[1], cap_T[1]], "k-", lw=1.2)
+    ax_t.plot([trk_T[0], cap_T[0]], [L, L], "k--", lw=0.8)
+    ax_t.plot([trk_T[0], cap_T[0]], [-L, -L], "k--", lw=0.8)
+    ax_t.add_patch(Circle(cap_T[:2], radius, fill=False, color="tab:red", lw=1.2))
+    ax_t.plot(0, 0, "s", color="tab:red", ms=6)
+    ax_t.plot(*trk_T[:2], "^", color="tab:green", ms=7)
+    ax_t.set_xlabel("x of the capture interface (m)")
+    ax_t.set_ylabel("y of the capture interface (m)")
+    ax_t.set_title("EE path relative to the target")
+    ax_t.grid(alpha=0.3)
+    ax_t.set_aspect("equal", adjustable="datalim")
+    outcome = "captured" if summ["captured"] else "not captured"
+    contact = "contact before capture" if summ["contact_before_capture"] else "no contact"
+    fig.suptitle(f"{summ['scenario']} ({summ['plant']} plant, {summ['mode']}): {outcome}, {contact}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def attitude_figure(record: RunRecord, path: Path) -> Path:
+    s = record.series
+    t, phase = s["t"], s["phase"].astype(int)
+    fig, ax = plt.subplots(figsize=(10, 4.5))
+    _phase_background(ax, t, phase)
+    ax.plot(t, s["interface_attitude_deg"], label="capture-interface attitude (capture heading)", color="tab:red")
+    ax.plot(t, s["line_of_sight_deg"], label="line of sight EE -> interface", color="tab:blue")
+    ax.plot(t, s["ee_attitude_deg"], label="EE attitude (approach axis)", color="tab:green", ls="--")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("heading in the X-Y plane (deg)")
+    ax.set_title(f"{record.summary['scenario']}: attitudes (paper Fig. 6)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def overview_figure(record: RunRecord, path: Path) -> Path:
+    s, geo = record.series, record.geometry
+    t, phase = s["t"], s["phase"].astype(int)
+    n = sum(1 for k in s if k.startswith("qd_cmd"))
+    fig, axes = plt.subplots(4, 1, figsize=(10, 10), sharex=True)
+    for ax in axes:
+        _phase_background(ax, t, phase)
+        ax.grid(alpha=0.3)
+    axes[0].step(t, phase, where="post", color="k")
+    axes[0].set_yticks(range(len(PHASES)), PHASES, fontsize=7)
+    axes[0].set_ylabel("phase")
+    _phase_legend(axes[0], phase)
+    axes[1].plot(t, s["offset_m"], label="offset from the entry line (truth)")
+    axes[1].plot(t, s["offset_fmu_m"], label="offset (FMU estimate)", alpha=0.7)
+    axes[1].axhline(geo["corridor_L"], color="k", ls="--", lw=0.8, label="corridor L")
+    axes[1].set_ylabel("m")
+    axes[1].set_yscale("log")
+    axes[1].legend(fontsize=7)
+    axes[2].plot(t, s["capture_error_m"], label="handle to capture point (truth)")
+    axes[2].plot(t, s["clearance_m"], label="robot-target clearance (capped 0.1 m)")
+    axes[2].axhline(geo["capture_radius"], color="tab:red", ls="--", lw=0.8, label="capture radius")
+    axes[2].set_ylabel("m")
+    axes[2].set_yscale("log")
+    axes[2].legend(fontsize=7)
+    for i in range(n):
+        axes[3].plot(t, s[f"qd{i + 1}"], label=f"qd{i + 1}")
+    axes[3].set_ylabel("joint rate (rad/s)")
+    axes[3].set_xlabel("t (s)")
+    axes[3].legend(fontsize=7, ncol=n)
+    fig.suptitle(f"{record.summary['scenario']}: run overview")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def write_figures(record: RunRecord, out_dir: Path) -> list[Path]:
+    return [path_figure(record, out_dir / "path_xy.png"), attitude_figure(record, out_dir / "attitudes.png"),
+            overview_figure(record, out_dir / "overview.png")]
