@@ -20,7 +20,7 @@ DIST = ROOT / "dist"
 SCENARIOS = ROOT / "hil_scenarios"
 PAPER_SCENARIOS = ("paper_exp1_direct", "paper_exp2_tracking_point", "paper_exp3_capture_static",
                    "paper_exp4_moving_target", "space_tumbling_target")
-console = Console(stderr=True)
+console = Console(stderr=True, soft_wrap=True)  # messages stay one line, greppable
 
 
 def build_fmus(args: list[str]) -> int:

@@ -17,6 +17,7 @@ from typing import Any
 
 from plants import plant_names
 from plants.config import SENSOR_FAULT_KINDS, EncoderModel, GlobalCameraModel, GyroModel, HandEyeCameraModel, PlantConfig, SensorFault
+from plants.description import describe
 
 MODES = {"pose_only": 0, "velocity_feedback": 1, "baseline": 2}
 LIMITERS = {"table1": 0, "strict": 1, "direction": 2}
@@ -279,6 +280,10 @@ def parse_scenario(raw: dict, path: Path | None = None) -> Scenario:
         if meta["plant"] in PLANT_ROBOTS and PLANT_ROBOTS[meta["plant"]] != robot_name:
             raise ScenarioError(f"scenario.robot: plant {meta['plant']!r} models the {PLANT_ROBOTS[meta['plant']]!r} "
                                 f"robot, not {robot_name!r}")
+        n_joints = len(describe(robot_name).arm_joints)
+        if robot["initial_q"] is not None and len(robot["initial_q"]) != n_joints:
+            raise ScenarioError(f"robot.initial_q: the {robot_name!r} robot has {n_joints} arm joints, "
+                                f"got {len(robot['initial_q'])} angles")
         ratio = timing["communication_step_s"] / timing["physics_step_s"]
         if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
             raise ScenarioError(f"timing.physics_step_s: must divide communication_step_s "

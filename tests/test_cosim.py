@@ -1,0 +1,170 @@
+"""The planner FMU against the plants: the paper's experiments, agreement between plants,
+determinism, scenario validation and sensor faults (each run is a real FMU through fmpy)."""
+
+from __future__ import annotations
+
+import copy
+import json
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from grapple.cosim import CoSimulation
+from grapple.records import WALL_CLOCK_KEYS, write_run
+from grapple.scenario import ScenarioError, load_scenario, parse_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIOS = ROOT / "hil_scenarios"
+SUMMARY_KEYS = ("scenario", "plant", "mode", "captured", "contact_before_capture", "time_to_capture_s",
+                "max_offset_in_entry_m", "max_joint_rate_ratio", "max_joint_accel_ratio", "safe_stop", "sim_time_s",
+                "wall_time_s", "realtime_factor")
+
+
+def raw(name: str) -> dict:
+    with open(SCENARIOS / f"{name}.toml", "rb") as f:
+        return tomllib.load(f)
+
+
+def run(fmus, scenario, version: int | None = None):
+    with CoSimulation(scenario, fmus[(scenario.robot, version or scenario.fmi_version)]) as cosim:
+        return cosim.run()
+
+
+@pytest.mark.parametrize("name", ["paper_exp1_direct", "paper_exp2_tracking_point", "paper_exp3_capture_static",
+                                  "paper_exp4_moving_target", "space_tumbling_target"])
+def test_paper_experiments_meet_their_expectations(fmus, name):
+    scenario = load_scenario(SCENARIOS / f"{name}.toml")
+    record = run(fmus, scenario)
+    s = record.summary
+    failed = {k: e for k, e in s["expectations"].items() if not e["ok"]}
+    assert scenario.expect and not failed, failed
+    if s["captured"]:  # a capture is the whole sequence, never a shortcut
+        assert s["phases"][-3:] == ["ENTER", "CAPTURE", "HOLD"] and s["max_offset_in_entry_m"] < 0.025
+        assert s["min_joint_limit_margin_rad"] > 0 and s["max_joint_rate_ratio"] <= 1.0 + 1e-6
+    if name == "paper_exp2_tracking_point":
+        assert s["phases"][:2] == ["SEARCH", "APPROACH"] and s["time_marker_first_seen_s"] > 0.5
+    if name == "paper_exp1_direct":
+        assert "ENTER" not in s["phases"]
+
+
+def test_kinematic_and_rig_plants_agree_on_a_contact_free_run(fmus):
+    """exp. 3 (contact-free) on both plants: EE paths within 3 mm at every recorded instant up to the
+    capture (after it the rig carries the target's inertia, the kinematic plant does not)."""
+    rig = load_scenario(SCENARIOS / "paper_exp3_capture_static.toml")
+    records = [run(fmus, rig), run(fmus, rig.with_overrides(plant="kinematic"))]
+    t = np.arange(0.0, min(r.summary["time_to_capture_s"] for r in records), 0.1)
+    paths = [np.stack([np.interp(t, r.series["t"], r.series[f"ee_{c}"]) for c in "xy"], axis=1) for r in records]
+    gap = np.linalg.norm(paths[0] - paths[1], axis=1).max()
+    assert gap < 0.003, f"EE paths differ by up to {gap * 1000:.1f} mm"
+    assert all(r.summary["captured"] and not r.summary["contact_before_capture"] for r in records)
+
+
+def _comparable(summary: dict) -> dict:
+    return {k: v for k, v in summary.items() if k not in WALL_CLOCK_KEYS}
+
+
+def test_same_seed_same_summary_and_noise_is_the_only_seed_effect(fmus, tmp_path):
+    base = raw("paper_exp4_moving_target")
+    base["scenario"]["plant"] = "kinematic"
+    base["scenario"]["duration_s"] = 12.0
+    scenario = parse_scenario(base)
+    first, second = run(fmus, scenario), run(fmus, scenario)
+    assert _comparable(first.summary) == _comparable(second.summary)
+    write_run(first, tmp_path / "a", figures=False)
+    write_run(second, tmp_path / "b", figures=False)
+    a, b = (json.loads((tmp_path / d / "summary.json").read_text()) for d in "ab")
+    assert _comparable(a) == _comparable(b)
+    other = run(fmus, scenario.with_overrides(seed=scenario.seed + 1))
+    assert _comparable(other.summary) != _comparable(first.summary)  # noise enters ...
+    quiet = copy.deepcopy(base)
+    quiet["sensors"] = {name: {k: 0.0 for k in keys} for name, keys in {
+        "hand_eye": ("position_noise_m", "angle_noise_rad", "velocity_noise_m_s", "omega_noise_rad_s"),
+        "global_camera": ("position_noise_m", "angle_noise_rad")}.items()}
+    quiet["sensors"]["hand_eye"]["measures_twist"] = True
+    q1, q2 = (run(fmus, parse_scenario(quiet).with_overrides(seed=seed)).summary for seed in (1, 2))
+    assert _comparable(q1) | {"seed": 0} == _comparable(q2) | {"seed": 0}  # ... and only through the noise
+
+
+def test_fmi2_and_fmi3_runs_are_identical(fmus):
+    base = raw("paper_exp3_capture_static")
+    base["scenario"]["plant"] = "kinematic"
+    scenario = parse_scenario(base)
+    s2, s3 = (run(fmus, scenario, version).summary for version in (2, 3))
+    assert _comparable(s2) | {"fmi_version": 0} == _comparable(s3) | {"fmi_version": 0}
+
+
+@pytest.mark.parametrize("edit,message", [
+    (lambda r: r["timing"].__setitem__("comunication_step_s", 0.01), "timing.comunication_step_s: unknown key; did you mean 'communication_step_s'"),
+    (lambda r: r["sensors"]["hand_eye"].__setitem__("rate_hz", -10.0), "sensors.hand_eye.rate_hz: must be > 0, got -10.0"),
+    (lambda r: r["scenario"].pop("plant"), "scenario.plant: required key is missing"),
+    (lambda r: r["scenario"].__setitem__("plant", "mujoco"), "scenario.plant: must be one of"),
+    (lambda r: r["target"].__setitem__("position", [1.0, 2.0]), "target.position: must have 3 elements"),
+    (lambda r: r.__setitem__("fault", []), "[fault]: unknown table; did you mean [faults]?"),
+    (lambda r: r.__setitem__("faults", [{"kind": "camera_dropout", "start_s": 5.0, "end_s": 2.0}]), "faults[0].end_s: must be after start_s"),
+    (lambda r: r["controller"].__setitem__("mode", "fast"), "controller.mode: must be one of"),
+    (lambda r: r["scenario"].update(plant="space", robot="rig"), "scenario.robot: plant 'space' models the 'space' robot"),
+    (lambda r: r["scenario"].__setitem__("plant", "space"), "robot.initial_q: the 'space' robot has 6 arm joints, got 3"),
+    (lambda r: r["robot"].__setitem__("base_fixed", "yes"), "robot.base_fixed: must be a boolean, got 'yes'"),
+])
+def test_bad_scenarios_are_rejected_naming_the_key(edit, message):
+    doc = raw("paper_exp3_capture_static")
+    edit(doc)
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario(doc, Path("bad.toml"))
+    assert message in str(err.value)
+    assert str(err.value).startswith("bad.toml: ")
+
+
+def test_cli_rejects_a_bad_scenario_and_writes_nothing(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text((SCENARIOS / "paper_exp3_capture_static.toml").read_text().replace(
+        "[sensors.hand_eye]\nrate_hz = 10.0", "[sensors.hand_eye]\nrate_hz = -1.0"))
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "grapple.cli", "run", str(bad), "--out", str(out)], capture_output=True,
+                          text=True, cwd=ROOT)
+    assert proc.returncode == 2
+    assert "sensors.hand_eye.rate_hz: must be > 0" in proc.stderr
+    assert not out.exists()
+    unknown = tmp_path / "unknown_param.toml"
+    unknown.write_text((SCENARIOS / "paper_exp3_capture_static.toml").read_text().replace(
+        'limiter = "table1"', 'limiter = "table1"\nparameters = { kp_linn = 1.0 }'))
+    proc = subprocess.run([sys.executable, "-m", "grapple.cli", "run", str(unknown), "--out", str(out)],
+                          capture_output=True, text=True, cwd=ROOT)
+    assert proc.returncode == 2 and "controller.parameters.kp_linn" in proc.stderr and not out.exists()
+
+
+FAULT_CODES = {"camera_dropout": 2, "stale_samples": 2, "marker_out_of_view": 4, "non_finite": 1}
+
+
+@pytest.mark.parametrize("kind", sorted(FAULT_CODES))
+def test_sensor_faults_end_in_a_safe_stop_without_contact(fmus, kind):
+    doc = raw("paper_exp3_capture_static")
+    doc["faults"] = [{"kind": kind, "start_s": 11.0, "end_s": 60.0}]  # during ENTER
+    doc["expect"] = {"safe_stop": True, "contact_before_capture": False, "captured": False}
+    record = run(fmus, parse_scenario(doc))
+    s = record.summary
+    assert all(e["ok"] for e in s["expectations"].values()), s["expectations"]
+    assert s["fault"] == FAULT_CODES[kind] and s["final_phase"] == "SAFE_STOP"
+    # measured on the plant's joints: the velocity servos track the limited commands to within 2 %
+    assert s["min_joint_limit_margin_rad"] > 0 and s["max_joint_accel_ratio"] <= 1.02
+    qd_final = np.array([record.series[f"qd{i}"][-1] for i in (1, 2, 3)])
+    assert np.abs(qd_final).max() < 1e-6  # stopped, and stayed stopped
+    assert np.isfinite(np.array([record.series[f"qd_cmd{i}"] for i in (1, 2, 3)])).all()
+
+
+def test_run_folder_has_the_contract(fmus, tmp_path):
+    base = raw("paper_exp3_capture_static")
+    base["scenario"]["plant"] = "kinematic"
+    record = run(fmus, parse_scenario(base))
+    files = {p.name for p in write_run(record, tmp_path)}
+    assert {"summary.json", "timeseries.csv", "path_xy.png", "attitudes.png", "overview.png", "report.md"} <= files
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert set(SUMMARY_KEYS) <= summary.keys()
+    assert summary["realtime_factor"] > 1
+    header = (tmp_path / "timeseries.csv").read_text().splitlines()[0].split(",")
+    assert {"t", "phase", "ee_x", "offset_m", "line_of_sight_deg", "clearance_m"} <= set(header)
+    assert "captured" in (tmp_path / "report.md").read_text()

@@ -1,0 +1,137 @@
+"""Plants and sensors on their own (no FMU): momentum, base reaction, camera model, faults."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from plants import make_plant
+from plants.config import HandEyeCameraModel, PlantConfig, SensorFault
+
+FAR_TARGET = {"rig": (3.0, 0.0, 0.2), "space": (4.0, 0.0, 0.3)}
+# Momentum tolerances (kg m/s, kg m^2/s). pybullet's semi-implicit integrator drifts first-order in the
+# step: at 5 ms this motion drifts 2.6e-3 (space), 0.13 % of the links' summed |m v| (2.1 kg m/s), and
+# half that at 2.5 ms. The kinematic plant conserves momentum by construction, to rounding.
+MOMENTUM_TOL = {"kinematic": 1e-9, "rig": 4e-3, "space": 4e-3}
+
+
+def _arm_motion(plant, seconds: float, h: float = 0.02) -> None:
+    n = len(plant.robot.arm_joints)
+    for k in range(int(seconds / h)):
+        t = k * h
+        plant.command(0.2 * np.sin(1.3 * t + np.arange(n)), False)
+        plant.advance(h)
+
+
+@pytest.mark.parametrize("plant_name,robot", [("kinematic", "rig"), ("kinematic", "space"), ("rig", "rig"),
+                                              ("space", "space")])
+def test_free_floating_momentum_is_conserved_and_the_base_reacts(plant_name, robot):
+    plant = make_plant(plant_name)
+    try:
+        plant.reset(PlantConfig(robot=robot, target_position=FAR_TARGET[robot], physics_step_s=0.005))
+        P0, L0 = plant.momentum()
+        base0 = plant.truth().base.position.copy()
+        _arm_motion(plant, 4.0)
+        P, L = plant.momentum()
+        planar = plant.robot.base_joint == "planar"
+        dP = np.linalg.norm((P - P0)[:2] if planar else P - P0)
+        dL = abs((L - L0)[2]) if planar else np.linalg.norm(L - L0)
+        assert dP < MOMENTUM_TOL[plant_name] and dL < MOMENTUM_TOL[plant_name], (dP, dL)
+        moved = np.linalg.norm(plant.truth().base.position - base0)
+        assert moved > 1e-3, f"the base did not react to the arm ({moved} m)"
+        assert plant.contact_count == 0
+    finally:
+        plant.close()
+
+
+def test_fixed_base_stays_put():
+    plant = make_plant("rig")
+    try:
+        plant.reset(PlantConfig(robot="rig", base_fixed=True, target_position=FAR_TARGET["rig"]))
+        base0 = plant.truth().base.position.copy()
+        _arm_motion(plant, 2.0)
+        assert np.linalg.norm(plant.truth().base.position - base0) < 1e-9
+    finally:
+        plant.close()
+
+
+def _readings_over(plant, seconds: float, h: float = 0.01) -> list:
+    out = []
+    for _ in range(int(round(seconds / h))):
+        r = plant.readings()
+        out.append((plant.time, r.vision_seq, r.vision_valid, r.marker_pos_cam.copy(), r.global_seq))
+        plant.command(np.zeros(len(plant.robot.arm_joints)), False)
+        plant.advance(h)
+    return out
+
+
+VISIBLE_Q = (0.5324, -2.1694, 2.0734)  # the rig EE heading 25 deg toward the target below
+HIDDEN_Q = (0.9081, -2.1847, 0.4039)  # heading -50 deg: the marker is out of view
+TARGET = (1.47, 0.15, 0.2)
+
+
+def _kinematic(q, camera: HandEyeCameraModel | None = None, faults=()) -> object:
+    plant = make_plant("kinematic")
+    plant.reset(PlantConfig(robot="rig", initial_q=q, target_position=TARGET, hand_eye=camera or HandEyeCameraModel(),
+                            faults=tuple(faults)))
+    return plant
+
+
+def test_camera_rate_latency_and_field_of_view():
+    plant = _kinematic(VISIBLE_Q, HandEyeCameraModel(rate_hz=10, latency_s=0.05, position_noise_m=0))
+    rows = _readings_over(plant, 1.0)
+    first = next(t for t, seq, *_ in rows if seq == 1)
+    assert first == pytest.approx(0.05, abs=1e-9)  # the frame taken at t = 0 arrives after the latency
+    assert rows[-1][1] == 10  # 10 Hz for 1 s
+    assert all(valid for _, seq, valid, *_ in rows if seq > 0)
+    truth = plant.truth()
+    cam = truth.camera
+    expected = cam.rotation.T @ (truth.interface.position - cam.position)
+    assert np.allclose(rows[-1][3], expected, atol=1e-9)  # static scene, no noise: exact
+    plant.close()
+    hidden = _kinematic(HIDDEN_Q)
+    rows = _readings_over(hidden, 1.0)
+    assert rows[-1][1] > 0 and not any(valid for _, _, valid, *_ in rows)
+    assert rows[-1][4] > 0  # the global camera still sees the target
+    hidden.close()
+
+
+@pytest.mark.parametrize("kind", ["camera_dropout", "stale_samples", "marker_out_of_view", "non_finite"])
+def test_sensor_faults(kind):
+    plant = _kinematic(VISIBLE_Q, faults=[SensorFault(kind, 0.3, 0.7)])
+    rows = _readings_over(plant, 1.0)
+    in_window = [r for r in rows if 0.35 <= r[0] < 0.7]
+    seqs = {r[1] for r in in_window}
+    if kind in ("camera_dropout", "stale_samples"):
+        assert len(seqs) == 1  # no new sample reaches the FMU
+        counter = "frames_dropped" if kind == "camera_dropout" else "frames_stale"
+        assert getattr(plant.sensors.counters, counter) == 4
+    elif kind == "marker_out_of_view":
+        assert len(seqs) > 1 and not any(r[2] for r in in_window)
+        assert plant.sensors.counters.frames_marker_unseen == 4
+    else:
+        assert any(np.isnan(r[3]).any() for r in in_window)
+        assert plant.sensors.counters.frames_non_finite == 4
+    assert rows[-1][2] and np.isfinite(rows[-1][3]).all()  # after the window: back to normal
+    plant.close()
+
+
+def test_same_seed_same_noise_different_seed_different_noise():
+    def samples(seed):
+        plant = make_plant("kinematic")
+        plant.reset(PlantConfig(robot="rig", initial_q=VISIBLE_Q, target_position=TARGET, seed=seed))
+        out = np.array([r[3] for r in _readings_over(plant, 0.5)])
+        plant.close()
+        return out
+
+    assert np.array_equal(samples(1), samples(1))
+    assert not np.array_equal(samples(1), samples(2))
+
+
+def test_unknown_plant_and_robot_mismatch_are_rejected():
+    with pytest.raises(KeyError, match="unknown plant"):
+        make_plant("mujoco")
+    plant = make_plant("space")
+    with pytest.raises(ValueError, match="models the 'space' robot"):
+        plant.reset(PlantConfig(robot="rig"))
+    plant.close()
