@@ -20,9 +20,11 @@ from grapple.scenario import Scenario, ScenarioError
 from plants import make_plant
 from plants.base import Plant
 
-READING_INPUTS = ("q", "qd", "base_quat", "base_omega", "marker_pos_cam", "marker_quat_cam", "marker_vel_cam",
-                  "marker_omega_cam", "vision_valid", "twist_valid", "vision_seq", "global_pos_base",
-                  "global_quat_base", "global_valid", "global_seq")
+JOINT_AND_GYRO_INPUTS = ("q", "qd", "base_quat", "base_omega")  # new values at every step
+HAND_EYE_INPUTS = ("marker_pos_cam", "marker_quat_cam", "marker_vel_cam", "marker_omega_cam", "vision_valid",
+                   "twist_valid", "vision_seq")  # change only when vision_seq does
+GLOBAL_INPUTS = ("global_pos_base", "global_quat_base", "global_valid", "global_seq")  # change with global_seq
+READING_INPUTS = JOINT_AND_GYRO_INPUTS + HAND_EYE_INPUTS + GLOBAL_INPUTS
 COMMAND_OUTPUTS = ("qd_cmd", "qdd_cmd", "phase", "offset", "capture_error", "in_corridor", "close_gripper",
                    "safe_stop", "fault", "ee_twist_cmd")
 HOLD, SAFE_STOP = 5, 6
@@ -68,15 +70,21 @@ class CoSimulation:
         recorder = Recorder(sc, plant, self.parameters, h)
         values_in, values_out = self.inputs.values, self.outputs.values
         settle = sc.timing["stop_after_hold_s"]
+        seen_vision = seen_global = None
         t_done = None
         wall0 = time.perf_counter()
         next_report = 0.0
         for k in range(steps):
             t = k * h
             readings = plant.readings()
-            for name in READING_INPUTS:
+            for name in JOINT_AND_GYRO_INPUTS:
                 values_in[name][:] = getattr(readings, name)
-            self.inputs.write()
+            new_sample = readings.vision_seq != seen_vision or readings.global_seq != seen_global
+            if new_sample:
+                seen_vision, seen_global = readings.vision_seq, readings.global_seq
+                for name in HAND_EYE_INPUTS + GLOBAL_INPUTS:
+                    values_in[name][:] = getattr(readings, name)
+            self.inputs.write(reals_only=not new_sample)  # the integer and boolean inputs change with samples only
             fmu.fast_step(h)
             self.outputs.read()
             phase = int(values_out["phase"][0])

@@ -88,10 +88,17 @@ class VariableBlock:
             self._groups.append(((ctypes.c_uint * len(vrs))(*vrs), len(vrs), buffer, n_values, staging, as_numpy,
                                  setter, getter, kind))
 
-    def write(self) -> None:
+    def write(self, reals_only: bool = False) -> None:
+        """Transfer the values; `reals_only` skips the integer and boolean groups, for a caller that
+        knows they have not changed since the last write."""
         component = self._fmu.slave.component
         for vrs, nvr, buffer, n_values, staging, as_numpy, setter, _, kind in self._groups:
-            as_numpy[:] = np.rint(staging) if kind != "real" else staging
+            if kind == "real":
+                as_numpy[:] = staging
+            elif reals_only:
+                continue
+            else:
+                as_numpy[:] = np.rint(staging)
             status = setter(component, vrs, nvr, buffer) if self._fmu.version == 2 else \
                 setter(component, vrs, nvr, buffer, n_values)
             if status > 1:

@@ -23,9 +23,9 @@ from plants.sensors import Readings
 PHASES = ("SEARCH", "APPROACH", "TRACK", "ENTER", "CAPTURE", "HOLD", "SAFE_STOP")
 ENTER = 3
 TRACK_REACHED_M = 0.02  # the EE origin this close to the true tracking point counts as reached
-MOMENTUM_PERIOD_S = 0.2  # momentum is a diagnostic, and costs a full pass over the links: sampled at 5 Hz
+MOMENTUM_PERIOD_S = 1.0  # momentum is a diagnostic, and costs a full pass over the links: sampled at 1 Hz
 WALL_CLOCK_KEYS = ("wall_time_s", "realtime_factor")  # the only summary keys that differ between identical runs
-_FRAMES = ("ee", "interface", "target", "base")  # frames whose poses every row keeps
+_FRAMES = ("ee", "interface", "target", "base")  # frames whose poses every row keeps (Plant.poses order)
 
 
 def _headings(vectors: np.ndarray) -> np.ndarray:
@@ -46,6 +46,7 @@ class RunRecord:
     summary: dict
     series: dict[str, np.ndarray]
     geometry: dict = field(default_factory=dict)  # capture_radius, corridor_L, ... for the figures
+    commands: np.ndarray | None = None  # per communication step: qd_cmd..., close_gripper (for replays)
 
 
 class Recorder:
@@ -62,42 +63,21 @@ class Recorder:
         self.momentum_every = max(1, int(round(MOMENTUM_PERIOD_S / h)))
         self.n = len(plant.truth().q)
         self.rows: list[tuple] = []
+        # every step: t, phase, fault, safe_stop, vision_valid, captured, FMU offset, close_gripper, q, qd, qd_cmd
+        self.steps: list[tuple] = []
         self.k = 0
-        self.qd_prev: np.ndarray | None = None
-        self.rate_ratio = self.accel_ratio = 0.0
-        self.limit_margin = math.inf
-        self.max_offset_entry_fmu = 0.0
-        self.t_capture = self.t_first_view = None
-        self.safe_stop, self.fault = False, 0
-        self.phases_seen: list[int] = []
         self.marker_initially_visible = plant.sensors.marker_visible(plant.truth())
         self.P0, self.L0 = plant.momentum()
         self.planar = plant.robot.base_joint == "planar"
 
     def step(self, t: float, readings: Readings, out: dict[str, np.ndarray]) -> None:
-        plant = self.plant
-        truth = plant.truth()
-        phase = int(out["phase"][0])
-        if not self.phases_seen or self.phases_seen[-1] != phase:
-            self.phases_seen.append(phase)
-        qd, q = truth.qd, truth.q
-        self.rate_ratio = max(self.rate_ratio, float((np.abs(qd) / self.qd_max).max()))
-        if self.qd_prev is not None:
-            self.accel_ratio = max(self.accel_ratio, float((np.abs(qd - self.qd_prev) / self.qdd_max).max()) / self.h)
-        self.qd_prev = qd
-        self.limit_margin = min(self.limit_margin, float(min((q - self.q_min).min(), (self.q_max - q).min())))
-        if phase == ENTER:
-            self.max_offset_entry_fmu = max(self.max_offset_entry_fmu, float(out["offset"][0]))
-        if self.t_first_view is None and readings.vision_valid:
-            self.t_first_view = t
-        if self.t_capture is None and plant.captured:
-            self.t_capture = t
-        if out["safe_stop"][0]:
-            self.safe_stop = True
-        if self.fault == 0:
-            self.fault = int(out["fault"][0])
+        """Called at every communication step: a tuple append; the analysis waits for finish()."""
+        truth = self.plant.truth()
+        self.steps.append((t, out["phase"][0], out["fault"][0], out["safe_stop"][0], readings.vision_valid,
+                           truth.captured, out["offset"][0], out["close_gripper"][0], *truth.q, *truth.qd,
+                           *out["qd_cmd"]))
         if self.k % self.every == 0:
-            self._row(t, truth, readings, out, phase)
+            self._row(t, truth, readings, out, int(out["phase"][0]))
         self.k += 1
 
     def _row(self, t: float, truth: Truth, readings: Readings, out: dict, phase: int) -> None:
@@ -106,10 +86,7 @@ class Recorder:
         if self.k % self.momentum_every == 0:
             P, L = plant.momentum()
             momentum = (*P, *L)
-        frames = []
-        for name in _FRAMES:
-            f = getattr(truth, name)
-            frames += [*f.position, *f.quat]
+        frames = plant.poses()
         self.rows.append((t, phase, int(out["fault"][0]), int(readings.vision_valid), int(readings.marker_in_view),
                           float(out["offset"][0]), float(out["capture_error"][0]), int(out["in_corridor"][0]),
                           int(out["close_gripper"][0]), int(out["safe_stop"][0]), int(plant.captured),
@@ -151,9 +128,36 @@ class Recorder:
         series["momentum_drift_linear"], series["momentum_drift_angular"] = dP, dL
         return series
 
+    def _step_statistics(self) -> dict:
+        """Maxima, first times and phase sequence over every communication step."""
+        n = self.n
+        a = np.array(self.steps, dtype=float)
+        t, phase, fault, safe_stop, vision, captured, offset = (a[:, i] for i in range(7))
+        q, qd = a[:, 8:8 + n], a[:, 8 + n:8 + 2 * n]
+        phase = phase.astype(int)
+        changes = np.flatnonzero(np.diff(phase)) + 1
+        accel = np.abs(np.diff(qd, axis=0)) / self.h / self.qdd_max if len(qd) > 1 else np.zeros((1, n))
+        entering = phase == ENTER
+        faults = fault[fault != 0]
+
+        def first(mask: np.ndarray) -> float | None:
+            hits = np.flatnonzero(mask)
+            return round(float(t[hits[0]]), 6) if hits.size else None
+
+        return {
+            "phases": [int(p) for p in phase[np.concatenate([[0], changes])]],
+            "rate_ratio": float((np.abs(qd) / self.qd_max).max()), "accel_ratio": float(accel.max()),
+            "limit_margin": float(min((q - self.q_min).min(), (self.q_max - q).min())),
+            "max_offset_entry_fmu": float(offset[entering].max()) if entering.any() else 0.0,
+            "t_first_view": first(vision > 0.5), "t_capture": first(captured > 0.5),
+            "safe_stop": bool(safe_stop.any()), "fault": int(faults[0]) if faults.size else 0,
+            "commands": a[:, 8 + 2 * n:8 + 3 * n], "close_gripper": a[:, 7],
+        }
+
     def finish(self, sim_time: float, wall_time: float) -> RunRecord:
         sc, plant = self.sc, self.plant
         s = self._series()
+        st = self._step_statistics()
         entering = s["phase"] == ENTER
         untouched = (s["captured"] == 0) & (s["contact_steps"] == 0) & np.isfinite(s["momentum_drift_linear"])
         reached = np.flatnonzero(s["tracking_point_distance_m"] < TRACK_REACHED_M)
@@ -166,18 +170,18 @@ class Recorder:
             "scenario": sc.name, "plant": sc.plant, "robot": sc.robot, "mode": sc.mode,
             "limiter": sc.controller["limiter"], "seed": sc.seed, "fmi_version": sc.fmi_version,
             "captured": bool(plant.captured), "contact_before_capture": plant.contact_count > 0,
-            "time_to_capture_s": None if self.t_capture is None else round(self.t_capture, 6),
+            "time_to_capture_s": st["t_capture"],
             "max_offset_in_entry_m": largest(s["offset_m"], entering) or 0.0,
-            "max_offset_in_entry_fmu_m": self.max_offset_entry_fmu,
-            "max_joint_rate_ratio": self.rate_ratio, "max_joint_accel_ratio": self.accel_ratio,
-            "min_joint_limit_margin_rad": self.limit_margin,
-            "safe_stop": self.safe_stop, "fault": self.fault, "final_phase": PHASES[self.phases_seen[-1]],
-            "phases": [PHASES[p] for p in self.phases_seen],
+            "max_offset_in_entry_fmu_m": st["max_offset_entry_fmu"],
+            "max_joint_rate_ratio": st["rate_ratio"], "max_joint_accel_ratio": st["accel_ratio"],
+            "min_joint_limit_margin_rad": st["limit_margin"],
+            "safe_stop": st["safe_stop"], "fault": st["fault"], "final_phase": PHASES[st["phases"][-1]],
+            "phases": [PHASES[p] for p in st["phases"]],
             "reached_tracking_point": bool(reached.size),
             "time_to_tracking_point_s": float(s["t"][reached[0]]) if reached.size else None,
             "min_tracking_point_distance_m": float(s["tracking_point_distance_m"].min()),
             "marker_initially_visible": bool(self.marker_initially_visible),
-            "time_marker_first_seen_s": None if self.t_first_view is None else round(self.t_first_view, 6),
+            "time_marker_first_seen_s": st["t_first_view"],
             "min_clearance_before_capture_m": -largest(-s["clearance_m"], before_capture) if before_capture.any() else None,
             "contact_steps": plant.contact_count,
             "momentum_drift_linear": largest(s["momentum_drift_linear"], untouched),
@@ -187,7 +191,8 @@ class Recorder:
             "realtime_factor": sim_time / wall_time if wall_time > 0 else None,
         }
         summary["expectations"] = check_expectations(sc.expect, summary)
-        return RunRecord(summary, s, self.geometry)
+        commands = np.column_stack([st["commands"], st["close_gripper"]])
+        return RunRecord(summary, s, self.geometry, commands)
 
 
 def check_expectations(expect: dict, summary: dict) -> dict:

@@ -27,12 +27,15 @@ class BodyState:
     linear_velocity: np.ndarray
     angular_velocity: np.ndarray
 
-    @property
+    @cached_property
     def rotation(self) -> np.ndarray:
         return quat_to_matrix(self.quat)
 
     def point_velocity(self, point: np.ndarray) -> np.ndarray:
         return self.linear_velocity + cross(self.angular_velocity, point - self.position)
+
+
+CLEARANCE_CAP_M = 0.1  # clearance queries look this far; anything farther reads as this
 
 
 class Truth:
@@ -120,7 +123,16 @@ class Plant(ABC):
 
     @abstractmethod
     def clearance(self) -> float:
-        """Smallest robot-target distance now (m): 0 when touching, capped at 0.1."""
+        """Smallest robot-target distance now (m): 0 when touching, capped at CLEARANCE_CAP_M."""
+
+    def poses(self) -> list[float]:
+        """Position and xyzw quaternion of the ee, interface, target and base frames, flat (for records)."""
+        truth = self.truth()
+        out: list[float] = []
+        for name in ("ee", "interface", "target", "base"):
+            f = getattr(truth, name)
+            out += [*f.position, *f.quat]
+        return out
 
     def readings(self) -> Readings:
         """What the sensors deliver at the current time."""

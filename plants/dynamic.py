@@ -8,12 +8,11 @@ from __future__ import annotations
 import numpy as np
 import pybullet as pb
 
-from plants.base import Plant, Truth
+from plants.base import CLEARANCE_CAP_M, Plant, Truth
 from plants.geometry import rpy_to_quat
 from plants.scene import Scene
 
 _FINGER_FORCE = 50.0
-_CLEARANCE_RANGE = 0.1  # m: clearance beyond this is reported as this
 
 
 class PybulletPlant(Plant):
@@ -50,6 +49,7 @@ class PybulletPlant(Plant):
                              "camera": (s.robot, robot.camera_link), "interface": (s.target, robot.interface_link),
                              "target": (s.target, "target_body")}
         self._close = False
+        self._drive_fingers()
         self.command(np.zeros(len(self._arm)), False)
         self._truth = None
 
@@ -57,11 +57,16 @@ class PybulletPlant(Plant):
         s, c = self.scene, self.scene.client
         pb.setJointMotorControlArray(s.robot.uid, self._arm, pb.VELOCITY_CONTROL, targetVelocities=list(qd_cmd),
                                      forces=list(self.robot.effort), physicsClientId=c)
-        self._close = self._close or close_gripper  # the gripper, once told to close, stays closed
+        if close_gripper and not self._close:  # the gripper, once told to close, stays closed
+            self._close = True
+            self._drive_fingers()
         self._latch_capture()
+
+    def _drive_fingers(self) -> None:
         target = self.robot.finger_travel if self._close else 0.0
-        pb.setJointMotorControlArray(s.robot.uid, self._fingers, pb.POSITION_CONTROL, targetPositions=[target] * 2,
-                                     forces=[_FINGER_FORCE] * 2, physicsClientId=c)
+        pb.setJointMotorControlArray(self.scene.robot.uid, self._fingers, pb.POSITION_CONTROL,
+                                     targetPositions=[target] * 2, forces=[_FINGER_FORCE] * 2,
+                                     physicsClientId=self.scene.client)
 
     def advance(self, dt: float) -> None:
         substeps = max(1, round(dt / self.config.physics_step_s))
@@ -94,13 +99,18 @@ class PybulletPlant(Plant):
         body, link = self._frame_links[name]
         return self.scene.frame(body, link)
 
+    def poses(self) -> list[float]:
+        s, robot = self.scene, self.robot
+        ee_and_base = s.poses(s.robot, (robot.ee_link, "base_link"))
+        return ee_and_base[:7] + s.poses(s.target, (robot.interface_link, "target_body")) + ee_and_base[7:]
+
     def momentum(self) -> tuple[np.ndarray, np.ndarray]:
         P_r, L_r = self.scene.momentum(self.scene.robot)
         P_t, L_t = self.scene.momentum(self.scene.target)
         return P_r + P_t, L_r + L_t
 
     def clearance(self) -> float:
-        return 0.0 if self.scene.touching() else self.scene.clearance(_CLEARANCE_RANGE)
+        return 0.0 if self.scene.touching() else self.scene.clearance(CLEARANCE_CAP_M)
 
     def close(self) -> None:
         if self.scene is not None:

@@ -11,9 +11,13 @@ def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
-def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """Rotation matrix of an xyzw quaternion."""
-    return pin.Quaternion(np.asarray(q, dtype=float)).normalized().toRotationMatrix()
+def quat_to_matrix(q) -> np.ndarray:
+    """Rotation matrix of an xyzw quaternion (normalised first); scalar arithmetic, for the hot loop."""
+    x, y, z, w = (float(c) for c in q)
+    s = 2.0 / (x * x + y * y + z * z + w * w)
+    return np.array([[1 - s * (y * y + z * z), s * (x * y - z * w), s * (x * z + y * w)],
+                     [s * (x * y + z * w), 1 - s * (x * x + z * z), s * (y * z - x * w)],
+                     [s * (x * z - y * w), s * (y * z + x * w), 1 - s * (x * x + y * y)]])
 
 
 def matrix_to_quat(R: np.ndarray) -> np.ndarray:

@@ -8,12 +8,11 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
-from plants.base import BodyState, Plant, Truth
+from plants.base import CLEARANCE_CAP_M, BodyState, Plant, Truth
 from plants.geometry import cross, matrix_to_quat, quat_to_matrix, rpy_to_quat
 from plants.scene import Scene
 
 _FINGER_SPEED = 0.1  # m/s
-_CLEARANCE_RANGE = 0.1
 _KINEMATIC_STEP = 0.01  # s: integration step of the base reaction
 
 
@@ -168,7 +167,7 @@ class KinematicPlant(Plant):
         joints = dict(zip(robot.arm_joints + robot.finger_joints, self.q[self._arm_q + self._finger_q], strict=True))
         s.set_pose(s.robot, truth.base.position, truth.base.quat, joints)
         s.set_pose(s.target, truth.target.position, truth.target.quat, {})
-        return s.clearance(_CLEARANCE_RANGE)
+        return s.clearance(CLEARANCE_CAP_M)
 
     def close(self) -> None:
         if self.scene is not None:

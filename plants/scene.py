@@ -154,6 +154,25 @@ class Scene:
         v_origin = (v[0] + w[1] * r[2] - w[2] * r[1], v[1] + w[2] * r[0] - w[0] * r[2], v[2] + w[0] * r[1] - w[1] * r[0])
         return BodyState(np.array(pos), np.array(orn), np.array(v_origin), np.array(w))
 
+    def poses(self, body: Body, link_names: tuple[str, ...]) -> list[float]:
+        """Positions and xyzw quaternions of URDF link frames, flat, from one batched query (no velocities)."""
+        c = self.client
+        links = [body.links[n] for n in link_names]
+        children = [k for k in links if k >= 0]
+        states = iter(pb.getLinkStates(body.uid, children, computeForwardKinematics=1, physicsClientId=c)
+                      if children else ())
+        out: list[float] = []
+        for link in links:
+            if link == -1:
+                com, orn = pb.getBasePositionAndOrientation(body.uid, physicsClientId=c)
+                local = pb.getDynamicsInfo(body.uid, -1, physicsClientId=c)[3:5]
+                pos, orn = pb.multiplyTransforms(com, orn, *pb.invertTransform(*local), physicsClientId=c)
+                out += [*pos, *orn]
+            else:
+                st = next(states)
+                out += [*st[4], *st[5]]
+        return out
+
     def momentum(self, body: Body) -> tuple[np.ndarray, np.ndarray]:
         """Linear momentum and angular momentum about the world origin of all moving links of a body."""
         c = self.client

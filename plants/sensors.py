@@ -7,6 +7,7 @@ hand-eye camera sees the capture interface only inside its field of view and ran
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
@@ -60,10 +61,6 @@ class _Sample:
     values: dict
 
 
-def _noisy_rotation(R: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
-    return pin.exp3(rng.normal(0.0, sigma, 3)) @ R if sigma > 0 else R
-
-
 class _Periodic:
     """Sample times k / rate; due(t) is true once per period."""
 
@@ -90,6 +87,9 @@ class SensorSuite:
         self._eye_queue: deque[_Sample] = deque()
         self._glob_queue: deque[_Sample] = deque()
         self.counters = CameraCounters()
+        self._global_sigmas = np.repeat([self.glob.position_noise_m, self.glob.angle_noise_rad], 3)
+        self._eye_sigmas = np.repeat([self.eye.position_noise_m, self.eye.angle_noise_rad, self.eye.velocity_noise_m_s,
+                                      self.eye.omega_noise_rad_s], 3)
         self.out: Readings | None = None
 
     def read(self, truth: Truth) -> Readings:
@@ -97,15 +97,16 @@ class SensorSuite:
         if self.out is None:
             self.out = Readings(q=truth.q.copy(), qd=truth.qd.copy())
         out = self.out
-        if self._enc.due(t):
+        if self._enc.due(t):  # truth arrays are fresh at every plant step: no copies needed
             enc = self.config.encoders
-            out.q = np.round(truth.q / enc.resolution_rad) * enc.resolution_rad if enc.resolution_rad > 0 else truth.q.copy()
-            out.qd = truth.qd + (self.rng.normal(0, enc.rate_noise_rad_s, truth.qd.shape) if enc.rate_noise_rad_s > 0 else 0)
+            out.q = np.round(truth.q / enc.resolution_rad) * enc.resolution_rad if enc.resolution_rad > 0 else truth.q
+            out.qd = truth.qd + self.rng.normal(0, enc.rate_noise_rad_s, truth.qd.shape) if enc.rate_noise_rad_s > 0 else truth.qd
         if self._gyro.due(t):
-            R_base = truth.base.rotation
-            out.base_quat = matrix_to_quat(R_base)
-            noise = self.rng.normal(0, self.config.gyro.rate_noise_rad_s, 3) if self.config.gyro.rate_noise_rad_s > 0 else 0
-            out.base_omega = R_base.T @ truth.base.angular_velocity + noise
+            base = truth.base
+            out.base_quat = base.quat
+            out.base_omega = base.rotation.T @ base.angular_velocity
+            if self.config.gyro.rate_noise_rad_s > 0:
+                out.base_omega = out.base_omega + self.rng.normal(0, self.config.gyro.rate_noise_rad_s, 3)
         if self._eye_clock.due(t):
             self._take_hand_eye_frame(truth)
         if self._glob_clock.due(t):
@@ -131,11 +132,14 @@ class SensorSuite:
     def marker_visible(self, truth: Truth) -> bool:
         """The capture interface is in the hand-eye camera's field of view and range, facing it."""
         cam, iface = truth.camera, truth.interface
-        rel = cam.rotation.T @ (iface.position - cam.position)
-        distance = float(np.linalg.norm(rel))
-        in_cone = rel[2] > 0 and np.arctan2(np.hypot(rel[0], rel[1]), rel[2]) < self.half_fov
-        facing = float(iface.rotation[:, 0] @ (cam.position - iface.position)) > 0
-        return bool(in_cone and facing and self.eye.min_range_m <= distance <= self.eye.max_range_m)
+        return self._visible(cam.rotation.T @ (iface.position - cam.position), cam.position, iface)
+
+    def _visible(self, rel: np.ndarray, camera_position: np.ndarray, iface) -> bool:
+        x, y, z = rel
+        distance = math.sqrt(x * x + y * y + z * z)
+        in_cone = z > 0 and math.atan2(math.hypot(x, y), z) < self.half_fov
+        facing = float(iface.rotation[:, 0] @ (camera_position - iface.position)) > 0
+        return in_cone and facing and self.eye.min_range_m <= distance <= self.eye.max_range_m
 
     def _take_hand_eye_frame(self, truth: Truth) -> None:
         t, eye, rng = truth.time, self.eye, self.rng
@@ -144,18 +148,19 @@ class SensorSuite:
             self.counters.frames_dropped += 1
             return
         cam, iface = truth.camera, truth.interface
-        Rc = cam.rotation
+        Rc_T = cam.rotation.T
         offset = iface.position - cam.position
-        visible = self.marker_visible(truth) and not self._fault("marker_out_of_view", t)
+        rel = Rc_T @ offset
+        visible = self._visible(rel, cam.position, iface) and not self._fault("marker_out_of_view", t)
         values = {"marker_in_view": visible, "vision_valid": visible}
         if visible:
-            rel_v = Rc.T @ (iface.linear_velocity - cam.linear_velocity - cross(cam.angular_velocity, offset))
-            rel_w = Rc.T @ (iface.angular_velocity - cam.angular_velocity)
+            noise = rng.standard_normal(12) * self._eye_sigmas
+            rel_v = Rc_T @ (iface.linear_velocity - cam.linear_velocity - cross(cam.angular_velocity, offset))
+            rel_w = Rc_T @ (iface.angular_velocity - cam.angular_velocity)
             values.update(
-                marker_pos_cam=Rc.T @ offset + rng.normal(0, eye.position_noise_m, 3),
-                marker_quat_cam=matrix_to_quat(_noisy_rotation(Rc.T @ iface.rotation, eye.angle_noise_rad, rng)),
-                marker_vel_cam=rel_v + rng.normal(0, eye.velocity_noise_m_s, 3),
-                marker_omega_cam=rel_w + rng.normal(0, eye.omega_noise_rad_s, 3),
+                marker_pos_cam=rel + noise[:3],
+                marker_quat_cam=matrix_to_quat(pin.exp3(noise[3:6]) @ Rc_T @ iface.rotation),
+                marker_vel_cam=rel_v + noise[6:9], marker_omega_cam=rel_w + noise[9:],
                 twist_valid=eye.measures_twist,
             )
         else:
@@ -170,10 +175,11 @@ class SensorSuite:
         t, glob, rng = truth.time, self.glob, self.rng
         if glob.dropout > 0 and rng.random() < glob.dropout:
             return
-        Rb = truth.base.rotation
+        Rb_T = truth.base.rotation.T
+        noise = rng.standard_normal(6) * self._global_sigmas
         values = {
-            "global_pos_base": Rb.T @ (truth.interface.position - truth.base.position) + rng.normal(0, glob.position_noise_m, 3),
-            "global_quat_base": matrix_to_quat(_noisy_rotation(Rb.T @ truth.interface.rotation, glob.angle_noise_rad, rng)),
+            "global_pos_base": Rb_T @ (truth.interface.position - truth.base.position) + noise[:3],
+            "global_quat_base": matrix_to_quat(pin.exp3(noise[3:]) @ Rb_T @ truth.interface.rotation),
             "global_valid": True,
         }
         self._glob_queue.append(_Sample(t + glob.latency_s, values))

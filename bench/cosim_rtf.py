@@ -1,0 +1,86 @@
+"""Co-simulation speed: the real-time factor of whole runs, and the master's and FMU's share.
+
+For each plant, a scenario runs through the master (FMU through fmpy, sensors, recorder), then the
+same plant replays the recorded joint commands on its own (physics and sensors, no FMU, no master).
+cosim throughput / replay throughput shows what the master and the FMU cost next to the physics.
+Runs alternate and each figure is the median of the repeats, so machine noise hits both sides alike.
+
+    python bench/cosim_rtf.py [--repeats 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from rich.console import Console  # noqa: E402
+from rich.table import Table  # noqa: E402
+
+from grapple.cosim import CoSimulation, fmu_path  # noqa: E402
+from grapple.scenario import load_scenario  # noqa: E402
+from plants import make_plant  # noqa: E402
+
+CASES = (("rig", "paper_exp3_capture_static", 100.0), ("space", "space_tumbling_target", 30.0),
+         ("kinematic", "paper_exp3_capture_static", None))
+RATIO_GOAL = 0.7
+
+
+def cosim_once(scenario, fmu: Path):
+    with CoSimulation(scenario, fmu) as cosim:
+        record = cosim.run()
+    return record.summary["sim_time_s"] / record.summary["wall_time_s"], record
+
+
+def replay_once(scenario, commands) -> float:
+    """The plant alone, fed the recorded commands: readings, command, advance, as the master does."""
+    plant = make_plant(scenario.plant)
+    plant.reset(scenario.plant_config)
+    h = scenario.timing["communication_step_s"]
+    n = commands.shape[1] - 1
+    start = time.perf_counter()
+    for row in commands:
+        plant.readings()
+        plant.command(row[:n], bool(row[n]))
+        plant.advance(h)
+    wall = time.perf_counter() - start
+    plant.close()
+    return len(commands) * h / wall
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--repeats", type=int, default=5)
+    args = parser.parse_args(argv)
+    subprocess.run([sys.executable, str(ROOT / "build.py")], cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
+    table = Table(title=f"co-simulation speed (median of {args.repeats}, one core)")
+    for col in ("plant", "scenario", "sim time (s)", "cosim RTF", "goal", "plant-alone RTF", "throughput ratio",
+                "goal", "captured"):
+        table.add_column(col, justify="right")
+    ok = True
+    for plant, name, rtf_goal in CASES:
+        scenario = load_scenario(ROOT / "hil_scenarios" / f"{name}.toml").with_overrides(plant=plant)
+        fmu = fmu_path(ROOT / "dist", scenario.robot, scenario.fmi_version)
+        cosim, replay = [], []
+        for _ in range(args.repeats):
+            rtf, record = cosim_once(scenario, fmu)
+            cosim.append(rtf)
+            replay.append(replay_once(scenario, record.commands))
+        rtf, alone = statistics.median(cosim), statistics.median(replay)
+        ratio = rtf / alone
+        ok &= ratio >= RATIO_GOAL and (rtf_goal is None or rtf >= rtf_goal)
+        table.add_row(plant, name, f"{record.summary['sim_time_s']:.1f}", f"{rtf:.0f}",
+                      "-" if rtf_goal is None else f">= {rtf_goal:.0f}", f"{alone:.0f}", f"{ratio:.2f}",
+                      f">= {RATIO_GOAL}", "yes" if record.summary["captured"] else "no")
+    Console(width=160).print(table)
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
