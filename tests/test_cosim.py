@@ -168,3 +168,9 @@ def test_run_folder_has_the_contract(fmus, tmp_path):
     header = (tmp_path / "timeseries.csv").read_text().splitlines()[0].split(",")
     assert {"t", "phase", "ee_x", "offset_m", "line_of_sight_deg", "clearance_m"} <= set(header)
     assert "captured" in (tmp_path / "report.md").read_text()
+
+
+def test_scenario_docs_are_current():
+    from grapple.scenario import schema_markdown
+
+    assert (ROOT / "docs" / "scenarios.md").read_text() == schema_markdown() + "\n", "run: python -m grapple.scenario > docs/scenarios.md"
