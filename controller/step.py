@@ -155,8 +155,9 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
     seq_stale = t - t_vision_seq > p["vision_timeout"]
     global_stale = ca.logic_and(next_phase == Phase.SEARCH, t - t_global > p["global_timeout"])
     new_fault = ca.if_else(bad_input, Fault.NON_FINITE_INPUT,
-                           ca.if_else(vision_stale, ca.if_else(seq_stale, Fault.VISION_STALE, Fault.MARKER_LOST),
-                                      ca.if_else(global_stale, Fault.GLOBAL_CAMERA_STALE, Fault.NONE)))
+                           ca.if_else(u["stop_request"] > 0.5, Fault.STOP_REQUESTED,
+                                      ca.if_else(vision_stale, ca.if_else(seq_stale, Fault.VISION_STALE, Fault.MARKER_LOST),
+                                                 ca.if_else(global_stale, Fault.GLOBAL_CAMERA_STALE, Fault.NONE))))
     already_stopped = phase == Phase.SAFE_STOP
     fault = ca.if_else(already_stopped, x["fault"], new_fault)
     # a capture that loses the marker while the fingers close just finishes: HOLD

@@ -41,6 +41,7 @@ class Fault(IntEnum):
     VISION_STALE = 2
     GLOBAL_CAMERA_STALE = 3
     MARKER_LOST = 4
+    STOP_REQUESTED = 5  # the stop_request input: a transport, drive or operator fault outside the FMU
 
 
 @dataclass(frozen=True)
@@ -96,6 +97,7 @@ def variable_table(robot: RobotModel, defaults: PlannerDefaults) -> list[Variabl
         _v("global_quat_base", "input", (0, 0, 0, 1), "1", "Capture interface attitude in the base frame (x, y, z, w), global camera"),
         _v("global_valid", "input", 0, "", "Global camera sees the target in this sample", "boolean"),
         _v("global_seq", "input", 0, "", "Global camera sample counter", "integer"),
+        _v("stop_request", "input", 0, "", "Stop safely now (a HIL bridge's transport or drive fault, an operator)", "boolean"),
     ]
     params = [
         _v("mode", "parameter", int(Mode.POSE_ONLY), "", "0 pose-only planning (2.1), 1 velocity feedback (2.2), 2 unplanned baseline", "integer"),
@@ -143,7 +145,7 @@ def variable_table(robot: RobotModel, defaults: PlannerDefaults) -> list[Variabl
         _v("in_corridor", "output", 0, "", "offset below corridor_L", "boolean"),
         _v("close_gripper", "output", 0, "", "Close the fingers", "boolean"),
         _v("safe_stop", "output", 0, "", "In SAFE_STOP", "boolean"),
-        _v("fault", "output", int(Fault.NONE), "", "0 none, 1 non-finite input, 2 hand-eye stale, 3 global camera stale, 4 marker lost", "integer"),
+        _v("fault", "output", int(Fault.NONE), "", "0 none, 1 non-finite input, 2 hand-eye stale, 3 global camera stale, 4 marker lost, 5 stop requested", "integer"),
     ]
     return inputs + params + outputs
 

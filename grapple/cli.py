@@ -67,9 +67,9 @@ def run_scenario(scenario: Scenario, out_dir: Path, realtime: bool = False, figu
 def summary_table(records: list[tuple[RunRecord, Path]]) -> Table:
     table = Table(title="Grapple runs")
     for col in ("scenario", "plant", "mode", "captured", "contact", "t capture (s)", "max offset (mm)", "safe stop",
-                "expectations", "RTF", "folder"):
+                "expectations", "RTF"):
         table.add_column(col)
-    for record, folder in records:
+    for record, _ in records:
         s = record.summary
         exp = s["expectations"]
         ok = all(e["ok"] for e in exp.values())
@@ -77,9 +77,13 @@ def summary_table(records: list[tuple[RunRecord, Path]]) -> Table:
                       "[red]yes[/]" if s["contact_before_capture"] else "no",
                       "-" if s["time_to_capture_s"] is None else f"{s['time_to_capture_s']:.1f}",
                       f"{1000 * s['max_offset_in_entry_m']:.1f}", "yes" if s["safe_stop"] else "no",
-                      ("[green]met[/]" if ok else "[red]NOT MET[/]") if exp else "-", f"{s['realtime_factor']:.0f}",
-                      str(folder))
+                      ("[green]met[/]" if ok else "[red]NOT MET[/]") if exp else "-", f"{s['realtime_factor']:.0f}")
     return table
+
+
+def report_console() -> Console:
+    """Tables on stdout: the terminal's width, or wide enough when piped to a file."""
+    return Console() if sys.stdout.isatty() else Console(width=160)
 
 
 def _expectations_met(records) -> bool:
@@ -98,7 +102,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     except ScenarioError as exc:
         console.print(f"[red]scenario rejected:[/] {exc}")
         return 2
-    Console().print(summary_table([(record, out)]))
+    report_console().print(summary_table([(record, out)]))
     console.print(f"run folder: {out}  (summary.json, timeseries.csv, report.md, figures *.png)")
     return 0 if _expectations_met([(record, out)]) else 1
 
@@ -114,7 +118,7 @@ def cmd_paper(args: argparse.Namespace) -> int:
         scenario = scenario.with_overrides(plant=args.plant)
         folder = out_root / scenario.name
         records.append((run_scenario(scenario, folder, figures=not args.no_figures), folder))
-    Console().print(summary_table(records))
+    report_console().print(summary_table(records))
     console.print(f"figures: {out_root}/<scenario>/path_xy.png, attitudes.png, overview.png; reports: report.md")
     return 0 if _expectations_met(records) else 1
 

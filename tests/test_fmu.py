@@ -119,6 +119,22 @@ def test_non_finite_input_gives_safe_stop_and_decays_within_limits(fmus, robot, 
 
 
 @pytest.mark.parametrize(("robot", "version"), CASES)
+def test_stop_request_latches_a_safe_stop_that_brakes_within_limits(fmus, robot, version):
+    with PlannerFmu(fmus[robot, version]) as fmu:
+        seq = [dict(x, stop_request=False) for x in input_sequence(fmu.n_joints, 120)]
+        prev = run_fmu(fmu, seq[:60])[-1]["qd_cmd"]
+        assert np.linalg.norm(prev) > 0
+        qdd_max = np.array(fmu.get(["qdd_max"])["qdd_max"])
+        for k in range(60, 120):
+            fmu.set(dict(seq[k], stop_request=k == 60))  # one step of request is enough: it latches
+            fmu.step(H)
+            y = fmu.get()
+            assert y["phase"][0] == 6 and y["fault"][0] == 5 and y["safe_stop"][0] == 1
+            assert np.all(np.abs(y["qd_cmd"] - prev) <= qdd_max * H + 1e-12)
+            prev = y["qd_cmd"]
+
+
+@pytest.mark.parametrize(("robot", "version"), CASES)
 def test_calls_out_of_order_return_errors(fmus, robot, version):
     fmu = PlannerFmu(fmus[robot, version])
     try:

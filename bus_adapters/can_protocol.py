@@ -1,0 +1,163 @@
+"""Encoding and checking of the rig's CAN frames (message set: grapple_rig.dbc, through cantools).
+
+The bridge signs its command frames (rolling counter + CRC-8 SAE J1850 over the identifier's low byte
+and the payload); a drive accepts a command frame only if its CRC is right and its counter advanced
+(by 1 to 7 modulo 16: a lost frame is a gap, a repeat or a step backwards is stale). Everything that
+is rejected is counted, by reason.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cache
+
+import can
+import cantools
+
+from bus_adapters.dbc import (DBC_PATH, ENABLE_ID, GRIPPER_COMMAND_ID, GRIPPER_STATE_ID, HEARTBEAT_BASE,
+                              JOINT_COMMAND_BASE, JOINT_STATE_BASE)
+
+ENABLE, DISABLE, ESTOP = 1, 0, 2
+NMT_OPERATIONAL, NMT_STOPPED = 5, 4
+MAX_COUNTER_STEP = 7  # a counter may skip lost frames, but not by half its range or more
+
+
+def _crc8_table() -> tuple[int, ...]:
+    table = []
+    for byte in range(256):
+        crc = byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        table.append(crc)
+    return tuple(table)
+
+
+_CRC8 = _crc8_table()
+
+
+def crc8_j1850(data: bytes) -> int:
+    """CRC-8 SAE J1850: polynomial 0x1D, initial value 0xFF, final XOR 0xFF (check "123456789" -> 0x4B)."""
+    crc = 0xFF
+    for b in data:
+        crc = _CRC8[crc ^ b]
+    return crc ^ 0xFF
+
+
+def frame_crc(arbitration_id: int, payload: bytes) -> int:
+    """The CRC of a command frame: over the identifier's low byte (so a frame for one joint cannot pass
+    for another's) and every payload byte but the last, which carries the CRC."""
+    return crc8_j1850(bytes([arbitration_id & 0xFF]) + payload[:-1])
+
+
+@cache
+def database() -> cantools.database.can.Database:
+    return cantools.database.load_file(str(DBC_PATH))
+
+
+def _message(frame_id: int, data: bytes) -> can.Message:
+    return can.Message(arbitration_id=frame_id, data=data, is_extended_id=False)
+
+
+class CommandSigner:
+    """The bridge side: command frames with rolling counters and CRCs."""
+
+    def __init__(self) -> None:
+        self.counters: dict[int, int] = {}
+        db = database()
+        self._msgs = {m.frame_id: m for m in db.messages}
+
+    def _signed(self, frame_id: int, signals: dict) -> can.Message:
+        counter = (self.counters.get(frame_id, 0) + 1) & 0xF
+        self.counters[frame_id] = counter
+        msg = self._msgs[frame_id]
+        payload = bytearray(msg.encode({**signals, "Counter": counter, "CRC": 0}, scaling=True, strict=False))
+        payload[-1] = frame_crc(frame_id, bytes(payload))
+        return _message(frame_id, bytes(payload))
+
+    def joint_command(self, joint: int, velocity: float, acceleration: float = 0.0, enable: bool = True) -> can.Message:
+        return self._signed(JOINT_COMMAND_BASE + joint, {"VelocityCmd": velocity, "AccelCmd": acceleration,
+                                                         "Enable": int(enable)})
+
+    def gripper_command(self, close: bool) -> can.Message:
+        return self._signed(GRIPPER_COMMAND_ID, {"Close": int(close)})
+
+    def enable(self, command: int) -> can.Message:
+        return self._signed(ENABLE_ID, {"Command": command})
+
+
+@dataclass
+class RejectCounters:
+    bad_crc: int = 0
+    stale_counter: int = 0  # repeated or stepped backwards
+    malformed: int = 0  # wrong length
+    counter_gaps: int = 0  # frames that never arrived (accepted frames with a skipped counter)
+    accepted: int = 0
+
+    @property
+    def rejected(self) -> int:
+        return self.bad_crc + self.stale_counter + self.malformed
+
+
+@dataclass
+class CommandReceiver:
+    """The drive side: accepts a command frame once, in order, uncorrupted; counts the rest."""
+
+    counts: RejectCounters = field(default_factory=RejectCounters)
+    last_counter: dict[int, int] = field(default_factory=dict)
+
+    def accept(self, msg: can.Message) -> dict | None:
+        """The decoded signals of a valid command frame, or None (and a count) for a rejected one."""
+        db_msg = database().get_message_by_frame_id(msg.arbitration_id)
+        data = bytes(msg.data)
+        if len(data) != db_msg.length:
+            self.counts.malformed += 1
+            return None
+        if frame_crc(msg.arbitration_id, data) != data[-1]:
+            self.counts.bad_crc += 1
+            return None
+        signals = db_msg.decode(data, scaling=True)
+        counter = int(signals["Counter"])
+        last = self.last_counter.get(msg.arbitration_id)
+        if last is not None:
+            step = (counter - last) & 0xF
+            if step == 0 or step > MAX_COUNTER_STEP:
+                self.counts.stale_counter += 1
+                return None
+            self.counts.counter_gaps += step - 1
+        self.last_counter[msg.arbitration_id] = counter
+        self.counts.accepted += 1
+        return signals
+
+
+def joint_state(joint: int, position: float, velocity: float, enabled: bool, watchdog: bool, estopped: bool,
+                counter_echo: int, rejected: int) -> can.Message:
+    frame_id = JOINT_STATE_BASE + joint
+    msg = database().get_message_by_frame_id(frame_id)
+    data = msg.encode({"Position": position, "Velocity": velocity, "Enabled": int(enabled),
+                       "WatchdogTripped": int(watchdog), "EStopped": int(estopped), "CounterEcho": counter_echo & 0xF,
+                       "RejectedCount": rejected & 0xFF}, strict=False)
+    return _message(frame_id, data)
+
+
+def gripper_state(closed_fraction: float, closing: bool, watchdog: bool) -> can.Message:
+    msg = database().get_message_by_frame_id(GRIPPER_STATE_ID)
+    return _message(GRIPPER_STATE_ID, msg.encode({"ClosedFraction": min(max(closed_fraction, 0.0), 1.0),
+                                                  "Closing": int(closing), "WatchdogTripped": int(watchdog)}))
+
+
+def heartbeat(node: int, state: int, counter: int) -> can.Message:
+    frame_id = HEARTBEAT_BASE + node
+    msg = database().get_message_by_frame_id(frame_id)
+    return _message(frame_id, msg.encode({"State": state, "Counter": counter & 0xFF}))
+
+
+def decode(msg: can.Message) -> tuple[str, dict] | None:
+    """(message name, signals) of any frame of the rig's set; None for a frame it does not know or
+    that does not decode."""
+    try:
+        db_msg = database().get_message_by_frame_id(msg.arbitration_id)
+        if len(msg.data) != db_msg.length:
+            return None
+        return db_msg.name, db_msg.decode(bytes(msg.data), scaling=True)
+    except (KeyError, ValueError, cantools.database.errors.DecodeError):
+        return None

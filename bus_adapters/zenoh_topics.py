@@ -1,0 +1,196 @@
+"""The rig's pose topics on Zenoh: key names under one prefix, session configuration, and the payloads
+as CDR-encoded ROS 2 messages (through rosbags), so a ROS 2 system behind a Zenoh bridge reads them
+as ordinary topics.
+
+Keys (prefix `grapple` by default):
+  <prefix>/rig/hand_eye/frame          std_msgs/msg/Header         one per camera frame taken
+  <prefix>/rig/hand_eye/marker_pose    geometry_msgs/msg/PoseStamped   capture interface in the camera frame,
+                                                                       only when the marker is detected
+  <prefix>/rig/hand_eye/marker_twist   geometry_msgs/msg/TwistStamped  its velocity (camera coordinates)
+  <prefix>/rig/base/imu                sensor_msgs/msg/Imu         base attitude and rate (gyros)
+  <prefix>/rig/global_camera/target_pose  geometry_msgs/msg/PoseStamped  interface in the base frame
+  <prefix>/rig/emulator/truth          diagnostic_msgs/msg/DiagnosticStatus  ground truth for judging
+  <prefix>/controller/status           diagnostic_msgs/msg/DiagnosticStatus  phase, fault, counters
+A frame whose header has no marker pose with the same stamp is a frame in which the marker was not seen.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from functools import cache
+from pathlib import Path
+
+import numpy as np
+import zenoh
+from rosbags.typesys import Stores, get_typestore
+
+DEFAULT_PREFIX = "grapple"
+EMULATOR_PORT, BRIDGE_PORT = 7447, 7448
+CAMERA_FRAME, BASE_FRAME = "hand_eye_camera", "base_link"
+
+
+@dataclass(frozen=True)
+class Keys:
+    prefix: str = DEFAULT_PREFIX
+
+    @property
+    def frame(self) -> str:
+        return f"{self.prefix}/rig/hand_eye/frame"
+
+    @property
+    def marker_pose(self) -> str:
+        return f"{self.prefix}/rig/hand_eye/marker_pose"
+
+    @property
+    def marker_twist(self) -> str:
+        return f"{self.prefix}/rig/hand_eye/marker_twist"
+
+    @property
+    def imu(self) -> str:
+        return f"{self.prefix}/rig/base/imu"
+
+    @property
+    def global_pose(self) -> str:
+        return f"{self.prefix}/rig/global_camera/target_pose"
+
+    @property
+    def truth(self) -> str:
+        return f"{self.prefix}/rig/emulator/truth"
+
+    @property
+    def status(self) -> str:
+        return f"{self.prefix}/controller/status"
+
+
+def loopback_config(listen_port: int, connect_ports: tuple[int, ...] = (), mode: str = "peer") -> zenoh.Config:
+    """Peer mode, multicast and gossip scouting off, explicit loopback listen and connect endpoints."""
+    config = zenoh.Config()
+    config.insert_json5("mode", json.dumps(mode))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("scouting/gossip/enabled", "false")
+    config.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{listen_port}"]))
+    config.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{p}" for p in connect_ports]))
+    return config
+
+
+def router_config(router: str, listen_port: int) -> zenoh.Config:
+    """Client of a Zenoh router at `router` (an endpoint such as tcp/127.0.0.1:7447), no scouting."""
+    config = loopback_config(listen_port, mode="client")
+    config.insert_json5("connect/endpoints", json.dumps([router]))
+    config.insert_json5("listen/endpoints", "[]")
+    return config
+
+
+def load_config(path: str | Path | None, default: zenoh.Config) -> zenoh.Config:
+    """A Zenoh config file (JSON5) when given, else the default."""
+    if path is None:
+        return default
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no Zenoh config file {path}")
+    return zenoh.Config.from_file(str(path))
+
+
+def open_session(config: zenoh.Config) -> zenoh.Session:
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as exc:
+        raise ConnectionError(f"cannot open a Zenoh session: {exc}") from exc
+
+
+# --- CDR payloads ------------------------------------------------------------------------------
+@cache
+def typestore():
+    return get_typestore(Stores.ROS2_HUMBLE)
+
+
+def _types():
+    return typestore().types
+
+
+def _header(stamp: float, frame_id: str):
+    t = _types()
+    sec = int(np.floor(stamp))
+    return t["std_msgs/msg/Header"](stamp=t["builtin_interfaces/msg/Time"](sec=sec, nanosec=int(round((stamp - sec) * 1e9)) % 1_000_000_000),
+                                     frame_id=frame_id)
+
+
+def _stamp(header) -> float:
+    return header.stamp.sec + header.stamp.nanosec * 1e-9
+
+
+def _vec(values):
+    return _types()["geometry_msgs/msg/Vector3"](x=float(values[0]), y=float(values[1]), z=float(values[2]))
+
+
+def _quat(values):
+    return _types()["geometry_msgs/msg/Quaternion"](x=float(values[0]), y=float(values[1]), z=float(values[2]),
+                                                    w=float(values[3]))
+
+
+def encode_header(stamp: float, frame_id: str) -> bytes:
+    return typestore().serialize_cdr(_header(stamp, frame_id), "std_msgs/msg/Header")
+
+
+def decode_header(data: bytes) -> tuple[float, str]:
+    msg = typestore().deserialize_cdr(data, "std_msgs/msg/Header")
+    return _stamp(msg), msg.frame_id
+
+
+def encode_pose(stamp: float, frame_id: str, position, quat_xyzw) -> bytes:
+    t = _types()
+    pose = t["geometry_msgs/msg/Pose"](position=t["geometry_msgs/msg/Point"](x=float(position[0]), y=float(position[1]),
+                                                                             z=float(position[2])),
+                                       orientation=_quat(quat_xyzw))
+    return typestore().serialize_cdr(t["geometry_msgs/msg/PoseStamped"](header=_header(stamp, frame_id), pose=pose),
+                                     "geometry_msgs/msg/PoseStamped")
+
+
+def decode_pose(data: bytes) -> tuple[float, str, np.ndarray, np.ndarray]:
+    msg = typestore().deserialize_cdr(data, "geometry_msgs/msg/PoseStamped")
+    p, q = msg.pose.position, msg.pose.orientation
+    return _stamp(msg.header), msg.header.frame_id, np.array([p.x, p.y, p.z]), np.array([q.x, q.y, q.z, q.w])
+
+
+def encode_twist(stamp: float, frame_id: str, linear, angular) -> bytes:
+    t = _types()
+    twist = t["geometry_msgs/msg/Twist"](linear=_vec(linear), angular=_vec(angular))
+    return typestore().serialize_cdr(t["geometry_msgs/msg/TwistStamped"](header=_header(stamp, frame_id), twist=twist),
+                                     "geometry_msgs/msg/TwistStamped")
+
+
+def decode_twist(data: bytes) -> tuple[float, str, np.ndarray, np.ndarray]:
+    msg = typestore().deserialize_cdr(data, "geometry_msgs/msg/TwistStamped")
+    v, w = msg.twist.linear, msg.twist.angular
+    return _stamp(msg.header), msg.header.frame_id, np.array([v.x, v.y, v.z]), np.array([w.x, w.y, w.z])
+
+
+def encode_imu(stamp: float, quat_xyzw, omega) -> bytes:
+    t = _types()
+    unknown = np.zeros(9)
+    unknown[0] = -1.0  # ROS convention: covariance[0] = -1 marks a field as not provided (acceleration)
+    msg = t["sensor_msgs/msg/Imu"](header=_header(stamp, BASE_FRAME), orientation=_quat(quat_xyzw),
+                                   orientation_covariance=np.zeros(9), angular_velocity=_vec(omega),
+                                   angular_velocity_covariance=np.zeros(9), linear_acceleration=_vec((0, 0, 0)),
+                                   linear_acceleration_covariance=unknown)
+    return typestore().serialize_cdr(msg, "sensor_msgs/msg/Imu")
+
+
+def decode_imu(data: bytes) -> tuple[float, np.ndarray, np.ndarray]:
+    msg = typestore().deserialize_cdr(data, "sensor_msgs/msg/Imu")
+    q, w = msg.orientation, msg.angular_velocity
+    return _stamp(msg.header), np.array([q.x, q.y, q.z, q.w]), np.array([w.x, w.y, w.z])
+
+
+def encode_status(name: str, level: int, message: str, values: dict[str, object]) -> bytes:
+    t = _types()
+    kv = [t["diagnostic_msgs/msg/KeyValue"](key=k, value=json.dumps(v)) for k, v in values.items()]
+    msg = t["diagnostic_msgs/msg/DiagnosticStatus"](level=level, name=name, message=message,
+                                                    hardware_id="grapple", values=kv)
+    return typestore().serialize_cdr(msg, "diagnostic_msgs/msg/DiagnosticStatus")
+
+
+def decode_status(data: bytes) -> tuple[str, int, str, dict]:
+    msg = typestore().deserialize_cdr(data, "diagnostic_msgs/msg/DiagnosticStatus")
+    return msg.name, int(msg.level), msg.message, {kv.key: json.loads(kv.value) for kv in msg.values}
