@@ -14,8 +14,7 @@ from functools import cache
 import can
 import cantools
 
-from bus_adapters.dbc import (DBC_PATH, ENABLE_ID, GRIPPER_COMMAND_ID, GRIPPER_STATE_ID, HEARTBEAT_BASE,
-                              JOINT_COMMAND_BASE, JOINT_STATE_BASE)
+from bus_adapters.dbc import DBC_PATH, ENABLE_ID, GRIPPER_COMMAND_ID, GRIPPER_STATE_ID, HEARTBEAT_BASE, JOINT_COMMAND_BASE, JOINT_STATE_BASE
 
 ENABLE, DISABLE, ESTOP = 1, 0, 2
 NMT_OPERATIONAL, NMT_STOPPED = 5, 4
