@@ -145,7 +145,8 @@ def variable_table(robot: RobotModel, defaults: PlannerDefaults) -> list[Variabl
         _v("in_corridor", "output", 0, "", "offset below corridor_L", "boolean"),
         _v("close_gripper", "output", 0, "", "Close the fingers", "boolean"),
         _v("safe_stop", "output", 0, "", "In SAFE_STOP", "boolean"),
-        _v("fault", "output", int(Fault.NONE), "", "0 none, 1 non-finite input, 2 hand-eye stale, 3 global stale, 4 marker lost, 5 stop requested", "integer"),
+        _v("fault", "output", int(Fault.NONE), "",
+           "0 none, 1 non-finite input, 2 hand-eye stale, 3 global camera stale, 4 marker lost, 5 stop requested", "integer"),
     ]
     return inputs + params + outputs
 
