@@ -130,7 +130,7 @@ def _quat(values):
 
 
 def encode_header(stamp: float, frame_id: str) -> bytes:
-    return typestore().serialize_cdr(_header(stamp, frame_id), "std_msgs/msg/Header")
+    return bytes(typestore().serialize_cdr(_header(stamp, frame_id), "std_msgs/msg/Header"))
 
 
 def decode_header(data: bytes) -> tuple[float, str]:
@@ -143,8 +143,8 @@ def encode_pose(stamp: float, frame_id: str, position, quat_xyzw) -> bytes:
     pose = t["geometry_msgs/msg/Pose"](position=t["geometry_msgs/msg/Point"](x=float(position[0]), y=float(position[1]),
                                                                              z=float(position[2])),
                                        orientation=_quat(quat_xyzw))
-    return typestore().serialize_cdr(t["geometry_msgs/msg/PoseStamped"](header=_header(stamp, frame_id), pose=pose),
-                                     "geometry_msgs/msg/PoseStamped")
+    return bytes(typestore().serialize_cdr(t["geometry_msgs/msg/PoseStamped"](header=_header(stamp, frame_id), pose=pose),
+                                     "geometry_msgs/msg/PoseStamped"))
 
 
 def decode_pose(data: bytes) -> tuple[float, str, np.ndarray, np.ndarray]:
@@ -156,8 +156,8 @@ def decode_pose(data: bytes) -> tuple[float, str, np.ndarray, np.ndarray]:
 def encode_twist(stamp: float, frame_id: str, linear, angular) -> bytes:
     t = _types()
     twist = t["geometry_msgs/msg/Twist"](linear=_vec(linear), angular=_vec(angular))
-    return typestore().serialize_cdr(t["geometry_msgs/msg/TwistStamped"](header=_header(stamp, frame_id), twist=twist),
-                                     "geometry_msgs/msg/TwistStamped")
+    return bytes(typestore().serialize_cdr(t["geometry_msgs/msg/TwistStamped"](header=_header(stamp, frame_id), twist=twist),
+                                     "geometry_msgs/msg/TwistStamped"))
 
 
 def decode_twist(data: bytes) -> tuple[float, str, np.ndarray, np.ndarray]:
@@ -174,7 +174,7 @@ def encode_imu(stamp: float, quat_xyzw, omega) -> bytes:
                                    orientation_covariance=np.zeros(9), angular_velocity=_vec(omega),
                                    angular_velocity_covariance=np.zeros(9), linear_acceleration=_vec((0, 0, 0)),
                                    linear_acceleration_covariance=unknown)
-    return typestore().serialize_cdr(msg, "sensor_msgs/msg/Imu")
+    return bytes(typestore().serialize_cdr(msg, "sensor_msgs/msg/Imu"))
 
 
 def decode_imu(data: bytes) -> tuple[float, np.ndarray, np.ndarray]:
@@ -188,7 +188,7 @@ def encode_status(name: str, level: int, message: str, values: dict[str, object]
     kv = [t["diagnostic_msgs/msg/KeyValue"](key=k, value=json.dumps(v)) for k, v in values.items()]
     msg = t["diagnostic_msgs/msg/DiagnosticStatus"](level=level, name=name, message=message,
                                                     hardware_id="grapple", values=kv)
-    return typestore().serialize_cdr(msg, "diagnostic_msgs/msg/DiagnosticStatus")
+    return bytes(typestore().serialize_cdr(msg, "diagnostic_msgs/msg/DiagnosticStatus"))
 
 
 def decode_status(data: bytes) -> tuple[str, int, str, dict]:

@@ -72,7 +72,7 @@ def summary_table(records: list[tuple[RunRecord, Path]]) -> Table:
     for record, _ in records:
         s = record.summary
         exp = s["expectations"]
-        ok = all(e["ok"] for e in exp.values())
+        ok = all(e["ok"] is not False for e in exp.values())
         table.add_row(s["scenario"], s["plant"], s["mode"], "yes" if s["captured"] else "no",
                       "[red]yes[/]" if s["contact_before_capture"] else "no",
                       "-" if s["time_to_capture_s"] is None else f"{s['time_to_capture_s']:.1f}",
@@ -87,7 +87,7 @@ def report_console() -> Console:
 
 
 def _expectations_met(records) -> bool:
-    return all(e["ok"] for r, _ in records for e in r.summary["expectations"].values())
+    return all(e["ok"] is not False for r, _ in records for e in r.summary["expectations"].values())
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -135,6 +135,63 @@ def cmd_validate(args: argparse.Namespace) -> int:
     return code
 
 
+def _hil_scenario(name: str) -> Scenario:
+    return load_scenario(resolve_scenario(name))
+
+
+def cmd_rig_emulator(args: argparse.Namespace) -> int:
+    from bus_adapters import zenoh_topics as zt
+    from bus_adapters.can_transport import emulator_bus_config
+    from grapple.rig_emulator import run_emulator
+
+    try:
+        scenario = _hil_scenario(args.scenario)
+    except ScenarioError as exc:
+        console.print(f"[red]scenario rejected:[/] {exc}")
+        return 2
+    hil = scenario.hil
+    zenoh_config = zt.load_config(args.zenoh_config, zt.loopback_config(hil["zenoh_emulator_port"],
+                                                                        (hil["zenoh_bridge_port"],)))
+    out = args.out or ROOT / "runs" / f"{scenario.name}_emulator"
+    run_emulator(scenario, emulator_bus_config(args.can_interface, args.can_channel), zenoh_config, out,
+                 serve_can=args.can_interface is None, log=console.print)
+    return 0
+
+
+def cmd_hil(args: argparse.Namespace) -> int:
+    from bus_adapters import zenoh_topics as zt
+    from bus_adapters.can_transport import bridge_bus_config
+    from grapple.hil import run_bridge
+
+    try:
+        scenario = _hil_scenario(args.scenario)
+    except ScenarioError as exc:
+        console.print(f"[red]scenario rejected:[/] {exc}")
+        return 2
+    hil = scenario.hil
+    zenoh_config = zt.load_config(args.zenoh_config, zt.loopback_config(hil["zenoh_bridge_port"],
+                                                                        (hil["zenoh_emulator_port"],)))
+    out = args.out or ROOT / "runs" / f"{scenario.name}_hil"
+    fmu = ensure_fmu(scenario.robot, scenario.fmi_version)
+    summary = run_bridge(scenario, fmu, bridge_bus_config(args.can_interface, args.can_channel, hil["can_remote_port"]),
+                         zenoh_config, out, log=console.print)
+    t = summary["timing"]
+    console.print(f"HIL: captured {summary['captured']}, contact {summary['contact_before_capture']}, "
+                  f"safe stop {summary['safe_stop']} ({summary['stop_reason'] or 'no stop request'}); "
+                  f"latency p50/p99 {t['pose_to_command_latency_p50_ms']}/{t['pose_to_command_latency_p99_ms']} ms, "
+                  f"jitter p99 {t['period_jitter_p99_ms']} ms, deadline misses {t['deadline_misses']}; run folder {out}")
+    return 0 if all(e["ok"] is not False for e in summary["expectations"].values()) else 1
+
+
+def _transport_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("scenario", help="scenario file, or a name in hil_scenarios/")
+    parser.add_argument("--can-interface", help="python-can interface (socketcan, virtual, remote, ...); "
+                        "default: the cross-process loopback transport")
+    parser.add_argument("--can-channel", help="python-can channel (vcan0, ws://127.0.0.1:54701/, ...)")
+    parser.add_argument("--zenoh-config", type=Path, help="Zenoh config file (JSON5); default: loopback peer mode")
+    parser.add_argument("--out", type=Path, help="run folder")
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["build"]:
@@ -159,6 +216,12 @@ def main(argv: list[str] | None = None) -> int:
     validate = sub.add_parser("validate", help="check scenario files and say what is wrong")
     validate.add_argument("scenarios", nargs="+")
     validate.set_defaults(func=cmd_validate)
+    emulator = sub.add_parser("rig-emulator", help="serve the rig interface (CAN drives, Zenoh cameras) from a plant")
+    _transport_options(emulator)
+    emulator.set_defaults(func=cmd_rig_emulator)
+    hil = sub.add_parser("hil", help="run the planner FMU against the rig interface at wall-clock rate")
+    _transport_options(hil)
+    hil.set_defaults(func=cmd_hil)
     args = parser.parse_args(argv)
     return args.func(args)
 

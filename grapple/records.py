@@ -196,9 +196,13 @@ class Recorder:
 
 
 def check_expectations(expect: dict, summary: dict) -> dict:
-    """Each [expect] key with the value found and whether it holds."""
+    """Each [expect] key with the value found and whether it holds; a key this kind of run does not
+    measure (a HIL bridge has no ground-truth path) is listed with ok = None and does not fail."""
     results = {}
     for key, wanted in expect.items():
+        if key not in summary:
+            results[key] = {"expected": wanted, "found": None, "ok": None}
+            continue
         found = summary[key]
         ok = found <= wanted if key == "max_offset_in_entry_m" else found == wanted
         results[key] = {"expected": wanted, "found": found, "ok": bool(ok)}

@@ -21,7 +21,7 @@ def write_report(record: RunRecord, out_dir: Path, files: list[str]) -> Path:
              f"{s['plant']} plant, {s['robot']} robot, mode {s['mode']}, limiter {s['limiter']}, seed {s['seed']}, "
              f"FMI {s['fmi_version']}: {outcome}, {contact}; phases {' -> '.join(s['phases'])}.", ""]
     if s["expectations"]:
-        ok = all(e["ok"] for e in s["expectations"].values())
+        ok = all(e["ok"] is not False for e in s["expectations"].values())
         lines += [f"Expectations: {'all met' if ok else 'NOT MET'}", "", "| key | expected | found | ok |", "|---|---|---|---|"]
         lines += [f"| {k} | {_fmt(e['expected'])} | {_fmt(e['found'])} | {'yes' if e['ok'] else '**no**'} |"
                   for k, e in s["expectations"].items()]

@@ -20,6 +20,9 @@ from plants.config import SENSOR_FAULT_KINDS, EncoderModel, GlobalCameraModel, G
 from plants.description import describe
 
 MODES = {"pose_only": 0, "velocity_feedback": 1, "baseline": 2}
+# faults that only a HIL rehearsal has (a co-simulation has no transport): they are ignored there
+HIL_FAULT_KINDS = ("can_loss", "can_corrupt", "can_delay", "drive_silent", "pose_dropout", "pose_stale",
+                   "emulator_crash")
 LIMITERS = {"table1": 0, "strict": 1, "direction": 2}
 ROBOTS = ("rig", "space")
 PLANT_ROBOTS = {"rig": "rig", "space": "space"}  # plants that model one robot only
@@ -118,10 +121,26 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "rate_hz": _positive("Sample rate", 200.0),
         "rate_noise_rad_s": _nonneg("Rate noise, 1 sigma"),
     },
+    "hil": {
+        "control_period_s": _positive("Period of the HIL loop (bridge and emulator tick)", 0.01),
+        "drive_timeout_s": _positive("Drive watchdog, and the bridge's limit on a silent drive", 0.1),
+        "max_echo_lag": Key(int, 3, minimum=1, maximum=7, doc="Command frames a drive may lag behind before the bridge stops"),
+        "stale_pose_s": _positive("Oldest camera sample (by its stamp) the bridge accepts as new", 0.3),
+        "startup_timeout_s": _positive("How long each side waits for the other to appear", 20.0),
+        "settle_s": _positive("How long after a capture (or a settled safe stop) the rehearsal ends", 2.0),
+        "zenoh_prefix": Key(str, "grapple", doc="Prefix of every Zenoh key"),
+        "can_remote_port": Key(int, 54701, minimum=1, maximum=65535, doc="Loopback port of the cross-process CAN transport"),
+        "zenoh_emulator_port": Key(int, 7447, minimum=1, maximum=65535, doc="Loopback Zenoh port the emulator listens on"),
+        "zenoh_bridge_port": Key(int, 7448, minimum=1, maximum=65535, doc="Loopback Zenoh port the bridge listens on"),
+    },
     "faults[]": {
-        "kind": Key(("enum", SENSOR_FAULT_KINDS), required=True, doc="Sensor fault: " + ", ".join(SENSOR_FAULT_KINDS)),
+        "kind": Key(("enum", SENSOR_FAULT_KINDS + HIL_FAULT_KINDS), required=True,
+                    doc="Sensor fault (" + ", ".join(SENSOR_FAULT_KINDS) + ") or HIL-only fault (" + ", ".join(HIL_FAULT_KINDS) + ")"),
         "start_s": _nonneg("Start of the fault window", 0.0),
         "end_s": _positive("End of the fault window", required=True),
+        "probability": _probability("can_loss, can_corrupt: fraction of command frames hit"),
+        "delay_s": _nonneg("can_delay: how late command frames are sent", 0.0),
+        "joint": Key(int, 1, minimum=1, maximum=6, doc="drive_silent: which joint's drive stops answering"),
     },
     "expect": {
         "captured": Key(bool, None, doc="The run must (true) or must not (false) capture"),
@@ -149,6 +168,8 @@ class Scenario:
     plant_config: PlantConfig
     expect: dict = field(default_factory=dict)
     raw: dict = field(default_factory=dict)
+    hil: dict = field(default_factory=dict)
+    hil_faults: tuple[dict, ...] = ()
 
     @property
     def mode(self) -> str:
@@ -305,13 +326,16 @@ def parse_scenario(raw: dict, path: Path | None = None) -> Scenario:
             target_angular_velocity=tuple(math.radians(a) for a in target["angular_velocity_deg_s"]),
             hand_eye=HandEyeCameraModel(**eye), global_camera=GlobalCameraModel(**glob),
             encoders=EncoderModel(**s["sensors.encoders"]), gyro=GyroModel(**s["sensors.gyro"]),
-            faults=tuple(SensorFault(**f) for f in s["faults"]), physics_step_s=timing["physics_step_s"],
+            faults=tuple(SensorFault(f["kind"], f["start_s"], f["end_s"]) for f in s["faults"]
+                         if f["kind"] in SENSOR_FAULT_KINDS),
+            physics_step_s=timing["physics_step_s"],
             seed=meta["seed"])
     except ScenarioError as exc:
         raise ScenarioError(f"{label}{exc}") from None
     expect = {k: v for k, v in s["expect"].items() if v is not None}
+    hil_faults = tuple(f for f in s["faults"] if f["kind"] in HIL_FAULT_KINDS)
     return Scenario(path, meta["name"], meta["description"], meta["plant"], robot_name, meta["duration_s"],
-                    meta["seed"], meta["fmi_version"], timing, ctrl, config, expect, raw)
+                    meta["seed"], meta["fmi_version"], timing, ctrl, config, expect, raw, s["hil"], hil_faults)
 
 
 def load_scenario(path: str | Path) -> Scenario:

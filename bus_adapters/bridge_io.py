@@ -1,0 +1,324 @@
+"""The HIL bridge's side of the rig interface: joint states in and signed commands out on CAN, camera
+and gyro samples in from Zenoh, with the health checks that decide when the bridge must stop.
+
+Fault injection for rehearsals sits here too, on the bridge's transmit path (lost, corrupted and
+delayed command frames), counted so a run's summary can show that what was injected was caught.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import can
+import numpy as np
+
+from bus_adapters import zenoh_topics as zt
+from bus_adapters.can_protocol import DISABLE, ENABLE, NMT_OPERATIONAL, CommandSigner, decode, heartbeat
+from bus_adapters.dbc import BRIDGE_NODE, GRIPPER_STATE_ID, HEARTBEAT_BASE, JOINT_STATE_BASE
+
+
+@dataclass
+class TransmitFaults:
+    """Faults on the bridge's command frames: each frame is lost with `loss`, corrupted with `corrupt`
+    (one payload bit flipped after signing), or held back by `delay_s`; each window is [start, end)."""
+
+    loss: float = 0.0
+    corrupt: float = 0.0
+    delay_s: float = 0.0
+    start_s: float = 0.0
+    end_s: float = float("inf")
+
+
+@dataclass
+class LinkCounters:
+    frames_sent: int = 0
+    frames_received: int = 0
+    frames_rejected: int = 0  # received frames that do not decode, or that no node of ours sends
+    injected_lost: int = 0
+    injected_corrupted: int = 0
+    injected_delayed: int = 0
+
+    def as_dict(self) -> dict:
+        return dict(vars(self))
+
+
+@dataclass
+class JointReading:
+    position: float = 0.0
+    velocity: float = 0.0
+    received_at: float = -np.inf
+    enabled: bool = False
+    watchdog: bool = False
+    estopped: bool = False
+    counter_echo: int = 0
+    rejected: int = 0
+
+
+class JointLink:
+    """The joint drives and the gripper as the bridge sees them over CAN."""
+
+    def __init__(self, bus: can.BusABC, n_joints: int, faults: list[TransmitFaults] | None = None, seed: int = 0):
+        self.bus, self.n = bus, n_joints
+        self.signer = CommandSigner()
+        self.joints = [JointReading() for _ in range(n_joints)]
+        self.gripper_closed = 0.0
+        self.heartbeats: dict[int, float] = {}
+        self.counters = LinkCounters()
+        self.faults = faults or []
+        self.rng = np.random.default_rng(seed)
+        self._delayed: deque[tuple[float, can.Message]] = deque()
+        self._heartbeat_counter = 0
+        self.t0 = time.monotonic()
+
+    def _fault(self, now: float) -> TransmitFaults | None:
+        t = now - self.t0
+        return next((f for f in self.faults if f.start_s <= t < f.end_s), None)
+
+    def _send(self, msg: can.Message, now: float) -> None:
+        fault = self._fault(now)
+        if fault is not None:
+            if fault.loss and self.rng.random() < fault.loss:
+                self.counters.injected_lost += 1
+                return
+            if fault.corrupt and self.rng.random() < fault.corrupt:
+                data = bytearray(msg.data)
+                data[0] ^= 0x01
+                msg = can.Message(arbitration_id=msg.arbitration_id, data=bytes(data), is_extended_id=False)
+                self.counters.injected_corrupted += 1
+            if fault.delay_s > 0:
+                self._delayed.append((now + fault.delay_s, msg))
+                self.counters.injected_delayed += 1
+                return
+        self.bus.send(msg)
+        self.counters.frames_sent += 1
+
+    def flush_delayed(self, now: float) -> None:
+        while self._delayed and self._delayed[0][0] <= now:
+            self.bus.send(self._delayed.popleft()[1])
+            self.counters.frames_sent += 1
+
+    def enable(self, on: bool = True) -> None:
+        now = time.monotonic()
+        self._send(self.signer.enable(ENABLE if on else DISABLE), now)
+
+    def send_commands(self, qd_cmd: np.ndarray, qdd_cmd: np.ndarray, close_gripper: bool) -> float:
+        """One command frame per joint and one for the gripper; returns the time the last was handed over."""
+        now = time.monotonic()
+        self.flush_delayed(now)
+        for j in range(self.n):
+            self._send(self.signer.joint_command(j + 1, float(qd_cmd[j]), float(qdd_cmd[j])), now)
+        self._send(self.signer.gripper_command(close_gripper), now)
+        if now - self.heartbeats.get(BRIDGE_NODE, -1.0) >= 0.1:
+            self.heartbeats[BRIDGE_NODE] = now
+            self._heartbeat_counter += 1
+            self.bus.send(heartbeat(BRIDGE_NODE, NMT_OPERATIONAL, self._heartbeat_counter))
+            self.counters.frames_sent += 1
+        return time.monotonic()
+
+    def last_counter(self, joint: int) -> int:
+        return self.signer.counters.get(0x100 + joint + 1, 0)
+
+    def _take(self, msg: can.Message) -> bool:
+        """File one received frame; True if it was a joint state."""
+        self.counters.frames_received += 1
+        decoded = decode(msg)
+        if decoded is None:
+            self.counters.frames_rejected += 1
+            return False
+        name, signals = decoded
+        fid, now = msg.arbitration_id, time.monotonic()
+        if JOINT_STATE_BASE < fid <= JOINT_STATE_BASE + self.n:
+            self.joints[fid - JOINT_STATE_BASE - 1] = JointReading(
+                signals["Position"], signals["Velocity"], now, bool(signals["Enabled"]),
+                bool(signals["WatchdogTripped"]), bool(signals["EStopped"]), int(signals["CounterEcho"]),
+                int(signals["RejectedCount"]))
+            return True
+        if fid == GRIPPER_STATE_ID:
+            self.gripper_closed = float(signals["ClosedFraction"])
+        elif fid >= HEARTBEAT_BASE:
+            self.heartbeats[fid - HEARTBEAT_BASE] = now
+        elif not name.startswith(("JointCommand", "GripperCommand", "EnableEStop")):
+            self.counters.frames_rejected += 1
+        return False
+
+    def wait_for_states(self, since: float, deadline: float) -> bool:
+        """Receive until every joint has a state newer than `since`, or the deadline passes (False)."""
+        while True:
+            if all(j.received_at > since for j in self.joints):
+                while (msg := self.bus.recv(0.0)) is not None:  # whatever else is queued
+                    self._take(msg)
+                return True
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return False
+            msg = self.bus.recv(remaining)
+            if msg is not None:
+                self._take(msg)
+
+    def positions(self) -> np.ndarray:
+        return np.array([j.position for j in self.joints])
+
+    def velocities(self) -> np.ndarray:
+        return np.array([j.velocity for j in self.joints])
+
+    def health(self, now: float, timeout_s: float, max_echo_lag: int) -> str | None:
+        """Why the bridge must stop, or None: a drive silent for timeout_s, a drive that rejected or
+        missed command frames, a drive whose accepted commands lag ours, a tripped watchdog or an e-stop."""
+        for j, r in enumerate(self.joints, start=1):
+            if now - r.received_at > timeout_s:
+                return f"joint {j} drive silent for {now - r.received_at:.3f} s"
+            if r.rejected:
+                return f"drives rejected {r.rejected} command frames"
+            if r.estopped:
+                return f"joint {j} e-stopped"
+            lag = (self.last_counter(j - 1) - r.counter_echo) & 0xF
+            if lag > max_echo_lag:
+                return f"joint {j} drive is {lag} command frames behind"
+        return None
+
+
+FRAME_GRACE_S = 0.003  # how long a camera frame header waits for its pose before it counts as "marker not seen"
+
+
+@dataclass
+class VisionSample:
+    stamp: float
+    valid: bool
+    position: np.ndarray
+    quat: np.ndarray
+    velocity: np.ndarray
+    omega: np.ndarray
+    twist_valid: bool
+    received_at: float
+
+
+@dataclass
+class InboxCounters:
+    frames: int = 0
+    poses: int = 0
+    twists: int = 0
+    imu: int = 0
+    global_poses: int = 0
+    stale_rejected: int = 0  # samples whose stamp was older than the limit on arrival
+    undecodable: int = 0
+
+    def as_dict(self) -> dict:
+        return dict(vars(self))
+
+
+@dataclass
+class PoseInbox:
+    """Latest camera, gyro and global-camera samples from Zenoh, taken by the bridge once per cycle.
+
+    Stamps are the publisher's wall-clock times (time.time()); a sample older than `max_age_s` on
+    arrival is rejected and counted, so stale data never reaches the FMU as new."""
+
+    session: object
+    keys: zt.Keys
+    max_age_s: float = 0.3
+    counters: InboxCounters = field(default_factory=InboxCounters)
+
+    def __post_init__(self) -> None:
+        self._lock = threading.Lock()
+        self._parts: dict[float, dict] = {}  # camera frames being assembled, by stamp
+        self._first_seen: dict[float, float] = {}
+        self.vision: VisionSample | None = None
+        self.vision_seq = 0
+        self.imu: tuple[float, np.ndarray, np.ndarray] | None = None
+        self.global_pose: tuple[float, np.ndarray, np.ndarray] | None = None
+        self.global_seq = 0
+        self.status: dict = {}
+        s, k = self.session, self.keys
+        self._subs = [s.declare_subscriber(k.marker_pose, self._on_pose), s.declare_subscriber(k.marker_twist, self._on_twist),
+                      s.declare_subscriber(k.frame, self._on_frame), s.declare_subscriber(k.imu, self._on_imu),
+                      s.declare_subscriber(k.global_pose, self._on_global), s.declare_subscriber(k.truth, self._on_truth)]
+
+    def _fresh(self, stamp: float) -> bool:
+        if time.time() - stamp > self.max_age_s:
+            self.counters.stale_rejected += 1
+            return False
+        return True
+
+    def _decode(self, decoder, sample):
+        try:
+            return decoder(sample.payload.to_bytes())
+        except Exception:  # a payload that is not the CDR message it should be: counted, dropped
+            self.counters.undecodable += 1
+            return None
+
+    def _on_pose(self, sample) -> None:
+        if (m := self._decode(zt.decode_pose, sample)) is not None:
+            with self._lock:
+                self._parts.setdefault(m[0], {})["pose"] = m
+                self.counters.poses += 1
+
+    def _on_twist(self, sample) -> None:
+        if (m := self._decode(zt.decode_twist, sample)) is not None:
+            with self._lock:
+                self._parts.setdefault(m[0], {})["twist"] = m
+                self.counters.twists += 1
+
+    def _on_frame(self, sample) -> None:
+        m = self._decode(zt.decode_header, sample)
+        if m is None:
+            return
+        with self._lock:
+            self.counters.frames += 1
+            if self._fresh(m[0]):
+                self._parts.setdefault(m[0], {})["frame"] = time.monotonic()
+            else:
+                self._parts.pop(m[0], None)
+
+    def _assemble(self) -> None:
+        """Turn the frames whose parts are in (or whose parts had FRAME_GRACE_S to arrive) into samples,
+        oldest first. Pose, twist and frame header travel on separate keys, so they may arrive in any order."""
+        now = time.monotonic()
+        for stamp in sorted(self._parts):
+            parts = self._parts[stamp]
+            if "frame" not in parts:
+                if now - self._first_seen.setdefault(stamp, now) > 1.0:  # a pose whose frame never came
+                    del self._parts[stamp]
+                continue
+            pose, twist = parts.get("pose"), parts.get("twist")
+            if pose is None and now - parts["frame"] < FRAME_GRACE_S:
+                continue
+            del self._parts[stamp]
+            self._first_seen.pop(stamp, None)
+            zeros = np.zeros(3)
+            self.vision = VisionSample(stamp, pose is not None, pose[2] if pose else np.array([0.0, 0, 1]),
+                                       pose[3] if pose else np.array([0.0, 0, 0, 1]), twist[2] if twist else zeros,
+                                       twist[3] if twist else zeros, twist is not None, parts["frame"])
+            self.vision_seq += 1
+
+    def _on_imu(self, sample) -> None:
+        if (m := self._decode(zt.decode_imu, sample)) is not None:
+            with self._lock:
+                self.imu = m
+                self.counters.imu += 1
+
+    def _on_global(self, sample) -> None:
+        m = self._decode(zt.decode_pose, sample)
+        if m is None:
+            return
+        with self._lock:
+            if self._fresh(m[0]):
+                self.global_pose = (m[0], m[2], m[3])
+                self.global_seq += 1
+                self.counters.global_poses += 1
+
+    def _on_truth(self, sample) -> None:
+        if (m := self._decode(zt.decode_status, sample)) is not None:
+            with self._lock:
+                self.status = m[3]
+
+    def snapshot(self):
+        with self._lock:
+            self._assemble()
+            return self.vision, self.vision_seq, self.imu, self.global_pose, self.global_seq, dict(self.status)
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()

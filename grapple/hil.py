@@ -1,0 +1,254 @@
+"""The HIL bridge: the same planner FMU (through fmpy) at wall-clock rate against the rig interface.
+
+Each cycle waits for the drives' joint states of the rig's tick (the bus is the clock, as on the rig;
+without them the cycle goes on at its own period), takes the newest camera, gyro and global-camera
+samples from Zenoh, steps the FMU once, and sends the signed joint and gripper commands. When the
+transport or a drive fails (silent drive, rejected or missing command frames, lagging drive, lost
+emulator) the bridge sets the FMU's `stop_request` input: the FMU brakes to zero within its limits
+and the drives hold. The run folder has the co-simulation's summary keys (the capture outcome from
+the emulator's ground truth) plus loop timing and frame counters; the time series is written row by
+row, so a crash loses nothing already written.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from bus_adapters import zenoh_topics as zt
+from bus_adapters.bridge_io import JointLink, PoseInbox, TransmitFaults
+from bus_adapters.can_transport import BusConfig, open_bus
+from grapple.fmu import PlannerFmu
+from grapple.records import PHASES, check_expectations
+from grapple.scenario import Scenario
+
+HOLD, SAFE_STOP = 5, 6
+INPUTS = ("q", "qd", "base_quat", "base_omega", "marker_pos_cam", "marker_quat_cam", "marker_vel_cam",
+          "marker_omega_cam", "vision_valid", "twist_valid", "vision_seq", "global_pos_base", "global_quat_base",
+          "global_valid", "global_seq", "stop_request")
+OUTPUTS = ("qd_cmd", "qdd_cmd", "phase", "offset", "capture_error", "close_gripper", "safe_stop", "fault")
+EMULATOR_LOST_S = 2.0  # no joint state for this long: the emulator is gone
+
+
+def _transmit_faults(scenario: Scenario) -> list[TransmitFaults]:
+    out = []
+    for f in scenario.hil_faults:
+        window = {"start_s": f["start_s"], "end_s": f["end_s"]}
+        if f["kind"] == "can_loss":
+            out.append(TransmitFaults(loss=f["probability"], **window))
+        elif f["kind"] == "can_corrupt":
+            out.append(TransmitFaults(corrupt=f["probability"], **window))
+        elif f["kind"] == "can_delay":
+            out.append(TransmitFaults(delay_s=f["delay_s"], **window))
+    return out
+
+
+def _connect_can(config: BusConfig, timeout_s: float):
+    """Open the bus, retrying while the emulator's loopback server comes up."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return open_bus(config)
+        except ConnectionError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+
+
+@dataclass
+class LoopTiming:
+    period: float
+    starts: list
+    compute: list  # cycle start to last command frame handed over (s)
+    latencies: list  # pose stamp to the command that used it (s)
+    missed_syncs: int = 0
+
+    def summary(self) -> dict:
+        starts = np.array(self.starts)
+        intervals = np.diff(starts) if len(starts) > 1 else np.zeros(1)
+        jitter = np.abs(intervals - self.period)
+        compute = np.array(self.compute) if self.compute else np.zeros(1)
+        lat = np.array(self.latencies) if self.latencies else np.full(1, np.nan)
+        misses = int(np.sum(compute > self.period) + np.sum(intervals > 2 * self.period))
+
+        def ms(x) -> float:
+            return round(float(x) * 1e3, 4)
+
+        return {"cycles": len(self.starts), "period_ms": ms(self.period),
+                "period_jitter_p50_ms": ms(np.percentile(jitter, 50)), "period_jitter_p99_ms": ms(np.percentile(jitter, 99)),
+                "period_jitter_max_ms": ms(jitter.max()), "compute_p99_ms": ms(np.percentile(compute, 99)),
+                "pose_to_command_latency_p50_ms": ms(np.nanpercentile(lat, 50)),
+                "pose_to_command_latency_p99_ms": ms(np.nanpercentile(lat, 99)),
+                "pose_to_command_latency_max_ms": ms(np.nanmax(lat)), "pose_samples": len(self.latencies),
+                "deadline_misses": misses, "missed_syncs": self.missed_syncs}
+
+
+def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config, out_dir: Path, log=print) -> dict:
+    """Run the rehearsal from the bridge's side; returns summary.json's content."""
+    hil = scenario.hil
+    period = hil["control_period_s"]
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fmu = PlannerFmu(fmu_file, instance_name=f"hil_{scenario.name}")
+    n = fmu.n_joints
+    session = zt.open_session(zenoh_config)
+    keys = zt.Keys(hil["zenoh_prefix"])
+    inbox = PoseInbox(session, keys, max_age_s=hil["stale_pose_s"])
+    status_pub = session.declare_publisher(keys.status)
+    bus = _connect_can(can, hil["startup_timeout_s"])
+    link = JointLink(bus, n, _transmit_faults(scenario), seed=scenario.seed)
+    series = open(out_dir / "timeseries.csv", "w", newline="")
+    writer = csv.writer(series)
+    writer.writerow(["t", "phase", "fault", "stop_request", "vision_seq", "vision_valid"]
+                    + [f"q{i + 1}" for i in range(n)] + [f"qd{i + 1}" for i in range(n)]
+                    + [f"qd_cmd{i + 1}" for i in range(n)] + ["offset_fmu_m", "close_gripper", "compute_ms"])
+    timing = LoopTiming(period, [], [], [])
+    stop_reason = None
+    emulator_lost = False
+    max_rate = max_accel = 0.0
+    max_offset_entry = 0.0
+    phases: list[int] = []
+    wall0 = time.monotonic()
+    try:
+        fmu.initialize(0.0, scenario.fmu_parameters())
+        inputs, outputs = fmu.block(list(INPUTS)), fmu.block(list(OUTPUTS))
+        qd_max, qdd_max = (np.asarray(fmu.get([k])[k]) for k in ("qd_max", "qdd_max"))
+        log(f"HIL bridge: {fmu_file.name}, CAN {can.describe()}, Zenoh prefix {keys.prefix}; waiting for the rig")
+        if not link.wait_for_states(-np.inf, time.monotonic() + hil["startup_timeout_s"]):
+            raise ConnectionError("no joint states from the rig within the startup timeout")
+        link.enable(True)
+        last_start = time.monotonic()
+        seen_seq = 0
+        qd_prev = link.velocities()
+        t_done = None
+        k = 0
+        while k * period < scenario.duration_s:
+            synced = link.wait_for_states(last_start, last_start + 1.5 * period)
+            start = time.monotonic()
+            if not synced:
+                timing.missed_syncs += 1
+            timing.starts.append(start)
+            last_start = start
+            vision, vision_seq, imu, global_pose, global_seq, truth = inbox.snapshot()
+            reason = link.health(start, hil["drive_timeout_s"], hil["max_echo_lag"])
+            if reason and stop_reason is None:
+                stop_reason = reason
+                log(f"HIL bridge: safe stop requested at t = {k * period:.2f} s: {reason}")
+            v = inputs.values
+            v["q"][:], v["qd"][:] = link.positions(), link.velocities()
+            if imu is not None:
+                v["base_quat"][:], v["base_omega"][:] = imu[1], imu[2]
+            if vision is not None:
+                v["marker_pos_cam"][:], v["marker_quat_cam"][:] = vision.position, vision.quat
+                v["marker_vel_cam"][:], v["marker_omega_cam"][:] = vision.velocity, vision.omega
+                v["vision_valid"][:], v["twist_valid"][:] = vision.valid, vision.twist_valid
+            v["vision_seq"][:] = vision_seq
+            if global_pose is not None:
+                v["global_pos_base"][:], v["global_quat_base"][:] = global_pose[1], global_pose[2]
+                v["global_valid"][:] = True
+            v["global_seq"][:] = global_seq
+            v["stop_request"][:] = stop_reason is not None
+            inputs.write()
+            fmu.fast_step(period)
+            outputs.read()
+            y = outputs.values
+            sent = link.send_commands(y["qd_cmd"], y["qdd_cmd"], bool(y["close_gripper"][0]))
+            if vision is not None and vision_seq != seen_seq:
+                timing.latencies.append(time.time() - vision.stamp - (time.monotonic() - sent))
+            seen_seq = vision_seq
+            timing.compute.append(sent - start)
+            phase = int(y["phase"][0])
+            if not phases or phases[-1] != phase:
+                phases.append(phase)
+            qd = v["qd"]
+            max_rate = max(max_rate, float(np.max(np.abs(qd) / qd_max)))
+            max_accel = max(max_accel, float(np.max(np.abs(qd - qd_prev) / period / qdd_max)))
+            qd_prev = qd.copy()
+            if phase == 3:
+                max_offset_entry = max(max_offset_entry, float(y["offset"][0]))
+            writer.writerow([round(k * period, 6), phase, int(y["fault"][0]), int(stop_reason is not None), vision_seq,
+                             int(v["vision_valid"][0]), *v["q"], *qd, *y["qd_cmd"], float(y["offset"][0]),
+                             int(y["close_gripper"][0]), round((sent - start) * 1e3, 4)])
+            if k % 10 == 0:
+                series.flush()
+                status_pub.put(zt.encode_status("controller", 2 if phase == SAFE_STOP else 0, PHASES[phase],
+                                                {"t": round(k * period, 3), "phase": phase, "fault": int(y["fault"][0]),
+                                                 "finished": False}))
+            k += 1
+            if start - max(j.received_at for j in link.joints) > EMULATOR_LOST_S:
+                emulator_lost = True
+                stop_reason = stop_reason or "emulator lost"
+            done = (phase == HOLD and truth.get("captured")) or (phase == SAFE_STOP and not np.any(y["qd_cmd"]))
+            if done and t_done is None:
+                t_done = k * period
+            if (t_done is not None and k * period - t_done >= hil["settle_s"]) or (emulator_lost and phase == SAFE_STOP
+                                                                                   and not np.any(y["qd_cmd"])):
+                break
+            next_start = start + period
+            if (delay := next_start - time.monotonic()) > 0 and not synced:
+                time.sleep(delay)  # no rig clock this cycle: keep our own period
+        sim_time = k * period
+    finally:
+        series.close()
+    wall = time.monotonic() - wall0
+    for _ in range(3):
+        status_pub.put(zt.encode_status("controller", 0, "finished", {"finished": True}))
+        time.sleep(0.05)
+    truth = _final_truth(inbox, timeout_s=0.0 if emulator_lost else 2.0)
+    link.enable(False)
+    summary = {
+        "scenario": scenario.name, "plant": scenario.plant, "robot": scenario.robot, "mode": scenario.mode,
+        "limiter": scenario.controller["limiter"], "seed": scenario.seed, "fmi_version": scenario.fmi_version,
+        "captured": bool(truth.get("captured", False)),
+        "contact_before_capture": bool(truth.get("contact_before_capture", False)),
+        "time_to_capture_s": truth.get("time_to_capture_s"), "max_offset_in_entry_m": max_offset_entry,
+        "max_joint_rate_ratio": max_rate, "max_joint_accel_ratio": max_accel,
+        "safe_stop": SAFE_STOP in phases, "fault": int(outputs.values["fault"][0]), "stop_reason": stop_reason,
+        "final_phase": PHASES[phases[-1]] if phases else None, "phases": [PHASES[p] for p in phases],
+        "sim_time_s": round(sim_time, 6), "wall_time_s": wall, "realtime_factor": sim_time / wall if wall else None,
+        "emulator_lost": emulator_lost, "emulator_truth_final": bool(truth.get("final", False)),
+        "timing": timing.summary(), "can": link.counters.as_dict(), "drives": truth.get("drives", {}),
+        "zenoh": inbox.counters.as_dict(),
+        "emulator": {k: truth.get(k) for k in ("ticks", "overruns", "poses_published", "poses_dropped", "poses_stale")},
+    }
+    summary["expectations"] = check_expectations(scenario.expect, summary)
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    _write_report(summary, out_dir)
+    inbox.close()
+    status_pub.undeclare()
+    session.close()
+    bus.shutdown()
+    fmu.close()
+    return summary
+
+
+def _final_truth(inbox: PoseInbox, timeout_s: float) -> dict:
+    """The emulator's last truth record: wait for its final one, else take the newest."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        truth = inbox.snapshot()[5]
+        if truth.get("final") or time.monotonic() >= deadline:
+            return truth
+        time.sleep(0.02)
+
+
+def _write_report(s: dict, out_dir: Path) -> None:
+    t = s["timing"]
+    lines = [f"# HIL rehearsal `{s['scenario']}`", "",
+             f"{'**captured**' if s['captured'] else '**not captured**'}, "
+             f"{'contact before capture' if s['contact_before_capture'] else 'no contact'}; phases "
+             f"{' -> '.join(s['phases'])}; stop reason: {s['stop_reason'] or 'none'}.", "",
+             "| loop | value |", "|---|---|"]
+    lines += [f"| {k} | {v} |" for k, v in t.items()]
+    lines += ["", "| frames | value |", "|---|---|"] + [f"| can.{k} | {v} |" for k, v in s["can"].items()]
+    lines += [f"| drives.{k} | {v} |" for k, v in s["drives"].items()]
+    lines += [f"| zenoh.{k} | {v} |" for k, v in s["zenoh"].items()]
+    if s["expectations"]:
+        lines += ["", "| expectation | expected | found | ok |", "|---|---|---|---|"]
+        lines += [f"| {k} | {e['expected']} | {e['found']} | {'yes' if e['ok'] else '**no**'} |"
+                  for k, e in s["expectations"].items()]
+    (out_dir / "report.md").write_text("\n".join(lines) + "\n")

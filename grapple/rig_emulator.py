@@ -1,0 +1,190 @@
+"""The rig emulator: a plant behind the rig's own interface, paced to wall-clock time.
+
+Joint drives answer on CAN (bus_adapters.drives), the hand-eye camera, the gyros and the global
+camera publish on Zenoh (bus_adapters.zenoh_topics), the gripper closes on command. The plant stands
+still until the bridge enables the drives. Ground truth (contacts, capture, poses) goes to
+`emulator_truth.jsonl` (one flushed line per 0.1 s, so a killed emulator loses nothing written) and to
+the truth topic, from which the bridge takes the outcome. Ends at the scenario's duration, when the
+bridge says it has finished, or on SIGINT/SIGTERM, cleanly in each case.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bus_adapters import zenoh_topics as zt
+from bus_adapters.can_transport import BusConfig, LoopbackCanServer, open_bus
+from bus_adapters.drives import DriveSet
+from grapple.scenario import Scenario
+from plants import make_plant
+
+TRUTH_PERIOD_S = 0.1
+TRUTH_FILE = "emulator_truth.jsonl"
+
+
+class _Stop:
+    def __init__(self) -> None:
+        self.requested = False
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._handle)
+
+    def _handle(self, signum, frame) -> None:
+        self.requested = True
+
+
+def _faults(scenario: Scenario, kind: str) -> list[dict]:
+    return [f for f in scenario.hil_faults if f["kind"] == kind]
+
+
+def _active(faults: list[dict], t: float) -> bool:
+    return any(f["start_s"] <= t < f["end_s"] for f in faults)
+
+
+def run_emulator(scenario: Scenario, can: BusConfig, zenoh_config, out_dir: Path, serve_can: bool,
+                 log=print) -> dict:
+    """Serve the rig interface until the run ends; returns the final truth record."""
+    hil = scenario.hil
+    tick = hil["control_period_s"]
+    stop = _Stop()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    step = min(scenario.plant_config.physics_step_s, tick)
+    config = dataclasses.replace(scenario.plant_config, physics_step_s=tick / max(1, round(tick / step)))
+    plant = make_plant(scenario.plant)
+    plant.reset(config)
+    server = LoopbackCanServer(can.channel, hil["can_remote_port"]) if serve_can else None
+    bus = open_bus(can)
+    silent_faults = _faults(scenario, "drive_silent")
+    qdd_max = np.array(scenario.controller["parameters"].get("qdd_max", _table_qdd_max(plant)))
+    drives = DriveSet(bus, len(plant.robot.arm_joints), qdd_max, hil["drive_timeout_s"])
+    session = zt.open_session(zenoh_config)
+    keys = zt.Keys(hil["zenoh_prefix"])
+    pubs = {name: session.declare_publisher(getattr(keys, name))
+            for name in ("frame", "marker_pose", "marker_twist", "imu", "global_pose", "truth")}
+    finished = {"bridge": False}
+
+    def on_status(sample) -> None:
+        try:
+            finished["bridge"] = bool(zt.decode_status(sample.payload.to_bytes())[3].get("finished"))
+        except Exception:  # a status payload we cannot read does not end the run
+            pass
+
+    status_sub = session.declare_subscriber(keys.status, on_status)
+    crash = _faults(scenario, "emulator_crash")
+    dropouts, stale = _faults(scenario, "pose_dropout"), _faults(scenario, "pose_stale")
+    truth_file = open(out_dir / TRUTH_FILE, "w")
+    counts = {"ticks": 0, "overruns": 0, "poses_published": 0, "poses_dropped": 0, "poses_stale": 0}
+    seen_vision = seen_global = 0
+    started = None
+    wall0 = time.monotonic()
+    next_tick = wall0
+    next_truth = 0.0
+    served = f" (served on 127.0.0.1:{server.port})" if server else ""
+    log(f"rig emulator: {scenario.name} on the {scenario.plant} plant; CAN {can.describe()}{served}; "
+        f"Zenoh prefix {keys.prefix}")
+
+    def truth_record(final: bool = False) -> dict:
+        truth = plant.truth()
+        return {"t": round(plant.time, 6), "final": final, "started": started is not None,
+                "captured": plant.captured, "contact_steps": plant.contact_count,
+                "contact_before_capture": plant.contact_count > 0,
+                "time_to_capture_s": truth_time["capture"], "ee": truth.ee.position.round(6).tolist(),
+                "interface": truth.interface.position.round(6).tolist(), "q": truth.q.round(6).tolist(),
+                "drives": drives.counters.as_dict(), "camera": dataclasses.asdict(plant.sensors.counters), **counts}
+
+    truth_time = {"capture": None}
+    try:
+        while not stop.requested:
+            now = time.monotonic()
+            drives.poll(now)
+            if started is None:
+                if drives.enabled:
+                    started = now
+                    log("rig emulator: drives enabled, the plant runs")
+                elif now - wall0 > hil["startup_timeout_s"]:
+                    log("rig emulator: no bridge enabled the drives; giving up")
+                    break
+            t = plant.time
+            drives.silent = {f["joint"] for f in silent_faults if f["start_s"] <= t < f["end_s"]}
+            if started is not None:
+                if _active(crash, t):
+                    truth_file.flush()
+                    os._exit(3)  # the rehearsal's "emulator dies": no cleanup, like a crash
+                plant.command(drives.step(now, tick), drives.close_gripper)
+                plant.advance(tick)
+                if plant.captured and truth_time["capture"] is None:
+                    truth_time["capture"] = round(plant.time, 6)
+            readings = plant.readings()
+            truth = plant.truth()
+            stamp = time.time()
+            pubs["imu"].put(zt.encode_imu(stamp, readings.base_quat, readings.base_omega))
+            if readings.global_seq != seen_global:
+                seen_global = readings.global_seq
+                pubs["global_pose"].put(zt.encode_pose(stamp, zt.BASE_FRAME, readings.global_pos_base,
+                                                       readings.global_quat_base))
+            if readings.vision_seq != seen_vision:
+                seen_vision = readings.vision_seq
+                if _active(dropouts, t):
+                    counts["poses_dropped"] += 1
+                else:
+                    frame_stamp = stamp
+                    if _active(stale, t):
+                        frame_stamp = stamp - 1.0  # the driver republishes with an old stamp
+                        counts["poses_stale"] += 1
+                    if readings.vision_valid:
+                        if readings.twist_valid:
+                            pubs["marker_twist"].put(zt.encode_twist(frame_stamp, zt.CAMERA_FRAME, readings.marker_vel_cam,
+                                                                     readings.marker_omega_cam))
+                        pubs["marker_pose"].put(zt.encode_pose(frame_stamp, zt.CAMERA_FRAME, readings.marker_pos_cam,
+                                                               readings.marker_quat_cam))
+                    pubs["frame"].put(zt.encode_header(frame_stamp, zt.CAMERA_FRAME))
+                    counts["poses_published"] += 1
+            # the joint states last: they are the bridge's cycle trigger, so the samples above are there first
+            drives.publish(now, truth.q, truth.qd, truth.gripper_closed)
+            if plant.time >= next_truth:
+                next_truth += TRUTH_PERIOD_S
+                record = truth_record()
+                truth_file.write(json.dumps(record) + "\n")
+                truth_file.flush()
+                pubs["truth"].put(zt.encode_status("rig_emulator", 0, "running", record))
+            counts["ticks"] += 1
+            if finished["bridge"] or plant.time >= scenario.duration_s + hil["settle_s"]:
+                break
+            next_tick += tick
+            delay = next_tick - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            elif delay < -tick:
+                counts["overruns"] += 1
+                next_tick = time.monotonic()
+        final = truth_record(final=True)
+        truth_file.write(json.dumps(final) + "\n")
+        for _ in range(3):  # the bridge may be waiting for it; repeat in case one is missed
+            pubs["truth"].put(zt.encode_status("rig_emulator", 0, "finished", final))
+            time.sleep(0.02)
+        log(f"rig emulator: ended at t = {plant.time:.2f} s; captured {plant.captured}, "
+            f"contact steps {plant.contact_count}")
+        return final
+    finally:
+        truth_file.close()
+        status_sub.undeclare()
+        for pub in pubs.values():
+            pub.undeclare()
+        session.close()
+        bus.shutdown()
+        if server is not None:
+            server.close()
+        plant.close()
+
+
+def _table_qdd_max(plant) -> np.ndarray:
+    """The drives' acceleration limits: the robot table's (the planner's default qdd_max)."""
+    from plants.models.generate import load_table
+
+    return np.array([j["acceleration"] for j in load_table()[plant.robot.name]["joints"]])
