@@ -54,7 +54,7 @@ class JointReading:
     watchdog: bool = False
     estopped: bool = False
     counter_echo: int = 0
-    rejected: int = 0
+    command_errors: int = 0
 
 
 class JointLink:
@@ -134,7 +134,7 @@ class JointLink:
             self.joints[fid - JOINT_STATE_BASE - 1] = JointReading(
                 signals["Position"], signals["Velocity"], now, bool(signals["Enabled"]),
                 bool(signals["WatchdogTripped"]), bool(signals["EStopped"]), int(signals["CounterEcho"]),
-                int(signals["RejectedCount"]))
+                int(signals["CommandErrors"]))
             return True
         if fid == GRIPPER_STATE_ID:
             self.gripper_closed = float(signals["ClosedFraction"])
@@ -166,12 +166,12 @@ class JointLink:
 
     def health(self, now: float, timeout_s: float, max_echo_lag: int) -> str | None:
         """Why the bridge must stop, or None: a drive silent for timeout_s, a drive that rejected or
-        missed command frames, a drive whose accepted commands lag ours, a tripped watchdog or an e-stop."""
+        missed command frames, a drive whose accepted commands lag ours, or an e-stop."""
         for j, r in enumerate(self.joints, start=1):
             if now - r.received_at > timeout_s:
                 return f"joint {j} drive silent for {now - r.received_at:.3f} s"
-            if r.rejected:
-                return f"drives rejected {r.rejected} command frames"
+            if r.command_errors:
+                return f"drives rejected or missed {r.command_errors} command frames"
             if r.estopped:
                 return f"joint {j} e-stopped"
             lag = (self.last_counter(j - 1) - r.counter_echo) & 0xF
@@ -180,7 +180,7 @@ class JointLink:
         return None
 
 
-FRAME_GRACE_S = 0.003  # how long a camera frame header waits for its pose before it counts as "marker not seen"
+FRAME_GRACE_S = 0.003  # how long a marker pose waits for the twist of the same frame
 
 
 @dataclass
@@ -197,7 +197,7 @@ class VisionSample:
 
 @dataclass
 class InboxCounters:
-    frames: int = 0
+    frames: int = 0  # empty frames (marker not seen)
     poses: int = 0
     twists: int = 0
     imu: int = 0
@@ -219,22 +219,32 @@ class PoseInbox:
     session: object
     keys: zt.Keys
     max_age_s: float = 0.3
+    expect_twist: bool = False  # the camera measures the marker's twist: a pose waits briefly for it
     counters: InboxCounters = field(default_factory=InboxCounters)
 
     def __post_init__(self) -> None:
         self._lock = threading.Lock()
+        self._changed = threading.Condition(self._lock)
         self._parts: dict[float, dict] = {}  # camera frames being assembled, by stamp
-        self._first_seen: dict[float, float] = {}
+        self.frames_completed = 0
+        self.imu_arrived = -float("inf")
+        self.transport_delays: list[float] = []  # publisher stamp to arrival of each marker pose (s)
         self.vision: VisionSample | None = None
         self.vision_seq = 0
         self.imu: tuple[float, np.ndarray, np.ndarray] | None = None
         self.global_pose: tuple[float, np.ndarray, np.ndarray] | None = None
         self.global_seq = 0
         self.status: dict = {}
-        s, k = self.session, self.keys
-        self._subs = [s.declare_subscriber(k.marker_pose, self._on_pose), s.declare_subscriber(k.marker_twist, self._on_twist),
-                      s.declare_subscriber(k.frame, self._on_frame), s.declare_subscriber(k.imu, self._on_imu),
-                      s.declare_subscriber(k.global_pose, self._on_global), s.declare_subscriber(k.truth, self._on_truth)]
+        k = self.keys
+        # one subscriber for every rig key: its callback sees the samples in the order they were published
+        self._handlers = {k.marker_pose: self._on_pose, k.marker_twist: self._on_twist, k.empty_frame: self._on_empty_frame,
+                          k.imu: self._on_imu, k.global_pose: self._on_global, k.truth: self._on_truth}
+        self._subs = [self.session.declare_subscriber(f"{k.prefix}/rig/**", self._dispatch)]
+
+    def _dispatch(self, sample) -> None:
+        handler = self._handlers.get(str(sample.key_expr))
+        if handler is not None:
+            handler(sample)
 
     def _fresh(self, stamp: float) -> bool:
         if time.time() - stamp > self.max_age_s:
@@ -252,52 +262,70 @@ class PoseInbox:
     def _on_pose(self, sample) -> None:
         if (m := self._decode(zt.decode_pose, sample)) is not None:
             with self._lock:
-                self._parts.setdefault(m[0], {})["pose"] = m
                 self.counters.poses += 1
+                if self._fresh(m[0]):
+                    self._parts.setdefault(m[0], {"arrived": time.monotonic()})["pose"] = m
+                    self.transport_delays.append(time.time() - m[0])
+                self._changed.notify_all()
 
     def _on_twist(self, sample) -> None:
         if (m := self._decode(zt.decode_twist, sample)) is not None:
             with self._lock:
-                self._parts.setdefault(m[0], {})["twist"] = m
                 self.counters.twists += 1
+                self._parts.setdefault(m[0], {"arrived": time.monotonic()})["twist"] = m
+                self._changed.notify_all()
 
-    def _on_frame(self, sample) -> None:
-        m = self._decode(zt.decode_header, sample)
-        if m is None:
-            return
-        with self._lock:
-            self.counters.frames += 1
-            if self._fresh(m[0]):
-                self._parts.setdefault(m[0], {})["frame"] = time.monotonic()
-            else:
-                self._parts.pop(m[0], None)
+    def _on_empty_frame(self, sample) -> None:
+        if (m := self._decode(zt.decode_header, sample)) is not None:
+            with self._lock:
+                self.counters.frames += 1
+                if self._fresh(m[0]):
+                    self._parts.setdefault(m[0], {"arrived": time.monotonic()})["empty"] = True
+                self._changed.notify_all()
+
+    def _pending(self, now: float) -> bool:
+        """A frame still being assembled: a pose waiting for its twist, within the grace time."""
+        return any("pose" in p and "twist" not in p and self.expect_twist and now - p["arrived"] < FRAME_GRACE_S
+                   for p in self._parts.values())
 
     def _assemble(self) -> None:
-        """Turn the frames whose parts are in (or whose parts had FRAME_GRACE_S to arrive) into samples,
-        oldest first. Pose, twist and frame header travel on separate keys, so they may arrive in any order."""
+        """Turn complete camera frames into samples, oldest first: a pose with its twist (or alone when
+        the camera measures no twist, or once the grace time has passed), or an empty frame."""
         now = time.monotonic()
         for stamp in sorted(self._parts):
             parts = self._parts[stamp]
-            if "frame" not in parts:
-                if now - self._first_seen.setdefault(stamp, now) > 1.0:  # a pose whose frame never came
+            pose, twist = parts.get("pose"), parts.get("twist")
+            if pose is None and not parts.get("empty"):
+                if now - parts["arrived"] > 1.0:  # a twist whose pose never came
                     del self._parts[stamp]
                 continue
-            pose, twist = parts.get("pose"), parts.get("twist")
-            if pose is None and now - parts["frame"] < FRAME_GRACE_S:
+            if pose is not None and twist is None and self.expect_twist and now - parts["arrived"] < FRAME_GRACE_S:
                 continue
             del self._parts[stamp]
-            self._first_seen.pop(stamp, None)
             zeros = np.zeros(3)
             self.vision = VisionSample(stamp, pose is not None, pose[2] if pose else np.array([0.0, 0, 1]),
                                        pose[3] if pose else np.array([0.0, 0, 0, 1]), twist[2] if twist else zeros,
-                                       twist[3] if twist else zeros, twist is not None, parts["frame"])
+                                       twist[3] if twist else zeros, twist is not None, parts["arrived"])
             self.vision_seq += 1
+            self.frames_completed += 1
+
+    def wait_for_tick(self, since: float, timeout_s: float = FRAME_GRACE_S) -> bool:
+        """Wait (briefly) for the rig's tick on Zenoh: a gyro sample newer than `since`, the last message
+        of each tick, and for a camera frame still arriving, so this cycle takes them, not the next."""
+        deadline = time.monotonic() + timeout_s
+        with self._lock:
+            while (self.imu_arrived <= since or self._pending(time.monotonic())) and \
+                    (left := deadline - time.monotonic()) > 0:
+                self._changed.wait(left)
+            return self.imu_arrived > since
 
     def _on_imu(self, sample) -> None:
         if (m := self._decode(zt.decode_imu, sample)) is not None:
             with self._lock:
                 self.imu = m
+                self.imu_arrived = time.monotonic()
                 self.counters.imu += 1
+                self._changed.notify_all()
 
     def _on_global(self, sample) -> None:
         m = self._decode(zt.decode_pose, sample)

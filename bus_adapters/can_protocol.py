@@ -129,12 +129,12 @@ class CommandReceiver:
 
 
 def joint_state(joint: int, position: float, velocity: float, enabled: bool, watchdog: bool, estopped: bool,
-                counter_echo: int, rejected: int) -> can.Message:
+                counter_echo: int, command_errors: int) -> can.Message:
     frame_id = JOINT_STATE_BASE + joint
     msg = database().get_message_by_frame_id(frame_id)
     data = msg.encode({"Position": position, "Velocity": velocity, "Enabled": int(enabled),
                        "WatchdogTripped": int(watchdog), "EStopped": int(estopped), "CounterEcho": counter_echo & 0xF,
-                       "RejectedCount": rejected & 0xFF}, strict=False)
+                       "CommandErrors": command_errors & 0xFF}, strict=False)
     return _message(frame_id, data)
 
 

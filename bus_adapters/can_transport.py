@@ -55,7 +55,7 @@ class LoopbackCanServer:
     def __init__(self, channel: str = DEFAULT_VIRTUAL_CHANNEL, port: int = DEFAULT_REMOTE_PORT):
         from can_remote.server import RemoteServer
 
-        self.server = RemoteServer(host="127.0.0.1", port=port, bustype="virtual", channel=channel)
+        self.server = RemoteServer(host="127.0.0.1", port=port, interface="virtual", channel=channel)
         self.port = self.server.server_port
         self._thread = threading.Thread(target=self.server.serve_forever, name="can-remote-server", daemon=True)
         self._thread.start()

@@ -36,7 +36,7 @@ JOINT_STATE_SIGNALS = (
     ("WatchdogTripped", 49, 1, False, 1, 0, 0, 1, "", "no valid command within the timeout: holding"),
     ("EStopped", 50, 1, False, 1, 0, 0, 1, "", "emergency stop latched"),
     ("CounterEcho", 52, 4, False, 1, 0, 0, 15, "", "counter of the last accepted command"),
-    ("RejectedCount", 56, 8, False, 1, 0, 0, 255, "", "rejected command frames, modulo 256"),
+    ("CommandErrors", 56, 8, False, 1, 0, 0, 255, "", "command frames rejected or missed (counter gaps), modulo 256"),
 )
 ENABLE_SIGNALS = (
     ("Command", 0, 8, False, 1, 0, 0, 2, "", "0 disable, 1 enable, 2 emergency stop"),

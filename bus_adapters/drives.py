@@ -97,7 +97,8 @@ class DriveSet:
     def publish(self, now: float, q: np.ndarray, qd: np.ndarray, gripper_closed: float) -> None:
         """State frames of every drive (except silent ones) and the gripper; heartbeats at 10 Hz."""
         frames = [joint_state(j + 1, q[j], qd[j], self.enabled, bool(self.tripped[j]), self.estopped, int(self.echo[j]),
-                              self.receiver.counts.rejected) for j in range(self.n) if j + 1 not in self.silent]
+                              self.receiver.counts.rejected + self.receiver.counts.counter_gaps)
+                  for j in range(self.n) if j + 1 not in self.silent]
         frames.append(gripper_state(gripper_closed, self.close_gripper, False))
         if now >= self._next_heartbeat:
             self._next_heartbeat = now + HEARTBEAT_PERIOD_S

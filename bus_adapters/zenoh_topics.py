@@ -3,15 +3,16 @@ as CDR-encoded ROS 2 messages (through rosbags), so a ROS 2 system behind a Zeno
 as ordinary topics.
 
 Keys (prefix `grapple` by default):
-  <prefix>/rig/hand_eye/frame          std_msgs/msg/Header         one per camera frame taken
   <prefix>/rig/hand_eye/marker_pose    geometry_msgs/msg/PoseStamped   capture interface in the camera frame,
-                                                                       only when the marker is detected
-  <prefix>/rig/hand_eye/marker_twist   geometry_msgs/msg/TwistStamped  its velocity (camera coordinates)
+                                                                       for each frame in which the marker is seen
+  <prefix>/rig/hand_eye/marker_twist   geometry_msgs/msg/TwistStamped  its velocity (camera coordinates), same stamp,
+                                                                       published just before the pose
+  <prefix>/rig/hand_eye/empty_frame    std_msgs/msg/Header         for each frame in which the marker is not seen
   <prefix>/rig/base/imu                sensor_msgs/msg/Imu         base attitude and rate (gyros)
   <prefix>/rig/global_camera/target_pose  geometry_msgs/msg/PoseStamped  interface in the base frame
   <prefix>/rig/emulator/truth          diagnostic_msgs/msg/DiagnosticStatus  ground truth for judging
   <prefix>/controller/status           diagnostic_msgs/msg/DiagnosticStatus  phase, fault, counters
-A frame whose header has no marker pose with the same stamp is a frame in which the marker was not seen.
+Every camera frame is thus one message on marker_pose or on empty_frame, so it counts as one sample.
 """
 
 from __future__ import annotations
@@ -35,8 +36,8 @@ class Keys:
     prefix: str = DEFAULT_PREFIX
 
     @property
-    def frame(self) -> str:
-        return f"{self.prefix}/rig/hand_eye/frame"
+    def empty_frame(self) -> str:
+        return f"{self.prefix}/rig/hand_eye/empty_frame"
 
     @property
     def marker_pose(self) -> str:

@@ -15,7 +15,7 @@ from __future__ import annotations
 import csv
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -66,6 +66,8 @@ class LoopTiming:
     starts: list
     compute: list  # cycle start to last command frame handed over (s)
     latencies: list  # pose stamp to the command that used it (s)
+    waits: list = field(default_factory=list)  # pose arrival to that command (s): the bridge's own share
+    transport: list = field(default_factory=list)  # pose stamp to its arrival (s): Zenoh's share
     missed_syncs: int = 0
 
     def summary(self) -> dict:
@@ -85,6 +87,10 @@ class LoopTiming:
                 "pose_to_command_latency_p50_ms": ms(np.nanpercentile(lat, 50)),
                 "pose_to_command_latency_p99_ms": ms(np.nanpercentile(lat, 99)),
                 "pose_to_command_latency_max_ms": ms(np.nanmax(lat)), "pose_samples": len(self.latencies),
+                "pose_arrival_to_command_p50_ms": ms(np.percentile(self.waits or [np.nan], 50)),
+                "pose_arrival_to_command_p99_ms": ms(np.percentile(self.waits or [np.nan], 99)),
+                "pose_transport_p50_ms": ms(np.percentile(self.transport or [np.nan], 50)),
+                "pose_transport_p99_ms": ms(np.percentile(self.transport or [np.nan], 99)),
                 "deadline_misses": misses, "missed_syncs": self.missed_syncs}
 
 
@@ -97,7 +103,8 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
     n = fmu.n_joints
     session = zt.open_session(zenoh_config)
     keys = zt.Keys(hil["zenoh_prefix"])
-    inbox = PoseInbox(session, keys, max_age_s=hil["stale_pose_s"])
+    inbox = PoseInbox(session, keys, max_age_s=hil["stale_pose_s"],
+                      expect_twist=scenario.plant_config.hand_eye.measures_twist)
     status_pub = session.declare_publisher(keys.status)
     bus = _connect_can(can, hil["startup_timeout_s"])
     link = JointLink(bus, n, _transmit_faults(scenario), seed=scenario.seed)
@@ -133,6 +140,7 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
                 timing.missed_syncs += 1
             timing.starts.append(start)
             last_start = start
+            inbox.wait_for_tick(last_start - 0.5 * period)
             vision, vision_seq, imu, global_pose, global_seq, truth = inbox.snapshot()
             reason = link.health(start, hil["drive_timeout_s"], hil["max_echo_lag"])
             if reason and stop_reason is None:
@@ -159,6 +167,7 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
             sent = link.send_commands(y["qd_cmd"], y["qdd_cmd"], bool(y["close_gripper"][0]))
             if vision is not None and vision_seq != seen_seq:
                 timing.latencies.append(time.time() - vision.stamp - (time.monotonic() - sent))
+                timing.waits.append(sent - vision.received_at)
             seen_seq = vision_seq
             timing.compute.append(sent - start)
             phase = int(y["phase"][0])
@@ -195,6 +204,7 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
     finally:
         series.close()
     wall = time.monotonic() - wall0
+    timing.transport = list(inbox.transport_delays)
     for _ in range(3):
         status_pub.put(zt.encode_status("controller", 0, "finished", {"finished": True}))
         time.sleep(0.05)

@@ -66,7 +66,7 @@ def run_emulator(scenario: Scenario, can: BusConfig, zenoh_config, out_dir: Path
     session = zt.open_session(zenoh_config)
     keys = zt.Keys(hil["zenoh_prefix"])
     pubs = {name: session.declare_publisher(getattr(keys, name))
-            for name in ("frame", "marker_pose", "marker_twist", "imu", "global_pose", "truth")}
+            for name in ("empty_frame", "marker_pose", "marker_twist", "imu", "global_pose", "truth")}
     finished = {"bridge": False}
 
     def on_status(sample) -> None:
@@ -123,7 +123,6 @@ def run_emulator(scenario: Scenario, can: BusConfig, zenoh_config, out_dir: Path
             readings = plant.readings()
             truth = plant.truth()
             stamp = time.time()
-            pubs["imu"].put(zt.encode_imu(stamp, readings.base_quat, readings.base_omega))
             if readings.global_seq != seen_global:
                 seen_global = readings.global_seq
                 pubs["global_pose"].put(zt.encode_pose(stamp, zt.BASE_FRAME, readings.global_pos_base,
@@ -143,9 +142,12 @@ def run_emulator(scenario: Scenario, can: BusConfig, zenoh_config, out_dir: Path
                                                                      readings.marker_omega_cam))
                         pubs["marker_pose"].put(zt.encode_pose(frame_stamp, zt.CAMERA_FRAME, readings.marker_pos_cam,
                                                                readings.marker_quat_cam))
-                    pubs["frame"].put(zt.encode_header(frame_stamp, zt.CAMERA_FRAME))
+                    else:
+                        pubs["empty_frame"].put(zt.encode_header(frame_stamp, zt.CAMERA_FRAME))
                     counts["poses_published"] += 1
-            # the joint states last: they are the bridge's cycle trigger, so the samples above are there first
+            # the gyro sample closes the tick on Zenoh and the joint states on CAN: the bridge's cycle
+            # waits for both, so the camera samples published before them are there when it runs
+            pubs["imu"].put(zt.encode_imu(stamp, readings.base_quat, readings.base_omega))
             drives.publish(now, truth.q, truth.qd, truth.gripper_closed)
             if plant.time >= next_truth:
                 next_truth += TRUTH_PERIOD_S

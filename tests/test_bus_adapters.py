@@ -1,0 +1,175 @@
+"""The rig interface pieces on their own: DBC, frame codecs, CRC and counter checks, drive logic,
+CDR payloads, Zenoh configuration and a real loopback session, the cross-process CAN transport."""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import time
+
+import can
+import numpy as np
+import pytest
+
+from bus_adapters import zenoh_topics as zt
+from bus_adapters.can_protocol import ENABLE, CommandReceiver, CommandSigner, crc8_j1850, database, decode, gripper_state, heartbeat, joint_state
+from bus_adapters.can_transport import BusConfig, LoopbackCanServer, open_bus
+from bus_adapters.dbc import DBC_PATH, dbc_text
+from bus_adapters.drives import DriveSet
+
+
+def test_dbc_file_is_current_and_loads():
+    assert DBC_PATH.read_text() == dbc_text(), "run: python -m bus_adapters.dbc"
+    db = database()
+    assert all(not m.is_extended_frame and m.frame_id < 0x800 for m in db.messages)  # classic 11-bit IDs
+    assert {"JointCommand1", "JointState6", "GripperCommand", "GripperState", "EnableEStop", "HeartbeatBridge"} <= \
+        {m.name for m in db.messages}
+
+
+def test_crc8_sae_j1850_check_value():
+    assert crc8_j1850(b"123456789") == 0x4B
+    assert crc8_j1850(b"") == 0x00
+
+
+def test_every_message_round_trips():
+    signer = CommandSigner()
+    frames = [signer.joint_command(j, 0.123456 * j, -0.25) for j in range(1, 7)]
+    frames += [signer.gripper_command(True), signer.enable(ENABLE), gripper_state(0.5, True, False), heartbeat(3, 5, 200)]
+    frames += [joint_state(j, -1.234567, 0.4321, True, False, False, 9, 3) for j in range(1, 7)]
+    for frame in frames:
+        name, signals = decode(frame)
+        assert frame.dlc == database().get_message_by_name(name).length
+        if name.startswith("JointCommand"):
+            j = int(name[-1])
+            assert signals["VelocityCmd"] == pytest.approx(0.123456 * j, abs=1e-6) and signals["AccelCmd"] == -0.25
+        if name.startswith("JointState"):
+            assert signals["Position"] == pytest.approx(-1.234567, abs=1e-6)
+            assert signals["Velocity"] == pytest.approx(0.4321, abs=1e-4) and signals["CommandErrors"] == 3
+    assert decode(can.Message(arbitration_id=0x555, data=b"\0", is_extended_id=False)) is None
+
+
+def test_drive_rejects_corruption_repeats_and_wrong_ids_and_counts_them():
+    signer, receiver = CommandSigner(), CommandReceiver()
+    first = signer.joint_command(1, 0.1)
+    assert receiver.accept(first) is not None
+    assert receiver.accept(first) is None and receiver.counts.stale_counter == 1  # repeated counter
+    for bit in range(64):  # any single flipped bit is caught by the CRC
+        frame = signer.joint_command(1, 0.2)
+        data = bytearray(frame.data)
+        data[bit // 8] ^= 1 << (bit % 8)
+        frame.data = data
+        assert receiver.accept(frame) is None
+    assert receiver.counts.bad_crc == 64
+    good = signer.joint_command(2, 0.3)
+    moved = can.Message(arbitration_id=0x103, data=good.data, is_extended_id=False)  # joint 2's frame sent as joint 3's
+    assert receiver.accept(moved) is None and receiver.counts.bad_crc == 65
+    short = can.Message(arbitration_id=0x101, data=b"\1\2", is_extended_id=False)
+    assert receiver.accept(short) is None and receiver.counts.malformed == 1
+    # lost frames are gaps, not rejections; stepping back is stale
+    signer.joint_command(1, 0.4)
+    signer.joint_command(1, 0.4)
+    assert receiver.accept(signer.joint_command(1, 0.5)) is not None and receiver.counts.counter_gaps == 2
+    assert receiver.counts.rejected == 67
+
+
+def test_drive_watchdog_holds_within_its_acceleration_limit():
+    bus_a = can.Bus(interface="virtual", channel="test_watchdog")
+    bus_b = can.Bus(interface="virtual", channel="test_watchdog")
+    drives = DriveSet(bus_b, 2, qdd_max=np.array([1.0, 1.0]), watchdog_s=0.1)
+    signer = CommandSigner()
+    bus_a.send(signer.enable(ENABLE))
+    dt, now = 0.01, 0.0
+    for _ in range(100):  # 1 s of commands: the drives ramp up at 1 rad/s^2 to 0.5 rad/s
+        for j in (1, 2):
+            bus_a.send(signer.joint_command(j, 0.5))
+        drives.poll(now)
+        rates = drives.step(now, dt)
+        now += dt
+    assert np.allclose(rates, 0.5)
+    previous = rates
+    for _ in range(100):  # the bridge falls silent
+        drives.poll(now)
+        rates = drives.step(now, dt)
+        assert np.all(np.abs(rates - previous) <= 1.0 * dt + 1e-12)
+        previous = rates
+        now += dt
+    assert np.all(rates == 0) and drives.counters.watchdog_trips == 2
+    bus_a.shutdown()
+    bus_b.shutdown()
+
+
+def test_cdr_payloads_round_trip():
+    stamp = 1_700_000_000.123456789
+    t, frame, p, q = zt.decode_pose(zt.encode_pose(stamp, "hand_eye_camera", [0.1, -0.2, 0.3], [0, 0, 0.6, 0.8]))
+    assert t == pytest.approx(stamp, abs=1e-9) and frame == "hand_eye_camera"
+    assert np.allclose(p, [0.1, -0.2, 0.3]) and np.allclose(q, [0, 0, 0.6, 0.8])
+    _, _, v, w = zt.decode_twist(zt.encode_twist(stamp, "hand_eye_camera", [1, 2, 3], [4, 5, 6]))
+    assert np.allclose(v, [1, 2, 3]) and np.allclose(w, [4, 5, 6])
+    _, q, w = zt.decode_imu(zt.encode_imu(stamp, [0, 0, 0, 1], [0, 0, 0.1]))
+    assert np.allclose(q, [0, 0, 0, 1]) and np.allclose(w, [0, 0, 0.1])
+    assert zt.decode_header(zt.encode_header(stamp, "x"))[1] == "x"
+    assert zt.decode_status(zt.encode_status("c", 2, "m", {"phase": 3, "ok": True}))[3] == {"phase": 3, "ok": True}
+    # the payloads are standard ROS 2 CDR: a little-endian encapsulation header first
+    assert zt.encode_header(stamp, "x")[:2] == b"\x00\x01"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_every_shipped_zenoh_config_stays_on_loopback():
+    for config in (zt.loopback_config(7447, (7448,)), zt.router_config("tcp/127.0.0.1:7447", 7448)):
+        doc = json.loads(config.get_json("scouting"))
+        assert doc["multicast"]["enabled"] is False and doc["gossip"]["enabled"] is False
+        endpoints = json.loads(config.get_json("listen/endpoints")) + json.loads(config.get_json("connect/endpoints"))
+        assert all(e.startswith("tcp/127.0.0.1:") for e in endpoints)
+
+
+def test_zenoh_loopback_sessions_carry_cdr_poses():
+    a_port, b_port = _free_port(), _free_port()
+    a = zt.open_session(zt.loopback_config(a_port))
+    b = zt.open_session(zt.loopback_config(b_port, (a_port,)))
+    keys = zt.Keys("grapple_test")
+    got = []
+    sub = b.declare_subscriber(keys.marker_pose, lambda s: got.append(zt.decode_pose(s.payload.to_bytes())))
+    pub = a.declare_publisher(keys.marker_pose)
+    deadline = time.monotonic() + 5
+    while not got and time.monotonic() < deadline:
+        pub.put(zt.encode_pose(1.0, "hand_eye_camera", [1, 2, 3], [0, 0, 0, 1]))
+        time.sleep(0.05)
+    sub.undeclare()
+    a.close()
+    b.close()
+    assert got and np.allclose(got[0][2], [1, 2, 3])
+
+
+def test_can_frames_cross_processes_over_the_loopback_transport():
+    port = _free_port()
+    server = LoopbackCanServer("test_remote", port)
+    local = open_bus(BusConfig("virtual", "test_remote"))
+    child = subprocess.Popen([sys.executable, "-c", (
+        "import can, sys\n"
+        f"bus = can.Bus(interface='remote', channel='ws://127.0.0.1:{port}/')\n"
+        "msg = bus.recv(10)\n"
+        "bus.send(can.Message(arbitration_id=msg.arbitration_id + 0x80, data=msg.data, is_extended_id=False))\n"
+        "bus.shutdown()\n")])
+    try:
+        reply = None
+        deadline = time.monotonic() + 15
+        while reply is None and time.monotonic() < deadline:
+            local.send(CommandSigner().joint_command(1, 0.25))
+            reply = local.recv(0.5)
+        assert reply is not None and reply.arbitration_id == 0x181
+    finally:
+        child.wait(timeout=20)
+        local.shutdown()
+        server.close()
+
+
+def test_a_bus_that_cannot_open_says_which():
+    with pytest.raises(ConnectionError, match="cannot open CAN bus remote:ws://127.0.0.1:1/"):
+        open_bus(BusConfig("remote", "ws://127.0.0.1:1/"))

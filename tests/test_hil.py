@@ -1,0 +1,145 @@
+"""HIL rehearsals across processes: the rig emulator and the HIL bridge as two processes on loopback
+(CAN over python-can-remote, Zenoh peer sessions), the moving-target capture and every fault."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIO = ROOT / "hil_scenarios" / "paper_exp4_moving_target.toml"
+PROCESS_LIMIT_S = 120  # each process must end by itself well within this
+
+
+def _free_ports(n: int) -> list[int]:
+    socks = [socket.socket() for _ in range(n)]
+    for s in socks:
+        s.bind(("127.0.0.1", 0))
+    ports = [s.getsockname()[1] for s in socks]
+    for s in socks:
+        s.close()
+    return ports
+
+
+def _scenario(tmp_path: Path, faults: str = "") -> Path:
+    can_port, emu_port, bridge_port = _free_ports(3)
+    text = SCENARIO.read_text() + (
+        f"\n[hil]\ncan_remote_port = {can_port}\nzenoh_emulator_port = {emu_port}\nzenoh_bridge_port = {bridge_port}\n"
+        f"settle_s = 1.0\n") + faults
+    path = tmp_path / "scenario.toml"
+    path.write_text(text)
+    return path
+
+
+def rehearse(tmp_path: Path, faults: str = "", kill_emulator_after_s: float | None = None) -> tuple[dict, Path, Path]:
+    """Run emulator and bridge as two processes; both must end by themselves. Returns the bridge's summary."""
+    scenario = _scenario(tmp_path, faults)
+    emu_dir, bridge_dir = tmp_path / "emulator", tmp_path / "bridge"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    cli = [sys.executable, "-m", "grapple.cli"]
+    emulator = subprocess.Popen(cli + ["rig-emulator", str(scenario), "--out", str(emu_dir)], cwd=ROOT, env=env,
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    bridge = subprocess.Popen(cli + ["hil", str(scenario), "--out", str(bridge_dir)], cwd=ROOT, env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        if kill_emulator_after_s is not None:
+            deadline = time.monotonic() + 60
+            while not (emu_dir / "emulator_truth.jsonl").exists() and time.monotonic() < deadline:
+                time.sleep(0.1)
+            time.sleep(kill_emulator_after_s)
+            os.kill(emulator.pid, signal.SIGKILL)
+        bridge_out, _ = bridge.communicate(timeout=PROCESS_LIMIT_S)
+        emulator_out, _ = emulator.communicate(timeout=30)
+    finally:
+        for proc in (bridge, emulator):
+            if proc.poll() is None:
+                os.kill(proc.pid, signal.SIGKILL)
+                proc.wait()
+    assert (bridge_dir / "summary.json").exists(), bridge_out + emulator_out
+    return json.loads((bridge_dir / "summary.json").read_text()), bridge_dir, emu_dir
+
+
+def _series(bridge_dir: Path) -> dict[str, np.ndarray]:
+    with open(bridge_dir / "timeseries.csv") as f:
+        rows = list(csv.DictReader(f))
+    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
+
+
+QDD_MAX = np.array([1.0, 1.0, 1.2])  # robots.toml, rig
+PERIOD = 0.01
+
+
+def _assert_safe_stop(summary: dict, bridge_dir: Path) -> None:
+    assert summary["safe_stop"] and summary["final_phase"] == "SAFE_STOP", summary["phases"]
+    assert not summary["contact_before_capture"] and not summary["captured"]
+    s = _series(bridge_dir)
+    cmd = np.stack([s[f"qd_cmd{i}"] for i in (1, 2, 3)], axis=1)
+    assert np.all(np.abs(np.diff(cmd, axis=0)) <= QDD_MAX * PERIOD + 1e-9)  # decays within the limits
+    assert np.all(cmd[-1] == 0)
+
+
+def test_rehearsal_captures_the_moving_target_without_contact(tmp_path):
+    summary, bridge_dir, emu_dir = rehearse(tmp_path)
+    assert summary["captured"] and not summary["contact_before_capture"], summary
+    assert summary["phases"][-3:] == ["ENTER", "CAPTURE", "HOLD"] and not summary["safe_stop"]
+    assert summary["emulator_truth_final"]
+    t = summary["timing"]
+    assert t["cycles"] > 1000 and t["pose_samples"] > 100
+    assert summary["drives"]["rejected_bad_crc"] == 0 and summary["drives"]["counter_gaps"] == 0
+    assert summary["can"]["frames_sent"] > 4000 and summary["can"]["frames_received"] > 4000
+    truth = [json.loads(line) for line in (emu_dir / "emulator_truth.jsonl").read_text().splitlines()]
+    assert truth[-1]["final"] and truth[-1]["captured"]
+
+
+FAULTS = {
+    "can_loss": 'kind = "can_loss"\nstart_s = 3.0\nend_s = 1000.0\nprobability = 0.3\n',
+    "can_corrupt": 'kind = "can_corrupt"\nstart_s = 3.0\nend_s = 1000.0\nprobability = 0.3\n',
+    "can_delay": 'kind = "can_delay"\nstart_s = 3.0\nend_s = 1000.0\ndelay_s = 0.06\n',
+    "drive_silent": 'kind = "drive_silent"\nstart_s = 3.0\nend_s = 1000.0\njoint = 2\n',
+    "pose_dropout": 'kind = "pose_dropout"\nstart_s = 3.0\nend_s = 1000.0\n',
+    "pose_stale": 'kind = "pose_stale"\nstart_s = 3.0\nend_s = 1000.0\n',
+    "emulator_crash": 'kind = "emulator_crash"\nstart_s = 3.0\nend_s = 1000.0\n',
+}
+
+
+@pytest.mark.parametrize("kind", sorted(FAULTS))
+def test_each_fault_ends_in_a_safe_stop_and_is_counted(tmp_path, kind):
+    summary, bridge_dir, emu_dir = rehearse(tmp_path, "\n[[faults]]\n" + FAULTS[kind])
+    _assert_safe_stop(summary, bridge_dir)
+    can, drives, zen, emu = summary["can"], summary["drives"], summary["zenoh"], summary["emulator"]
+    if kind == "can_loss":
+        assert can["injected_lost"] > 0 and 0 < drives["counter_gaps"] <= can["injected_lost"]
+        assert can["injected_lost"] - drives["counter_gaps"] <= 4  # the last lost frame of each command id
+        assert "missed" in summary["stop_reason"]
+    elif kind == "can_corrupt":
+        assert can["injected_corrupted"] > 0 and drives["rejected_bad_crc"] == can["injected_corrupted"]
+    elif kind == "can_delay":
+        assert can["injected_delayed"] > 0 and "behind" in summary["stop_reason"]
+    elif kind == "drive_silent":
+        assert "joint 2 drive silent" in summary["stop_reason"]
+    elif kind == "pose_dropout":
+        assert summary["fault"] == 2 and emu["poses_dropped"] > 0  # the FMU's own stale-vision stop
+    elif kind == "pose_stale":
+        assert summary["fault"] == 2 and zen["stale_rejected"] > 0
+        assert emu["poses_stale"] - zen["stale_rejected"] <= 1
+    elif kind == "emulator_crash":
+        assert summary["emulator_lost"] and summary["fault"] == 5
+        lines = (emu_dir / "emulator_truth.jsonl").read_text().splitlines()
+        assert len(lines) >= 25 and all(json.loads(line) for line in lines)  # what was written survived
+
+
+def test_bridge_survives_the_emulator_being_killed(tmp_path):
+    summary, bridge_dir, emu_dir = rehearse(tmp_path, kill_emulator_after_s=4.0)
+    _assert_safe_stop(summary, bridge_dir)
+    assert summary["emulator_lost"] and summary["stop_reason"].startswith("joint")
+    assert len(_series(bridge_dir)["t"]) > 100  # the time series written before the kill is all there
