@@ -37,6 +37,7 @@ class LinkCounters:
     frames_sent: int = 0
     frames_received: int = 0
     frames_rejected: int = 0  # received frames that do not decode, or that no node of ours sends
+    frames_unsent: int = 0  # not sent because the bus had failed
     injected_lost: int = 0
     injected_corrupted: int = 0
     injected_delayed: int = 0
@@ -71,6 +72,7 @@ class JointLink:
         self.rng = np.random.default_rng(seed)
         self._delayed: deque[tuple[float, can.Message]] = deque()
         self._heartbeat_counter = 0
+        self.transport_error: str | None = None  # set once the bus fails; nothing is sent after it
         self.t0 = time.monotonic()
 
     def _fault(self, now: float) -> TransmitFaults | None:
@@ -92,13 +94,32 @@ class JointLink:
                 self._delayed.append((now + fault.delay_s, msg))
                 self.counters.injected_delayed += 1
                 return
-        self.bus.send(msg)
-        self.counters.frames_sent += 1
+        self._transmit(msg)
+
+    def _transmit(self, msg: can.Message) -> None:
+        if self.transport_error is not None:
+            self.counters.frames_unsent += 1
+            return
+        try:
+            self.bus.send(msg)
+            self.counters.frames_sent += 1
+        except Exception as exc:  # any backend's failure (each python-can transport raises its own types)
+            self.transport_error = f"{type(exc).__name__}: {exc}"
+            self.counters.frames_unsent += 1
+
+    def _receive(self, timeout: float) -> can.Message | None:
+        if self.transport_error is not None:
+            time.sleep(max(timeout, 0.0))
+            return None
+        try:
+            return self.bus.recv(timeout)
+        except Exception as exc:  # as in _transmit
+            self.transport_error = f"{type(exc).__name__}: {exc}"
+            return None
 
     def flush_delayed(self, now: float) -> None:
         while self._delayed and self._delayed[0][0] <= now:
-            self.bus.send(self._delayed.popleft()[1])
-            self.counters.frames_sent += 1
+            self._transmit(self._delayed.popleft()[1])
 
     def enable(self, on: bool = True) -> None:
         now = time.monotonic()
@@ -114,8 +135,7 @@ class JointLink:
         if now - self.heartbeats.get(BRIDGE_NODE, -1.0) >= 0.1:
             self.heartbeats[BRIDGE_NODE] = now
             self._heartbeat_counter += 1
-            self.bus.send(heartbeat(BRIDGE_NODE, NMT_OPERATIONAL, self._heartbeat_counter))
-            self.counters.frames_sent += 1
+            self._transmit(heartbeat(BRIDGE_NODE, NMT_OPERATIONAL, self._heartbeat_counter))
         return time.monotonic()
 
     def last_counter(self, joint: int) -> int:
@@ -148,15 +168,22 @@ class JointLink:
         """Receive until every joint has a state newer than `since`, or the deadline passes (False)."""
         while True:
             if all(j.received_at > since for j in self.joints):
-                while (msg := self.bus.recv(0.0)) is not None:  # whatever else is queued
+                while (msg := self._receive(0.0)) is not None:  # whatever else is queued
                     self._take(msg)
                 return True
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 return False
-            msg = self.bus.recv(remaining)
+            msg = self._receive(remaining)
             if msg is not None:
                 self._take(msg)
+
+    def close(self) -> None:
+        """Shut the bus down; a bus that has already failed may fail again doing so, which changes nothing."""
+        try:
+            self.bus.shutdown()
+        except Exception:  # noqa: BLE001 - a dead transport's shutdown error is of no interest
+            pass
 
     def positions(self) -> np.ndarray:
         return np.array([j.position for j in self.joints])
@@ -166,7 +193,9 @@ class JointLink:
 
     def health(self, now: float, timeout_s: float, max_echo_lag: int) -> str | None:
         """Why the bridge must stop, or None: a drive silent for timeout_s, a drive that rejected or
-        missed command frames, a drive whose accepted commands lag ours, or an e-stop."""
+        missed command frames, a drive whose accepted commands lag ours, an e-stop, or a failed bus."""
+        if self.transport_error is not None:
+            return f"CAN transport failed ({self.transport_error})"
         for j, r in enumerate(self.joints, start=1):
             if now - r.received_at > timeout_s:
                 return f"joint {j} drive silent for {now - r.received_at:.3f} s"

@@ -55,6 +55,7 @@ class DriveSet:
         self.tripped = np.zeros(n_joints, dtype=bool)
         self.rate = np.zeros(n_joints)  # what the drives actually run (the plant's servo set points)
         self.silent = set(silent_joints)  # 1-based joints whose transmitters have failed
+        self.last_seen = -np.inf  # when the last frame of any kind arrived
         self._next_heartbeat = 0.0
         self._heartbeat_counter = 0
 
@@ -62,6 +63,7 @@ class DriveSet:
         """Take every frame waiting on the bus."""
         while (msg := self.bus.recv(0.0)) is not None:
             self.counters.frames_received += 1
+            self.last_seen = now
             fid = msg.arbitration_id
             if fid == ENABLE_ID or fid == GRIPPER_COMMAND_ID or JOINT_COMMAND_BASE < fid <= JOINT_COMMAND_BASE + self.n:
                 signals = self.receiver.accept(msg)

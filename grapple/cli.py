@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import faulthandler
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -193,6 +195,7 @@ def _transport_options(parser: argparse.ArgumentParser) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    faulthandler.register(signal.SIGUSR1)  # `kill -USR1 PID` prints every thread's stack: for a stuck rig day
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["build"]:
         return build_fmus(argv[1:])

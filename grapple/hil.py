@@ -188,7 +188,7 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
                                                 {"t": round(k * period, 3), "phase": phase, "fault": int(y["fault"][0]),
                                                  "finished": False}))
             k += 1
-            if start - max(j.received_at for j in link.joints) > EMULATOR_LOST_S:
+            if link.transport_error or start - max(j.received_at for j in link.joints) > EMULATOR_LOST_S:
                 emulator_lost = True
                 stop_reason = stop_reason or "emulator lost"
             done = (phase == HOLD and truth.get("captured")) or (phase == SAFE_STOP and not np.any(y["qd_cmd"]))
@@ -205,11 +205,11 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
         series.close()
     wall = time.monotonic() - wall0
     timing.transport = list(inbox.transport_delays)
+    link.enable(False)  # the last frame, before the emulator is told: it is counted like every other
     for _ in range(3):
         status_pub.put(zt.encode_status("controller", 0, "finished", {"finished": True}))
         time.sleep(0.05)
     truth = _final_truth(inbox, timeout_s=0.0 if emulator_lost else 2.0)
-    link.enable(False)
     summary = {
         "scenario": scenario.name, "plant": scenario.plant, "robot": scenario.robot, "mode": scenario.mode,
         "limiter": scenario.controller["limiter"], "seed": scenario.seed, "fmi_version": scenario.fmi_version,
@@ -231,7 +231,7 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
     inbox.close()
     status_pub.undeclare()
     session.close()
-    bus.shutdown()
+    link.close()
     fmu.close()
     return summary
 

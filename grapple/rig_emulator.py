@@ -26,6 +26,7 @@ from grapple.scenario import Scenario
 from plants import make_plant
 
 TRUTH_PERIOD_S = 0.1
+BRIDGE_LOST_S = 3.0  # no command frame for this long after the start: the bridge is gone, the run ends
 TRUTH_FILE = "emulator_truth.jsonl"
 
 
@@ -79,7 +80,8 @@ def run_emulator(scenario: Scenario, can: BusConfig, zenoh_config, out_dir: Path
     crash = _faults(scenario, "emulator_crash")
     dropouts, stale = _faults(scenario, "pose_dropout"), _faults(scenario, "pose_stale")
     truth_file = open(out_dir / TRUTH_FILE, "w")
-    counts = {"ticks": 0, "overruns": 0, "poses_published": 0, "poses_dropped": 0, "poses_stale": 0}
+    counts = {"ticks": 0, "overruns": 0, "poses_published": 0, "poses_dropped": 0, "poses_stale": 0,
+              "bridge_lost": False}
     seen_vision = seen_global = 0
     started = None
     wall0 = time.monotonic()
@@ -158,6 +160,10 @@ def run_emulator(scenario: Scenario, can: BusConfig, zenoh_config, out_dir: Path
             counts["ticks"] += 1
             if finished["bridge"] or plant.time >= scenario.duration_s + hil["settle_s"]:
                 break
+            if started is not None and now - max(drives.last_seen, started) > BRIDGE_LOST_S:
+                log("rig emulator: the bridge has gone quiet; the drives hold and the run ends")
+                counts["bridge_lost"] = True
+                break
             next_tick += tick
             delay = next_tick - time.monotonic()
             if delay > 0:
@@ -165,6 +171,8 @@ def run_emulator(scenario: Scenario, can: BusConfig, zenoh_config, out_dir: Path
             elif delay < -tick:
                 counts["overruns"] += 1
                 next_tick = time.monotonic()
+        time.sleep(0.05)
+        drives.poll(time.monotonic())  # the bridge's last frames, so the counts are complete
         final = truth_record(final=True)
         truth_file.write(json.dumps(final) + "\n")
         for _ in range(3):  # the bridge may be waiting for it; repeat in case one is missed

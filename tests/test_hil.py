@@ -141,5 +141,5 @@ def test_each_fault_ends_in_a_safe_stop_and_is_counted(tmp_path, kind):
 def test_bridge_survives_the_emulator_being_killed(tmp_path):
     summary, bridge_dir, emu_dir = rehearse(tmp_path, kill_emulator_after_s=4.0)
     _assert_safe_stop(summary, bridge_dir)
-    assert summary["emulator_lost"] and summary["stop_reason"].startswith("joint")
+    assert summary["emulator_lost"] and ("transport failed" in summary["stop_reason"] or "silent" in summary["stop_reason"])
     assert len(_series(bridge_dir)["t"]) > 100  # the time series written before the kill is all there
