@@ -56,6 +56,7 @@ class JointReading:
     estopped: bool = False
     counter_echo: int = 0
     command_errors: int = 0
+    sent_counter: int = 0  # our command counter for this joint when the state arrived
 
 
 class JointLink:
@@ -151,10 +152,11 @@ class JointLink:
         name, signals = decoded
         fid, now = msg.arbitration_id, time.monotonic()
         if JOINT_STATE_BASE < fid <= JOINT_STATE_BASE + self.n:
-            self.joints[fid - JOINT_STATE_BASE - 1] = JointReading(
+            j = fid - JOINT_STATE_BASE - 1
+            self.joints[j] = JointReading(
                 signals["Position"], signals["Velocity"], now, bool(signals["Enabled"]),
                 bool(signals["WatchdogTripped"]), bool(signals["EStopped"]), int(signals["CounterEcho"]),
-                int(signals["CommandErrors"]))
+                int(signals["CommandErrors"]), self.last_counter(j))
             return True
         if fid == GRIPPER_STATE_ID:
             self.gripper_closed = float(signals["ClosedFraction"])
@@ -199,11 +201,12 @@ class JointLink:
         for j, r in enumerate(self.joints, start=1):
             if now - r.received_at > timeout_s:
                 return f"joint {j} drive silent for {now - r.received_at:.3f} s"
+        for j, r in enumerate(self.joints, start=1):
             if r.command_errors:
                 return f"drives rejected or missed {r.command_errors} command frames"
             if r.estopped:
                 return f"joint {j} e-stopped"
-            lag = (self.last_counter(j - 1) - r.counter_echo) & 0xF
+            lag = (r.sent_counter - r.counter_echo) & 0xF  # against what we had sent when this state arrived
             if lag > max_echo_lag:
                 return f"joint {j} drive is {lag} command frames behind"
         return None

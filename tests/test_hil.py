@@ -102,7 +102,8 @@ def test_rehearsal_captures_the_moving_target_without_contact(tmp_path):
 
 
 FAULTS = {
-    "can_loss": 'kind = "can_loss"\nstart_s = 3.0\nend_s = 1000.0\nprobability = 0.3\n',
+    # a finite window, so every lost frame is followed by good ones that reveal it as a counter gap
+    "can_loss": 'kind = "can_loss"\nstart_s = 3.0\nend_s = 3.5\nprobability = 0.2\n',
     "can_corrupt": 'kind = "can_corrupt"\nstart_s = 3.0\nend_s = 1000.0\nprobability = 0.3\n',
     "can_delay": 'kind = "can_delay"\nstart_s = 3.0\nend_s = 1000.0\ndelay_s = 0.06\n',
     "drive_silent": 'kind = "drive_silent"\nstart_s = 3.0\nend_s = 1000.0\njoint = 2\n',
@@ -118,8 +119,8 @@ def test_each_fault_ends_in_a_safe_stop_and_is_counted(tmp_path, kind):
     _assert_safe_stop(summary, bridge_dir)
     can, drives, zen, emu = summary["can"], summary["drives"], summary["zenoh"], summary["emulator"]
     if kind == "can_loss":
-        assert can["injected_lost"] > 0 and 0 < drives["counter_gaps"] <= can["injected_lost"]
-        assert can["injected_lost"] - drives["counter_gaps"] <= 4  # the last lost frame of each command id
+        # every lost frame is seen as a gap (unless 7 in a row, 0.2**7 per frame: a stale counter instead)
+        assert can["injected_lost"] > 0 and drives["counter_gaps"] == can["injected_lost"]
         assert "missed" in summary["stop_reason"]
     elif kind == "can_corrupt":
         assert can["injected_corrupted"] > 0 and drives["rejected_bad_crc"] == can["injected_corrupted"]

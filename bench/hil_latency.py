@@ -1,0 +1,170 @@
+"""HIL loop timing: a 2-minute rehearsal at 100 Hz beside the bare loopback transports.
+
+The rig emulator and the HIL bridge run as two processes (the default loopback transports); the EE
+holds at the tracking point of the moving target for the whole rehearsal. In the same run, a bare
+ping-pong across two processes measures each transport alone (Zenoh: a pose message; CAN over
+python-can-remote: a command frame), so the bridge's own share shows as a ratio.
+
+    python bench/hil_latency.py [--seconds 120]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from rich.console import Console  # noqa: E402
+from rich.table import Table  # noqa: E402
+
+from bus_adapters import zenoh_topics as zt  # noqa: E402
+from bus_adapters.can_protocol import CommandSigner  # noqa: E402
+from bus_adapters.can_transport import BusConfig, LoopbackCanServer, open_bus  # noqa: E402
+
+GOAL_P99_MS = 2.0
+
+
+def _ports(n: int) -> list[int]:
+    socks = [socket.socket() for _ in range(n)]
+    for s in socks:
+        s.bind(("127.0.0.1", 0))
+    ports = [s.getsockname()[1] for s in socks]
+    for s in socks:
+        s.close()
+    return ports
+
+
+ECHO = """
+import sys, time, can, zenoh
+sys.path.insert(0, {root!r})
+from bus_adapters import zenoh_topics as zt
+session = zt.open_session(zt.loopback_config({echo_port}, ({main_port},)))
+pong = session.declare_publisher("grapple_bench/pong")
+session.declare_subscriber("grapple_bench/ping", lambda s: pong.put(s.payload.to_bytes()))
+bus = can.Bus(interface="remote", channel="ws://127.0.0.1:{can_port}/")
+deadline = time.monotonic() + {seconds}
+while time.monotonic() < deadline:
+    msg = bus.recv(0.5)
+    if msg is not None:
+        bus.send(can.Message(arbitration_id=msg.arbitration_id + 0x80, data=msg.data, is_extended_id=False))
+bus.shutdown()
+session.close()
+"""
+
+
+def bare_transports(n: int = 500) -> dict[str, np.ndarray]:
+    """One-way latencies (half the round trip) of each transport alone, across two processes."""
+    main_port, echo_port, can_port = _ports(3)
+    server = LoopbackCanServer("grapple_bench", can_port)
+    local = open_bus(BusConfig("virtual", "grapple_bench"))
+    session = zt.open_session(zt.loopback_config(main_port, (echo_port,)))
+    child = subprocess.Popen([sys.executable, "-c", ECHO.format(root=str(ROOT), echo_port=echo_port, main_port=main_port,
+                                                                can_port=can_port, seconds=60)])
+    import threading
+
+    arrived = threading.Event()
+    session.declare_subscriber("grapple_bench/pong", lambda s: arrived.set())
+    ping = session.declare_publisher("grapple_bench/ping")
+    payload = zt.encode_pose(time.time(), zt.CAMERA_FRAME, [0.1, 0.2, 0.3], [0, 0, 0, 1])
+    zenoh_rtt, can_rtt = [], []
+    try:
+        deadline = time.monotonic() + 20
+        while not arrived.is_set() and time.monotonic() < deadline:  # wait for the echo to be there
+            ping.put(payload)
+            arrived.wait(0.2)
+        signer = CommandSigner()
+        while local.recv(0.0) is not None:
+            pass
+        reply = None
+        while reply is None and time.monotonic() < deadline:
+            local.send(signer.joint_command(1, 0.1))
+            reply = local.recv(0.5)
+        for _ in range(n):
+            arrived.clear()
+            t0 = time.perf_counter()
+            ping.put(payload)
+            if arrived.wait(1.0):
+                zenoh_rtt.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            local.send(signer.joint_command(1, 0.1))
+            if local.recv(1.0) is not None:
+                can_rtt.append(time.perf_counter() - t0)
+            time.sleep(0.005)
+    finally:
+        os.kill(child.pid, signal.SIGTERM)
+        child.wait()
+        session.close()
+        local.shutdown()
+        server.close()
+    return {"zenoh": np.array(zenoh_rtt) / 2, "can": np.array(can_rtt) / 2}
+
+
+def rehearsal(seconds: float) -> dict:
+    tmp = Path(tempfile.mkdtemp(prefix="grapple_hil_bench_"))
+    can_port, emu_port, bridge_port = _ports(3)
+    text = (ROOT / "hil_scenarios" / "paper_exp4_moving_target.toml").read_text()
+    text = text.replace("duration_s = 90.0", f"duration_s = {seconds}")
+    text = text.replace('limiter = "table1"', 'limiter = "table1"\nparameters = { track_settle_time = 100000.0 }')
+    text += f"\n[hil]\ncan_remote_port = {can_port}\nzenoh_emulator_port = {emu_port}\nzenoh_bridge_port = {bridge_port}\n"
+    scenario = tmp / "scenario.toml"
+    scenario.write_text(text)
+    cli = [sys.executable, "-m", "grapple.cli"]
+    emulator = subprocess.Popen(cli + ["rig-emulator", str(scenario), "--out", str(tmp / "emulator")], cwd=ROOT,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        subprocess.run(cli + ["hil", str(scenario), "--out", str(tmp / "bridge")], cwd=ROOT, timeout=seconds + 120,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        emulator.wait(timeout=30)
+    finally:
+        if emulator.poll() is None:
+            os.kill(emulator.pid, signal.SIGKILL)
+    return json.loads((tmp / "bridge" / "summary.json").read_text())
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seconds", type=float, default=120.0)
+    args = parser.parse_args(argv)
+    console = Console(width=140)
+    console.print(f"rehearsal: {args.seconds:.0f} s at 100 Hz (two processes) ...")
+    summary = rehearsal(args.seconds)
+    console.print("bare transports: ping-pong across two processes ...")
+    bare = bare_transports()
+    t = summary["timing"]
+    zen_p50, zen_p99 = (float(np.percentile(bare["zenoh"], q)) * 1e3 for q in (50, 99))
+    can_p50, can_p99 = (float(np.percentile(bare["can"], q)) * 1e3 for q in (50, 99))
+    lost = summary["drives"].get("counter_gaps", 0) + summary["drives"].get("rejected_bad_crc", 0)
+    table = Table(title=f"HIL loop, {t['cycles']} cycles of {t['period_ms']:g} ms")
+    for col in ("figure", "bridge rehearsal", "bare transport", "ratio", "goal"):
+        table.add_column(col, justify="right")
+    table.add_row("pose-to-command latency, median (ms)", f"{t['pose_to_command_latency_p50_ms']:.3f}",
+                  f"{zen_p50:.3f} (Zenoh one-way)", f"{t['pose_to_command_latency_p50_ms'] / zen_p50:.1f}", "")
+    table.add_row("pose-to-command latency, p99 (ms)", f"{t['pose_to_command_latency_p99_ms']:.3f}",
+                  f"{zen_p99:.3f} (Zenoh one-way)", f"{t['pose_to_command_latency_p99_ms'] / zen_p99:.1f}",
+                  f"<= {GOAL_P99_MS}")
+    table.add_row("  of it, pose arrival to command (p99, ms)", f"{t['pose_arrival_to_command_p99_ms']:.3f}", "", "", "")
+    table.add_row("command frame, one-way (p50 / p99, ms)", "", f"{can_p50:.3f} / {can_p99:.3f} (CAN remote)", "", "")
+    table.add_row("control-period jitter, p99 (ms)", f"{t['period_jitter_p99_ms']:.3f}", "", "", "")
+    table.add_row("deadline misses", str(t["deadline_misses"]), "", "", "0")
+    table.add_row("command frames lost or rejected", str(lost), "", "", "0")
+    table.add_row("frames sent / received by the bridge", f"{summary['can']['frames_sent']} / {summary['can']['frames_received']}",
+                  "", "", "")
+    console.print(table)
+    ok = t["pose_to_command_latency_p99_ms"] <= GOAL_P99_MS and t["deadline_misses"] == 0 and lost == 0
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
