@@ -168,3 +168,34 @@ def overview_figure(record: RunRecord, path: Path) -> Path:
 def write_figures(record: RunRecord, out_dir: Path) -> list[Path]:
     return [path_figure(record, out_dir / "path_xy.png"), attitude_figure(record, out_dir / "attitudes.png"),
             overview_figure(record, out_dir / "overview.png")]
+
+
+def hil_figure(series: dict[str, np.ndarray], summary: dict, path: Path) -> Path:
+    """A HIL rehearsal from the bridge's side: phase, commanded joint rates, and the time each cycle
+    took from the rig's tick to the last command frame."""
+    t, phase = series["t"], series["phase"].astype(int)
+    n = sum(1 for k in series if k.startswith("qd_cmd"))
+    fig, axes = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
+    for ax in axes:
+        _phase_background(ax, t, phase)
+        ax.grid(alpha=0.3)
+    axes[0].step(t, phase, where="post", color="k")
+    axes[0].set_yticks(range(len(PHASES)), PHASES, fontsize=7)
+    _phase_legend(axes[0], phase)
+    for i in range(n):
+        axes[1].plot(t, series[f"qd_cmd{i + 1}"], label=f"qd_cmd{i + 1}")
+    axes[1].set_ylabel("rad/s")
+    axes[1].legend(fontsize=7, ncol=n)
+    axes[2].plot(t, series["compute_ms"], lw=0.6)
+    axes[2].axhline(summary["timing"]["period_ms"], color="tab:red", ls="--", lw=0.8, label="period")
+    axes[2].set_ylabel("tick to commands sent (ms)")
+    axes[2].set_xlabel("t (s)")
+    axes[2].legend(fontsize=7)
+    timing = summary["timing"]
+    fig.suptitle(f"HIL {summary['scenario']}: latency p50/p99 {timing['pose_to_command_latency_p50_ms']:.2f}/"
+                 f"{timing['pose_to_command_latency_p99_ms']:.2f} ms, jitter p99 {timing['period_jitter_p99_ms']:.2f} ms, "
+                 f"stop: {summary['stop_reason'] or 'none'}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

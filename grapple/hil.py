@@ -13,6 +13,7 @@ row, so a crash loses nothing already written.
 from __future__ import annotations
 
 import csv
+import gc
 import json
 import time
 from dataclasses import dataclass, field
@@ -128,6 +129,8 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
         if not link.wait_for_states(-np.inf, time.monotonic() + hil["startup_timeout_s"]):
             raise ConnectionError("no joint states from the rig within the startup timeout")
         link.enable(True)
+        gc.collect()
+        gc.disable()  # no collector pauses inside the loop (it makes no reference cycles); back on after it
         last_start = time.monotonic()
         seen_seq = 0
         qd_prev = link.velocities()
@@ -202,6 +205,7 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
                 time.sleep(delay)  # no rig clock this cycle: keep our own period
         sim_time = k * period
     finally:
+        gc.enable()
         series.close()
     wall = time.monotonic() - wall0
     timing.transport = list(inbox.transport_delays)
@@ -227,6 +231,7 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
     }
     summary["expectations"] = check_expectations(scenario.expect, summary)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    _write_figure(summary, out_dir)
     _write_report(summary, out_dir)
     inbox.close()
     status_pub.undeclare()
@@ -246,6 +251,16 @@ def _final_truth(inbox: PoseInbox, timeout_s: float) -> dict:
         time.sleep(0.02)
 
 
+def _write_figure(summary: dict, out_dir: Path) -> None:
+    from grapple.figures import hil_figure
+
+    with open(out_dir / "timeseries.csv") as f:
+        rows = list(csv.reader(f))
+    if len(rows) > 2:
+        data = np.array(rows[1:], dtype=float)
+        hil_figure({name: data[:, i] for i, name in enumerate(rows[0])}, summary, out_dir / "hil_timing.png")
+
+
 def _write_report(s: dict, out_dir: Path) -> None:
     t = s["timing"]
     lines = [f"# HIL rehearsal `{s['scenario']}`", "",
@@ -261,4 +276,5 @@ def _write_report(s: dict, out_dir: Path) -> None:
         lines += ["", "| expectation | expected | found | ok |", "|---|---|---|---|"]
         lines += [f"| {k} | {e['expected']} | {e['found']} | {'yes' if e['ok'] else '**no**'} |"
                   for k, e in s["expectations"].items()]
+    lines += ["", "![loop](hil_timing.png)"]
     (out_dir / "report.md").write_text("\n".join(lines) + "\n")

@@ -11,6 +11,7 @@ bridge says it has finished, or on SIGINT/SIGTERM, cleanly in each case.
 from __future__ import annotations
 
 import dataclasses
+import gc
 import json
 import os
 import signal
@@ -101,6 +102,8 @@ def run_emulator(scenario: Scenario, can: BusConfig, zenoh_config, out_dir: Path
                 "drives": drives.counters.as_dict(), "camera": dataclasses.asdict(plant.sensors.counters), **counts}
 
     truth_time = {"capture": None}
+    gc.collect()
+    gc.disable()  # no collector pauses in the paced loop; back on after it
     try:
         while not stop.requested:
             now = time.monotonic()
@@ -124,6 +127,9 @@ def run_emulator(scenario: Scenario, can: BusConfig, zenoh_config, out_dir: Path
                     truth_time["capture"] = round(plant.time, 6)
             readings = plant.readings()
             truth = plant.truth()
+            # the joint states first: CAN through the loopback server is the slower path, so they travel
+            # while the Zenoh samples are published
+            drives.publish(now, truth.q, truth.qd, truth.gripper_closed)
             stamp = time.time()
             if readings.global_seq != seen_global:
                 seen_global = readings.global_seq
@@ -147,10 +153,9 @@ def run_emulator(scenario: Scenario, can: BusConfig, zenoh_config, out_dir: Path
                     else:
                         pubs["empty_frame"].put(zt.encode_header(frame_stamp, zt.CAMERA_FRAME))
                     counts["poses_published"] += 1
-            # the gyro sample closes the tick on Zenoh and the joint states on CAN: the bridge's cycle
-            # waits for both, so the camera samples published before them are there when it runs
+            # the gyro sample closes the tick on Zenoh: the bridge's cycle waits for it and for the joint
+            # states, so the camera samples published before it are there when the cycle runs
             pubs["imu"].put(zt.encode_imu(stamp, readings.base_quat, readings.base_omega))
-            drives.publish(now, truth.q, truth.qd, truth.gripper_closed)
             if plant.time >= next_truth:
                 next_truth += TRUTH_PERIOD_S
                 record = truth_record()
@@ -182,6 +187,7 @@ def run_emulator(scenario: Scenario, can: BusConfig, zenoh_config, out_dir: Path
             f"contact steps {plant.contact_count}")
         return final
     finally:
+        gc.enable()
         truth_file.close()
         status_sub.undeclare()
         for pub in pubs.values():
