@@ -137,12 +137,20 @@ def cmd_validate(args: argparse.Namespace) -> int:
     return code
 
 
+def _zenoh_config(args: argparse.Namespace, listen_port: int, peer_port: int):
+    """--zenoh-config FILE, else --zenoh-router ENDPOINT (client mode), else loopback peer mode."""
+    from bus_adapters import zenoh_topics as zt
+
+    if args.zenoh_router:
+        return zt.router_config(args.zenoh_router, listen_port)
+    return zt.load_config(args.zenoh_config, zt.loopback_config(listen_port, (peer_port,)))
+
+
 def _hil_scenario(name: str) -> Scenario:
     return load_scenario(resolve_scenario(name))
 
 
 def cmd_rig_emulator(args: argparse.Namespace) -> int:
-    from bus_adapters import zenoh_topics as zt
     from bus_adapters.can_transport import emulator_bus_config
     from grapple.rig_emulator import run_emulator
 
@@ -152,8 +160,7 @@ def cmd_rig_emulator(args: argparse.Namespace) -> int:
         console.print(f"[red]scenario rejected:[/] {exc}")
         return 2
     hil = scenario.hil
-    zenoh_config = zt.load_config(args.zenoh_config, zt.loopback_config(hil["zenoh_emulator_port"],
-                                                                        (hil["zenoh_bridge_port"],)))
+    zenoh_config = _zenoh_config(args, hil["zenoh_emulator_port"], hil["zenoh_bridge_port"])
     out = args.out or ROOT / "runs" / f"{scenario.name}_emulator"
     run_emulator(scenario, emulator_bus_config(args.can_interface, args.can_channel), zenoh_config, out,
                  serve_can=args.can_interface is None, log=console.print)
@@ -161,7 +168,6 @@ def cmd_rig_emulator(args: argparse.Namespace) -> int:
 
 
 def cmd_hil(args: argparse.Namespace) -> int:
-    from bus_adapters import zenoh_topics as zt
     from bus_adapters.can_transport import bridge_bus_config
     from grapple.hil import run_bridge
 
@@ -171,8 +177,7 @@ def cmd_hil(args: argparse.Namespace) -> int:
         console.print(f"[red]scenario rejected:[/] {exc}")
         return 2
     hil = scenario.hil
-    zenoh_config = zt.load_config(args.zenoh_config, zt.loopback_config(hil["zenoh_bridge_port"],
-                                                                        (hil["zenoh_emulator_port"],)))
+    zenoh_config = _zenoh_config(args, hil["zenoh_bridge_port"], hil["zenoh_emulator_port"])
     out = args.out or ROOT / "runs" / f"{scenario.name}_hil"
     fmu = ensure_fmu(scenario.robot, scenario.fmi_version)
     summary = run_bridge(scenario, fmu, bridge_bus_config(args.can_interface, args.can_channel, hil["can_remote_port"]),
@@ -191,6 +196,7 @@ def _transport_options(parser: argparse.ArgumentParser) -> None:
                         "default: the cross-process loopback transport")
     parser.add_argument("--can-channel", help="python-can channel (vcan0, ws://127.0.0.1:54701/, ...)")
     parser.add_argument("--zenoh-config", type=Path, help="Zenoh config file (JSON5); default: loopback peer mode")
+    parser.add_argument("--zenoh-router", help="connect as a client to this Zenoh router (e.g. tcp/127.0.0.1:7447)")
     parser.add_argument("--out", type=Path, help="run folder")
 
 

@@ -12,8 +12,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from grapple.fmu import PlannerFmu
 from grapple.records import Recorder, RunRecord
 from grapple.scenario import Scenario, ScenarioError
@@ -98,7 +96,7 @@ class CoSimulation:
             if progress is not None and t >= next_report:
                 progress(Progress(t, sc.duration_s, phase))
                 next_report += 1.0
-            finished = (plant.captured and phase >= HOLD) or (phase == SAFE_STOP and not np.any(values_out["qd_cmd"]))
+            finished = phase >= HOLD and (plant.captured or (phase == SAFE_STOP and not values_out["qd_cmd"].any()))
             if finished and t_done is None:
                 t_done = t
             if t_done is not None and t - t_done >= settle:

@@ -193,7 +193,7 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
             k += 1
             if link.transport_error or start - max(j.received_at for j in link.joints) > EMULATOR_LOST_S:
                 emulator_lost = True
-                stop_reason = stop_reason or "emulator lost"
+                stop_reason = stop_reason or link.health(start, hil["drive_timeout_s"], hil["max_echo_lag"]) or "emulator lost"
             done = (phase == HOLD and truth.get("captured")) or (phase == SAFE_STOP and not np.any(y["qd_cmd"]))
             if done and t_done is None:
                 t_done = k * period
