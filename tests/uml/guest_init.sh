@@ -4,8 +4,8 @@
 # loaded by load_modules.py with finit_module(2). The kernel passes GRAPPLE_* boot parameters as environment.
 mount -t proc proc /proc
 mount -t sysfs sysfs /sys
-mount -t tmpfs tmpfs /tmp
-export HOME=/tmp TMPDIR=/tmp PATH=/usr/sbin:/usr/bin:/sbin:/bin PYTHONDONTWRITEBYTECODE=1
+mount -t tmpfs tmpfs /run  # scratch space; not /tmp, where the repository may live
+export HOME=/run TMPDIR=/run PATH=/usr/sbin:/usr/bin:/sbin:/bin PYTHONDONTWRITEBYTECODE=1
 echo "GRAPPLE_GUEST_BOOTED kernel $(uname -r)"
 "$GRAPPLE_PYTHON" "$GRAPPLE_ROOT/tests/uml/load_modules.py" "/usr/lib/uml/modules/$(uname -r)" can can-raw can-dev vcan
 ip link set lo up
