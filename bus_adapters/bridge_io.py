@@ -258,7 +258,6 @@ class PoseInbox:
         self._lock = threading.Lock()
         self._changed = threading.Condition(self._lock)
         self._parts: dict[float, dict] = {}  # camera frames being assembled, by stamp
-        self.frames_completed = 0
         self.imu_arrived = -float("inf")
         self.transport_delays: list[float] = []  # publisher stamp to arrival of each marker pose (s)
         self.vision: VisionSample | None = None
@@ -339,7 +338,6 @@ class PoseInbox:
                                        pose[3] if pose else np.array([0.0, 0, 0, 1]), twist[2] if twist else zeros,
                                        twist[3] if twist else zeros, twist is not None, parts["arrived"])
             self.vision_seq += 1
-            self.frames_completed += 1
 
     def wait_for_tick(self, since: float, timeout_s: float = FRAME_GRACE_S) -> bool:
         """Wait (briefly) for the rig's tick on Zenoh: a gyro sample newer than `since`, the last message

@@ -17,7 +17,7 @@ import cantools
 from bus_adapters.dbc import DBC_PATH, ENABLE_ID, GRIPPER_COMMAND_ID, GRIPPER_STATE_ID, HEARTBEAT_BASE, JOINT_COMMAND_BASE, JOINT_STATE_BASE
 
 ENABLE, DISABLE, ESTOP = 1, 0, 2
-NMT_OPERATIONAL, NMT_STOPPED = 5, 4
+NMT_OPERATIONAL = 5
 MAX_COUNTER_STEP = 7  # a counter may skip lost frames, but not by half its range or more
 
 

@@ -51,7 +51,6 @@ class DriveSet:
         self.enabled = False
         self.estopped = False
         self.close_gripper = False
-        self.gripper_last_valid = -np.inf
         self.tripped = np.zeros(n_joints, dtype=bool)
         self.rate = np.zeros(n_joints)  # what the drives actually run (the plant's servo set points)
         self.silent = set(silent_joints)  # 1-based joints whose transmitters have failed
@@ -75,7 +74,6 @@ class DriveSet:
                     self.enabled = command == ENABLE and not self.estopped
                 elif fid == GRIPPER_COMMAND_ID:
                     self.close_gripper = self.close_gripper or bool(signals["Close"])
-                    self.gripper_last_valid = now
                 else:
                     j = fid - JOINT_COMMAND_BASE - 1
                     self.target[j] = signals["VelocityCmd"] if signals["Enable"] else 0.0

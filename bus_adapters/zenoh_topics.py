@@ -27,7 +27,6 @@ import zenoh
 from rosbags.typesys import Stores, get_typestore
 
 DEFAULT_PREFIX = "grapple"
-EMULATOR_PORT, BRIDGE_PORT = 7447, 7448
 CAMERA_FRAME, BASE_FRAME = "hand_eye_camera", "base_link"
 
 

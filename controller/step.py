@@ -72,10 +72,6 @@ class StepFunction:
     x0: np.ndarray
 
 
-def _any(flags: ca.SX) -> ca.SX:
-    return reduce(ca.logic_or, [flags[i] for i in range(flags.shape[0])], ca.SX(0))
-
-
 def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str = "grapple_step") -> StepFunction:
     """Assemble the full planner step as a CasADi Function of (x, u, p, t, h)."""
     n = robot.n

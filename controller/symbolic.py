@@ -53,12 +53,6 @@ def is_finite(x: ca.SX) -> ca.SX:
     return ca.fabs(x) <= 1e300
 
 
-def quat_multiply(a: ca.SX, b: ca.SX) -> ca.SX:
-    """Hamilton product a * b, both (x, y, z, w)."""
-    av, aw, bv, bw = a[:3], a[3], b[:3], b[3]
-    return ca.vertcat(aw * bv + bw * av + ca.cross(av, bv), aw * bw - ca.dot(av, bv))
-
-
 def quat_normalize(q: ca.SX) -> ca.SX:
     """Unit quaternion; a zero quaternion becomes the identity."""
     n = ca.norm_2(q)
@@ -76,14 +70,6 @@ def quat_to_matrix(q: ca.SX) -> ca.SX:
 def quat_from_two_vectors(a: ca.SX, b: ca.SX) -> ca.SX:
     """Shortest rotation taking unit vector a to unit vector b (undefined only when b = -a)."""
     return quat_normalize(ca.vertcat(ca.cross(a, b), 1 + ca.dot(a, b)))
-
-
-def quat_error_vector(q: ca.SX) -> ca.SX:
-    """Rotation vector of q (axis times angle), taking the short way round."""
-    v = q[:3] * ca.sign(q[3] + 1e-300)
-    s = norm(v)
-    angle = 2 * ca.atan2(s, ca.fabs(q[3]))
-    return v * (angle / s)
 
 
 def rotation_about(omega: ca.SX, dt) -> ca.SX:

@@ -42,8 +42,6 @@ class Truth:
     """Ground truth at the plant's current time. Frame states are computed on first use: a step
     usually needs only a few of them, and each costs a physics-engine query."""
 
-    FRAMES = ("base", "ee", "camera", "interface", "target")
-
     def __init__(self, time: float, q: np.ndarray, qd: np.ndarray, captured: bool, gripper_closed: float,
                  frame: Callable[[str], BodyState]):
         self.time, self.q, self.qd = time, q, qd

@@ -134,10 +134,6 @@ class Scene:
         for name, value in joint_positions.items():
             pb.resetJointState(body.uid, body.joints[name], value, 0.0, physicsClientId=c)
 
-    def joint_states(self, body: Body, names) -> tuple[np.ndarray, np.ndarray]:
-        states = pb.getJointStates(body.uid, [body.joints[n] for n in names], physicsClientId=self.client)
-        return np.array([s[0] for s in states]), np.array([s[1] for s in states])
-
     def frame(self, body: Body, link_name: str) -> BodyState:
         """The URDF frame of a link: its pose and the velocity of its origin."""
         link = body.links[link_name]

@@ -127,7 +127,7 @@ def robot_urdf(name: str, spec: dict) -> str:
         parts.append(_joint(j["name"], "revolute", parent, link, origin, axis=j["axis"], limit=limit))
         parent, origin = link, (j["length"], 0, 0)
     ee = spec["end_effector"]
-    palm_x, palm_y, palm_z = ee["palm_size"]
+    palm_x, _, palm_z = ee["palm_size"]
     ee_body = _inertial(ee["mass"], (-palm_x / 2, 0, 0), _box_inertia(ee["mass"], ee["palm_size"]))
     ee_body += _solid(_box(ee["palm_size"]), (-palm_x / 2, 0, 0))
     # V-groove: two plates meeting at the ee origin, opening toward +x
