@@ -31,9 +31,9 @@ def _free_ports(n: int) -> list[int]:
     return ports
 
 
-def _scenario(tmp_path: Path, faults: str = "") -> Path:
+def _scenario(tmp_path: Path, faults: str = "", source: Path = SCENARIO) -> Path:
     can_port, emu_port, bridge_port = _free_ports(3)
-    text = SCENARIO.read_text() + (
+    text = source.read_text() + (
         f"\n[hil]\ncan_remote_port = {can_port}\nzenoh_emulator_port = {emu_port}\nzenoh_bridge_port = {bridge_port}\n"
         f"settle_s = 1.0\n") + faults
     path = tmp_path / "scenario.toml"
@@ -41,9 +41,10 @@ def _scenario(tmp_path: Path, faults: str = "") -> Path:
     return path
 
 
-def rehearse(tmp_path: Path, faults: str = "", kill_emulator_after_s: float | None = None) -> tuple[dict, Path, Path]:
+def rehearse(tmp_path: Path, faults: str = "", kill_emulator_after_s: float | None = None,
+             source: Path = SCENARIO) -> tuple[dict, Path, Path]:
     """Run emulator and bridge as two processes; both must end by themselves. Returns the bridge's summary."""
-    scenario = _scenario(tmp_path, faults)
+    scenario = _scenario(tmp_path, faults, source)
     emu_dir, bridge_dir = tmp_path / "emulator", tmp_path / "bridge"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     cli = [sys.executable, "-m", "grapple.cli"]
@@ -99,6 +100,13 @@ def test_rehearsal_captures_the_moving_target_without_contact(tmp_path):
     assert summary["can"]["frames_sent"] > 4000 and summary["can"]["frames_received"] > 4000
     truth = [json.loads(line) for line in (emu_dir / "emulator_truth.jsonl").read_text().splitlines()]
     assert truth[-1]["final"] and truth[-1]["captured"]
+
+
+def test_rehearsal_of_the_space_robot_captures_the_tumbling_target(tmp_path):
+    """The emulator serves any plant: the 6-DOF free-floating robot over the same six joint nodes."""
+    summary, _, _ = rehearse(tmp_path, source=ROOT / "hil_scenarios" / "space_tumbling_target.toml")
+    assert summary["captured"] and not summary["contact_before_capture"] and not summary["safe_stop"], summary
+    assert summary["drives"]["accepted"] > 6 * 1000
 
 
 FAULTS = {
