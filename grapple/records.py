@@ -73,9 +73,10 @@ class Recorder:
     def step(self, t: float, readings: Readings, out: dict[str, np.ndarray]) -> None:
         """Called at every communication step: a tuple append; the analysis waits for finish()."""
         truth = self.plant.truth()
+        # scalars and whole arrays, no unpacking: the plant's arrays are new every step, the FMU's are reused
         self.steps.append((t, out["phase"][0], out["fault"][0], out["safe_stop"][0], readings.vision_valid,
-                           truth.captured, out["offset"][0], out["close_gripper"][0], *truth.q, *truth.qd,
-                           *out["qd_cmd"]))
+                           truth.captured, out["offset"][0], out["close_gripper"][0], truth.q, truth.qd,
+                           out["qd_cmd"].copy()))
         if self.k % self.every == 0:
             self._row(t, truth, readings, out, int(out["phase"][0]))
         self.k += 1
@@ -131,7 +132,7 @@ class Recorder:
     def _step_statistics(self) -> dict:
         """Maxima, first times and phase sequence over every communication step."""
         n = self.n
-        a = np.array(self.steps, dtype=float)
+        a = np.array([(*row[:8], *row[8], *row[9], *row[10]) for row in self.steps], dtype=float)
         t, phase, fault, safe_stop, vision, captured, offset = (a[:, i] for i in range(7))
         q, qd = a[:, 8:8 + n], a[:, 8 + n:8 + 2 * n]
         phase = phase.astype(int)
