@@ -266,6 +266,7 @@ class PoseInbox:
         self.global_pose: tuple[float, np.ndarray, np.ndarray] | None = None
         self.global_seq = 0
         self.status: dict = {}
+        self.truth_history: list[dict] = []  # every truth record the rig published (10 Hz), for the figures
         k = self.keys
         # one subscriber for every rig key: its callback sees the samples in the order they were published
         self._handlers = {k.marker_pose: self._on_pose, k.marker_twist: self._on_twist, k.empty_frame: self._on_empty_frame,
@@ -371,6 +372,7 @@ class PoseInbox:
         if (m := self._decode(zt.decode_status, sample)) is not None:
             with self._lock:
                 self.status = m[3]
+                self.truth_history.append(m[3])
 
     def snapshot(self):
         with self._lock:

@@ -170,6 +170,31 @@ def write_figures(record: RunRecord, out_dir: Path) -> list[Path]:
             overview_figure(record, out_dir / "overview.png")]
 
 
+def hil_path_figure(truth: list[dict], summary: dict, path: Path) -> Path:
+    """The EE and the capture interface in the X-Y plane during a HIL rehearsal, from the rig's ground
+    truth (the emulator publishes it at 10 Hz)."""
+    rows = [r for r in truth if "ee" in r and r.get("started")]
+    fig, ax = plt.subplots(figsize=(7, 5.6))
+    if rows:
+        ee = np.array([r["ee"] for r in rows])
+        iface = np.array([r["interface"] for r in rows])
+        ax.plot(ee[:, 0], ee[:, 1], ".", ms=2, color="tab:blue", label="EE origin")
+        ax.plot(iface[:, 0], iface[:, 1], "-", color="tab:red", lw=1, label="capture interface")
+        ax.plot(*ee[0, :2], "o", color="k", ms=5, label="EE start")
+        ax.plot(*iface[-1, :2], "s", color="tab:red", ms=6, label="interface at the end")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("X (m)")
+    ax.set_ylabel("Y (m)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    outcome = "captured" if summary["captured"] else "not captured"
+    ax.set_title(f"HIL {summary['scenario']}: {outcome}, stop: {summary['stop_reason'] or 'none'}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def hil_figure(series: dict[str, np.ndarray], summary: dict, path: Path) -> Path:
     """A HIL rehearsal from the bridge's side: phase, commanded joint rates, and the time each cycle
     took from the rig's tick to the last command frame."""

@@ -23,6 +23,7 @@ import numpy as np
 
 from bus_adapters import zenoh_topics as zt
 from bus_adapters.bridge_io import JointLink, PoseInbox, TransmitFaults
+from bus_adapters.can_protocol import CommandSigner
 from bus_adapters.can_transport import BusConfig, open_bus
 from grapple.fmu import PlannerFmu
 from grapple.records import PHASES, check_expectations
@@ -34,6 +35,7 @@ INPUTS = ("q", "qd", "base_quat", "base_omega", "marker_pos_cam", "marker_quat_c
           "global_valid", "global_seq", "stop_request")
 OUTPUTS = ("qd_cmd", "qdd_cmd", "phase", "offset", "capture_error", "close_gripper", "safe_stop", "fault")
 EMULATOR_LOST_S = 2.0  # no joint state for this long: the emulator is gone
+WARMUP_CYCLES = 10  # left out of the loop statistics
 
 
 def _transmit_faults(scenario: Scenario) -> list[TransmitFaults]:
@@ -72,17 +74,18 @@ class LoopTiming:
     missed_syncs: int = 0
 
     def summary(self) -> dict:
-        starts = np.array(self.starts)
+        """Loop statistics; the first WARMUP_CYCLES cycles (first sends, first Zenoh routes) are left out."""
+        starts = np.array(self.starts[WARMUP_CYCLES:])
         intervals = np.diff(starts) if len(starts) > 1 else np.zeros(1)
         jitter = np.abs(intervals - self.period)
-        compute = np.array(self.compute) if self.compute else np.zeros(1)
+        compute = np.array(self.compute[WARMUP_CYCLES:]) if len(self.compute) > WARMUP_CYCLES else np.zeros(1)
         lat = np.array(self.latencies) if self.latencies else np.full(1, np.nan)
         misses = int(np.sum(compute > self.period) + np.sum(intervals > 2 * self.period))
 
         def ms(x) -> float:
             return round(float(x) * 1e3, 4)
 
-        return {"cycles": len(self.starts), "period_ms": ms(self.period),
+        return {"cycles": len(self.starts), "warmup_cycles_excluded": WARMUP_CYCLES, "period_ms": ms(self.period),
                 "period_jitter_p50_ms": ms(np.percentile(jitter, 50)), "period_jitter_p99_ms": ms(np.percentile(jitter, 99)),
                 "period_jitter_max_ms": ms(jitter.max()), "compute_p99_ms": ms(np.percentile(compute, 99)),
                 "pose_to_command_latency_p50_ms": ms(np.nanpercentile(lat, 50)),
@@ -129,6 +132,12 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
         if not link.wait_for_states(-np.inf, time.monotonic() + hil["startup_timeout_s"]):
             raise ConnectionError("no joint states from the rig within the startup timeout")
         link.enable(True)
+        warm = CommandSigner()  # the codecs' first use is slow: warm them off the loop (a throwaway signer: no gaps)
+        for j in range(1, n + 1):
+            warm.joint_command(j, 0.0)
+        warm.gripper_command(False)
+        inputs.write()
+        outputs.read()
         gc.collect()
         gc.disable()  # no collector pauses inside the loop (it makes no reference cycles); back on after it
         last_start = time.monotonic()
@@ -231,7 +240,7 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
     }
     summary["expectations"] = check_expectations(scenario.expect, summary)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    _write_figure(summary, out_dir)
+    _write_figure(summary, out_dir, inbox.truth_history)
     _write_report(summary, out_dir)
     inbox.close()
     status_pub.undeclare()
@@ -251,9 +260,10 @@ def _final_truth(inbox: PoseInbox, timeout_s: float) -> dict:
         time.sleep(0.02)
 
 
-def _write_figure(summary: dict, out_dir: Path) -> None:
-    from grapple.figures import hil_figure
+def _write_figure(summary: dict, out_dir: Path, truth: list[dict]) -> None:
+    from grapple.figures import hil_figure, hil_path_figure
 
+    hil_path_figure(truth, summary, out_dir / "path_xy.png")
     with open(out_dir / "timeseries.csv") as f:
         rows = list(csv.reader(f))
     if len(rows) > 2:
@@ -276,5 +286,5 @@ def _write_report(s: dict, out_dir: Path) -> None:
         lines += ["", "| expectation | expected | found | ok |", "|---|---|---|---|"]
         lines += [f"| {k} | {e['expected']} | {e['found']} | {'yes' if e['ok'] else '**no**'} |"
                   for k, e in s["expectations"].items()]
-    lines += ["", "![loop](hil_timing.png)"]
+    lines += ["", "![path](path_xy.png)", "", "![loop](hil_timing.png)"]
     (out_dir / "report.md").write_text("\n".join(lines) + "\n")
