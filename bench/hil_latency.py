@@ -51,7 +51,7 @@ import sys, time, can, zenoh
 sys.path.insert(0, {root!r})
 from bus_adapters import zenoh_topics as zt
 session = zt.open_session(zt.loopback_config({echo_port}, ({main_port},)))
-pong = session.declare_publisher("grapple_bench/pong")
+pong = session.declare_publisher("grapple_bench/pong", express=True)
 session.declare_subscriber("grapple_bench/ping", lambda s: pong.put(s.payload.to_bytes()))
 bus = can.Bus(interface="remote", channel="ws://127.0.0.1:{can_port}/")
 deadline = time.monotonic() + {seconds}
@@ -76,7 +76,7 @@ def bare_transports(n: int = 500) -> dict[str, np.ndarray]:
 
     arrived = threading.Event()
     session.declare_subscriber("grapple_bench/pong", lambda s: arrived.set())
-    ping = session.declare_publisher("grapple_bench/ping")
+    ping = session.declare_publisher("grapple_bench/ping", express=True)
     payload = zt.encode_pose(time.time(), zt.CAMERA_FRAME, [0.1, 0.2, 0.3], [0, 0, 0, 1])
     zenoh_rtt, can_rtt = [], []
     try:

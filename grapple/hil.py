@@ -109,7 +109,7 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
     keys = zt.Keys(hil["zenoh_prefix"])
     inbox = PoseInbox(session, keys, max_age_s=hil["stale_pose_s"],
                       expect_twist=scenario.plant_config.hand_eye.measures_twist)
-    status_pub = session.declare_publisher(keys.status)
+    status_pub = session.declare_publisher(keys.status, express=True)
     bus = _connect_can(can, hil["startup_timeout_s"])
     link = JointLink(bus, n, _transmit_faults(scenario), seed=scenario.seed)
     series = open(out_dir / "timeseries.csv", "w", newline="")

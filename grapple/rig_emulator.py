@@ -67,7 +67,8 @@ def run_emulator(scenario: Scenario, can: BusConfig, zenoh_config, out_dir: Path
     drives = DriveSet(bus, len(plant.robot.arm_joints), qdd_max, hil["drive_timeout_s"])
     session = zt.open_session(zenoh_config)
     keys = zt.Keys(hil["zenoh_prefix"])
-    pubs = {name: session.declare_publisher(getattr(keys, name))
+    # express: each sample goes out at once instead of waiting to be batched (the samples are small, latency counts)
+    pubs = {name: session.declare_publisher(getattr(keys, name), express=True)
             for name in ("empty_frame", "marker_pose", "marker_twist", "imu", "global_pose", "truth")}
     finished = {"bridge": False}
 
