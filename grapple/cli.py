@@ -180,8 +180,18 @@ def cmd_hil(args: argparse.Namespace) -> int:
     zenoh_config = _zenoh_config(args, hil["zenoh_bridge_port"], hil["zenoh_emulator_port"])
     out = args.out or ROOT / "runs" / f"{scenario.name}_hil"
     fmu = ensure_fmu(scenario.robot, scenario.fmi_version)
-    summary = run_bridge(scenario, fmu, bridge_bus_config(args.can_interface, args.can_channel, hil["can_remote_port"]),
-                         zenoh_config, out, log=console.print)
+    # a slow refresh: the bar's thread shares the GIL with a 100 Hz loop
+    with Progress(TextColumn(f"[bold]HIL {scenario.name}[/]"), BarColumn(), TextColumn("{task.fields[status]}"),
+                  TimeElapsedColumn(), console=console, refresh_per_second=2, transient=True) as bar:
+        task = bar.add_task("hil", total=scenario.duration_s, status="waiting for the rig")
+
+        def progress(t: float, phase: int, stop_reason: str | None) -> None:
+            bar.update(task, completed=t, status=f"t = {t:5.1f} s  {PHASES[phase]}"
+                       + (f"  (stop: {stop_reason})" if stop_reason else ""))
+
+        summary = run_bridge(scenario, fmu, bridge_bus_config(args.can_interface, args.can_channel,
+                                                              hil["can_remote_port"]),
+                             zenoh_config, out, log=console.print, progress=progress)
     t = summary["timing"]
     console.print(f"HIL: captured {summary['captured']}, contact {summary['contact_before_capture']}, "
                   f"safe stop {summary['safe_stop']} ({summary['stop_reason'] or 'no stop request'}); "

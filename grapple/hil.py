@@ -98,8 +98,10 @@ class LoopTiming:
                 "deadline_misses": misses, "missed_syncs": self.missed_syncs}
 
 
-def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config, out_dir: Path, log=print) -> dict:
-    """Run the rehearsal from the bridge's side; returns summary.json's content."""
+def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config, out_dir: Path, log=print,
+               progress=None) -> dict:
+    """Run the rehearsal from the bridge's side; returns summary.json's content. `progress(t, phase,
+    stop_reason)` is called once per second of rehearsal."""
     hil = scenario.hil
     period = hil["control_period_s"]
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -194,6 +196,8 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
             writer.writerow([round(k * period, 6), phase, int(y["fault"][0]), int(stop_reason is not None), vision_seq,
                              int(v["vision_valid"][0]), *v["q"], *qd, *y["qd_cmd"], float(y["offset"][0]),
                              int(y["close_gripper"][0]), round((sent - start) * 1e3, 4)])
+            if progress is not None and k % 100 == 0:
+                progress(k * period, phase, stop_reason)
             if k % 10 == 0:
                 series.flush()
                 status_pub.put(zt.encode_status("controller", 2 if phase == SAFE_STOP else 0, PHASES[phase],

@@ -27,6 +27,7 @@ from grapple.scenario import Scenario
 from plants import make_plant
 
 TRUTH_PERIOD_S = 0.1
+STATUS_EVERY_TICKS = 1000  # a status line every 10 s at 100 Hz
 BRIDGE_LOST_S = 3.0  # no command frame for this long after the start: the bridge is gone, the run ends
 TRUTH_FILE = "emulator_truth.jsonl"
 
@@ -157,6 +158,9 @@ def run_emulator(scenario: Scenario, can: BusConfig, zenoh_config, out_dir: Path
             # the gyro sample closes the tick on Zenoh: the bridge's cycle waits for it and for the joint
             # states, so the camera samples published before it are there when the cycle runs
             pubs["imu"].put(zt.encode_imu(stamp, readings.base_quat, readings.base_omega))
+            if started is not None and counts["ticks"] % STATUS_EVERY_TICKS == 0:
+                log(f"rig emulator: t = {plant.time:6.1f} s, captured {plant.captured}, contact steps "
+                    f"{plant.contact_count}, rejected frames {drives.counters.rejected.rejected}")
             if plant.time >= next_truth:
                 next_truth += TRUTH_PERIOD_S
                 record = truth_record()

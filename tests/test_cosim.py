@@ -174,3 +174,12 @@ def test_scenario_docs_are_current():
     from grapple.scenario import schema_markdown
 
     assert (ROOT / "docs" / "scenarios.md").read_text() == schema_markdown() + "\n", "run: python -m grapple.scenario > docs/scenarios.md"
+
+
+def test_realtime_pacing_follows_the_wall_clock(fmus):
+    """--realtime: the run may not get ahead of the wall clock (it may fall behind only on a slow machine)."""
+    doc = raw("paper_exp3_capture_static")
+    doc["scenario"].update(plant="kinematic", duration_s=1.5)
+    doc["timing"]["realtime"] = True
+    summary = run(fmus, parse_scenario(doc)).summary
+    assert summary["wall_time_s"] >= 0.97 * summary["sim_time_s"] and summary["realtime_factor"] <= 1.03
