@@ -7,6 +7,7 @@ a scenario and seed; as fast as possible unless the scenario (or --realtime) ask
 
 from __future__ import annotations
 
+import gc
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -70,37 +71,42 @@ class CoSimulation:
         settle = sc.timing["stop_after_hold_s"]
         seen_vision = seen_global = None
         t_done = None
-        wall0 = time.perf_counter()
-        next_report = 0.0
-        for k in range(steps):
-            t = k * h
-            readings = plant.readings()
-            for name in JOINT_AND_GYRO_INPUTS:
-                values_in[name][:] = getattr(readings, name)
-            new_sample = readings.vision_seq != seen_vision or readings.global_seq != seen_global
-            if new_sample:
-                seen_vision, seen_global = readings.vision_seq, readings.global_seq
-                for name in HAND_EYE_INPUTS + GLOBAL_INPUTS:
+        gc.collect()
+        gc.disable()  # the loop makes no reference cycles; a collector pass over the growing record costs ~10 %
+        try:
+            wall0 = time.perf_counter()
+            next_report = 0.0
+            for k in range(steps):
+                t = k * h
+                readings = plant.readings()
+                for name in JOINT_AND_GYRO_INPUTS:
                     values_in[name][:] = getattr(readings, name)
-            self.inputs.write(reals_only=not new_sample)  # the integer and boolean inputs change with samples only
-            fmu.fast_step(h)
-            self.outputs.read()
-            phase = int(values_out["phase"][0])
-            recorder.step(t, readings, values_out)
-            plant.command(values_out["qd_cmd"], bool(values_out["close_gripper"][0]))
-            plant.advance(h)
-            if pace:
-                lag = (t + h) - (time.perf_counter() - wall0)
-                if lag > 0:
-                    time.sleep(lag)
-            if progress is not None and t >= next_report:
-                progress(Progress(t, sc.duration_s, phase))
-                next_report += 1.0
-            finished = phase >= HOLD and (plant.captured or (phase == SAFE_STOP and not values_out["qd_cmd"].any()))
-            if finished and t_done is None:
-                t_done = t
-            if t_done is not None and t - t_done >= settle:
-                break
+                new_sample = readings.vision_seq != seen_vision or readings.global_seq != seen_global
+                if new_sample:
+                    seen_vision, seen_global = readings.vision_seq, readings.global_seq
+                    for name in HAND_EYE_INPUTS + GLOBAL_INPUTS:
+                        values_in[name][:] = getattr(readings, name)
+                self.inputs.write(reals_only=not new_sample)  # the integer and boolean inputs change with samples only
+                fmu.fast_step(h)
+                self.outputs.read()
+                phase = int(values_out["phase"][0])
+                recorder.step(t, readings, values_out)
+                plant.command(values_out["qd_cmd"], bool(values_out["close_gripper"][0]))
+                plant.advance(h)
+                if pace:
+                    lag = (t + h) - (time.perf_counter() - wall0)
+                    if lag > 0:
+                        time.sleep(lag)
+                if progress is not None and t >= next_report:
+                    progress(Progress(t, sc.duration_s, phase))
+                    next_report += 1.0
+                finished = phase >= HOLD and (plant.captured or (phase == SAFE_STOP and not values_out["qd_cmd"].any()))
+                if finished and t_done is None:
+                    t_done = t
+                if t_done is not None and t - t_done >= settle:
+                    break
+        finally:
+            gc.enable()
         wall = time.perf_counter() - wall0
         record = recorder.finish(plant.time, wall)
         if progress is not None:
