@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import csv
 import faulthandler
+import json
 import signal
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
@@ -125,6 +128,61 @@ def cmd_paper(args: argparse.Namespace) -> int:
     return 0 if _expectations_met(records) else 1
 
 
+def cmd_campaign(args: argparse.Namespace) -> int:
+    """One scenario over many seeds (the noise changes, nothing else): a table of outcomes and
+    campaign.csv / campaign.json with every run's summary."""
+    try:
+        base = load_scenario(resolve_scenario(args.scenario)).with_overrides(plant=args.plant)
+    except ScenarioError as exc:
+        console.print(f"[red]scenario rejected:[/] {exc}")
+        return 2
+    out = args.out or ROOT / "runs" / f"campaign_{base.name}_{base.plant}"
+    out.mkdir(parents=True, exist_ok=True)
+    fmu = ensure_fmu(base.robot, base.fmi_version)
+    summaries = []
+    with Progress(TextColumn(f"[bold]campaign {base.name}[/] on {base.plant}"), BarColumn(),
+                  TextColumn("{task.completed}/{task.total} runs, {task.fields[status]}"), TimeElapsedColumn(),
+                  console=console) as bar:
+        task = bar.add_task("campaign", total=args.seeds, status="")
+        for seed in range(args.first_seed, args.first_seed + args.seeds):
+            with CoSimulation(base.with_overrides(seed=seed), fmu) as cosim:
+                summaries.append(cosim.run().summary)
+            captured = sum(s["captured"] for s in summaries)
+            bar.update(task, advance=1, status=f"{captured} captured")
+    keys = ("seed", "captured", "contact_before_capture", "time_to_capture_s", "max_offset_in_entry_m",
+            "min_clearance_before_capture_m", "max_joint_rate_ratio", "safe_stop", "final_phase", "realtime_factor")
+    with open(out / "campaign.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(keys)
+        writer.writerows([[s[k] for k in keys] for s in summaries])
+    (out / "campaign.json").write_text(json.dumps(summaries, indent=1, default=float) + "\n")
+    report_console().print(campaign_table(base, summaries))
+    console.print(f"campaign folder: {out} (campaign.csv, campaign.json)")
+    return 0
+
+
+def campaign_table(scenario: Scenario, summaries: list[dict]) -> Table:
+    n = len(summaries)
+    times = np.array([s["time_to_capture_s"] for s in summaries if s["time_to_capture_s"] is not None])
+    offsets = np.array([s["max_offset_in_entry_m"] for s in summaries]) * 1000
+    clear = np.array([s["min_clearance_before_capture_m"] for s in summaries
+                      if s["min_clearance_before_capture_m"] is not None]) * 1000
+    table = Table(title=f"campaign: {scenario.name} on {scenario.plant}, {n} seeds")
+    table.add_column("quantity")
+    table.add_column("value", justify="right")
+
+    def spread(x: np.ndarray, unit: str) -> str:
+        return f"{x.mean():.2f} {unit} (min {x.min():.2f}, max {x.max():.2f})" if x.size else "-"
+
+    table.add_row("captured", f"{sum(s['captured'] for s in summaries)} / {n}")
+    table.add_row("contact before capture", f"{sum(s['contact_before_capture'] for s in summaries)} / {n}")
+    table.add_row("safe stop", f"{sum(s['safe_stop'] for s in summaries)} / {n}")
+    table.add_row("time to capture", spread(times, "s"))
+    table.add_row("max offset in the entry", spread(offsets, "mm"))
+    table.add_row("min clearance before capture", spread(clear, "mm"))
+    return table
+
+
 def cmd_validate(args: argparse.Namespace) -> int:
     code = 0
     for name in args.scenarios:
@@ -232,6 +290,13 @@ def main(argv: list[str] | None = None) -> int:
     paper.add_argument("--plant", choices=("kinematic", "rig", "space"), help="run every scenario on this plant")
     paper.add_argument("--no-figures", action="store_true")
     paper.set_defaults(func=cmd_paper)
+    campaign = sub.add_parser("campaign", help="one scenario over many seeds: a table of outcomes")
+    campaign.add_argument("scenario", help="scenario file, or a name in hil_scenarios/")
+    campaign.add_argument("--seeds", type=int, default=20, help="how many seeds (default 20)")
+    campaign.add_argument("--first-seed", type=int, default=0)
+    campaign.add_argument("--plant", choices=("kinematic", "rig", "space"), help="override the scenario's plant")
+    campaign.add_argument("--out", type=Path, help="campaign folder")
+    campaign.set_defaults(func=cmd_campaign)
     validate = sub.add_parser("validate", help="check scenario files and say what is wrong")
     validate.add_argument("scenarios", nargs="+")
     validate.set_defaults(func=cmd_validate)

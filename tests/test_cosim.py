@@ -183,3 +183,15 @@ def test_realtime_pacing_follows_the_wall_clock(fmus):
     doc["timing"]["realtime"] = True
     summary = run(fmus, parse_scenario(doc)).summary
     assert summary["wall_time_s"] >= 0.97 * summary["sim_time_s"] and summary["realtime_factor"] <= 1.03
+
+
+def test_campaign_runs_every_seed_and_tabulates(tmp_path):
+    out = tmp_path / "campaign"
+    proc = subprocess.run([sys.executable, "-m", "grapple.cli", "campaign", "paper_exp3_capture_static", "--plant",
+                           "kinematic", "--seeds", "3", "--first-seed", "5", "--out", str(out)],
+                          capture_output=True, text=True, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr
+    rows = (out / "campaign.csv").read_text().splitlines()
+    assert rows[0].startswith("seed,captured") and [r.split(",")[0] for r in rows[1:]] == ["5", "6", "7"]
+    assert all(json.loads((out / "campaign.json").read_text())[i]["captured"] for i in range(3))
+    assert "captured" in proc.stdout and "3 / 3" in proc.stdout
