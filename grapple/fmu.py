@@ -62,7 +62,6 @@ class VariableBlock:
     """
 
     def __init__(self, fmu: PlannerFmu, names: list[str]):
-        self._fmu = fmu
         self._groups = []
         self.values: dict[str, np.ndarray] = {}
         kinds = {}
@@ -73,9 +72,10 @@ class VariableBlock:
         for kind, members in kinds.items():
             vrs = [vr for var in members for vr in var.vrs]
             n_values = sum(var.size for var in members)
-            ctype = _C_TYPES[fmu.version][kind]
-            buffer = (ctype * n_values)()
-            staging = np.zeros(n_values)
+            buffer = (_C_TYPES[fmu.version][kind] * n_values)()
+            # reals are read and written in place; integers and booleans go through a float staging array
+            as_numpy = np.ctypeslib.as_array(buffer)
+            staging = as_numpy if kind == "real" else np.zeros(n_values)
             offset = 0
             for var in members:
                 self.values[var.name] = staging[offset: offset + var.size]
@@ -84,34 +84,30 @@ class VariableBlock:
             fname = _FUNCTION_KINDS[fmu.version][kind]
             setter = getattr(fmu.slave.dll, f"{prefix}Set{fname}")
             getter = getattr(fmu.slave.dll, f"{prefix}Get{fname}")
-            as_numpy = np.ctypeslib.as_array(buffer)
-            self._groups.append(((ctypes.c_uint * len(vrs))(*vrs), len(vrs), buffer, n_values, staging, as_numpy,
-                                 setter, getter, kind))
+            # the call's arguments, converted to ctypes once: (instance, vrs, nvr, values[, nValues])
+            args = (ctypes.c_void_p(fmu.slave.component), (ctypes.c_uint * len(vrs))(*vrs), ctypes.c_size_t(len(vrs)),
+                    buffer) + ((ctypes.c_size_t(n_values),) if fmu.version == 3 else ())
+            self._groups.append((args, staging, as_numpy, setter, getter, kind))
 
     def write(self, reals_only: bool = False) -> None:
         """Transfer the values; `reals_only` skips the integer and boolean groups, for a caller that
         knows they have not changed since the last write."""
-        component = self._fmu.slave.component
-        for vrs, nvr, buffer, n_values, staging, as_numpy, setter, _, kind in self._groups:
-            if kind == "real":
-                as_numpy[:] = staging
-            elif reals_only:
-                continue
-            else:
+        for args, staging, as_numpy, setter, _, kind in self._groups:
+            if kind != "real":
+                if reals_only:
+                    continue
                 as_numpy[:] = np.rint(staging)
-            status = setter(component, vrs, nvr, buffer) if self._fmu.version == 2 else \
-                setter(component, vrs, nvr, buffer, n_values)
+            status = setter(*args)
             if status > 1:
                 raise FmuCallError(f"set {kind} values failed with status {status}")
 
     def read(self) -> None:
-        component = self._fmu.slave.component
-        for vrs, nvr, buffer, n_values, staging, as_numpy, _, getter, kind in self._groups:
-            status = getter(component, vrs, nvr, buffer) if self._fmu.version == 2 else \
-                getter(component, vrs, nvr, buffer, n_values)
+        for args, staging, as_numpy, _, getter, kind in self._groups:
+            status = getter(*args)
             if status > 1:
                 raise FmuCallError(f"get {kind} values failed with status {status}")
-            staging[:] = as_numpy
+            if kind != "real":
+                staging[:] = as_numpy
 
 
 class PlannerFmu:
@@ -198,12 +194,13 @@ class PlannerFmu:
         """doStep through the raw C function; returns the FMI status (0 ok, 1 warning) or raises."""
         if self._do_step is None:
             self._do_step = getattr(self.slave.dll, f"fmi{self.version}DoStep")
-            self._flags = [ctypes.c_bool(False) for _ in range(3)] + [ctypes.c_double(0.0)]
-        c = self.slave.component
-        if self.version == 2:
-            status = self._do_step(c, self.time, h, 1)
-        else:
-            status = self._do_step(c, self.time, h, True, *(ctypes.byref(f) for f in self._flags))
+            self._component = ctypes.c_void_p(self.slave.component)
+            if self.version == 2:  # noSetFMUStatePriorToCurrentPoint
+                self._step_flags = (1,)
+            else:  # noSetFMUStatePriorToCurrentPoint, then the four out-arguments (never read: no events)
+                self._out_args = [ctypes.c_bool(False) for _ in range(3)] + [ctypes.c_double(0.0)]
+                self._step_flags = (True, *(ctypes.byref(a) for a in self._out_args))
+        status = self._do_step(self._component, self.time, h, *self._step_flags)
         if status > 1:
             raise FmuCallError(f"doStep at t = {self.time:.6f} s failed with status {status}")
         self.time += h

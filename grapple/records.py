@@ -18,6 +18,7 @@ import numpy as np
 
 from grapple.scenario import Scenario
 from plants.base import Plant, Truth
+from plants.geometry import quat_rotations
 from plants.sensors import Readings
 
 PHASES = ("SEARCH", "APPROACH", "TRACK", "ENTER", "CAPTURE", "HOLD", "SAFE_STOP")
@@ -31,14 +32,6 @@ _FRAMES = ("ee", "interface", "target", "base")  # frames whose poses every row 
 def _headings(vectors: np.ndarray) -> np.ndarray:
     """Angles of k x 3 vectors in the world X-Y plane (deg), unwrapped over time."""
     return np.degrees(np.unwrap(np.arctan2(vectors[:, 1], vectors[:, 0])))
-
-
-def _rotations(quat: np.ndarray) -> np.ndarray:
-    """k x 3 x 3 rotation matrices of k x 4 xyzw quaternions."""
-    x, y, z, w = quat.T
-    return np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-                     np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-                     np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)], 1)
 
 
 @dataclass
@@ -104,7 +97,7 @@ class Recorder:
         a = np.array(self.rows, dtype=float)
         series = {name: a[:, i] for i, name in enumerate(names)}
         pos = {f: a[:, [names.index(f"{f}_{c}") for c in "xyz"]] for f in _FRAMES}
-        rot = {f: _rotations(a[:, [names.index(f"{f}_{c}") for c in ("qx", "qy", "qz", "qw")]]) for f in _FRAMES}
+        rot = {f: quat_rotations(a[:, [names.index(f"{f}_{c}") for c in ("qx", "qy", "qz", "qw")]]) for f in _FRAMES}
         capture = pos["interface"] + rot["interface"] @ self.capture_T
         tracking = pos["interface"] + rot["interface"] @ self.tracking_T
         d = capture - tracking

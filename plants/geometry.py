@@ -20,6 +20,22 @@ def quat_to_matrix(q) -> np.ndarray:
                      [s * (x * z - y * w), s * (y * z + x * w), 1 - s * (x * x + y * y)]])
 
 
+# R = I + 2 * (sum of quaternion products): row m of _PRODUCTS_TO_R maps the 16 products q_i q_j
+# (i, j over x, y, z, w) to the 9 entries of R - I
+_PRODUCTS_TO_R = np.zeros((16, 9))
+for (i, j), entries in {(0, 0): ((4, -2), (8, -2)), (1, 1): ((0, -2), (8, -2)), (2, 2): ((0, -2), (4, -2)),
+                        (0, 1): ((1, 2), (3, 2)), (0, 2): ((2, 2), (6, 2)), (1, 2): ((5, 2), (7, 2)),
+                        (2, 3): ((1, -2), (3, 2)), (1, 3): ((2, 2), (6, -2)), (0, 3): ((5, -2), (7, 2))}.items():
+    for entry, coefficient in entries:
+        _PRODUCTS_TO_R[4 * i + j, entry] = coefficient
+
+
+def quat_rotations(quat: np.ndarray) -> np.ndarray:
+    """k x 3 x 3 rotation matrices of k x 4 unit xyzw quaternions, in three array operations."""
+    products = (quat[:, :, None] * quat[:, None, :]).reshape(len(quat), 16)
+    return (products @ _PRODUCTS_TO_R + np.eye(3).ravel()).reshape(-1, 3, 3)
+
+
 def matrix_to_quat(R: np.ndarray) -> np.ndarray:
     """xyzw quaternion (w >= 0) of a rotation matrix."""
     q = pin.Quaternion(np.asarray(R, dtype=float)).normalized().coeffs().copy()

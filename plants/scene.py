@@ -16,6 +16,7 @@ import numpy as np
 import pybullet as pb
 
 from plants.base import BodyState
+from plants.geometry import quat_rotations
 
 PLANAR_JOINTS = ("planar_x", "planar_y", "planar_yaw")
 _SLIDER_MASS = 1e-4  # the slider links of a planar base; small next to any real link
@@ -40,16 +41,6 @@ def planar_urdf(urdf_text: str, root_link: str) -> str:
     return head + "".join(chain) + sep + rest
 
 
-def _rotations(quat: np.ndarray) -> np.ndarray:
-    """Rotation matrices of an array of xyzw quaternions (k x 4 -> k x 3 x 3)."""
-    x, y, z, w = quat.T
-    R = np.empty((len(quat), 3, 3))
-    R[:, 0, 0], R[:, 0, 1], R[:, 0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)
-    R[:, 1, 0], R[:, 1, 1], R[:, 1, 2] = 2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)
-    R[:, 2, 0], R[:, 2, 1], R[:, 2, 2] = 2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)
-    return R
-
-
 def _cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Row-wise a x b of k x 3 arrays (np.cross is slow on small arrays)."""
     out = np.empty_like(a)
@@ -70,6 +61,7 @@ class Body:
     masses: np.ndarray  # per link index + 1 (base first)
     inertias: np.ndarray  # local principal inertias, same order
     root: int  # link index of the URDF root link
+    colliding_links: tuple[int, ...]  # links with a collision shape
 
     @property
     def moving_links(self) -> list[int]:
@@ -113,7 +105,8 @@ class Scene:
         # every joint starts free: velocity motors off (servos are switched on by the plant)
         for j in joints.values():
             pb.setJointMotorControl2(uid, j, pb.VELOCITY_CONTROL, force=0, physicsClientId=c)
-        return Body(uid, mode, links, joints, np.array(masses), np.array(inertias), links[root])
+        colliding = tuple(link for link in sorted(links.values()) if pb.getCollisionShapeData(uid, link, physicsClientId=c))
+        return Body(uid, mode, links, joints, np.array(masses), np.array(inertias), links[root], colliding)
 
     # --- state -------------------------------------------------------------------------------
     def set_pose(self, body: Body, position, quat, joint_positions: dict[str, float],
@@ -183,7 +176,7 @@ class Scene:
             masses, inertias = body.masses, body.inertias
         a = np.array(rows)
         com, quat, vel, omega = a[:, 0:3], a[:, 3:7], a[:, 7:10], a[:, 10:13]
-        R = _rotations(quat)
+        R = quat_rotations(quat)
         p_lin = masses[:, None] * vel
         spin = np.einsum("kij,kj->ki", R, inertias * np.einsum("kji,kj->ki", R, omega))
         orbital = _cross_rows(com, p_lin)
@@ -194,9 +187,19 @@ class Scene:
         return any(p[8] <= 0.0 for p in pts)
 
     def clearance(self, max_distance: float) -> float:
-        """Smallest distance between robot and target (0 if they overlap), at most max_distance."""
-        pts = pb.getClosestPoints(self.robot.uid, self.target.uid, max_distance, physicsClientId=self.client)
-        return max(0.0, min((p[8] for p in pts), default=max_distance))
+        """Smallest distance between robot and target (0 if they overlap), at most max_distance.
+
+        Only the robot links whose bounding boxes reach the target's box grown by max_distance are
+        measured: far from the target (most of a run) that is none, and the exact query is skipped.
+        """
+        c, robot, target = self.client, self.robot.uid, self.target.uid
+        boxes = [pb.getAABB(target, link, physicsClientId=c) for link in self.target.colliding_links]
+        low = [min(box[0][i] for box in boxes) - max_distance for i in range(3)]
+        high = [max(box[1][i] for box in boxes) + max_distance for i in range(3)]
+        near = [link for uid, link in pb.getOverlappingObjects(low, high, physicsClientId=c) or () if uid == robot]
+        distances = [p[8] for link in near
+                     for p in pb.getClosestPoints(robot, target, max_distance, linkIndexA=link, physicsClientId=c)]
+        return max(0.0, min(distances, default=max_distance))
 
     # --- capture -----------------------------------------------------------------------------
     def _com_frame(self, body: Body, link: int) -> tuple:

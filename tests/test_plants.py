@@ -135,3 +135,26 @@ def test_unknown_plant_and_robot_mismatch_are_rejected():
     with pytest.raises(ValueError, match="models the 'space' robot"):
         plant.reset(PlantConfig(robot="rig"))
     plant.close()
+
+
+@pytest.mark.parametrize("robot", ["rig", "space"])
+def test_clearance_matches_the_full_closest_points_query(robot):
+    """The bounding-box prefilter of Scene.clearance changes no answer, far from the target or near it."""
+    import pybullet as pb
+
+    plant = make_plant(robot)
+    try:
+        plant.reset(PlantConfig(robot=robot, target_position=FAR_TARGET[robot]))
+        scene, truth = plant.scene, plant.truth()
+        ee = truth.ee.position
+        seen_near = 0
+        for gap in np.linspace(0.5, -0.05, 23):  # from far away to overlapping
+            position = ee + np.array([gap + 0.25, 0.0, 0.0])
+            scene.set_pose(scene.target, position, truth.target.quat, {})
+            full = pb.getClosestPoints(scene.robot.uid, scene.target.uid, 0.1, physicsClientId=scene.client)
+            expected = max(0.0, min((p[8] for p in full), default=0.1))
+            assert scene.clearance(0.1) == pytest.approx(expected, abs=1e-12), gap
+            seen_near += expected < 0.1
+        assert seen_near >= 5  # the sweep did come close
+    finally:
+        plant.close()
