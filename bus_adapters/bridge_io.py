@@ -19,6 +19,8 @@ from bus_adapters import zenoh_topics as zt
 from bus_adapters.can_protocol import DISABLE, ENABLE, NMT_OPERATIONAL, CommandSigner, decode, heartbeat
 from bus_adapters.dbc import BRIDGE_NODE, GRIPPER_STATE_ID, HEARTBEAT_BASE, JOINT_STATE_BASE
 
+REFRESH_S = 0.1  # the bridge's heartbeat period, and the longest gap between gripper commands
+
 
 @dataclass
 class TransmitFaults:
@@ -74,6 +76,8 @@ class JointLink:
         self._delayed: deque[tuple[float, can.Message]] = deque()
         self._heartbeat_counter = 0
         self.transport_error: str | None = None  # set once the bus fails; nothing is sent after it
+        self._gripper_sent: bool | None = None
+        self._gripper_sent_at = -np.inf
         self.t0 = time.monotonic()
 
     def _fault(self, now: float) -> TransmitFaults | None:
@@ -132,8 +136,12 @@ class JointLink:
         self.flush_delayed(now)
         for j in range(self.n):
             self._send(self.signer.joint_command(j + 1, float(qd_cmd[j]), float(qdd_cmd[j])), now)
-        self._send(self.signer.gripper_command(close_gripper), now)
-        if now - self.heartbeats.get(BRIDGE_NODE, -1.0) >= 0.1:
+        # the gripper latches its last command: it is sent when it changes and refreshed at 10 Hz,
+        # which keeps a frame off most cycles (each costs the loop ~50 us on the loopback transport)
+        if close_gripper != self._gripper_sent or now - self._gripper_sent_at >= REFRESH_S:
+            self._gripper_sent, self._gripper_sent_at = close_gripper, now
+            self._send(self.signer.gripper_command(close_gripper), now)
+        if now - self.heartbeats.get(BRIDGE_NODE, -1.0) >= REFRESH_S:
             self.heartbeats[BRIDGE_NODE] = now
             self._heartbeat_counter += 1
             self._transmit(heartbeat(BRIDGE_NODE, NMT_OPERATIONAL, self._heartbeat_counter))
