@@ -64,14 +64,20 @@ session.close()
 """
 
 
-def bare_transports(n: int = 500) -> dict[str, np.ndarray]:
-    """One-way latencies (half the round trip) of each transport alone, across two processes."""
+def bare_transports(n: int = 500, cpus: tuple[int, ...] = ()) -> dict[str, np.ndarray]:
+    """One-way latencies (half the round trip) of each transport alone, across two processes (pinned
+    like the rehearsal's when `cpus` has two entries: the echo on the first, this side on the second)."""
     main_port, echo_port, can_port = _ports(3)
     server = LoopbackCanServer("grapple_bench", can_port)
     local = open_bus(BusConfig("virtual", "grapple_bench"))
     session = zt.open_session(zt.loopback_config(main_port, (echo_port,)))
+    pinned = len(cpus) >= 2
     child = subprocess.Popen([sys.executable, "-c", ECHO.format(root=str(ROOT), echo_port=echo_port, main_port=main_port,
-                                                                can_port=can_port, seconds=60)])
+                                                                can_port=can_port, seconds=60)],
+                             preexec_fn=(lambda: os.sched_setaffinity(0, {cpus[0]})) if pinned else None)
+    affinity = os.sched_getaffinity(0)
+    if pinned:
+        os.sched_setaffinity(0, {cpus[1]})
     import threading
 
     arrived = threading.Event()
@@ -103,6 +109,7 @@ def bare_transports(n: int = 500) -> dict[str, np.ndarray]:
                 can_rtt.append(time.perf_counter() - t0)
             time.sleep(0.005)
     finally:
+        os.sched_setaffinity(0, affinity)
         os.kill(child.pid, signal.SIGTERM)
         child.wait()
         session.close()
@@ -111,7 +118,8 @@ def bare_transports(n: int = 500) -> dict[str, np.ndarray]:
     return {"zenoh": np.array(zenoh_rtt) / 2, "can": np.array(can_rtt) / 2}
 
 
-def rehearsal(seconds: float) -> dict:
+def rehearsal(seconds: float, cpus: tuple[int, ...] = ()) -> dict:
+    """The exp4 rehearsal, holding at the tracking point; `cpus`: pin the emulator to the first, the bridge to the second."""
     tmp = Path(tempfile.mkdtemp(prefix="grapple_hil_bench_"))
     can_port, emu_port, bridge_port = _ports(3)
     text = (ROOT / "hil_scenarios" / "paper_exp4_moving_target.toml").read_text()
@@ -121,10 +129,12 @@ def rehearsal(seconds: float) -> dict:
     scenario = tmp / "scenario.toml"
     scenario.write_text(text)
     cli = [sys.executable, "-m", "grapple.cli"]
-    emulator = subprocess.Popen(cli + ["rig-emulator", str(scenario), "--out", str(tmp / "emulator")], cwd=ROOT,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    emulator_cpu, bridge_cpu = (["--cpu", str(cpus[0])], ["--cpu", str(cpus[1])]) if len(cpus) >= 2 else ([], [])
+    emulator = subprocess.Popen(cli + ["rig-emulator", str(scenario), "--out", str(tmp / "emulator")] + emulator_cpu,
+                                cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        subprocess.run(cli + ["hil", str(scenario), "--out", str(tmp / "bridge")], cwd=ROOT, timeout=seconds + 120,
+        subprocess.run(cli + ["hil", str(scenario), "--out", str(tmp / "bridge")] + bridge_cpu, cwd=ROOT,
+                       timeout=seconds + 120,
                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         emulator.wait(timeout=30)
     finally:
@@ -136,17 +146,21 @@ def rehearsal(seconds: float) -> dict:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=float, default=120.0)
+    parser.add_argument("--no-pin", action="store_true", help="let the OS place the processes (default: the emulator "
+                        "and the bridge each on its own CPU, as on a rig's control computer)")
     args = parser.parse_args(argv)
     console = Console(width=140)
-    console.print(f"rehearsal: {args.seconds:.0f} s at 100 Hz (two processes) ...")
-    summary = rehearsal(args.seconds)
+    cpus = () if args.no_pin else tuple(sorted(os.sched_getaffinity(0)))[:2]
+    placement = f"emulator on CPU {cpus[0]}, bridge on CPU {cpus[1]}" if len(cpus) == 2 else "not pinned"
+    console.print(f"rehearsal: {args.seconds:.0f} s at 100 Hz (two processes, {placement}) ...")
+    summary = rehearsal(args.seconds, cpus)
     console.print("bare transports: ping-pong across two processes ...")
-    bare = bare_transports()
+    bare = bare_transports(cpus=cpus)
     t = summary["timing"]
     zen_p50, zen_p99 = (float(np.percentile(bare["zenoh"], q)) * 1e3 for q in (50, 99))
     can_p50, can_p99 = (float(np.percentile(bare["can"], q)) * 1e3 for q in (50, 99))
     lost = summary["drives"].get("counter_gaps", 0) + summary["drives"].get("rejected_bad_crc", 0)
-    table = Table(title=f"HIL loop, {t['cycles']} cycles of {t['period_ms']:g} ms")
+    table = Table(title=f"HIL loop, {t['cycles']} cycles of {t['period_ms']:g} ms ({placement})")
     for col in ("figure", "bridge rehearsal", "bare transport", "ratio", "goal"):
         table.add_column(col, justify="right")
     table.add_row("pose-to-command latency, median (ms)", f"{t['pose_to_command_latency_p50_ms']:.3f}",

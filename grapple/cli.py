@@ -6,6 +6,7 @@ import argparse
 import csv
 import faulthandler
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -208,6 +209,17 @@ def _hil_scenario(name: str) -> Scenario:
     return load_scenario(resolve_scenario(name))
 
 
+def _pin_to_cpu(cpu: int | None) -> str | None:
+    """Pin this process to one CPU (--cpu), as a rig's control computer would; an error message or None."""
+    if cpu is None:
+        return None
+    allowed = sorted(os.sched_getaffinity(0))
+    if cpu not in allowed:
+        return f"--cpu {cpu}: this process may run on CPUs {allowed} only"
+    os.sched_setaffinity(0, {cpu})
+    return None
+
+
 def cmd_rig_emulator(args: argparse.Namespace) -> int:
     from bus_adapters.can_transport import emulator_bus_config
     from grapple.rig_emulator import run_emulator
@@ -216,6 +228,9 @@ def cmd_rig_emulator(args: argparse.Namespace) -> int:
         scenario = _hil_scenario(args.scenario)
     except ScenarioError as exc:
         console.print(f"[red]scenario rejected:[/] {exc}")
+        return 2
+    if problem := _pin_to_cpu(args.cpu):
+        console.print(f"[red]{problem}[/]")
         return 2
     hil = scenario.hil
     zenoh_config = _zenoh_config(args, hil["zenoh_emulator_port"], hil["zenoh_bridge_port"])
@@ -233,6 +248,9 @@ def cmd_hil(args: argparse.Namespace) -> int:
         scenario = _hil_scenario(args.scenario)
     except ScenarioError as exc:
         console.print(f"[red]scenario rejected:[/] {exc}")
+        return 2
+    if problem := _pin_to_cpu(args.cpu):
+        console.print(f"[red]{problem}[/]")
         return 2
     hil = scenario.hil
     zenoh_config = _zenoh_config(args, hil["zenoh_bridge_port"], hil["zenoh_emulator_port"])
@@ -266,6 +284,8 @@ def _transport_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--zenoh-config", type=Path, help="Zenoh config file (JSON5); default: loopback peer mode")
     parser.add_argument("--zenoh-router", help="connect as a client to this Zenoh router (e.g. tcp/127.0.0.1:7447)")
     parser.add_argument("--out", type=Path, help="run folder")
+    parser.add_argument("--cpu", type=int, help="pin the process to this CPU (Linux); keeps the emulator and the "
+                        "bridge from preempting each other on a small machine")
 
 
 def main(argv: list[str] | None = None) -> int:

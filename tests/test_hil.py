@@ -42,15 +42,18 @@ def _scenario(tmp_path: Path, faults: str = "", source: Path = SCENARIO) -> Path
 
 
 def rehearse(tmp_path: Path, faults: str = "", kill_emulator_after_s: float | None = None,
-             source: Path = SCENARIO) -> tuple[dict, Path, Path]:
-    """Run emulator and bridge as two processes; both must end by themselves. Returns the bridge's summary."""
+             source: Path = SCENARIO, pin: bool = False) -> tuple[dict, Path, Path]:
+    """Run emulator and bridge as two processes; both must end by themselves. Returns the bridge's summary.
+    `pin`: each process on its own CPU (--cpu), when there are two."""
     scenario = _scenario(tmp_path, faults, source)
     emu_dir, bridge_dir = tmp_path / "emulator", tmp_path / "bridge"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     cli = [sys.executable, "-m", "grapple.cli"]
-    emulator = subprocess.Popen(cli + ["rig-emulator", str(scenario), "--out", str(emu_dir)], cwd=ROOT, env=env,
-                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    bridge = subprocess.Popen(cli + ["hil", str(scenario), "--out", str(bridge_dir)], cwd=ROOT, env=env,
+    cpus = sorted(os.sched_getaffinity(0))
+    emulator_cpu, bridge_cpu = (["--cpu", str(cpus[0])], ["--cpu", str(cpus[1])]) if pin and len(cpus) > 1 else ([], [])
+    emulator = subprocess.Popen(cli + ["rig-emulator", str(scenario), "--out", str(emu_dir)] + emulator_cpu, cwd=ROOT,
+                                env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    bridge = subprocess.Popen(cli + ["hil", str(scenario), "--out", str(bridge_dir)] + bridge_cpu, cwd=ROOT, env=env,
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         if kill_emulator_after_s is not None:
@@ -90,7 +93,7 @@ def _assert_safe_stop(summary: dict, bridge_dir: Path) -> None:
 
 
 def test_rehearsal_captures_the_moving_target_without_contact(tmp_path):
-    summary, bridge_dir, emu_dir = rehearse(tmp_path)
+    summary, bridge_dir, emu_dir = rehearse(tmp_path, pin=True)  # pinned as bench/hil_latency.py runs it
     assert summary["captured"] and not summary["contact_before_capture"], summary
     assert summary["phases"][-3:] == ["ENTER", "CAPTURE", "HOLD"] and not summary["safe_stop"]
     assert summary["emulator_truth_final"]
@@ -100,6 +103,13 @@ def test_rehearsal_captures_the_moving_target_without_contact(tmp_path):
     assert summary["can"]["frames_sent"] > 4000 and summary["can"]["frames_received"] > 4000
     truth = [json.loads(line) for line in (emu_dir / "emulator_truth.jsonl").read_text().splitlines()]
     assert truth[-1]["final"] and truth[-1]["captured"]
+
+
+@pytest.mark.parametrize("command", ["rig-emulator", "hil"])
+def test_a_cpu_the_process_may_not_use_is_refused(command):
+    result = subprocess.run([sys.executable, "-m", "grapple.cli", command, str(SCENARIO), "--cpu", "100000"], cwd=ROOT,
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2 and "--cpu 100000" in result.stdout + result.stderr, result.stdout + result.stderr
 
 
 def test_rehearsal_of_the_space_robot_captures_the_tumbling_target(tmp_path):
