@@ -257,5 +257,5 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
         "safe_stop": next_phase == Phase.SAFE_STOP, "fault": fault,
     })
     function = ca.Function(name, [x_sym, u_sym, p_sym, t, h_in], [x_next, y],
-                           ["x", "u", "p", "t", "h"], ["x_next", "y"])
+                           ["x", "u", "p", "t", "h"], ["x_next", "y"], {"cse": True})
     return StepFunction(function, table, lay_u, lay_p, lay_y, lay_x, initial_state(n))
