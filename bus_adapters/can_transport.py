@@ -55,7 +55,11 @@ class LoopbackCanServer:
     def __init__(self, channel: str = DEFAULT_VIRTUAL_CHANNEL, port: int = DEFAULT_REMOTE_PORT):
         from can_remote.server import RemoteServer
 
-        self.server = RemoteServer(host="127.0.0.1", port=port, interface="virtual", channel=channel)
+        try:
+            self.server = RemoteServer(host="127.0.0.1", port=port, interface="virtual", channel=channel)
+        except OSError as exc:
+            raise ConnectionError(f"cannot serve CAN on 127.0.0.1:{port}: {exc.strerror or exc} (another rig "
+                                  f"emulator? the port is the scenario's hil.can_remote_port)") from exc
         self.port = self.server.server_port
         self._thread = threading.Thread(target=self.server.serve_forever, name="can-remote-server", daemon=True)
         self._thread.start()

@@ -235,8 +235,12 @@ def cmd_rig_emulator(args: argparse.Namespace) -> int:
     hil = scenario.hil
     zenoh_config = _zenoh_config(args, hil["zenoh_emulator_port"], hil["zenoh_bridge_port"])
     out = args.out or ROOT / "runs" / f"{scenario.name}_emulator"
-    run_emulator(scenario, emulator_bus_config(args.can_interface, args.can_channel), zenoh_config, out,
-                 serve_can=args.can_interface is None, log=console.print)
+    try:
+        run_emulator(scenario, emulator_bus_config(args.can_interface, args.can_channel), zenoh_config, out,
+                     serve_can=args.can_interface is None, log=console.print)
+    except OSError as exc:  # a CAN channel or port that cannot be opened or served
+        console.print(f"[red]rig emulator: {exc}[/]")
+        return 3
     return 0
 
 
@@ -265,9 +269,13 @@ def cmd_hil(args: argparse.Namespace) -> int:
             bar.update(task, completed=t, status=f"t = {t:5.1f} s  {PHASES[phase]}"
                        + (f"  (stop: {stop_reason})" if stop_reason else ""))
 
-        summary = run_bridge(scenario, fmu, bridge_bus_config(args.can_interface, args.can_channel,
-                                                              hil["can_remote_port"]),
-                             zenoh_config, out, log=console.print, progress=progress)
+        try:
+            summary = run_bridge(scenario, fmu, bridge_bus_config(args.can_interface, args.can_channel,
+                                                                  hil["can_remote_port"]),
+                                 zenoh_config, out, log=console.print, progress=progress)
+        except ConnectionError as exc:  # no rig on the bus: nothing ran, nothing is written
+            console.print(f"[red]HIL bridge: {exc}[/]")
+            return 3
     t = summary["timing"]
     console.print(f"HIL: captured {summary['captured']}, contact {summary['contact_before_capture']}, "
                   f"safe stop {summary['safe_stop']} ({summary['stop_reason'] or 'no stop request'}); "

@@ -12,6 +12,7 @@ row, so a crash loses nothing already written.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import gc
 import json
@@ -57,9 +58,9 @@ def _connect_can(config: BusConfig, timeout_s: float):
     while True:
         try:
             return open_bus(config)
-        except ConnectionError:
+        except ConnectionError as exc:
             if time.monotonic() > deadline:
-                raise
+                raise ConnectionError(f"{exc} (is the rig, or `grapple rig-emulator`, up?)") from exc
             time.sleep(0.2)
 
 
@@ -104,154 +105,157 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
     stop_reason)` is called once per second of rehearsal."""
     hil = scenario.hil
     period = hil["control_period_s"]
-    out_dir.mkdir(parents=True, exist_ok=True)
-    fmu = PlannerFmu(fmu_file, instance_name=f"hil_{scenario.name}")
-    n = fmu.n_joints
-    session = zt.open_session(zenoh_config)
-    keys = zt.Keys(hil["zenoh_prefix"])
-    inbox = PoseInbox(session, keys, max_age_s=hil["stale_pose_s"],
-                      expect_twist=scenario.plant_config.hand_eye.measures_twist)
-    status_pub = session.declare_publisher(keys.status, express=True)
-    bus = _connect_can(can, hil["startup_timeout_s"])
-    link = JointLink(bus, n, _transmit_faults(scenario), seed=scenario.seed)
-    series = open(out_dir / "timeseries.csv", "w", newline="")
-    writer = csv.writer(series)
-    writer.writerow(["t", "phase", "fault", "stop_request", "vision_seq", "vision_valid"]
-                    + [f"q{i + 1}" for i in range(n)] + [f"qd{i + 1}" for i in range(n)]
-                    + [f"qd_cmd{i + 1}" for i in range(n)] + ["offset_fmu_m", "close_gripper", "compute_ms"])
-    timing = LoopTiming(period, [], [], [])
-    stop_reason = None
-    emulator_lost = False
-    max_rate = max_accel = 0.0
-    max_offset_entry = 0.0
-    phases: list[int] = []
-    wall0 = time.monotonic()
-    try:
+    # whatever opens is closed in reverse order, also when the start fails (no rig, no bus)
+    with contextlib.ExitStack() as stack:
+        fmu = PlannerFmu(fmu_file, instance_name=f"hil_{scenario.name}")
+        stack.callback(fmu.close)
+        n = fmu.n_joints
+        session = zt.open_session(zenoh_config)
+        stack.callback(session.close)
+        keys = zt.Keys(hil["zenoh_prefix"])
+        inbox = PoseInbox(session, keys, max_age_s=hil["stale_pose_s"],
+                          expect_twist=scenario.plant_config.hand_eye.measures_twist)
+        stack.callback(inbox.close)
+        status_pub = session.declare_publisher(keys.status, express=True)
+        stack.callback(status_pub.undeclare)
+        bus = _connect_can(can, hil["startup_timeout_s"])
+        link = JointLink(bus, n, _transmit_faults(scenario), seed=scenario.seed)
+        stack.callback(link.close)
         fmu.initialize(0.0, scenario.fmu_parameters())
         inputs, outputs = fmu.block(list(INPUTS)), fmu.block(list(OUTPUTS))
         qd_max, qdd_max = (np.asarray(fmu.get([k])[k]) for k in ("qd_max", "qdd_max"))
         log(f"HIL bridge: {fmu_file.name}, CAN {can.describe()}, Zenoh prefix {keys.prefix}; waiting for the rig")
         if not link.wait_for_states(-np.inf, time.monotonic() + hil["startup_timeout_s"]):
-            raise ConnectionError("no joint states from the rig within the startup timeout")
-        link.enable(True)
-        warm = CommandSigner()  # the codecs' first use is slow: warm them off the loop (a throwaway signer: no gaps)
-        for j in range(1, n + 1):
-            warm.joint_command(j, 0.0)
-        warm.gripper_command(False)
-        inputs.write()
-        outputs.read()
-        gc.collect()
-        gc.disable()  # no collector pauses inside the loop (it makes no reference cycles); back on after it
-        last_start = time.monotonic()
-        seen_seq = 0
-        qd_prev = link.velocities()
-        t_done = None
-        k = 0
-        while k * period < scenario.duration_s:
-            synced = link.wait_for_states(last_start, last_start + 1.5 * period)
-            start = time.monotonic()
-            if not synced:
-                timing.missed_syncs += 1
-            timing.starts.append(start)
-            last_start = start
-            inbox.wait_for_tick(last_start - 0.5 * period)
-            vision, vision_seq, imu, global_pose, global_seq, truth = inbox.snapshot()
-            reason = link.health(start, hil["drive_timeout_s"], hil["max_echo_lag"])
-            if reason and stop_reason is None:
-                stop_reason = reason
-                log(f"HIL bridge: safe stop requested at t = {k * period:.2f} s: {reason}")
-            v = inputs.values
-            v["q"][:], v["qd"][:] = link.positions(), link.velocities()
-            if imu is not None:
-                v["base_quat"][:], v["base_omega"][:] = imu[1], imu[2]
-            if vision is not None:
-                v["marker_pos_cam"][:], v["marker_quat_cam"][:] = vision.position, vision.quat
-                v["marker_vel_cam"][:], v["marker_omega_cam"][:] = vision.velocity, vision.omega
-                v["vision_valid"][:], v["twist_valid"][:] = vision.valid, vision.twist_valid
-            v["vision_seq"][:] = vision_seq
-            if global_pose is not None:
-                v["global_pos_base"][:], v["global_quat_base"][:] = global_pose[1], global_pose[2]
-                v["global_valid"][:] = True
-            v["global_seq"][:] = global_seq
-            v["stop_request"][:] = stop_reason is not None
+            raise ConnectionError(f"no joint states from the rig within {hil['startup_timeout_s']:g} s "
+                                  f"(CAN {can.describe()}): is the rig emulator running?")
+        out_dir.mkdir(parents=True, exist_ok=True)
+        series = stack.enter_context(open(out_dir / "timeseries.csv", "w", newline=""))
+        writer = csv.writer(series)
+        writer.writerow(["t", "phase", "fault", "stop_request", "vision_seq", "vision_valid"]
+                        + [f"q{i + 1}" for i in range(n)] + [f"qd{i + 1}" for i in range(n)]
+                        + [f"qd_cmd{i + 1}" for i in range(n)] + ["offset_fmu_m", "close_gripper", "compute_ms"])
+        timing = LoopTiming(period, [], [], [])
+        stop_reason = None
+        emulator_lost = False
+        max_rate = max_accel = 0.0
+        max_offset_entry = 0.0
+        phases: list[int] = []
+        wall0 = time.monotonic()
+        try:
+            link.enable(True)
+            warm = CommandSigner()  # the codecs' first use is slow: warm them off the loop (a throwaway signer: no gaps)
+            for j in range(1, n + 1):
+                warm.joint_command(j, 0.0)
+            warm.gripper_command(False)
             inputs.write()
-            fmu.fast_step(period)
             outputs.read()
-            y = outputs.values
-            sent = link.send_commands(y["qd_cmd"], y["qdd_cmd"], bool(y["close_gripper"][0]))
-            if vision is not None and vision_seq != seen_seq:
-                timing.latencies.append(time.time() - vision.stamp - (time.monotonic() - sent))
-                timing.waits.append(sent - vision.received_at)
-            seen_seq = vision_seq
-            timing.compute.append(sent - start)
-            phase = int(y["phase"][0])
-            if not phases or phases[-1] != phase:
-                phases.append(phase)
-            qd = v["qd"]
-            max_rate = max(max_rate, float(np.max(np.abs(qd) / qd_max)))
-            max_accel = max(max_accel, float(np.max(np.abs(qd - qd_prev) / period / qdd_max)))
-            qd_prev = qd.copy()
-            if phase == 3:
-                max_offset_entry = max(max_offset_entry, float(y["offset"][0]))
-            writer.writerow([round(k * period, 6), phase, int(y["fault"][0]), int(stop_reason is not None), vision_seq,
-                             int(v["vision_valid"][0]), *v["q"], *qd, *y["qd_cmd"], float(y["offset"][0]),
-                             int(y["close_gripper"][0]), round((sent - start) * 1e3, 4)])
-            if progress is not None and k % 100 == 0:
-                progress(k * period, phase, stop_reason)
-            if k % 10 == 0:
-                series.flush()
-                status_pub.put(zt.encode_status("controller", 2 if phase == SAFE_STOP else 0, PHASES[phase],
-                                                {"t": round(k * period, 3), "phase": phase, "fault": int(y["fault"][0]),
-                                                 "finished": False}))
-            k += 1
-            if link.transport_error or start - max(j.received_at for j in link.joints) > EMULATOR_LOST_S:
-                emulator_lost = True
-                stop_reason = stop_reason or link.health(start, hil["drive_timeout_s"], hil["max_echo_lag"]) or "emulator lost"
-            done = (phase == HOLD and truth.get("captured")) or (phase == SAFE_STOP and not np.any(y["qd_cmd"]))
-            if done and t_done is None:
-                t_done = k * period
-            if (t_done is not None and k * period - t_done >= hil["settle_s"]) or (emulator_lost and phase == SAFE_STOP
-                                                                                   and not np.any(y["qd_cmd"])):
-                break
-            next_start = start + period
-            if (delay := next_start - time.monotonic()) > 0 and not synced:
-                time.sleep(delay)  # no rig clock this cycle: keep our own period
-        sim_time = k * period
-    finally:
-        gc.enable()
-        series.close()
-    wall = time.monotonic() - wall0
-    timing.transport = list(inbox.transport_delays)
-    link.enable(False)  # the last frame, before the emulator is told: it is counted like every other
-    for _ in range(3):
-        status_pub.put(zt.encode_status("controller", 0, "finished", {"finished": True}))
-        time.sleep(0.05)
-    truth = _final_truth(inbox, timeout_s=0.0 if emulator_lost else 2.0)
-    summary = {
-        "scenario": scenario.name, "plant": scenario.plant, "robot": scenario.robot, "mode": scenario.mode,
-        "limiter": scenario.controller["limiter"], "seed": scenario.seed, "fmi_version": scenario.fmi_version,
-        "captured": bool(truth.get("captured", False)),
-        "contact_before_capture": bool(truth.get("contact_before_capture", False)),
-        "time_to_capture_s": truth.get("time_to_capture_s"), "max_offset_in_entry_m": max_offset_entry,
-        "max_joint_rate_ratio": max_rate, "max_joint_accel_ratio": max_accel,
-        "safe_stop": SAFE_STOP in phases, "fault": int(outputs.values["fault"][0]), "stop_reason": stop_reason,
-        "final_phase": PHASES[phases[-1]] if phases else None, "phases": [PHASES[p] for p in phases],
-        "sim_time_s": round(sim_time, 6), "wall_time_s": wall, "realtime_factor": sim_time / wall if wall else None,
-        "emulator_lost": emulator_lost, "emulator_truth_final": bool(truth.get("final", False)),
-        "timing": timing.summary(), "can": link.counters.as_dict(), "drives": truth.get("drives", {}),
-        "zenoh": inbox.counters.as_dict(),
-        "emulator": {k: truth.get(k) for k in ("ticks", "overruns", "poses_published", "poses_dropped", "poses_stale")},
-    }
-    summary["expectations"] = check_expectations(scenario.expect, summary)
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    _write_figure(summary, out_dir, inbox.truth_history)
-    _write_report(summary, out_dir)
-    inbox.close()
-    status_pub.undeclare()
-    session.close()
-    link.close()
-    fmu.close()
-    return summary
+            gc.collect()
+            gc.disable()  # no collector pauses inside the loop (it makes no reference cycles); back on after it
+            last_start = time.monotonic()
+            seen_seq = 0
+            qd_prev = link.velocities()
+            t_done = None
+            k = 0
+            while k * period < scenario.duration_s:
+                synced = link.wait_for_states(last_start, last_start + 1.5 * period)
+                start = time.monotonic()
+                if not synced:
+                    timing.missed_syncs += 1
+                timing.starts.append(start)
+                last_start = start
+                inbox.wait_for_tick(last_start - 0.5 * period)
+                vision, vision_seq, imu, global_pose, global_seq, truth = inbox.snapshot()
+                reason = link.health(start, hil["drive_timeout_s"], hil["max_echo_lag"])
+                if reason and stop_reason is None:
+                    stop_reason = reason
+                    log(f"HIL bridge: safe stop requested at t = {k * period:.2f} s: {reason}")
+                v = inputs.values
+                v["q"][:], v["qd"][:] = link.positions(), link.velocities()
+                if imu is not None:
+                    v["base_quat"][:], v["base_omega"][:] = imu[1], imu[2]
+                if vision is not None:
+                    v["marker_pos_cam"][:], v["marker_quat_cam"][:] = vision.position, vision.quat
+                    v["marker_vel_cam"][:], v["marker_omega_cam"][:] = vision.velocity, vision.omega
+                    v["vision_valid"][:], v["twist_valid"][:] = vision.valid, vision.twist_valid
+                v["vision_seq"][:] = vision_seq
+                if global_pose is not None:
+                    v["global_pos_base"][:], v["global_quat_base"][:] = global_pose[1], global_pose[2]
+                    v["global_valid"][:] = True
+                v["global_seq"][:] = global_seq
+                v["stop_request"][:] = stop_reason is not None
+                inputs.write()
+                fmu.fast_step(period)
+                outputs.read()
+                y = outputs.values
+                sent = link.send_commands(y["qd_cmd"], y["qdd_cmd"], bool(y["close_gripper"][0]))
+                if vision is not None and vision_seq != seen_seq:
+                    timing.latencies.append(time.time() - vision.stamp - (time.monotonic() - sent))
+                    timing.waits.append(sent - vision.received_at)
+                seen_seq = vision_seq
+                timing.compute.append(sent - start)
+                phase = int(y["phase"][0])
+                if not phases or phases[-1] != phase:
+                    phases.append(phase)
+                qd = v["qd"]
+                max_rate = max(max_rate, float(np.max(np.abs(qd) / qd_max)))
+                max_accel = max(max_accel, float(np.max(np.abs(qd - qd_prev) / period / qdd_max)))
+                qd_prev = qd.copy()
+                if phase == 3:
+                    max_offset_entry = max(max_offset_entry, float(y["offset"][0]))
+                writer.writerow([round(k * period, 6), phase, int(y["fault"][0]), int(stop_reason is not None), vision_seq,
+                                 int(v["vision_valid"][0]), *v["q"], *qd, *y["qd_cmd"], float(y["offset"][0]),
+                                 int(y["close_gripper"][0]), round((sent - start) * 1e3, 4)])
+                if progress is not None and k % 100 == 0:
+                    progress(k * period, phase, stop_reason)
+                if k % 10 == 0:
+                    series.flush()
+                    status_pub.put(zt.encode_status("controller", 2 if phase == SAFE_STOP else 0, PHASES[phase],
+                                                    {"t": round(k * period, 3), "phase": phase, "fault": int(y["fault"][0]),
+                                                     "finished": False}))
+                k += 1
+                if link.transport_error or start - max(j.received_at for j in link.joints) > EMULATOR_LOST_S:
+                    emulator_lost = True
+                    stop_reason = stop_reason or link.health(start, hil["drive_timeout_s"], hil["max_echo_lag"]) or "emulator lost"
+                done = (phase == HOLD and truth.get("captured")) or (phase == SAFE_STOP and not np.any(y["qd_cmd"]))
+                if done and t_done is None:
+                    t_done = k * period
+                if (t_done is not None and k * period - t_done >= hil["settle_s"]) or (emulator_lost and phase == SAFE_STOP
+                                                                                       and not np.any(y["qd_cmd"])):
+                    break
+                next_start = start + period
+                if (delay := next_start - time.monotonic()) > 0 and not synced:
+                    time.sleep(delay)  # no rig clock this cycle: keep our own period
+            sim_time = k * period
+        finally:
+            gc.enable()
+            series.close()
+        wall = time.monotonic() - wall0
+        timing.transport = list(inbox.transport_delays)
+        link.enable(False)  # the last frame, before the emulator is told: it is counted like every other
+        for _ in range(3):
+            status_pub.put(zt.encode_status("controller", 0, "finished", {"finished": True}))
+            time.sleep(0.05)
+        truth = _final_truth(inbox, timeout_s=0.0 if emulator_lost else 2.0)
+        summary = {
+            "scenario": scenario.name, "plant": scenario.plant, "robot": scenario.robot, "mode": scenario.mode,
+            "limiter": scenario.controller["limiter"], "seed": scenario.seed, "fmi_version": scenario.fmi_version,
+            "captured": bool(truth.get("captured", False)),
+            "contact_before_capture": bool(truth.get("contact_before_capture", False)),
+            "time_to_capture_s": truth.get("time_to_capture_s"), "max_offset_in_entry_m": max_offset_entry,
+            "max_joint_rate_ratio": max_rate, "max_joint_accel_ratio": max_accel,
+            "safe_stop": SAFE_STOP in phases, "fault": int(outputs.values["fault"][0]), "stop_reason": stop_reason,
+            "final_phase": PHASES[phases[-1]] if phases else None, "phases": [PHASES[p] for p in phases],
+            "sim_time_s": round(sim_time, 6), "wall_time_s": wall, "realtime_factor": sim_time / wall if wall else None,
+            "emulator_lost": emulator_lost, "emulator_truth_final": bool(truth.get("final", False)),
+            "timing": timing.summary(), "can": link.counters.as_dict(), "drives": truth.get("drives", {}),
+            "zenoh": inbox.counters.as_dict(),
+            "emulator": {k: truth.get(k) for k in ("ticks", "overruns", "poses_published", "poses_dropped", "poses_stale")},
+        }
+        summary["expectations"] = check_expectations(scenario.expect, summary)
+        (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        _write_figure(summary, out_dir, inbox.truth_history)
+        _write_report(summary, out_dir)
+        return summary
 
 
 def _final_truth(inbox: PoseInbox, timeout_s: float) -> dict:

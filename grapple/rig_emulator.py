@@ -10,6 +10,7 @@ bridge says it has finished, or on SIGINT/SIGTERM, cleanly in each case.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import gc
 import json
@@ -56,57 +57,67 @@ def run_emulator(scenario: Scenario, can: BusConfig, zenoh_config, out_dir: Path
     hil = scenario.hil
     tick = hil["control_period_s"]
     stop = _Stop()
-    out_dir.mkdir(parents=True, exist_ok=True)
     step = min(scenario.plant_config.physics_step_s, tick)
     config = dataclasses.replace(scenario.plant_config, physics_step_s=tick / max(1, round(tick / step)))
-    plant = make_plant(scenario.plant)
-    plant.reset(config)
-    server = LoopbackCanServer(can.channel, hil["can_remote_port"]) if serve_can else None
-    bus = open_bus(can)
-    silent_faults = _faults(scenario, "drive_silent")
-    qdd_max = np.array(scenario.controller["parameters"].get("qdd_max", _table_qdd_max(plant)))
-    drives = DriveSet(bus, len(plant.robot.arm_joints), qdd_max, hil["drive_timeout_s"])
-    session = zt.open_session(zenoh_config)
-    keys = zt.Keys(hil["zenoh_prefix"])
-    # express: each sample goes out at once instead of waiting to be batched (the samples are small, latency counts)
-    pubs = {name: session.declare_publisher(getattr(keys, name), express=True)
-            for name in ("empty_frame", "marker_pose", "marker_twist", "imu", "global_pose", "truth")}
-    finished = {"bridge": False}
+    # whatever opens is closed in reverse order, also when the start fails
+    with contextlib.ExitStack() as stack:
+        plant = make_plant(scenario.plant)
+        stack.callback(plant.close)
+        plant.reset(config)
+        server = LoopbackCanServer(can.channel, hil["can_remote_port"]) if serve_can else None
+        if server is not None:
+            stack.callback(server.close)
+        bus = open_bus(can)
+        stack.callback(bus.shutdown)
+        silent_faults = _faults(scenario, "drive_silent")
+        qdd_max = np.array(scenario.controller["parameters"].get("qdd_max", _table_qdd_max(plant)))
+        drives = DriveSet(bus, len(plant.robot.arm_joints), qdd_max, hil["drive_timeout_s"])
+        session = zt.open_session(zenoh_config)
+        stack.callback(session.close)
+        keys = zt.Keys(hil["zenoh_prefix"])
+        # express: each sample goes out at once instead of waiting to be batched (the samples are small, latency counts)
+        pubs = {name: session.declare_publisher(getattr(keys, name), express=True)
+                for name in ("empty_frame", "marker_pose", "marker_twist", "imu", "global_pose", "truth")}
+        for pub in pubs.values():
+            stack.callback(pub.undeclare)
+        finished = {"bridge": False}
 
-    def on_status(sample) -> None:
-        try:
-            finished["bridge"] = bool(zt.decode_status(sample.payload.to_bytes())[3].get("finished"))
-        except Exception:  # a status payload we cannot read does not end the run
-            pass
+        def on_status(sample) -> None:
+            try:
+                finished["bridge"] = bool(zt.decode_status(sample.payload.to_bytes())[3].get("finished"))
+            except Exception:  # a status payload we cannot read does not end the run
+                pass
 
-    status_sub = session.declare_subscriber(keys.status, on_status)
-    crash = _faults(scenario, "emulator_crash")
-    dropouts, stale = _faults(scenario, "pose_dropout"), _faults(scenario, "pose_stale")
-    truth_file = open(out_dir / TRUTH_FILE, "w")
-    counts = {"ticks": 0, "overruns": 0, "poses_published": 0, "poses_dropped": 0, "poses_stale": 0,
-              "bridge_lost": False}
-    seen_vision = seen_global = 0
-    started = None
-    wall0 = time.monotonic()
-    next_tick = wall0
-    next_truth = 0.0
-    served = f" (served on 127.0.0.1:{server.port})" if server else ""
-    log(f"rig emulator: {scenario.name} on the {scenario.plant} plant; CAN {can.describe()}{served}; "
-        f"Zenoh prefix {keys.prefix}")
+        status_sub = session.declare_subscriber(keys.status, on_status)
+        stack.callback(status_sub.undeclare)
+        crash = _faults(scenario, "emulator_crash")
+        dropouts, stale = _faults(scenario, "pose_dropout"), _faults(scenario, "pose_stale")
+        out_dir.mkdir(parents=True, exist_ok=True)
+        truth_file = stack.enter_context(open(out_dir / TRUTH_FILE, "w"))
+        counts = {"ticks": 0, "overruns": 0, "poses_published": 0, "poses_dropped": 0, "poses_stale": 0,
+                  "bridge_lost": False}
+        seen_vision = seen_global = 0
+        started = None
+        wall0 = time.monotonic()
+        next_tick = wall0
+        next_truth = 0.0
+        served = f" (served on 127.0.0.1:{server.port})" if server else ""
+        log(f"rig emulator: {scenario.name} on the {scenario.plant} plant; CAN {can.describe()}{served}; "
+            f"Zenoh prefix {keys.prefix}")
 
-    def truth_record(final: bool = False) -> dict:
-        truth = plant.truth()
-        return {"t": round(plant.time, 6), "final": final, "started": started is not None,
-                "captured": plant.captured, "contact_steps": plant.contact_count,
-                "contact_before_capture": plant.contact_count > 0,
-                "time_to_capture_s": truth_time["capture"], "ee": truth.ee.position.round(6).tolist(),
-                "interface": truth.interface.position.round(6).tolist(), "q": truth.q.round(6).tolist(),
-                "drives": drives.counters.as_dict(), "camera": dataclasses.asdict(plant.sensors.counters), **counts}
+        def truth_record(final: bool = False) -> dict:
+            truth = plant.truth()
+            return {"t": round(plant.time, 6), "final": final, "started": started is not None,
+                    "captured": plant.captured, "contact_steps": plant.contact_count,
+                    "contact_before_capture": plant.contact_count > 0,
+                    "time_to_capture_s": truth_time["capture"], "ee": truth.ee.position.round(6).tolist(),
+                    "interface": truth.interface.position.round(6).tolist(), "q": truth.q.round(6).tolist(),
+                    "drives": drives.counters.as_dict(), "camera": dataclasses.asdict(plant.sensors.counters), **counts}
 
-    truth_time = {"capture": None}
-    gc.collect()
-    gc.disable()  # no collector pauses in the paced loop; back on after it
-    try:
+        truth_time = {"capture": None}
+        gc.collect()
+        gc.disable()  # no collector pauses in the paced loop; back on after it
+        stack.callback(gc.enable)
         while not stop.requested:
             now = time.monotonic()
             drives.poll(now)
@@ -191,17 +202,6 @@ def run_emulator(scenario: Scenario, can: BusConfig, zenoh_config, out_dir: Path
         log(f"rig emulator: ended at t = {plant.time:.2f} s; captured {plant.captured}, "
             f"contact steps {plant.contact_count}")
         return final
-    finally:
-        gc.enable()
-        truth_file.close()
-        status_sub.undeclare()
-        for pub in pubs.values():
-            pub.undeclare()
-        session.close()
-        bus.shutdown()
-        if server is not None:
-            server.close()
-        plant.close()
 
 
 def _table_qdd_max(plant) -> np.ndarray:

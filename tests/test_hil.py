@@ -31,11 +31,11 @@ def _free_ports(n: int) -> list[int]:
     return ports
 
 
-def _scenario(tmp_path: Path, faults: str = "", source: Path = SCENARIO) -> Path:
+def _scenario(tmp_path: Path, faults: str = "", source: Path = SCENARIO, hil: str = "") -> Path:
     can_port, emu_port, bridge_port = _free_ports(3)
     text = source.read_text() + (
         f"\n[hil]\ncan_remote_port = {can_port}\nzenoh_emulator_port = {emu_port}\nzenoh_bridge_port = {bridge_port}\n"
-        f"settle_s = 1.0\n") + faults
+        f"settle_s = 1.0\n{hil}") + faults
     path = tmp_path / "scenario.toml"
     path.write_text(text)
     return path
@@ -110,6 +110,32 @@ def test_a_cpu_the_process_may_not_use_is_refused(command):
     result = subprocess.run([sys.executable, "-m", "grapple.cli", command, str(SCENARIO), "--cpu", "100000"], cwd=ROOT,
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 2 and "--cpu 100000" in result.stdout + result.stderr, result.stdout + result.stderr
+
+
+def test_bridge_without_a_rig_says_so_and_writes_nothing(tmp_path):
+    scenario = _scenario(tmp_path, hil="startup_timeout_s = 2.0\n")
+    out = tmp_path / "bridge"
+    start = time.monotonic()
+    result = subprocess.run([sys.executable, "-m", "grapple.cli", "hil", str(scenario), "--out", str(out)], cwd=ROOT,
+                            capture_output=True, text=True, timeout=60)
+    said = result.stdout + result.stderr
+    assert result.returncode == 3 and "cannot open CAN bus" in said and "Traceback" not in said, said
+    assert time.monotonic() - start < 30  # gives up after the startup timeout and exits (nothing left running)
+    assert not out.exists()
+
+
+def test_emulator_on_a_taken_port_says_which_and_writes_nothing(tmp_path):
+    scenario = _scenario(tmp_path)
+    port = int(next(line for line in scenario.read_text().splitlines() if line.startswith("can_remote_port")).split("=")[1])
+    out = tmp_path / "emulator"
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", port))
+        taken.listen()
+        result = subprocess.run([sys.executable, "-m", "grapple.cli", "rig-emulator", str(scenario), "--out", str(out)],
+                                cwd=ROOT, capture_output=True, text=True, timeout=60)
+    said = result.stdout + result.stderr
+    assert result.returncode == 3 and f"127.0.0.1:{port}" in said and "Traceback" not in said, said
+    assert not out.exists()
 
 
 def test_rehearsal_of_the_space_robot_captures_the_tumbling_target(tmp_path):
