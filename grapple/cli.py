@@ -236,12 +236,12 @@ def cmd_rig_emulator(args: argparse.Namespace) -> int:
     zenoh_config = _zenoh_config(args, hil["zenoh_emulator_port"], hil["zenoh_bridge_port"])
     out = args.out or ROOT / "runs" / f"{scenario.name}_emulator"
     try:
-        run_emulator(scenario, emulator_bus_config(args.can_interface, args.can_channel), zenoh_config, out,
-                     serve_can=args.can_interface is None, log=console.print)
+        final = run_emulator(scenario, emulator_bus_config(args.can_interface, args.can_channel), zenoh_config, out,
+                             serve_can=args.can_interface is None, log=console.print)
     except OSError as exc:  # a CAN channel or port that cannot be opened or served
         console.print(f"[red]rig emulator: {exc}[/]")
         return 3
-    return 0
+    return 0 if final["started"] else 3  # 3: no bridge ever enabled the drives
 
 
 def cmd_hil(args: argparse.Namespace) -> int:

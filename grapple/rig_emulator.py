@@ -126,7 +126,7 @@ def run_emulator(scenario: Scenario, can: BusConfig, zenoh_config, out_dir: Path
                     started = now
                     log("rig emulator: drives enabled, the plant runs")
                 elif now - wall0 > hil["startup_timeout_s"]:
-                    log("rig emulator: no bridge enabled the drives; giving up")
+                    log(f"rig emulator: no bridge enabled the drives within {hil['startup_timeout_s']:g} s; giving up")
                     break
             t = plant.time
             drives.silent = {f["joint"] for f in silent_faults if f["start_s"] <= t < f["end_s"]}
