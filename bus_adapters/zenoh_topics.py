@@ -18,6 +18,7 @@ Every camera frame is thus one message on marker_pose or on empty_frame, so it c
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
@@ -83,13 +84,18 @@ def router_config(router: str, listen_port: int) -> zenoh.Config:
 
 
 def load_config(path: str | Path | None, default: zenoh.Config) -> zenoh.Config:
-    """A Zenoh config file (JSON5) when given, else the default."""
+    """A Zenoh config file (JSON5) when given, else the default; ValueError naming the file and the
+    problem when it is missing or Zenoh cannot read it."""
     if path is None:
         return default
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"no Zenoh config file {path}")
-    return zenoh.Config.from_file(str(path))
+        raise ValueError(f"no Zenoh config file {path}")
+    try:
+        return zenoh.Config.from_file(str(path))
+    except zenoh.ZError as exc:
+        where_in_zenoh = re.compile(r"\s+at \S+\.rs:\d+\.?\s*$")  # the Rust source line: of no use to the reader
+        raise ValueError(f"Zenoh config {path} is not valid:\n{where_in_zenoh.sub('', str(exc))}") from exc
 
 
 def open_session(config: zenoh.Config) -> zenoh.Session:

@@ -205,35 +205,40 @@ def _zenoh_config(args: argparse.Namespace, listen_port: int, peer_port: int):
     return zt.load_config(args.zenoh_config, zt.loopback_config(listen_port, (peer_port,)))
 
 
-def _hil_scenario(name: str) -> Scenario:
-    return load_scenario(resolve_scenario(name))
-
-
-def _pin_to_cpu(cpu: int | None) -> str | None:
-    """Pin this process to one CPU (--cpu), as a rig's control computer would; an error message or None."""
+def _pin_to_cpu(cpu: int | None) -> None:
+    """Pin this process to one CPU (--cpu), as a rig's control computer would."""
     if cpu is None:
-        return None
+        return
     allowed = sorted(os.sched_getaffinity(0))
     if cpu not in allowed:
-        return f"--cpu {cpu}: this process may run on CPUs {allowed} only"
+        raise ValueError(f"--cpu {cpu}: this process may run on CPUs {allowed} only")
     os.sched_setaffinity(0, {cpu})
-    return None
+
+
+def _hil_setup(args: argparse.Namespace, own_port: str, peer_port: str):
+    """The scenario, the CPU pin and the Zenoh config of an HIL process: (scenario, config), or the exit
+    code 2 after saying what is wrong with the input."""
+    try:
+        scenario = load_scenario(resolve_scenario(args.scenario))
+    except ScenarioError as exc:
+        console.print(f"[red]scenario rejected:[/] {exc}")
+        return 2
+    try:
+        _pin_to_cpu(args.cpu)
+        return scenario, _zenoh_config(args, scenario.hil[own_port], scenario.hil[peer_port])
+    except ValueError as exc:
+        console.print(f"[red]{exc}[/]")
+        return 2
 
 
 def cmd_rig_emulator(args: argparse.Namespace) -> int:
     from bus_adapters.can_transport import emulator_bus_config
     from grapple.rig_emulator import run_emulator
 
-    try:
-        scenario = _hil_scenario(args.scenario)
-    except ScenarioError as exc:
-        console.print(f"[red]scenario rejected:[/] {exc}")
-        return 2
-    if problem := _pin_to_cpu(args.cpu):
-        console.print(f"[red]{problem}[/]")
-        return 2
-    hil = scenario.hil
-    zenoh_config = _zenoh_config(args, hil["zenoh_emulator_port"], hil["zenoh_bridge_port"])
+    setup = _hil_setup(args, "zenoh_emulator_port", "zenoh_bridge_port")
+    if isinstance(setup, int):
+        return setup
+    scenario, zenoh_config = setup
     out = args.out or ROOT / "runs" / f"{scenario.name}_emulator"
     try:
         final = run_emulator(scenario, emulator_bus_config(args.can_interface, args.can_channel), zenoh_config, out,
@@ -248,16 +253,11 @@ def cmd_hil(args: argparse.Namespace) -> int:
     from bus_adapters.can_transport import bridge_bus_config
     from grapple.hil import run_bridge
 
-    try:
-        scenario = _hil_scenario(args.scenario)
-    except ScenarioError as exc:
-        console.print(f"[red]scenario rejected:[/] {exc}")
-        return 2
-    if problem := _pin_to_cpu(args.cpu):
-        console.print(f"[red]{problem}[/]")
-        return 2
+    setup = _hil_setup(args, "zenoh_bridge_port", "zenoh_emulator_port")
+    if isinstance(setup, int):
+        return setup
+    scenario, zenoh_config = setup
     hil = scenario.hil
-    zenoh_config = _zenoh_config(args, hil["zenoh_bridge_port"], hil["zenoh_emulator_port"])
     out = args.out or ROOT / "runs" / f"{scenario.name}_hil"
     fmu = ensure_fmu(scenario.robot, scenario.fmi_version)
     # a slow refresh: the bar's thread shares the GIL with a 100 Hz loop

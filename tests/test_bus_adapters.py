@@ -173,3 +173,18 @@ def test_can_frames_cross_processes_over_the_loopback_transport():
 def test_a_bus_that_cannot_open_says_which():
     with pytest.raises(ConnectionError, match="cannot open CAN bus remote:ws://127.0.0.1:1/"):
         open_bus(BusConfig("remote", "ws://127.0.0.1:1/"))
+
+
+def test_a_zenoh_config_file_that_is_missing_or_malformed_says_which_and_why(tmp_path):
+    default = zt.loopback_config(7447)
+    assert zt.load_config(None, default) is default
+    with pytest.raises(ValueError, match="no Zenoh config file"):
+        zt.load_config(tmp_path / "absent.json5", default)
+    bad = tmp_path / "bad.json5"
+    bad.write_text('{ mode: "peer", scouting: { multicast: { enabled: 7 } } }')
+    with pytest.raises(ValueError, match=r"bad\.json5 is not valid:\n.*expected a boolean") as err:
+        zt.load_config(bad, default)
+    assert ".rs:" not in str(err.value)  # the reader gets the problem, not zenoh's source location
+    good = tmp_path / "good.json5"
+    good.write_text('{ mode: "peer", scouting: { multicast: { enabled: false }, gossip: { enabled: false } } }')
+    assert zt.load_config(good, default) is not default

@@ -106,10 +106,13 @@ def test_rehearsal_captures_the_moving_target_without_contact(tmp_path):
 
 
 @pytest.mark.parametrize("command", ["rig-emulator", "hil"])
-def test_a_cpu_the_process_may_not_use_is_refused(command):
-    result = subprocess.run([sys.executable, "-m", "grapple.cli", command, str(SCENARIO), "--cpu", "100000"], cwd=ROOT,
+@pytest.mark.parametrize("option,problem", [(["--cpu", "100000"], "--cpu 100000"),
+                                            (["--zenoh-config", "absent.json5"], "no Zenoh config file")])
+def test_bad_process_options_are_refused_before_anything_opens(command, option, problem):
+    result = subprocess.run([sys.executable, "-m", "grapple.cli", command, str(SCENARIO)] + option, cwd=ROOT,
                             capture_output=True, text=True, timeout=60)
-    assert result.returncode == 2 and "--cpu 100000" in result.stdout + result.stderr, result.stdout + result.stderr
+    said = result.stdout + result.stderr
+    assert result.returncode == 2 and problem in said and "Traceback" not in said, said
 
 
 def test_bridge_without_a_rig_says_so_and_writes_nothing(tmp_path):
