@@ -284,6 +284,24 @@ def cmd_hil(args: argparse.Namespace) -> int:
     return 0 if all(e["ok"] is not False for e in summary["expectations"].values()) else 1
 
 
+def _folder(text: str) -> Path:
+    """An --out folder: new, or an existing folder (not a file)."""
+    path = Path(text)
+    if path.exists() and not path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text} exists and is not a folder")
+    return path
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
 def _transport_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scenario", help="scenario file, or a name in hil_scenarios/")
     parser.add_argument("--can-interface", help="python-can interface (socketcan, virtual, remote, ...); "
@@ -291,7 +309,7 @@ def _transport_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--can-channel", help="python-can channel (vcan0, ws://127.0.0.1:54701/, ...)")
     parser.add_argument("--zenoh-config", type=Path, help="Zenoh config file (JSON5); default: loopback peer mode")
     parser.add_argument("--zenoh-router", help="connect as a client to this Zenoh router (e.g. tcp/127.0.0.1:7447)")
-    parser.add_argument("--out", type=Path, help="run folder")
+    parser.add_argument("--out", type=_folder, help="run folder")
     parser.add_argument("--cpu", type=int, help="pin the process to this CPU (Linux); keeps the emulator and the "
                         "bridge from preempting each other on a small machine")
 
@@ -309,21 +327,21 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--plant", choices=("kinematic", "rig", "space"), help="override the scenario's plant")
     run.add_argument("--seed", type=int, help="override the scenario's seed")
     run.add_argument("--fmi", type=int, choices=(2, 3), help="override the scenario's FMI version")
-    run.add_argument("--out", type=Path, help="run folder (default runs/<scenario>_<plant>_seed<N>)")
+    run.add_argument("--out", type=_folder, help="run folder (default runs/<scenario>_<plant>_seed<N>)")
     run.add_argument("--realtime", action="store_true", help="pace the run to wall-clock time")
     run.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     run.set_defaults(func=cmd_run)
     paper = sub.add_parser("paper", help="run the paper's experiments 1-4 and the tumbling space target")
-    paper.add_argument("--out", type=Path, help="folder for the run folders (default runs/paper)")
+    paper.add_argument("--out", type=_folder, help="folder for the run folders (default runs/paper)")
     paper.add_argument("--plant", choices=("kinematic", "rig", "space"), help="run every scenario on this plant")
     paper.add_argument("--no-figures", action="store_true")
     paper.set_defaults(func=cmd_paper)
     campaign = sub.add_parser("campaign", help="one scenario over many seeds: a table of outcomes")
     campaign.add_argument("scenario", help="scenario file, or a name in hil_scenarios/")
-    campaign.add_argument("--seeds", type=int, default=20, help="how many seeds (default 20)")
+    campaign.add_argument("--seeds", type=_positive_int, default=20, help="how many seeds (default 20)")
     campaign.add_argument("--first-seed", type=int, default=0)
     campaign.add_argument("--plant", choices=("kinematic", "rig", "space"), help="override the scenario's plant")
-    campaign.add_argument("--out", type=Path, help="campaign folder")
+    campaign.add_argument("--out", type=_folder, help="campaign folder")
     campaign.set_defaults(func=cmd_campaign)
     validate = sub.add_parser("validate", help="check scenario files and say what is wrong")
     validate.add_argument("scenarios", nargs="+")

@@ -137,6 +137,20 @@ def test_cli_rejects_a_bad_scenario_and_writes_nothing(tmp_path):
     assert proc.returncode == 2 and "controller.parameters.kp_linn" in proc.stderr and not out.exists()
 
 
+@pytest.mark.parametrize("arguments,problem", [
+    (["run", "paper_exp3_capture_static", "--out", "{file}"], "exists and is not a folder"),
+    (["campaign", "paper_exp3_capture_static", "--seeds", "0"], "--seeds: must be at least 1"),
+    (["campaign", "paper_exp3_capture_static", "--seeds", "many"], "--seeds: not a whole number"),
+])
+def test_cli_refuses_bad_options_before_running(tmp_path, arguments, problem):
+    a_file = tmp_path / "a_file"
+    a_file.write_text("keep me")
+    proc = subprocess.run([sys.executable, "-m", "grapple.cli"] + [a.format(file=a_file) for a in arguments],
+                          capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert proc.returncode == 2 and problem in proc.stderr, proc.stderr
+    assert a_file.read_text() == "keep me"
+
+
 FAULT_CODES = {"camera_dropout": 2, "stale_samples": 2, "marker_out_of_view": 4, "non_finite": 1}
 
 
