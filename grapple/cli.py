@@ -103,6 +103,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         console.print(f"[red]scenario rejected:[/] {exc}")
         return 2
     out = args.out or ROOT / "runs" / f"{scenario.name}_{scenario.plant}_seed{scenario.seed}"
+    if scenario.hil_faults:  # a co-simulation has no buses to break: say so rather than run as if they acted
+        kinds = sorted({f["kind"] for f in scenario.hil_faults})
+        console.print(f"[yellow]note:[/] faults {', '.join(kinds)} act on the rig's buses: they are injected in HIL "
+                      "rehearsals (grapple rig-emulator / grapple hil), not in this co-simulation")
     try:
         record = run_scenario(scenario, out, realtime=args.realtime, figures=not args.no_figures)
     except ScenarioError as exc:

@@ -209,3 +209,14 @@ def test_campaign_runs_every_seed_and_tabulates(tmp_path):
     assert rows[0].startswith("seed,captured") and [r.split(",")[0] for r in rows[1:]] == ["5", "6", "7"]
     assert all(json.loads((out / "campaign.json").read_text())[i]["captured"] for i in range(3))
     assert "captured" in proc.stdout and "3 / 3" in proc.stdout
+
+
+def test_cli_says_that_bus_faults_do_not_act_in_a_cosimulation(tmp_path):
+    scenario = tmp_path / "with_bus_fault.toml"
+    scenario.write_text((SCENARIOS / "paper_exp3_capture_static.toml").read_text()
+                        + '\n[[faults]]\nkind = "can_loss"\nprobability = 0.1\nstart_s = 5.0\nend_s = 8.0\n')
+    proc = subprocess.run([sys.executable, "-m", "grapple.cli", "run", str(scenario), "--plant", "kinematic",
+                           "--no-figures", "--out", str(tmp_path / "run")], capture_output=True, text=True, cwd=ROOT,
+                          timeout=300)
+    said = proc.stdout + proc.stderr
+    assert proc.returncode == 0 and "faults can_loss act on the rig's buses" in said, said
