@@ -250,7 +250,7 @@ def cmd_rig_emulator(args: argparse.Namespace) -> int:
     except OSError as exc:  # a CAN channel or port that cannot be opened or served
         console.print(f"[red]rig emulator: {exc}[/]")
         return 3
-    return 0 if final["started"] else 3  # 3: no bridge ever enabled the drives
+    return 0 if final["started"] or final["stopped_by_signal"] else 3  # 3: no bridge ever enabled the drives
 
 
 def cmd_hil(args: argparse.Namespace) -> int:

@@ -16,6 +16,8 @@ import contextlib
 import csv
 import gc
 import json
+import signal
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,6 +52,31 @@ def _transmit_faults(scenario: Scenario) -> list[TransmitFaults]:
         elif f["kind"] == "can_delay":
             out.append(TransmitFaults(delay_s=f["delay_s"], **window))
     return out
+
+
+class OperatorStop:
+    """SIGINT or SIGTERM during a rehearsal asks for a safe stop, as a drive fault would: the FMU brakes
+    within its limits and the run ends with its records. A second signal aborts at once."""
+
+    def __init__(self, log=print):
+        self.reason: str | None = None
+        self._log = log
+        self._previous: dict = {}
+
+    def _handle(self, signum, _frame) -> None:
+        if self.reason is not None:
+            raise KeyboardInterrupt
+        self.reason = f"operator stop ({signal.Signals(signum).name})"
+        self._log(f"HIL bridge: {self.reason}: braking to a safe stop (send it again to abort)")
+
+    def __enter__(self) -> OperatorStop:
+        if threading.current_thread() is threading.main_thread():  # handlers can only be set there
+            self._previous = {sig: signal.signal(sig, self._handle) for sig in (signal.SIGINT, signal.SIGTERM)}
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
 
 
 def _connect_can(config: BusConfig, timeout_s: float):
@@ -141,6 +168,7 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
         max_offset_entry = 0.0
         phases: list[int] = []
         wall0 = time.monotonic()
+        operator = stack.enter_context(OperatorStop(log))
         try:
             link.enable(True)
             warm = CommandSigner()  # the codecs' first use is slow: warm them off the loop (a throwaway signer: no gaps)
@@ -165,7 +193,7 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
                 last_start = start
                 inbox.wait_for_tick(last_start - 0.5 * period)
                 vision, vision_seq, imu, global_pose, global_seq, truth = inbox.snapshot()
-                reason = link.health(start, hil["drive_timeout_s"], hil["max_echo_lag"])
+                reason = link.health(start, hil["drive_timeout_s"], hil["max_echo_lag"]) or operator.reason
                 if reason and stop_reason is None:
                     stop_reason = reason
                     log(f"HIL bridge: safe stop requested at t = {k * period:.2f} s: {reason}")

@@ -95,7 +95,7 @@ def run_emulator(scenario: Scenario, can: BusConfig, zenoh_config, out_dir: Path
         out_dir.mkdir(parents=True, exist_ok=True)
         truth_file = stack.enter_context(open(out_dir / TRUTH_FILE, "w"))
         counts = {"ticks": 0, "overruns": 0, "poses_published": 0, "poses_dropped": 0, "poses_stale": 0,
-                  "bridge_lost": False}
+                  "bridge_lost": False, "stopped_by_signal": False}
         seen_vision = seen_global = 0
         started = None
         wall0 = time.monotonic()
@@ -192,6 +192,9 @@ def run_emulator(scenario: Scenario, can: BusConfig, zenoh_config, out_dir: Path
             elif delay < -tick:
                 counts["overruns"] += 1
                 next_tick = time.monotonic()
+        if stop.requested:
+            counts["stopped_by_signal"] = True
+            log("rig emulator: stopped by signal; the drives hold")
         time.sleep(0.05)
         drives.poll(time.monotonic())  # the bridge's last frames, so the counts are complete
         final = truth_record(final=True)

@@ -11,6 +11,7 @@ import socket
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -41,10 +42,21 @@ def _scenario(tmp_path: Path, faults: str = "", source: Path = SCENARIO, hil: st
     return path
 
 
-def rehearse(tmp_path: Path, faults: str = "", kill_emulator_after_s: float | None = None,
-             source: Path = SCENARIO, pin: bool = False) -> tuple[dict, Path, Path]:
-    """Run emulator and bridge as two processes; both must end by themselves. Returns the bridge's summary.
-    `pin`: each process on its own CPU (--cpu), when there are two."""
+@dataclass
+class Rehearsal:
+    summary: dict  # the bridge's summary.json
+    bridge_dir: Path
+    emulator_dir: Path
+    exit_codes: dict[str, int]
+
+
+def rehearse(tmp_path: Path, faults: str = "", signal_after: tuple[str, signal.Signals, float] | None = None,
+             source: Path = SCENARIO, pin: bool = False) -> Rehearsal:
+    """Run emulator and bridge as two processes; both must end by themselves.
+
+    `signal_after` = (process, signal, seconds): send that process the signal once it has run that long
+    (the emulator from its first truth line, the bridge from its first time-series row). `pin`: each
+    process on its own CPU (--cpu), when there are two."""
     scenario = _scenario(tmp_path, faults, source)
     emu_dir, bridge_dir = tmp_path / "emulator", tmp_path / "bridge"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -56,12 +68,15 @@ def rehearse(tmp_path: Path, faults: str = "", kill_emulator_after_s: float | No
     bridge = subprocess.Popen(cli + ["hil", str(scenario), "--out", str(bridge_dir)] + bridge_cpu, cwd=ROOT, env=env,
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        if kill_emulator_after_s is not None:
+        if signal_after is not None:
+            which, sig, seconds = signal_after
+            proc, started = (emulator, emu_dir / "emulator_truth.jsonl") if which == "emulator" else \
+                (bridge, bridge_dir / "timeseries.csv")
             deadline = time.monotonic() + 60
-            while not (emu_dir / "emulator_truth.jsonl").exists() and time.monotonic() < deadline:
+            while not started.exists() and time.monotonic() < deadline:
                 time.sleep(0.1)
-            time.sleep(kill_emulator_after_s)
-            os.kill(emulator.pid, signal.SIGKILL)
+            time.sleep(seconds)
+            os.kill(proc.pid, sig)
         bridge_out, _ = bridge.communicate(timeout=PROCESS_LIMIT_S)
         emulator_out, _ = emulator.communicate(timeout=30)
     finally:
@@ -70,7 +85,8 @@ def rehearse(tmp_path: Path, faults: str = "", kill_emulator_after_s: float | No
                 os.kill(proc.pid, signal.SIGKILL)
                 proc.wait()
     assert (bridge_dir / "summary.json").exists(), bridge_out + emulator_out
-    return json.loads((bridge_dir / "summary.json").read_text()), bridge_dir, emu_dir
+    return Rehearsal(json.loads((bridge_dir / "summary.json").read_text()), bridge_dir, emu_dir,
+                     {"bridge": bridge.returncode, "emulator": emulator.returncode})
 
 
 def _series(bridge_dir: Path) -> dict[str, np.ndarray]:
@@ -93,7 +109,8 @@ def _assert_safe_stop(summary: dict, bridge_dir: Path) -> None:
 
 
 def test_rehearsal_captures_the_moving_target_without_contact(tmp_path):
-    summary, bridge_dir, emu_dir = rehearse(tmp_path, pin=True)  # pinned as bench/hil_latency.py runs it
+    run = rehearse(tmp_path, pin=True)  # pinned as bench/hil_latency.py runs it
+    summary, emu_dir = run.summary, run.emulator_dir
     assert summary["captured"] and not summary["contact_before_capture"], summary
     assert summary["phases"][-3:] == ["ENTER", "CAPTURE", "HOLD"] and not summary["safe_stop"]
     assert summary["emulator_truth_final"]
@@ -143,7 +160,7 @@ def test_emulator_on_a_taken_port_says_which_and_writes_nothing(tmp_path):
 
 def test_rehearsal_of_the_space_robot_captures_the_tumbling_target(tmp_path):
     """The emulator serves any plant: the 6-DOF free-floating robot over the same six joint nodes."""
-    summary, _, _ = rehearse(tmp_path, source=ROOT / "hil_scenarios" / "space_tumbling_target.toml")
+    summary = rehearse(tmp_path, source=ROOT / "hil_scenarios" / "space_tumbling_target.toml").summary
     assert summary["captured"] and not summary["contact_before_capture"] and not summary["safe_stop"], summary
     assert summary["drives"]["accepted"] > 6 * 1000
 
@@ -162,7 +179,8 @@ FAULTS = {
 
 @pytest.mark.parametrize("kind", sorted(FAULTS))
 def test_each_fault_ends_in_a_safe_stop_and_is_counted(tmp_path, kind):
-    summary, bridge_dir, emu_dir = rehearse(tmp_path, "\n[[faults]]\n" + FAULTS[kind])
+    run = rehearse(tmp_path, "\n[[faults]]\n" + FAULTS[kind])
+    summary, bridge_dir, emu_dir = run.summary, run.bridge_dir, run.emulator_dir
     _assert_safe_stop(summary, bridge_dir)
     can, drives, zen, emu = summary["can"], summary["drives"], summary["zenoh"], summary["emulator"]
     if kind == "can_loss":
@@ -187,7 +205,26 @@ def test_each_fault_ends_in_a_safe_stop_and_is_counted(tmp_path, kind):
 
 
 def test_bridge_survives_the_emulator_being_killed(tmp_path):
-    summary, bridge_dir, emu_dir = rehearse(tmp_path, kill_emulator_after_s=4.0)
+    run = rehearse(tmp_path, signal_after=("emulator", signal.SIGKILL, 4.0))
+    summary, bridge_dir = run.summary, run.bridge_dir
     _assert_safe_stop(summary, bridge_dir)
     assert summary["emulator_lost"] and ("transport failed" in summary["stop_reason"] or "silent" in summary["stop_reason"])
     assert len(_series(bridge_dir)["t"]) > 100  # the time series written before the kill is all there
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_an_operator_stop_on_the_bridge_brakes_to_a_safe_stop_and_keeps_the_records(tmp_path, sig):
+    run = rehearse(tmp_path, signal_after=("bridge", sig, 3.0))
+    _assert_safe_stop(run.summary, run.bridge_dir)
+    assert run.summary["stop_reason"] == f"operator stop ({sig.name})" and not run.summary["emulator_lost"]
+    assert run.exit_codes == {"bridge": 1, "emulator": 0}  # the capture expected by the scenario did not happen
+    assert len(_series(run.bridge_dir)["t"]) > 200
+
+
+def test_the_emulator_stops_cleanly_on_sigterm_and_the_bridge_stops_safely(tmp_path):
+    run = rehearse(tmp_path, signal_after=("emulator", signal.SIGTERM, 3.0))
+    assert run.exit_codes["emulator"] == 0
+    truth = [json.loads(line) for line in (run.emulator_dir / "emulator_truth.jsonl").read_text().splitlines()]
+    assert truth[-1]["final"] and truth[-1]["stopped_by_signal"] and not truth[-1]["captured"]
+    _assert_safe_stop(run.summary, run.bridge_dir)
+    assert run.summary["emulator_lost"]
