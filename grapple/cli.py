@@ -357,7 +357,11 @@ def main(argv: list[str] | None = None) -> int:
     _transport_options(hil)
     hil.set_defaults(func=cmd_hil)
     args = parser.parse_args(argv)
-    return args.func(args)
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:  # Ctrl-C: finished runs keep their folders; the one in progress wrote nothing
+        console.print("[yellow]interrupted[/]")
+        return 130
 
 
 if __name__ == "__main__":

@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import copy
 import json
+import signal
 import subprocess
 import sys
+import time
 import tomllib
 from pathlib import Path
 
@@ -220,3 +222,14 @@ def test_cli_says_that_bus_faults_do_not_act_in_a_cosimulation(tmp_path):
                           timeout=300)
     said = proc.stdout + proc.stderr
     assert proc.returncode == 0 and "faults can_loss act on the rig's buses" in said, said
+
+
+def test_ctrl_c_ends_a_run_without_a_traceback_or_a_half_written_folder(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "grapple.cli", "run", "paper_exp3_capture_static", "--realtime",
+                             "--out", str(out)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    time.sleep(4)  # well inside the paced run (~18 s of wall clock)
+    proc.send_signal(signal.SIGINT)
+    said, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "interrupted" in said and "Traceback" not in said, said
+    assert not out.exists()
