@@ -61,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     subprocess.run([sys.executable, str(ROOT / "build.py")], cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
     table = Table(title=f"co-simulation speed (median of {args.repeats}, one core)")
     for col in ("plant", "scenario", "sim time (s)", "cosim RTF", "goal", "plant-alone RTF", "throughput ratio",
-                "goal", "captured"):
+                "goal", "master + FMU (us/step)", "plant (us/step)", "captured"):
         table.add_column(col, justify="right")
     ok = True
     for plant, name, rtf_goal in CASES:
@@ -75,10 +75,13 @@ def main(argv: list[str] | None = None) -> int:
         rtf, alone = statistics.median(cosim), statistics.median(replay)
         ratio = rtf / alone
         ok &= ratio >= RATIO_GOAL and (rtf_goal is None or rtf >= rtf_goal)
+        h = scenario.timing["communication_step_s"]
+        plant_us, cosim_us = h / alone * 1e6, h / rtf * 1e6  # wall time per communication step
         table.add_row(plant, name, f"{record.summary['sim_time_s']:.1f}", f"{rtf:.0f}",
                       "-" if rtf_goal is None else f">= {rtf_goal:.0f}", f"{alone:.0f}", f"{ratio:.2f}",
-                      f">= {RATIO_GOAL}", "yes" if record.summary["captured"] else "no")
-    Console(width=160).print(table)
+                      f">= {RATIO_GOAL}", f"{cosim_us - plant_us:.1f}", f"{plant_us:.1f}",
+                      "yes" if record.summary["captured"] else "no")
+    Console(width=200).print(table)
     return 0 if ok else 1
 
 
