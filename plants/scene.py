@@ -189,17 +189,17 @@ class Scene:
     def clearance(self, max_distance: float) -> float:
         """Smallest distance between robot and target (0 if they overlap), at most max_distance.
 
-        Only the robot links whose bounding boxes reach the target's box grown by max_distance are
-        measured: far from the target (most of a run) that is none, and the exact query is skipped.
+        When no robot link's bounding box reaches the target's box grown by max_distance (the approach,
+        away from the target), the answer is max_distance and the exact query is skipped.
         """
         c, robot, target = self.client, self.robot.uid, self.target.uid
         boxes = [pb.getAABB(target, link, physicsClientId=c) for link in self.target.colliding_links]
         low = [min(box[0][i] for box in boxes) - max_distance for i in range(3)]
         high = [max(box[1][i] for box in boxes) + max_distance for i in range(3)]
-        near = [link for uid, link in pb.getOverlappingObjects(low, high, physicsClientId=c) or () if uid == robot]
-        distances = [p[8] for link in near
-                     for p in pb.getClosestPoints(robot, target, max_distance, linkIndexA=link, physicsClientId=c)]
-        return max(0.0, min(distances, default=max_distance))
+        if not any(uid == robot for uid, _ in pb.getOverlappingObjects(low, high, physicsClientId=c) or ()):
+            return max_distance
+        pts = pb.getClosestPoints(robot, target, max_distance, physicsClientId=c)
+        return max(0.0, min((p[8] for p in pts), default=max_distance))
 
     # --- capture -----------------------------------------------------------------------------
     def _com_frame(self, body: Body, link: int) -> tuple:
