@@ -16,8 +16,6 @@ import contextlib
 import csv
 import gc
 import json
-import signal
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,6 +29,7 @@ from bus_adapters.can_transport import BusConfig, open_bus
 from grapple.fmu import PlannerFmu
 from grapple.records import PHASES, check_expectations
 from grapple.scenario import Scenario
+from grapple.signals import StopOnSignal
 
 HOLD, SAFE_STOP = 5, 6
 INPUTS = ("q", "qd", "base_quat", "base_omega", "marker_pos_cam", "marker_quat_cam", "marker_vel_cam",
@@ -52,31 +51,6 @@ def _transmit_faults(scenario: Scenario) -> list[TransmitFaults]:
         elif f["kind"] == "can_delay":
             out.append(TransmitFaults(delay_s=f["delay_s"], **window))
     return out
-
-
-class OperatorStop:
-    """SIGINT or SIGTERM during a rehearsal asks for a safe stop, as a drive fault would: the FMU brakes
-    within its limits and the run ends with its records. A second signal aborts at once."""
-
-    def __init__(self, log=print):
-        self.reason: str | None = None
-        self._log = log
-        self._previous: dict = {}
-
-    def _handle(self, signum, _frame) -> None:
-        if self.reason is not None:
-            raise KeyboardInterrupt
-        self.reason = f"operator stop ({signal.Signals(signum).name})"
-        self._log(f"HIL bridge: {self.reason}: braking to a safe stop (send it again to abort)")
-
-    def __enter__(self) -> OperatorStop:
-        if threading.current_thread() is threading.main_thread():  # handlers can only be set there
-            self._previous = {sig: signal.signal(sig, self._handle) for sig in (signal.SIGINT, signal.SIGTERM)}
-        return self
-
-    def __exit__(self, *exc) -> None:
-        for sig, handler in self._previous.items():
-            signal.signal(sig, handler)
 
 
 def _connect_can(config: BusConfig, timeout_s: float):
@@ -168,7 +142,8 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
         max_offset_entry = 0.0
         phases: list[int] = []
         wall0 = time.monotonic()
-        operator = stack.enter_context(OperatorStop(log))
+        operator = stack.enter_context(StopOnSignal(
+            lambda reason: log(f"HIL bridge: {reason}: braking to a safe stop (send it again to abort)")))
         try:
             link.enable(True)
             warm = CommandSigner()  # the codecs' first use is slow: warm them off the loop (a throwaway signer: no gaps)

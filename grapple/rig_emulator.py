@@ -15,7 +15,6 @@ import dataclasses
 import gc
 import json
 import os
-import signal
 import time
 from pathlib import Path
 
@@ -25,22 +24,13 @@ from bus_adapters import zenoh_topics as zt
 from bus_adapters.can_transport import BusConfig, LoopbackCanServer, open_bus
 from bus_adapters.drives import DriveSet
 from grapple.scenario import Scenario
+from grapple.signals import StopOnSignal
 from plants import make_plant
 
 TRUTH_PERIOD_S = 0.1
 STATUS_EVERY_TICKS = 1000  # a status line every 10 s at 100 Hz
 BRIDGE_LOST_S = 3.0  # no command frame for this long after the start: the bridge is gone, the run ends
 TRUTH_FILE = "emulator_truth.jsonl"
-
-
-class _Stop:
-    def __init__(self) -> None:
-        self.requested = False
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, self._handle)
-
-    def _handle(self, _signum, _frame) -> None:
-        self.requested = True
 
 
 def _faults(scenario: Scenario, kind: str) -> list[dict]:
@@ -56,11 +46,11 @@ def run_emulator(scenario: Scenario, can: BusConfig, zenoh_config, out_dir: Path
     """Serve the rig interface until the run ends; returns the final truth record."""
     hil = scenario.hil
     tick = hil["control_period_s"]
-    stop = _Stop()
     step = min(scenario.plant_config.physics_step_s, tick)
     config = dataclasses.replace(scenario.plant_config, physics_step_s=tick / max(1, round(tick / step)))
     # whatever opens is closed in reverse order, also when the start fails
     with contextlib.ExitStack() as stack:
+        stop = stack.enter_context(StopOnSignal())
         plant = make_plant(scenario.plant)
         stack.callback(plant.close)
         plant.reset(config)
@@ -118,7 +108,7 @@ def run_emulator(scenario: Scenario, can: BusConfig, zenoh_config, out_dir: Path
         gc.collect()
         gc.disable()  # no collector pauses in the paced loop; back on after it
         stack.callback(gc.enable)
-        while not stop.requested:
+        while stop.reason is None:
             now = time.monotonic()
             drives.poll(now)
             if started is None:
@@ -192,9 +182,9 @@ def run_emulator(scenario: Scenario, can: BusConfig, zenoh_config, out_dir: Path
             elif delay < -tick:
                 counts["overruns"] += 1
                 next_tick = time.monotonic()
-        if stop.requested:
+        if stop.reason is not None:
             counts["stopped_by_signal"] = True
-            log("rig emulator: stopped by signal; the drives hold")
+            log(f"rig emulator: {stop.reason}; the drives hold")
         time.sleep(0.05)
         drives.poll(time.monotonic())  # the bridge's last frames, so the counts are complete
         final = truth_record(final=True)
