@@ -34,7 +34,7 @@ import fmpy.validation  # noqa: E402
 
 from controller.robot_model import RobotModel, RobotModelError, load_robot  # noqa: E402
 from controller.step import StepFunction, build_step_function  # noqa: E402
-from controller.variables import PlannerDefaults, Variable  # noqa: E402
+from controller.variables import Fault, PlannerDefaults, Variable  # noqa: E402
 
 FMU_SRC = ROOT / "fmu_src"
 FMI_HEADERS = Path(fmpy.__file__).parent / "c-code"
@@ -118,6 +118,8 @@ def model_header(step: StepFunction, token: str) -> str:
         f"#define GRAPPLE_PARAMETER_OFFSET {n_in}", f"#define GRAPPLE_OUTPUT_OFFSET {n_in + n_par}",
         f"#define GRAPPLE_N_OUTPUT_VALUES {n_out}", f"#define GRAPPLE_N_STATE {step.state.size}",
         f'#define GRAPPLE_INSTANTIATION_TOKEN "{token}"',
+        f"#define GRAPPLE_FAULT_VALUE {n_in + n_par + step.outputs.slices['fault'].start}",
+        f"#define GRAPPLE_FAULT_IMPLAUSIBLE_INPUT {int(Fault.IMPLAUSIBLE_INPUT)}",
         "static const VarInfo GRAPPLE_VARS[GRAPPLE_N_VARS] = {", *rows, "};",
         f"static const int GRAPPLE_SCALAR_VAR[GRAPPLE_N_VALUES] = {{{', '.join(scalar_var)}}};",
         f"static const double GRAPPLE_START[GRAPPLE_N_VALUES] = {{{', '.join(starts)}}};",

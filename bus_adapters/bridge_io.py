@@ -69,6 +69,7 @@ class JointLink:
         self.signer = CommandSigner()
         self.joints = [JointReading() for _ in range(n_joints)]
         self.gripper_closed = 0.0
+        self.grasped = False  # the gripper's grasp sensor
         self.heartbeats: dict[int, float] = {}
         self.counters = LinkCounters()
         self.faults = faults or []
@@ -168,6 +169,7 @@ class JointLink:
             return True
         if fid == GRIPPER_STATE_ID:
             self.gripper_closed = float(signals["ClosedFraction"])
+            self.grasped = bool(signals["Grasped"])
         elif fid >= HEARTBEAT_BASE:
             self.heartbeats[fid - HEARTBEAT_BASE] = now
         elif not name.startswith(("JointCommand", "GripperCommand", "EnableEStop")):

@@ -138,10 +138,11 @@ def joint_state(joint: int, position: float, velocity: float, enabled: bool, wat
     return _message(frame_id, data)
 
 
-def gripper_state(closed_fraction: float, closing: bool, watchdog: bool) -> can.Message:
+def gripper_state(closed_fraction: float, closing: bool, watchdog: bool, grasped: bool = False) -> can.Message:
     msg = database().get_message_by_frame_id(GRIPPER_STATE_ID)
     return _message(GRIPPER_STATE_ID, msg.encode({"ClosedFraction": min(max(closed_fraction, 0.0), 1.0),
-                                                  "Closing": int(closing), "WatchdogTripped": int(watchdog)}))
+                                                  "Closing": int(closing), "WatchdogTripped": int(watchdog),
+                                                  "Grasped": int(grasped)}))
 
 
 def heartbeat(node: int, state: int, counter: int) -> can.Message:

@@ -52,6 +52,7 @@ GRIPPER_STATE_SIGNALS = (
     ("ClosedFraction", 0, 8, False, 1 / 255, 0, 0, 1, "", "0 open ... 1 closed"),
     ("Closing", 8, 1, False, 1, 0, 0, 1, "", "close commanded"),
     ("WatchdogTripped", 9, 1, False, 1, 0, 0, 1, "", "no valid command within the timeout"),
+    ("Grasped", 10, 1, False, 1, 0, 0, 1, "", "the grasp sensor: the fingers are closed on the handle"),
 )
 HEARTBEAT_SIGNALS = (
     ("State", 0, 8, False, 1, 0, 0, 255, "", "NMT state: 0 boot, 4 stopped, 5 operational, 127 pre-operational"),

@@ -62,10 +62,13 @@ def limit_direction(v0, v, h, lo, hi, amax):
         # bounds on lambda * v0[j] from the rate window and the reachable window this step
         w_lo = ca.fmax(lo[j], v[j] - amax[j] * h)
         w_hi = ca.fmin(hi[j], v[j] + amax[j] * h)
+        # an empty window (the joint is past its rate window by more than one step of amax): no lambda fits
+        empty = w_lo > w_hi
         tiny = ca.fabs(v0[j]) < 1e-12
         ratio_a, ratio_b = w_lo / (v0[j] + 1e-300), w_hi / (v0[j] + 1e-300)
-        j_lo = ca.if_else(tiny, ca.if_else(ca.logic_and(w_lo <= 0, w_hi >= 0), -BIG, BIG), ca.fmin(ratio_a, ratio_b))
-        j_hi = ca.if_else(tiny, ca.if_else(ca.logic_and(w_lo <= 0, w_hi >= 0), BIG, -BIG), ca.fmax(ratio_a, ratio_b))
+        zero_fits = ca.logic_and(w_lo <= 0, w_hi >= 0)
+        j_lo = ca.if_else(empty, BIG, ca.if_else(tiny, ca.if_else(zero_fits, -BIG, BIG), ca.fmin(ratio_a, ratio_b)))
+        j_hi = ca.if_else(empty, -BIG, ca.if_else(tiny, ca.if_else(zero_fits, BIG, -BIG), ca.fmax(ratio_a, ratio_b)))
         lam_lo, lam_hi = ca.fmax(lam_lo, j_lo), ca.fmin(lam_hi, j_hi)
     feasible = lam_lo <= lam_hi
     v_strict, _ = limit_strict(v0, v, h, lo, hi, amax)

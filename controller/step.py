@@ -18,8 +18,21 @@ from controller import planner as pl
 from controller.kinematics import ee_jacobians
 from controller.limiter import apply_limiter, brake
 from controller.robot_model import RobotModel
-from controller.symbolic import clamp, is_finite, norm, quat_normalize, quat_to_matrix, rotation_about
-from controller.variables import Fault, Mode, Phase, PlannerDefaults, Variable, by_causality, variable_table
+from controller.symbolic import cholesky_solve, clamp, is_finite, norm, quat_normalize, quat_to_matrix, rotation_about
+from controller.target_filter import STATE_FIELDS as FILTER_STATE
+from controller.target_filter import target_filter
+from controller.variables import (
+    PLAUSIBILITY,
+    QUATERNION_INPUTS,
+    AbortReason,
+    Fault,
+    Mode,
+    Phase,
+    PlannerDefaults,
+    Variable,
+    by_causality,
+    variable_table,
+)
 
 
 class Layout:
@@ -51,12 +64,45 @@ def state_layout(n: int) -> Layout:
         ("global_seq_last", 1), ("t_global", 1), ("t_phase", 1),
         ("t_plan", 1), ("xi_start", 6), ("zeta", 6), ("qd_prev", n),
         ("int_ang", 3), ("int_lin", 3),
+        # capture decision and entry supervision
+        ("aborts", 1), ("abort_reason", 1), ("inside_count", 1), ("best_along", 1), ("t_progress", 1),
+        ("singular_vector", n),
+        *FILTER_STATE,
     ])
 
 
 def initial_state(n: int) -> np.ndarray:
     """State at t = 0: SEARCH, no samples yet (sequence counters start at 0, as the inputs do)."""
-    return np.zeros(state_layout(n).size)
+    lay = state_layout(n)
+    x = np.zeros(lay.size)
+    x[lay.slices["singular_vector"]] = 1 / np.sqrt(n)  # the start of the smallest-singular-value iteration
+    x[lay.slices["target_rot"]] = np.eye(3).ravel()
+    return x
+
+
+def _plausible(lay_u: Layout, u: ca.SX, p: dict[str, ca.SX]) -> ca.SX:
+    """1 per input value that is within its plausibility bound (a quaternion: its norm near 1)."""
+    ok = ca.SX.ones(lay_u.size)
+    for name, bound in PLAUSIBILITY.items():
+        s = lay_u.slices[name]
+        ok[s] = ca.fabs(u[s]) <= p[bound]
+    for name in QUATERNION_INPUTS:
+        s = lay_u.slices[name]
+        size = ca.norm_2(u[s])  # an all-zero quaternion is "no attitude yet" and reads as the identity
+        ok[s] = ca.repmat(ca.logic_or(ca.fabs(size - 1) <= p["quat_norm_tolerance"], size == 0), s.stop - s.start, 1)
+    return ok
+
+
+def _smallest_singular_value(J: ca.SX, ang_weight, v: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """Smallest singular value of the weighted Jacobian diag(ang_weight I3, I3) J, by one step of
+    inverse iteration on J^T W J from the previous step's vector v (the arm moves little per step, so
+    the warm start converges within a few steps). Returns (sigma_min, the new vector)."""
+    n = J.shape[1]
+    w = ca.vertcat(*([ang_weight**2] * 3 + [1] * 3))
+    M = (J * ca.repmat(w, 1, n)).T @ J + 1e-12 * ca.SX.eye(n)
+    y = cholesky_solve(M, v)
+    v_next = y / norm(y)
+    return ca.sqrt(ca.fmax(ca.dot(v_next, M @ v_next), 0)), v_next
 
 
 @dataclass(frozen=True)
@@ -82,14 +128,20 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
     lay_x = state_layout(n)
     x_sym, u_sym = ca.SX.sym("x", lay_x.size), ca.SX.sym("u", lay_u.size)
     p_sym, t, h_in = ca.SX.sym("p", lay_p.size), ca.SX.sym("t"), ca.SX.sym("h")
-    h = ca.fmax(h_in, 1e-9)
+    h = h_in  # the FMU refuses h <= 0; no floor, so the limiter's bounds hold for any step
 
-    # --- inputs: non-finite values are replaced before anything reads them, and flagged
-    finite = is_finite(u_sym)
-    bad_input = ca.logic_not(reduce(ca.logic_and, [finite[i] for i in range(lay_u.size)], ca.SX(1)))
-    u = lay_u.unpack(ca.if_else(finite, u_sym, 0))
+    def all_of(flags: ca.SX) -> ca.SX:
+        return reduce(ca.logic_and, [flags[i] for i in range(flags.shape[0])], ca.SX(1))
+
+    # --- inputs: non-finite and implausible values are replaced before anything reads them, and flagged
     p = lay_p.unpack(p_sym)
     x = lay_x.unpack(x_sym)
+    finite = is_finite(u_sym)
+    u_finite = ca.if_else(finite, u_sym, 0)
+    plausible = _plausible(lay_u, u_finite, p)
+    bad_input = ca.logic_not(all_of(finite))
+    implausible_input = ca.logic_not(all_of(plausible))
+    u = lay_u.unpack(ca.if_else(plausible, u_finite, 0))
     T = ca.fmax(p["vision_period"], 1e-6)
     mode, phase = p["mode"], x["phase"]
 
@@ -120,8 +172,15 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
     # --- phase machine (transitions at new samples; faults and timers at every step)
     searching = phase == Phase.SEARCH
     use_global = ca.logic_and(searching, ca.logic_not(vision_new))
-    R_ET = ca.if_else(use_global, R_ET_global, R_ET_eye)
-    p_ET = ca.if_else(use_global, p_ET_global, p_ET_eye)
+    # the target-state filter over the hand-eye samples (inertial axes: base attitude times kinematics)
+    R_IE = quat_to_matrix(quat_normalize(u["base_quat"])) @ R_BE
+    v_interface_meas = v_ee + ca.cross(w_ee, p_ET_eye) + A @ u["marker_vel_cam"]
+    estimate, filter_state = target_filter(
+        x, t, vision_new, R_IE @ p_ET_eye, R_IE @ R_ET_eye, u["twist_valid"] > 0.5, R_IE @ v_interface_meas,
+        R_IE @ (w_ee + A @ u["marker_omega_cam"]), R_IE @ v_ee, x["t_vision_valid"], p)
+    filtered = ca.logic_and(p["target_filter"] > 0.5, filter_state["filter_ready"])
+    R_ET = ca.if_else(use_global, R_ET_global, ca.if_else(filtered, R_IE.T @ estimate.rotation, R_ET_eye))
+    p_ET = ca.if_else(use_global, p_ET_global, ca.if_else(filtered, R_IE.T @ estimate.rel_pos, p_ET_eye))
     R_cap = R_ET @ quat_to_matrix(quat_normalize(p["capture_quat_T"]))
     capture = p_ET + R_ET @ p["capture_point_T"]
     tracking = p_ET + R_ET @ p["tracking_point_T"]
@@ -132,6 +191,53 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
     baseline = mode == Mode.BASELINE
     tol = p["track_tolerance"]
     sampled = ca.if_else(searching, ca.logic_or(vision_new, global_new), vision_new)
+    entering_now = phase == Phase.ENTER
+
+    # the target's twist, when measured and wanted (paper 2.2); else the target is taken as still
+    use_twist = ca.logic_and(ca.logic_and(mode == Mode.VELOCITY_FEEDBACK, u["twist_valid"] > 0.5),
+                             ca.logic_not(use_global))
+    # the target's inertial velocity and angular velocity in EE coordinates: the filter's, or the sample's
+    w_estimate = ca.if_else(filtered, R_IE.T @ estimate.omega, w_ee + A @ u["marker_omega_cam"])
+    v_estimate = ca.if_else(filtered, R_IE.T @ estimate.velocity, v_ee + ca.cross(w_ee, p_ET) + A @ u["marker_vel_cam"])
+    w_target = ca.if_else(use_twist, w_estimate, 0)
+
+    def point_velocity(point):  # inertial velocity of a point fixed to the target, EE coordinates
+        return ca.if_else(use_twist, v_estimate + ca.cross(w_target, point - p_ET), 0)
+
+    def estimated_point_velocity(point):  # the same whatever the mode, where the filter has an estimate
+        return ca.if_else(ca.logic_or(use_twist, filtered), v_estimate + ca.cross(w_estimate, point - p_ET), 0)
+
+    # capture decision: the capture point now (the filter's estimate is of now; a raw sample is
+    # predicted forward by its age), inside the margin and slow relative to the EE, on capture_samples
+    # consecutive fresh samples
+    capture_rate = estimated_point_velocity(capture) - v_ee - ca.cross(w_ee, capture)  # d/dt of `capture`, EE frame
+    age = ca.if_else(filtered, 0, p["vision_latency"]) + (t - t_vision_valid)
+    capture_predicted = capture + capture_rate * age
+    error_predicted = norm(capture_predicted)
+    inside = ca.logic_and(error_predicted < p["capture_margin"] * p["capture_radius"],
+                          norm(capture_rate) < p["capture_speed_max"])
+    inside_count = ca.if_else(ca.logic_and(vision_new, entering_now), ca.if_else(inside, x["inside_count"] + 1, 0),
+                              ca.if_else(entering_now, x["inside_count"], 0))
+    close_now = inside_count >= p["capture_samples"]
+
+    # entry supervision: progress along the line, offset, singularity, reach
+    sigma_min, singular_vector = _smallest_singular_value(J, p["ang_weight"], x["singular_vector"])
+    progressed = line.along < x["best_along"] - p["entry_progress_step"]
+    stalled = t - x["t_progress"] > p["entry_progress_time"]
+    time_to_go = ca.fmax(line.along, 0) / p["v_lin_max"]
+    capture_base = p_BE + R_BE @ (capture + estimated_point_velocity(capture) * time_to_go)
+    out_of_reach = norm(capture_base - p["reach_origin"]) > p["reach_max"]
+    abort_reason = ca.if_else(out_of_reach, AbortReason.OUT_OF_REACH,
+                              ca.if_else(sigma_min < p["singularity_min"], AbortReason.SINGULAR,
+                                         ca.if_else(line.offset > p["offset_abort_factor"] * p["corridor_L"], AbortReason.OFFSET,
+                                                    ca.if_else(stalled, AbortReason.NO_PROGRESS, AbortReason.NONE))))
+    grasp_timeout = ca.logic_and(phase == Phase.CAPTURE, in_phase >= p["gripper_close_time"])
+    abort_reason = ca.if_else(grasp_timeout, AbortReason.GRASP_TIMEOUT,
+                              ca.if_else(ca.logic_and(vision_new, entering_now), abort_reason, AbortReason.NONE))
+    aborting = abort_reason != AbortReason.NONE
+    aborts = x["aborts"] + aborting
+    exhausted = ca.logic_or(aborts >= p["max_attempts"], baseline)  # the unplanned baseline has one attempt
+
     planned_next = ca.if_else(
         searching, ca.if_else(vision_new, Phase.APPROACH, Phase.SEARCH),
         ca.if_else(phase == Phase.APPROACH,
@@ -140,40 +246,39 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
                    ca.if_else(phase == Phase.TRACK,
                               ca.if_else(dist_track > 3 * tol, Phase.APPROACH,
                                          ca.if_else(in_phase >= p["track_settle_time"], Phase.ENTER, Phase.TRACK)),
-                              ca.if_else(phase == Phase.ENTER,
-                                         ca.if_else(dist_capture < p["capture_radius"], Phase.CAPTURE, Phase.ENTER),
-                                         phase))))
+                              ca.if_else(entering_now, ca.if_else(close_now, Phase.CAPTURE, Phase.ENTER),
+                                         ca.if_else(phase == Phase.RETREAT,
+                                                    ca.if_else(dist_track < tol, Phase.TRACK, Phase.RETREAT), phase)))))
     next_phase = ca.if_else(sampled, planned_next, phase)
-    next_phase = ca.if_else(ca.logic_and(next_phase == Phase.CAPTURE, in_phase >= p["gripper_close_time"]),
-                            ca.if_else(phase == Phase.CAPTURE, Phase.HOLD, next_phase), next_phase)
-    guided = ca.logic_and(next_phase >= Phase.APPROACH, next_phase <= Phase.ENTER)
+    # HOLD only on the gripper's confirmation; an abort retreats, or stops once the attempts are used up
+    next_phase = ca.if_else(ca.logic_and(phase == Phase.CAPTURE, u["grasp_confirmed"] > 0.5), Phase.HOLD, next_phase)
+    next_phase = ca.if_else(ca.logic_and(aborting, ca.logic_not(exhausted)), Phase.RETREAT, next_phase)
+    guided = ca.logic_or(ca.logic_and(next_phase >= Phase.APPROACH, next_phase <= Phase.ENTER), next_phase == Phase.RETREAT)
     vision_stale = ca.logic_and(guided, t - t_vision_valid > p["vision_timeout"])
     seq_stale = t - t_vision_seq > p["vision_timeout"]
     global_stale = ca.logic_and(next_phase == Phase.SEARCH, t - t_global > p["global_timeout"])
     new_fault = ca.if_else(bad_input, Fault.NON_FINITE_INPUT,
-                           ca.if_else(u["stop_request"] > 0.5, Fault.STOP_REQUESTED,
-                                      ca.if_else(vision_stale, ca.if_else(seq_stale, Fault.VISION_STALE, Fault.MARKER_LOST),
-                                                 ca.if_else(global_stale, Fault.GLOBAL_CAMERA_STALE, Fault.NONE))))
+                           ca.if_else(implausible_input, Fault.IMPLAUSIBLE_INPUT,
+                                      ca.if_else(u["stop_request"] > 0.5, Fault.STOP_REQUESTED,
+                                                 ca.if_else(ca.logic_and(aborting, exhausted), Fault.ATTEMPTS_EXHAUSTED,
+                                                            ca.if_else(vision_stale,
+                                                                       ca.if_else(seq_stale, Fault.VISION_STALE, Fault.MARKER_LOST),
+                                                                       ca.if_else(global_stale, Fault.GLOBAL_CAMERA_STALE,
+                                                                                  Fault.NONE))))))
     already_stopped = phase == Phase.SAFE_STOP
     fault = ca.if_else(already_stopped, x["fault"], new_fault)
-    # a capture that loses the marker while the fingers close just finishes: HOLD
-    next_phase = ca.if_else(ca.logic_and(next_phase == Phase.CAPTURE, t - t_vision_valid > p["vision_timeout"]),
-                            Phase.HOLD, next_phase)
     next_phase = ca.if_else(ca.logic_or(already_stopped, fault != Fault.NONE), Phase.SAFE_STOP, next_phase)
     phase_changed = next_phase != phase
     t_phase = ca.if_else(phase_changed, t, x["t_phase"])
+    # progress bookkeeping restarts with each entry
+    starting_entry = ca.logic_and(phase_changed, next_phase == Phase.ENTER)
+    best_along = ca.if_else(ca.logic_or(starting_entry, ca.logic_and(progressed, vision_new)), line.along, x["best_along"])
+    t_progress = ca.if_else(ca.logic_or(starting_entry, ca.logic_and(progressed, vision_new)), t, x["t_progress"])
 
     # --- macro layer: the target twist at this sample
     int_ang = ca.if_else(phase_changed, ca.SX.zeros(3), x["int_ang"])
     int_lin = ca.if_else(phase_changed, ca.SX.zeros(3), x["int_lin"])
     e_theta = pl.pointing_error(p_ET, R_cap)
-    use_twist = ca.logic_and(ca.logic_and(mode == Mode.VELOCITY_FEEDBACK, u["twist_valid"] > 0.5),
-                             ca.logic_not(use_global))
-    w_target = ca.if_else(use_twist, w_ee + A @ u["marker_omega_cam"], 0)
-    v_interface = v_ee + ca.cross(w_ee, p_ET) + A @ u["marker_vel_cam"]
-
-    def point_velocity(point):  # inertial velocity of a point fixed to the target, EE coordinates
-        return ca.if_else(use_twist, v_interface + ca.cross(w_target, point - p_ET), 0)
 
     # eqs. (1)-(3): PI on the tracking-point error of the camera, in camera coordinates
     camera_goal = tracking + R_cap @ P
@@ -205,23 +310,33 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
     # experiment 1, unplanned: straight for the capture interface itself, the camera kept on the marker
     xi_baseline = ca.vertcat(p["kp_ang"] * e_theta, p["kp_lin"] * p_ET)
 
+    # an aborted entry: hold against the target while the fingers open, then back straight out to the
+    # tracking point (from on the entry line, that is back along it), the camera kept on the marker
+    opening = t - t_phase < p["retreat_hold_time"]
+    xi_retreat = ca.vertcat(p["kp_ang"] * e_theta,
+                            ca.if_else(opening, 0, p["kp_lin"] * tracking) + point_velocity(ca.if_else(opening, capture, tracking)))
+
     entering = ca.logic_or(next_phase == Phase.ENTER, next_phase == Phase.CAPTURE)
+    retreating = next_phase == Phase.RETREAT
     predicting = ca.logic_and(entering, use_twist)
     xi_entry = ca.if_else(predicting, xi_predict, xi_enter)
-    xi_T = ca.if_else(baseline, xi_baseline, ca.if_else(entering, xi_entry, xi_track))
+    xi_T = ca.if_else(baseline, xi_baseline, ca.if_else(entering, xi_entry, ca.if_else(retreating, xi_retreat, xi_track)))
     # conditional integration (anti-windup): an integrator only runs while its twist is not bounded;
     # else a long approach winds it up and it later holds the EE a steady kp/ki-sized error away
     ang_free = norm(xi_T[:3]) <= p["w_ang_max"]
     lin_free = norm(xi_T[3:]) <= p["v_lin_max"]
     xi_T = ca.vertcat(pl.bound_norm(xi_T[:3], p["w_ang_max"]), pl.bound_norm(xi_T[3:], p["v_lin_max"]))
-    stopping = next_phase >= Phase.HOLD
-    plan_now = ca.logic_and(sampled, ca.logic_not(stopping))
+    stopping = ca.logic_or(next_phase == Phase.HOLD, next_phase == Phase.SAFE_STOP)
+    # a retreat re-plans at every step while the fingers open and as it starts: it must not wait for a sample
+    plan_now = ca.logic_and(ca.logic_or(sampled, ca.logic_and(retreating, ca.logic_or(opening, phase_changed))),
+                            ca.logic_not(stopping))
 
     # integrators: sum of the errors of the active law, over vision periods (eqs. 2, 4, 5, 14)
     e_ang = ca.if_else(entering, ca.if_else(predicting, int_predict[0], int_enter[0]), int_track[0])
     e_lin = ca.if_else(entering, ca.if_else(predicting, int_predict[1], int_enter[1]), int_track[1])
     limit = p["integral_limit"]
-    grow = ca.logic_and(plan_now, ca.logic_and(ca.logic_not(baseline), next_phase != Phase.SEARCH))
+    grow = ca.logic_and(ca.logic_and(plan_now, ca.logic_not(retreating)),
+                        ca.logic_and(ca.logic_not(baseline), next_phase != Phase.SEARCH))
     int_ang = ca.if_else(ca.logic_and(grow, ang_free), clamp(int_ang + e_ang * T, -limit, limit), int_ang)
     int_lin = ca.if_else(ca.logic_and(grow, lin_free), clamp(int_lin + e_lin * T, -limit, limit), int_lin)
 
@@ -235,7 +350,9 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
     qd_ideal = pl.damped_least_squares(J, xi_cmd, p["ang_weight"], p["dls_damping"])
 
     # --- joint layer: limiter (eqs. 8, 9) or braking
-    qd_prev = ca.if_else(x["started"] > 0.5, x["qd_prev"], u["qd"])
+    # the first step starts from the measured rates, brought inside the rate limits: from there on the
+    # commands never exceed qd_max and never change by more than qdd_max h, whatever was measured
+    qd_prev = ca.if_else(x["started"] > 0.5, x["qd_prev"], clamp(u["qd"], -p["qd_max"], p["qd_max"]))
     qd_lim, qdd_lim = apply_limiter(p["limiter"], qd_ideal, qd_prev, h, u["q"], p["q_min"], p["q_max"],
                                     p["qd_max"], p["qdd_max"])
     qd_stop, qdd_stop = brake(qd_prev, h, p["qdd_max"])
@@ -248,6 +365,9 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
         "global_seq_last": u["global_seq"], "t_global": t_global, "t_phase": t_phase,
         "t_plan": t_plan, "xi_start": xi_start, "zeta": zeta, "qd_prev": qd_cmd,
         "int_ang": int_ang, "int_lin": int_lin,
+        "aborts": ca.fmin(aborts, p["max_attempts"]), "abort_reason": ca.if_else(aborting, abort_reason, x["abort_reason"]),
+        "inside_count": ca.if_else(next_phase == Phase.ENTER, inside_count, 0), "best_along": best_along,
+        "t_progress": t_progress, "singular_vector": singular_vector, **filter_state,
     })
     y = lay_y.pack({
         "qd_cmd": qd_cmd, "qdd_cmd": qdd_cmd, "q_cmd": u["q"] + qd_cmd * h,
@@ -255,6 +375,10 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
         "offset": line.offset, "capture_error": dist_capture, "in_corridor": in_corridor,
         "close_gripper": ca.logic_or(next_phase == Phase.CAPTURE, next_phase == Phase.HOLD),
         "safe_stop": next_phase == Phase.SAFE_STOP, "fault": fault,
+        "attempt": ca.fmin(aborts, p["max_attempts"] - 1) + 1,
+        "abort_reason": ca.if_else(aborting, abort_reason, x["abort_reason"]),
+        "capture_error_predicted": error_predicted,
+        "interface_pos_est": p_ET, "interface_vel_est": estimated_point_velocity(p_ET),
     })
     function = ca.Function(name, [x_sym, u_sym, p_sym, t, h_in], [x_next, y],
                            ["x", "u", "p", "t", "h"], ["x_next", "y"], {"cse": True})

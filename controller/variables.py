@@ -21,6 +21,7 @@ class Phase(IntEnum):
     CAPTURE = 4
     HOLD = 5
     SAFE_STOP = 6
+    RETREAT = 7  # an aborted entry backs out along the entry line to the tracking point, then tries again
 
 
 class Mode(IntEnum):
@@ -42,6 +43,24 @@ class Fault(IntEnum):
     GLOBAL_CAMERA_STALE = 3
     MARKER_LOST = 4
     STOP_REQUESTED = 5  # the stop_request input: a transport, drive or operator fault outside the FMU
+    ATTEMPTS_EXHAUSTED = 6  # every capture attempt was aborted (abort_reason says why the last one was)
+    IMPLAUSIBLE_INPUT = 7  # a finite input beyond its plausibility bound (plausible_* parameters)
+
+
+class AbortReason(IntEnum):
+    """Why the entry supervision ended an attempt (the abort_reason output keeps the latest)."""
+
+    NONE = 0
+    NO_PROGRESS = 1  # no advance along the entry line for entry_progress_time
+    OFFSET = 2  # offset from the entry line above offset_abort_factor * corridor_L
+    SINGULAR = 3  # smallest singular value of the weighted Jacobian below singularity_min
+    OUT_OF_REACH = 4  # the capture point (predicted to the end of the entry) beyond the arm's reach
+    GRASP_TIMEOUT = 5  # the fingers closed but grasp_confirmed did not come within gripper_close_time
+
+
+def enum_description(enum: type[IntEnum]) -> str:
+    """'0 NAME, 1 NAME, ...' for a variable's description."""
+    return ", ".join(f"{int(m)} {m.name}" for m in enum)
 
 
 @dataclass(frozen=True)
@@ -75,6 +94,13 @@ class PlannerDefaults:
     qdd_max: tuple[float, ...]
 
 
+# plausibility bounds of the inputs (issue: a finite 1e200 must be a fault, not an overflow): name -> bound parameter
+PLAUSIBILITY = {"q": "plausible_angle", "qd": "plausible_angular_rate", "base_omega": "plausible_angular_rate",
+                "marker_pos_cam": "plausible_distance", "marker_vel_cam": "plausible_speed",
+                "marker_omega_cam": "plausible_angular_rate", "global_pos_base": "plausible_distance"}
+QUATERNION_INPUTS = ("base_quat", "marker_quat_cam", "global_quat_base")  # norms within quat_norm_tolerance of 1
+
+
 def variable_table(robot: RobotModel, defaults: PlannerDefaults) -> list[Variable]:
     """All FMU variables for a robot, in value-reference order: inputs, parameters, outputs."""
     n = robot.n
@@ -98,7 +124,9 @@ def variable_table(robot: RobotModel, defaults: PlannerDefaults) -> list[Variabl
         _v("global_valid", "input", 0, "", "Global camera sees the target in this sample", "boolean"),
         _v("global_seq", "input", 0, "", "Global camera sample counter", "integer"),
         _v("stop_request", "input", 0, "", "Stop safely now (a HIL bridge's transport or drive fault, an operator)", "boolean"),
+        _v("grasp_confirmed", "input", 0, "", "The gripper's own signal: the fingers are closed on the handle", "boolean"),
     ]
+    reach_origin, reach = robot.arm_reach()
     params = [
         _v("mode", "parameter", int(Mode.POSE_ONLY), "", "0 pose-only planning (2.1), 1 velocity feedback (2.2), 2 unplanned baseline", "integer"),
         _v("limiter", "parameter", int(Limiter.TABLE1), "", "0 paper Table 1, 1 strict, 2 direction-preserving", "integer"),
@@ -107,7 +135,8 @@ def variable_table(robot: RobotModel, defaults: PlannerDefaults) -> list[Variabl
         _v("ki_lin", "parameter", 0.05, "1/s2", "Integral gain on position errors"),
         _v("kp_ang", "parameter", 0.8, "1/s", "Proportional gain on attitude errors"),
         _v("ki_ang", "parameter", 0.05, "1/s2", "Integral gain on attitude errors"),
-        _v("k_predict", "parameter", 0.3, "1", "Fraction of the predicted attitude error removed per period, eq. (13) (1 = paper)"),
+        _v("k_predict", "parameter", 0.1, "1",
+           "Fraction of the predicted attitude error removed per period, eq. (13) (1 = paper; 0.3 and more amplify camera noise)"),
         _v("search_gain", "parameter", 0.5, "1", "Gain factor in SEARCH (coarse global camera guidance)"),
         _v("corridor_L", "parameter", defaults.corridor_L, "m", "Largest offset from the entry line for advancing, eqs. (5, 6)"),
         _v("capture_radius", "parameter", defaults.capture_radius, "m", "Capture zone radius around the capture point"),
@@ -116,7 +145,30 @@ def variable_table(robot: RobotModel, defaults: PlannerDefaults) -> list[Variabl
         _v("global_timeout", "parameter", 1.0, "s", "Age of the last global-camera sample that triggers SAFE_STOP in SEARCH"),
         _v("track_tolerance", "parameter", 0.01, "m", "Distance to the tracking point that counts as arrived"),
         _v("track_settle_time", "parameter", 1.0, "s", "Time held at the tracking point before ENTER"),
-        _v("gripper_close_time", "parameter", 1.0, "s", "Time from close_gripper to HOLD"),
+        _v("gripper_close_time", "parameter", 2.0, "s",
+           "Longest time from close_gripper to grasp_confirmed; then the fingers open and the attempt is aborted"),
+        _v("capture_margin", "parameter", 0.6, "1", "Close only with the capture point inside this fraction of capture_radius"),
+        _v("capture_samples", "parameter", 3, "", "Consecutive fresh samples inside the margin before closing", "integer"),
+        _v("vision_latency", "parameter", 0.02, "s", "Camera latency: each sample is predicted forward by its age"),
+        _v("capture_speed_max", "parameter", 0.01, "m/s", "Largest speed of the capture point relative to the EE for closing"),
+        _v("max_attempts", "parameter", 3, "", "Capture attempts (aborted entries) before SAFE_STOP", "integer"),
+        _v("retreat_hold_time", "parameter", 1.0, "s", "An aborted attempt holds against the target this long while the fingers open"),
+        _v("entry_progress_time", "parameter", 6.0, "s", "ENTER aborts after this long without entry_progress_step of advance"),
+        _v("entry_progress_step", "parameter", 0.003, "m", "Advance along the entry line that counts as progress"),
+        _v("offset_abort_factor", "parameter", 3.0, "1", "ENTER aborts when the offset exceeds this multiple of corridor_L"),
+        _v("singularity_min", "parameter", 0.01, "m",
+           "ENTER aborts when the smallest singular value of the weighted Jacobian falls below this"),
+        _v("reach_origin", "parameter", reach_origin, "m", "Arm's first joint in the base frame (reach check)"),
+        _v("reach_max", "parameter", reach, "m", "Arm's reach from reach_origin: ENTER aborts for a capture point beyond it"),
+        _v("target_filter", "parameter", 1, "", "Estimate the target's pose and twist with the filter (0: use each sample as it is)",
+           "boolean"),
+        _v("filter_alpha", "parameter", 0.2, "1", "Position and attitude gain of the target-state filter (0 < alpha <= 1)"),
+        _v("filter_twist_weight", "parameter", 0.3, "1", "Weight of a measured twist against the filter's own (0 ... 1)"),
+        _v("plausible_angle", "parameter", 20.0, "rad", "Largest plausible |q|: beyond it an input is a fault"),
+        _v("plausible_angular_rate", "parameter", 20.0, "rad/s", "Largest plausible |qd|, |base_omega|, |marker_omega_cam|"),
+        _v("plausible_distance", "parameter", 100.0, "m", "Largest plausible marker or target distance"),
+        _v("plausible_speed", "parameter", 20.0, "m/s", "Largest plausible |marker_vel_cam|"),
+        _v("quat_norm_tolerance", "parameter", 0.5, "1", "Largest plausible | |quaternion| - 1 | of a quaternion input"),
         _v("v_lin_max", "parameter", 0.05, "m/s", "EE linear speed bound on the planned twist"),
         _v("w_ang_max", "parameter", 0.3, "rad/s", "EE angular speed bound on the planned twist"),
         _v("integral_limit", "parameter", 0.2, "", "Bound on each integrator state (m s or rad s)"),
@@ -139,14 +191,20 @@ def variable_table(robot: RobotModel, defaults: PlannerDefaults) -> list[Variabl
         _v("q_cmd", "output", zeros_n, "rad", "Commanded joint angles for the end of the step"),
         _v("ee_twist_cmd", "output", np.zeros(6), "", "Planned EE twist (omega then v), EE frame (rad/s, m/s)"),
         _v("ee_twist_est", "output", np.zeros(6), "", "EE twist from the measured joint rates (omega then v), EE frame"),
-        _v("phase", "output", int(Phase.SEARCH), "", "0 SEARCH 1 APPROACH 2 TRACK 3 ENTER 4 CAPTURE 5 HOLD 6 SAFE_STOP", "integer"),
+        _v("phase", "output", int(Phase.SEARCH), "", enum_description(Phase), "integer"),
         _v("offset", "output", 0, "m", "Distance of the EE origin from the entry line"),
         _v("capture_error", "output", 0, "m", "Distance of the EE origin from the capture point"),
         _v("in_corridor", "output", 0, "", "offset below corridor_L", "boolean"),
         _v("close_gripper", "output", 0, "", "Close the fingers", "boolean"),
         _v("safe_stop", "output", 0, "", "In SAFE_STOP", "boolean"),
-        _v("fault", "output", int(Fault.NONE), "",
-           "0 none, 1 non-finite input, 2 hand-eye stale, 3 global camera stale, 4 marker lost, 5 stop requested", "integer"),
+        _v("fault", "output", int(Fault.NONE), "", enum_description(Fault), "integer"),
+        _v("attempt", "output", 1, "", "Capture attempt under way (1 first); an aborted entry starts the next", "integer"),
+        _v("abort_reason", "output", int(AbortReason.NONE), "", "Why the last attempt was aborted: " + enum_description(AbortReason),
+           "integer"),
+        _v("capture_error_predicted", "output", 0, "m",
+           "Distance of the EE origin from the capture point, the sample predicted forward by its age"),
+        _v("interface_pos_est", "output", (0, 0, 0), "m", "Capture interface position in the EE frame, as the planner uses it (filtered)"),
+        _v("interface_vel_est", "output", (0, 0, 0), "m/s", "Estimated inertial velocity of the interface, EE coordinates"),
     ]
     return inputs + params + outputs
 

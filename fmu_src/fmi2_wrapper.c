@@ -98,6 +98,11 @@ fmi2Status fmi2Reset(fmi2Component c) {
     return (fmi2Status)instance_reset(INSTANCE(c));
 }
 
+/* Value reference -> scalar index, or -1 (unknown), without overflow for any vr. */
+static int scalar_index(fmi2ValueReference vr) {
+    return vr < (fmi2ValueReference)grapple_scalar_count() ? (int)vr : -1;
+}
+
 /* One getter/setter body per FMI 2 scalar type; values are stored as doubles. */
 #define FMI2_ACCESSORS(TYPE, NAME, KIND, TO_FMI, FROM_FMI)                                               \
     fmi2Status fmi2Get##NAME(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, TYPE value[]) { \
@@ -105,7 +110,7 @@ fmi2Status fmi2Reset(fmi2Component c) {
         double *slot;                                                                                    \
         CHECK_COMPONENT(c);                                                                              \
         for (i = 0; i < nvr; i++) {                                                                      \
-            if (instance_scalar(INSTANCE(c), (int)vr[i], KIND, 0, &slot, "fmi2Get" #NAME)) return fmi2Error; \
+            if (instance_scalar(INSTANCE(c), scalar_index(vr[i]), KIND, 0, &slot, "fmi2Get" #NAME)) return fmi2Error; \
             value[i] = TO_FMI(*slot);                                                                    \
         }                                                                                                \
         return fmi2OK;                                                                                   \
@@ -116,7 +121,7 @@ fmi2Status fmi2Reset(fmi2Component c) {
         double *slot;                                                                                    \
         CHECK_COMPONENT(c);                                                                              \
         for (i = 0; i < nvr; i++) {                                                                      \
-            if (instance_scalar(INSTANCE(c), (int)vr[i], KIND, 1, &slot, "fmi2Set" #NAME)) return fmi2Error; \
+            if (instance_scalar(INSTANCE(c), scalar_index(vr[i]), KIND, 1, &slot, "fmi2Set" #NAME)) return fmi2Error; \
             *slot = FROM_FMI(value[i]);                                                                  \
         }                                                                                                \
         return fmi2OK;                                                                                   \

@@ -134,6 +134,11 @@ fmi3Status fmi3DoStep(fmi3Instance c, fmi3Float64 currentCommunicationPoint, fmi
     return (fmi3Status)status;
 }
 
+/* Value reference -> index in the variable table, or -1 (unknown), without signed overflow for any vr. */
+static int variable_index(fmi3ValueReference vr) {
+    return vr >= 1 && vr <= (fmi3ValueReference)grapple_variable_count() ? (int)(vr - 1) : -1;
+}
+
 /* Copy whole variables between the FMI 3 value array and the instance, checking nValues. */
 #define FMI3_ACCESSORS(TYPE, NAME, KIND, TO_FMI, FROM_FMI)                                                    \
     fmi3Status fmi3Get##NAME(fmi3Instance c, const fmi3ValueReference vr[], size_t nvr, TYPE values[],       \
@@ -148,7 +153,7 @@ fmi3Status fmi3DoStep(fmi3Instance c, fmi3Float64 currentCommunicationPoint, fmi
                 values[k++] = (TYPE)instance_time(INSTANCE(c));                                               \
                 continue;                                                                                     \
             }                                                                                                 \
-            if (instance_variable(INSTANCE(c), (int)vr[i] - 1, KIND, 0, &slot, &size, "fmi3Get" #NAME))      \
+            if (instance_variable(INSTANCE(c), variable_index(vr[i]), KIND, 0, &slot, &size, "fmi3Get" #NAME))      \
                 return fmi3Error;                                                                             \
             if (k + (size_t)size > nValues) {                                                                 \
                 instance_log(INSTANCE(c), STATUS_ERROR, "logStatusError", "fmi3Get" #NAME ": nValues too small"); \
@@ -165,7 +170,7 @@ fmi3Status fmi3DoStep(fmi3Instance c, fmi3Float64 currentCommunicationPoint, fmi
         double *slot;                                                                                         \
         CHECK_INSTANCE(c);                                                                                    \
         for (i = 0; i < nvr; i++) {                                                                           \
-            if (instance_variable(INSTANCE(c), (int)vr[i] - 1, KIND, 1, &slot, &size, "fmi3Set" #NAME))      \
+            if (instance_variable(INSTANCE(c), variable_index(vr[i]), KIND, 1, &slot, &size, "fmi3Set" #NAME))      \
                 return fmi3Error;                                                                             \
             if (k + (size_t)size > nValues) {                                                                 \
                 instance_log(INSTANCE(c), STATUS_ERROR, "logStatusError", "fmi3Set" #NAME ": nValues too small"); \

@@ -129,6 +129,7 @@ double instance_time(const Instance *inst) { return inst->time; }
 int instance_do_step(Instance *inst, double current_time, double step_size) {
     int i, non_finite = 0, status = STATUS_OK;
     casadi_real t = current_time, h = step_size;
+    double previous_fault = inst->values[GRAPPLE_FAULT_VALUE];
     if (instance_require(inst, ALLOW(MODE_STEP), "DoStep")) return STATUS_ERROR;
     if (!(step_size > 0.0) || !isfinite(step_size)) {
         instance_log(inst, STATUS_ERROR, "logStatusError", "communication step size %g must be positive",
@@ -167,6 +168,11 @@ int instance_do_step(Instance *inst, double current_time, double step_size) {
             inst->mode = MODE_ERROR;
             return STATUS_ERROR;
         }
+    }
+    if (inst->values[GRAPPLE_FAULT_VALUE] == GRAPPLE_FAULT_IMPLAUSIBLE_INPUT && previous_fault != GRAPPLE_FAULT_IMPLAUSIBLE_INPUT) {
+        instance_log(inst, STATUS_WARNING, "logStatusWarning",
+                     "an input beyond its plausibility bound (plausible_* parameters) at t = %g: SAFE_STOP", current_time);
+        status = STATUS_WARNING;
     }
     memcpy(inst->state, inst->state_next, sizeof inst->state);
     inst->time = current_time + step_size;

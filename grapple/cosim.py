@@ -23,10 +23,11 @@ JOINT_AND_GYRO_INPUTS = ("q", "qd", "base_quat", "base_omega")  # new values at 
 HAND_EYE_INPUTS = ("marker_pos_cam", "marker_quat_cam", "marker_vel_cam", "marker_omega_cam", "vision_valid",
                    "twist_valid", "vision_seq")  # change only when vision_seq does
 GLOBAL_INPUTS = ("global_pos_base", "global_quat_base", "global_valid", "global_seq")  # change with global_seq
-READING_INPUTS = JOINT_AND_GYRO_INPUTS + HAND_EYE_INPUTS + GLOBAL_INPUTS
+READING_INPUTS = JOINT_AND_GYRO_INPUTS + HAND_EYE_INPUTS + GLOBAL_INPUTS + ("grasp_confirmed",)
 COMMAND_OUTPUTS = ("qd_cmd", "qdd_cmd", "phase", "offset", "capture_error", "in_corridor", "close_gripper",
-                   "safe_stop", "fault", "ee_twist_cmd")
+                   "safe_stop", "fault", "ee_twist_cmd", "attempt", "abort_reason", "capture_error_predicted")
 HOLD, SAFE_STOP = 5, 6
+FINISHED_PHASES = (HOLD, SAFE_STOP)
 
 
 def fmu_path(dist: Path, robot: str, version: int) -> Path:
@@ -69,7 +70,7 @@ class CoSimulation:
         recorder = Recorder(sc, plant, self.parameters, h)
         values_in, values_out = self.inputs.values, self.outputs.values
         settle = sc.timing["stop_after_hold_s"]
-        seen_vision = seen_global = None
+        seen_vision = seen_global = seen_grasp = None
         t_done = None
         gc.collect()
         gc.disable()  # the loop makes no reference cycles; a collector pass over the growing record costs ~10 %
@@ -81,11 +82,13 @@ class CoSimulation:
                 readings = plant.readings()
                 for name in JOINT_AND_GYRO_INPUTS:
                     values_in[name][:] = getattr(readings, name)
-                new_sample = readings.vision_seq != seen_vision or readings.global_seq != seen_global
+                new_sample = (readings.vision_seq != seen_vision or readings.global_seq != seen_global
+                              or readings.grasp_confirmed != seen_grasp)
                 if new_sample:
-                    seen_vision, seen_global = readings.vision_seq, readings.global_seq
+                    seen_vision, seen_global, seen_grasp = readings.vision_seq, readings.global_seq, readings.grasp_confirmed
                     for name in HAND_EYE_INPUTS + GLOBAL_INPUTS:
                         values_in[name][:] = getattr(readings, name)
+                    values_in["grasp_confirmed"][0] = readings.grasp_confirmed
                 self.inputs.write(reals_only=not new_sample)  # the integer and boolean inputs change with samples only
                 fmu.fast_step(h)
                 self.outputs.read()
@@ -100,7 +103,7 @@ class CoSimulation:
                 if progress is not None and t >= next_report:
                     progress(Progress(t, sc.duration_s, phase))
                     next_report += 1.0
-                finished = phase >= HOLD and (plant.captured or (phase == SAFE_STOP and not values_out["qd_cmd"].any()))
+                finished = phase in FINISHED_PHASES and (plant.captured or (phase == SAFE_STOP and not values_out["qd_cmd"].any()))
                 if finished and t_done is None:
                     t_done = t
                 if t_done is not None and t - t_done >= settle:

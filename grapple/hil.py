@@ -34,7 +34,7 @@ from grapple.signals import StopOnSignal
 HOLD, SAFE_STOP = 5, 6
 INPUTS = ("q", "qd", "base_quat", "base_omega", "marker_pos_cam", "marker_quat_cam", "marker_vel_cam",
           "marker_omega_cam", "vision_valid", "twist_valid", "vision_seq", "global_pos_base", "global_quat_base",
-          "global_valid", "global_seq", "stop_request")
+          "global_valid", "global_seq", "stop_request", "grasp_confirmed")
 OUTPUTS = ("qd_cmd", "qdd_cmd", "phase", "offset", "capture_error", "close_gripper", "safe_stop", "fault")
 EMULATOR_LOST_S = 2.0  # no joint state for this long: the emulator is gone
 WARMUP_CYCLES = 10  # left out of the loop statistics
@@ -186,6 +186,7 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
                     v["global_valid"][:] = True
                 v["global_seq"][:] = global_seq
                 v["stop_request"][:] = stop_reason is not None
+                v["grasp_confirmed"][:] = link.grasped
                 inputs.write()
                 fmu.fast_step(period)
                 outputs.read()

@@ -21,7 +21,8 @@ from plants.base import Plant, Truth
 from plants.geometry import quat_rotations
 from plants.sensors import Readings
 
-PHASES = ("SEARCH", "APPROACH", "TRACK", "ENTER", "CAPTURE", "HOLD", "SAFE_STOP")
+PHASES = ("SEARCH", "APPROACH", "TRACK", "ENTER", "CAPTURE", "HOLD", "SAFE_STOP", "RETREAT")
+ABORT_REASONS = ("NONE", "NO_PROGRESS", "OFFSET", "SINGULAR", "OUT_OF_REACH", "GRASP_TIMEOUT")
 ENTER = 3
 TRACK_REACHED_M = 0.02  # the EE origin this close to the true tracking point counts as reached
 MOMENTUM_PERIOD_S = 1.0  # momentum is a diagnostic, and costs a full pass over the links: sampled at 1 Hz
@@ -56,7 +57,8 @@ class Recorder:
         self.momentum_every = max(1, int(round(MOMENTUM_PERIOD_S / h)))
         self.n = len(plant.truth().q)
         self.rows: list[tuple] = []
-        # every step: t, phase, fault, safe_stop, vision_valid, captured, FMU offset, close_gripper, q, qd, qd_cmd
+        # every step: t, phase, fault, safe_stop, vision_valid, captured, FMU offset, close_gripper, attempt,
+        # abort_reason, true capture gap, q, qd, qd_cmd
         self.steps: list[tuple] = []
         self.k = 0
         self.marker_initially_visible = plant.sensors.marker_visible(plant.truth())
@@ -68,11 +70,16 @@ class Recorder:
         truth = self.plant.truth()
         # scalars and whole arrays, no unpacking: the plant's arrays are new every step, the FMU's are reused
         self.steps.append((t, out["phase"][0], out["fault"][0], out["safe_stop"][0], readings.vision_valid,
-                           truth.captured, out["offset"][0], out["close_gripper"][0], truth.q, truth.qd,
-                           out["qd_cmd"].copy()))
+                           truth.captured, out["offset"][0], out["close_gripper"][0], out["attempt"][0],
+                           out["abort_reason"][0], self._capture_gap(truth), truth.q, truth.qd, out["qd_cmd"].copy()))
         if self.k % self.every == 0:
             self._row(t, truth, readings, out, int(out["phase"][0]))
         self.k += 1
+
+    def _capture_gap(self, truth: Truth) -> float:
+        """True distance of the handle from the capture point (what the plant's capture zone measures)."""
+        gap = truth.interface.position - truth.capture_point(self.plant.robot.capture_offset)
+        return math.sqrt(gap @ gap)
 
     def _row(self, t: float, truth: Truth, readings: Readings, out: dict, phase: int) -> None:
         plant = self.plant
@@ -125,14 +132,16 @@ class Recorder:
     def _step_statistics(self) -> dict:
         """Maxima, first times and phase sequence over every communication step."""
         n = self.n
-        a = np.array([(*row[:8], *row[8], *row[9], *row[10]) for row in self.steps], dtype=float)
-        t, phase, fault, safe_stop, vision, captured, offset = (a[:, i] for i in range(7))
-        q, qd = a[:, 8:8 + n], a[:, 8 + n:8 + 2 * n]
+        a = np.array([(*row[:11], *row[11], *row[12], *row[13]) for row in self.steps], dtype=float)
+        t, phase, fault, safe_stop, vision, captured, offset, close, attempt, abort, gap = (a[:, i] for i in range(11))
+        q, qd = a[:, 11:11 + n], a[:, 11 + n:11 + 2 * n]
         phase = phase.astype(int)
         changes = np.flatnonzero(np.diff(phase)) + 1
         accel = np.abs(np.diff(qd, axis=0)) / self.h / self.qdd_max if len(qd) > 1 else np.zeros((1, n))
         entering = phase == ENTER
         faults = fault[fault != 0]
+        aborted = np.flatnonzero(np.diff(attempt) > 0) + 1
+        closing = np.flatnonzero(np.diff(close) > 0) + 1  # steps at which a close command starts
 
         def first(mask: np.ndarray) -> float | None:
             hits = np.flatnonzero(mask)
@@ -145,7 +154,10 @@ class Recorder:
             "max_offset_entry_fmu": float(offset[entering].max()) if entering.any() else 0.0,
             "t_first_view": first(vision > 0.5), "t_capture": first(captured > 0.5),
             "safe_stop": bool(safe_stop.any()), "fault": int(faults[0]) if faults.size else 0,
-            "commands": a[:, 8 + 2 * n:8 + 3 * n], "close_gripper": a[:, 7],
+            "commands": a[:, 11 + 2 * n:11 + 3 * n], "close_gripper": close,
+            "attempts": int(attempt.max()), "aborts": [ABORT_REASONS[int(abort[k])] for k in aborted]
+            + ([ABORT_REASONS[int(abort[-1])]] if fault[-1] == 6 else []),
+            "gap_at_close": [round(float(gap[k]), 6) for k in closing],
         }
 
     def finish(self, sim_time: float, wall_time: float) -> RunRecord:
@@ -170,6 +182,9 @@ class Recorder:
             "max_joint_rate_ratio": st["rate_ratio"], "max_joint_accel_ratio": st["accel_ratio"],
             "min_joint_limit_margin_rad": st["limit_margin"],
             "safe_stop": st["safe_stop"], "fault": st["fault"], "final_phase": PHASES[st["phases"][-1]],
+            "hold_without_capture": PHASES[st["phases"][-1]] == "HOLD" and not plant.captured,
+            "attempts": st["attempts"], "aborts": st["aborts"],
+            "capture_gap_at_close_m": st["gap_at_close"],
             "phases": [PHASES[p] for p in st["phases"]],
             "reached_tracking_point": bool(reached.size),
             "time_to_tracking_point_s": float(s["t"][reached[0]]) if reached.size else None,

@@ -132,7 +132,7 @@ def run_emulator(scenario: Scenario, can: BusConfig, zenoh_config, out_dir: Path
             truth = plant.truth()
             # the joint states first: CAN through the loopback server is the slower path, so they travel
             # while the Zenoh samples are published
-            drives.publish(now, truth.q, truth.qd, truth.gripper_closed)
+            drives.publish(now, truth.q, truth.qd, truth.gripper_closed, readings.grasp_confirmed)
             stamp = time.time()
             if readings.global_seq != seen_global:
                 seen_global = readings.global_seq

@@ -94,7 +94,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
     },
     "sensors.hand_eye": {
         "rate_hz": _positive("Frame rate; also sets the FMU's vision_period", 10.0),
-        "latency_s": _nonneg("Delay from exposure to delivery", 0.02),
+        "latency_s": _nonneg("Delay from exposure to delivery; also sets the FMU's vision_latency", 0.02),
         "position_noise_m": _nonneg("Position noise per axis, 1 sigma", 0.0005),
         "angle_noise_rad": _nonneg("Attitude noise per axis, 1 sigma", 0.002),
         "velocity_noise_m_s": _nonneg("Marker velocity noise, 1 sigma", 0.0005),
@@ -178,7 +178,8 @@ class Scenario:
     def fmu_parameters(self) -> dict[str, float]:
         """FMU parameter values: the scenario's overrides plus what follows from its other keys."""
         params = {"mode": MODES[self.controller["mode"]], "limiter": LIMITERS[self.controller["limiter"]],
-                  "base_fixed": self.plant_config.base_fixed, "vision_period": 1.0 / self.plant_config.hand_eye.rate_hz}
+                  "base_fixed": self.plant_config.base_fixed, "vision_period": 1.0 / self.plant_config.hand_eye.rate_hz,
+                  "vision_latency": self.plant_config.hand_eye.latency_s}
         params.update(self.controller["parameters"])
         return params
 

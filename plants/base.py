@@ -140,6 +140,12 @@ class Plant(ABC):
     def close(self) -> None:
         """Release resources (physics clients)."""
 
+    def can_latch(self, truth: Truth) -> bool:
+        """A closing gripper may catch the handle now: not once its fingers have closed on nothing, nor
+        during a grasp_miss fault."""
+        missing = any(f.kind == "grasp_miss" and f.active(self.time) for f in self.config.faults)
+        return truth.gripper_closed < 0.99 and not missing
+
     def in_capture_zone(self, truth: Truth) -> bool:
         """The handle is inside the capture zone (a sphere around the capture point)."""
         gap = truth.interface.position - truth.capture_point(self.robot.capture_offset)

@@ -45,7 +45,7 @@ class GyroModel:
     rate_noise_rad_s: float = 0.0
 
 
-SENSOR_FAULT_KINDS = ("camera_dropout", "marker_out_of_view", "stale_samples", "non_finite")
+SENSOR_FAULT_KINDS = ("camera_dropout", "marker_out_of_view", "stale_samples", "non_finite", "grasp_miss")
 
 
 @dataclass(frozen=True)
@@ -53,7 +53,8 @@ class SensorFault:
     """A window of time in which the hand-eye camera misbehaves.
 
     camera_dropout: no frames arrive; marker_out_of_view: frames arrive with the marker not detected;
-    stale_samples: the driver repeats its last frame (same sequence number); non_finite: frames carry NaN.
+    stale_samples: the driver repeats its last frame (same sequence number); non_finite: frames carry NaN;
+    grasp_miss: the fingers close but the handle slips out of them (no capture, no grasp confirmation).
     """
 
     kind: str

@@ -57,8 +57,9 @@ class PybulletPlant(Plant):
         s, c = self.scene, self.scene.client
         pb.setJointMotorControlArray(s.robot.uid, self._arm, pb.VELOCITY_CONTROL, targetVelocities=list(qd_cmd),
                                      forces=list(self.robot.effort), physicsClientId=c)
-        if close_gripper and not self._close:  # the gripper, once told to close, stays closed
-            self._close = True
+        close = close_gripper or self.captured  # a held handle stays held
+        if close != self._close:
+            self._close = close
             self._drive_fingers()
         self._latch_capture()
 
@@ -80,7 +81,7 @@ class PybulletPlant(Plant):
 
     def _latch_capture(self) -> None:
         """While the fingers close, a handle inside the capture zone is caught and held."""
-        if self._close and not self.captured and self.in_capture_zone(self.truth()):
+        if self._close and not self.captured and self.can_latch(self.truth()) and self.in_capture_zone(self.truth()):
             self.scene.attach(self.robot.ee_link)
             self.captured = True
 

@@ -74,7 +74,7 @@ class KinematicPlant(Plant):
 
     def command(self, qd_cmd: np.ndarray, close_gripper: bool) -> None:
         self._qd_cmd = np.asarray(qd_cmd, dtype=float).copy()
-        self._close = self._close or close_gripper  # the gripper, once told to close, stays closed
+        self._close = close_gripper or self.captured  # a held handle stays held
         self._latch_capture()
 
     def _latch_capture(self) -> None:
@@ -82,7 +82,7 @@ class KinematicPlant(Plant):
         if not self._close or self.captured:
             return
         truth = self.truth()
-        if self.in_capture_zone(truth):
+        if self.can_latch(truth) and self.in_capture_zone(truth):
             self.captured = True
             self._grip = pin.SE3(truth.ee.rotation, truth.ee.position).actInv(self.target_pose)
 
@@ -101,7 +101,8 @@ class KinematicPlant(Plant):
             v = np.zeros(self.model.nv)
             v[self._arm_v] = self._qd_cmd
             fingers = self.q[self._finger_q]
-            v[self._finger_v] = np.where(self._close & (fingers < travel), _FINGER_SPEED, 0.0)
+            v[self._finger_v] = np.where(self._close, np.where(fingers < travel, _FINGER_SPEED, 0.0),
+                                         np.where(fingers > 0, -_FINGER_SPEED, 0.0))
             v[: self.nb] = self._base_velocity(v)
             self.v = v
             # midpoint: the base rate at the half step, for second-order accuracy of the reaction

@@ -42,7 +42,11 @@ class Readings:
     global_quat_base: np.ndarray = field(default_factory=lambda: np.array([0.0, 0, 0, 1]))
     global_valid: bool = False
     global_seq: int = 0
+    grasp_confirmed: bool = False  # the gripper's own signal: fingers closed on the handle
     marker_in_view: bool = False  # ground truth of the last hand-eye frame (for records, not for the FMU)
+
+
+GRASP_CLOSED_FRACTION = 0.3  # the gripper reports a grasp once its fingers are this far closed on a held handle
 
 
 @dataclass
@@ -111,6 +115,7 @@ class SensorSuite:
             self._take_hand_eye_frame(truth)
         if self._glob_clock.due(t):
             self._take_global_frame(truth)
+        out.grasp_confirmed = truth.captured and truth.gripper_closed >= GRASP_CLOSED_FRACTION
         while self._eye_queue and self._eye_queue[0].deliver_at <= t + 1e-9:
             values = self._eye_queue.popleft().values
             if self._fault("stale_samples", t):

@@ -36,7 +36,8 @@ def input_sequence(n_joints: int, steps: int = 300, seed: int = 0) -> list[dict]
             "global_quat_base": [0.0, 0.0, 1.0, 0.0],
             "global_valid": True,
             "global_seq": 1 + k // 20,
-            "stop_request": k >= 280,  # the last steps: an outside stop request (latched by then anyway)
+            "stop_request": k >= 280,
+            "grasp_confirmed": False,  # the last steps: an outside stop request (latched by then anyway)
         })
     return seq
 
