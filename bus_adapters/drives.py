@@ -94,7 +94,7 @@ class DriveSet:
         self.rate = self.rate + np.clip(goal - self.rate, -self.qdd_max * dt, self.qdd_max * dt)
         return self.rate.copy()
 
-    def publish(self, now: float, q: np.ndarray, qd: np.ndarray, gripper_closed: float, grasped: bool) -> None:
+    def publish(self, now: float, q: np.ndarray, qd: np.ndarray, gripper_closed: float, grasped: bool = False) -> None:
         """State frames of every drive (except silent ones) and the gripper; heartbeats at 10 Hz."""
         frames = [joint_state(j + 1, q[j], qd[j], self.enabled, bool(self.tripped[j]), self.estopped, int(self.echo[j]),
                               self.receiver.counts.rejected + self.receiver.counts.counter_gaps)
