@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import argparse
-import csv
 import faulthandler
-import json
 import os
 import signal
 import subprocess
@@ -14,7 +12,8 @@ from pathlib import Path
 
 import numpy as np
 from rich.console import Console
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.markup import escape
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
 from grapple.cosim import CoSimulation, fmu_path
@@ -134,55 +133,157 @@ def cmd_paper(args: argparse.Namespace) -> int:
     return 0 if _expectations_met(records) else 1
 
 
+def _resolve_base(name: str, relative_to: Path) -> Path:
+    """A sweep's base scenario: a path relative to the sweep file, or a name in hil_scenarios/."""
+    candidate = relative_to / name
+    return candidate if candidate.is_file() else resolve_scenario(name)
+
+
+def load_campaign(args: argparse.Namespace):
+    """The sweep of `grapple campaign`: a sweep file, or a scenario name or file run over --seeds."""
+    from grapple.sweep import is_sweep_file, load_sweep, parse_sweep
+
+    path = resolve_scenario(args.scenario)
+    if is_sweep_file(path):
+        sweep = load_sweep(path, _resolve_base)
+    else:
+        if not path.is_file():
+            raise ScenarioError(f"{args.scenario}: no such scenario or sweep file (shipped scenarios: "
+                                f"{', '.join(sorted(p.stem for p in SCENARIOS.glob('*.toml')))})")
+        sweep = parse_sweep({"sweep": {"name": f"{path.stem}_seeds", "base": str(path.resolve()),
+                                       "seed": args.first_seed, "seeds_per_point": args.seeds}}, None, _resolve_base)
+    if args.plant:  # the plant as a one-value axis: every run on it
+        sweep = parse_sweep(_with_plant_axis(sweep, args.plant), sweep.path, _resolve_base)
+    return sweep
+
+
+def _with_plant_axis(sweep, plant: str) -> dict:
+    axes = [{"key": a.key, "values": list(a.values)} if a.values is not None else
+            {k: v for k, v in (("key", a.key), ("range", [a.low, a.high]), ("count", a.count), ("scale", a.scale))
+             if v is not None} for a in sweep.axes if a.key != "scenario.plant"]
+    return {"sweep": {"name": sweep.name, "description": sweep.description, "base": str(sweep.base_path.resolve()),
+                      "seed": sweep.campaign_seed, "seeds_per_point": sweep.seeds_per_point, "design": sweep.design,
+                      "samples": sweep.samples, "retries": sweep.retries},
+            "axes": axes + [{"key": "scenario.plant", "values": [plant]}]}
+
+
 def cmd_campaign(args: argparse.Namespace) -> int:
-    """One scenario over many seeds (the noise changes, nothing else): a table of outcomes and
-    campaign.csv / campaign.json with every run's summary."""
+    """A sweep (or one scenario over seeds) on every core or a Dask cluster: the campaign folder holds
+    campaign.parquet / campaign.csv (one row per run), campaign.json (totals), rates.png,
+    outcomes.png and report.md (the worst runs, each with the command that reruns it alone)."""
+    from grapple.campaign import CampaignError, run_campaign
+
     try:
-        base = load_scenario(resolve_scenario(args.scenario)).with_overrides(plant=args.plant)
+        sweep = load_campaign(args)
     except ScenarioError as exc:
-        console.print(f"[red]scenario rejected:[/] {exc}")
+        console.print(f"[red]sweep rejected:[/] {escape(str(exc))}")
         return 2
-    out = args.out or ROOT / "runs" / f"campaign_{base.name}_{base.plant}"
-    out.mkdir(parents=True, exist_ok=True)
-    fmu = ensure_fmu(base.robot, base.fmi_version)
-    summaries = []
-    with Progress(TextColumn(f"[bold]campaign {base.name}[/] on {base.plant}"), BarColumn(),
+    runs = sweep.run_count()
+    if args.run is not None:
+        return _rerun_one(sweep, args)
+    if runs > args.max_runs and not args.yes:
+        console.print(f"[red]sweep rejected:[/] {runs} runs is more than --max-runs {args.max_runs}; "
+                      "pass --yes to run them anyway")
+        return 2
+    fmus = {key: ensure_fmu(*key) for key in _fmu_keys(sweep)}
+    unknown = _unknown_parameters(sweep, fmus)
+    if unknown:
+        console.print(f"[red]sweep rejected:[/] {unknown}")
+        return 2
+    out = args.out or ROOT / "runs" / f"campaign_{sweep.name}"
+    workers = args.workers or os.cpu_count() or 1
+    executor = "dask" if (args.dask or args.scheduler) else "local"
+    captured = done = 0
+    with Progress(TextColumn(f"[bold]campaign {sweep.name}[/]"), BarColumn(),
                   TextColumn("{task.completed}/{task.total} runs, {task.fields[status]}"), TimeElapsedColumn(),
-                  console=console) as bar:
-        task = bar.add_task("campaign", total=args.seeds, status="")
-        for seed in range(args.first_seed, args.first_seed + args.seeds):
-            with CoSimulation(base.with_overrides(seed=seed), fmu) as cosim:
-                summaries.append(cosim.run().summary)
-            captured = sum(s["captured"] for s in summaries)
+                  TextColumn("left"), TimeRemainingColumn(), console=console) as bar:
+        task = bar.add_task("campaign", total=runs, status="")
+
+        def on_result(result: dict) -> None:
+            nonlocal captured, done
+            done += 1
+            captured += bool(result["summary"] and result["summary"]["captured"])
             bar.update(task, advance=1, status=f"{captured} captured")
-    keys = ("seed", "captured", "contact_before_capture", "time_to_capture_s", "max_offset_in_entry_m",
-            "min_clearance_before_capture_m", "max_joint_rate_ratio", "safe_stop", "final_phase", "realtime_factor")
-    with open(out / "campaign.csv", "w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(keys)
-        writer.writerows([[s[k] for k in keys] for s in summaries])
-    (out / "campaign.json").write_text(json.dumps(summaries, indent=1, default=float) + "\n")
-    report_console().print(campaign_table(base, summaries))
-    console.print(f"campaign folder: {out} (campaign.csv, campaign.json)")
-    return 0
+
+        try:
+            result = run_campaign(sweep, out, fmus, workers, executor, args.scheduler, args.resume,
+                                  dashboard=args.dashboard, on_result=on_result, log=console.print,
+                                  figures=not args.no_figures)
+        except CampaignError as exc:
+            console.print(f"[red]campaign refused:[/] {exc}")
+            return 2
+        except OSError as exc:  # a scheduler that cannot be reached
+            console.print(f"[red]campaign: cannot reach the Dask scheduler {args.scheduler}: {exc}[/]")
+            return 3
+    total = result.totals
+    report_console().print(campaign_table(sweep, result.rows, total))
+    console.print(f"campaign folder: {out} ({', '.join(p.name for p in result.files)}); "
+                  f"{total['runs']} runs in {result.wall_time_s:.1f} s on {workers} {executor} worker(s)")
+    bad = total["expectation_failures"] + total["failed"]
+    if bad:
+        console.print(f"[red]{total['expectation_failures']} run(s) did not meet \\[expect], {total['failed']} failed[/]")
+    return 1 if bad else 0
 
 
-def campaign_table(scenario: Scenario, summaries: list[dict]) -> Table:
-    n = len(summaries)
-    times = np.array([s["time_to_capture_s"] for s in summaries if s["time_to_capture_s"] is not None])
-    offsets = np.array([s["max_offset_in_entry_m"] for s in summaries]) * 1000
-    clear = np.array([s["min_clearance_before_capture_m"] for s in summaries
-                      if s["min_clearance_before_capture_m"] is not None]) * 1000
-    table = Table(title=f"campaign: {scenario.name} on {scenario.plant}, {n} seeds")
+def _fmu_keys(sweep) -> set[tuple[str, int]]:
+    """(robot, FMI version) of every run (an axis may change the version)."""
+    keys = {(sweep.base.robot, sweep.base.fmi_version)}
+    for axis in sweep.axes:
+        if axis.key == "scenario.fmi_version" and axis.values is not None:
+            keys = {(sweep.base.robot, int(v)) for v in axis.values}
+    return keys
+
+
+def _unknown_parameters(sweep, fmus: dict) -> str | None:
+    """An FMU parameter axis that the FMU does not have, named; None if all exist."""
+    from fmpy import read_model_description
+
+    for path in fmus.values():
+        names = {v.name.split("[")[0] for v in read_model_description(str(path)).modelVariables
+                 if v.causality == "parameter"}
+        for axis in sweep.axes:
+            parts = axis.key.split(".")
+            if parts[:2] == ["controller", "parameters"] and parts[2].split("[")[0] not in names:
+                return f"{axis.key}: {path.name} has no parameter {parts[2].split('[')[0]!r}"
+    return None
+
+
+def _rerun_one(sweep, args: argparse.Namespace) -> int:
+    """--run INDEX: one run of the campaign alone, with its full run folder and figures."""
+    runs = sweep.runs()
+    if not 0 <= args.run < len(runs):
+        console.print(f"[red]--run {args.run}: the campaign has runs 0 to {len(runs) - 1}[/]")
+        return 2
+    spec = runs[args.run]
+    scenario = sweep.scenario(spec)
+    out = args.out or ROOT / "runs" / f"campaign_{sweep.name}_run{spec.index}"
+    console.print(f"run {spec.index}: " + ", ".join(f"{k} = {v}" for k, v in spec.point.items()) + f", seed {spec.seed}")
+    record = run_scenario(scenario, out)
+    report_console().print(summary_table([(record, out)]))
+    console.print(f"run folder: {out}")
+    return 0 if _expectations_met([(record, out)]) else 1
+
+
+def campaign_table(sweep, rows: list[dict], total: dict) -> Table:
+    done = [r for r in rows if r["error"] is None]
+    times = np.array([r["time_to_capture_s"] for r in done if r["time_to_capture_s"] is not None])
+    offsets = np.array([r["max_offset_in_entry_m"] for r in done if r["max_offset_in_entry_m"] is not None]) * 1000
+    clear = np.array([r["min_clearance_before_capture_m"] for r in done
+                      if r["min_clearance_before_capture_m"] is not None]) * 1000
+    n = total["runs"]
+    table = Table(title=f"campaign: {sweep.name} ({sweep.base.name}), {n} runs")
     table.add_column("quantity")
     table.add_column("value", justify="right")
 
     def spread(x: np.ndarray, unit: str) -> str:
         return f"{x.mean():.2f} {unit} (min {x.min():.2f}, max {x.max():.2f})" if x.size else "-"
 
-    table.add_row("captured", f"{sum(s['captured'] for s in summaries)} / {n}")
-    table.add_row("contact before capture", f"{sum(s['contact_before_capture'] for s in summaries)} / {n}")
-    table.add_row("safe stop", f"{sum(s['safe_stop'] for s in summaries)} / {n}")
+    table.add_row("captured", f"{total['captured']} / {n}")
+    table.add_row("contact before capture", f"{total['contacts_before_capture']} / {n}")
+    table.add_row("HOLD without capture", f"{total['hold_without_capture']} / {n}")
+    table.add_row("safe stop", f"{total['safe_stops']} / {n}")
+    table.add_row("failed (error)", f"{total['failed']} / {n}")
+    table.add_row("expectations not met", f"{total['expectation_failures']} / {n}")
     table.add_row("time to capture", spread(times, "s"))
     table.add_row("max offset in the entry", spread(offsets, "mm"))
     table.add_row("min clearance before capture", spread(clear, "mm"))
@@ -341,12 +442,21 @@ def main(argv: list[str] | None = None) -> int:
     paper.add_argument("--plant", choices=("kinematic", "rig", "space"), help="run every scenario on this plant")
     paper.add_argument("--no-figures", action="store_true")
     paper.set_defaults(func=cmd_paper)
-    campaign = sub.add_parser("campaign", help="one scenario over many seeds: a table of outcomes")
-    campaign.add_argument("scenario", help="scenario file, or a name in hil_scenarios/")
-    campaign.add_argument("--seeds", type=_positive_int, default=20, help="how many seeds (default 20)")
-    campaign.add_argument("--first-seed", type=int, default=0)
-    campaign.add_argument("--plant", choices=("kinematic", "rig", "space"), help="override the scenario's plant")
-    campaign.add_argument("--out", type=_folder, help="campaign folder")
+    campaign = sub.add_parser("campaign", help="a sweep file (or one scenario over seeds) on every core or a Dask cluster")
+    campaign.add_argument("scenario", help="sweep file (docs/sweeps.md), or a scenario file or name run over --seeds")
+    campaign.add_argument("--seeds", type=_positive_int, default=20, help="for a scenario: how many seeds (default 20)")
+    campaign.add_argument("--first-seed", type=int, default=0, help="for a scenario: the campaign seed (default 0)")
+    campaign.add_argument("--plant", choices=("kinematic", "rig", "space"), help="run every run on this plant")
+    campaign.add_argument("--out", type=_folder, help="campaign folder (default runs/campaign_<name>)")
+    campaign.add_argument("--workers", type=_positive_int, help="worker processes (default: one per CPU)")
+    campaign.add_argument("--dask", action="store_true", help="run on a Dask LocalCluster on 127.0.0.1")
+    campaign.add_argument("--scheduler", help="run on a running Dask cluster, e.g. tcp://127.0.0.1:8786")
+    campaign.add_argument("--dashboard", action="store_true", help="with --dask: serve the Dask dashboard on 127.0.0.1")
+    campaign.add_argument("--resume", action="store_true", help="continue the campaign in --out, skipping runs done")
+    campaign.add_argument("--max-runs", type=_positive_int, default=100000, help="refuse bigger sweeps (default 100000)")
+    campaign.add_argument("--yes", action="store_true", help="run a sweep bigger than --max-runs")
+    campaign.add_argument("--run", type=int, help="rerun one run of the campaign alone, with its figures")
+    campaign.add_argument("--no-figures", action="store_true", help="skip rates.png and outcomes.png")
     campaign.set_defaults(func=cmd_campaign)
     validate = sub.add_parser("validate", help="check scenario files and say what is wrong")
     validate.add_argument("scenarios", nargs="+")

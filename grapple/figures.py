@@ -19,7 +19,7 @@ from matplotlib.patches import Circle  # noqa: E402
 
 from grapple.records import PHASES, RunRecord  # noqa: E402
 
-PHASE_COLOURS = ("#bbbbbb", "#1f77b4", "#2ca02c", "#ff7f0e", "#d62728", "#9467bd", "#000000")
+PHASE_COLOURS = ("#bbbbbb", "#1f77b4", "#2ca02c", "#ff7f0e", "#d62728", "#9467bd", "#000000", "#8c564b")
 
 
 def _frames(series: dict, name: str) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,201 @@
+"""Campaigns: sweep validation, designs, seeds that do not depend on where runs ran, the local pool
+and Dask giving the same table, resume, failing and killed runs, [expect] and the exit code."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from grapple.campaign import FAULTS_ENV, run_campaign
+from grapple.cli import _resolve_base
+from grapple.scenario import ScenarioError
+from grapple.sweep import parse_sweep, run_seed
+
+ROOT = Path(__file__).resolve().parents[1]
+BASE = str(ROOT / "hil_scenarios" / "paper_exp3_capture_static.toml")
+VARYING = ("wall_time_s", "realtime_factor")  # the only row values that depend on the machine
+
+
+def sweep_raw(**sweep) -> dict:
+    """A small sweep on the kinematic plant: 2 modes x 2 target speeds x 2 seeds = 8 short runs."""
+    return {"sweep": {"name": "t", "base": BASE, "seeds_per_point": 2} | sweep,
+            "axes": [{"key": "scenario.plant", "values": ["kinematic"]},
+                     {"key": "scenario.duration_s", "values": [20.0]},
+                     {"key": "controller.mode", "values": ["pose_only", "velocity_feedback"]},
+                     {"key": "target.linear_velocity[1]", "values": [0.0, 0.002]}]}
+
+
+def parse(raw: dict):
+    return parse_sweep(raw, None, _resolve_base)
+
+
+def comparable(rows: list[dict]) -> list[dict]:
+    return [{k: v for k, v in r.items() if k not in VARYING} for r in sorted(rows, key=lambda r: r["index"])]
+
+
+@pytest.mark.parametrize(("edit", "message"), [
+    (lambda r: r["axes"].append({"key": "target.speed", "values": [1]}), "target.speed: no such key"),
+    (lambda r: r["axes"].append({"key": "targets.position", "values": [[1, 0, 0]]}), "no scenario table [targets]"),
+    (lambda r: r["axes"].append({"key": "scenario.duration_s[0]", "values": [1]}), "indexes a vector"),
+    (lambda r: r["axes"].append({"key": "target.position[3]", "values": [1]}), "past the 3 elements"),
+    (lambda r: r["axes"].append({"key": "target.rpy_deg", "values": []}), "empty axis"),
+    (lambda r: r["axes"].append({"key": "target.rpy_deg[2]", "values": [1], "range": [0, 1]}), "either values or range"),
+    (lambda r: r["axes"].append({"key": "target.rpy_deg[2]", "range": [2, 1], "count": 3}), "low < high"),
+    (lambda r: r["axes"].append({"key": "target.rpy_deg[2]", "range": [0, 1]}), "needs a count"),
+    (lambda r: r["axes"].append({"key": "target.rpy_deg[2]", "range": [0, 1], "count": 2, "scale": "log"}), "log scale"),
+    (lambda r: r["axes"].append({"key": "controller.limiter", "values": ["fast"]}), "controller.limiter = 'fast'"),
+    (lambda r: r["axes"].append({"key": "sensors.hand_eye.dropout", "values": [1.5]}), "must be <= 1"),
+    (lambda r: r["axes"].append({"key": "scenario.seed", "values": [1]}), "seeds come from"),
+    (lambda r: r["axes"].append({"key": "controller.mode", "values": ["baseline"]}), "swept twice"),
+    (lambda r: r["axes"].append({"key": "target.rpy_deg[2]", "valuez": [1]}), "axes[4].valuez: unknown key"),
+    (lambda r: r.update(extra={}), "[extra]: unknown table"),
+    (lambda r: r["sweep"].update(base="no_such_scenario"), "sweep.base: no scenario"),
+    (lambda r: r["sweep"].update(seeds_per_point=0), "sweep.seeds_per_point: must be >= 1"),
+])
+def test_every_bad_sweep_is_named(edit, message):
+    raw = sweep_raw()
+    edit(raw)
+    with pytest.raises(ScenarioError) as err:
+        parse(raw)
+    assert message in str(err.value)
+
+
+def test_grid_and_sampled_designs_have_their_size():
+    grid = parse(sweep_raw())
+    assert grid.run_count() == len(grid.runs()) == 8
+    raw = sweep_raw(design="sobol", samples=8)
+    raw["axes"].append({"key": "sensors.hand_eye.position_noise_m", "range": [0.0001, 0.005], "scale": "log"})
+    raw["axes"].append({"key": "target.rpy_deg[2]", "range": [170.0, 190.0]})
+    sampled = parse(raw)
+    runs = sampled.runs()
+    assert sampled.run_count() == len(runs) == 2 * 2 * 8 * 2  # the values axes crossed with 8 drawn points
+    noise = {r.point["sensors.hand_eye.position_noise_m"] for r in runs}
+    assert len(noise) == 8 and all(0.0001 <= n <= 0.005 for n in noise)
+    lhs = parse(raw | {"sweep": raw["sweep"] | {"design": "lhs"}})
+    assert lhs.run_count() == 64 and {r.point["target.rpy_deg[2]"] for r in lhs.runs()} != {r.point["target.rpy_deg[2]"] for r in runs}
+
+
+def test_seeds_depend_on_campaign_seed_and_index_only():
+    a, b = parse(sweep_raw(seed=7)).runs(), parse(sweep_raw(seed=7)).runs()
+    assert [r.seed for r in a] == [r.seed for r in b] == [run_seed(7, i) for i in range(len(a))]
+    assert len({r.seed for r in a}) == len(a)
+    assert [r.seed for r in parse(sweep_raw(seed=8)).runs()] != [r.seed for r in a]
+
+
+@pytest.fixture(scope="module")
+def reference(fmus, tmp_path_factory):
+    """The sweep on one local worker: the table every other executor must reproduce."""
+    out = tmp_path_factory.mktemp("one_worker")
+    return run_campaign(parse(sweep_raw()), out, {("rig", 3): fmus[("rig", 3)]}, workers=1, figures=True)
+
+
+def test_one_worker_campaign_writes_its_folder(reference):
+    names = {p.name for p in reference.files}
+    assert {"campaign.csv", "campaign.parquet", "campaign.json", "report.md", "rates.png", "outcomes.png"} <= names
+    t = reference.totals
+    assert t["runs"] == 8 and t["failed"] == 0 and t["captured"] >= 6 and t["contacts_before_capture"] == 0
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(reference.files[[p.name for p in reference.files].index("campaign.parquet")])
+    assert table.num_rows == 8 and "target.linear_velocity[1]" in table.column_names
+
+
+def test_two_workers_and_dask_give_the_same_table(reference, fmus, tmp_path):
+    fmu = {("rig", 3): fmus[("rig", 3)]}
+    two = run_campaign(parse(sweep_raw()), tmp_path / "two", fmu, workers=2, figures=False)
+    dask = run_campaign(parse(sweep_raw()), tmp_path / "dask", fmu, workers=2, executor="dask", figures=False)
+    assert comparable(two.rows) == comparable(reference.rows)
+    assert comparable(dask.rows) == comparable(reference.rows)
+
+
+def test_resume_runs_only_what_is_missing(reference, fmus, tmp_path):
+    out = tmp_path / "resumed"
+    shutil.copytree(reference.files[0].parent, out)
+    for index in (2, 5):  # as if the campaign had been interrupted before these finished
+        shutil.rmtree(out / "runs" / f"{index:06d}")
+    ran = []
+    result = run_campaign(parse(sweep_raw()), out, {("rig", 3): fmus[("rig", 3)]}, workers=2, resume=True,
+                          figures=False, on_result=lambda r: ran.append(r["index"]), log=lambda _: None)
+    assert sorted(ran[-2:]) == [2, 5] and len(ran) == 8  # six read back, two run
+    assert comparable(result.rows) == comparable(reference.rows)
+
+
+def test_a_campaign_folder_is_not_reused_without_resume(reference, fmus):
+    from grapple.campaign import CampaignError
+
+    with pytest.raises(CampaignError, match="--resume"):
+        run_campaign(parse(sweep_raw()), reference.files[0].parent, {("rig", 3): fmus[("rig", 3)]}, workers=1)
+
+
+@pytest.mark.parametrize("executor", ["local", "dask"])
+def test_a_run_that_raises_and_one_that_kills_its_worker_are_recorded(fmus, tmp_path, monkeypatch, executor):
+    monkeypatch.setenv(FAULTS_ENV, "raise:1,kill:3")
+    result = run_campaign(parse(sweep_raw(retries=1)), tmp_path / executor, {("rig", 3): fmus[("rig", 3)]},
+                          workers=2, executor=executor, figures=False)
+    rows = {r["index"]: r for r in result.rows}
+    assert len(rows) == 8 and result.totals["failed"] == 2
+    assert "injected failure in run 1" in rows[1]["error"]
+    assert rows[3]["error"] and rows[3]["captured"] is None
+    assert all(rows[i]["error"] is None for i in rows if i not in (1, 3))
+
+
+def _cli(*args, env=None, cwd=ROOT):
+    return subprocess.run([sys.executable, "-m", "grapple.cli", "campaign", *args], capture_output=True, text=True,
+                          cwd=cwd, env=(os.environ | (env or {})), timeout=300)
+
+
+def test_expectation_failures_are_counted_and_exit_1(tmp_path):
+    raw = sweep_raw()
+    raw["axes"][1]["values"] = [6.0]  # far too short to capture: [expect] captured = true fails in every run
+    sweep = tmp_path / "short.toml"
+    sweep.write_text(_toml(raw))
+    done = _cli(str(sweep), "--out", str(tmp_path / "out"), "--no-figures")
+    assert done.returncode == 1, done.stderr
+    assert "8 run(s) did not meet [expect]" in done.stderr
+    assert json.loads((tmp_path / "out" / "campaign.json").read_text())["expectation_failures"] == 8
+
+
+def test_bad_campaign_inputs_are_refused_before_anything_is_written(tmp_path):
+    raw = sweep_raw()
+    raw["axes"].append({"key": "controller.parameters.no_such_gain", "values": [1.0]})
+    sweep = tmp_path / "bad.toml"
+    sweep.write_text(_toml(raw))
+    done = _cli(str(sweep), "--out", str(tmp_path / "a"))
+    assert done.returncode == 2 and "no parameter 'no_such_gain'" in done.stderr and not (tmp_path / "a").exists()
+    big = tmp_path / "big.toml"
+    big.write_text(_toml(sweep_raw(seeds_per_point=2000)))
+    done = _cli(str(big), "--out", str(tmp_path / "b"), "--max-runs", "1000")
+    assert done.returncode == 2 and "--yes" in done.stderr and not (tmp_path / "b").exists()
+    good = tmp_path / "good.toml"
+    good.write_text(_toml(sweep_raw()))
+    done = _cli(str(good), "--out", str(tmp_path / "c"), "--scheduler", "tcp://127.0.0.1:9")
+    assert done.returncode == 3 and "cannot reach the Dask scheduler" in done.stderr
+    assert not (tmp_path / "c").exists()
+
+
+def _toml(raw: dict) -> str:
+    def value(v):
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, list):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        return repr(v)
+
+    lines = ["[sweep]", *[f"{k} = {value(v)}" for k, v in raw["sweep"].items()]]
+    for axis in raw["axes"]:
+        lines += ["", "[[axes]]", *[f"{k} = {value(v)}" for k, v in axis.items()]]
+    return "\n".join(lines) + "\n"
+
+
+def test_sweep_docs_are_current():
+    from grapple.sweep import schema_markdown
+
+    assert (ROOT / "docs" / "sweeps.md").read_text() == schema_markdown() + "\n", "run: python -m grapple.sweep > docs/sweeps.md"
