@@ -97,6 +97,11 @@ def predicted_linear_velocity(line_2T: EntryLine, offset_now, v: ca.SX, integral
     return v1 * line_2T.direction + (line_2T.offset / T - v2_now) * toward
 
 
+def along_line_velocity(line: EntryLine, v: ca.SX) -> ca.SX:
+    """The component of a velocity along the entry line, as a vector."""
+    return ca.dot(v, line.direction) * line.direction
+
+
 def blend_with_current(v_2T: ca.SX, v: ca.SX) -> ca.SX:
     """Eq. (16): v_T = v + (v_2T - v) / 2 = (v_2T + v) / 2."""
     return (v_2T + v) / 2

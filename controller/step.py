@@ -65,7 +65,7 @@ def state_layout(n: int) -> Layout:
         ("t_plan", 1), ("xi_start", 6), ("zeta", 6), ("qd_prev", n),
         ("int_ang", 3), ("int_lin", 3),
         # capture decision and entry supervision
-        ("aborts", 1), ("abort_reason", 1), ("inside_count", 1), ("best_along", 1), ("t_progress", 1),
+        ("aborts", 1), ("abort_reason", 1), ("inside_count", 1), ("best_along", 1), ("t_progress", 1), ("t_seek", 1),
         ("singular_vector", n),
         *FILTER_STATE,
     ])
@@ -232,8 +232,11 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
                                          ca.if_else(line.offset > p["offset_abort_factor"] * p["corridor_L"], AbortReason.OFFSET,
                                                     ca.if_else(stalled, AbortReason.NO_PROGRESS, AbortReason.NONE))))
     grasp_timeout = ca.logic_and(phase == Phase.CAPTURE, in_phase >= p["gripper_close_time"])
+    seeking = ca.logic_or(phase == Phase.APPROACH, phase == Phase.RETREAT)
+    seek_timeout = ca.logic_and(seeking, t - x["t_seek"] > p["seek_timeout"])
     abort_reason = ca.if_else(grasp_timeout, AbortReason.GRASP_TIMEOUT,
-                              ca.if_else(ca.logic_and(vision_new, entering_now), abort_reason, AbortReason.NONE))
+                              ca.if_else(ca.logic_and(vision_new, entering_now), abort_reason,
+                                         ca.if_else(seek_timeout, AbortReason.SEEK_TIMEOUT, AbortReason.NONE)))
     aborting = abort_reason != AbortReason.NONE
     aborts = x["aborts"] + aborting
     exhausted = ca.logic_or(aborts >= p["max_attempts"], baseline)  # the unplanned baseline has one attempt
@@ -270,6 +273,10 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
     next_phase = ca.if_else(ca.logic_or(already_stopped, fault != Fault.NONE), Phase.SAFE_STOP, next_phase)
     phase_changed = next_phase != phase
     t_phase = ca.if_else(phase_changed, t, x["t_phase"])
+    # the time to reach the tracking point counts from each attempt's start (a relapse from TRACK does not restart it)
+    seek_start = ca.logic_and(phase_changed, ca.logic_or(next_phase == Phase.RETREAT,
+                                                         ca.logic_and(next_phase == Phase.APPROACH, phase != Phase.TRACK)))
+    t_seek = ca.if_else(ca.logic_or(seek_start, aborting), t, x["t_seek"])
     # progress bookkeeping restarts with each entry
     starting_entry = ca.logic_and(phase_changed, next_phase == Phase.ENTER)
     best_along = ca.if_else(ca.logic_or(starting_entry, ca.logic_and(progressed, vision_new)), line.along, x["best_along"])
@@ -304,6 +311,9 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
     int_along_2T = ca.dot(int_lin, line_2T.direction)
     v_2T = pl.predicted_linear_velocity(line_2T, line.offset, v_ee, int_along_2T, p["kp_lin"], p["ki_lin"],
                                         p["corridor_L"], T)
+    # feed-forward of the capture point's motion along the line (not in eq. 14, whose P term alone
+    # leaves a target moving along the line kp-limited: 2 cm/s left the EE 1.6 cm behind for good)
+    v_2T = v_2T + p["entry_feedforward"] * pl.along_line_velocity(line_2T, point_velocity(capture))
     xi_predict = ca.vertcat(p["k_predict"] * e_theta_2T / T, pl.blend_with_current(v_2T, v_ee))
     int_predict = (e_theta_2T, ca.if_else(line.offset < p["corridor_L"], line_2T.along, 0) * line_2T.direction)
 
@@ -321,6 +331,11 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
     predicting = ca.logic_and(entering, use_twist)
     xi_entry = ca.if_else(predicting, xi_predict, xi_enter)
     xi_T = ca.if_else(baseline, xi_baseline, ca.if_else(entering, xi_entry, ca.if_else(retreating, xi_retreat, xi_track)))
+    # blind (no valid sample for 1.5 periods: dropouts): hold still relative to the predicted target
+    # instead of flying on the last plan until vision_timeout; the next sample re-plans
+    blind = ca.logic_and(ca.logic_and(next_phase >= Phase.APPROACH, next_phase != Phase.HOLD),
+                         ca.logic_and(ca.logic_not(vision_new), t - t_vision_valid > 1.5 * T))
+    xi_T = ca.if_else(blind, ca.vertcat(w_estimate, estimated_point_velocity(ca.SX.zeros(3))), xi_T)
     # conditional integration (anti-windup): an integrator only runs while its twist is not bounded;
     # else a long approach winds it up and it later holds the EE a steady kp/ki-sized error away
     ang_free = norm(xi_T[:3]) <= p["w_ang_max"]
@@ -328,14 +343,15 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
     xi_T = ca.vertcat(pl.bound_norm(xi_T[:3], p["w_ang_max"]), pl.bound_norm(xi_T[3:], p["v_lin_max"]))
     stopping = ca.logic_or(next_phase == Phase.HOLD, next_phase == Phase.SAFE_STOP)
     # a retreat re-plans at every step while the fingers open and as it starts: it must not wait for a sample
-    plan_now = ca.logic_and(ca.logic_or(sampled, ca.logic_and(retreating, ca.logic_or(opening, phase_changed))),
+    plan_now = ca.logic_and(ca.logic_or(ca.logic_or(sampled, blind),
+                                        ca.logic_and(retreating, ca.logic_or(opening, phase_changed))),
                             ca.logic_not(stopping))
 
     # integrators: sum of the errors of the active law, over vision periods (eqs. 2, 4, 5, 14)
     e_ang = ca.if_else(entering, ca.if_else(predicting, int_predict[0], int_enter[0]), int_track[0])
     e_lin = ca.if_else(entering, ca.if_else(predicting, int_predict[1], int_enter[1]), int_track[1])
     limit = p["integral_limit"]
-    grow = ca.logic_and(ca.logic_and(plan_now, ca.logic_not(retreating)),
+    grow = ca.logic_and(ca.logic_and(plan_now, ca.logic_not(ca.logic_or(retreating, blind))),
                         ca.logic_and(ca.logic_not(baseline), next_phase != Phase.SEARCH))
     int_ang = ca.if_else(ca.logic_and(grow, ang_free), clamp(int_ang + e_ang * T, -limit, limit), int_ang)
     int_lin = ca.if_else(ca.logic_and(grow, lin_free), clamp(int_lin + e_lin * T, -limit, limit), int_lin)
@@ -367,7 +383,7 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
         "int_ang": int_ang, "int_lin": int_lin,
         "aborts": ca.fmin(aborts, p["max_attempts"]), "abort_reason": ca.if_else(aborting, abort_reason, x["abort_reason"]),
         "inside_count": ca.if_else(next_phase == Phase.ENTER, inside_count, 0), "best_along": best_along,
-        "t_progress": t_progress, "singular_vector": singular_vector, **filter_state,
+        "t_progress": t_progress, "t_seek": t_seek, "singular_vector": singular_vector, **filter_state,
     })
     y = lay_y.pack({
         "qd_cmd": qd_cmd, "qdd_cmd": qdd_cmd, "q_cmd": u["q"] + qd_cmd * h,
@@ -375,7 +391,8 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
         "offset": line.offset, "capture_error": dist_capture, "in_corridor": in_corridor,
         "close_gripper": ca.logic_or(next_phase == Phase.CAPTURE, next_phase == Phase.HOLD),
         "safe_stop": next_phase == Phase.SAFE_STOP, "fault": fault,
-        "attempt": ca.fmin(aborts, p["max_attempts"] - 1) + 1,
+        # the attempt under way; the last one when they are used up
+        "attempt": ca.fmin(aborts, p["max_attempts"]) + ca.if_else(fault == Fault.ATTEMPTS_EXHAUSTED, 0, 1),
         "abort_reason": ca.if_else(aborting, abort_reason, x["abort_reason"]),
         "capture_error_predicted": error_predicted,
         "interface_pos_est": p_ET, "interface_vel_est": estimated_point_velocity(p_ET),

@@ -56,6 +56,7 @@ class AbortReason(IntEnum):
     SINGULAR = 3  # smallest singular value of the weighted Jacobian below singularity_min
     OUT_OF_REACH = 4  # the capture point (predicted to the end of the entry) beyond the arm's reach
     GRASP_TIMEOUT = 5  # the fingers closed but grasp_confirmed did not come within gripper_close_time
+    SEEK_TIMEOUT = 6  # APPROACH or RETREAT has not reached the tracking point within seek_timeout
 
 
 def enum_description(enum: type[IntEnum]) -> str:
@@ -137,11 +138,14 @@ def variable_table(robot: RobotModel, defaults: PlannerDefaults) -> list[Variabl
         _v("ki_ang", "parameter", 0.05, "1/s2", "Integral gain on attitude errors"),
         _v("k_predict", "parameter", 0.1, "1",
            "Fraction of the predicted attitude error removed per period, eq. (13) (1 = paper; 0.3 and more amplify camera noise)"),
+        _v("entry_feedforward", "parameter", 1.0, "1",
+           "Velocity feedback: fraction of the capture point's motion along the entry line fed forward (0 = eq. 14 as written)"),
         _v("search_gain", "parameter", 0.5, "1", "Gain factor in SEARCH (coarse global camera guidance)"),
         _v("corridor_L", "parameter", defaults.corridor_L, "m", "Largest offset from the entry line for advancing, eqs. (5, 6)"),
         _v("capture_radius", "parameter", defaults.capture_radius, "m", "Capture zone radius around the capture point"),
         _v("vision_period", "parameter", 0.1, "s", "Hand-eye camera period T"),
-        _v("vision_timeout", "parameter", 0.5, "s", "Age of the last hand-eye sample that triggers SAFE_STOP"),
+        _v("vision_timeout", "parameter", 2.0, "s",
+           "Age of the last hand-eye sample that triggers SAFE_STOP (after 1.5 vision periods the EE holds still relative to the target)"),
         _v("global_timeout", "parameter", 1.0, "s", "Age of the last global-camera sample that triggers SAFE_STOP in SEARCH"),
         _v("track_tolerance", "parameter", 0.01, "m", "Distance to the tracking point that counts as arrived"),
         _v("track_settle_time", "parameter", 1.0, "s", "Time held at the tracking point before ENTER"),
@@ -152,6 +156,8 @@ def variable_table(robot: RobotModel, defaults: PlannerDefaults) -> list[Variabl
         _v("vision_latency", "parameter", 0.02, "s", "Camera latency: each sample is predicted forward by its age"),
         _v("capture_speed_max", "parameter", 0.01, "m/s", "Largest speed of the capture point relative to the EE for closing"),
         _v("max_attempts", "parameter", 3, "", "Capture attempts (aborted entries) before SAFE_STOP", "integer"),
+        _v("seek_timeout", "parameter", 25.0, "s",
+           "Longest time spent getting to the tracking point (APPROACH and RETREAT, TRACK relapses included) per attempt"),
         _v("retreat_hold_time", "parameter", 1.0, "s", "An aborted attempt holds against the target this long while the fingers open"),
         _v("entry_progress_time", "parameter", 6.0, "s", "ENTER aborts after this long without entry_progress_step of advance"),
         _v("entry_progress_step", "parameter", 0.003, "m", "Advance along the entry line that counts as progress"),

@@ -290,6 +290,40 @@ def campaign_table(sweep, rows: list[dict], total: dict) -> Table:
     return table
 
 
+def cmd_envelope(args: argparse.Namespace) -> int:
+    """Every campaigns/envelope_*.toml sweep, then docs/envelope.md (the envelope table)."""
+    from grapple.campaign import CampaignError, run_campaign
+    from grapple.envelope import envelope_markdown, envelope_sweeps
+
+    try:
+        sweeps = envelope_sweeps(args.campaigns, _resolve_base)
+    except ScenarioError as exc:
+        console.print(f"[red]sweep rejected:[/] {escape(str(exc))}")
+        return 2
+    if not sweeps:
+        console.print(f"[red]no envelope_*.toml sweeps in {args.campaigns}[/]")
+        return 2
+    out_root = args.out or ROOT / "runs" / "envelope"
+    workers = args.workers or os.cpu_count() or 1
+    results = []
+    for sweep in sweeps:
+        fmus = {key: ensure_fmu(*key) for key in _fmu_keys(sweep)}
+        with Progress(TextColumn(f"[bold]{sweep.name}[/]"), BarColumn(), TextColumn("{task.completed}/{task.total} runs"),
+                      TimeElapsedColumn(), TextColumn("left"), TimeRemainingColumn(), console=console) as bar:
+            task = bar.add_task("envelope", total=sweep.run_count())
+            try:
+                result = run_campaign(sweep, out_root / sweep.name, fmus, workers, resume=args.resume,
+                                      on_result=lambda _, task=task: bar.update(task, advance=1), log=console.print)
+            except CampaignError as exc:
+                console.print(f"[red]campaign refused:[/] {exc}")
+                return 2
+        results.append((sweep, result.rows))
+    args.doc.parent.mkdir(parents=True, exist_ok=True)
+    args.doc.write_text(envelope_markdown(results, "grapple envelope"))
+    console.print(f"envelope table: {args.doc}; campaign folders under {out_root}")
+    return 0
+
+
 def cmd_validate(args: argparse.Namespace) -> int:
     code = 0
     for name in args.scenarios:
@@ -458,6 +492,13 @@ def main(argv: list[str] | None = None) -> int:
     campaign.add_argument("--run", type=int, help="rerun one run of the campaign alone, with its figures")
     campaign.add_argument("--no-figures", action="store_true", help="skip rates.png and outcomes.png")
     campaign.set_defaults(func=cmd_campaign)
+    envelope = sub.add_parser("envelope", help="run the envelope sweeps (campaigns/envelope_*.toml) and write docs/envelope.md")
+    envelope.add_argument("--campaigns", type=Path, default=ROOT / "campaigns", help="folder of envelope_*.toml sweeps")
+    envelope.add_argument("--doc", type=Path, default=ROOT / "docs" / "envelope.md", help="where the table goes")
+    envelope.add_argument("--out", type=_folder, help="folder for the campaign folders (default runs/envelope)")
+    envelope.add_argument("--workers", type=_positive_int, help="worker processes (default: one per CPU)")
+    envelope.add_argument("--resume", action="store_true", help="keep runs already done in --out")
+    envelope.set_defaults(func=cmd_envelope)
     validate = sub.add_parser("validate", help="check scenario files and say what is wrong")
     validate.add_argument("scenarios", nargs="+")
     validate.set_defaults(func=cmd_validate)

@@ -22,7 +22,7 @@ from plants.geometry import quat_rotations
 from plants.sensors import Readings
 
 PHASES = ("SEARCH", "APPROACH", "TRACK", "ENTER", "CAPTURE", "HOLD", "SAFE_STOP", "RETREAT")
-ABORT_REASONS = ("NONE", "NO_PROGRESS", "OFFSET", "SINGULAR", "OUT_OF_REACH", "GRASP_TIMEOUT")
+ABORT_REASONS = ("NONE", "NO_PROGRESS", "OFFSET", "SINGULAR", "OUT_OF_REACH", "GRASP_TIMEOUT", "SEEK_TIMEOUT")
 ENTER = 3
 TRACK_REACHED_M = 0.02  # the EE origin this close to the true tracking point counts as reached
 MOMENTUM_PERIOD_S = 1.0  # momentum is a diagnostic, and costs a full pass over the links: sampled at 1 Hz

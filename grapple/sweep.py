@@ -15,6 +15,10 @@
     range = [0.0, 0.02]
     count = 5                              # grid: that many values, ends included
 
+An axis with `key = "variant"` bundles several keys per value: each value is a table with a `name`
+and dotted keys, e.g. `{ name = "noise x10", "sensors.hand_eye.position_noise_m" = 0.005 }`; the
+table's column is the name.
+
 How axes combine: a grid crosses every axis (a `range` axis needs `count`); a sampled design
 (`sobol`, `lhs`: scipy.stats.qmc) draws `samples` points over the `range` axes together and crosses
 them with the `values` axes. Each run's seed comes from the campaign seed and the run's index
@@ -59,6 +63,7 @@ AXIS_SCHEMA: dict[str, Key] = {
 }
 _INDEXED = re.compile(r"^(?P<path>[a-z_.]+?)(\[(?P<index>\d+)\])?$")
 SEED_KEY = "scenario.seed"
+VARIANT_KEY = "variant"
 
 
 @dataclass(frozen=True)
@@ -71,9 +76,15 @@ class Axis:
     scale: str = "linear"
 
     def grid(self) -> tuple:
+        if self.key == VARIANT_KEY:
+            return tuple(v["name"] for v in self.values)
         if self.values is not None:
             return self.values
         return tuple(float(v) for v in self._spread(np.linspace(0.0, 1.0, self.count)))
+
+    def bundle(self, name: str) -> dict:
+        """The keys a variant sets."""
+        return {k: v for k, v in next(v for v in self.values if v["name"] == name).items() if k != "name"}
 
     def _spread(self, unit: np.ndarray) -> np.ndarray:
         if self.scale == "log":
@@ -139,7 +150,11 @@ class Sweep:
         return out
 
     def scenario(self, run: RunSpec) -> Scenario:
-        raw = apply_overrides(self.base_raw, run.point, self.base.robot)
+        overrides = dict(run.point)
+        if VARIANT_KEY in overrides:
+            variant = next(a for a in self.axes if a.key == VARIANT_KEY)
+            overrides |= variant.bundle(overrides.pop(VARIANT_KEY))
+        raw = apply_overrides(self.base_raw, overrides, self.base.robot)
         raw["scenario"]["seed"] = run.seed
         return parse_scenario(raw, self.base_path)
 
@@ -151,6 +166,8 @@ def run_seed(campaign_seed: int, index: int) -> int:
 
 def _key_spec(key: str) -> tuple[list[str], int | None, Key | None]:
     """(path parts, vector index, schema Key) of a dotted sweep key; ScenarioError if it names nothing."""
+    if key == VARIANT_KEY:
+        return [key], None, None
     m = _INDEXED.match(key)
     if not m:
         raise ScenarioError(f"not a dotted scenario key: {key!r}")
@@ -201,6 +218,22 @@ def apply_overrides(raw: dict, overrides: dict, base_robot: str) -> dict:
     return out
 
 
+def _check_variants(where: str, values: list) -> None:
+    names = []
+    for j, variant in enumerate(values):
+        if not isinstance(variant, dict) or not isinstance(variant.get("name"), str):
+            raise ScenarioError(f"{where}.values[{j}]: a variant is a table with a name and dotted keys, got {variant!r}")
+        names.append(variant["name"])
+        for dotted in variant:
+            if dotted != "name":
+                try:
+                    _key_spec(dotted)
+                except ScenarioError as exc:
+                    raise ScenarioError(f"{where}.values[{j}] ({variant['name']}): {exc}") from None
+    if len(set(names)) != len(names):
+        raise ScenarioError(f"{where}.values: variant names must differ, got {names}")
+
+
 def _check_axis(i: int, raw: Any) -> Axis:
     where = f"axes[{i}]"
     table = _check_table(where, raw, AXIS_SCHEMA)
@@ -214,6 +247,8 @@ def _check_axis(i: int, raw: Any) -> Axis:
     if table["values"] is not None:
         if not table["values"]:
             raise ScenarioError(f"{where}.values: an empty axis (axis {key})")
+        if key == VARIANT_KEY:
+            _check_variants(where, table["values"])
         return Axis(key, tuple(table["values"]))
     rng = table["range"]
     if len(rng) != 2 or not rng[0] < rng[1]:
@@ -253,7 +288,7 @@ def parse_sweep(raw: dict, path: Path | None, resolve) -> Sweep:
     sweep = Sweep(path, meta["name"], meta["description"], base_path, base_raw, base, meta["seed"],
                   meta["seeds_per_point"], meta["design"], meta["samples"], meta["retries"], axes)
     for axis in axes:  # every value of every axis must make a valid scenario before anything runs
-        for value in axis.values if axis.values is not None else (axis.low, axis.high):
+        for value in axis.grid() if axis.values is not None else (axis.low, axis.high):
             try:
                 sweep.scenario(RunSpec(0, {axis.key: value}, 0, 0))
             except ScenarioError as exc:

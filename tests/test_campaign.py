@@ -199,3 +199,31 @@ def test_sweep_docs_are_current():
     from grapple.sweep import schema_markdown
 
     assert (ROOT / "docs" / "sweeps.md").read_text() == schema_markdown() + "\n", "run: python -m grapple.sweep > docs/sweeps.md"
+
+
+def test_the_harshest_corners_of_the_envelope_stay_contact_free(fmus, tmp_path):
+    """Noise x10, every camera degradation at once, a fast target, on the kinematic plant, then the
+    same corners on the pybullet rig and space robot: no contact before capture, no HOLD without a
+    capture, and every run that does not capture ends in a named safe stop."""
+    from grapple.envelope import envelope_markdown
+
+    harsh = [{"name": "noise x10", "sensors.hand_eye.position_noise_m": 0.005, "sensors.hand_eye.angle_noise_rad": 0.02,
+              "sensors.hand_eye.velocity_noise_m_s": 0.005, "sensors.hand_eye.omega_noise_rad_s": 0.02},
+             {"name": "all degraded", "sensors.hand_eye.position_noise_m": 0.0015, "sensors.hand_eye.latency_s": 0.08,
+              "sensors.hand_eye.rate_hz": 5.0, "sensors.hand_eye.dropout": 0.3},
+             {"name": "fast target", "target.linear_velocity": [-0.012, 0.016, 0.0]}]
+    results = []
+    for base, plant, robot in (("paper_exp4_moving_target", "rig", "rig"), ("space_tumbling_target", "space", "space")):
+        raw = {"sweep": {"name": f"harsh_{plant}", "base": base, "seeds_per_point": 2},
+               "axes": [{"key": "scenario.plant", "values": ["kinematic", plant]},
+                        {"key": "variant", "values": harsh[:2] + (harsh[2:] if plant == "rig" else [])}]}
+        sweep = parse(raw)
+        result = run_campaign(sweep, tmp_path / plant, {(robot, 3): fmus[(robot, 3)]}, workers=2, figures=False)
+        results.append((sweep, result.rows))
+        t = result.totals
+        assert t["failed"] == 0 and t["contacts_before_capture"] == 0 and t["hold_without_capture"] == 0, t
+        for row in result.rows:
+            assert row["captured"] or (row["safe_stop"] and row["fault"]), row
+        assert t["captured"] >= t["runs"] - 1, t
+    table = envelope_markdown(results, "test")
+    assert "| noise x10 | kinematic |" in table and "0 with contact before capture" in table

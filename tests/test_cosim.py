@@ -4,6 +4,7 @@ determinism, scenario validation and sensor faults (each run is a real FMU throu
 from __future__ import annotations
 
 import copy
+import csv
 import json
 import signal
 import subprocess
@@ -201,16 +202,19 @@ def test_realtime_pacing_follows_the_wall_clock(fmus):
     assert summary["wall_time_s"] >= 0.97 * summary["sim_time_s"] and summary["realtime_factor"] <= 1.03
 
 
-def test_campaign_runs_every_seed_and_tabulates(tmp_path):
+def test_campaign_of_a_scenario_runs_every_seed_and_tabulates(tmp_path):
+    from grapple.sweep import run_seed
+
     out = tmp_path / "campaign"
     proc = subprocess.run([sys.executable, "-m", "grapple.cli", "campaign", "paper_exp3_capture_static", "--plant",
-                           "kinematic", "--seeds", "3", "--first-seed", "5", "--out", str(out)],
+                           "kinematic", "--seeds", "3", "--first-seed", "5", "--out", str(out), "--workers", "2"],
                           capture_output=True, text=True, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr
-    rows = (out / "campaign.csv").read_text().splitlines()
-    assert rows[0].startswith("seed,captured") and [r.split(",")[0] for r in rows[1:]] == ["5", "6", "7"]
-    assert all(json.loads((out / "campaign.json").read_text())[i]["captured"] for i in range(3))
-    assert "captured" in proc.stdout and "3 / 3" in proc.stdout
+    rows = list(csv.DictReader(open(out / "campaign.csv")))
+    assert [int(r["seed"]) for r in rows] == [run_seed(5, i) for i in range(3)]  # the campaign seed and the index
+    assert all(r["captured"] == "True" for r in rows)
+    assert json.loads((out / "campaign.json").read_text())["captured"] == 3
+    assert "3 / 3" in proc.stdout
 
 
 def test_cli_says_that_bus_faults_do_not_act_in_a_cosimulation(tmp_path):
