@@ -21,10 +21,26 @@ def _numeric(rows: list[dict], key: str) -> bool:
 
 
 def _split(sweep: Sweep, rows: list[dict]) -> tuple[list[str], str | None]:
-    """The numeric axes with more than one value, and one categorical axis to make panels of."""
-    numeric = [a.key for a in sweep.axes if _numeric(rows, a.key)]
-    categorical = [a.key for a in sweep.axes if a.key not in numeric and len({r[a.key] for r in rows}) > 1]
-    return numeric, categorical[0] if categorical else None
+    """The axes to plot over (numeric ones first, then a categorical one such as a variant axis), and
+    one categorical axis with few values (the mode, the plant) to make panels of."""
+    varying = [a.key for a in sweep.axes if len({r[a.key] for r in rows}) > 1]
+    numeric = [k for k in varying if _numeric(rows, k)]
+    categorical = [k for k in varying if k not in numeric]
+    panel = min(categorical, key=lambda k: len({r[k] for r in rows})) if categorical else None
+    plotted = numeric + [k for k in categorical if k != panel]
+    return plotted, panel
+
+
+def _ordered(sweep: Sweep, rows: list[dict], key: str) -> list:
+    """The values of an axis as the sweep lists them (numbers sorted)."""
+    present = {r[key] for r in rows}
+    axis = next(a for a in sweep.axes if a.key == key)
+    values = [v for v in dict.fromkeys(axis.grid()) if v in present]
+    return sorted(values) if _numeric(rows, key) else values
+
+
+def _ticks(values: list) -> list[str]:
+    return [f"{v:.3g}" if isinstance(v, float) else str(v) for v in values]
 
 
 def _rate(rows: list[dict], key: str) -> float:
@@ -44,8 +60,8 @@ def rate_maps(sweep: Sweep, rows: list[dict], path: Path) -> Path | None:
     y_key = numeric[1] if len(numeric) > 1 else None
     panels = sorted({r[panel_key] for r in rows}, key=str) if panel_key else [None]
     fig, axes = plt.subplots(2, len(panels), figsize=(4.2 * len(panels) + 1, 7), squeeze=False)
-    xs = sorted({r[x_key] for r in rows})
-    ys = sorted({r[y_key] for r in rows}) if y_key else [None]
+    xs = _ordered(sweep, rows, x_key)
+    ys = _ordered(sweep, rows, y_key) if y_key else [None]
     for j, panel in enumerate(panels):
         subset = [r for r in rows if panel_key is None or r[panel_key] == panel]
         for i, (key, title, cmap) in enumerate((("captured", "capture rate", "viridis"),
@@ -59,8 +75,8 @@ def rate_maps(sweep: Sweep, rows: list[dict], path: Path) -> Path | None:
                 if np.isfinite(value):
                     ax.text(xi, yi, f"{value:.2f}", ha="center", va="center", fontsize=7,
                             color="white" if (value < 0.5) == (cmap == "viridis") else "black")
-            ax.set_xticks(range(len(xs)), [f"{x:.3g}" for x in xs], fontsize=7, rotation=45)
-            ax.set_yticks(range(len(ys)), [f"{y:.3g}" for y in ys] if y_key else [""], fontsize=7)
+            ax.set_xticks(range(len(xs)), _ticks(xs), fontsize=7, rotation=45, ha="right")
+            ax.set_yticks(range(len(ys)), _ticks(ys) if y_key else [""], fontsize=7)
             ax.set_xlabel(_label(x_key))
             if y_key:
                 ax.set_ylabel(_label(y_key))
@@ -78,7 +94,8 @@ def outcome_lines(sweep: Sweep, rows: list[dict], path: Path) -> Path | None:
     if not numeric:
         return None
     x_key = numeric[0]
-    xs = sorted({r[x_key] for r in rows})
+    xs = _ordered(sweep, rows, x_key)
+    positions = xs if _numeric(rows, x_key) else list(range(len(xs)))
     panels = sorted({r[panel_key] for r in rows}, key=str) if panel_key else [None]
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for panel in panels:
@@ -90,12 +107,14 @@ def outcome_lines(sweep: Sweep, rows: list[dict], path: Path) -> Path | None:
                 values = np.array([r[key] for r in subset if r[x_key] == x and r[key] is not None], dtype=float) * scale
                 stats.append((values.mean(), values.min(), values.max()) if values.size else (np.nan,) * 3)
             mean, low, high = np.array(stats).T
-            line, = ax.plot(xs, mean, marker="o", label=label)
-            ax.fill_between(xs, low, high, color=line.get_color(), alpha=0.2)
+            line, = ax.plot(positions, mean, marker="o", label=label)
+            ax.fill_between(positions, low, high, color=line.get_color(), alpha=0.2)
     axes[0].set_ylabel("time to capture (s), captured runs")
     axes[1].set_ylabel("largest entry offset (mm)")
     for ax in axes:
         ax.set_xlabel(_label(x_key))
+        if positions is not xs:
+            ax.set_xticks(positions, _ticks(xs), fontsize=7, rotation=30, ha="right")
         ax.grid(alpha=0.3)
         if panel_key:
             ax.legend(fontsize=8)
