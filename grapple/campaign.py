@@ -286,7 +286,7 @@ def run_campaign(sweep: Sweep, out: Path, fmus: dict[tuple[str, int], Path], wor
                  on_result: Callable[[dict], None] | None = None, log: Callable[[str], None] = print,
                  figures: bool = True) -> CampaignResult:
     """Run every run of the sweep not already done (with resume) and write the campaign folder."""
-    from grapple.records import _json_default
+    from grapple.records import dump_json
 
     runs = sweep.runs()
     fingerprint = sweep_fingerprint(sweep)
@@ -335,7 +335,7 @@ def run_campaign(sweep: Sweep, out: Path, fmus: dict[tuple[str, int], Path], wor
             if result["summary"] is not None:
                 folder = _run_folder(out, result["index"])
                 folder.mkdir(parents=True, exist_ok=True)
-                (folder / "summary.json").write_text(json.dumps(result["summary"], indent=1, default=_json_default) + "\n")
+                (folder / "summary.json").write_text(dump_json(result["summary"], indent=1))
             if on_result:
                 on_result(result)
     finally:
@@ -345,7 +345,7 @@ def run_campaign(sweep: Sweep, out: Path, fmus: dict[tuple[str, int], Path], wor
     rows = [table_row(sweep, by_index[i], results[i]) for i in sorted(results)]
     files = write_table(rows, out)
     total = totals(rows) | {"name": sweep.name, "wall_time_s": wall, "workers": workers, "executor": executor}
-    (out / "campaign.json").write_text(json.dumps(total, indent=1) + "\n")
+    (out / "campaign.json").write_text(dump_json(total, indent=1))
     files.append(out / "campaign.json")
     if figures and rows:
         from grapple.campaign_figures import campaign_figures

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import faulthandler
 import os
 import signal
@@ -17,7 +18,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, Ti
 from rich.table import Table
 
 from grapple.cosim import CoSimulation, fmu_path
-from grapple.records import PHASES, RunRecord, write_run
+from grapple.records import PHASES, RunFolderBusy, RunRecord, run_folder_lock, write_run
 from grapple.scenario import Scenario, ScenarioError, load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -25,6 +26,8 @@ DIST = ROOT / "dist"
 SCENARIOS = ROOT / "hil_scenarios"
 PAPER_SCENARIOS = ("paper_exp1_direct", "paper_exp2_tracking_point", "paper_exp3_capture_static",
                    "paper_exp4_moving_target", "space_tumbling_target")
+EXIT_UNWRITABLE = 4  # the records could not be written (a full disk, a read-only folder)
+UNWRITABLE = (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM)
 console = Console(stderr=True, soft_wrap=True)  # messages stay one line, greppable
 
 
@@ -54,9 +57,9 @@ def resolve_scenario(name: str) -> Path:
 
 def run_scenario(scenario: Scenario, out_dir: Path, realtime: bool = False, figures: bool = True,
                  show_progress: bool = True) -> RunRecord:
-    """Run one scenario with a progress bar and write its run folder."""
+    """Run one scenario with a progress bar and write its run folder (holding its lock throughout)."""
     fmu = ensure_fmu(scenario.robot, scenario.fmi_version)
-    with CoSimulation(scenario, fmu) as cosim, Progress(
+    with run_folder_lock(out_dir), CoSimulation(scenario, fmu) as cosim, Progress(
             TextColumn(f"[bold]{scenario.name}[/] on {scenario.plant}"), BarColumn(), TextColumn("{task.fields[status]}"),
             TimeElapsedColumn(), console=console, disable=not show_progress, transient=True) as bar:
         task = bar.add_task("run", total=scenario.duration_s, status="")
@@ -65,7 +68,7 @@ def run_scenario(scenario: Scenario, out_dir: Path, realtime: bool = False, figu
             bar.update(task, completed=p.sim_time, status=f"t = {p.sim_time:5.1f} s  {PHASES[p.phase]}")
 
         record = cosim.run(progress=progress, realtime=realtime or None)
-    write_run(record, out_dir, figures=figures)
+        write_run(record, out_dir, figures=figures)
     return record
 
 
@@ -416,6 +419,9 @@ def cmd_hil(args: argparse.Namespace) -> int:
         except ConnectionError as exc:  # no rig on the bus: nothing ran, nothing is written
             console.print(f"[red]HIL bridge: {exc}[/]")
             return 3
+        except ScenarioError as exc:
+            console.print(f"[red]scenario rejected:[/] {escape(str(exc))}")
+            return 2
     t = summary["timing"]
     console.print(f"HIL: captured {summary['captured']}, contact {summary['contact_before_capture']}, "
                   f"safe stop {summary['safe_stop']} ({summary['stop_reason'] or 'no stop request'}); "
@@ -511,6 +517,14 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.func(args)
+    except RunFolderBusy as exc:
+        console.print(f"[red]{exc}[/]: choose another --out, or wait for it to finish")
+        return 2
+    except OSError as exc:
+        if exc.errno not in UNWRITABLE:
+            raise
+        console.print(f"[red]cannot write {exc.filename or 'the records'}: {exc.strerror}[/]; nothing half-written was left")
+        return EXIT_UNWRITABLE
     except KeyboardInterrupt:  # Ctrl-C: finished runs keep their folders; the one in progress wrote nothing
         console.print("[yellow]interrupted[/]")
         return 130

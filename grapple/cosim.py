@@ -30,6 +30,22 @@ HOLD, SAFE_STOP = 5, 6
 FINISHED_PHASES = (HOLD, SAFE_STOP)
 
 
+def parameter_problem(fmu: PlannerFmu, params: dict) -> str | None:
+    """'name: what is wrong' for the first parameter value the FMU cannot take as given, else None."""
+    for name, value in params.items():
+        var = fmu.variables.get(name)
+        if var is None or var.causality != "parameter":
+            return f"{name}: {fmu.path.name} has no such parameter"
+        given = len(value) if isinstance(value, list | tuple) else None
+        if var.size > 1 and given != var.size:
+            return f"{name}: {fmu.path.name} takes an array of {var.size} numbers, got {value!r}"
+        if var.size == 1 and given not in (None, 1):
+            return f"{name}: {fmu.path.name} takes one number, got {value!r}"
+        if var.kind != "real" and any(float(v) != int(v) for v in (value if given else [value])):
+            return f"{name}: {fmu.path.name} takes a whole number ({var.kind}), got {value!r}"
+    return None
+
+
 def fmu_path(dist: Path, robot: str, version: int) -> Path:
     return dist / f"GrapplePlanner_{robot}_fmi{version}.fmu"
 
@@ -50,10 +66,10 @@ class CoSimulation:
         self.scenario = scenario
         self.fmu = PlannerFmu(fmu_file, instance_name=f"planner_{scenario.name}")
         params = scenario.fmu_parameters()
-        unknown = [n for n in params if n not in self.fmu.variables or self.fmu.variables[n].causality != "parameter"]
-        if unknown:
+        problem = parameter_problem(self.fmu, params)
+        if problem:
             self.fmu.close()
-            raise ScenarioError(f"controller.parameters.{unknown[0]}: {fmu_file.name} has no such parameter")
+            raise ScenarioError(f"controller.parameters.{problem}")
         self.plant = plant or make_plant(scenario.plant)
         self.plant.reset(scenario.plant_config)
         self.fmu.initialize(0.0, params)

@@ -15,7 +15,6 @@ from __future__ import annotations
 import contextlib
 import csv
 import gc
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,9 +25,10 @@ from bus_adapters import zenoh_topics as zt
 from bus_adapters.bridge_io import JointLink, PoseInbox, TransmitFaults
 from bus_adapters.can_protocol import CommandSigner
 from bus_adapters.can_transport import BusConfig, open_bus
-from grapple.fmu import PlannerFmu
-from grapple.records import PHASES, check_expectations
-from grapple.scenario import Scenario
+from grapple.cosim import parameter_problem
+from grapple.fmu import FmuCallError, PlannerFmu
+from grapple.records import PHASES, check_expectations, dump_json
+from grapple.scenario import Scenario, ScenarioError
 from grapple.signals import StopOnSignal
 
 HOLD, SAFE_STOP = 5, 6
@@ -110,6 +110,9 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
     with contextlib.ExitStack() as stack:
         fmu = PlannerFmu(fmu_file, instance_name=f"hil_{scenario.name}")
         stack.callback(fmu.close)
+        problem = parameter_problem(fmu, scenario.fmu_parameters())
+        if problem:
+            raise ScenarioError(f"controller.parameters.{problem}")
         n = fmu.n_joints
         session = zt.open_session(zenoh_config)
         stack.callback(session.close)
@@ -141,6 +144,7 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
         max_rate = max_accel = 0.0
         max_offset_entry = 0.0
         phases: list[int] = []
+        fmu_error = None  # once the FMU fails, the bridge brakes the joints itself
         wall0 = time.monotonic()
         operator = stack.enter_context(StopOnSignal(
             lambda reason: log(f"HIL bridge: {reason}: braking to a safe stop (send it again to abort)")))
@@ -187,10 +191,19 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
                 v["global_seq"][:] = global_seq
                 v["stop_request"][:] = stop_reason is not None
                 v["grasp_confirmed"][:] = link.grasped
-                inputs.write()
-                fmu.fast_step(period)
-                outputs.read()
-                y = outputs.values
+                if fmu_error is None:
+                    try:
+                        inputs.write()
+                        fmu.fast_step(period)
+                        outputs.read()
+                        y = outputs.values
+                    except FmuCallError as exc:
+                        fmu_error = str(exc)
+                        stop_reason = stop_reason or f"FMU error: {fmu_error}"
+                        log(f"HIL bridge: the FMU failed at t = {k * period:.2f} s ({fmu_error}): the bridge brakes the joints")
+                        y = braking_outputs(outputs.values, period, qdd_max)
+                else:
+                    y = braking_outputs(y, period, qdd_max)
                 sent = link.send_commands(y["qd_cmd"], y["qdd_cmd"], bool(y["close_gripper"][0]))
                 if vision is not None and vision_seq != seen_seq:
                     timing.latencies.append(time.time() - vision.stamp - (time.monotonic() - sent))
@@ -247,7 +260,8 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
             "contact_before_capture": bool(truth.get("contact_before_capture", False)),
             "time_to_capture_s": truth.get("time_to_capture_s"), "max_offset_in_entry_m": max_offset_entry,
             "max_joint_rate_ratio": max_rate, "max_joint_accel_ratio": max_accel,
-            "safe_stop": SAFE_STOP in phases, "fault": int(outputs.values["fault"][0]), "stop_reason": stop_reason,
+            "safe_stop": SAFE_STOP in phases, "fault": int(y["fault"][0]), "stop_reason": stop_reason,
+            "fmu_error": fmu_error,
             "final_phase": PHASES[phases[-1]] if phases else None, "phases": [PHASES[p] for p in phases],
             "sim_time_s": round(sim_time, 6), "wall_time_s": wall, "realtime_factor": sim_time / wall if wall else None,
             "emulator_lost": emulator_lost, "emulator_truth_final": bool(truth.get("final", False)),
@@ -256,10 +270,19 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
             "emulator": {k: truth.get(k) for k in ("ticks", "overruns", "poses_published", "poses_dropped", "poses_stale")},
         }
         summary["expectations"] = check_expectations(scenario.expect, summary)
-        (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        (out_dir / "summary.json").write_text(dump_json(summary))
         _write_figure(summary, out_dir, inbox.truth_history)
         _write_report(summary, out_dir)
         return summary
+
+
+def braking_outputs(last: dict, h: float, qdd_max: np.ndarray) -> dict:
+    """The bridge's own safe stop, after the FMU failed: every joint rate toward zero by at most
+    qdd_max h per cycle from the last command, fingers as they were, phase SAFE_STOP."""
+    qd = np.asarray(last["qd_cmd"], dtype=float)
+    step = np.clip(qd, -qdd_max * h, qdd_max * h)
+    return {"qd_cmd": qd - step, "qdd_cmd": -step / h, "phase": np.array([SAFE_STOP]), "fault": np.array(last["fault"]),
+            "offset": np.array([0.0]), "close_gripper": np.array(last["close_gripper"]), "safe_stop": np.array([1.0])}
 
 
 def _final_truth(inbox: PoseInbox, timeout_s: float) -> dict:

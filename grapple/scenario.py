@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import difflib
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -209,7 +210,8 @@ def _type_name(kind) -> str:
 def _check_value(where: str, key: Key, value: Any) -> Any:
     kind = key.kind
     if isinstance(kind, tuple):
-        if value not in kind[1] or isinstance(value, bool):
+        # a value of another type never matches (2.0 is not the FMI version 2, true is not 1)
+        if value not in kind[1] or isinstance(value, bool) or not any(type(value) is type(v) for v in kind[1]):
             raise ScenarioError(f"{where}: must be {_type_name(kind)}, got {value!r}")
         return value
     if kind in (VEC3, VECN):
@@ -292,6 +294,45 @@ def _sections(raw: dict) -> dict[str, dict]:
     return out
 
 
+MAX_STEPS = 10**8  # communication steps in one run: beyond this a run cannot end in any useful time
+MAX_SUBSTEPS = 10**4  # physics steps per communication step
+
+
+def _check_parameter_value(where: str, value: Any) -> None:
+    """An FMU parameter override: a finite number or a non-empty array of finite numbers."""
+    items = value if isinstance(value, list) else [value]
+    if isinstance(value, list) and not value:
+        raise ScenarioError(f"{where}: an empty array")
+    for item in items:
+        if isinstance(item, bool) or not isinstance(item, int | float):
+            raise ScenarioError(f"{where}: must be a number or an array of numbers, got {value!r}")
+        if not math.isfinite(item):
+            raise ScenarioError(f"{where}: must be finite, got {value!r}")
+
+
+def _check_timing(duration: float, timing: dict) -> None:
+    h, dt = timing["communication_step_s"], timing["physics_step_s"]
+    if h > duration:
+        raise ScenarioError(f"timing.communication_step_s: must not exceed scenario.duration_s ({duration:g} s), got {h:g} s")
+    if duration / h > MAX_STEPS:
+        raise ScenarioError(f"timing.communication_step_s: {h:g} s makes {duration / h:.3g} steps of a {duration:g} s run "
+                            f"(at most {MAX_STEPS:g})")
+    if h / dt > MAX_SUBSTEPS:
+        raise ScenarioError(f"timing.physics_step_s: {dt:g} s makes {h / dt:.3g} physics steps per communication step "
+                            f"(at most {MAX_SUBSTEPS:g})")
+
+
+_ZENOH_CHUNK = re.compile(r"^[A-Za-z0-9_\-.]+$")
+
+
+def _check_zenoh_prefix(prefix: str) -> None:
+    """A Zenoh key prefix: non-empty chunks separated by '/', no wildcards or special characters."""
+    chunks = prefix.split("/")
+    if not prefix or not all(_ZENOH_CHUNK.match(c) for c in chunks):
+        raise ScenarioError(f"hil.zenoh_prefix: must be '/'-separated non-empty chunks of letters, digits, '_', '-', '.', "
+                            f"got {prefix!r}")
+
+
 def parse_scenario(raw: dict, path: Path | None = None) -> Scenario:
     """Validate a parsed TOML document; ScenarioError names the first bad key."""
     label = f"{path.name}: " if path else ""
@@ -306,13 +347,14 @@ def parse_scenario(raw: dict, path: Path | None = None) -> Scenario:
         if robot["initial_q"] is not None and len(robot["initial_q"]) != n_joints:
             raise ScenarioError(f"robot.initial_q: the {robot_name!r} robot has {n_joints} arm joints, "
                                 f"got {len(robot['initial_q'])} angles")
+        _check_timing(meta["duration_s"], timing)
         ratio = timing["communication_step_s"] / timing["physics_step_s"]
         if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
             raise ScenarioError(f"timing.physics_step_s: must divide communication_step_s "
                                 f"({timing['communication_step_s']:g} s), got {timing['physics_step_s']:g} s")
         for name, value in ctrl["parameters"].items():
-            if isinstance(value, bool) or not isinstance(value, int | float | list):
-                raise ScenarioError(f"controller.parameters.{name}: must be a number or an array of numbers, got {value!r}")
+            _check_parameter_value(f"controller.parameters.{name}", value)
+        _check_zenoh_prefix(s["hil"]["zenoh_prefix"])
         for i, f in enumerate(s["faults"]):
             if f["end_s"] <= f["start_s"]:
                 raise ScenarioError(f"faults[{i}].end_s: must be after start_s ({f['start_s']:g}), got {f['end_s']:g}")

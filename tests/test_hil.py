@@ -228,3 +228,19 @@ def test_the_emulator_stops_cleanly_on_sigterm_and_the_bridge_stops_safely(tmp_p
     assert truth[-1]["final"] and truth[-1]["stopped_by_signal"] and not truth[-1]["captured"]
     _assert_safe_stop(run.summary, run.bridge_dir)
     assert run.summary["emulator_lost"]
+
+
+def test_the_bridge_brakes_on_its_own_within_the_limits_after_an_fmu_failure():
+    from grapple.hil import SAFE_STOP as STOPPED
+    from grapple.hil import braking_outputs
+
+    qdd_max = np.array([1.0, 1.0, 1.2])
+    y = {"qd_cmd": np.array([0.5, -0.3, 0.05]), "fault": np.array([0.0]), "close_gripper": np.array([1.0])}
+    previous, steps = y["qd_cmd"], 0
+    while np.any(y["qd_cmd"]):
+        y = braking_outputs(y, PERIOD, qdd_max)
+        assert np.all(np.abs(y["qd_cmd"] - previous) <= qdd_max * PERIOD + 1e-12)
+        assert np.all(np.abs(y["qd_cmd"]) <= np.abs(previous))  # only ever toward rest
+        assert y["phase"][0] == STOPPED and y["close_gripper"][0] == 1.0
+        previous, steps = y["qd_cmd"], steps + 1
+    assert steps == int(np.ceil(0.5 / (1.0 * PERIOD)))

@@ -1,0 +1,146 @@
+"""Run folders are never half-written: atomic publication, one run per --out, a full disk gives its
+own exit code and leaves nothing behind, summary.json is strict JSON; and the validator holes that
+used to crash runs (each refused with the key named, exit 2, nothing run)."""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from grapple.records import dump_json
+from grapple.scenario import ScenarioError, parse_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIO = ROOT / "hil_scenarios" / "paper_exp3_capture_static.toml"
+RUN_FILES = {"summary.json", "timeseries.csv", "report.md"}
+
+
+def _grapple(*args, **kwargs) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "grapple.cli", *args], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, **kwargs)
+
+
+def test_a_killed_run_never_leaves_a_folder_that_looks_finished(tmp_path):
+    rng = random.Random(4)
+    out = tmp_path / "run"
+    for _ in range(6):
+        proc = _grapple("run", str(SCENARIO), "--plant", "kinematic", "--out", str(out))
+        time.sleep(rng.uniform(1.0, 4.0))  # start-up, the run, or the writing of its files
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        if out.exists():
+            assert RUN_FILES <= {p.name for p in out.iterdir()}, sorted(p.name for p in out.iterdir())
+            json.loads((out / "summary.json").read_text())
+    done = _grapple("run", str(SCENARIO), "--plant", "kinematic", "--out", str(out), "--no-figures")
+    assert done.wait(timeout=300) == 0, done.stderr.read()
+    assert RUN_FILES <= {p.name for p in out.iterdir()}
+    assert not [p for p in tmp_path.iterdir() if ".partial-" in p.name]  # the killed runs' leftovers are gone
+
+
+def test_two_runs_on_one_out_folder_are_refused(tmp_path):
+    out = tmp_path / "shared"
+    first = _grapple("run", str(SCENARIO), "--plant", "kinematic", "--out", str(out), "--realtime", "--no-figures")
+    try:
+        deadline = time.monotonic() + 60
+        lock = tmp_path / ".shared.lock"
+        while not (lock.exists() and lock.read_text().strip()) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        second = _grapple("run", str(SCENARIO), "--plant", "kinematic", "--seed", "9", "--out", str(out))
+        assert second.wait(timeout=120) == 2
+        assert "in use by another run" in second.stderr.read()
+    finally:
+        os.kill(first.pid, signal.SIGKILL)
+        first.wait()
+
+
+@pytest.fixture
+def tiny_disk(tmp_path):
+    """A 256 KiB tmpfs: room for a summary, not for a whole run folder."""
+    mount = tmp_path / "tiny"
+    mount.mkdir()
+    made = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(mount)], capture_output=True)
+    if made.returncode != 0:
+        pytest.skip(f"no tmpfs can be made here ({made.stderr.decode().strip()}); "
+                    "test_full_disk_mocked covers ENOSPC")
+    yield mount
+    subprocess.run(["umount", str(mount)], check=False)
+
+
+def test_a_full_disk_gives_its_exit_code_and_leaves_nothing(tiny_disk):
+    proc = _grapple("run", str(SCENARIO), "--plant", "kinematic", "--out", str(tiny_disk / "run"))
+    assert proc.wait(timeout=300) == 4, proc.stderr.read()
+    assert "No space left on device" in proc.stderr.read()
+    assert [p.name for p in tiny_disk.iterdir() if not p.name.endswith(".lock")] == []
+
+
+def test_full_disk_mocked(tmp_path, monkeypatch):
+    """The same without a tmpfs: the first file write of the run folder raises ENOSPC."""
+    import errno
+
+    from grapple import cli, records
+
+    def no_space(record, folder, figures):
+        (folder / "summary.json").write_text("{")
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(folder / "timeseries.csv"))
+
+    monkeypatch.setattr(records, "_write_files", no_space)
+    out = tmp_path / "run"
+    assert cli.main(["run", str(SCENARIO), "--plant", "kinematic", "--out", str(out), "--no-figures"]) == 4
+    assert [p.name for p in tmp_path.iterdir() if not p.name.endswith(".lock")] == []
+
+
+def test_summary_json_is_strict():
+    text = dump_json({"a": math.nan, "b": [1.0, math.inf], "c": {"d": -math.inf}})
+    assert json.loads(text) == {"a": None, "b": [1.0, None], "c": {"d": None}}
+
+
+def _raw() -> dict:
+    with open(SCENARIO, "rb") as f:
+        return tomllib.load(f)
+
+
+@pytest.mark.parametrize(("section", "key", "value", "message"), [
+    ("controller", "parameters", {"q_min": [math.nan, 0, 0]}, "controller.parameters.q_min: must be finite"),
+    ("controller", "parameters", {"qd_max": [0.5, "fast", 0.5]}, "controller.parameters.qd_max: must be a number"),
+    ("controller", "parameters", {"qd_max": []}, "controller.parameters.qd_max: an empty array"),
+    ("scenario", "duration_s", 5e-324, "timing.communication_step_s: must not exceed scenario.duration_s"),
+    ("timing", "communication_step_s", 1e300, "timing.communication_step_s: must not exceed"),
+    ("timing", "physics_step_s", 5e-324, "timing.physics_step_s"),
+    ("hil", "zenoh_prefix", "", "hil.zenoh_prefix"),
+    ("hil", "zenoh_prefix", "a//b", "hil.zenoh_prefix"),
+    ("hil", "zenoh_prefix", "grapple/*", "hil.zenoh_prefix"),
+    ("scenario", "fmi_version", 2.0, "scenario.fmi_version: must be one of 2, 3"),
+])
+def test_validator_holes_are_refused_with_the_key(section, key, value, message):
+    raw = copy.deepcopy(_raw())
+    raw.setdefault(section, {})[key] = value
+    with pytest.raises(ScenarioError, match=message.replace("*", r"\*").replace("(", r"\(")):
+        parse_scenario(raw)
+
+
+@pytest.mark.parametrize(("parameters", "message"), [
+    ("{ qd_max = 0.5 }", "qd_max: GrapplePlanner_rig_fmi3.fmu takes an array of 3 numbers"),
+    ("{ qd_max = [0.5, 0.5] }", "takes an array of 3 numbers"),
+    ("{ kp_lin = [0.5, 0.5] }", "kp_lin: GrapplePlanner_rig_fmi3.fmu takes one number"),
+    ("{ max_attempts = 2.5 }", "max_attempts: GrapplePlanner_rig_fmi3.fmu takes a whole number"),
+    ("{ no_such_gain = 1.0 }", "no_such_gain: GrapplePlanner_rig_fmi3.fmu has no such parameter"),
+])
+def test_parameters_the_fmu_cannot_take_stop_the_run_before_it_starts(tmp_path, parameters, message):
+    text = SCENARIO.read_text().replace('limiter = "table1"', f'limiter = "table1"\nparameters = {parameters}')
+    scenario = tmp_path / "bad.toml"
+    scenario.write_text(text)
+    proc = _grapple("run", str(scenario), "--plant", "kinematic", "--out", str(tmp_path / "run"))
+    assert proc.wait(timeout=300) == 2
+    assert message in proc.stderr.read().replace("\n", " ")
+    assert not (tmp_path / "run").exists()
