@@ -3,7 +3,7 @@
 The rig emulator and the HIL bridge run as two processes (the default loopback transports); the EE
 holds at the tracking point of the moving target for the whole rehearsal. In the same run, a bare
 ping-pong across two processes measures each transport alone (Zenoh: a pose message; CAN over
-python-can-remote: a command frame), so the bridge's own share shows as a ratio.
+the authenticated CAN link: a command frame), so the bridge's own share shows as a ratio.
 
     python bench/hil_latency.py [--seconds 120]
 """
@@ -30,8 +30,9 @@ from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
 from bus_adapters import zenoh_topics as zt  # noqa: E402
+from bus_adapters.can_link import CanLinkServer, load_or_create_key  # noqa: E402
 from bus_adapters.can_protocol import CommandSigner  # noqa: E402
-from bus_adapters.can_transport import BusConfig, LoopbackCanServer, open_bus  # noqa: E402
+from bus_adapters.can_transport import BusConfig, open_bus  # noqa: E402
 
 GOAL_P99_MS = 2.0
 
@@ -53,7 +54,8 @@ from bus_adapters import zenoh_topics as zt
 session = zt.open_session(zt.loopback_config({echo_port}, ({main_port},)))
 pong = session.declare_publisher("grapple_bench/pong", express=True)
 session.declare_subscriber("grapple_bench/ping", lambda s: pong.put(s.payload.to_bytes()))
-bus = can.Bus(interface="remote", channel="ws://127.0.0.1:{can_port}/")
+from bus_adapters.can_transport import BusConfig, open_bus
+bus = open_bus(BusConfig("grapple", "tcp://127.0.0.1:{can_port}"))
 deadline = time.monotonic() + {seconds}
 while time.monotonic() < deadline:
     msg = bus.recv(0.5)
@@ -68,7 +70,7 @@ def bare_transports(n: int = 500, cpus: tuple[int, ...] = ()) -> dict[str, np.nd
     """One-way latencies (half the round trip) of each transport alone, across two processes (pinned
     like the rehearsal's when `cpus` has two entries: the echo on the first, this side on the second)."""
     main_port, echo_port, can_port = _ports(3)
-    server = LoopbackCanServer("grapple_bench", can_port)
+    server = CanLinkServer("grapple_bench", can_port, load_or_create_key())
     local = open_bus(BusConfig("virtual", "grapple_bench"))
     session = zt.open_session(zt.loopback_config(main_port, (echo_port,)))
     pinned = len(cpus) >= 2
@@ -169,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{zen_p99:.3f} (Zenoh one-way)", f"{t['pose_to_command_latency_p99_ms'] / zen_p99:.1f}",
                   f"<= {GOAL_P99_MS}")
     table.add_row("  of it, pose arrival to command (p99, ms)", f"{t['pose_arrival_to_command_p99_ms']:.3f}", "", "", "")
-    table.add_row("command frame, one-way (p50 / p99, ms)", "", f"{can_p50:.3f} / {can_p99:.3f} (CAN remote)", "", "")
+    table.add_row("command frame, one-way (p50 / p99, ms)", "", f"{can_p50:.3f} / {can_p99:.3f} (CAN link)", "", "")
     table.add_row("control-period jitter, p99 (ms)", f"{t['period_jitter_p99_ms']:.3f}", "", "", "")
     table.add_row("deadline misses", str(t["deadline_misses"]), "", "", "0")
     table.add_row("command frames lost or rejected", str(lost), "", "", "0")

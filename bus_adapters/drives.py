@@ -14,7 +14,9 @@ import can
 import numpy as np
 
 from bus_adapters.can_protocol import ENABLE, ESTOP, NMT_OPERATIONAL, CommandReceiver, RejectCounters, decode, gripper_state, heartbeat, joint_state
-from bus_adapters.dbc import ENABLE_ID, GRIPPER_COMMAND_ID, GRIPPER_NODE, JOINT_COMMAND_BASE
+from bus_adapters.dbc import ENABLE_ID, GRIPPER_COMMAND_ID, GRIPPER_NODE, JOINT_COMMAND_BASE, JOINT_COMMAND_SIGNALS
+
+VELOCITY_RANGE = next(s[7] for s in JOINT_COMMAND_SIGNALS if s[0] == "VelocityCmd")  # the DBC's maximum (rad/s)
 
 HEARTBEAT_PERIOD_S = 0.1
 
@@ -39,9 +41,12 @@ class DriveSet:
     """The joint drives and the gripper node behind one CAN bus."""
 
     def __init__(self, bus: can.BusABC, n_joints: int, qdd_max: np.ndarray, watchdog_s: float = 0.1,
-                 silent_joints: tuple[int, ...] = ()):
+                 silent_joints: tuple[int, ...] = (), qd_max: np.ndarray | None = None):
         self.bus, self.n = bus, n_joints
         self.qdd_max = np.asarray(qdd_max, dtype=float)
+        # whatever arrives, a drive runs at most its rate limit, and never beyond the DBC's range
+        limit = np.full(n_joints, VELOCITY_RANGE) if qd_max is None else np.asarray(qd_max, dtype=float)
+        self.qd_max = np.minimum(limit, VELOCITY_RANGE)
         self.watchdog_s = watchdog_s
         self.receiver = CommandReceiver()
         self.counters = DriveCounters(rejected=self.receiver.counts)
@@ -73,10 +78,11 @@ class DriveSet:
                     self.estopped = self.estopped or command == ESTOP
                     self.enabled = command == ENABLE and not self.estopped
                 elif fid == GRIPPER_COMMAND_ID:
-                    self.close_gripper = self.close_gripper or bool(signals["Close"])
+                    self.close_gripper = bool(signals["Close"])  # the fingers open again when told (a retry)
                 else:
                     j = fid - JOINT_COMMAND_BASE - 1
-                    self.target[j] = signals["VelocityCmd"] if signals["Enable"] else 0.0
+                    command = signals["VelocityCmd"] if signals["Enable"] else 0.0
+                    self.target[j] = min(max(command, -self.qd_max[j]), self.qd_max[j])
                     self.last_valid[j] = now
                     self.echo[j] = int(signals["Counter"])
             elif decode(msg) is None:

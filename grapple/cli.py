@@ -384,7 +384,7 @@ def cmd_rig_emulator(args: argparse.Namespace) -> int:
     scenario, zenoh_config = setup
     out = args.out or ROOT / "runs" / f"{scenario.name}_emulator"
     try:
-        final = run_emulator(scenario, emulator_bus_config(args.can_interface, args.can_channel), zenoh_config, out,
+        final = run_emulator(scenario, emulator_bus_config(args.can_interface, args.can_channel, args.can_key), zenoh_config, out,
                              serve_can=args.can_interface is None, log=console.print)
     except OSError as exc:  # a CAN channel or port that cannot be opened or served
         console.print(f"[red]rig emulator: {exc}[/]")
@@ -413,8 +413,8 @@ def cmd_hil(args: argparse.Namespace) -> int:
                        + (f"  (stop: {stop_reason})" if stop_reason else ""))
 
         try:
-            summary = run_bridge(scenario, fmu, bridge_bus_config(args.can_interface, args.can_channel,
-                                                                  hil["can_remote_port"]),
+            can_config = bridge_bus_config(args.can_interface, args.can_channel, hil["can_remote_port"], args.can_key)
+            summary = run_bridge(scenario, fmu, can_config,
                                  zenoh_config, out, log=console.print, progress=progress)
         except ConnectionError as exc:  # no rig on the bus: nothing ran, nothing is written
             console.print(f"[red]HIL bridge: {exc}[/]")
@@ -450,9 +450,11 @@ def _positive_int(text: str) -> int:
 
 def _transport_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scenario", help="scenario file, or a name in hil_scenarios/")
-    parser.add_argument("--can-interface", help="python-can interface (socketcan, virtual, remote, ...); "
+    parser.add_argument("--can-key", type=Path, help="the rig key file of the CAN link (default: $GRAPPLE_RIG_KEY, "
+                        "else ~/.config/grapple/rig.key; the emulator creates it, mode 600, on first use)")
+    parser.add_argument("--can-interface", help="python-can interface (socketcan, virtual, ...); "
                         "default: the cross-process loopback transport")
-    parser.add_argument("--can-channel", help="python-can channel (vcan0, ws://127.0.0.1:54701/, ...)")
+    parser.add_argument("--can-channel", help="python-can channel (vcan0, tcp://127.0.0.1:54701 for the link, ...)")
     parser.add_argument("--zenoh-config", type=Path, help="Zenoh config file (JSON5); default: loopback peer mode")
     parser.add_argument("--zenoh-router", help="connect as a client to this Zenoh router (e.g. tcp/127.0.0.1:7447)")
     parser.add_argument("--out", type=_folder, help="run folder")

@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from bus_adapters import zenoh_topics as zt
-from bus_adapters.can_transport import BusConfig, LoopbackCanServer, open_bus
+from bus_adapters.can_link import CanLinkServer, load_or_create_key
+from bus_adapters.can_transport import BusConfig, open_bus
 from bus_adapters.drives import DriveSet
 from grapple.scenario import Scenario
 from grapple.signals import StopOnSignal
@@ -54,14 +55,14 @@ def run_emulator(scenario: Scenario, can: BusConfig, zenoh_config, out_dir: Path
         plant = make_plant(scenario.plant)
         stack.callback(plant.close)
         plant.reset(config)
-        server = LoopbackCanServer(can.channel, hil["can_remote_port"]) if serve_can else None
+        server = CanLinkServer(can.channel, hil["can_remote_port"], load_or_create_key(can.key_file)) if serve_can else None
         if server is not None:
             stack.callback(server.close)
         bus = open_bus(can)
         stack.callback(bus.shutdown)
         silent_faults = _faults(scenario, "drive_silent")
         qdd_max = np.array(scenario.controller["parameters"].get("qdd_max", _table_qdd_max(plant)))
-        drives = DriveSet(bus, len(plant.robot.arm_joints), qdd_max, hil["drive_timeout_s"])
+        drives = DriveSet(bus, len(plant.robot.arm_joints), qdd_max, hil["drive_timeout_s"], qd_max=plant.robot.qd_max)
         session = zt.open_session(zenoh_config)
         stack.callback(session.close)
         keys = zt.Keys(hil["zenoh_prefix"])

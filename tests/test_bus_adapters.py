@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import json
 import socket
-import subprocess
-import sys
 import time
 
 import can
@@ -15,7 +13,6 @@ import pytest
 
 from bus_adapters import zenoh_topics as zt
 from bus_adapters.can_protocol import ENABLE, CommandReceiver, CommandSigner, crc8_j1850, database, decode, gripper_state, heartbeat, joint_state
-from bus_adapters.can_transport import BusConfig, LoopbackCanServer, open_bus
 from bus_adapters.dbc import DBC_PATH, dbc_text
 from bus_adapters.drives import DriveSet
 
@@ -145,34 +142,6 @@ def test_zenoh_loopback_sessions_carry_cdr_poses():
     a.close()
     b.close()
     assert got and np.allclose(got[0][2], [1, 2, 3])
-
-
-def test_can_frames_cross_processes_over_the_loopback_transport():
-    port = _free_port()
-    server = LoopbackCanServer("test_remote", port)
-    local = open_bus(BusConfig("virtual", "test_remote"))
-    child = subprocess.Popen([sys.executable, "-c", (
-        "import can, sys\n"
-        f"bus = can.Bus(interface='remote', channel='ws://127.0.0.1:{port}/')\n"
-        "msg = bus.recv(10)\n"
-        "bus.send(can.Message(arbitration_id=msg.arbitration_id + 0x80, data=msg.data, is_extended_id=False))\n"
-        "bus.shutdown()\n")])
-    try:
-        reply = None
-        deadline = time.monotonic() + 15
-        while reply is None and time.monotonic() < deadline:
-            local.send(CommandSigner().joint_command(1, 0.25))
-            reply = local.recv(0.5)
-        assert reply is not None and reply.arbitration_id == 0x181
-    finally:
-        child.wait(timeout=20)
-        local.shutdown()
-        server.close()
-
-
-def test_a_bus_that_cannot_open_says_which():
-    with pytest.raises(ConnectionError, match="cannot open CAN bus remote:ws://127.0.0.1:1/"):
-        open_bus(BusConfig("remote", "ws://127.0.0.1:1/"))
 
 
 def test_a_zenoh_config_file_that_is_missing_or_malformed_says_which_and_why(tmp_path):
