@@ -245,6 +245,7 @@ class InboxCounters:
     imu: int = 0
     global_poses: int = 0
     stale_rejected: int = 0  # samples whose stamp was older than the limit on arrival
+    future_rejected: int = 0  # samples stamped later than now plus the clock skew allowed
     undecodable: int = 0
 
     def as_dict(self) -> dict:
@@ -256,11 +257,13 @@ class PoseInbox:
     """Latest camera, gyro and global-camera samples from Zenoh, taken by the bridge once per cycle.
 
     Stamps are the publisher's wall-clock times (time.time()); a sample older than `max_age_s` on
-    arrival is rejected and counted, so stale data never reaches the FMU as new."""
+    arrival, or stamped more than `max_skew_s` in the future, is rejected and counted, so neither
+    stale nor forged-fresh data reaches the FMU as new."""
 
     session: object
     keys: zt.Keys
     max_age_s: float = 0.3
+    max_skew_s: float = 0.05  # the clocks of the rig's computers may differ by this much
     expect_twist: bool = False  # the camera measures the marker's twist: a pose waits briefly for it
     counters: InboxCounters = field(default_factory=InboxCounters)
 
@@ -289,8 +292,12 @@ class PoseInbox:
             handler(sample)
 
     def _fresh(self, stamp: float) -> bool:
-        if time.time() - stamp > self.max_age_s:
+        age = time.time() - stamp
+        if age > self.max_age_s:
             self.counters.stale_rejected += 1
+            return False
+        if age < -self.max_skew_s:
+            self.counters.future_rejected += 1
             return False
         return True
 

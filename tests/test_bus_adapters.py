@@ -157,3 +157,31 @@ def test_a_zenoh_config_file_that_is_missing_or_malformed_says_which_and_why(tmp
     good = tmp_path / "good.json5"
     good.write_text('{ mode: "peer", scouting: { multicast: { enabled: false }, gossip: { enabled: false } } }')
     assert zt.load_config(good, default) is not default
+
+
+def test_samples_from_the_future_are_rejected_like_stale_ones():
+    from bus_adapters.bridge_io import PoseInbox
+
+    a_port, b_port = _free_port(), _free_port()
+    rig = zt.open_session(zt.loopback_config(a_port))
+    bridge = zt.open_session(zt.loopback_config(b_port, (a_port,)))
+    keys = zt.Keys("grapple_future")
+    inbox = PoseInbox(bridge, keys, max_age_s=0.3)
+    pub = rig.declare_publisher(keys.marker_pose)
+    try:
+        deadline = time.monotonic() + 5
+        while inbox.counters.future_rejected == 0 and time.monotonic() < deadline:
+            pub.put(zt.encode_pose(time.time() + 86400.0, "hand_eye_camera", [1, 2, 3], [0, 0, 0, 1]))  # a day ahead
+            time.sleep(0.05)
+        assert inbox.counters.future_rejected > 0 and inbox.snapshot()[0] is None
+        before = inbox.counters.poses
+        deadline = time.monotonic() + 5
+        while inbox.counters.poses == before and time.monotonic() < deadline:
+            pub.put(zt.encode_pose(time.time(), "hand_eye_camera", [1, 2, 3], [0, 0, 0, 1]))  # a fresh one passes
+            time.sleep(0.05)
+        assert inbox.counters.poses > before
+    finally:
+        inbox.close()
+        pub.undeclare()
+        bridge.close()
+        rig.close()
