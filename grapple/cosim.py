@@ -25,7 +25,8 @@ HAND_EYE_INPUTS = ("marker_pos_cam", "marker_quat_cam", "marker_vel_cam", "marke
 GLOBAL_INPUTS = ("global_pos_base", "global_quat_base", "global_valid", "global_seq")  # change with global_seq
 READING_INPUTS = JOINT_AND_GYRO_INPUTS + HAND_EYE_INPUTS + GLOBAL_INPUTS + ("grasp_confirmed",)
 COMMAND_OUTPUTS = ("qd_cmd", "qdd_cmd", "phase", "offset", "capture_error", "in_corridor", "close_gripper",
-                   "safe_stop", "fault", "ee_twist_cmd", "attempt", "abort_reason", "capture_error_predicted")
+                   "safe_stop", "fault", "ee_twist_cmd", "attempt", "abort_reason", "capture_error_predicted",
+                   "interface_pos_est")
 HOLD, SAFE_STOP = 5, 6
 FINISHED_PHASES = (HOLD, SAFE_STOP)
 

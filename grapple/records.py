@@ -92,11 +92,17 @@ class Recorder:
             P, L = plant.momentum()
             momentum = (*P, *L)
         frames = plant.poses()
+        # the planner's estimate of the interface position (the target-state filter's), and the raw
+        # sample's, against the truth: what the filter buys
+        iface = truth.interface.position
+        estimate = truth.ee.position + truth.ee.rotation @ out["interface_pos_est"] if "interface_pos_est" in out else iface + math.nan
+        cam = truth.camera
+        sample = cam.position + cam.rotation @ readings.marker_pos_cam if readings.vision_valid else iface + math.nan
         self.rows.append((t, phase, int(out["fault"][0]), int(readings.vision_valid), int(readings.marker_in_view),
                           float(out["offset"][0]), float(out["capture_error"][0]), int(out["in_corridor"][0]),
                           int(out["close_gripper"][0]), int(out["safe_stop"][0]), int(plant.captured),
                           plant.clearance(), plant.contact_count, *frames, *truth.q, *truth.qd, *out["qd_cmd"],
-                          *momentum))
+                          float(np.linalg.norm(estimate - iface)), float(np.linalg.norm(sample - iface)), *momentum))
 
     def _series(self) -> dict[str, np.ndarray]:
         names = ["t", "phase", "fault", "vision_valid", "marker_in_view", "offset_fmu_m", "capture_error_fmu_m",
@@ -104,7 +110,8 @@ class Recorder:
         for frame in _FRAMES:
             names += [f"{frame}_{a}" for a in ("x", "y", "z", "qx", "qy", "qz", "qw")]
         names += [f"q{i + 1}" for i in range(self.n)] + [f"qd{i + 1}" for i in range(self.n)]
-        names += [f"qd_cmd{i + 1}" for i in range(self.n)] + ["P_x", "P_y", "P_z", "L_x", "L_y", "L_z"]
+        names += [f"qd_cmd{i + 1}" for i in range(self.n)] + ["interface_estimate_error_m", "interface_sample_error_m"]
+        names += ["P_x", "P_y", "P_z", "L_x", "L_y", "L_z"]
         a = np.array(self.rows, dtype=float)
         series = {name: a[:, i] for i, name in enumerate(names)}
         pos = {f: a[:, [names.index(f"{f}_{c}") for c in "xyz"]] for f in _FRAMES}
