@@ -27,6 +27,7 @@ import secrets
 import select
 import socket
 import struct
+import tempfile
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -63,12 +64,18 @@ def load_or_create_key(path: Path | None = None, create: bool = True) -> bytes:
         if not create:
             raise KeyFileError(f"{path}: no rig key (start the rig emulator once to create it, or copy the rig's)")
         path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
+        # written whole under a private temporary name, then linked into place: a process starting at
+        # the same moment (the bridge beside the emulator) sees no key or the whole key, never half
+        fd, temporary = tempfile.mkstemp(dir=path.parent, prefix=".rig-key-")
         try:
-            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-        except FileExistsError:  # another process made it meanwhile
-            return load_or_create_key(path, create=False)
-        with os.fdopen(fd, "w") as f:
-            f.write(secrets.token_hex(32) + "\n")
+            with os.fdopen(fd, "w") as f:
+                f.write(secrets.token_hex(32) + "\n")
+            try:
+                os.link(temporary, path)
+            except FileExistsError:
+                pass  # the other process was first: use its key
+        finally:
+            os.unlink(temporary)
     mode = path.stat().st_mode
     if mode & 0o077:
         raise KeyFileError(f"{path}: the rig key is open to others (mode {mode & 0o777:o}); chmod 600 {path}")

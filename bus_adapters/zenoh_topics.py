@@ -17,8 +17,12 @@ Every camera frame is thus one message on marker_pose or on empty_frame, so it c
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import json
+import os
 import re
+import tempfile
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
@@ -64,20 +68,57 @@ class Keys:
         return f"{self.prefix}/controller/status"
 
 
-def loopback_config(listen_port: int, connect_ports: tuple[int, ...] = (), mode: str = "peer") -> zenoh.Config:
-    """Peer mode, multicast and gossip scouting off, explicit loopback listen and connect endpoints."""
+RIG_USERS = ("grapple-rig", "grapple-bridge")
+
+
+@dataclass(frozen=True)
+class SessionAuth:
+    """Zenoh user/password authentication: who this session is, and the users it lets in."""
+
+    user: str
+    password: str
+    dictionary_file: Path  # "user:password" lines of every process allowed on the rig's sessions
+
+
+def rig_auth(key: bytes, role: str, folder: Path) -> SessionAuth:
+    """Credentials derived from the rig key for `role` ("grapple-rig" or "grapple-bridge"), and the
+    dictionary of both, written (mode 600) into `folder`: only holders of the rig key can open a
+    session with the emulator or the bridge, so only they publish on or read the rig's keys."""
+    if role not in RIG_USERS:
+        raise ValueError(f"role must be one of {RIG_USERS}, got {role!r}")
+
+    def password(user: str) -> str:
+        return hmac.new(key, b"grapple zenoh " + user.encode(), hashlib.sha256).hexdigest()[:32]
+
+    folder.mkdir(parents=True, exist_ok=True, mode=0o700)
+    dictionary = folder / "zenoh-users"
+    fd, temporary = tempfile.mkstemp(dir=folder, prefix=".zenoh-users-")
+    with os.fdopen(fd, "w") as f:
+        f.write("".join(f"{user}:{password(user)}\n" for user in RIG_USERS))
+    os.replace(temporary, dictionary)
+    return SessionAuth(role, password(role), dictionary)
+
+
+def loopback_config(listen_port: int, connect_ports: tuple[int, ...] = (), mode: str = "peer",
+                    auth: SessionAuth | None = None) -> zenoh.Config:
+    """Peer mode, multicast and gossip scouting off, explicit loopback listen and connect endpoints;
+    with `auth`, user/password authentication of every link."""
     config = zenoh.Config()
     config.insert_json5("mode", json.dumps(mode))
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("scouting/gossip/enabled", "false")
     config.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{listen_port}"]))
     config.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{p}" for p in connect_ports]))
+    if auth is not None:
+        config.insert_json5("transport/auth/usrpwd", json.dumps(
+            {"user": auth.user, "password": auth.password, "dictionary_file": str(auth.dictionary_file)}))
     return config
 
 
-def router_config(router: str, listen_port: int) -> zenoh.Config:
-    """Client of a Zenoh router at `router` (an endpoint such as tcp/127.0.0.1:7447), no scouting."""
-    config = loopback_config(listen_port, mode="client")
+def router_config(router: str, listen_port: int, auth: SessionAuth | None = None) -> zenoh.Config:
+    """Client of a Zenoh router at `router` (an endpoint such as tcp/127.0.0.1:7447), no scouting; the
+    router must know the rig's users (its own usrpwd dictionary) when `auth` is given."""
+    config = loopback_config(listen_port, mode="client", auth=auth)
     config.insert_json5("connect/endpoints", json.dumps([router]))
     config.insert_json5("listen/endpoints", "[]")
     return config

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import errno
 import faulthandler
+import json
 import os
 import signal
 import subprocess
@@ -339,13 +340,23 @@ def cmd_validate(args: argparse.Namespace) -> int:
     return code
 
 
-def _zenoh_config(args: argparse.Namespace, listen_port: int, peer_port: int):
-    """--zenoh-config FILE, else --zenoh-router ENDPOINT (client mode), else loopback peer mode."""
+def _zenoh_config(args: argparse.Namespace, listen_port: int, peer_port: int, role: str):
+    """--zenoh-config FILE (taken as it is), else --zenoh-router ENDPOINT (client mode), else loopback
+    peer mode; the last two authenticate with credentials derived from the rig key."""
     from bus_adapters import zenoh_topics as zt
+    from bus_adapters.can_link import default_key_path, load_or_create_key
 
+    if args.zenoh_config is not None:
+        config = zt.load_config(args.zenoh_config, None)
+        if not json.loads(config.get_json("transport/auth/usrpwd")).get("user"):
+            console.print(f"[yellow]warning:[/] {args.zenoh_config} sets no Zenoh authentication: any process that "
+                          "reaches these endpoints can publish on the rig's keys")
+        return config
+    key_path = args.can_key or default_key_path()
+    auth = zt.rig_auth(load_or_create_key(key_path), role, key_path.parent)
     if args.zenoh_router:
-        return zt.router_config(args.zenoh_router, listen_port)
-    return zt.load_config(args.zenoh_config, zt.loopback_config(listen_port, (peer_port,)))
+        return zt.router_config(args.zenoh_router, listen_port, auth)
+    return zt.loopback_config(listen_port, (peer_port,), auth=auth)
 
 
 def _pin_to_cpu(cpu: int | None) -> None:
@@ -358,7 +369,7 @@ def _pin_to_cpu(cpu: int | None) -> None:
     os.sched_setaffinity(0, {cpu})
 
 
-def _hil_setup(args: argparse.Namespace, own_port: str, peer_port: str):
+def _hil_setup(args: argparse.Namespace, own_port: str, peer_port: str, role: str):
     """The scenario, the CPU pin and the Zenoh config of an HIL process: (scenario, config), or the exit
     code 2 after saying what is wrong with the input."""
     try:
@@ -368,8 +379,8 @@ def _hil_setup(args: argparse.Namespace, own_port: str, peer_port: str):
         return 2
     try:
         _pin_to_cpu(args.cpu)
-        return scenario, _zenoh_config(args, scenario.hil[own_port], scenario.hil[peer_port])
-    except ValueError as exc:
+        return scenario, _zenoh_config(args, scenario.hil[own_port], scenario.hil[peer_port], role)
+    except (ValueError, PermissionError) as exc:
         console.print(f"[red]{exc}[/]")
         return 2
 
@@ -378,7 +389,7 @@ def cmd_rig_emulator(args: argparse.Namespace) -> int:
     from bus_adapters.can_transport import emulator_bus_config
     from grapple.rig_emulator import run_emulator
 
-    setup = _hil_setup(args, "zenoh_emulator_port", "zenoh_bridge_port")
+    setup = _hil_setup(args, "zenoh_emulator_port", "zenoh_bridge_port", "grapple-rig")
     if isinstance(setup, int):
         return setup
     scenario, zenoh_config = setup
@@ -396,7 +407,7 @@ def cmd_hil(args: argparse.Namespace) -> int:
     from bus_adapters.can_transport import bridge_bus_config
     from grapple.hil import run_bridge
 
-    setup = _hil_setup(args, "zenoh_bridge_port", "zenoh_emulator_port")
+    setup = _hil_setup(args, "zenoh_bridge_port", "zenoh_emulator_port", "grapple-bridge")
     if isinstance(setup, int):
         return setup
     scenario, zenoh_config = setup

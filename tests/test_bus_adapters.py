@@ -185,3 +185,40 @@ def test_samples_from_the_future_are_rejected_like_stale_ones():
         pub.undeclare()
         bridge.close()
         rig.close()
+
+
+def test_only_holders_of_the_rig_key_reach_the_bridge_over_zenoh(tmp_path):
+    """An unauthenticated session, and one with a wrong password, connect to both rig endpoints and
+    publish a forged truth record saying captured: the bridge's inbox never sees it; the rig's does."""
+    from bus_adapters.bridge_io import PoseInbox
+    from bus_adapters.can_link import load_or_create_key
+
+    key = load_or_create_key(tmp_path / "rig.key")
+    rig_port, bridge_port, evil_port, evil2_port = (_free_port() for _ in range(4))
+    rig = zt.open_session(zt.loopback_config(rig_port, auth=zt.rig_auth(key, "grapple-rig", tmp_path)))
+    bridge = zt.open_session(zt.loopback_config(bridge_port, (rig_port,), auth=zt.rig_auth(key, "grapple-bridge", tmp_path)))
+    stranger = zt.open_session(zt.loopback_config(evil_port, (rig_port, bridge_port)))
+    wrong = zt.SessionAuth("grapple-rig", "guessed", zt.rig_auth(key, "grapple-rig", tmp_path).dictionary_file)
+    impostor = zt.open_session(zt.loopback_config(evil2_port, (rig_port, bridge_port), auth=wrong))
+    keys = zt.Keys("grapple_auth")
+    inbox = PoseInbox(bridge, keys)
+    forged = zt.encode_status("rig", 0, "truth", {"captured": True, "final": True})
+    try:
+        for session in (stranger, impostor):
+            pub = session.declare_publisher(keys.truth)
+            for _ in range(20):
+                pub.put(forged)
+                time.sleep(0.02)
+            pub.undeclare()
+        assert inbox.snapshot()[5] == {}  # nothing from either
+        genuine = rig.declare_publisher(keys.truth)
+        deadline = time.monotonic() + 5
+        while not inbox.snapshot()[5] and time.monotonic() < deadline:
+            genuine.put(zt.encode_status("rig", 0, "truth", {"captured": False}))
+            time.sleep(0.05)
+        assert inbox.snapshot()[5] == {"captured": False}
+        genuine.undeclare()
+    finally:
+        inbox.close()
+        for session in (impostor, stranger, bridge, rig):
+            session.close()
