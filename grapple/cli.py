@@ -116,7 +116,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         console.print(f"[red]scenario rejected:[/] {exc}")
         return 2
     report_console().print(summary_table([(record, out)]))
-    console.print(f"run folder: {out}  (summary.json, timeseries.csv, report.md"
+    console.print(f"run folder: {out}  (summary.json, timeseries.csv, run.mcap, report.md"
                   f"{')' if args.no_figures else ', figures *.png)'}")
     return 0 if _expectations_met([(record, out)]) else 1
 

@@ -45,6 +45,10 @@ class RunRecord:
     series: dict[str, np.ndarray]
     geometry: dict = field(default_factory=dict)  # capture_radius, corridor_L, ... for the figures
     commands: np.ndarray | None = None  # per communication step: qd_cmd..., close_gripper (for replays)
+    steps: list = field(default_factory=list)  # the Recorder's per-step tuples (for run.mcap)
+    samples: list = field(default_factory=list)  # (t, marker_pos_cam, marker_quat_cam) of each valid camera sample
+    joint_names: list = field(default_factory=list)
+    scenario_raw: dict = field(default_factory=dict)
 
 
 class Recorder:
@@ -62,8 +66,10 @@ class Recorder:
         self.n = len(plant.truth().q)
         self.rows: list[tuple] = []
         # every step: t, phase, fault, safe_stop, vision_valid, captured, FMU offset, close_gripper, attempt,
-        # abort_reason, true capture gap, q, qd, qd_cmd
+        # abort_reason, true capture gap, FMU capture error, q, qd, qd_cmd
         self.steps: list[tuple] = []
+        self.samples: list[tuple] = []  # camera samples as the FMU received them
+        self._seen_seq = None
         self.k = 0
         self.marker_initially_visible = plant.sensors.marker_visible(plant.truth())
         self.P0, self.L0 = plant.momentum()
@@ -75,7 +81,12 @@ class Recorder:
         # scalars and whole arrays, no unpacking: the plant's arrays are new every step, the FMU's are reused
         self.steps.append((t, out["phase"][0], out["fault"][0], out["safe_stop"][0], readings.vision_valid,
                            truth.captured, out["offset"][0], out["close_gripper"][0], out["attempt"][0],
-                           out["abort_reason"][0], self._capture_gap(truth), truth.q, truth.qd, out["qd_cmd"].copy()))
+                           out["abort_reason"][0], self._capture_gap(truth), out["capture_error"][0], truth.q, truth.qd,
+                           out["qd_cmd"].copy()))
+        if readings.vision_seq != self._seen_seq:
+            self._seen_seq = readings.vision_seq
+            if readings.vision_valid:
+                self.samples.append((t, readings.marker_pos_cam.copy(), readings.marker_quat_cam.copy()))
         if self.k % self.every == 0:
             self._row(t, truth, readings, out, int(out["phase"][0]))
         self.k += 1
@@ -143,9 +154,9 @@ class Recorder:
     def _step_statistics(self) -> dict:
         """Maxima, first times and phase sequence over every communication step."""
         n = self.n
-        a = np.array([(*row[:11], *row[11], *row[12], *row[13]) for row in self.steps], dtype=float)
+        a = np.array([(*row[:12], *row[12], *row[13], *row[14]) for row in self.steps], dtype=float)
         t, phase, fault, safe_stop, vision, captured, offset, close, attempt, abort, gap = (a[:, i] for i in range(11))
-        q, qd = a[:, 11:11 + n], a[:, 11 + n:11 + 2 * n]
+        q, qd = a[:, 12:12 + n], a[:, 12 + n:12 + 2 * n]
         phase = phase.astype(int)
         changes = np.flatnonzero(np.diff(phase)) + 1
         accel = np.abs(np.diff(qd, axis=0)) / self.h / self.qdd_max if len(qd) > 1 else np.zeros((1, n))
@@ -165,7 +176,7 @@ class Recorder:
             "max_offset_entry_fmu": float(offset[entering].max()) if entering.any() else 0.0,
             "t_first_view": first(vision > 0.5), "t_capture": first(captured > 0.5),
             "safe_stop": bool(safe_stop.any()), "fault": int(faults[0]) if faults.size else 0,
-            "commands": a[:, 11 + 2 * n:11 + 3 * n], "close_gripper": close,
+            "commands": a[:, 12 + 2 * n:12 + 3 * n], "close_gripper": close,
             "attempts": int(attempt.max()), "aborts": [ABORT_REASONS[int(abort[k])] for k in aborted]
             + ([ABORT_REASONS[int(abort[-1])]] if fault[-1] == 6 else []),
             "gap_at_close": [round(float(gap[k]), 6) for k in closing],
@@ -212,7 +223,8 @@ class Recorder:
         }
         summary["expectations"] = check_expectations(sc.expect, summary)
         commands = np.column_stack([st["commands"], st["close_gripper"]])
-        return RunRecord(summary, s, self.geometry, commands)
+        return RunRecord(summary, s, self.geometry, commands, self.steps, self.samples, list(plant.robot.arm_joints),
+                         sc.raw)
 
 
 def check_expectations(expect: dict, summary: dict) -> dict:
@@ -330,6 +342,10 @@ def _write_files(record: RunRecord, folder: Path, figures: bool) -> list[str]:
             writer.writerow(names)
             writer.writerows(zip(*(record.series[n] for n in names), strict=True))
         written.append(csv_path)
+    if record.steps:
+        from grapple.mcap_record import write_mcap
+
+        written.append(write_mcap(folder / "run.mcap", record))
     if figures and record.series:
         from grapple.figures import write_figures
 
