@@ -32,34 +32,41 @@ typedef void (*LogFunction)(void *env, const char *instance_name, int status, co
 
 typedef struct Instance Instance;
 
-Instance *instance_new(const char *name, LogFunction log, void *env);
-void instance_free(Instance *inst);
-int instance_reset(Instance *inst);
-void instance_set_debug_logging(Instance *inst, int on);
-int instance_setup_experiment(Instance *inst, double start_time);
-int instance_enter_initialization(Instance *inst);
-int instance_exit_initialization(Instance *inst);
-int instance_terminate(Instance *inst);
-int instance_do_step(Instance *inst, double current_time, double step_size);
-double instance_time(const Instance *inst);
+/* Linkage of the functions below. The FMU is one translation unit (the generated fmu.c includes every
+ * source and defines GRAPPLE_INTERNAL as static), so nothing but the FMI functions is visible outside:
+ * several source FMUs link into one program. Compiled file by file, they are ordinary externs. */
+#ifndef GRAPPLE_INTERNAL
+#define GRAPPLE_INTERNAL
+#endif
+
+GRAPPLE_INTERNAL Instance *instance_new(const char *name, LogFunction log, void *env);
+GRAPPLE_INTERNAL void instance_free(Instance *inst);
+GRAPPLE_INTERNAL int instance_reset(Instance *inst);
+GRAPPLE_INTERNAL void instance_set_debug_logging(Instance *inst, int on);
+GRAPPLE_INTERNAL int instance_setup_experiment(Instance *inst, double start_time);
+GRAPPLE_INTERNAL int instance_enter_initialization(Instance *inst);
+GRAPPLE_INTERNAL int instance_exit_initialization(Instance *inst);
+GRAPPLE_INTERNAL int instance_terminate(Instance *inst);
+GRAPPLE_INTERNAL int instance_do_step(Instance *inst, double current_time, double step_size);
+GRAPPLE_INTERNAL double instance_time(const Instance *inst);
 
 /* Look up a variable for reading or writing by its index in the variable table (FMI 3 value
  * references) or by scalar index (FMI 2 value references); checks the kind and whether the
  * variable may be set now. On success *slot points at its first scalar. */
-int instance_variable(Instance *inst, int var_index, VarKind kind, int for_set, double **slot, int *size,
+GRAPPLE_INTERNAL int instance_variable(Instance *inst, int var_index, VarKind kind, int for_set, double **slot, int *size,
                       const char *caller);
-int instance_scalar(Instance *inst, int scalar_index, VarKind kind, int for_set, double **slot,
+GRAPPLE_INTERNAL int instance_scalar(Instance *inst, int scalar_index, VarKind kind, int for_set, double **slot,
                     const char *caller);
 /* Check that a call is allowed in the current mode; logs and returns STATUS_ERROR if not. */
-int instance_require(Instance *inst, unsigned allowed_modes, const char *caller);
-void instance_log(Instance *inst, int status, const char *category, const char *format, ...);
+GRAPPLE_INTERNAL int instance_require(Instance *inst, unsigned allowed_modes, const char *caller);
+GRAPPLE_INTERNAL void instance_log(Instance *inst, int status, const char *category, const char *format, ...);
 
 #define ALLOW(mode) (1u << (mode))
 #define ALLOW_ALL_LIVE (ALLOW(MODE_INSTANTIATED) | ALLOW(MODE_INITIALIZATION) | ALLOW(MODE_STEP) | \
                         ALLOW(MODE_TERMINATED) | ALLOW(MODE_ERROR))
 
-int grapple_variable_count(void);
-int grapple_scalar_count(void);
-const char *grapple_instantiation_token(void);
+GRAPPLE_INTERNAL int grapple_variable_count(void);
+GRAPPLE_INTERNAL int grapple_scalar_count(void);
+GRAPPLE_INTERNAL const char *grapple_instantiation_token(void);
 
 #endif
