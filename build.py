@@ -122,6 +122,7 @@ def model_header(step: StepFunction, token: str, step_name: str) -> str:
         f"#define grapple_step {step_name}", f"#define grapple_step_work {step_name}_work",
         f'#include "{step_name}.h"',
         f"#define GRAPPLE_FAULT_VALUE {n_in + n_par + step.outputs.slices['fault'].start}",
+        f"#define GRAPPLE_PHASE_VALUE {n_in + n_par + step.outputs.slices['phase'].start}",
         f"#define GRAPPLE_FAULT_IMPLAUSIBLE_INPUT {int(Fault.IMPLAUSIBLE_INPUT)}",
         "static const VarInfo GRAPPLE_VARS[GRAPPLE_N_VARS] = {", *rows, "};",
         f"static const int GRAPPLE_SCALAR_VAR[GRAPPLE_N_VALUES] = {{{', '.join(scalar_var)}}};",
@@ -179,6 +180,18 @@ def compile_shared_library(sources: Path, version: int, target: Path, extra_flag
 
 
 # ---------------------------------------------------------------- modelDescription.xml
+LOG_CATEGORIES = (  # the order of LOG_CATEGORIES in fmu_src/planner_instance.c
+    ("logStatusWarning", "Warnings: non-finite or implausible inputs (the FMU goes to SAFE_STOP)"),
+    ("logStatusError", "Errors: calls out of order, bad value references, a failed step"),
+    ("grapplePhase", "Each change of the planner's phase"),
+    ("grappleSafeStop", "Each change of the fault code: the planner's safe stops"),
+)
+
+
+def _log_categories() -> str:
+    rows = [f'    <Category name="{name}" description={quoteattr(text)}/>' for name, text in LOG_CATEGORIES]
+    return "\n".join(["  <LogCategories>", *rows, "  </LogCategories>"])
+
 def _unit_definitions(table: list[Variable]) -> str:
     units = sorted({v.unit for v in table if v.unit})
     lines = ["  <UnitDefinitions>"]
@@ -226,6 +239,7 @@ def model_description_fmi2(robot: str, step: StepFunction, token: str, source_fi
         # the instance memory comes from calloc, not the host's callbacks: say so
         f'canNotUseMemoryManagementFunctions="true"><SourceFiles>{files}</SourceFiles></CoSimulation>',
         _unit_definitions(step.table),
+        _log_categories(),
         '  <DefaultExperiment startTime="0" stopTime="60" stepSize="0.01"/>',
         "  <ModelVariables>", *lines, "  </ModelVariables>",
         "  <ModelStructure>", "    <Outputs>", *outputs, "    </Outputs>", "  </ModelStructure>",
@@ -256,6 +270,7 @@ def model_description_fmi3(robot: str, step: StepFunction, token: str) -> str:
         f'  <CoSimulation modelIdentifier="{model_identifier(robot)}" canHandleVariableCommunicationStepSize="true" '
         'hasEventMode="false" providesIntermediateUpdate="false" canReturnEarlyAfterIntermediateUpdate="false"/>',
         _unit_definitions(step.table),
+        _log_categories(),
         '  <DefaultExperiment startTime="0" stopTime="60" stepSize="0.01"/>',
         "  <ModelVariables>", *lines, "  </ModelVariables>",
         "  <ModelStructure>", *outputs, "  </ModelStructure>",

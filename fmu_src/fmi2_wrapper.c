@@ -29,11 +29,9 @@ const char *fmi2GetVersion(void) { return fmi2Version; }
 
 fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean loggingOn, size_t nCategories,
                                const fmi2String categories[]) {
-    (void)nCategories;
-    (void)categories;
     CHECK_COMPONENT(c);
-    instance_set_debug_logging(INSTANCE(c), loggingOn);
-    return fmi2OK;
+    return (fmi2Status)instance_set_debug_logging(INSTANCE(c), loggingOn, nCategories, categories,
+                                                     "fmi2SetDebugLogging");
 }
 
 fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2String fmuGUID,
@@ -57,7 +55,7 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
         functions->freeMemory(c);
         return NULL;
     }
-    instance_set_debug_logging(c->inst, loggingOn);
+    instance_set_debug_logging(c->inst, loggingOn, 0, NULL, "");
     return c;
 }
 
@@ -147,7 +145,12 @@ fmi2Status fmi2GetString(fmi2Component c, const fmi2ValueReference vr[], size_t 
 }
 
 fmi2Status fmi2SetString(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2String value[]) {
-    return fmi2GetString(c, vr, nvr, (fmi2String *)value);
+    (void)vr;
+    (void)value;
+    CHECK_COMPONENT(c);
+    if (nvr == 0) return fmi2OK;
+    instance_log(INSTANCE(c), STATUS_ERROR, "logStatusError", "fmi2SetString: the FMU has no string variables");
+    return fmi2Error;
 }
 
 fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2Real communicationStepSize,

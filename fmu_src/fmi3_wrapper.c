@@ -29,11 +29,9 @@ const char *fmi3GetVersion(void) { return fmi3Version; }
 
 fmi3Status fmi3SetDebugLogging(fmi3Instance c, fmi3Boolean loggingOn, size_t nCategories,
                                const fmi3String categories[]) {
-    (void)nCategories;
-    (void)categories;
     CHECK_INSTANCE(c);
-    instance_set_debug_logging(INSTANCE(c), loggingOn);
-    return fmi3OK;
+    return (fmi3Status)instance_set_debug_logging(INSTANCE(c), loggingOn, nCategories, categories,
+                                                     "fmi3SetDebugLogging");
 }
 
 fmi3Instance fmi3InstantiateCoSimulation(fmi3String instanceName, fmi3String instantiationToken,
@@ -66,7 +64,7 @@ fmi3Instance fmi3InstantiateCoSimulation(fmi3String instanceName, fmi3String ins
         free(c);
         return NULL;
     }
-    instance_set_debug_logging(c->inst, loggingOn);
+    instance_set_debug_logging(c->inst, loggingOn, 0, NULL, "");
     return c;
 }
 

@@ -13,7 +13,7 @@ struct Instance {
     char name[128];
     LogFunction log;
     void *env;
-    int debug_logging;
+    unsigned log_mask; /* one bit per entry of LOG_CATEGORIES */
     InstanceMode mode;
     double time;
     double values[GRAPPLE_N_VALUES];
@@ -26,6 +26,16 @@ struct Instance {
 };
 
 static const char *MODE_NAMES[] = {"instantiated", "initialization", "step", "terminated", "error"};
+/* the categories declared in modelDescription.xml (build.py LOG_CATEGORIES, same order) */
+static const char *LOG_CATEGORIES[] = {"logStatusWarning", "logStatusError", "grapplePhase", "grappleSafeStop"};
+#define N_LOG_CATEGORIES ((int)(sizeof LOG_CATEGORIES / sizeof LOG_CATEGORIES[0]))
+
+static int category_index(const char *name) {
+    int i;
+    for (i = 0; name && i < N_LOG_CATEGORIES; i++)
+        if (strcmp(name, LOG_CATEGORIES[i]) == 0) return i;
+    return -1;
+}
 
 int grapple_variable_count(void) { return GRAPPLE_N_VARS; }
 int grapple_scalar_count(void) { return GRAPPLE_N_VALUES; }
@@ -34,7 +44,8 @@ const char *grapple_instantiation_token(void) { return GRAPPLE_INSTANTIATION_TOK
 void instance_log(Instance *inst, int status, const char *category, const char *format, ...) {
     char message[512];
     va_list args;
-    if (!inst->log || (status == STATUS_OK && !inst->debug_logging)) return;
+    int category_bit = category_index(category);
+    if (!inst->log || category_bit < 0 || !(inst->log_mask & (1u << category_bit))) return;
     va_start(args, format);
     vsnprintf(message, sizeof message, format, args);
     va_end(args);
@@ -93,7 +104,29 @@ int instance_reset(Instance *inst) {
     return STATUS_OK;
 }
 
-void instance_set_debug_logging(Instance *inst, int on) { inst->debug_logging = on; }
+int instance_set_debug_logging(Instance *inst, int on, size_t n, const char *const names[], const char *caller) {
+    unsigned mask = 0;
+    size_t i;
+    if (n == 0) {
+        inst->log_mask = on ? (1u << N_LOG_CATEGORIES) - 1u : 0u;
+        return STATUS_OK;
+    }
+    for (i = 0; i < n; i++) {
+        int k = category_index(names ? names[i] : NULL);
+        if (k < 0) {
+            unsigned saved = inst->log_mask;
+            inst->log_mask |= 1u << 1; /* the error is said even with logging off for this category */
+            instance_log(inst, STATUS_ERROR, "logStatusError",
+                         "%s: unknown log category '%s' (known: logStatusWarning, logStatusError, grapplePhase, "
+                         "grappleSafeStop)", caller, names && names[i] ? names[i] : "(null)");
+            inst->log_mask = saved;
+            return STATUS_ERROR;
+        }
+        mask |= 1u << k;
+    }
+    inst->log_mask = on ? inst->log_mask | mask : inst->log_mask & ~mask;
+    return STATUS_OK;
+}
 
 int instance_setup_experiment(Instance *inst, double start_time) {
     if (instance_require(inst, ALLOW(MODE_INSTANTIATED), "SetupExperiment")) return STATUS_ERROR;
@@ -128,7 +161,7 @@ double instance_time(const Instance *inst) { return inst->time; }
 int instance_do_step(Instance *inst, double current_time, double step_size) {
     int i, non_finite = 0, status = STATUS_OK;
     casadi_real t = current_time, h = step_size;
-    double previous_fault = inst->values[GRAPPLE_FAULT_VALUE];
+    double previous_fault = inst->values[GRAPPLE_FAULT_VALUE], previous_phase = inst->values[GRAPPLE_PHASE_VALUE];
     if (instance_require(inst, ALLOW(MODE_STEP), "DoStep")) return STATUS_ERROR;
     if (!(step_size > 0.0) || !isfinite(step_size)) {
         instance_log(inst, STATUS_ERROR, "logStatusError", "communication step size %g must be positive",
@@ -168,6 +201,12 @@ int instance_do_step(Instance *inst, double current_time, double step_size) {
             return STATUS_ERROR;
         }
     }
+    if (inst->values[GRAPPLE_PHASE_VALUE] != previous_phase)
+        instance_log(inst, STATUS_OK, "grapplePhase", "t = %g: phase %g -> %g", current_time, previous_phase,
+                     inst->values[GRAPPLE_PHASE_VALUE]);
+    if (inst->values[GRAPPLE_FAULT_VALUE] != previous_fault)
+        instance_log(inst, STATUS_OK, "grappleSafeStop", "t = %g: SAFE_STOP, fault %g (see the fault variable)",
+                     current_time, inst->values[GRAPPLE_FAULT_VALUE]);
     if (inst->values[GRAPPLE_FAULT_VALUE] == GRAPPLE_FAULT_IMPLAUSIBLE_INPUT && previous_fault != GRAPPLE_FAULT_IMPLAUSIBLE_INPUT) {
         instance_log(inst, STATUS_WARNING, "logStatusWarning",
                      "an input beyond its plausibility bound (plausible_* parameters) at t = %g: SAFE_STOP", current_time);

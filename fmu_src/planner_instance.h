@@ -42,7 +42,10 @@ typedef struct Instance Instance;
 GRAPPLE_INTERNAL Instance *instance_new(const char *name, LogFunction log, void *env);
 GRAPPLE_INTERNAL void instance_free(Instance *inst);
 GRAPPLE_INTERNAL int instance_reset(Instance *inst);
-GRAPPLE_INTERNAL void instance_set_debug_logging(Instance *inst, int on);
+/* Switch the log categories on or off: all of them (n = 0), or those named; an unknown name is an
+ * error, logged, and changes nothing. */
+GRAPPLE_INTERNAL int instance_set_debug_logging(Instance *inst, int on, size_t n, const char *const names[],
+                                                const char *caller);
 GRAPPLE_INTERNAL int instance_setup_experiment(Instance *inst, double start_time);
 GRAPPLE_INTERNAL int instance_enter_initialization(Instance *inst);
 GRAPPLE_INTERNAL int instance_exit_initialization(Instance *inst);

@@ -11,8 +11,9 @@ from pathlib import Path
 
 import numpy as np
 from fmpy import extract, read_model_description
-from fmpy.fmi2 import FMU2Slave
+from fmpy.fmi2 import FMU2Slave, defaultCallbacks, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
 from fmpy.fmi3 import FMU3Slave
+from fmpy.logging import addLoggerProxy
 
 
 @dataclass(frozen=True)
@@ -113,7 +114,9 @@ class VariableBlock:
 class PlannerFmu:
     """One instance of a Grapple planner FMU (FMI 2.0 or 3.0 co-simulation)."""
 
-    def __init__(self, path: str | Path, instance_name: str = "planner", logger=None):
+    def __init__(self, path: str | Path, instance_name: str = "planner", logger=None, logging_on: bool = False):
+        """`logger(status, category, message)` receives the FMU's log messages (of the categories that
+        are on: all of them with `logging_on`, else none until `set_debug_logging`)."""
         self.path = Path(path)
         self.md = read_model_description(str(self.path))
         self.version = 2 if self.md.fmiVersion.startswith("2") else 3
@@ -123,9 +126,17 @@ class PlannerFmu:
         ident = self.md.coSimulation.modelIdentifier
         self.slave = cls(guid=self.md.guid, unzipDirectory=self._unzipdir, modelIdentifier=ident,
                          instanceName=instance_name)
-        kwargs = {"loggingOn": False}
-        if logger is not None:
-            kwargs["logger" if self.version == 2 else "logMessage"] = logger
+        kwargs = {"loggingOn": logging_on}
+        if logger is not None and self.version == 2:
+            callbacks = fmi2CallbackFunctions()
+            callbacks.logger = fmi2CallbackLoggerTYPE(
+                lambda env, name, status, category, message: logger(status, category.decode(), message.decode()))
+            callbacks.allocateMemory, callbacks.freeMemory = defaultCallbacks.allocateMemory, defaultCallbacks.freeMemory
+            addLoggerProxy(ctypes.byref(callbacks))  # fmpy's native proxy formats the message's varargs
+            self._callbacks = callbacks  # kept alive as long as the instance
+            kwargs["callbacks"] = callbacks
+        elif logger is not None:
+            kwargs["logMessage"] = lambda env, status, category, message: logger(status, category.decode(), message.decode())
         self.slave.instantiate(**kwargs)
         self.time = 0.0
         self._initialized = False
@@ -205,6 +216,13 @@ class PlannerFmu:
             raise FmuCallError(f"doStep at t = {self.time:.6f} s failed with status {status}")
         self.time += h
         return status
+
+    def set_debug_logging(self, on: bool, categories: list[str] | None = None) -> int:
+        """Switch log categories (all when None); returns the FMI status (an unknown name: error)."""
+        names = categories or []
+        setter = getattr(self.slave.dll, f"fmi{self.version}SetDebugLogging")
+        array = (ctypes.c_char_p * max(1, len(names)))(*[n.encode() for n in names])
+        return setter(ctypes.c_void_p(self.slave.component), on, ctypes.c_size_t(len(names)), array)
 
     def reset(self) -> None:
         self.slave.reset()

@@ -128,3 +128,28 @@ def test_fmi2_declares_that_it_uses_no_host_memory_callbacks(fmus):
     with zipfile.ZipFile(fmus[("rig", 2)]) as zf:
         md = ET.fromstring(zf.read("modelDescription.xml"))
     assert md.find("CoSimulation").get("canNotUseMemoryManagementFunctions") == "true"
+
+
+@pytest.mark.parametrize("version", [2, 3])
+def test_log_categories_are_declared_and_honoured(fmus, version):
+    path = fmus[("rig", version)]
+    declared = [c.name for c in read_model_description(str(path)).logCategories]
+    assert declared == [name for name, _ in build.LOG_CATEGORIES]
+    messages = []
+    with PlannerFmu(path, logger=lambda status, category, message: messages.append((category, message))) as fmu:
+        assert fmu.set_debug_logging(True, ["noSuchCategory"]) == 3  # error, said once even with logging off
+        assert len(messages) == 1 and "unknown log category 'noSuchCategory'" in messages[0][1]
+        fmu.initialize(0.0, {})
+        fmu.set({"vision_valid": True, "vision_seq": 1, "marker_pos_cam": [0.0, 0.0, 0.4]})
+        fmu.fast_step(0.01)  # SEARCH -> APPROACH, with every category off: nothing said
+        assert len(messages) == 1
+        assert fmu.set_debug_logging(True, ["grapplePhase", "grappleSafeStop"]) == 0
+        fmu.set({"stop_request": True})
+        fmu.fast_step(0.01)  # -> SAFE_STOP
+        said = {category for category, _ in messages[1:]}
+        assert said == {"grapplePhase", "grappleSafeStop"}, messages
+        assert fmu.set_debug_logging(False) == 0
+        count = len(messages)
+        fmu.set({"stop_request": False})
+        fmu.fast_step(0.01)
+        assert len(messages) == count
