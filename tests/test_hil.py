@@ -179,7 +179,12 @@ FAULTS = {
 
 @pytest.mark.parametrize("kind", sorted(FAULTS))
 def test_each_fault_ends_in_a_safe_stop_and_is_counted(tmp_path, kind):
-    run = rehearse(tmp_path, "\n[[faults]]\n" + FAULTS[kind])
+    source = SCENARIO
+    if kind.startswith("pose_"):  # the FMU's vision timeout (2 s by default) shortened: its stop must come
+        source = tmp_path / "short_vision_timeout.toml"  # first, before any slip of a loaded machine's loop
+        source.write_text(SCENARIO.read_text().replace('limiter = "table1"',
+                                                       'limiter = "table1"\nparameters = { vision_timeout = 0.5 }'))
+    run = rehearse(tmp_path, "\n[[faults]]\n" + FAULTS[kind], source=source)
     summary, bridge_dir, emu_dir = run.summary, run.bridge_dir, run.emulator_dir
     _assert_safe_stop(summary, bridge_dir)
     can, drives, zen, emu = summary["can"], summary["drives"], summary["zenoh"], summary["emulator"]
