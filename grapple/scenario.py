@@ -381,17 +381,21 @@ def parse_scenario(raw: dict, path: Path | None = None) -> Scenario:
                     meta["seed"], meta["fmi_version"], timing, ctrl, config, expect, raw, s["hil"], hil_faults)
 
 
+def read_toml(path: Path, what: str = "scenario") -> dict:
+    """A TOML file's tables; ScenarioError when it is missing or not TOML."""
+    if not path.is_file():
+        raise ScenarioError(f"{path}: no such {what} file")
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{path.name}: not valid TOML: {exc}") from None
+
+
 def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario file."""
     path = Path(path)
-    if not path.is_file():
-        raise ScenarioError(f"{path}: no such scenario file")
-    try:
-        with open(path, "rb") as f:
-            raw = tomllib.load(f)
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{path.name}: not valid TOML: {exc}") from None
-    return parse_scenario(raw, path)
+    return parse_scenario(read_toml(path), path)
 
 
 def schema_markdown() -> str:

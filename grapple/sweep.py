@@ -34,14 +34,13 @@ import difflib
 import itertools
 import math
 import re
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from grapple.scenario import SCHEMA, VEC3, VECN, Key, Scenario, ScenarioError, _check_table, parse_scenario
+from grapple.scenario import SCHEMA, VEC3, VECN, Key, Scenario, ScenarioError, _check_table, parse_scenario, read_toml
 
 DESIGNS = ("grid", "sobol", "lhs")
 SWEEP_SCHEMA: dict[str, Key] = {
@@ -280,8 +279,7 @@ def parse_sweep(raw: dict, path: Path | None, resolve) -> Sweep:
         base_path = resolve(meta["base"], path.parent if path else Path.cwd())
         if not base_path.is_file():
             raise ScenarioError(f"sweep.base: no scenario {meta['base']!r}")
-        with open(base_path, "rb") as f:
-            base_raw = tomllib.load(f)
+        base_raw = read_toml(base_path)  # a base that is not TOML is named by the error
         base = parse_scenario(base_raw, base_path)
     except ScenarioError as exc:
         raise ScenarioError(f"{label}{exc}") from None
@@ -297,22 +295,14 @@ def parse_sweep(raw: dict, path: Path | None, resolve) -> Sweep:
 
 
 def load_sweep(path: Path, resolve) -> Sweep:
-    if not path.is_file():
-        raise ScenarioError(f"{path}: no such sweep file")
-    try:
-        with open(path, "rb") as f:
-            raw = tomllib.load(f)
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{path.name}: not valid TOML: {exc}") from None
-    return parse_sweep(raw, path, resolve)
+    return parse_sweep(read_toml(path, "sweep"), path, resolve)
 
 
 def is_sweep_file(path: Path) -> bool:
     """A TOML file with a [sweep] table (else it is a scenario)."""
     try:
-        with open(path, "rb") as f:
-            return "sweep" in tomllib.load(f)
-    except (OSError, tomllib.TOMLDecodeError):
+        return "sweep" in read_toml(path)
+    except ScenarioError:
         return False
 
 
