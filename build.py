@@ -105,6 +105,8 @@ def model_header(step: StepFunction, token: str, step_name: str) -> str:
     kinds = {"real": "KIND_REAL", "integer": "KIND_INTEGER", "boolean": "KIND_BOOLEAN"}
     caus = {"input": "CAUSALITY_INPUT", "parameter": "CAUSALITY_PARAMETER", "output": "CAUSALITY_OUTPUT"}
     rows, scalar_var, starts, offset = [], [], [], 0
+    ranges = [f"    {{{i}, {_c_double(v.minimum)}, {_c_double(v.maximum)}}}," for i, v in enumerate(step.table)
+              if v.minimum is not None]
     for index, var in enumerate(step.table):
         rows.append(f'    {{"{var.name}", {offset}, {var.size}, {kinds[var.kind]}, {caus[var.causality]}}},')
         scalar_var += [str(index)] * var.size
@@ -125,6 +127,8 @@ def model_header(step: StepFunction, token: str, step_name: str) -> str:
         f"#define GRAPPLE_PHASE_VALUE {n_in + n_par + step.outputs.slices['phase'].start}",
         f"#define GRAPPLE_FAULT_IMPLAUSIBLE_INPUT {int(Fault.IMPLAUSIBLE_INPUT)}",
         "static const VarInfo GRAPPLE_VARS[GRAPPLE_N_VARS] = {", *rows, "};",
+        f"#define GRAPPLE_N_RANGES {len(ranges)}",
+        "static const ParameterRange GRAPPLE_RANGES[GRAPPLE_N_RANGES] = {", *ranges, "};",
         f"static const int GRAPPLE_SCALAR_VAR[GRAPPLE_N_VALUES] = {{{', '.join(scalar_var)}}};",
         f"static const double GRAPPLE_START[GRAPPLE_N_VALUES] = {{{', '.join(starts)}}};",
         f"static const double GRAPPLE_STATE_START[GRAPPLE_N_STATE] = {{{', '.join(map(_c_double, step.x0))}}};",
@@ -207,6 +211,13 @@ def _variability(var: Variable) -> str:
     return "continuous" if var.kind == "real" and var.causality == "input" else "discrete"
 
 
+def _range(var: Variable) -> str:
+    """min and max attributes, where the variable has a range."""
+    if var.minimum is None or var.kind == "boolean":
+        return ""
+    return f' min="{_start_text(var, var.minimum)}" max="{_start_text(var, var.maximum)}"'
+
+
 def _start_text(var: Variable, value: float) -> str:
     if var.kind == "boolean":
         return "true" if value else "false"
@@ -225,7 +236,7 @@ def model_description_fmi2(robot: str, step: StepFunction, token: str, source_fi
             unit = f' unit="{var.unit}"' if var.unit and var.kind == "real" else ""
             lines.append(f'    <ScalarVariable name="{name}" valueReference="{vr}" causality="{var.causality}" '
                          f'variability="{_variability(var)}"{initial} description={quoteattr(var.description)}>'
-                         f'<{fmi2_type[var.kind]} start="{_start_text(var, start)}"{unit}/></ScalarVariable>')
+                         f'<{fmi2_type[var.kind]} start="{_start_text(var, start)}"{_range(var)}{unit}/></ScalarVariable>')
             if var.causality == "output":
                 outputs.append(f'      <Unknown index="{index}"/>')
             vr, index = vr + 1, index + 1
@@ -259,7 +270,7 @@ def model_description_fmi3(robot: str, step: StepFunction, token: str) -> str:
         tag = fmi3_type[var.kind]
         lines.append(f'    <{tag} name="{var.name}" valueReference="{k}" causality="{var.causality}" '
                      f'variability="{_variability(var)}"{initial} description={quoteattr(var.description)} '
-                     f'start="{start}"{unit}>{dim}</{tag}>')
+                     f'start="{start}"{_range(var)}{unit}>{dim}</{tag}>')
         if var.causality == "output":
             outputs.append(f'    <Output valueReference="{k}"/>')
     return "\n".join([

@@ -4,7 +4,7 @@ all read. Names are a contract (DESIGN.md): add freely, rename never.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import IntEnum
 
 import numpy as np
@@ -72,6 +72,8 @@ class Variable:
     start: tuple[float, ...]
     unit: str
     description: str
+    minimum: float | None = None  # every scalar of a parameter within [minimum, maximum]; checked at initialization
+    maximum: float | None = None
 
     @property
     def size(self) -> int:
@@ -100,6 +102,24 @@ PLAUSIBILITY = {"q": "plausible_angle", "qd": "plausible_angular_rate", "base_om
                 "marker_pos_cam": "plausible_distance", "marker_vel_cam": "plausible_speed",
                 "marker_omega_cam": "plausible_angular_rate", "global_pos_base": "plausible_distance"}
 QUATERNION_INPUTS = ("base_quat", "marker_quat_cam", "global_quat_base")  # norms within quat_norm_tolerance of 1
+
+
+# ranges of the parameters (inclusive; FMI min/max): beyond them a value cannot be meant, and the FMU
+# refuses it at initialization instead of running with, say, vision_period = 0 or qd_max = -1
+PARAMETER_RANGES = {
+    "mode": (0, 2), "limiter": (0, 2), "kp_lin": (0, 100), "ki_lin": (0, 100), "kp_ang": (0, 100), "ki_ang": (0, 100),
+    "k_predict": (0, 1), "entry_feedforward": (0, 1), "search_gain": (0, 10), "corridor_L": (1e-6, 10),
+    "capture_radius": (1e-6, 1), "vision_period": (1e-4, 10), "vision_timeout": (1e-3, 1e3), "global_timeout": (1e-3, 1e3),
+    "track_tolerance": (1e-6, 10), "track_settle_time": (0, 1e6), "gripper_close_time": (1e-3, 1e3),
+    "capture_margin": (0.01, 1), "capture_samples": (1, 100), "vision_latency": (0, 10), "capture_speed_max": (0, 10),
+    "max_attempts": (1, 100), "seek_timeout": (1e-3, 1e6), "retreat_hold_time": (0, 100),
+    "entry_progress_time": (1e-3, 1e6), "entry_progress_step": (0, 10), "offset_abort_factor": (0.01, 1e3),
+    "singularity_min": (0, 10), "reach_max": (1e-3, 100), "filter_alpha": (1e-3, 1), "filter_twist_weight": (0, 1),
+    "plausible_angle": (1e-6, 1e9), "plausible_angular_rate": (1e-6, 1e9), "plausible_distance": (1e-6, 1e9),
+    "plausible_speed": (1e-6, 1e9), "quat_norm_tolerance": (1e-6, 1), "v_lin_max": (1e-6, 10), "w_ang_max": (1e-6, 10),
+    "integral_limit": (0, 1e3), "dls_damping": (0, 10), "ang_weight": (1e-6, 10), "qd_max": (1e-6, 100),
+    "qdd_max": (1e-6, 1e4),
+}
 
 
 def variable_table(robot: RobotModel, defaults: PlannerDefaults) -> list[Variable]:
@@ -212,6 +232,11 @@ def variable_table(robot: RobotModel, defaults: PlannerDefaults) -> list[Variabl
         _v("interface_pos_est", "output", (0, 0, 0), "m", "Capture interface position in the EE frame, as the planner uses it (filtered)"),
         _v("interface_vel_est", "output", (0, 0, 0), "m/s", "Estimated inertial velocity of the interface, EE coordinates"),
     ]
+    unknown = set(PARAMETER_RANGES) - {v.name for v in params}
+    if unknown:
+        raise KeyError(f"PARAMETER_RANGES names no parameter: {sorted(unknown)}")
+    params = [replace(v, minimum=PARAMETER_RANGES[v.name][0], maximum=PARAMETER_RANGES[v.name][1])
+              if v.name in PARAMETER_RANGES else v for v in params]
     return inputs + params + outputs
 
 

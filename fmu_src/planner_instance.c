@@ -144,8 +144,41 @@ int instance_enter_initialization(Instance *inst) {
     return STATUS_OK;
 }
 
+/* Every parameter finite and inside its declared range, else the first one that is not, logged. */
+static int check_parameters(Instance *inst) {
+    int i, r, k;
+    for (i = 0; i < GRAPPLE_N_VARS; i++) {
+        const VarInfo *var = &GRAPPLE_VARS[i];
+        if (var->causality != CAUSALITY_PARAMETER) continue;
+        for (k = 0; k < var->size; k++) {
+            if (!isfinite(inst->values[var->offset + k])) {
+                instance_log(inst, STATUS_ERROR, "logStatusError",
+                             "ExitInitializationMode: parameter %s is not finite", var->name);
+                return STATUS_ERROR;
+            }
+        }
+    }
+    for (r = 0; r < GRAPPLE_N_RANGES; r++) {
+        const VarInfo *var = &GRAPPLE_VARS[GRAPPLE_RANGES[r].var];
+        for (k = 0; k < var->size; k++) {
+            double v = inst->values[var->offset + k];
+            if (v < GRAPPLE_RANGES[r].min || v > GRAPPLE_RANGES[r].max) {
+                instance_log(inst, STATUS_ERROR, "logStatusError",
+                             "ExitInitializationMode: parameter %s = %g is outside its range [%g, %g]", var->name, v,
+                             GRAPPLE_RANGES[r].min, GRAPPLE_RANGES[r].max);
+                return STATUS_ERROR;
+            }
+        }
+    }
+    return STATUS_OK;
+}
+
 int instance_exit_initialization(Instance *inst) {
     if (instance_require(inst, ALLOW(MODE_INITIALIZATION), "ExitInitializationMode")) return STATUS_ERROR;
+    if (check_parameters(inst)) {
+        inst->mode = MODE_ERROR;
+        return STATUS_ERROR;
+    }
     inst->mode = MODE_STEP;
     return STATUS_OK;
 }

@@ -27,6 +27,11 @@ typedef enum {
     MODE_ERROR
 } InstanceMode;
 
+typedef struct {
+    int var; /* index in the variable table */
+    double min, max;
+} ParameterRange;
+
 typedef void (*LogFunction)(void *env, const char *instance_name, int status, const char *category,
                             const char *message);
 

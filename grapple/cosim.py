@@ -42,8 +42,12 @@ def parameter_problem(fmu: PlannerFmu, params: dict) -> str | None:
             return f"{name}: {fmu.path.name} takes an array of {var.size} numbers, got {value!r}"
         if var.size == 1 and given not in (None, 1):
             return f"{name}: {fmu.path.name} takes one number, got {value!r}"
-        if var.kind != "real" and any(float(v) != int(v) for v in (value if given else [value])):
+        values = [float(v) for v in (value if given else [value])]
+        if var.kind != "real" and any(v != int(v) for v in values):
             return f"{name}: {fmu.path.name} takes a whole number ({var.kind}), got {value!r}"
+        low, high = var.minimum, var.maximum
+        if low is not None and any(not low <= v <= high for v in values):
+            return f"{name}: must be within [{low:g}, {high:g}] (the FMU refuses it), got {value!r}"
     return None
 
 

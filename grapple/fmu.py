@@ -23,6 +23,8 @@ class FmuVariable:
     kind: str  # "real", "integer", "boolean"
     vrs: tuple[int, ...]  # one per scalar (FMI 2) or one for the whole array (FMI 3)
     size: int
+    minimum: float | None = None  # the declared range (min, max), where there is one
+    maximum: float | None = None
 
 
 _KINDS = {"Real": "real", "Float64": "real", "Integer": "integer", "Int32": "integer", "Boolean": "boolean"}
@@ -40,8 +42,12 @@ def _variables(md) -> dict[str, FmuVariable]:
         first = members[0]
         size = len(members) if md.fmiVersion.startswith("2") else int(np.prod([int(d.start) for d in first.dimensions]) or 1)
         out[base] = FmuVariable(base, first.causality, _KINDS[first.type], tuple(m.valueReference for m in members),
-                                size)
+                                size, _number(first.min), _number(first.max))
     return out
+
+
+def _number(text) -> float | None:
+    return None if text in (None, "") else float(text)
 
 
 class FmuCallError(RuntimeError):

@@ -153,3 +153,26 @@ def test_log_categories_are_declared_and_honoured(fmus, version):
         fmu.set({"stop_request": False})
         fmu.fast_step(0.01)
         assert len(messages) == count
+
+
+@pytest.mark.parametrize("version", [2, 3])
+@pytest.mark.parametrize(("name", "value"), [("capture_margin", -0.5), ("max_attempts", 0), ("corridor_L", float("nan")),
+                                             ("vision_period", 0.0), ("qd_max", [0.5, -1.0, 0.5]),
+                                             ("singularity_min", float("inf"))])
+def test_parameters_out_of_range_are_refused_at_initialization(fmus, version, name, value):
+    from fmpy.fmi1 import FMICallException
+
+    messages = []
+    with PlannerFmu(fmus[("rig", version)], logger=lambda s, c, m: messages.append((c, m)), logging_on=True) as fmu:
+        with pytest.raises(FMICallException):  # the FMU's error status, from ExitInitializationMode
+            fmu.initialize(0.0, {name: value})
+        errors = [m for c, m in messages if c == "logStatusError"]
+        assert len(errors) == 1 and f"parameter {name}" in errors[0], messages
+
+
+def test_every_parameter_default_is_inside_its_declared_range(fmus):
+    for path in fmus.values():
+        for var in read_model_description(str(path)).modelVariables:
+            if var.min is not None and var.causality == "parameter":
+                starts = [float(s) for s in str(var.start).split()]
+                assert all(float(var.min) <= s <= float(var.max) for s in starts), var.name

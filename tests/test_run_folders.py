@@ -144,3 +144,13 @@ def test_parameters_the_fmu_cannot_take_stop_the_run_before_it_starts(tmp_path, 
     assert proc.wait(timeout=300) == 2
     assert message in proc.stderr.read().replace("\n", " ")
     assert not (tmp_path / "run").exists()
+
+
+def test_a_parameter_out_of_its_range_stops_the_run_before_it_starts(tmp_path):
+    text = SCENARIO.read_text().replace('limiter = "table1"', 'limiter = "table1"\nparameters = { capture_margin = 1.5 }')
+    scenario = tmp_path / "bad.toml"
+    scenario.write_text(text)
+    proc = _grapple("run", str(scenario), "--plant", "kinematic", "--out", str(tmp_path / "run"))
+    assert proc.wait(timeout=300) == 2
+    assert "capture_margin: must be within [0.01, 1]" in proc.stderr.read()
+    assert not (tmp_path / "run").exists()
