@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import gc
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,7 +28,7 @@ from bus_adapters.can_protocol import CommandSigner
 from bus_adapters.can_transport import BusConfig, open_bus
 from grapple.cosim import parameter_problem
 from grapple.fmu import FmuCallError, PlannerFmu
-from grapple.records import PHASES, check_expectations, dump_json
+from grapple.records import PHASES, check_expectations, dump_json, partial_folder, publish_folder, run_folder_lock
 from grapple.scenario import Scenario, ScenarioError
 from grapple.signals import StopOnSignal
 
@@ -108,6 +109,7 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
     period = hil["control_period_s"]
     # whatever opens is closed in reverse order, also when the start fails (no rig, no bus)
     with contextlib.ExitStack() as stack:
+        stack.enter_context(run_folder_lock(out_dir))
         fmu = PlannerFmu(fmu_file, instance_name=f"hil_{scenario.name}")
         stack.callback(fmu.close)
         problem = parameter_problem(fmu, scenario.fmu_parameters())
@@ -132,9 +134,10 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
         if not link.wait_for_states(-np.inf, time.monotonic() + hil["startup_timeout_s"]):
             raise ConnectionError(f"no joint states from the rig within {hil['startup_timeout_s']:g} s "
                                   f"(CAN {can.describe()}): is the rig emulator running?")
-        out_dir.mkdir(parents=True, exist_ok=True)
-        series = stack.enter_context(open(out_dir / "timeseries.csv", "w", newline=""))
+        folder = partial_folder(out_dir)  # published as out_dir once every record is written
+        series = stack.enter_context(open(folder / "timeseries.csv", "w", newline=""))
         writer = csv.writer(series)
+        rows = SeriesWriter(series, writer)
         writer.writerow(["t", "phase", "fault", "stop_request", "vision_seq", "vision_valid"]
                         + [f"q{i + 1}" for i in range(n)] + [f"qd{i + 1}" for i in range(n)]
                         + [f"qd_cmd{i + 1}" for i in range(n)] + ["offset_fmu_m", "close_gripper", "compute_ms"])
@@ -219,13 +222,15 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
                 qd_prev = qd.copy()
                 if phase == 3:
                     max_offset_entry = max(max_offset_entry, float(y["offset"][0]))
-                writer.writerow([round(k * period, 6), phase, int(y["fault"][0]), int(stop_reason is not None), vision_seq,
-                                 int(v["vision_valid"][0]), *v["q"], *qd, *y["qd_cmd"], float(y["offset"][0]),
-                                 int(y["close_gripper"][0]), round((sent - start) * 1e3, 4)])
+                rows.write([round(k * period, 6), phase, int(y["fault"][0]), int(stop_reason is not None), vision_seq,
+                            int(v["vision_valid"][0]), *v["q"], *qd, *y["qd_cmd"], float(y["offset"][0]),
+                            int(y["close_gripper"][0]), round((sent - start) * 1e3, 4)], flush=k % 10 == 0)
+                if rows.error is not None and stop_reason is None:  # a full disk: brake first, say so after
+                    stop_reason = f"records cannot be written ({rows.error.strerror})"
+                    log(f"HIL bridge: {stop_reason}: braking to a safe stop")
                 if progress is not None and k % 100 == 0:
                     progress(k * period, phase, stop_reason)
                 if k % 10 == 0:
-                    series.flush()
                     status_pub.put(zt.encode_status("controller", 2 if phase == SAFE_STOP else 0, PHASES[phase],
                                                     {"t": round(k * period, 3), "phase": phase, "fault": int(y["fault"][0]),
                                                      "finished": False}))
@@ -245,7 +250,8 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
             sim_time = k * period
         finally:
             gc.enable()
-            series.close()
+            with contextlib.suppress(OSError):  # a full disk: the error is rows.error, raised below
+                series.close()
         wall = time.monotonic() - wall0
         timing.transport = list(inbox.transport_delays)
         link.enable(False)  # the last frame, before the emulator is told: it is counted like every other
@@ -270,10 +276,36 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
             "emulator": {k: truth.get(k) for k in ("ticks", "overruns", "poses_published", "poses_dropped", "poses_stale")},
         }
         summary["expectations"] = check_expectations(scenario.expect, summary)
-        (out_dir / "summary.json").write_text(dump_json(summary))
-        _write_figure(summary, out_dir, inbox.truth_history)
-        _write_report(summary, out_dir)
+        try:
+            if rows.error is not None:
+                raise rows.error
+            (folder / "summary.json").write_text(dump_json(summary))
+            _write_figure(summary, folder, inbox.truth_history)
+            _write_report(summary, folder)
+            publish_folder(folder, out_dir)
+        except OSError:
+            shutil.rmtree(folder, ignore_errors=True)  # the joints are at rest; nothing half-written stays
+            raise
         return summary
+
+
+class SeriesWriter:
+    """The time series, row by row; a write that fails (a full disk) is kept as `error`, and later
+    rows are dropped, so that the loop goes on braking instead of dying."""
+
+    def __init__(self, handle, writer):
+        self.handle, self.writer = handle, writer
+        self.error: OSError | None = None
+
+    def write(self, row: list, flush: bool) -> None:
+        if self.error is not None:
+            return
+        try:
+            self.writer.writerow(row)
+            if flush:
+                self.handle.flush()
+        except OSError as exc:
+            self.error = exc
 
 
 def braking_outputs(last: dict, h: float, qdd_max: np.ndarray) -> dict:

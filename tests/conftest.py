@@ -33,6 +33,21 @@ def steps(specs, robots):
     return {name: build_step_function(robots[name], specs[name].defaults) for name in ROBOTS}
 
 
+@pytest.fixture
+def tiny_disk(tmp_path):
+    """A 256 KiB tmpfs: room for a summary, not for a whole run folder (skipped where none can be
+    mounted; test_full_disk_mocked covers ENOSPC there)."""
+    import subprocess
+
+    mount = tmp_path / "tiny"
+    mount.mkdir()
+    made = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(mount)], capture_output=True)
+    if made.returncode != 0:
+        pytest.skip(f"no tmpfs can be made here ({made.stderr.decode().strip()})")
+    yield mount
+    subprocess.run(["umount", str(mount)], check=False)
+
+
 @pytest.fixture(scope="session")
 def fmus(tmp_path_factory, specs, steps):
     dist = tmp_path_factory.mktemp("dist")

@@ -55,7 +55,7 @@ def rehearse(tmp_path: Path, faults: str = "", signal_after: tuple[str, signal.S
     """Run emulator and bridge as two processes; both must end by themselves.
 
     `signal_after` = (process, signal, seconds): send that process the signal once it has run that long
-    (the emulator from its first truth line, the bridge from its first time-series row). `pin`: each
+    (the emulator from its truth file, the bridge from the time series of its unpublished run folder). `pin`: each
     process on its own CPU (--cpu), when there are two."""
     scenario = _scenario(tmp_path, faults, source)
     emu_dir, bridge_dir = tmp_path / "emulator", tmp_path / "bridge"
@@ -70,10 +70,11 @@ def rehearse(tmp_path: Path, faults: str = "", signal_after: tuple[str, signal.S
     try:
         if signal_after is not None:
             which, sig, seconds = signal_after
-            proc, started = (emulator, emu_dir / "emulator_truth.jsonl") if which == "emulator" else \
-                (bridge, bridge_dir / "timeseries.csv")
+            # the emulator's truth file, or the time series in the bridge's run folder being written
+            proc, started = (emulator, f"{emu_dir.name}/emulator_truth.jsonl") if which == "emulator" else \
+                (bridge, f".{bridge_dir.name}.partial-*/timeseries.csv")
             deadline = time.monotonic() + 60
-            while not started.exists() and time.monotonic() < deadline:
+            while not list(tmp_path.glob(started)) and time.monotonic() < deadline:
                 time.sleep(0.1)
             time.sleep(seconds)
             os.kill(proc.pid, sig)
@@ -249,3 +250,29 @@ def test_the_bridge_brakes_on_its_own_within_the_limits_after_an_fmu_failure():
         assert y["phase"][0] == STOPPED and y["close_gripper"][0] == 1.0
         previous, steps = y["qd_cmd"], steps + 1
     assert steps == int(np.ceil(0.5 / (1.0 * PERIOD)))
+
+
+def test_a_full_disk_on_the_bridge_brakes_first_and_leaves_nothing(tmp_path, tiny_disk):
+    """The bridge's records go to a disk that fills within seconds: the joints are braked to
+    rest through the FMU's safe stop, the bridge says why and exits 4, and no half run folder stays."""
+    scenario = _scenario(tmp_path)
+    (tiny_disk / "filler").write_bytes(b"\0" * 220 * 1024)  # about 2 s of the time series left
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    cli = [sys.executable, "-m", "grapple.cli"]
+    emulator = subprocess.Popen(cli + ["rig-emulator", str(scenario), "--out", str(tmp_path / "emulator")], cwd=ROOT,
+                                env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    bridge = subprocess.Popen(cli + ["hil", str(scenario), "--out", str(tiny_disk / "bridge")], cwd=ROOT, env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        said, _ = bridge.communicate(timeout=PROCESS_LIMIT_S)
+        emulator.communicate(timeout=30)
+    finally:
+        for proc in (bridge, emulator):
+            if proc.poll() is None:
+                os.kill(proc.pid, signal.SIGKILL)
+                proc.wait()
+    assert bridge.returncode == 4, said
+    assert "records cannot be written (No space left on device): braking to a safe stop" in said
+    assert sorted(p.name for p in tiny_disk.iterdir() if not p.name.endswith(".lock")) == ["filler"]
+    truth = [json.loads(line) for line in (tmp_path / "emulator" / "emulator_truth.jsonl").read_text().splitlines()]
+    assert not truth[-1]["captured"] and truth[-1]["contact_steps"] == 0

@@ -64,19 +64,6 @@ def test_two_runs_on_one_out_folder_are_refused(tmp_path):
         first.wait()
 
 
-@pytest.fixture
-def tiny_disk(tmp_path):
-    """A 256 KiB tmpfs: room for a summary, not for a whole run folder."""
-    mount = tmp_path / "tiny"
-    mount.mkdir()
-    made = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(mount)], capture_output=True)
-    if made.returncode != 0:
-        pytest.skip(f"no tmpfs can be made here ({made.stderr.decode().strip()}); "
-                    "test_full_disk_mocked covers ENOSPC")
-    yield mount
-    subprocess.run(["umount", str(mount)], check=False)
-
-
 def test_a_full_disk_gives_its_exit_code_and_leaves_nothing(tiny_disk):
     proc = _grapple("run", str(SCENARIO), "--plant", "kinematic", "--out", str(tiny_disk / "run"))
     assert proc.wait(timeout=300) == 4, proc.stderr.read()
