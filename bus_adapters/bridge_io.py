@@ -80,6 +80,13 @@ class JointLink:
         self._gripper_sent: bool | None = None
         self._gripper_sent_at = -np.inf
         self.t0 = time.monotonic()
+        # command frames the drives rejected or missed, as (arrival, how many) of each new report: a single
+        # one is counted, only a sustained rate stops the run (see health)
+        self.error_events: deque[tuple[float, int]] = deque()
+        self._reported_errors: list[int | None] = [None] * n_joints
+        # only the frames the bridge reads reach it (kernel filters on SocketCAN): floods of other IDs do not
+        bus.set_filters([{"can_id": JOINT_STATE_BASE, "can_mask": 0x7F8}, {"can_id": GRIPPER_STATE_ID, "can_mask": 0x7FF},
+                         {"can_id": HEARTBEAT_BASE, "can_mask": 0x7F8}])
 
     def _fault(self, now: float) -> TransmitFaults | None:
         t = now - self.t0
@@ -162,6 +169,10 @@ class JointLink:
         fid, now = msg.arbitration_id, time.monotonic()
         if JOINT_STATE_BASE < fid <= JOINT_STATE_BASE + self.n:
             j = fid - JOINT_STATE_BASE - 1
+            reported, previous = int(signals["CommandErrors"]), self._reported_errors[j]
+            if previous is not None and reported != previous:
+                self.error_events.append((now, (reported - previous) & 0xFF))  # the drive counts modulo 256
+            self._reported_errors[j] = reported
             self.joints[j] = JointReading(
                 signals["Position"], signals["Velocity"], now, bool(signals["Enabled"]),
                 bool(signals["WatchdogTripped"]), bool(signals["EStopped"]), int(signals["CounterEcho"]),
@@ -203,17 +214,21 @@ class JointLink:
     def velocities(self) -> np.ndarray:
         return np.array([j.velocity for j in self.joints])
 
-    def health(self, now: float, timeout_s: float, max_echo_lag: int) -> str | None:
-        """Why the bridge must stop, or None: a drive silent for timeout_s, a drive that rejected or
-        missed command frames, a drive whose accepted commands lag ours, an e-stop, or a failed bus."""
+    def health(self, now: float, timeout_s: float, max_echo_lag: int, max_errors_per_s: int = 3) -> str | None:
+        """Why the bridge must stop, or None: a drive silent for timeout_s, drives that rejected or
+        missed more than max_errors_per_s command frames within the last second, a drive whose accepted
+        commands lag ours, an e-stop, or a failed bus."""
         if self.transport_error is not None:
             return f"CAN transport failed ({self.transport_error})"
         for j, r in enumerate(self.joints, start=1):
             if now - r.received_at > timeout_s:
                 return f"joint {j} drive silent for {now - r.received_at:.3f} s"
+        while self.error_events and now - self.error_events[0][0] > 1.0:
+            self.error_events.popleft()
+        recent = sum(n for _, n in self.error_events)
+        if recent > max_errors_per_s:
+            return f"drives rejected or missed {recent} command frames in the last second"
         for j, r in enumerate(self.joints, start=1):
-            if r.command_errors:
-                return f"drives rejected or missed {r.command_errors} command frames"
             if r.estopped:
                 return f"joint {j} e-stopped"
             lag = (r.sent_counter - r.counter_echo) & 0xF  # against what we had sent when this state arrived

@@ -148,6 +148,7 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
         max_offset_entry = 0.0
         phases: list[int] = []
         fmu_error = None  # once the FMU fails, the bridge brakes the joints itself
+        health_limits = (hil["drive_timeout_s"], hil["max_echo_lag"], hil["max_command_errors_per_s"])
         wall0 = time.monotonic()
         operator = stack.enter_context(StopOnSignal(
             lambda reason: log(f"HIL bridge: {reason}: braking to a safe stop (send it again to abort)")))
@@ -175,7 +176,7 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
                 last_start = start
                 inbox.wait_for_tick(last_start - 0.5 * period)
                 vision, vision_seq, imu, global_pose, global_seq, truth = inbox.snapshot()
-                reason = link.health(start, hil["drive_timeout_s"], hil["max_echo_lag"]) or operator.reason
+                reason = link.health(start, *health_limits) or operator.reason
                 if reason and stop_reason is None:
                     stop_reason = reason
                     log(f"HIL bridge: safe stop requested at t = {k * period:.2f} s: {reason}")
@@ -237,7 +238,7 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
                 k += 1
                 if link.transport_error or start - max(j.received_at for j in link.joints) > EMULATOR_LOST_S:
                     emulator_lost = True
-                    stop_reason = stop_reason or link.health(start, hil["drive_timeout_s"], hil["max_echo_lag"]) or "emulator lost"
+                    stop_reason = stop_reason or link.health(start, *health_limits) or "emulator lost"
                 done = (phase == HOLD and truth.get("captured")) or (phase == SAFE_STOP and not np.any(y["qd_cmd"]))
                 if done and t_done is None:
                     t_done = k * period

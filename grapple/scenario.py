@@ -126,6 +126,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "control_period_s": _positive("Period of the HIL loop (bridge and emulator tick)", 0.01),
         "drive_timeout_s": _positive("Drive watchdog, and the bridge's limit on a silent drive", 0.25),
         "max_echo_lag": Key(int, 3, minimum=1, maximum=7, doc="Command frames a drive may lag behind before the bridge stops"),
+        "max_command_errors_per_s": Key(int, 3, minimum=0, maximum=1000,
+                                        doc="Command frames the drives may reject or miss within a second before the bridge stops"),
         "stale_pose_s": _positive("Oldest camera sample (by its stamp) the bridge accepts as new", 0.3),
         "startup_timeout_s": _positive("How long each side waits for the other to appear", 20.0),
         "settle_s": _positive("How long after a capture (or a settled safe stop) the rehearsal ends", 2.0),

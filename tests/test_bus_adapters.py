@@ -222,3 +222,27 @@ def test_only_holders_of_the_rig_key_reach_the_bridge_over_zenoh(tmp_path):
         inbox.close()
         for session in (impostor, stranger, bridge, rig):
             session.close()
+
+
+def test_a_single_rejected_frame_is_counted_and_only_a_sustained_rate_stops():
+    from bus_adapters.bridge_io import JointLink
+    from bus_adapters.can_protocol import joint_state
+
+    drives = can.Bus(interface="virtual", channel="rejects", receive_own_messages=False)
+    bridge = can.Bus(interface="virtual", channel="rejects", receive_own_messages=False)
+    link = JointLink(bridge, 1)
+    try:
+        def report(errors: int) -> str | None:
+            sent = time.monotonic()
+            drives.send(joint_state(1, 0.0, 0.0, True, False, False, 0, errors))
+            assert link.wait_for_states(sent, sent + 2.0)
+            return link.health(time.monotonic(), 5.0, 7, max_errors_per_s=3)
+
+        assert report(250) is None  # what the drive counted before this bridge: the baseline
+        assert report(251) is None  # one malformed frame: counted, the run goes on
+        drives.send(can.Message(arbitration_id=0x321, data=b"flood", is_extended_id=False))  # a foreign ID: filtered
+        assert "rejected or missed 4 command frames in the last second" in (report(254) or "")
+        assert link.counters.frames_rejected == 0  # the foreign frame never reached the bridge's decoder
+    finally:
+        link.close()
+        drives.shutdown()
