@@ -261,6 +261,7 @@ class InboxCounters:
     global_poses: int = 0
     stale_rejected: int = 0  # samples whose stamp was older than the limit on arrival
     future_rejected: int = 0  # samples stamped later than now plus the clock skew allowed
+    rate_dropped: int = 0  # samples that came faster than their key's rate limit (a flood), dropped unread
     undecodable: int = 0
 
     def as_dict(self) -> dict:
@@ -279,6 +280,7 @@ class PoseInbox:
     keys: zt.Keys
     max_age_s: float = 0.3
     max_skew_s: float = 0.05  # the clocks of the rig's computers may differ by this much
+    rate_limits: dict[str, float] = field(default_factory=dict)  # key -> most samples per second taken
     expect_twist: bool = False  # the camera measures the marker's twist: a pose waits briefly for it
     counters: InboxCounters = field(default_factory=InboxCounters)
 
@@ -286,6 +288,7 @@ class PoseInbox:
         self._lock = threading.Lock()
         self._changed = threading.Condition(self._lock)
         self._parts: dict[float, dict] = {}  # camera frames being assembled, by stamp
+        self._last_taken: dict[str, float] = {}  # per key, when its last sample was let in
         self.imu_arrived = -float("inf")
         self.transport_delays: list[float] = []  # publisher stamp to arrival of each marker pose (s)
         self.vision: VisionSample | None = None
@@ -302,9 +305,18 @@ class PoseInbox:
         self._subs = [self.session.declare_subscriber(f"{k.prefix}/rig/**", self._dispatch)]
 
     def _dispatch(self, sample) -> None:
-        handler = self._handlers.get(str(sample.key_expr))
-        if handler is not None:
-            handler(sample)
+        key = str(sample.key_expr)
+        handler = self._handlers.get(key)
+        if handler is None:
+            return
+        limit = self.rate_limits.get(key)
+        if limit:  # a flood on a key costs a comparison per sample, not a decode
+            now = time.monotonic()
+            if now - self._last_taken.get(key, -np.inf) < 1.0 / limit:
+                self.counters.rate_dropped += 1
+                return
+            self._last_taken[key] = now
+        handler(sample)
 
     def _fresh(self, stamp: float) -> bool:
         age = time.time() - stamp

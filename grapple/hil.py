@@ -119,7 +119,7 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
         session = zt.open_session(zenoh_config)
         stack.callback(session.close)
         keys = zt.Keys(hil["zenoh_prefix"])
-        inbox = PoseInbox(session, keys, max_age_s=hil["stale_pose_s"],
+        inbox = PoseInbox(session, keys, max_age_s=hil["stale_pose_s"], rate_limits=_rate_limits(scenario, keys),
                           expect_twist=scenario.plant_config.hand_eye.measures_twist)
         stack.callback(inbox.close)
         status_pub = session.declare_publisher(keys.status, express=True)
@@ -316,6 +316,14 @@ def braking_outputs(last: dict, h: float, qdd_max: np.ndarray) -> dict:
     step = np.clip(qd, -qdd_max * h, qdd_max * h)
     return {"qd_cmd": qd - step, "qdd_cmd": -step / h, "phase": np.array([SAFE_STOP]), "fault": np.array(last["fault"]),
             "offset": np.array([0.0]), "close_gripper": np.array(last["close_gripper"]), "safe_stop": np.array([1.0])}
+
+
+def _rate_limits(scenario: Scenario, keys: zt.Keys) -> dict[str, float]:
+    """Twice the rate each rig key is published at: anything faster is a flood and is dropped."""
+    camera, glob = scenario.plant_config.hand_eye.rate_hz, scenario.plant_config.global_camera.rate_hz
+    tick = 1.0 / scenario.hil["control_period_s"]
+    return {keys.marker_pose: 2 * camera, keys.marker_twist: 2 * camera, keys.empty_frame: 2 * camera,
+            keys.imu: 2 * tick, keys.global_pose: 2 * glob, keys.truth: 100.0}
 
 
 def _final_truth(inbox: PoseInbox, timeout_s: float) -> dict:

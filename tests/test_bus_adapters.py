@@ -246,3 +246,31 @@ def test_a_single_rejected_frame_is_counted_and_only_a_sustained_rate_stops():
     finally:
         link.close()
         drives.shutdown()
+
+
+def test_a_zenoh_flood_is_dropped_and_counted_not_queued():
+    from bus_adapters.bridge_io import PoseInbox
+
+    a_port, b_port = _free_port(), _free_port()
+    rig = zt.open_session(zt.loopback_config(a_port))
+    bridge = zt.open_session(zt.loopback_config(b_port, (a_port,)))
+    keys = zt.Keys("grapple_flood")
+    inbox = PoseInbox(bridge, keys, rate_limits={keys.imu: 200.0})
+    pub = rig.declare_publisher(keys.imu, express=True)
+    try:
+        time.sleep(0.3)
+        start = time.monotonic()
+        for _ in range(5000):  # as fast as the publisher goes, for well under a second
+            pub.put(zt.encode_imu(time.time(), [0, 0, 0, 1], [0, 0, 0]))
+        elapsed = time.monotonic() - start
+        deadline = time.monotonic() + 3
+        while inbox.counters.imu + inbox.counters.rate_dropped < 5000 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        taken, dropped = inbox.counters.imu, inbox.counters.rate_dropped
+        assert taken + dropped == 5000 and dropped > 0
+        assert taken <= 200.0 * (elapsed + 3.1) + 1  # never more than the limit lets in
+    finally:
+        inbox.close()
+        pub.undeclare()
+        bridge.close()
+        rig.close()
