@@ -263,12 +263,17 @@ def test_a_zenoh_flood_is_dropped_and_counted_not_queued():
         for _ in range(5000):  # as fast as the publisher goes, for well under a second
             pub.put(zt.encode_imu(time.time(), [0, 0, 0, 1], [0, 0, 0]))
         elapsed = time.monotonic() - start
-        deadline = time.monotonic() + 3
-        while inbox.counters.imu + inbox.counters.rate_dropped < 5000 and time.monotonic() < deadline:
-            time.sleep(0.05)
+        seen, deadline = -1, time.monotonic() + 3
+        while time.monotonic() < deadline:  # until nothing more arrives (Zenoh itself may drop some of a burst)
+            total = inbox.counters.imu + inbox.counters.rate_dropped
+            if total == seen:
+                break
+            seen = total
+            time.sleep(0.3)
         taken, dropped = inbox.counters.imu, inbox.counters.rate_dropped
-        assert taken + dropped == 5000 and dropped > 0
-        assert taken <= 200.0 * (elapsed + 3.1) + 1  # never more than the limit lets in
+        assert 0 < taken + dropped <= 5000 and dropped > 4 * taken  # most of the flood never reached a decoder
+        assert taken <= 200.0 * (time.monotonic() - start) + 1  # never more than the limit lets in
+        assert elapsed < 5
     finally:
         inbox.close()
         pub.undeclare()
