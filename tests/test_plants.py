@@ -158,3 +158,19 @@ def test_clearance_matches_the_full_closest_points_query(robot):
         assert seen_near >= 5  # the sweep did come close
     finally:
         plant.close()
+
+
+def test_the_reach_check_tells_a_reachable_capture_pose_from_an_unreachable_one():
+    """Independent of the planner: inverse kinematics with the base held (plants/reach.py)."""
+    import dataclasses
+    import math
+
+    from plants.config import PlantConfig
+    from plants.reach import capture_reachable
+
+    nominal = PlantConfig(robot="rig", target_position=(1.47, 0.15, 0.2), target_rpy=(0.0, 0.0, math.pi),
+                          base_position=(0.0, 0.0, 0.0), initial_q=(0.5324, -2.1694, 2.0734))
+    assert capture_reachable(nominal)
+    assert not capture_reachable(dataclasses.replace(nominal, target_position=(2.2, 0.15, 0.2)))  # 1.7 m out
+    turned = dataclasses.replace(nominal, target_rpy=(0.0, 0.0, math.radians(150.0)))
+    assert not capture_reachable(turned)  # facing 30 degrees away: the wrist cannot turn to it
