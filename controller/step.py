@@ -174,10 +174,12 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
     use_global = ca.logic_and(searching, ca.logic_not(vision_new))
     # the target-state filter over the hand-eye samples (inertial axes: base attitude times kinematics)
     R_IE = quat_to_matrix(quat_normalize(u["base_quat"])) @ R_BE
+    # the interface's inertial twist as the hand-eye sample measures it, EE coordinates
     v_interface_meas = v_ee + ca.cross(w_ee, p_ET_eye) + A @ u["marker_vel_cam"]
+    w_interface_meas = w_ee + A @ u["marker_omega_cam"]
     estimate, filter_state = target_filter(
         x, t, vision_new, R_IE @ p_ET_eye, R_IE @ R_ET_eye, u["twist_valid"] > 0.5, R_IE @ v_interface_meas,
-        R_IE @ (w_ee + A @ u["marker_omega_cam"]), R_IE @ v_ee, x["t_vision_valid"], p)
+        R_IE @ w_interface_meas, R_IE @ v_ee, x["t_vision_valid"], p)
     filtered = ca.logic_and(p["target_filter"] > 0.5, filter_state["filter_ready"])
     R_ET = ca.if_else(use_global, R_ET_global, ca.if_else(filtered, R_IE.T @ estimate.rotation, R_ET_eye))
     p_ET = ca.if_else(use_global, p_ET_global, ca.if_else(filtered, R_IE.T @ estimate.rel_pos, p_ET_eye))
@@ -197,8 +199,9 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
     use_twist = ca.logic_and(ca.logic_and(mode == Mode.VELOCITY_FEEDBACK, u["twist_valid"] > 0.5),
                              ca.logic_not(use_global))
     # the target's inertial velocity and angular velocity in EE coordinates: the filter's, or the sample's
-    w_estimate = ca.if_else(filtered, R_IE.T @ estimate.omega, w_ee + A @ u["marker_omega_cam"])
-    v_estimate = ca.if_else(filtered, R_IE.T @ estimate.velocity, v_ee + ca.cross(w_ee, p_ET) + A @ u["marker_vel_cam"])
+    # (unfiltered, they are read only with use_twist, where p_ET is the hand-eye sample's)
+    w_estimate = ca.if_else(filtered, R_IE.T @ estimate.omega, w_interface_meas)
+    v_estimate = ca.if_else(filtered, R_IE.T @ estimate.velocity, v_interface_meas)
     w_target = ca.if_else(use_twist, w_estimate, 0)
 
     def point_velocity(point):  # inertial velocity of a point fixed to the target, EE coordinates
@@ -239,6 +242,8 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
                                          ca.if_else(seek_timeout, AbortReason.SEEK_TIMEOUT, AbortReason.NONE)))
     aborting = abort_reason != AbortReason.NONE
     aborts = x["aborts"] + aborting
+    aborts_kept = ca.fmin(aborts, p["max_attempts"])
+    last_abort_reason = ca.if_else(aborting, abort_reason, x["abort_reason"])
     exhausted = ca.logic_or(aborts >= p["max_attempts"], baseline)  # the unplanned baseline has one attempt
 
     planned_next = ca.if_else(
@@ -278,9 +283,9 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
                                                          ca.logic_and(next_phase == Phase.APPROACH, phase != Phase.TRACK)))
     t_seek = ca.if_else(ca.logic_or(seek_start, aborting), t, x["t_seek"])
     # progress bookkeeping restarts with each entry
-    starting_entry = ca.logic_and(phase_changed, next_phase == Phase.ENTER)
-    best_along = ca.if_else(ca.logic_or(starting_entry, ca.logic_and(progressed, vision_new)), line.along, x["best_along"])
-    t_progress = ca.if_else(ca.logic_or(starting_entry, ca.logic_and(progressed, vision_new)), t, x["t_progress"])
+    progress_mark = ca.logic_or(ca.logic_and(phase_changed, next_phase == Phase.ENTER), ca.logic_and(progressed, vision_new))
+    best_along = ca.if_else(progress_mark, line.along, x["best_along"])
+    t_progress = ca.if_else(progress_mark, t, x["t_progress"])
 
     # --- macro layer: the target twist at this sample
     int_ang = ca.if_else(phase_changed, ca.SX.zeros(3), x["int_ang"])
@@ -381,7 +386,7 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
         "global_seq_last": u["global_seq"], "t_global": t_global, "t_phase": t_phase,
         "t_plan": t_plan, "xi_start": xi_start, "zeta": zeta, "qd_prev": qd_cmd,
         "int_ang": int_ang, "int_lin": int_lin,
-        "aborts": ca.fmin(aborts, p["max_attempts"]), "abort_reason": ca.if_else(aborting, abort_reason, x["abort_reason"]),
+        "aborts": aborts_kept, "abort_reason": last_abort_reason,
         "inside_count": ca.if_else(next_phase == Phase.ENTER, inside_count, 0), "best_along": best_along,
         "t_progress": t_progress, "t_seek": t_seek, "singular_vector": singular_vector, **filter_state,
     })
@@ -392,8 +397,8 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
         "close_gripper": ca.logic_or(next_phase == Phase.CAPTURE, next_phase == Phase.HOLD),
         "safe_stop": next_phase == Phase.SAFE_STOP, "fault": fault,
         # the attempt under way; the last one when they are used up
-        "attempt": ca.fmin(aborts, p["max_attempts"]) + ca.if_else(fault == Fault.ATTEMPTS_EXHAUSTED, 0, 1),
-        "abort_reason": ca.if_else(aborting, abort_reason, x["abort_reason"]),
+        "attempt": aborts_kept + ca.if_else(fault == Fault.ATTEMPTS_EXHAUSTED, 0, 1),
+        "abort_reason": last_abort_reason,
         "capture_error_predicted": error_predicted,
         "interface_pos_est": p_ET, "interface_vel_est": estimated_point_velocity(p_ET),
     })

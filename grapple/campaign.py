@@ -204,14 +204,13 @@ class DaskExecutor:
 # ---------------------------------------------------------------- rows and totals
 def table_row(sweep: Sweep, run: RunSpec, result: dict) -> dict:
     """One row: index, seed, axis values, the summary's outcome keys, the error if any."""
+    def cell(value):  # a table cell: lists and tables as JSON text
+        return json.dumps(value) if isinstance(value, list | dict) else value
+
     row: dict = {"index": run.index, "replicate": run.replicate, "seed": run.seed}
-    for axis in sweep.axes:
-        value = run.point[axis.key]
-        row[axis.key] = json.dumps(value) if isinstance(value, list | dict) else value
+    row.update({axis.key: cell(run.point[axis.key]) for axis in sweep.axes})
     s = result.get("summary")
-    for key in ROW_SUMMARY_KEYS:
-        value = s.get(key) if s else None
-        row[key] = json.dumps(value) if isinstance(value, list | dict) else value
+    row.update({key: cell(s.get(key) if s else None) for key in ROW_SUMMARY_KEYS})
     expectations = s.get("expectations", {}) if s else {}
     row["expectations_failed"] = sum(e["ok"] is False for e in expectations.values())
     row["error"] = result.get("error")

@@ -145,7 +145,7 @@ def _resolve_base(name: str, relative_to: Path) -> Path:
 
 def load_campaign(args: argparse.Namespace):
     """The sweep of `grapple campaign`: a sweep file, or a scenario name or file run over --seeds."""
-    from grapple.sweep import is_sweep_file, load_sweep, parse_sweep
+    from grapple.sweep import Axis, is_sweep_file, load_sweep, parse_sweep
 
     path = resolve_scenario(args.scenario)
     if is_sweep_file(path):
@@ -157,18 +157,9 @@ def load_campaign(args: argparse.Namespace):
         sweep = parse_sweep({"sweep": {"name": f"{path.stem}_seeds", "base": str(path.resolve()),
                                        "seed": args.first_seed, "seeds_per_point": args.seeds}}, None, _resolve_base)
     if args.plant:  # the plant as a one-value axis: every run on it
-        sweep = parse_sweep(_with_plant_axis(sweep, args.plant), sweep.path, _resolve_base)
+        sweep.axes = [a for a in sweep.axes if a.key != "scenario.plant"] + [Axis("scenario.plant", (args.plant,))]
+        sweep.scenario(sweep.runs()[0])  # the plant must model the base scenario's robot (else ScenarioError)
     return sweep
-
-
-def _with_plant_axis(sweep, plant: str) -> dict:
-    axes = [{"key": a.key, "values": list(a.values)} if a.values is not None else
-            {k: v for k, v in (("key", a.key), ("range", [a.low, a.high]), ("count", a.count), ("scale", a.scale))
-             if v is not None} for a in sweep.axes if a.key != "scenario.plant"]
-    return {"sweep": {"name": sweep.name, "description": sweep.description, "base": str(sweep.base_path.resolve()),
-                      "seed": sweep.campaign_seed, "seeds_per_point": sweep.seeds_per_point, "design": sweep.design,
-                      "samples": sweep.samples, "retries": sweep.retries},
-            "axes": axes + [{"key": "scenario.plant", "values": [plant]}]}
 
 
 def cmd_campaign(args: argparse.Namespace) -> int:

@@ -9,6 +9,7 @@ import json
 import statistics
 from pathlib import Path
 
+from grapple.records import FAULTS
 from grapple.sweep import Sweep
 
 
@@ -25,8 +26,6 @@ def _cell_stats(rows: list[dict]) -> dict:
             "time": statistics.median(times) if times else None, "offset": max(offsets) if offsets else None}
 
 
-FAULT_NAMES = {1: "NON_FINITE_INPUT", 2: "VISION_STALE", 3: "GLOBAL_CAMERA_STALE", 4: "MARKER_LOST",
-               5: "STOP_REQUESTED", 6: "ATTEMPTS_EXHAUSTED", 7: "IMPLAUSIBLE_INPUT"}
 
 
 def envelope_markdown(results: list[tuple[Sweep, list[dict]]], command: str) -> str:
@@ -50,7 +49,7 @@ def envelope_markdown(results: list[tuple[Sweep, list[dict]]], command: str) -> 
                 grand.update({"runs": st["n"], "captured": st["captured"], "contacts": st["contacts"],
                               "hold_without": st["hold_without"], "failed": st["failed"]})
                 aborts = ", ".join(f"{k} {v}" for k, v in sorted(st["aborts"].items())) or "-"
-                stops = ", ".join(f"{FAULT_NAMES.get(int(k), k)} {v}" for k, v in sorted(st["stops"].items())) or "-"
+                stops = ", ".join(f"{FAULTS[int(k)]} {v}" for k, v in sorted(st["stops"].items())) or "-"
                 if st["failed"]:
                     stops += f", {st['failed']} failed"
                 time = "-" if st["time"] is None else f"{st['time']:.1f}"

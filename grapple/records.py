@@ -27,6 +27,8 @@ from plants.sensors import Readings
 
 PHASES = ("SEARCH", "APPROACH", "TRACK", "ENTER", "CAPTURE", "HOLD", "SAFE_STOP", "RETREAT")
 ABORT_REASONS = ("NONE", "NO_PROGRESS", "OFFSET", "SINGULAR", "OUT_OF_REACH", "GRASP_TIMEOUT", "SEEK_TIMEOUT")
+FAULTS = ("NONE", "NON_FINITE_INPUT", "VISION_STALE", "GLOBAL_CAMERA_STALE", "MARKER_LOST", "STOP_REQUESTED",
+          "ATTEMPTS_EXHAUSTED", "IMPLAUSIBLE_INPUT")
 ENTER = 3
 TRACK_REACHED_M = 0.02  # the EE origin this close to the true tracking point counts as reached
 MOMENTUM_PERIOD_S = 1.0  # momentum is a diagnostic, and costs a full pass over the links: sampled at 1 Hz
@@ -81,7 +83,7 @@ class Recorder:
         # scalars and whole arrays, no unpacking: the plant's arrays are new every step, the FMU's are reused
         self.steps.append((t, out["phase"][0], out["fault"][0], out["safe_stop"][0], readings.vision_valid,
                            truth.captured, out["offset"][0], out["close_gripper"][0], out["attempt"][0],
-                           out["abort_reason"][0], self._capture_gap(truth), out["capture_error"][0], truth.q, truth.qd,
+                           out["abort_reason"][0], self.plant.capture_gap(truth), out["capture_error"][0], truth.q, truth.qd,
                            out["qd_cmd"].copy()))
         if readings.vision_seq != self._seen_seq:
             self._seen_seq = readings.vision_seq
@@ -90,11 +92,6 @@ class Recorder:
         if self.k % self.every == 0:
             self._row(t, truth, readings, out, int(out["phase"][0]))
         self.k += 1
-
-    def _capture_gap(self, truth: Truth) -> float:
-        """True distance of the handle from the capture point (what the plant's capture zone measures)."""
-        gap = truth.interface.position - truth.capture_point(self.plant.robot.capture_offset)
-        return math.sqrt(gap @ gap)
 
     def _row(self, t: float, truth: Truth, readings: Readings, out: dict, phase: int) -> None:
         plant = self.plant
@@ -106,7 +103,7 @@ class Recorder:
         # the planner's estimate of the interface position (the target-state filter's), and the raw
         # sample's, against the truth: what the filter buys
         iface = truth.interface.position
-        estimate = truth.ee.position + truth.ee.rotation @ out["interface_pos_est"] if "interface_pos_est" in out else iface + math.nan
+        estimate = truth.ee.position + truth.ee.rotation @ out["interface_pos_est"]
         cam = truth.camera
         sample = cam.position + cam.rotation @ readings.marker_pos_cam if readings.vision_valid else iface + math.nan
         self.rows.append((t, phase, int(out["fault"][0]), int(readings.vision_valid), int(readings.marker_in_view),
@@ -178,7 +175,7 @@ class Recorder:
             "safe_stop": bool(safe_stop.any()), "fault": int(faults[0]) if faults.size else 0,
             "commands": a[:, 12 + 2 * n:12 + 3 * n], "close_gripper": close,
             "attempts": int(attempt.max()), "aborts": [ABORT_REASONS[int(abort[k])] for k in aborted]
-            + ([ABORT_REASONS[int(abort[-1])]] if fault[-1] == 6 else []),
+            + ([ABORT_REASONS[int(abort[-1])]] if FAULTS[int(fault[-1])] == "ATTEMPTS_EXHAUSTED" else []),
             "gap_at_close": [round(float(gap[k]), 6) for k in closing],
         }
 

@@ -146,7 +146,11 @@ class Plant(ABC):
         missing = any(f.kind == "grasp_miss" and f.active(self.time) for f in self.config.faults)
         return truth.gripper_closed < 0.99 and not missing
 
+    def capture_gap(self, truth: Truth) -> float:
+        """Distance of the handle from the capture point (m)."""
+        gap = truth.interface.position - truth.capture_point(self.robot.capture_offset)
+        return float(np.linalg.norm(gap))
+
     def in_capture_zone(self, truth: Truth) -> bool:
         """The handle is inside the capture zone (a sphere around the capture point)."""
-        gap = truth.interface.position - truth.capture_point(self.robot.capture_offset)
-        return float(np.linalg.norm(gap)) < self.robot.capture_radius
+        return self.capture_gap(truth) < self.robot.capture_radius

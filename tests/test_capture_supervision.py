@@ -236,10 +236,11 @@ def test_each_abort_reason_retreats_and_ends_in_its_safe_stop(fmus, reason, ever
 
 
 def test_abort_reason_codes_match_the_records():
-    from grapple.records import ABORT_REASONS, PHASES
+    from grapple.records import ABORT_REASONS, FAULTS, PHASES
 
     assert ABORT_REASONS == tuple(r.name for r in AbortReason)
     assert PHASES == tuple(p.name for p in Phase)
+    assert FAULTS == tuple(f.name for f in Fault)
 
 
 # ---------------------------------------------------------------- bad input and limiter bounds
