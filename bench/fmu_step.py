@@ -33,8 +33,7 @@ HARNESS = r"""
 #define _POSIX_C_SOURCE 199309L
 #include <stdio.h>
 #include <time.h>
-#include "grapple_model.h"
-#include "grapple_step.h"
+#include "grapple_model.h" /* names grapple_step after the FMU's model identifier, includes its header */
 int main(void) {
     static double values[GRAPPLE_N_VALUES], x[GRAPPLE_N_STATE], xn[GRAPPLE_N_STATE];
     casadi_real t = 0.0, h = 0.01; casadi_int iw[64]; casadi_real w[100000];
@@ -62,8 +61,9 @@ def native_step_ns(fmu: Path, work: Path) -> float:
     src = work / "sources"
     (work / "harness.c").write_text(HARNESS)
     exe = work / "harness"
+    step_source = next(src.glob("*_step.c"))  # <model identifier>_step.c
     subprocess.run(["gcc", *build.CFLAGS, f"-I{build.FMI_HEADERS}", f"-I{src}", "-o", str(exe), str(work / "harness.c"),
-                    str(src / "grapple_step.c"), "-lm"], check=True)
+                    str(step_source), "-lm"], check=True)
     return min(float(subprocess.run([str(exe)], capture_output=True, text=True, check=True).stdout) for _ in range(3))
 
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from grapple.fmu import PlannerFmu
-from grapple.fmu_plant import PlantFmuError, make_any_plant
+from grapple.fmu_plant import FmuPlant, PlantFmuError, make_any_plant
 from grapple.records import Recorder, RunRecord
 from grapple.scenario import Scenario, ScenarioError
 from plants.base import Plant
@@ -28,7 +28,12 @@ COMMAND_OUTPUTS = ("qd_cmd", "qdd_cmd", "phase", "offset", "capture_error", "in_
                    "safe_stop", "fault", "ee_twist_cmd", "attempt", "abort_reason", "capture_error_predicted",
                    "interface_pos_est", "reach_left")
 HOLD, SAFE_STOP = 5, 6
-FINISHED_PHASES = (HOLD, SAFE_STOP)
+
+
+def finished(phase, captured, stopped):
+    """The finish rule (scalars or arrays alike): HOLD with the target captured, or SAFE_STOP with the
+    arm at rest (every joint command zero); the run ends stop_after_hold_s later."""
+    return ((phase == HOLD) | (phase == SAFE_STOP)) & (captured | ((phase == SAFE_STOP) & stopped))
 
 
 def parameter_problem(fmu: PlannerFmu, params: dict) -> str | None:
@@ -94,6 +99,10 @@ class CoSimulation:
         sc, plant, fmu = self.scenario, self.plant, self.fmu
         h = sc.timing["communication_step_s"]
         pace = sc.timing["realtime"] if realtime is None else realtime
+        if isinstance(plant, FmuPlant) and not pace and on_step is None:
+            from grapple.cosim_pair import run_pair  # both sides are FMUs: the compiled loop
+
+            return run_pair(self, progress)
         steps = int(round(sc.duration_s / h))
         recorder = Recorder(sc, plant, self.parameters, h)
         values_in, values_out = self.inputs.values, self.outputs.values
@@ -133,8 +142,7 @@ class CoSimulation:
                 if progress is not None and t >= next_report:
                     progress(Progress(t, sc.duration_s, phase))
                     next_report += 1.0
-                finished = phase in FINISHED_PHASES and (plant.captured or (phase == SAFE_STOP and not values_out["qd_cmd"].any()))
-                if finished and t_done is None:
+                if t_done is None and finished(phase, plant.captured, not values_out["qd_cmd"].any()):
                     t_done = t
                 if t_done is not None and t - t_done >= settle:
                     break

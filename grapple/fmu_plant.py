@@ -20,7 +20,8 @@ from fmpy import read_model_description
 
 from grapple.fmu import PlannerFmu, variables_of
 from plants import make_plant
-from plants.base import CLEARANCE_CAP_M, BodyState, Plant, Truth
+from plants.base import BodyState, Plant, Truth
+from plants.clearance import Clearance
 from plants.config import SENSOR_FAULT_KINDS, PlantConfig
 from plants.kinematic import floating_model, rigid_inertia, total_momentum
 from plants.scene import Scene
@@ -85,7 +86,7 @@ class FmuPlant(Plant):
         if problems:
             raise PlantFmuError(f"{self.path.name} is not a plant FMU (docs/plant_fmu.md): " + "; ".join(problems))
         self.fmu = PlannerFmu(self.path, instance_name=f"plant_{robot.name}")
-        known, name = self.fmu.variables, self._fmu_name
+        known, name = self.fmu.variables, self.fmu_name
         params = {name(k): v for k, v in plant_parameters(config, robot.fov_deg).items() if name(k) in known}
         self.fmu.initialize(0.0, params)
         self.inputs = self.fmu.block([name(c) for c in INPUTS])
@@ -98,13 +99,23 @@ class FmuPlant(Plant):
         self._readings = Readings(q=np.zeros(len(robot.arm_joints)), qd=np.zeros(len(robot.arm_joints)))
         if self.scene is None:
             self.scene = Scene(robot.urdf, "fixed", robot.target_urdf, "fixed", config.physics_step_s)
+            self.clearances = Clearance(self.scene, robot)
+        self.clearances.reset()
         self.model = floating_model(robot)
         self.data = self.model.createData()
         self._target_body_inertia = rigid_inertia(str(robot.target_urdf))
         self.captured = False
 
-    def _fmu_name(self, contract: str) -> str:
+    def fmu_name(self, contract: str) -> str:
         return self.names.get(contract, contract)
+
+    def show(self, outputs: dict[str, np.ndarray], qd_cmd: np.ndarray) -> None:
+        """Make truth(), readings() and momentum() describe these outputs (by the FMU's names) and the
+        command that led to them: a logged state, for records made after the run."""
+        for fmu_name, values in outputs.items():
+            self.outputs.values[fmu_name][:] = values
+        self._qd_cmd = np.asarray(qd_cmd, float).copy()
+        self._truth = None
 
     def command(self, qd_cmd: np.ndarray, close_gripper: bool) -> None:
         self._qd_cmd = np.asarray(qd_cmd, dtype=float).copy()
@@ -118,7 +129,7 @@ class FmuPlant(Plant):
         self.time += dt
         self._truth = None
         self.captured = bool(self.out["captured"][0])
-        if not self.captured and self.clearance() <= 0.0:
+        if not self.captured and self.clearances.touching(self._clearance_state()):
             self.contact_count += 1
 
     def readings(self) -> Readings:
@@ -169,12 +180,13 @@ class FmuPlant(Plant):
         return total_momentum(self.model, self.data, q, v, height, truth.target, self.robot.target_mass,
                               self._target_body_inertia)
 
+    def _clearance_state(self) -> np.ndarray:
+        truth = self.truth()
+        fingers = np.full(len(self.robot.finger_joints), self.out["finger_position"][0])
+        return self.clearances.state(truth, np.concatenate([truth.q, fingers]))
+
     def clearance(self) -> float:
-        truth, robot = self.truth(), self.robot
-        finger = float(self.out["finger_position"][0])
-        joints = dict(zip(robot.arm_joints + robot.finger_joints,
-                          [*truth.q, *[finger] * len(robot.finger_joints)], strict=True))
-        return self.scene.clearance_at(truth, joints, CLEARANCE_CAP_M)
+        return self.clearances.value(self._clearance_state())
 
     def close(self) -> None:
         if self.fmu is not None:

@@ -66,7 +66,7 @@ def _stamp(store: Typestore, t: float):
 
 
 def write_mcap(path: Path, record) -> Path:
-    """Write run.mcap from a RunRecord: its per-step tuples, camera samples and time series."""
+    """Write run.mcap from a RunRecord: its step table, camera samples and time series."""
     from grapple.records import PHASES
     from grapple.scenario import MODES
 
@@ -101,8 +101,10 @@ def write_mcap(path: Path, record) -> Path:
             writer.add_message(ids[key], log_time=ns, data=store.serialize_cdr(message, typename), publish_time=ns,
                                sequence=sequence)
 
+        n = len(joint_names)
         for k, row in enumerate(steps):
-            t, phase, fault, _, _, captured, offset, close, attempt, abort, _, error, q, qd, qd_cmd = row
+            t, phase, fault, _, _, captured, offset, close, attempt, abort, _, error = row[:12].tolist()
+            q, qd, qd_cmd = row[12:12 + n], row[12 + n:12 + 2 * n], row[12 + 2 * n:12 + 3 * n]
             header = Header(stamp=_stamp(store, t), frame_id="")
             put("joints", t, JointState(header=header, name=joint_names, position=np.asarray(q, float),
                                         velocity=np.asarray(qd, float), effort=empty), "sensor_msgs/msg/JointState", k)

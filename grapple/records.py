@@ -36,6 +36,21 @@ WALL_CLOCK_KEYS = ("wall_time_s", "realtime_factor")  # the only summary keys th
 _FRAMES = ("ee", "interface", "target", "base")  # frames whose poses every row keeps (Plant.poses order)
 
 
+STEP_COLUMNS = ("t", "phase", "fault", "safe_stop", "vision_valid", "captured", "offset_fmu", "close_gripper", "attempt",
+                "abort_reason", "capture_gap", "capture_error_fmu")  # then q, qd and qd_cmd of every joint
+
+
+def row_columns(n_joints: int) -> list[str]:
+    """The columns of the recorded time series (one row at the record rate), before the derived ones."""
+    names = ["t", "phase", "fault", "vision_valid", "marker_in_view", "offset_fmu_m", "capture_error_fmu_m",
+             "reach_left_fmu_m", "in_corridor", "close_gripper", "safe_stop", "captured", "clearance_m", "contact_steps"]
+    for frame in _FRAMES:
+        names += [f"{frame}_{a}" for a in ("x", "y", "z", "qx", "qy", "qz", "qw")]
+    names += [f"q{i + 1}" for i in range(n_joints)] + [f"qd{i + 1}" for i in range(n_joints)]
+    names += [f"qd_cmd{i + 1}" for i in range(n_joints)] + ["interface_estimate_error_m", "interface_sample_error_m"]
+    return names + ["P_x", "P_y", "P_z", "L_x", "L_y", "L_z"]
+
+
 def _headings(vectors: np.ndarray) -> np.ndarray:
     """Angles of k x 3 vectors in the world X-Y plane (deg), unwrapped over time."""
     return np.degrees(np.unwrap(np.arctan2(vectors[:, 1], vectors[:, 0])))
@@ -47,7 +62,7 @@ class RunRecord:
     series: dict[str, np.ndarray]
     geometry: dict = field(default_factory=dict)  # capture_radius, corridor_L, ... for the figures
     commands: np.ndarray | None = None  # per communication step: qd_cmd..., close_gripper (for replays)
-    steps: list = field(default_factory=list)  # the Recorder's per-step tuples (for run.mcap)
+    steps: np.ndarray | None = None  # one row per communication step: STEP_COLUMNS, q, qd, qd_cmd (for run.mcap)
     samples: list = field(default_factory=list)  # (t, marker_pos_cam, marker_quat_cam) of each valid camera sample
     joint_names: list = field(default_factory=list)
     scenario_raw: dict = field(default_factory=dict)
@@ -71,6 +86,8 @@ class Recorder:
         # abort_reason, true capture gap, FMU capture error, q, qd, qd_cmd
         self.steps: list[tuple] = []
         self.samples: list[tuple] = []  # camera samples as the FMU received them
+        self._steps: np.ndarray | None = None  # the whole run at once (load), instead of steps and rows
+        self._rows: np.ndarray | None = None
         self._seen_seq = None
         self.k = 0
         self.marker_initially_visible = plant.sensors.marker_visible(plant.truth())
@@ -93,6 +110,17 @@ class Recorder:
             self._row(t, truth, readings, out, int(out["phase"][0]))
         self.k += 1
 
+    def load(self, steps: np.ndarray, rows: np.ndarray, samples: list[tuple]) -> None:
+        """The whole run at once, for a loop that does not call step(): the step table (step_table's
+        layout), the rows at the record rate (row_columns) and the camera samples received."""
+        self._steps, self._rows, self.samples = steps, rows, samples
+
+    def step_table(self) -> np.ndarray:
+        """One row per communication step: STEP_COLUMNS, then q, qd and qd_cmd."""
+        if self._steps is None:
+            self._steps = np.array([(*row[:12], *row[12], *row[13], *row[14]) for row in self.steps], dtype=float)
+        return self._steps
+
     def _row(self, t: float, truth: Truth, readings: Readings, out: dict, phase: int) -> None:
         plant = self.plant
         momentum = (math.nan,) * 6
@@ -114,14 +142,8 @@ class Recorder:
                           float(np.linalg.norm(estimate - iface)), float(np.linalg.norm(sample - iface)), *momentum))
 
     def _series(self) -> dict[str, np.ndarray]:
-        names = ["t", "phase", "fault", "vision_valid", "marker_in_view", "offset_fmu_m", "capture_error_fmu_m",
-                 "reach_left_fmu_m", "in_corridor", "close_gripper", "safe_stop", "captured", "clearance_m", "contact_steps"]
-        for frame in _FRAMES:
-            names += [f"{frame}_{a}" for a in ("x", "y", "z", "qx", "qy", "qz", "qw")]
-        names += [f"q{i + 1}" for i in range(self.n)] + [f"qd{i + 1}" for i in range(self.n)]
-        names += [f"qd_cmd{i + 1}" for i in range(self.n)] + ["interface_estimate_error_m", "interface_sample_error_m"]
-        names += ["P_x", "P_y", "P_z", "L_x", "L_y", "L_z"]
-        a = np.array(self.rows, dtype=float)
+        names = row_columns(self.n)
+        a = self._rows if self._rows is not None else np.array(self.rows, dtype=float)
         series = {name: a[:, i] for i, name in enumerate(names)}
         pos = {f: a[:, [names.index(f"{f}_{c}") for c in "xyz"]] for f in _FRAMES}
         rot = {f: quat_rotations(a[:, [names.index(f"{f}_{c}") for c in ("qx", "qy", "qz", "qw")]]) for f in _FRAMES}
@@ -152,7 +174,7 @@ class Recorder:
     def _step_statistics(self) -> dict:
         """Maxima, first times and phase sequence over every communication step."""
         n = self.n
-        a = np.array([(*row[:12], *row[12], *row[13], *row[14]) for row in self.steps], dtype=float)
+        a = self.step_table()
         t, phase, fault, safe_stop, vision, captured, offset, close, attempt, abort, gap = (a[:, i] for i in range(11))
         q, qd = a[:, 12:12 + n], a[:, 12 + n:12 + 2 * n]
         phase = phase.astype(int)
@@ -221,7 +243,7 @@ class Recorder:
         }
         summary["expectations"] = check_expectations(sc.expect, summary)
         commands = np.column_stack([st["commands"], st["close_gripper"]])
-        return RunRecord(summary, s, self.geometry, commands, self.steps, self.samples, list(plant.robot.arm_joints),
+        return RunRecord(summary, s, self.geometry, commands, self.step_table(), self.samples, list(plant.robot.arm_joints),
                          sc.raw)
 
 
@@ -340,7 +362,7 @@ def _write_files(record: RunRecord, folder: Path, figures: bool) -> list[str]:
             writer.writerow(names)
             writer.writerows(zip(*(record.series[n] for n in names), strict=True))
         written.append(csv_path)
-    if record.steps:
+    if record.steps is not None and len(record.steps):
         from grapple.mcap_record import write_mcap
 
         written.append(write_mcap(folder / "run.mcap", record))

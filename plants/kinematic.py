@@ -8,7 +8,8 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
-from plants.base import CLEARANCE_CAP_M, BodyState, Plant, Truth
+from plants.base import BodyState, Plant, Truth
+from plants.clearance import Clearance
 from plants.description import FINGER_SPEED, RobotDescription
 from plants.geometry import cross, matrix_to_quat, quat_to_matrix, rpy_to_quat
 from plants.scene import Scene
@@ -94,6 +95,8 @@ class KinematicPlant(Plant):
         self._close = False
         if self.scene is None:
             self.scene = Scene(robot.urdf, "fixed", robot.target_urdf, "fixed", cfg.physics_step_s)
+            self.clearances = Clearance(self.scene, robot)
+        self.clearances.reset()
         self._truth = None
 
     def command(self, qd_cmd: np.ndarray, close_gripper: bool) -> None:
@@ -140,7 +143,7 @@ class KinematicPlant(Plant):
         self.time += dt
         self._truth = None
         self._latch_capture()
-        if not self.captured and self.clearance() <= 0.0:
+        if not self.captured and self.clearances.touching(self._clearance_state()):
             self.contact_count += 1
 
     def _frame_state(self, name: str) -> BodyState:
@@ -180,11 +183,12 @@ class KinematicPlant(Plant):
         return total_momentum(self.model, self.data, self.q, self.v, self._plane_height, truth.target,
                               self.robot.target_mass, self._target_body_inertia)
 
+    def _clearance_state(self) -> np.ndarray:
+        return self.clearances.state(self.truth(), self.q[self._arm_q + self._finger_q])
+
     def clearance(self) -> float:
-        """The same collision shapes, posed in pybullet."""
-        robot = self.robot
-        joints = dict(zip(robot.arm_joints + robot.finger_joints, self.q[self._arm_q + self._finger_q], strict=True))
-        return self.scene.clearance_at(self.truth(), joints, CLEARANCE_CAP_M)
+        """The same collision shapes, posed in pybullet (only when they can have come near)."""
+        return self.clearances.value(self._clearance_state())
 
     def close(self) -> None:
         if self.scene is not None:

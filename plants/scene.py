@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pybullet as pb
 
-from plants.base import BodyState, Truth
+from plants.base import BodyState
 from plants.geometry import quat_rotations
 
 PLANAR_JOINTS = ("planar_x", "planar_y", "planar_yaw")
@@ -62,6 +62,7 @@ class Body:
     inertias: np.ndarray  # local principal inertias, same order
     root: int  # link index of the URDF root link
     colliding_links: tuple[int, ...]  # links with a collision shape
+    base_inertial: tuple  # the base's inertial frame in its URDF frame (position, xyzw): pybullet places bases by it
 
     @property
     def moving_links(self) -> list[int]:
@@ -106,7 +107,8 @@ class Scene:
         for j in joints.values():
             pb.setJointMotorControl2(uid, j, pb.VELOCITY_CONTROL, force=0, physicsClientId=c)
         colliding = tuple(link for link in sorted(links.values()) if pb.getCollisionShapeData(uid, link, physicsClientId=c))
-        return Body(uid, mode, links, joints, np.array(masses), np.array(inertias), links[root], colliding)
+        base_inertial = pb.getDynamicsInfo(uid, -1, physicsClientId=c)[3:5]
+        return Body(uid, mode, links, joints, np.array(masses), np.array(inertias), links[root], colliding, base_inertial)
 
     # --- state -------------------------------------------------------------------------------
     def set_pose(self, body: Body, position, quat, joint_positions: dict[str, float],
@@ -119,13 +121,22 @@ class Scene:
             for name, value, rate in zip(PLANAR_JOINTS, (position[0], position[1], yaw),
                                          (linear_velocity[0], linear_velocity[1], angular_velocity[2]), strict=True):
                 pb.resetJointState(body.uid, body.joints[name], value, rate, physicsClientId=c)
-        else:  # pybullet places a base by its inertial frame
-            local = pb.getDynamicsInfo(body.uid, -1, physicsClientId=c)[3:5]
-            position, quat = pb.multiplyTransforms(position, quat, *local, physicsClientId=c)
+        else:
+            position, quat = pb.multiplyTransforms(position, quat, *body.base_inertial, physicsClientId=c)
             pb.resetBasePositionAndOrientation(body.uid, position, quat, physicsClientId=c)
             pb.resetBaseVelocity(body.uid, linear_velocity, angular_velocity, physicsClientId=c)
-        for name, value in joint_positions.items():
-            pb.resetJointState(body.uid, body.joints[name], value, 0.0, physicsClientId=c)
+        if joint_positions:
+            pb.resetJointStatesMultiDof(body.uid, [body.joints[name] for name in joint_positions],
+                                        [[float(v)] for v in joint_positions.values()],
+                                        [[0.0]] * len(joint_positions), physicsClientId=c)
+
+    def place(self, body: Body, position, quat, joint_indices: list[int], joint_values) -> None:
+        """Pose a body that is not planar for geometric queries only: velocities are left as they are."""
+        c = self.client
+        position, quat = pb.multiplyTransforms(position, quat, *body.base_inertial, physicsClientId=c)
+        pb.resetBasePositionAndOrientation(body.uid, position, quat, physicsClientId=c)
+        if joint_indices:
+            pb.resetJointStatesMultiDof(body.uid, joint_indices, [[v] for v in joint_values], physicsClientId=c)
 
     def frame(self, body: Body, link_name: str) -> BodyState:
         """The URDF frame of a link: its pose and the velocity of its origin."""
@@ -134,8 +145,7 @@ class Scene:
         if link == -1:
             com, orn = pb.getBasePositionAndOrientation(body.uid, physicsClientId=c)
             v, w = pb.getBaseVelocity(body.uid, physicsClientId=c)
-            local = pb.getDynamicsInfo(body.uid, -1, physicsClientId=c)[3:5]
-            pos, orn = pb.multiplyTransforms(com, orn, *pb.invertTransform(*local), physicsClientId=c)
+            pos, orn = pb.multiplyTransforms(com, orn, *pb.invertTransform(*body.base_inertial), physicsClientId=c)
         else:
             st = pb.getLinkState(body.uid, link, computeLinkVelocity=1, computeForwardKinematics=1, physicsClientId=c)
             com, pos, orn, v, w = st[0], st[4], st[5], st[6], st[7]
@@ -154,8 +164,7 @@ class Scene:
         for link in links:
             if link == -1:
                 com, orn = pb.getBasePositionAndOrientation(body.uid, physicsClientId=c)
-                local = pb.getDynamicsInfo(body.uid, -1, physicsClientId=c)[3:5]
-                pos, orn = pb.multiplyTransforms(com, orn, *pb.invertTransform(*local), physicsClientId=c)
+                pos, orn = pb.multiplyTransforms(com, orn, *pb.invertTransform(*body.base_inertial), physicsClientId=c)
                 out += [*pos, *orn]
             else:
                 st = next(states)
@@ -186,11 +195,12 @@ class Scene:
         pts = pb.getContactPoints(self.robot.uid, self.target.uid, physicsClientId=self.client)
         return any(p[8] <= 0.0 for p in pts)
 
-    def clearance_at(self, truth: Truth, joint_positions: dict[str, float], max_distance: float) -> float:
-        """The clearance with the robot and the target posed as `truth` has them (kinematic plants)."""
-        self.set_pose(self.robot, truth.base.position, truth.base.quat, joint_positions)
-        self.set_pose(self.target, truth.target.position, truth.target.quat, {})
-        return self.clearance(max_distance)
+    def link_clearance(self, robot_link: int, target_link: int, max_distance: float) -> float:
+        """Distance between one robot link's shapes and one target link's (0 if they overlap), at most
+        max_distance: a twentieth of what a whole-body query costs."""
+        pts = pb.getClosestPoints(self.robot.uid, self.target.uid, max_distance, linkIndexA=robot_link,
+                                  linkIndexB=target_link, physicsClientId=self.client)
+        return max(0.0, min((p[8] for p in pts), default=max_distance))
 
     def clearance(self, max_distance: float) -> float:
         """Smallest distance between robot and target (0 if they overlap), at most max_distance.

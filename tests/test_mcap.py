@@ -30,14 +30,14 @@ def test_a_cosimulation_run_writes_an_mcap_that_ros2_readers_decode(fmus, tmp_pa
         reader = make_reader(f)
         assert {m.name for m in reader.iter_metadata()} == {"scenario", "summary"}
         assert {a.name for a in reader.iter_attachments()} == {"scenario.json", "summary.json"}
-    steps = record.steps
+    steps, n = record.steps, len(record.joint_names)
     assert len(topics["/joint_states"]) == len(topics["/joint_commands"]) == len(topics["/planner/status"]) == len(steps)
     assert topics["/joint_states"][0][0] == "sensor_msgs/msg/JointState"
     for k in (0, len(steps) // 2, len(steps) - 1):  # the decoded values are the recorded ones
         _, log_time, joints = topics["/joint_states"][k]
         assert log_time == round(steps[k][0] * 1e9)
-        assert list(joints.name) == record.joint_names and np.allclose(joints.position, steps[k][12])
-        assert np.allclose(topics["/joint_commands"][k][2].velocity, steps[k][14])
+        assert list(joints.name) == record.joint_names and np.allclose(joints.position, steps[k][12:12 + n])
+        assert np.allclose(topics["/joint_commands"][k][2].velocity, steps[k][12 + 2 * n:])
         status = topics["/planner/status"][k][2]
         assert status.phase == steps[k][1] and status.attempt == steps[k][8]
     phases = [s[2].phase_name for s in topics["/planner/status"]]

@@ -1,0 +1,220 @@
+"""Robot-target clearance for plants that pose the collision shapes (kinematic plants), asking
+pybullet only about the link pairs that can have come near.
+
+Clearance is the smallest distance over pairs (robot link, target link) of rigid shapes. Between two
+configurations a pair's distance changes by no more than the farthest its points have moved, and
+that is bounded from the configurations alone. For robot link l and target link m:
+
+    |dp_base| + R_base,l * angle(base) + sum_i R_i,l |dq_i| + sum_f |df| + |dp_target| + R_target,m * angle(target)
+
+where R_base,l bounds the distance of l's points from the base frame, R_i,l their distance from
+joint i (zero unless l is beyond joint i; the bound follows the chain's link lengths, sliding joints
+at full travel, so it holds in every configuration), the fingers f slide, and R_target,m bounds m's
+points from the target frame. After an exact query of a pair at distance d, later configurations
+within the bound of d cannot make that pair touch, and those within d - CLEARANCE_CAP_M of it keep
+it at or beyond the cap: no query is needed. The skipped queries change no answer.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+
+import numpy as np
+import pybullet as pb
+
+from plants.base import CLEARANCE_CAP_M, Truth
+from plants.description import RobotDescription
+from plants.scene import Scene
+
+LOOK_M = 3 * CLEARANCE_CAP_M  # exact queries look this far, so that far pairs skip many steps
+_ROUNDING_M = 1e-9  # kept off every bound: the sums are floating point
+_TOUCH, _VALUE = 1, 2  # what a row of a series asks: whether the shapes touch, or the clearance itself
+
+
+def quaternion_angles(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Rotation angles (rad) between rows of xyzw quaternions, accurate near zero."""
+    sign = np.where(np.sum(a * b, axis=1) < 0, -1.0, 1.0)
+    chord = np.linalg.norm(b * sign[:, None] - a, axis=1)
+    return 4 * np.arcsin(np.minimum(1.0, chord / 2))
+
+
+def _next_marked(mask: np.ndarray) -> np.ndarray:
+    """For each row (and one past the end), the first marked row at or after it; len(mask) if none."""
+    n = len(mask)
+    index = np.where(mask, np.arange(n), n)
+    return np.append(np.minimum.accumulate(index[::-1])[::-1], n)
+
+
+class Clearance:
+    """Clearance of one robot and target in a scene, from configuration vectors (see `state`)."""
+
+    def __init__(self, scene: Scene, robot: RobotDescription):
+        self.scene, self.robot = scene, robot
+        self.joints = tuple(robot.arm_joints) + tuple(robot.finger_joints)
+        self.pairs = [(a, b) for a in scene.robot.colliding_links for b in scene.target.colliding_links]
+        self._joint_indices = [scene.robot.joints[name] for name in self.joints]
+        self._target_placed: list[float] | None = None  # the target pose the scene holds (only this class moves it)
+        self._weights: tuple[np.ndarray, np.ndarray] | None = None  # found at the first query
+        self.queries = 0  # link-pair queries made
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every pair's last distance (a new run)."""
+        n = len(self.pairs)
+        self._distance = np.full(n, -np.inf)  # each pair's last exact distance (up to LOOK_M) ...
+        self._state = np.zeros((n, 14 + len(self.joints)))  # ... and the configuration it was found in
+
+    def state(self, truth: Truth, joint_positions: np.ndarray) -> np.ndarray:
+        """base position, base xyzw, joint positions (arm, then fingers), target position, target xyzw."""
+        return np.concatenate([truth.base.position, truth.base.quat, joint_positions, truth.target.position,
+                               truth.target.quat])
+
+    def value(self, state: np.ndarray) -> float:
+        """The clearance (m), 0 when touching, capped at CLEARANCE_CAP_M."""
+        due = self._lower_bounds(state) < CLEARANCE_CAP_M
+        return min(CLEARANCE_CAP_M, *self._query(state, np.flatnonzero(due))) if due.any() else CLEARANCE_CAP_M
+
+    def touching(self, state: np.ndarray) -> bool:
+        """Whether the clearance is 0; queries only the pairs the bound cannot clear."""
+        due = np.flatnonzero(self._lower_bounds(state) <= 0.0)
+        return bool(due.size) and min(self._query(state, due)) <= 0.0
+
+    def series(self, states: np.ndarray, values_at: np.ndarray, touch_at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """For a run's configurations (rows of states): whether the shapes touch, at the rows where
+        touch_at (a mask) asks, and the clearance at the rows values_at (indices) names.
+
+        A pair's bound from one row to a later one is taken as the sum of its bounds between
+        consecutive rows (never smaller than the direct bound), so the next row at which a pair needs
+        a query is found by bisection."""
+        n, n_pairs = len(states), len(self.pairs)
+        if self._weights is None:
+            self._weights = self._reach_weights(states[0])
+        travel = np.zeros((n_pairs, n))
+        if n > 1:
+            travel[:, 1:] = np.cumsum(self._pair_motion(states[:-1], states[1:]), axis=0).T
+        travel = travel.tolist()  # the loop below touches a few values per row: lists beat arrays there
+        asks = np.zeros(n, dtype=np.int8)
+        asks[touch_at] = _TOUCH
+        asks[values_at] = _VALUE
+        next_touch, next_value = _next_marked(asks >= _TOUCH).tolist(), _next_marked(asks == _VALUE).tolist()
+        value_rows = (asks == _VALUE).tolist()
+        distance = [-math.inf] * n_pairs  # each pair's last exact distance, and the row it was found at
+        found_at = [0] * n_pairs
+        due_at = [min(next_touch[0], next_value[0])] * n_pairs  # the next row each pair must be asked at
+        touching = np.zeros(n, dtype=bool)
+        values = np.full(n, CLEARANCE_CAP_M)
+        pairs, robot, target, client = self.pairs, self.scene.robot.uid, self.scene.target.uid, self.scene.client
+        while (k := min(due_at)) < n:
+            due = sorted((distance[p] - _ROUNDING_M - (travel[p][k] - travel[p][found_at[p]]), p)
+                         for p in range(n_pairs) if due_at[p] == k)  # the likeliest nearest pair first
+            best, posed = math.inf, False
+            for low, p in due:
+                # a pair that cannot be nearer than one already measured, or shapes already found
+                # touching, need no query
+                if best > 0.0 and low < best and (value_rows[k] or low <= 0.0):
+                    if not posed:
+                        self._pose(states[k])
+                        posed = True
+                    points = pb.getClosestPoints(robot, target, LOOK_M, linkIndexA=pairs[p][0], linkIndexB=pairs[p][1],
+                                                 physicsClientId=client)
+                    distance[p], found_at[p] = max(0.0, min((pt[8] for pt in points), default=LOOK_M)), k
+                    best = min(best, distance[p])
+                    self.queries += 1
+                # the pair's next row: where its travel since its last query reaches its distance
+                # (a touch) or its distance less the cap (the value)
+                t = travel[p]
+                base, margin = t[found_at[p]], distance[p] - _ROUNDING_M
+                at_touch = bisect.bisect_left(t, base + margin, k + 1)
+                at_value = bisect.bisect_right(t, base + margin - CLEARANCE_CAP_M, k + 1)
+                due_at[p] = min(next_touch[at_touch], next_value[at_value])
+            touching[k], values[k] = best <= 0.0, min(best, CLEARANCE_CAP_M)
+        return touching, values[values_at]
+
+    def _lower_bounds(self, state: np.ndarray) -> np.ndarray:
+        """Each pair's smallest possible distance in this configuration, from its last query."""
+        if self._weights is None:
+            self._weights = self._reach_weights(state)
+        links, target = self._link_motion(self._state, np.broadcast_to(state, self._state.shape))
+        rows = np.arange(len(self.pairs))  # row p: from pair p's own last configuration
+        return self._distance - _ROUNDING_M - links[rows, self._pair_robot] - target[rows, self._pair_target]
+
+    def _pair_motion(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Bound on how far any point of each link pair moves between configurations a and b (rows):
+        one column per pair."""
+        links, target = self._link_motion(a, b)
+        return links[:, self._pair_robot] + target[:, self._pair_target]
+
+    def _link_motion(self, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds on how far the points of each robot link, and of each target link, move between
+        configurations a and b (rows; one column per link)."""
+        (robot_w, target_w), nj = self._weights, len(self.joints)
+        links = (np.linalg.norm(b[:, 0:3] - a[:, 0:3], axis=1)[:, None]
+                 + quaternion_angles(a[:, 3:7], b[:, 3:7])[:, None] * robot_w[0]
+                 + np.abs(b[:, 7:7 + nj] - a[:, 7:7 + nj]) @ robot_w[1:])
+        target = (np.linalg.norm(b[:, 7 + nj:10 + nj] - a[:, 7 + nj:10 + nj], axis=1)[:, None]
+                  + quaternion_angles(a[:, 10 + nj:14 + nj], b[:, 10 + nj:14 + nj])[:, None] * target_w)
+        return links, target
+
+    def _query(self, state: np.ndarray, pairs: np.ndarray) -> list[float]:
+        """Exact distances (up to LOOK_M) of these pairs in this configuration, remembered."""
+        self._pose(state)
+        link_clearance, all_pairs = self.scene.link_clearance, self.pairs
+        distances = [link_clearance(*all_pairs[p], LOOK_M) for p in pairs.tolist()]
+        self._distance[pairs] = distances
+        self._state[pairs] = state
+        self.queries += len(pairs)
+        return distances
+
+    def _pose(self, state: np.ndarray) -> None:
+        nj, scene = len(self.joints), self.scene
+        values = state.tolist()
+        scene.place(scene.robot, values[0:3], values[3:7], self._joint_indices, values[7:7 + nj])
+        if values[7 + nj:] != self._target_placed:  # a target that has not moved stays where it is
+            scene.place(scene.target, values[7 + nj:10 + nj], values[10 + nj:14 + nj], [], [])
+            self._target_placed = values[7 + nj:]
+
+    def _reach_weights(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per robot link (columns): [R_base, R per joint (1 for sliding fingers beyond which it is)];
+        per target link: R_target. From the scene posed at any state: the shapes are rigid."""
+        self._pose(state)
+        nj = len(self.joints)
+        scene, c = self.scene, self.scene.client
+        robot, target = scene.robot, scene.target
+        origin = {link: np.array(scene.poses(robot, (name,))[:3]) for name, link in robot.links.items()}
+        if robot.root == -1:
+            origin[-1] = np.asarray(state[0:3], float)
+        parent, edge = {}, {}
+        for link in origin:
+            if link >= 0:
+                info = pb.getJointInfo(robot.uid, link, physicsClientId=c)
+                parent[link] = info[16]
+                slide = info[9] - info[8] if info[2] == pb.JOINT_PRISMATIC else 0.0  # its origin moves with it
+                edge[link] = float(np.linalg.norm(origin[link] - origin[info[16]])) + abs(slide)
+
+        def reach(top: int, link: int) -> float:
+            """Largest distance from link `top`'s origin to a point of `link`, 0 unless `link` is below it."""
+            path, m = 0.0, link
+            while m != top and m in parent:
+                path, m = path + edge[m], parent[m]
+            return path + _farthest_corner(robot.uid, link, origin[link], c) if m == top else 0.0
+
+        colliding = robot.colliding_links
+        robot_w = np.zeros((1 + nj, len(colliding)))
+        for col, link in enumerate(colliding):
+            robot_w[0, col] = reach(robot.root, link)
+            for row, name in enumerate(self.joints, start=1):
+                below = reach(robot.joints[name], link)
+                robot_w[row, col] = (1.0 if below else 0.0) if name in self.robot.finger_joints else below
+        target_position = np.asarray(state[7 + nj:10 + nj], float)
+        target_w = np.array([_farthest_corner(target.uid, link, target_position, c) for link in target.colliding_links])
+        self._pair_robot = np.array([colliding.index(a) for a, _ in self.pairs])
+        self._pair_target = np.array([target.colliding_links.index(b) for _, b in self.pairs])
+        return robot_w, target_w
+
+
+def _farthest_corner(uid: int, link: int, point: np.ndarray, client: int) -> float:
+    """Distance from a point to the farthest corner of a link's bounding box (bounds its shapes)."""
+    low, high = (np.array(v) for v in pb.getAABB(uid, link, physicsClientId=client))
+    corners = np.array([[x, y, z] for x in (low[0], high[0]) for y in (low[1], high[1]) for z in (low[2], high[2])])
+    return float(np.linalg.norm(corners - point, axis=1).max())
