@@ -1,11 +1,14 @@
-"""Campaign throughput: one fixed 64-run sweep on the kinematic plant, run with 1 and 2 local workers
-and on a 2-worker Dask LocalCluster (127.0.0.1, no dashboard), in one session so machine noise hits
-all alike; and the kinematic plant's real-time factor against the pybullet rig's on the same scenario.
+"""Campaign throughput: one fixed 64-run sweep, on the Python kinematic plant and on the compiled one
+(kinematic-fmu), each run with 1 and 2 local workers and on a 2-worker Dask LocalCluster (127.0.0.1,
+no dashboard), in one session so machine noise hits all alike; and the kinematic plants' real-time
+factors against the pybullet rig's on the same scenario.
 
     python bench/campaign.py
 
 Prints runs per second for each, the ratios 2 workers / 1 worker (goal >= 1.8 on 2 cores) and
-Dask / local pool (goal >= 0.9), and kinematic / rig real-time factor (goal >= 10).
+Dask / local pool (goal >= 0.9) on the Python kinematic plant (runs of about half a second: the
+executors' own costs show), the same on kinematic-fmu (runs of about 50 ms: a few seconds of
+work, so the executors' start-up weighs in), and kinematic-fmu / rig real-time factor (goal >= 10).
 """
 
 from __future__ import annotations
@@ -25,7 +28,8 @@ from rich.table import Table  # noqa: E402
 
 from grapple.campaign import run_campaign  # noqa: E402
 from grapple.cli import _resolve_base  # noqa: E402
-from grapple.cosim import CoSimulation, fmu_path  # noqa: E402
+from grapple.cosim import CoSimulation  # noqa: E402
+from grapple.fmu import fmu_path  # noqa: E402
 from grapple.scenario import load_scenario  # noqa: E402
 from grapple.sweep import parse_sweep  # noqa: E402
 
@@ -36,8 +40,9 @@ SWEEP = {"sweep": {"name": "bench", "base": "paper_exp4_moving_target", "seeds_p
                   {"key": "target.linear_velocity[1]", "range": [0.0, 0.01], "count": 8}]}  # 2 x 8 x 4 = 64 runs
 
 
-def throughput(executor: str, workers: int, fmus: dict) -> float:
-    sweep = parse_sweep(SWEEP, None, _resolve_base)
+def throughput(executor: str, workers: int, fmus: dict, plant: str) -> float:
+    raw = {**SWEEP, "axes": [{"key": "scenario.plant", "values": [plant]}, *SWEEP["axes"][1:]]}
+    sweep = parse_sweep(raw, None, _resolve_base)
     out = Path(tempfile.mkdtemp(prefix="grapple-bench-"))
     try:
         result = run_campaign(sweep, out / "c", fmus, workers, executor, figures=False, log=lambda _: None)
@@ -55,22 +60,23 @@ def realtime_factor(plant: str, fmu: Path) -> float:
 
 
 def main() -> int:
-    subprocess.check_call([sys.executable, str(ROOT / "build.py"), "--robot", "rig", "--fmi", "3", "--kind", "planner"], cwd=ROOT,
+    subprocess.check_call([sys.executable, str(ROOT / "build.py"), "--robot", "rig", "--fmi", "3"], cwd=ROOT,
                           stdout=subprocess.DEVNULL)
     fmu = fmu_path(ROOT / "dist", "rig", 3)
-    fmus = {("rig", 3): fmu}
-    one, two, dask = (throughput("local", 1, fmus), throughput("local", 2, fmus), throughput("dask", 2, fmus))
-    rtf_k = statistics.median(realtime_factor("kinematic", fmu) for _ in range(3))
-    rtf_r = statistics.median(realtime_factor("rig", fmu) for _ in range(3))
-    table = Table(title="campaign throughput (64 runs, kinematic plant, paper_exp4_moving_target 30 s)")
+    fmus = {("rig", 3, "planner"): fmu, ("rig", 3, "plant"): fmu_path(ROOT / "dist", "rig", 3, "plant")}
+    runs = {plant: [throughput(executor, workers, fmus, plant) for executor, workers in (("local", 1), ("local", 2), ("dask", 2))]
+            for plant in ("kinematic", "kinematic-fmu")}
+    rtf = {plant: statistics.median(realtime_factor(plant, fmu) for _ in range(5)) for plant in ("kinematic-fmu", "kinematic", "rig")}
+    table = Table(title="campaign throughput (64 runs, paper_exp4_moving_target 30 s)")
     for col in ("figure", "measured", "goal"):
         table.add_column(col)
-    table.add_row("runs/s, 1 local worker", f"{one:.2f}", "-")
-    table.add_row("runs/s, 2 local workers", f"{two:.2f}", "-")
-    table.add_row("runs/s, Dask LocalCluster, 2 workers", f"{dask:.2f}", "-")
-    table.add_row("2 workers / 1 worker", f"{two / one:.2f}", ">= 1.8")
-    table.add_row("Dask / local pool (2 workers)", f"{dask / two:.2f}", ">= 0.9")
-    table.add_row("real-time factor, kinematic / rig", f"{rtf_k:.0f} / {rtf_r:.0f} = {rtf_k / rtf_r:.2f}", ">= 10")
+    for plant, (one, two, dask) in runs.items():
+        goals = (">= 1.8", ">= 0.9") if plant == "kinematic" else ("-", "-")
+        table.add_row(f"{plant}: runs/s, 1 / 2 local workers / Dask 2 workers", f"{one:.2f} / {two:.2f} / {dask:.2f}", "-")
+        table.add_row(f"{plant}: 2 workers / 1 worker", f"{two / one:.2f}", goals[0])
+        table.add_row(f"{plant}: Dask / local pool (2 workers)", f"{dask / two:.2f}", goals[1])
+    for plant, goal in (("kinematic-fmu", ">= 10"), ("kinematic", "-")):
+        table.add_row(f"real-time factor, {plant} / rig", f"{rtf[plant]:.0f} / {rtf['rig']:.0f} = {rtf[plant] / rtf['rig']:.2f}", goal)
     Console().print(table)
     return 0
 

@@ -2,8 +2,10 @@
 
 For each plant, a scenario runs through the master (FMU through fmpy, sensors, recorder), then the
 same plant replays the recorded joint commands on its own (physics and sensors, no FMU, no master).
-"plant FMU" is the kinematic plant FMU (dist/GrapplePlant_rig_fmi3.fmu) stepped by the master as a
-second FMU; its contact check (pybullet, from the FMU's truth) counts as the plant's.
+"kinematic-fmu" is the kinematic plant FMU (dist/GrapplePlant_rig_fmi3.fmu) stepped with the planner
+FMU by the compiled pair loop; its contact check (pybullet, from the FMU's truth) counts as the plant's,
+and its replay steps the plant FMU from Python (so its ratio exceeds 1: the compiled loop costs less
+than a Python loop around the plant alone).
 cosim throughput / replay throughput shows what the master and the FMU cost next to the physics.
 Runs alternate and each figure is the median of the repeats, so machine noise hits both sides alike.
 
@@ -25,14 +27,16 @@ sys.path.insert(0, str(ROOT))
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
-from grapple.cosim import CoSimulation, fmu_path  # noqa: E402
+from grapple.cosim import CoSimulation  # noqa: E402
+from grapple.fmu import fmu_path  # noqa: E402
 from grapple.fmu_plant import make_any_plant  # noqa: E402
 from grapple.scenario import load_scenario  # noqa: E402
 
-PLANT_FMU = "fmu:" + str(fmu_path(ROOT / "dist", "rig", 3, "plant"))
 CASES = (("rig", "paper_exp3_capture_static", 100.0), ("space", "space_tumbling_target", 30.0),
          ("kinematic", "paper_exp3_capture_static", None),
-         (PLANT_FMU, "paper_exp3_capture_static", 1000.0))  # the planner and the plant FMU (issue 12's goal)
+         # the planner and the plant FMU in the compiled pair loop, on the rig scenarios
+         *(("kinematic-fmu", name, 1000.0) for name in ("paper_exp3_capture_static", "paper_exp4_moving_target",
+                                                         "corridor_switch_entry")))
 RATIO_GOAL = 0.7
 
 
@@ -44,7 +48,7 @@ def cosim_once(scenario, fmu: Path):
 
 def replay_once(scenario, commands) -> float:
     """The plant alone, fed the recorded commands: readings, command, advance, as the master does."""
-    plant = make_any_plant(scenario.plant)
+    plant = make_any_plant(scenario.plant, fmu_folder=ROOT / "dist", robot=scenario.robot, version=scenario.fmi_version)
     plant.reset(scenario.plant_config)
     h = scenario.timing["communication_step_s"]
     n = commands.shape[1] - 1
@@ -81,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
         ok &= ratio >= RATIO_GOAL and (rtf_goal is None or rtf >= rtf_goal)
         h = scenario.timing["communication_step_s"]
         plant_us, cosim_us = h / alone * 1e6, h / rtf * 1e6  # wall time per communication step
-        table.add_row("plant FMU" if plant == PLANT_FMU else plant, name, f"{record.summary['sim_time_s']:.1f}", f"{rtf:.0f}",
+        table.add_row(plant, name, f"{record.summary['sim_time_s']:.1f}", f"{rtf:.0f}",
                       "-" if rtf_goal is None else f">= {rtf_goal:.0f}", f"{alone:.0f}", f"{ratio:.2f}",
                       f">= {RATIO_GOAL}", f"{cosim_us - plant_us:.1f}", f"{plant_us:.1f}",
                       "yes" if record.summary["captured"] else "no")

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from multiprocessing.connection import wait
 from pathlib import Path
 
+from grapple.fmu_plant import KINEMATIC_FMU
 from grapple.sweep import RunSpec, Sweep
 
 # test hook: "raise:3,kill:5" makes run 3 raise and run 5 kill its worker (every time it is tried)
@@ -36,13 +37,23 @@ ROW_SUMMARY_KEYS = ("captured", "contact_before_capture", "hold_without_capture"
 
 @dataclass(frozen=True)
 class Task:
-    """What a worker needs for one run: the scenario as raw TOML (already overridden), the FMU."""
+    """What a worker needs for one run: the scenario as raw TOML (already overridden), the planner FMU
+    and, for a run on kinematic-fmu, the plant FMU (each as its path here and its content's hash)."""
 
     index: int
     raw: dict
     base_path: str
     fmu_path: str
     fmu_sha256: str
+    plant_fmu_path: str | None = None
+    plant_fmu_sha256: str | None = None
+
+    def fmu_files(self) -> dict[str, str]:
+        """sha256 -> path of every FMU the run needs."""
+        files = {self.fmu_sha256: self.fmu_path}
+        if self.plant_fmu_path is not None:
+            files[self.plant_fmu_sha256] = self.plant_fmu_path
+        return files
 
 
 def _injected_fault(index: int) -> str | None:
@@ -88,7 +99,12 @@ def run_one(task: Task) -> dict:
         if fault == "raise":
             raise RuntimeError(f"injected failure in run {task.index}")
         scenario = parse_scenario(task.raw, Path(task.base_path))
-        with CoSimulation(scenario, Path(_fmu_file(task.fmu_path, task.fmu_sha256))) as cosim:
+        plant = None
+        if task.plant_fmu_path is not None:
+            from grapple.fmu_plant import FmuPlant
+
+            plant = FmuPlant(_fmu_file(task.plant_fmu_path, task.plant_fmu_sha256))
+        with CoSimulation(scenario, Path(_fmu_file(task.fmu_path, task.fmu_sha256)), plant) as cosim:
             summary = cosim.run().summary
         return {"index": task.index, "summary": summary, "error": None}
     except Exception as exc:  # a run that fails is a result of the campaign, not its end
@@ -249,7 +265,7 @@ class CampaignResult:
     wall_time_s: float
 
 
-def run_campaign(sweep: Sweep, out: Path, fmus: dict[tuple[str, int], Path], workers: int, executor: str = "local",
+def run_campaign(sweep: Sweep, out: Path, fmus: dict[tuple[str, int, str], Path], workers: int, executor: str = "local",
                  scheduler: str | None = None, resume: bool = False, dashboard: bool = False,
                  on_result: Callable[[dict], None] | None = None, log: Callable[[str], None] = print,
                  figures: bool = True) -> CampaignResult:
@@ -277,10 +293,19 @@ def run_campaign(sweep: Sweep, out: Path, fmus: dict[tuple[str, int], Path], wor
         log(f"resuming: {len(results)} of {len(runs)} runs already done")
     by_index = {run.index: run for run in runs}
     tasks = []
+    hashes: dict[Path, str] = {}
+
+    def sha(path: Path) -> str:
+        if path not in hashes:
+            hashes[path] = _sha256(path)
+        return hashes[path]
+
     for run in todo:
         scenario = sweep.scenario(run)
-        fmu = fmus[(scenario.robot, scenario.fmi_version)]
-        tasks.append(Task(run.index, scenario.raw, str(sweep.base_path), str(fmu), _sha256(fmu)))
+        fmu = fmus[(scenario.robot, scenario.fmi_version, "planner")]
+        plant = fmus[(scenario.robot, scenario.fmi_version, "plant")] if scenario.plant == KINEMATIC_FMU else None
+        tasks.append(Task(run.index, scenario.raw, str(sweep.base_path), str(fmu), sha(fmu),
+                          None if plant is None else str(plant), None if plant is None else sha(plant)))
     for result in results.values():
         if on_result:
             on_result(result)

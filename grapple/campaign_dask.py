@@ -10,6 +10,10 @@ from distributed import Client, LocalCluster, WorkerPlugin, as_completed
 
 from grapple.campaign import Task, cache_fmu, run_one
 
+# A worker samples its threads' stacks every 10 ms for the dashboard's profile: with runs of a few
+# tens of milliseconds that costs a third of each run (the GIL), so a campaign's workers do not
+QUIET_WORKERS = {"distributed.worker.profile.enabled": False}
+
 
 class FmuShipment(WorkerPlugin):
     """A Dask worker plugin that writes the campaign's FMUs into each worker's cache, by hash. A
@@ -34,7 +38,7 @@ class DaskExecutor:
         self.retries = retries
         self.cluster = None
         if scheduler is None:
-            with dask.config.set({"distributed.scheduler.allowed-failures": retries}):
+            with dask.config.set({"distributed.scheduler.allowed-failures": retries, **QUIET_WORKERS}):
                 self.cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1, processes=True,
                                             host="127.0.0.1", dashboard_address="127.0.0.1:0" if dashboard else None,
                                             silence_logs=40)
@@ -46,7 +50,7 @@ class DaskExecutor:
 
     def map(self, tasks: Iterable[Task]) -> Iterator[dict]:
         tasks = list(tasks)
-        fmus = {task.fmu_sha256: task.fmu_path for task in tasks}
+        fmus = {sha: path for task in tasks for sha, path in task.fmu_files().items()}
         self.client.register_plugin(FmuShipment({sha: Path(path).read_bytes() for sha, path in fmus.items()}))
         futures = {self.client.submit(run_one, task, pure=False, key=f"grapple-run-{task.index}"): task
                    for task in tasks}

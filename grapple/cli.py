@@ -18,10 +18,12 @@ from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from grapple.cosim import CoSimulation, fmu_path
+from grapple.cosim import CoSimulation
+from grapple.fmu import fmu_path
+from grapple.fmu_plant import KINEMATIC_FMU, plant_choices
 from grapple.records import PHASES, RunFolderBusy, RunRecord, run_folder_lock, write_run
-from grapple.scenario import FMU_PLANT, Scenario, ScenarioError, fmu_plant_robot, load_scenario
-from plants import plant_names
+from grapple.scenario import ANY_ROBOT_PLANTS, FMU_PLANT, Scenario, ScenarioError, fmu_plant_robot, load_scenario
+from grapple.sweep import VARIANT_KEY
 
 ROOT = Path(__file__).resolve().parents[1]
 DIST = ROOT / "dist"
@@ -72,6 +74,8 @@ def run_scenario(scenario: Scenario, out_dir: Path, realtime: bool = False, figu
                  show_progress: bool = True) -> RunRecord:
     """Run one scenario with a progress bar and write its run folder (holding its lock throughout)."""
     fmu = ensure_fmu(scenario.robot, scenario.fmi_version)
+    if scenario.plant == KINEMATIC_FMU:
+        ensure_fmu(scenario.robot, scenario.fmi_version, "plant")  # beside the planner's
     with run_folder_lock(out_dir), CoSimulation(scenario, fmu) as cosim, Progress(
             TextColumn(f"[bold]{scenario.name}[/] on {scenario.plant}"), BarColumn(), TextColumn("{task.fields[status]}"),
             TimeElapsedColumn(), console=console, disable=not show_progress, transient=True) as bar:
@@ -142,7 +146,7 @@ def cmd_paper(args: argparse.Namespace) -> int:
         if args.plant and args.plant.startswith(FMU_PLANT):
             if fmu_plant_robot(args.plant) not in (None, scenario.robot):
                 continue  # a plant FMU of the other robot
-        elif args.plant and args.plant not in ("kinematic", scenario.plant):
+        elif args.plant and args.plant not in (*ANY_ROBOT_PLANTS, scenario.plant):
             continue  # a pybullet plant models one robot only
         scenario = scenario.with_overrides(plant=args.plant)
         folder = out_root / scenario.name
@@ -235,20 +239,29 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     return 1 if bad else 0
 
 
-def _fmu_keys(sweep) -> set[tuple[str, int]]:
-    """(robot, FMI version) of every run (an axis may change the version)."""
-    keys = {(sweep.base.robot, sweep.base.fmi_version)}
+def _fmu_keys(sweep) -> set[tuple[str, int, str]]:
+    """(robot, FMI version, kind) of every FMU the runs need: the planner's, and the plant FMU where a
+    run is on kinematic-fmu (an axis may change the version or the plant)."""
+    versions = {sweep.base.fmi_version}
+    plants = {sweep.base.plant}
     for axis in sweep.axes:
         if axis.key == "scenario.fmi_version" and axis.values is not None:
-            keys = {(sweep.base.robot, int(v)) for v in axis.values}
-    return keys
+            versions = {int(v) for v in axis.values}
+        if axis.key == "scenario.plant" and axis.values is not None:
+            plants |= set(axis.values)
+        if axis.key == VARIANT_KEY:
+            plants |= {v["scenario.plant"] for v in axis.values if "scenario.plant" in v}
+    kinds = ("planner", "plant") if KINEMATIC_FMU in plants else ("planner",)
+    return {(sweep.base.robot, v, kind) for v in versions for kind in kinds}
 
 
 def _unknown_parameters(sweep, fmus: dict) -> str | None:
     """An FMU parameter axis that the FMU does not have, named; None if all exist."""
     from fmpy import read_model_description
 
-    for path in fmus.values():
+    for (_, _, kind), path in fmus.items():
+        if kind != "planner":
+            continue
         names = {v.name.split("[")[0] for v in read_model_description(str(path)).modelVariables
                  if v.causality == "parameter"}
         for axis in sweep.axes:
@@ -328,7 +341,7 @@ def cmd_envelope(args: argparse.Namespace) -> int:
                 console.print(f"[red]campaign refused:[/] {exc}")
                 return 2
         console.print(f"{sweep.name}: judging which cells a capture is physically possible in (plants/reach.py)")
-        fmu = fmus[(sweep.base.robot, sweep.base.fmi_version)]
+        fmu = fmus[(sweep.base.robot, sweep.base.fmi_version, "planner")]
         results.append((sweep, result.rows, possible_verdicts(sweep, fmu), corridor_width(sweep, fmu)))
     args.doc.parent.mkdir(parents=True, exist_ok=True)
     args.doc.write_text(envelope_markdown(results, "grapple envelope"))
@@ -465,8 +478,8 @@ def _plant(text: str) -> str:
     """A plant name, or fmu:PATH with PATH made absolute here (a scenario resolves it from its own folder)."""
     if text.startswith(FMU_PLANT):
         return FMU_PLANT + str(Path(text[len(FMU_PLANT):]).expanduser().resolve())
-    if text not in plant_names():
-        raise argparse.ArgumentTypeError(f"{text!r}: choose one of {', '.join(plant_names())} or fmu:PATH")
+    if text not in plant_choices():
+        raise argparse.ArgumentTypeError(f"{text!r}: choose one of {', '.join(plant_choices())} or fmu:PATH")
     return text
 
 

@@ -56,11 +56,6 @@ def parameter_problem(fmu: PlannerFmu, params: dict) -> str | None:
     return None
 
 
-def fmu_path(dist: Path, robot: str, version: int, kind: str = "planner") -> Path:
-    """Where build.py puts an FMU: the planner's, or with kind="plant" the kinematic plant's."""
-    return dist / f"Grapple{kind.capitalize()}_{robot}_fmi{version}.fmu"
-
-
 @dataclass
 class Progress:
     """What a progress callback is told, about every simulated second."""
@@ -81,8 +76,9 @@ class CoSimulation:
         if problem:
             self.fmu.close()
             raise ScenarioError(f"controller.parameters.{problem}")
-        self.plant = plant or make_any_plant(scenario.plant, scenario.plant_names)
         try:
+            self.plant = plant or make_any_plant(scenario.plant, scenario.plant_names, Path(fmu_file).parent,
+                                                 scenario.robot, scenario.fmi_version)
             self.plant.reset(scenario.plant_config)
         except PlantFmuError as exc:
             self.fmu.close()

@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from grapple.cosim import CoSimulation, fmu_path
-from grapple.fmu import PlannerFmu
+from grapple.cosim import CoSimulation
+from grapple.fmu import PlannerFmu, fmu_path
 from grapple.scenario import load_scenario, parse_scenario
 
 ROOT = Path(__file__).resolve().parents[1]

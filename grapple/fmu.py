@@ -4,7 +4,9 @@ either FMI version. The master, the HIL bridge, the tests and the benchmarks all
 
 from __future__ import annotations
 
+import atexit
 import ctypes
+import functools
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +37,7 @@ def variables_of(md) -> dict[str, FmuVariable]:
     return _variables(md)
 
 
+@functools.lru_cache(maxsize=64)  # by the description object: model_description hands out the same one
 def _variables(md) -> dict[str, FmuVariable]:
     grouped: dict[str, list] = {}
     for v in md.modelVariables:
@@ -56,6 +59,49 @@ def _variables(md) -> dict[str, FmuVariable]:
 
 def _number(text) -> float | None:
     return None if text in (None, "") else float(text)
+
+
+def _stamp(path: Path) -> tuple:
+    """What identifies an FMU file's content here without reading it."""
+    stat = path.stat()
+    return str(path.resolve()), stat.st_mtime_ns, stat.st_size, stat.st_ino
+
+
+@functools.lru_cache(maxsize=64)
+def _description(stamp: tuple):
+    return read_model_description(stamp[0])
+
+
+def model_description(path: str | Path):
+    """The FMU's model description, parsed once per file content in a process (campaign workers run
+    the same FMUs hundreds of times; the parse costs as much as a short run). Treat it as read-only."""
+    return _description(_stamp(Path(path)))
+
+
+_EXTRACTED: dict[tuple, str] = {}
+
+
+def _extracted(path: Path, md) -> tuple[str, bool]:
+    """The FMU unpacked, and whether the folder is this instance's own (to delete on close). Unpacked
+    once per file content and process, unless the FMU may be instantiated only once per process (its
+    instances then each get their own copy of the binary)."""
+    if md.coSimulation.canBeInstantiatedOnlyOncePerProcess:
+        return extract(str(path)), True
+    stamp = _stamp(path)
+    if stamp not in _EXTRACTED or not Path(_EXTRACTED[stamp]).is_dir():
+        _EXTRACTED[stamp] = extract(str(path))
+    return _EXTRACTED[stamp], False
+
+
+@atexit.register
+def _remove_extracted() -> None:
+    for folder in _EXTRACTED.values():
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def fmu_path(dist: Path, robot: str, version: int, kind: str = "planner") -> Path:
+    """Where build.py puts an FMU: the planner's, or with kind="plant" the kinematic plant's."""
+    return dist / f"Grapple{kind.capitalize()}_{robot}_fmi{version}.fmu"
 
 
 class FmuCallError(RuntimeError):
@@ -132,10 +178,10 @@ class PlannerFmu:
         """`logger(status, category, message)` receives the FMU's log messages (of the categories that
         are on: all of them with `logging_on`, else none until `set_debug_logging`)."""
         self.path = Path(path)
-        self.md = read_model_description(str(self.path))
+        self.md = model_description(self.path)
         self.version = 2 if self.md.fmiVersion.startswith("2") else 3
         self.variables = _variables(self.md)
-        self._unzipdir = extract(str(self.path))
+        self._unzipdir, self._own_unzipdir = _extracted(self.path, self.md)
         cls = FMU2Slave if self.version == 2 else FMU3Slave
         ident = self.md.coSimulation.modelIdentifier
         self.slave = cls(guid=self.md.guid, unzipDirectory=self._unzipdir, modelIdentifier=ident,
@@ -249,7 +295,8 @@ class PlannerFmu:
                 self.slave.terminate()
         finally:
             self.slave.freeInstance()
-            shutil.rmtree(self._unzipdir, ignore_errors=True)
+            if self._own_unzipdir:
+                shutil.rmtree(self._unzipdir, ignore_errors=True)
 
     def __enter__(self) -> PlannerFmu:
         return self

@@ -16,10 +16,9 @@ from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
-from fmpy import read_model_description
 
-from grapple.fmu import PlannerFmu, variables_of
-from plants import make_plant
+from grapple.fmu import PlannerFmu, fmu_path, model_description, variables_of
+from plants import make_plant, plant_names
 from plants.base import BodyState, Plant, Truth
 from plants.clearance import Clearance
 from plants.config import SENSOR_FAULT_KINDS, PlantConfig
@@ -28,6 +27,7 @@ from plants.scene import Scene
 from plants.sensors import PLANNER_READINGS, CameraCounters, Readings
 
 FMU_PLANT = "fmu:"  # a scenario's plant = "fmu:PATH"
+KINEMATIC_FMU = "kinematic-fmu"  # the kinematic plant as Grapple's own plant FMU, found beside the planner FMU
 FRAMES = ("base", "ee", "camera", "interface", "target")
 FLAGS = ("vision_valid", "twist_valid", "global_valid", "grasp_confirmed")
 COUNTERS = tuple(CameraCounters().__dict__)
@@ -82,7 +82,7 @@ class FmuPlant(Plant):
         if self.fmu is not None:
             self.fmu.close()
             self.fmu = None
-        problems = contract_problems(read_model_description(str(self.path)), len(robot.arm_joints), self.names)
+        problems = contract_problems(model_description(self.path), len(robot.arm_joints), self.names)
         if problems:
             raise PlantFmuError(f"{self.path.name} is not a plant FMU (docs/plant_fmu.md): " + "; ".join(problems))
         self.fmu = PlannerFmu(self.path, instance_name=f"plant_{robot.name}")
@@ -238,8 +238,22 @@ def contract_problems(md, n_joints: int, names: dict[str, str]) -> list[str]:
     return problems
 
 
-def make_any_plant(name: str, names: dict[str, str] | None = None) -> Plant:
-    """The plant a scenario names: one of plants/ (make_plant), or fmu:PATH (with its name mapping)."""
+def plant_choices() -> tuple[str, ...]:
+    """The plants a scenario may name, besides fmu:PATH."""
+    return (*plant_names(), KINEMATIC_FMU)
+
+
+def make_any_plant(name: str, names: dict[str, str] | None = None, fmu_folder: Path | None = None,
+                   robot: str = "rig", version: int = 3) -> Plant:
+    """The plant a scenario names: one of plants/ (make_plant), fmu:PATH (with its name mapping), or
+    kinematic-fmu: Grapple's plant FMU of `robot` in `fmu_folder` (where build.py puts it, beside the
+    planner FMU)."""
     if name.startswith(FMU_PLANT):
         return FmuPlant(name[len(FMU_PLANT):], names)
+    if name == KINEMATIC_FMU:
+        path = fmu_path(Path(fmu_folder or "."), robot, version, "plant")
+        if not path.is_file():
+            raise PlantFmuError(f"plant {KINEMATIC_FMU!r} runs {path.name}, which is not in {path.parent} "
+                                "(`python build.py --kind plant` builds it)")
+        return FmuPlant(path)
     return make_plant(name)

@@ -50,25 +50,23 @@ static int set_group(const PairFmu *f, const PairGroup *g, const double *row) {
     fmi3Boolean bools[MAX_GROUP_VALUES];
     fmi3Int64 longs[MAX_GROUP_VALUES];
     size_t i, n = g->n_values;
-    for (i = 0; i < n; i++) {
-        double v = row[g->row_index[i]];
-        reals[i] = v;
-        ints[i] = (int)v;
-        bools[i] = v != 0.0;
-        longs[i] = (fmi3Int64)v;
+    const size_t *at = g->row_index;
+    if (g->kind == KIND_REAL) {
+        for (i = 0; i < n; i++) reals[i] = row[at[i]];
+        return f->version == 2 ? ((fmi2SetRealTYPE *)f->set[KIND_REAL])(f->instance, g->vrs, g->n_vrs, reals)
+                               : ((fmi3SetFloat64TYPE *)f->set[KIND_REAL])(f->instance, g->vrs, g->n_vrs, reals, n);
     }
-    if (f->version == 2) {
-        switch (g->kind) {
-        case KIND_REAL: return ((fmi2SetRealTYPE *)f->set[KIND_REAL])(f->instance, g->vrs, g->n_vrs, reals);
-        default: return ((fmi2SetIntegerTYPE *)f->set[g->kind])(f->instance, g->vrs, g->n_vrs, ints);
-        }
+    if (f->version == 2 || g->kind == KIND_INTEGER) { /* FMI 2 passes booleans and enumerations as int too */
+        for (i = 0; i < n; i++) ints[i] = (int)row[at[i]];
+        if (f->version == 2) return ((fmi2SetIntegerTYPE *)f->set[g->kind])(f->instance, g->vrs, g->n_vrs, ints);
+        return ((fmi3SetInt32TYPE *)f->set[KIND_INTEGER])(f->instance, g->vrs, g->n_vrs, ints, n);
     }
-    switch (g->kind) {
-    case KIND_REAL: return ((fmi3SetFloat64TYPE *)f->set[KIND_REAL])(f->instance, g->vrs, g->n_vrs, reals, n);
-    case KIND_INTEGER: return ((fmi3SetInt32TYPE *)f->set[KIND_INTEGER])(f->instance, g->vrs, g->n_vrs, ints, n);
-    case KIND_BOOLEAN: return ((fmi3SetBooleanTYPE *)f->set[KIND_BOOLEAN])(f->instance, g->vrs, g->n_vrs, bools, n);
-    default: return ((fmi3SetInt64TYPE *)f->set[KIND_INT64])(f->instance, g->vrs, g->n_vrs, longs, n);
+    if (g->kind == KIND_BOOLEAN) {
+        for (i = 0; i < n; i++) bools[i] = row[at[i]] != 0.0;
+        return ((fmi3SetBooleanTYPE *)f->set[KIND_BOOLEAN])(f->instance, g->vrs, g->n_vrs, bools, n);
     }
+    for (i = 0; i < n; i++) longs[i] = (fmi3Int64)row[at[i]];
+    return ((fmi3SetInt64TYPE *)f->set[KIND_INT64])(f->instance, g->vrs, g->n_vrs, longs, n);
 }
 
 static int get_group(const PairFmu *f, const PairGroup *g, double *row) {
@@ -77,26 +75,22 @@ static int get_group(const PairFmu *f, const PairGroup *g, double *row) {
     fmi3Boolean bools[MAX_GROUP_VALUES];
     fmi3Int64 longs[MAX_GROUP_VALUES];
     size_t i, n = g->n_values;
+    const size_t *at = g->row_index;
     int status;
-    if (f->version == 2) {
-        status = g->kind == KIND_REAL ? ((fmi2GetRealTYPE *)f->get[KIND_REAL])(f->instance, g->vrs, g->n_vrs, reals)
-                                      : ((fmi2GetIntegerTYPE *)f->get[g->kind])(f->instance, g->vrs, g->n_vrs, ints);
-        for (i = 0; i < n; i++) row[g->row_index[i]] = g->kind == KIND_REAL ? reals[i] : (double)ints[i];
-        return status;
-    }
-    switch (g->kind) {
-    case KIND_REAL: status = ((fmi3GetFloat64TYPE *)f->get[KIND_REAL])(f->instance, g->vrs, g->n_vrs, reals, n); break;
-    case KIND_INTEGER: status = ((fmi3GetInt32TYPE *)f->get[KIND_INTEGER])(f->instance, g->vrs, g->n_vrs, ints, n); break;
-    case KIND_BOOLEAN: status = ((fmi3GetBooleanTYPE *)f->get[KIND_BOOLEAN])(f->instance, g->vrs, g->n_vrs, bools, n); break;
-    default: status = ((fmi3GetInt64TYPE *)f->get[KIND_INT64])(f->instance, g->vrs, g->n_vrs, longs, n); break;
-    }
-    for (i = 0; i < n; i++) {
-        switch (g->kind) {
-        case KIND_REAL: row[g->row_index[i]] = reals[i]; break;
-        case KIND_INTEGER: row[g->row_index[i]] = ints[i]; break;
-        case KIND_BOOLEAN: row[g->row_index[i]] = bools[i] ? 1.0 : 0.0; break;
-        default: row[g->row_index[i]] = (double)longs[i]; break;
-        }
+    if (g->kind == KIND_REAL) {
+        status = f->version == 2 ? ((fmi2GetRealTYPE *)f->get[KIND_REAL])(f->instance, g->vrs, g->n_vrs, reals)
+                                 : ((fmi3GetFloat64TYPE *)f->get[KIND_REAL])(f->instance, g->vrs, g->n_vrs, reals, n);
+        for (i = 0; i < n; i++) row[at[i]] = reals[i];
+    } else if (f->version == 2 || g->kind == KIND_INTEGER) {
+        status = f->version == 2 ? ((fmi2GetIntegerTYPE *)f->get[g->kind])(f->instance, g->vrs, g->n_vrs, ints)
+                                 : ((fmi3GetInt32TYPE *)f->get[KIND_INTEGER])(f->instance, g->vrs, g->n_vrs, ints, n);
+        for (i = 0; i < n; i++) row[at[i]] = ints[i];
+    } else if (g->kind == KIND_BOOLEAN) {
+        status = ((fmi3GetBooleanTYPE *)f->get[KIND_BOOLEAN])(f->instance, g->vrs, g->n_vrs, bools, n);
+        for (i = 0; i < n; i++) row[at[i]] = bools[i] ? 1.0 : 0.0;
+    } else {
+        status = ((fmi3GetInt64TYPE *)f->get[KIND_INT64])(f->instance, g->vrs, g->n_vrs, longs, n);
+        for (i = 0; i < n; i++) row[at[i]] = (double)longs[i];
     }
     return status;
 }

@@ -16,8 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from grapple.fmu_plant import CONTRACT, FMU_PLANT
-from plants import plant_names
+from grapple.fmu_plant import CONTRACT, FMU_PLANT, KINEMATIC_FMU, plant_choices
 from plants.config import SENSOR_FAULT_KINDS, EncoderModel, GlobalCameraModel, GyroModel, HandEyeCameraModel, PlantConfig, SensorFault
 from plants.description import describe
 
@@ -28,6 +27,7 @@ HIL_FAULT_KINDS = ("can_loss", "can_corrupt", "can_delay", "can_flood", "drive_s
 LIMITERS = {"table1": 0, "strict": 1, "direction": 2}
 ROBOTS = ("rig", "space")
 PLANT_ROBOTS = {"rig": "rig", "space": "space"}  # plants that model one robot only
+ANY_ROBOT_PLANTS = ("kinematic", KINEMATIC_FMU)  # plants that model the scenario's robot, whichever it is
 
 
 class ScenarioError(ValueError):
@@ -64,9 +64,11 @@ SCHEMA: dict[str, dict[str, Key]] = {
     "scenario": {
         "name": Key(str, required=True, doc="Short name, used for the run folder"),
         "description": Key(str, "", doc="What the scenario shows"),
-        "plant": Key(str, required=True, doc="Plant model: " + ", ".join(plant_names()) + ", or fmu:PATH, a plant FMU "
+        "plant": Key(str, required=True, doc="Plant model: " + ", ".join(plant_choices()) + " (the kinematic plant "
+                     "compiled: Grapple's plant FMU, stepped with the planner by compiled code), or fmu:PATH, a plant FMU "
                      "(docs/plant_fmu.md; a relative PATH from the scenario file's folder)"),
-        "robot": Key(("enum", ROBOTS), None, doc="Robot of robots.toml; default: the plant's own robot (rig for kinematic)"),
+        "robot": Key(("enum", ROBOTS), None, doc="Robot of robots.toml; default: the plant's own robot (rig for "
+                     "kinematic and kinematic-fmu)"),
         "plant_names": Key(dict, {}, doc="For plant = fmu:PATH: the FMU's name of each plant-contract name it spells "
                            "otherwise, e.g. { q = \"arm_angles\" } (docs/plant_fmu.md)"),
         "duration_s": _positive("Longest simulated time", required=True),
@@ -204,8 +206,8 @@ class Scenario:
         for key, value in (("plant", plant), ("seed", seed), ("fmi_version", fmi_version)):
             if value is not None:
                 raw["scenario"][key] = value
-        if plant == "kinematic" and "robot" not in raw["scenario"]:
-            raw["scenario"]["robot"] = self.robot  # the kinematic plant models the scenario's own robot
+        if plant in ANY_ROBOT_PLANTS and "robot" not in raw["scenario"]:
+            raw["scenario"]["robot"] = self.robot  # the kinematic plants model the scenario's own robot
         return parse_scenario(raw, self.path)
 
 
@@ -348,8 +350,8 @@ def _check_zenoh_prefix(prefix: str) -> None:
 def _check_plant(plant: str, path: Path | None) -> str:
     """A plant name, or fmu: and the plant FMU's absolute path."""
     if not plant.startswith(FMU_PLANT):
-        if plant not in plant_names():
-            raise ScenarioError(f"scenario.plant: must be one of {', '.join(plant_names())} or fmu:PATH, got {plant!r}")
+        if plant not in plant_choices():
+            raise ScenarioError(f"scenario.plant: must be one of {', '.join(plant_choices())} or fmu:PATH, got {plant!r}")
         return plant
     fmu = Path(plant[len(FMU_PLANT):]).expanduser()
     if not fmu.is_absolute():

@@ -21,7 +21,7 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 from fmpy import read_model_description
 
-from grapple.cosim import fmu_path
+from grapple.fmu import fmu_path
 from grapple.fmu_plant import plant_parameters
 from grapple.scenario import FMU_PLANT, Scenario
 from plants.description import describe

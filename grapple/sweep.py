@@ -40,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from grapple.scenario import SCHEMA, VEC3, VECN, Key, Scenario, ScenarioError, _check_table, parse_scenario, read_toml
+from grapple.scenario import ANY_ROBOT_PLANTS, SCHEMA, VEC3, VECN, Key, Scenario, ScenarioError, _check_table, parse_scenario, read_toml
 
 DESIGNS = ("grid", "sobol", "lhs")
 SWEEP_SCHEMA: dict[str, Key] = {
@@ -212,8 +212,8 @@ def apply_overrides(raw: dict, overrides: dict, base_robot: str) -> dict:
             current[index] = value
             node[parts[-1]] = current
     scenario = out.setdefault("scenario", {})
-    if scenario.get("plant") == "kinematic" and "robot" not in scenario:
-        scenario["robot"] = base_robot  # the kinematic plant models the base scenario's robot
+    if scenario.get("plant") in ANY_ROBOT_PLANTS and "robot" not in scenario:
+        scenario["robot"] = base_robot  # the kinematic plants model the base scenario's robot
     return out
 
 

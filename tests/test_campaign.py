@@ -92,7 +92,7 @@ def test_seeds_depend_on_campaign_seed_and_index_only():
 def reference(fmus, tmp_path_factory):
     """The sweep on one local worker: the table every other executor must reproduce."""
     out = tmp_path_factory.mktemp("one_worker")
-    return run_campaign(parse(sweep_raw()), out, {("rig", 3): fmus[("rig", 3)]}, workers=1, figures=True)
+    return run_campaign(parse(sweep_raw()), out, {("rig", 3, "planner"): fmus[("rig", 3)]}, workers=1, figures=True)
 
 
 def test_one_worker_campaign_writes_its_folder(reference):
@@ -107,11 +107,25 @@ def test_one_worker_campaign_writes_its_folder(reference):
 
 
 def test_two_workers_and_dask_give_the_same_table(reference, fmus, tmp_path):
-    fmu = {("rig", 3): fmus[("rig", 3)]}
+    fmu = {("rig", 3, "planner"): fmus[("rig", 3)]}
     two = run_campaign(parse(sweep_raw()), tmp_path / "two", fmu, workers=2, figures=False)
     dask = run_campaign(parse(sweep_raw()), tmp_path / "dask", fmu, workers=2, executor="dask", figures=False)
     assert comparable(two.rows) == comparable(reference.rows)
     assert comparable(dask.rows) == comparable(reference.rows)
+
+
+def test_a_campaign_on_the_compiled_kinematic_plant_ships_its_plant_fmu(reference, fmus, plant_fmus, tmp_path):
+    """kinematic-fmu runs carry the plant FMU to the workers (Dask too) and capture as the Python
+    kinematic plant does (its own noise generator: the same outcomes, not the same numbers)."""
+    raw = sweep_raw()
+    raw["axes"][0]["values"] = ["kinematic-fmu"]
+    keys = {("rig", 3, "planner"): fmus[("rig", 3)], ("rig", 3, "plant"): plant_fmus[("rig", 3)]}
+    local = run_campaign(parse(raw), tmp_path / "local", keys, workers=2, figures=False)
+    dask = run_campaign(parse(raw), tmp_path / "dask", keys, workers=2, executor="dask", figures=False)
+    assert comparable(dask.rows) == comparable(local.rows)
+    assert local.totals["failed"] == 0 and local.totals["contacts_before_capture"] == 0
+    assert [r["captured"] for r in comparable(local.rows)] == [r["captured"] for r in comparable(reference.rows)]
+    assert {r["scenario.plant"] for r in local.rows} == {"kinematic-fmu"}
 
 
 def test_resume_runs_only_what_is_missing(reference, fmus, tmp_path):
@@ -120,7 +134,7 @@ def test_resume_runs_only_what_is_missing(reference, fmus, tmp_path):
     for index in (2, 5):  # as if the campaign had been interrupted before these finished
         shutil.rmtree(out / "runs" / f"{index:06d}")
     ran = []
-    result = run_campaign(parse(sweep_raw()), out, {("rig", 3): fmus[("rig", 3)]}, workers=2, resume=True,
+    result = run_campaign(parse(sweep_raw()), out, {("rig", 3, "planner"): fmus[("rig", 3)]}, workers=2, resume=True,
                           figures=False, on_result=lambda r: ran.append(r["index"]), log=lambda _: None)
     assert sorted(ran[-2:]) == [2, 5] and len(ran) == 8  # six read back, two run
     assert comparable(result.rows) == comparable(reference.rows)
@@ -130,13 +144,13 @@ def test_a_campaign_folder_is_not_reused_without_resume(reference, fmus):
     from grapple.campaign import CampaignError
 
     with pytest.raises(CampaignError, match="--resume"):
-        run_campaign(parse(sweep_raw()), reference.files[0].parent, {("rig", 3): fmus[("rig", 3)]}, workers=1)
+        run_campaign(parse(sweep_raw()), reference.files[0].parent, {("rig", 3, "planner"): fmus[("rig", 3)]}, workers=1)
 
 
 @pytest.mark.parametrize("executor", ["local", "dask"])
 def test_a_run_that_raises_and_one_that_kills_its_worker_are_recorded(fmus, tmp_path, monkeypatch, executor):
     monkeypatch.setenv(FAULTS_ENV, "raise:1,kill:3")
-    result = run_campaign(parse(sweep_raw(retries=1)), tmp_path / executor, {("rig", 3): fmus[("rig", 3)]},
+    result = run_campaign(parse(sweep_raw(retries=1)), tmp_path / executor, {("rig", 3, "planner"): fmus[("rig", 3)]},
                           workers=2, executor=executor, figures=False)
     rows = {r["index"]: r for r in result.rows}
     assert len(rows) == 8 and result.totals["failed"] == 2
@@ -218,7 +232,7 @@ def test_the_harshest_corners_of_the_envelope_stay_contact_free(fmus, tmp_path):
                "axes": [{"key": "scenario.plant", "values": ["kinematic", plant]},
                         {"key": "variant", "values": harsh[:2] + (harsh[2:] if plant == "rig" else [])}]}
         sweep = parse(raw)
-        result = run_campaign(sweep, tmp_path / plant, {(robot, 3): fmus[(robot, 3)]}, workers=2, figures=False)
+        result = run_campaign(sweep, tmp_path / plant, {(robot, 3, "planner"): fmus[(robot, 3)]}, workers=2, figures=False)
         verdicts = possible_verdicts(sweep, fmus[(robot, 3)])
         assert all(verdicts.values()), verdicts  # each corner is one a capture is possible in
         results.append((sweep, result.rows, verdicts, corridor_width(sweep, fmus[(robot, 3)])))

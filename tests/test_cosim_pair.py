@@ -77,6 +77,25 @@ def test_a_failing_fmu_call_in_the_compiled_loop_raises_and_names_the_call(fmus,
             PairLoop((cosim.fmu, cosim.plant.fmu), (["qd_cmd"], []), ({"q": "q"}, {}))
 
 
+def test_the_compiled_kinematic_plant_is_found_beside_the_planner_fmu(fmus, plant_fmus, tmp_path):
+    import shutil
+
+    from grapple.scenario import ScenarioError
+
+    scenario = load_scenario(ROOT / "hil_scenarios" / "paper_exp3_capture_static.toml").with_overrides(
+        plant="kinematic-fmu")
+    alone = tmp_path / "alone"
+    alone.mkdir()
+    planner = Path(shutil.copy(fmus[("rig", 3)], alone))
+    with pytest.raises(ScenarioError, match=r"GrapplePlant_rig_fmi3\.fmu, which is not in .*build\.py --kind plant"):
+        CoSimulation(scenario, planner)
+    shutil.copy(plant_fmus[("rig", 3)], alone)
+    with CoSimulation(scenario, planner) as cosim:
+        record = cosim.run()
+    assert record.summary["plant"] == "kinematic-fmu" and record.summary["captured"]
+    assert not record.summary["contact_before_capture"]
+
+
 def _sweep_states(plant, clearance: Clearance, n: int, rng) -> np.ndarray:
     """Configurations that carry the target from 30 cm in front of the gripper through it and out,
     with the arm and fingers moving and the target turning: far, near and overlapping rows."""
