@@ -29,7 +29,7 @@ from rich.table import Table  # noqa: E402
 
 from grapple.cosim import CoSimulation  # noqa: E402
 from grapple.fmu import fmu_path  # noqa: E402
-from grapple.fmu_plant import make_any_plant  # noqa: E402
+from grapple.fmu_plant import KINEMATIC_FMU, make_any_plant  # noqa: E402
 from grapple.scenario import load_scenario  # noqa: E402
 
 CASES = (("rig", "paper_exp3_capture_static", 100.0), ("space", "space_tumbling_target", 30.0),
@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     subprocess.run([sys.executable, str(ROOT / "build.py")], cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
     table = Table(title=f"co-simulation speed (median of {args.repeats}, one core)")
-    for col in ("plant", "scenario", "sim time (s)", "cosim RTF", "goal", "plant-alone RTF", "throughput ratio",
+    for col in ("plant", "scenario", "sim time (s)", "cosim RTF", "goal", "us/step", "plant-alone RTF", "throughput ratio",
                 "goal", "master + FMU (us/step)", "plant (us/step)", "captured"):
         table.add_column(col, justify="right")
     ok = True
@@ -85,9 +85,10 @@ def main(argv: list[str] | None = None) -> int:
         ok &= ratio >= RATIO_GOAL and (rtf_goal is None or rtf >= rtf_goal)
         h = scenario.timing["communication_step_s"]
         plant_us, cosim_us = h / alone * 1e6, h / rtf * 1e6  # wall time per communication step
+        split = plant != KINEMATIC_FMU  # the compiled loop steps plant and planner together: no split to show
         table.add_row(plant, name, f"{record.summary['sim_time_s']:.1f}", f"{rtf:.0f}",
-                      "-" if rtf_goal is None else f">= {rtf_goal:.0f}", f"{alone:.0f}", f"{ratio:.2f}",
-                      f">= {RATIO_GOAL}", f"{cosim_us - plant_us:.1f}", f"{plant_us:.1f}",
+                      "-" if rtf_goal is None else f">= {rtf_goal:.0f}", f"{cosim_us:.1f}", f"{alone:.0f}", f"{ratio:.2f}",
+                      f">= {RATIO_GOAL}", f"{cosim_us - plant_us:.1f}" if split else "-", f"{plant_us:.1f}" if split else "-",
                       "yes" if record.summary["captured"] else "no")
     Console(width=200).print(table)
     return 0 if ok else 1

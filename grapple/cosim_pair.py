@@ -6,6 +6,7 @@ in bulk, with the same values, finish rule and contact count as CoSimulation's s
 
 from __future__ import annotations
 
+import gc
 import time
 from collections.abc import Callable
 
@@ -35,16 +36,32 @@ def run_pair(cosim, progress: Callable[[Progress], None] | None = None) -> RunRe
                     ({r: name(r) for r in READING_INPUTS}, {name("qd_cmd"): "qd_cmd", name("close_gripper"): "close_gripper"}))
     loop.read_outputs(1)
     first_row = loop.row.copy()
+    gc.collect()
+    gc.disable()  # as in the step-by-step loop: no reference cycles are made, and a pass costs a run's worth
+    wall0 = time.perf_counter()
+    try:
+        rows = _steps(loop, sc, h, steps, settle, name("captured"), progress)
+        _records(recorder, plant, loop, first_row, rows, h)
+        wall = time.perf_counter() - wall0
+    finally:
+        gc.enable()
+    record = recorder.finish(plant.time, wall)
+    if progress is not None:
+        progress(Progress(plant.time, sc.duration_s, int(record.steps[-1, 1])))
+    return record
+
+
+def _steps(loop: PairLoop, sc, h: float, steps: int, settle: float, captured_name: str, progress) -> np.ndarray:
+    """Chunks of steps until the finish rule says the run is over: the rows of the steps the run keeps."""
     chunk = max(1, int(round(CHUNK_S / h)))
     logs, kept, t_done = [], None, None
-    wall0 = time.perf_counter()
     done = 0
     while done < steps and kept is None:
         log, terminated = loop.run(h, min(chunk, steps - done))
         logs.append(log)
         k = done + np.arange(len(log))
         phase = log[:, loop.slots[(0, "phase")]][:, 0]
-        captured = log[:, loop.slots[(1, name("captured"))]][:, 0] > 0.5
+        captured = log[:, loop.slots[(1, captured_name)]][:, 0] > 0.5
         stopped = ~log[:, loop.slots[(0, "qd_cmd")]].any(axis=1)
         if t_done is None:
             hits = np.flatnonzero(finished(phase, captured, stopped))
@@ -57,13 +74,7 @@ def run_pair(cosim, progress: Callable[[Progress], None] | None = None) -> RunRe
             kept = done
         if progress is not None:
             progress(Progress(float(k[-1] * h), sc.duration_s, int(phase[-1])))
-    rows = np.concatenate(logs)[: kept or done]
-    _records(recorder, plant, loop, first_row, rows, h)
-    wall = time.perf_counter() - wall0
-    record = recorder.finish(plant.time, wall)
-    if progress is not None:
-        progress(Progress(plant.time, sc.duration_s, int(record.steps[-1, 1])))
-    return record
+    return np.concatenate(logs)[: kept or done]
 
 
 def _records(recorder: Recorder, plant: FmuPlant, loop: PairLoop, first_row: np.ndarray, rows: np.ndarray,
