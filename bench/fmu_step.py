@@ -24,8 +24,8 @@ import casadi as ca
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import build  # noqa: E402
 from controller.step import build_step_function  # noqa: E402
+from fmu_build import builder as build  # noqa: E402
 from grapple.fmu import PlannerFmu  # noqa: E402
 from tests.fmu_sequence import H, input_sequence  # noqa: E402
 

@@ -27,7 +27,7 @@ from fmpy import read_model_description  # noqa: E402
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
-import build  # noqa: E402
+from fmu_build import builder as build  # noqa: E402
 from grapple.cosim import CoSimulation  # noqa: E402
 from grapple.fmu_plant import plant_parameters  # noqa: E402
 from grapple.scenario import load_scenario  # noqa: E402

@@ -18,16 +18,15 @@ from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
+from fmu_build.locations import CHECKOUT, PACKAGES, fmu_folder, fmu_path
 from grapple.cosim import CoSimulation
-from grapple.fmu import fmu_path
 from grapple.fmu_plant import KINEMATIC_FMU, plant_choices
 from grapple.records import PHASES, RunFolderBusy, RunRecord, run_folder_lock, write_run
 from grapple.scenario import ANY_ROBOT_PLANTS, FMU_PLANT, Scenario, ScenarioError, fmu_plant_robot, load_scenario
 from grapple.sweep import VARIANT_KEY
 
-ROOT = Path(__file__).resolve().parents[1]
-DIST = ROOT / "dist"
-SCENARIOS = ROOT / "hil_scenarios"
+DIST = fmu_folder()  # dist/ in a checkout, else the user's cache (fmu_build/locations.py)
+SCENARIOS = PACKAGES / "hil_scenarios"
 PAPER_SCENARIOS = ("paper_exp1_direct", "paper_exp2_tracking_point", "paper_exp3_capture_static",
                    "paper_exp4_moving_target", "space_tumbling_target")
 EXIT_UNWRITABLE = 4  # the records could not be written (a full disk, a read-only folder)
@@ -36,8 +35,8 @@ console = Console(stderr=True, soft_wrap=True)  # messages stay one line, greppa
 
 
 def build_fmus(args: list[str]) -> int:
-    """`grapple build ...` is `python build.py ...`."""
-    return subprocess.call([sys.executable, str(ROOT / "build.py"), *args], cwd=ROOT)
+    """`grapple build ...` is `python -m fmu_build ...` (`python build.py ...` in a checkout)."""
+    return subprocess.call([sys.executable, "-m", "fmu_build", *args])
 
 
 def runs_folder() -> Path:
@@ -52,9 +51,9 @@ def plant_label(plant: str) -> str:
 
 def ensure_fmu(robot: str, version: int, kind: str = "planner") -> Path:
     """The FMU a scenario needs (the planner's, or kind="plant" the kinematic plant's), built (or
-    refreshed) first: build.py skips unchanged FMUs."""
-    code = subprocess.call([sys.executable, str(ROOT / "build.py"), "--robot", robot, "--fmi", str(version), "--kind",
-                            kind], cwd=ROOT, stdout=subprocess.DEVNULL)
+    refreshed) first: the builder skips unchanged FMUs."""
+    code = subprocess.call([sys.executable, "-m", "fmu_build", "--robot", robot, "--fmi", str(version), "--kind", kind,
+                            "--out", str(DIST)], stdout=subprocess.DEVNULL)
     path = fmu_path(DIST, robot, version, kind)
     if code != 0 or not path.is_file():
         raise SystemExit(f"building {path.name} failed (run `grapple build` to see why)")
@@ -71,11 +70,13 @@ def resolve_scenario(name: str) -> Path:
 
 
 def run_scenario(scenario: Scenario, out_dir: Path, realtime: bool = False, figures: bool = True,
-                 show_progress: bool = True) -> RunRecord:
-    """Run one scenario with a progress bar and write its run folder (holding its lock throughout)."""
-    fmu = ensure_fmu(scenario.robot, scenario.fmi_version)
-    if scenario.plant == KINEMATIC_FMU:
-        ensure_fmu(scenario.robot, scenario.fmi_version, "plant")  # beside the planner's
+                 show_progress: bool = True, fmu: Path | None = None) -> RunRecord:
+    """Run one scenario with a progress bar and write its run folder (holding its lock throughout);
+    `fmu`: a planner FMU to use instead of building the scenario's own."""
+    if fmu is None:
+        fmu = ensure_fmu(scenario.robot, scenario.fmi_version)
+        if scenario.plant == KINEMATIC_FMU:
+            ensure_fmu(scenario.robot, scenario.fmi_version, "plant")  # beside the planner's
     with run_folder_lock(out_dir), CoSimulation(scenario, fmu) as cosim, Progress(
             TextColumn(f"[bold]{scenario.name}[/] on {scenario.plant}"), BarColumn(), TextColumn("{task.fields[status]}"),
             TimeElapsedColumn(), console=console, disable=not show_progress, transient=True) as bar:
@@ -127,7 +128,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         console.print(f"[yellow]note:[/] faults {', '.join(kinds)} act on the rig's buses: they are injected in HIL "
                       "rehearsals (grapple rig-emulator / grapple hil), not in this co-simulation")
     try:
-        record = run_scenario(scenario, out, realtime=args.realtime, figures=not args.no_figures)
+        record = run_scenario(scenario, out, realtime=args.realtime, figures=not args.no_figures, fmu=args.fmu)
     except ScenarioError as exc:
         console.print(f"[red]scenario rejected:[/] {exc}")
         return 2
@@ -349,6 +350,32 @@ def cmd_envelope(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_replay(args: argparse.Namespace) -> int:
+    """Feed a run.mcap's recorded FMU inputs to a fresh instance of its FMU and compare the outputs."""
+    import platformdirs
+
+    from grapple.replay import ReplayError, locate_fmu, read_record, replay
+
+    search = [DIST, *sorted((Path(platformdirs.user_cache_dir("grapple")) / "fmus").glob("*"))]
+    try:
+        recorded = read_record(args.record)
+        fmu, same = locate_fmu(recorded, args.fmu, search)
+        if not same:
+            console.print(f"[yellow]note:[/] {fmu.name} is not the FMU the run was recorded with (another sha256): "
+                          "differences show how the two FMUs differ")
+        steps, divergence = replay(recorded, fmu)
+    except ReplayError as exc:
+        console.print(f"[red]cannot replay:[/] {exc}")
+        return 2
+    if divergence is None:
+        console.print(f"replayed {steps} steps on {fmu}: every output identical to the record")
+        return 0
+    d = divergence
+    console.print(f"[red]diverged[/] at step {d.step} (t = {d.time:.3f} s): {d.variable} recorded {d.recorded!r}, "
+                  f"replayed {d.replayed!r}")
+    return 1
+
+
 def cmd_validate(args: argparse.Namespace) -> int:
     code = 0
     for name in args.scenarios:
@@ -483,6 +510,13 @@ def _plant(text: str) -> str:
     return text
 
 
+def _fmu_file(text: str) -> Path:
+    path = Path(text).expanduser().resolve()
+    if not path.is_file():
+        raise argparse.ArgumentTypeError(f"{text}: no such FMU file")
+    return path
+
+
 def _positive_int(text: str) -> int:
     try:
         value = int(text)
@@ -540,23 +574,25 @@ def main(argv: list[str] | None = None) -> int:
     sub.add_parser("build", help="build the planner and plant FMUs (same options as python build.py)")
     run = sub.add_parser("run", help="run one scenario and write its run folder")
     run.add_argument("scenario", help="scenario file, or a name in hil_scenarios/")
-    run.add_argument("--plant", type=_plant, help="override the scenario's plant: kinematic, rig, space or fmu:PATH")
+    run.add_argument("--plant", type=_plant, help="override the scenario's plant: kinematic, kinematic-fmu, rig, space or fmu:PATH")
     run.add_argument("--seed", type=int, help="override the scenario's seed")
     run.add_argument("--fmi", type=int, choices=(2, 3), help="override the scenario's FMI version")
     run.add_argument("--out", type=_folder, help="run folder (default runs/<scenario>_<plant>_seed<N>)")
+    run.add_argument("--fmu", type=_fmu_file, help="the planner FMU to run (default: the scenario robot's, built on first "
+                     "use; with kinematic-fmu the plant FMU is taken from beside it)")
     run.add_argument("--realtime", action="store_true", help="pace the run to wall-clock time")
     run.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     run.set_defaults(func=cmd_run)
     paper = sub.add_parser("paper", help="run the paper's experiments 1-4 and the tumbling space target")
     paper.add_argument("--out", type=_folder, help="folder for the run folders (default runs/paper)")
-    paper.add_argument("--plant", type=_plant, help="run every scenario on this plant: kinematic, rig, space or fmu:PATH")
+    paper.add_argument("--plant", type=_plant, help="run every scenario on this plant: kinematic, kinematic-fmu, rig, space or fmu:PATH")
     paper.add_argument("--no-figures", action="store_true")
     paper.set_defaults(func=cmd_paper)
     campaign = sub.add_parser("campaign", help="a sweep file (or one scenario over seeds) on every core or a Dask cluster")
     campaign.add_argument("scenario", help="sweep file (docs/sweeps.md), or a scenario file or name run over --seeds")
     campaign.add_argument("--seeds", type=_positive_int, default=20, help="for a scenario: how many seeds (default 20)")
     campaign.add_argument("--first-seed", type=int, default=0, help="for a scenario: the campaign seed (default 0)")
-    campaign.add_argument("--plant", type=_plant, help="run every run on this plant: kinematic, rig, space or fmu:PATH")
+    campaign.add_argument("--plant", type=_plant, help="run every run on this plant: kinematic, kinematic-fmu, rig, space or fmu:PATH")
     campaign.add_argument("--out", type=_folder, help="campaign folder (default runs/campaign_<name>)")
     campaign.add_argument("--workers", type=_positive_int, help="worker processes (default: one per CPU)")
     campaign.add_argument("--dask", action="store_true", help="run on a Dask LocalCluster on 127.0.0.1")
@@ -569,8 +605,9 @@ def main(argv: list[str] | None = None) -> int:
     campaign.add_argument("--no-figures", action="store_true", help="skip rates.png and outcomes.png")
     campaign.set_defaults(func=cmd_campaign)
     envelope = sub.add_parser("envelope", help="run the envelope sweeps (campaigns/envelope_*.toml) and write docs/envelope.md")
-    envelope.add_argument("--campaigns", type=Path, default=ROOT / "campaigns", help="folder of envelope_*.toml sweeps")
-    envelope.add_argument("--doc", type=Path, default=ROOT / "docs" / "envelope.md", help="where the table goes")
+    envelope.add_argument("--campaigns", type=Path, default=PACKAGES / "campaigns", help="folder of envelope_*.toml sweeps")
+    envelope.add_argument("--doc", type=Path, default=PACKAGES / "docs" / "envelope.md" if CHECKOUT else Path("envelope.md"),
+                          help="where the table goes (default: docs/envelope.md in a checkout, else ./envelope.md)")
     envelope.add_argument("--out", type=_folder, help="folder for the campaign folders (default runs/envelope)")
     envelope.add_argument("--workers", type=_positive_int, help="worker processes (default: one per CPU)")
     envelope.add_argument("--resume", action="store_true", help="keep runs already done in --out")
@@ -581,6 +618,11 @@ def main(argv: list[str] | None = None) -> int:
     ssp.add_argument("--plant", type=_plant, help="the plant FMU to package (fmu:PATH; default the kinematic plant's)")
     ssp.add_argument("--fmi", type=int, choices=(2, 3), default=2, help="FMI version of the FMUs (default 2: libcosim)")
     ssp.set_defaults(func=cmd_ssp)
+    replay_cmd = sub.add_parser("replay", help="replay a run.mcap's planner FMU inputs on a fresh FMU and compare its outputs")
+    replay_cmd.add_argument("record", type=Path, help="a run folder's run.mcap")
+    replay_cmd.add_argument("--fmu", type=Path, help="replay on this FMU (default: the recorded one, found by its sha256 "
+                            "at its recorded path or in the FMU folder)")
+    replay_cmd.set_defaults(func=cmd_replay)
     validate = sub.add_parser("validate", help="check scenario files and say what is wrong")
     validate.add_argument("scenarios", nargs="+")
     validate.set_defaults(func=cmd_validate)

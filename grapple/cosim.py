@@ -13,9 +13,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from grapple.fmu import PlannerFmu
+import numpy as np
+
+from grapple.fmu import PlannerFmu, file_sha256
 from grapple.fmu_plant import FmuPlant, PlantFmuError, make_any_plant
-from grapple.records import Recorder, RunRecord
+from grapple.records import FmuIo, Recorder, RunRecord
 from grapple.scenario import Scenario, ScenarioError
 from plants.base import Plant
 
@@ -88,6 +90,14 @@ class CoSimulation:
         self.outputs = self.fmu.block(list(COMMAND_OUTPUTS))
         self.parameters = {n: self.fmu.get([n])[n] for n in ("qd_max", "qdd_max", "capture_point_T",
                                                              "tracking_point_T", "corridor_L", "capture_radius", "q_min", "q_max")}
+        self.fmu_parameters = params
+
+    def fmu_io(self, input_rows: list | np.ndarray, output_rows: list | np.ndarray) -> FmuIo:
+        """The planner FMU's inputs and outputs of every step, for run.mcap and replays."""
+        sizes = self.fmu.variables
+        return FmuIo(str(self.fmu.path), file_sha256(self.fmu.path), self.scenario.timing["communication_step_s"], self.fmu_parameters,
+                     [(n, sizes[n].size) for n in READING_INPUTS], [(n, sizes[n].size) for n in COMMAND_OUTPUTS],
+                     np.asarray(input_rows, float), np.asarray(output_rows, float))
 
     def run(self, progress: Callable[[Progress], None] | None = None, realtime: bool | None = None,
             on_step: Callable[[float, dict], None] | None = None) -> RunRecord:
@@ -102,6 +112,7 @@ class CoSimulation:
         steps = int(round(sc.duration_s / h))
         recorder = Recorder(sc, plant, self.parameters, h)
         values_in, values_out = self.inputs.values, self.outputs.values
+        inputs_log, outputs_log = [], []
         settle = sc.timing["stop_after_hold_s"]
         seen_vision = seen_global = seen_grasp = None
         t_done = None
@@ -127,6 +138,8 @@ class CoSimulation:
                     on_step(t, values_in)
                 fmu.fast_step(h)
                 self.outputs.read()
+                inputs_log.append(np.concatenate([values_in[n] for n in READING_INPUTS]))
+                outputs_log.append(np.concatenate([values_out[n] for n in COMMAND_OUTPUTS]))
                 phase = int(values_out["phase"][0])
                 recorder.step(t, readings, values_out)
                 plant.command(values_out["qd_cmd"], bool(values_out["close_gripper"][0]))
@@ -146,6 +159,7 @@ class CoSimulation:
             gc.enable()
         wall = time.perf_counter() - wall0
         record = recorder.finish(plant.time, wall)
+        record.fmu_io = self.fmu_io(inputs_log, outputs_log)
         if progress is not None:
             progress(Progress(plant.time, sc.duration_s, int(values_out["phase"][0])))
         return record

@@ -46,6 +46,10 @@ def run_pair(cosim, progress: Callable[[Progress], None] | None = None) -> RunRe
     finally:
         gc.enable()
     record = recorder.finish(plant.time, wall)
+    # the planner's inputs at step k are the plant's outputs before it (the first row, then the rows)
+    before = np.vstack([first_row[None], rows[:-1]])
+    record.fmu_io = cosim.fmu_io(np.hstack([before[:, loop.slots[(1, name(r))]] for r in READING_INPUTS]),
+                                 np.hstack([rows[:, loop.slots[(0, c)]] for c in COMMAND_OUTPUTS]))
     if progress is not None:
         progress(Progress(plant.time, sc.duration_s, int(record.steps[-1, 1])))
     return record

@@ -25,11 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
+from fmu_build.locations import PACKAGES, fmu_folder
 from grapple.cosim import CoSimulation
 from grapple.fmu import PlannerFmu, fmu_path
 from grapple.scenario import load_scenario, parse_scenario
 
-ROOT = Path(__file__).resolve().parents[1]
 # a shipped capture per robot, with the controller settings that are the FMU's start values (the
 # cross-check rules feed inputs only): the space robot's tumbling target, planned pose-only
 SCENARIO_OF_ROBOT = {"rig": ("paper_exp3_capture_static", {}),
@@ -56,7 +56,7 @@ class InputTrace:
 def record_inputs(robot: str, dist: Path) -> InputTrace:
     """Run the robot's capture scenario with its FMI 2 FMU and keep what the master fed the FMU."""
     name, controller = SCENARIO_OF_ROBOT[robot]
-    shipped = load_scenario(ROOT / "hil_scenarios" / f"{name}.toml")
+    shipped = load_scenario(PACKAGES / "hil_scenarios" / f"{name}.toml")
     raw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in shipped.raw.items()}
     raw["controller"] = {**raw.get("controller", {}), **controller}
     scenario = parse_scenario(raw, shipped.path)
@@ -185,7 +185,7 @@ FMI 3 arrays are single columns whose cells list the elements separated by space
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("out", type=Path)
-    parser.add_argument("--dist", type=Path, default=ROOT / "dist", help="where the built FMUs are")
+    parser.add_argument("--dist", type=Path, default=fmu_folder(), help="where the built FMUs are")
     args = parser.parse_args(argv)
     missing = [fmu_path(args.dist, r, v) for r in SCENARIO_OF_ROBOT for v in (2, 3)
                if not fmu_path(args.dist, r, v).is_file()]

@@ -17,6 +17,8 @@ from fmpy.fmi2 import FMU2Slave, defaultCallbacks, fmi2CallbackFunctions, fmi2Ca
 from fmpy.fmi3 import FMU3Slave
 from fmpy.logging import addLoggerProxy
 
+from fmu_build.locations import fmu_path  # noqa: F401 (the file names of the FMUs; grapple.fmu is where the master looks)
+
 
 @dataclass(frozen=True)
 class FmuVariable:
@@ -72,6 +74,18 @@ def _description(stamp: tuple):
     return read_model_description(stamp[0])
 
 
+@functools.lru_cache(maxsize=64)
+def _sha256(stamp: tuple) -> str:
+    import hashlib
+
+    return hashlib.sha256(Path(stamp[0]).read_bytes()).hexdigest()
+
+
+def file_sha256(path: str | Path) -> str:
+    """The file's sha256, read once per content in a process."""
+    return _sha256(_stamp(Path(path)))
+
+
 def model_description(path: str | Path):
     """The FMU's model description, parsed once per file content in a process (campaign workers run
     the same FMUs hundreds of times; the parse costs as much as a short run). Treat it as read-only."""
@@ -97,11 +111,6 @@ def _extracted(path: Path, md) -> tuple[str, bool]:
 def _remove_extracted() -> None:
     for folder in _EXTRACTED.values():
         shutil.rmtree(folder, ignore_errors=True)
-
-
-def fmu_path(dist: Path, robot: str, version: int, kind: str = "planner") -> Path:
-    """Where build.py puts an FMU: the planner's, or with kind="plant" the kinematic plant's."""
-    return dist / f"Grapple{kind.capitalize()}_{robot}_fmi{version}.fmu"
 
 
 class FmuCallError(RuntimeError):

@@ -254,6 +254,6 @@ def make_any_plant(name: str, names: dict[str, str] | None = None, fmu_folder: P
         path = fmu_path(Path(fmu_folder or "."), robot, version, "plant")
         if not path.is_file():
             raise PlantFmuError(f"plant {KINEMATIC_FMU!r} runs {path.name}, which is not in {path.parent} "
-                                "(`python build.py --kind plant` builds it)")
+                                "(`grapple build --kind plant` builds it)")
         return FmuPlant(path)
     return make_plant(name)

@@ -10,8 +10,12 @@ Topics (CDR-encoded, ROS 2 message definitions embedded as schemas):
                                                         (frame hand_eye_camera; valid samples only)
 - /tf                      tf2_msgs/msg/TFMessage       world -> base, ee, target, capture_interface, at
                                                         the record rate (ground truth)
-Metadata `scenario` (the scenario file's keys, as JSON) and `summary` (summary.json), and both as
-attachments. Messages are serialised with rosbags' typestore; the file is written by the mcap package.
+- /fmu/inputs, /fmu/outputs  grapple_msgs/msg/FmuValues   every input the planner FMU was given and every
+                                                        output it gave, each step (the channel's metadata
+                                                        `variables` names the columns: [name, size] pairs)
+Metadata `scenario` (the scenario file's keys, as JSON), `summary` (summary.json) and `fmu` (the planner
+FMU's file, its sha256, the step and the parameters set: what grapple replay needs), the first two also
+as attachments. Messages are serialised with rosbags' typestore; the file is written by the mcap package.
 """
 
 from __future__ import annotations
@@ -39,6 +43,13 @@ uint8 abort_reason
 bool close_gripper
 bool captured
 """
+FMU_VALUES = "grapple_msgs/msg/FmuValues"
+FMU_VALUES_DEFINITION = """\
+std_msgs/Header header
+float64[] values
+"""
+FMU_INPUTS, FMU_OUTPUTS = "/fmu/inputs", "/fmu/outputs"
+CHUNK_BYTES = 64 * 1024
 FRAMES = ("ee", "interface", "target", "base")  # the Recorder's pose columns
 TF_CHILD = {"ee": "ee", "interface": "capture_interface", "target": "target", "base": "base_link"}
 
@@ -50,6 +61,7 @@ def typestore() -> Typestore:
 
     store = get_typestore(Stores.ROS2_HUMBLE)
     store.register(get_types_from_msg(PLANNER_STATUS_DEFINITION, PLANNER_STATUS))
+    store.register(get_types_from_msg(FMU_VALUES_DEFINITION, FMU_VALUES))
     return store
 
 
@@ -83,18 +95,23 @@ def write_mcap(path: Path, record) -> Path:
     mode = MODES.get(summary.get("mode"), 0)
     empty = np.zeros(0)
     with open(path, "wb") as f:
-        writer = Writer(f, compression=CompressionType.ZSTD)
+        # small chunks: a write cut short (a killed HIL process) loses only the chunk it was in
+        writer = Writer(f, compression=CompressionType.ZSTD, chunk_size=CHUNK_BYTES)
         writer.start(profile="ros2", library="grapple")
 
-        def channel(topic: str, typename: str) -> int:
+        def channel(topic: str, typename: str, metadata: dict | None = None) -> int:
             schema = writer.register_schema(typename, "ros2msg", _definition(typename))
-            return writer.register_channel(topic, "cdr", schema)
+            return writer.register_channel(topic, "cdr", schema, metadata or {})
 
         ids = {"joints": channel("/joint_states", "sensor_msgs/msg/JointState"),
                "commands": channel("/joint_commands", "sensor_msgs/msg/JointState"),
                "status": channel("/planner/status", PLANNER_STATUS),
                "marker": channel("/hand_eye/marker_pose", "geometry_msgs/msg/PoseStamped"),
                "tf": channel("/tf", "tf2_msgs/msg/TFMessage")}
+        io = record.fmu_io
+        if io is not None:  # the planner FMU's every input and output: what grapple replay feeds and checks
+            ids["inputs"] = channel(FMU_INPUTS, FMU_VALUES, {"variables": json.dumps(io.inputs)})
+            ids["outputs"] = channel(FMU_OUTPUTS, FMU_VALUES, {"variables": json.dumps(io.outputs)})
 
         def put(key: str, t: float, message, typename: str, sequence: int) -> None:
             ns = int(round(t * 1e9))
@@ -114,6 +131,14 @@ def write_mcap(path: Path, record) -> Path:
                                     fault=int(fault), offset=float(offset), capture_error=float(error),
                                     attempt=int(attempt), abort_reason=int(abort), close_gripper=bool(close),
                                     captured=bool(captured)), PLANNER_STATUS, k)
+        if io is not None:
+            FmuValues = T[FMU_VALUES]
+            for k, (t, given, got) in enumerate(zip(steps[:, 0].tolist(), io.input_rows, io.output_rows, strict=True)):
+                header = Header(stamp=_stamp(store, t), frame_id="")
+                put("inputs", t, FmuValues(header=header, values=given), FMU_VALUES, k)
+                put("outputs", t, FmuValues(header=header, values=got), FMU_VALUES, k)
+            writer.add_metadata("fmu", {"file": io.fmu_file, "sha256": io.fmu_sha256, "step_s": repr(io.step_s),
+                                        "parameters": json.dumps(io.parameters)})
         for k, (t, position, quat) in enumerate(samples):
             header = Header(stamp=_stamp(store, t), frame_id="hand_eye_camera")
             pose = Pose(position=Point(x=float(position[0]), y=float(position[1]), z=float(position[2])),

@@ -57,6 +57,21 @@ def _headings(vectors: np.ndarray) -> np.ndarray:
 
 
 @dataclass
+class FmuIo:
+    """What the planner FMU was given and gave back at every communication step: enough to replay
+    the run on a fresh instance of the same FMU (grapple replay)."""
+
+    fmu_file: str  # the FMU's path when the run was made
+    fmu_sha256: str  # its content's hash: a replay looks for this file
+    step_s: float
+    parameters: dict  # as set before initialisation
+    inputs: list[tuple[str, int]]  # (name, size), in the column order of input_rows
+    outputs: list[tuple[str, int]]
+    input_rows: np.ndarray  # one row per step: the inputs as set before the step
+    output_rows: np.ndarray  # the outputs after the step
+
+
+@dataclass
 class RunRecord:
     summary: dict
     series: dict[str, np.ndarray]
@@ -66,6 +81,7 @@ class RunRecord:
     samples: list = field(default_factory=list)  # (t, marker_pos_cam, marker_quat_cam) of each valid camera sample
     joint_names: list = field(default_factory=list)
     scenario_raw: dict = field(default_factory=dict)
+    fmu_io: FmuIo | None = None
 
 
 class Recorder:

@@ -10,7 +10,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import build  # noqa: E402
+from fmu_build import builder as build  # noqa: E402
 
 ROBOTS = ("rig", "space")
 VERSIONS = (2, 3)

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-import build
+from fmu_build import builder as build
 from plants.models import generate
 
 GOOD_LINK = '<link name="{n}"><inertial><mass value="1"/><inertia ixx="0.1" iyy="0.1" izz="0.1" ixy="0" ixz="0" iyz="0"/></inertial></link>'

@@ -87,7 +87,7 @@ def test_the_compiled_kinematic_plant_is_found_beside_the_planner_fmu(fmus, plan
     alone = tmp_path / "alone"
     alone.mkdir()
     planner = Path(shutil.copy(fmus[("rig", 3)], alone))
-    with pytest.raises(ScenarioError, match=r"GrapplePlant_rig_fmi3\.fmu, which is not in .*build\.py --kind plant"):
+    with pytest.raises(ScenarioError, match=r"GrapplePlant_rig_fmi3\.fmu, which is not in .*grapple build --kind plant"):
         CoSimulation(scenario, planner)
     shutil.copy(plant_fmus[("rig", 3)], alone)
     with CoSimulation(scenario, planner) as cosim:

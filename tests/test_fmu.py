@@ -14,8 +14,8 @@ import pytest
 from fmpy.fmi1 import FMICallException
 from fmpy.validation import validate_fmu
 
-import build
 from controller.variables import by_causality, start_vector
+from fmu_build import builder as build
 from grapple.fmu import PlannerFmu
 from tests.fmu_sequence import H, input_sequence, run_fmu
 

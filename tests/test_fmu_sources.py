@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from fmpy import read_model_description
 
-import build
+from fmu_build import builder as build
 from grapple.fmu import PlannerFmu
 
 STEPS, H = 120, 0.01

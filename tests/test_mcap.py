@@ -28,7 +28,7 @@ def test_a_cosimulation_run_writes_an_mcap_that_ros2_readers_decode(fmus, tmp_pa
             topics[channel.topic].append((schema.name, message.log_time, decoded))
         f.seek(0)
         reader = make_reader(f)
-        assert {m.name for m in reader.iter_metadata()} == {"scenario", "summary"}
+        assert {m.name for m in reader.iter_metadata()} == {"scenario", "summary", "fmu"}
         assert {a.name for a in reader.iter_attachments()} == {"scenario.json", "summary.json"}
     steps, n = record.steps, len(record.joint_names)
     assert len(topics["/joint_states"]) == len(topics["/joint_commands"]) == len(topics["/planner/status"]) == len(steps)

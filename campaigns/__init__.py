@@ -1,0 +1,1 @@
+"""The shipped sweep files (TOML; docs/sweeps.md), package data: no Python here."""

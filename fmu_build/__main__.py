@@ -1,0 +1,5 @@
+import sys
+
+from fmu_build.builder import main
+
+sys.exit(main())

@@ -1,0 +1,47 @@
+"""Where the FMUs' sources are and where built FMUs go; light (no CasADi), so the master uses it too.
+
+In a source checkout FMUs go to `dist/` beside the packages. An installed package builds them on
+first use into the user's cache, in a folder named after the hash of everything they are made
+from, so a new version of the package never picks up an old FMU. GRAPPLE_FMU_DIR overrides both.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from importlib import metadata
+from pathlib import Path
+
+PACKAGES = Path(__file__).resolve().parents[1]  # the folder holding controller/, fmu_src/, plants/, ...
+CHECKOUT = (PACKAGES / "pyproject.toml").is_file()  # a source tree, not site-packages
+SOURCE_FOLDERS = ("controller", "plant_fmu", "fmu_src", "fmu_build", "plants/models")
+SOURCE_FILES = ("plants/config.py", "plants/description.py")
+
+
+def fmu_path(folder: Path, robot: str, version: int, kind: str = "planner") -> Path:
+    """An FMU's file: the planner's, or with kind="plant" the kinematic plant's."""
+    return Path(folder) / f"Grapple{kind.capitalize()}_{robot}_fmi{version}.fmu"
+
+
+def sources_digest() -> str:
+    """Hash of the FMUs' sources as installed, and of the code generator and FMI tool versions."""
+    h = hashlib.sha256()
+    files = [p for folder in SOURCE_FOLDERS for p in sorted((PACKAGES / folder).iterdir())
+             if p.is_file() and p.suffix in (".py", ".c", ".h", ".toml", ".urdf")]
+    for path in files + [PACKAGES / name for name in SOURCE_FILES]:
+        h.update(str(path.relative_to(PACKAGES)).encode())
+        h.update(path.read_bytes())
+    for package in ("casadi", "fmpy"):
+        h.update(metadata.version(package).encode())
+    return h.hexdigest()[:16]
+
+
+def fmu_folder() -> Path:
+    """Where FMUs are built and looked for by default."""
+    if os.environ.get("GRAPPLE_FMU_DIR"):
+        return Path(os.environ["GRAPPLE_FMU_DIR"]).expanduser()
+    if CHECKOUT:
+        return PACKAGES / "dist"
+    import platformdirs
+
+    return Path(platformdirs.user_cache_dir("grapple")) / "fmus" / sources_digest()
