@@ -7,6 +7,8 @@ FMU by the compiled pair loop; its contact check (pybullet, from the FMU's truth
 and its replay steps the plant FMU from Python (so its ratio exceeds 1: the compiled loop costs less
 than a Python loop around the plant alone).
 cosim throughput / replay throughput shows what the master and the FMU cost next to the physics.
+"run.mcap / run" is the time writing the run's run.mcap takes (after the run) over the run's own
+time, and "RTF with run.mcap" the real-time factor counting both (issue goal: <= 0.10).
 Runs alternate and each figure is the median of the repeats, so machine noise hits both sides alike.
 
     python bench/cosim_rtf.py [--repeats 3]
@@ -18,6 +20,7 @@ import argparse
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -30,6 +33,7 @@ from rich.table import Table  # noqa: E402
 from grapple.cosim import CoSimulation  # noqa: E402
 from grapple.fmu import fmu_path  # noqa: E402
 from grapple.fmu_plant import KINEMATIC_FMU, make_any_plant  # noqa: E402
+from grapple.mcap_record import write_mcap  # noqa: E402
 from grapple.scenario import load_scenario  # noqa: E402
 
 CASES = (("rig", "paper_exp3_capture_static", 100.0), ("space", "space_tumbling_target", 30.0),
@@ -41,9 +45,14 @@ RATIO_GOAL = 0.7
 
 
 def cosim_once(scenario, fmu: Path):
+    """The run's real-time factor, its record, and the time writing its run.mcap takes."""
     with CoSimulation(scenario, fmu) as cosim:
         record = cosim.run()
-    return record.summary["sim_time_s"] / record.summary["wall_time_s"], record
+    with tempfile.TemporaryDirectory() as tmp:
+        start = time.perf_counter()
+        write_mcap(Path(tmp) / "run.mcap", record)
+        mcap_s = time.perf_counter() - start
+    return record.summary["sim_time_s"] / record.summary["wall_time_s"], record, mcap_s
 
 
 def replay_once(scenario, commands) -> float:
@@ -68,26 +77,28 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     subprocess.run([sys.executable, str(ROOT / "build.py")], cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
     table = Table(title=f"co-simulation speed (median of {args.repeats}, one core)")
-    for col in ("plant", "scenario", "sim time (s)", "cosim RTF", "goal", "us/step", "plant-alone RTF", "throughput ratio",
-                "goal", "master + FMU (us/step)", "plant (us/step)", "captured"):
+    for col in ("plant", "scenario", "sim time (s)", "cosim RTF", "goal", "us/step", "RTF with run.mcap", "run.mcap / run",
+                "goal", "plant-alone RTF", "throughput ratio", "goal", "master + FMU (us/step)", "plant (us/step)", "captured"):
         table.add_column(col, justify="right")
     ok = True
     for plant, name, rtf_goal in CASES:
         scenario = load_scenario(ROOT / "hil_scenarios" / f"{name}.toml").with_overrides(plant=plant)
         fmu = fmu_path(ROOT / "dist", scenario.robot, scenario.fmi_version)
-        cosim, replay = [], []
+        cosim, replay, recording = [], [], []
         for _ in range(args.repeats):
-            rtf, record = cosim_once(scenario, fmu)
+            rtf, record, mcap_s = cosim_once(scenario, fmu)
             cosim.append(rtf)
+            recording.append(mcap_s / record.summary["wall_time_s"])
             replay.append(replay_once(scenario, record.commands))
-        rtf, alone = statistics.median(cosim), statistics.median(replay)
+        rtf, alone, mcap_share = statistics.median(cosim), statistics.median(replay), statistics.median(recording)
         ratio = rtf / alone
         ok &= ratio >= RATIO_GOAL and (rtf_goal is None or rtf >= rtf_goal)
         h = scenario.timing["communication_step_s"]
         plant_us, cosim_us = h / alone * 1e6, h / rtf * 1e6  # wall time per communication step
         split = plant != KINEMATIC_FMU  # the compiled loop steps plant and planner together: no split to show
         table.add_row(plant, name, f"{record.summary['sim_time_s']:.1f}", f"{rtf:.0f}",
-                      "-" if rtf_goal is None else f">= {rtf_goal:.0f}", f"{cosim_us:.1f}", f"{alone:.0f}", f"{ratio:.2f}",
+                      "-" if rtf_goal is None else f">= {rtf_goal:.0f}", f"{cosim_us:.1f}", f"{rtf / (1 + mcap_share):.0f}",
+                      f"{mcap_share:.2f}", "<= 0.10", f"{alone:.0f}", f"{ratio:.2f}",
                       f">= {RATIO_GOAL}", f"{cosim_us - plant_us:.1f}" if split else "-", f"{plant_us:.1f}" if split else "-",
                       "yes" if record.summary["captured"] else "no")
     Console(width=200).print(table)

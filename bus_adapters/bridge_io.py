@@ -18,6 +18,7 @@ import numpy as np
 from bus_adapters import zenoh_topics as zt
 from bus_adapters.can_protocol import DISABLE, ENABLE, NMT_OPERATIONAL, CommandSigner, heartbeat
 from bus_adapters.dbc import BRIDGE_NODE, GRIPPER_STATE_ID, HEARTBEAT_BASE, JOINT_STATE_BASE
+from bus_adapters.traffic import Traffic
 
 REFRESH_S = 0.1  # the bridge's heartbeat period, and the longest gap between gripper commands
 
@@ -64,9 +65,11 @@ class JointLink:
     """The joint drives and the gripper as the bridge sees them over CAN."""
 
     def __init__(self, bus: can.BusABC, n_joints: int, faults: list[TransmitFaults] | None = None, seed: int = 0,
-                 side=None):
-        """`side`: the bridge's side of the CAN profile (can_protocol.bridge_side); plain by default."""
+                 side=None, traffic: Traffic | None = None):
+        """`side`: the bridge's side of the CAN profile (can_protocol.bridge_side); plain by default.
+        `traffic`: where every frame sent and received is recorded."""
         self.bus, self.n = bus, n_joints
+        self.traffic = traffic
         self.signer = side if side is not None else CommandSigner()
         self.joints = [JointReading() for _ in range(n_joints)]
         self.gripper_closed = 0.0
@@ -117,6 +120,8 @@ class JointLink:
         try:
             self.bus.send(msg)
             self.counters.frames_sent += 1
+            if self.traffic is not None:
+                self.traffic.frame(msg, sent=True)
         except Exception as exc:  # any backend's failure (each python-can transport raises its own types)
             self.transport_error = f"{type(exc).__name__}: {exc}"
             self.counters.frames_unsent += 1
@@ -126,10 +131,13 @@ class JointLink:
             time.sleep(max(timeout, 0.0))
             return None
         try:
-            return self.bus.recv(timeout)
+            msg = self.bus.recv(timeout)
         except Exception as exc:  # as in _transmit
             self.transport_error = f"{type(exc).__name__}: {exc}"
             return None
+        if msg is not None and self.traffic is not None:
+            self.traffic.frame(msg, sent=False)
+        return msg
 
     def flush_delayed(self, now: float) -> None:
         while self._delayed and self._delayed[0][0] <= now:
@@ -291,6 +299,7 @@ class PoseInbox:
     rate_limits: dict[str, float] = field(default_factory=dict)  # key -> most samples per second taken
     expect_twist: bool = False  # the camera measures the marker's twist: a pose waits briefly for it
     counters: InboxCounters = field(default_factory=InboxCounters)
+    traffic: Traffic | None = None  # where every sample received is recorded, as received
 
     def __post_init__(self) -> None:
         self._lock = threading.Lock()
@@ -314,6 +323,8 @@ class PoseInbox:
 
     def _dispatch(self, sample) -> None:
         key = str(sample.key_expr)
+        if self.traffic is not None:
+            self.traffic.sample(key, sample.payload.to_bytes())
         handler = self._handlers.get(key)
         if handler is None:
             return

@@ -376,6 +376,20 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 1
 
 
+def cmd_export_can(args: argparse.Namespace) -> int:
+    from grapple.can_export import export_can
+    from grapple.replay import ReplayError
+
+    out = args.out or args.record.with_name(f"can.{args.format}")
+    try:
+        count = export_can(args.record, out, args.format)
+    except ReplayError as exc:
+        console.print(f"[red]cannot export:[/] {exc}")
+        return 2
+    console.print(f"{count} CAN frames written to {out} ({args.format.upper()})")
+    return 0
+
+
 def cmd_validate(args: argparse.Namespace) -> int:
     code = 0
     for name in args.scenarios:
@@ -623,6 +637,11 @@ def main(argv: list[str] | None = None) -> int:
     replay_cmd.add_argument("--fmu", type=Path, help="replay on this FMU (default: the recorded one, found by its sha256 "
                             "at its recorded path or in the FMU folder)")
     replay_cmd.set_defaults(func=cmd_replay)
+    export = sub.add_parser("export-can", help="a HIL run.mcap's CAN frames as an ASC or BLF log for CAN tools")
+    export.add_argument("record", type=Path, help="a HIL bridge's run.mcap")
+    export.add_argument("--format", choices=("asc", "blf"), default="asc")
+    export.add_argument("--out", type=Path, help="the log file (default: can.<format> beside the record)")
+    export.set_defaults(func=cmd_export_can)
     validate = sub.add_parser("validate", help="check scenario files and say what is wrong")
     validate.add_argument("scenarios", nargs="+")
     validate.set_defaults(func=cmd_validate)

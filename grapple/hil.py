@@ -27,11 +27,14 @@ from bus_adapters.bridge_io import JointLink, PoseInbox, TransmitFaults
 from bus_adapters.can_link import load_or_create_key
 from bus_adapters.can_protocol import bridge_side
 from bus_adapters.can_transport import BusConfig, open_bus
+from bus_adapters.traffic import Traffic
 from grapple.cosim import parameter_problem
-from grapple.fmu import FmuCallError, PlannerFmu
-from grapple.records import PHASES, check_expectations, dump_json, partial_folder, publish_folder, run_folder_lock
+from grapple.fmu import FmuCallError, PlannerFmu, file_sha256
+from grapple.mcap_record import write_hil_mcap
+from grapple.records import PHASES, FmuIo, check_expectations, dump_json, partial_folder, publish_folder, run_folder_lock
 from grapple.scenario import Scenario, ScenarioError
 from grapple.signals import StopOnSignal
+from plants.description import describe
 
 HOLD, SAFE_STOP = 5, 6
 INPUTS = ("q", "qd", "base_quat", "base_omega", "marker_pos_cam", "marker_quat_cam", "marker_vel_cam",
@@ -120,8 +123,9 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
         session = zt.open_session(zenoh_config)
         stack.callback(session.close)
         keys = zt.Keys(hil["zenoh_prefix"])
+        traffic = Traffic()  # every frame and sample, for run.mcap
         inbox = PoseInbox(session, keys, max_age_s=hil["stale_pose_s"], rate_limits=_rate_limits(scenario, keys),
-                          expect_twist=scenario.plant_config.hand_eye.measures_twist)
+                          expect_twist=scenario.plant_config.hand_eye.measures_twist, traffic=traffic)
         stack.callback(inbox.close)
         status_pub = session.declare_publisher(keys.status, express=True)
         stack.callback(status_pub.undeclare)
@@ -131,7 +135,8 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
             log("HIL bridge: WARNING: CAN profile 'plain' (hil.can_profile): command and state frames carry no MAC, "
                 "anyone on the bus can drive the joints or feed the planner")
         bus = _connect_can(can, hil["startup_timeout_s"])
-        link = JointLink(bus, n, _transmit_faults(scenario), seed=scenario.seed, side=bridge_side(profile, key, n))
+        link = JointLink(bus, n, _transmit_faults(scenario), seed=scenario.seed, side=bridge_side(profile, key, n),
+                         traffic=traffic)
         stack.callback(link.close)
         fmu.initialize(0.0, scenario.fmu_parameters())
         inputs, outputs = fmu.block(list(INPUTS)), fmu.block(list(OUTPUTS))
@@ -154,6 +159,7 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
         max_offset_entry = 0.0
         phases: list[int] = []
         fmu_error = None  # once the FMU fails, the bridge brakes the joints itself
+        fmu_times, fmu_inputs, fmu_outputs = [], [], []  # every FMU step, for run.mcap and grapple replay
         health_limits = (hil["drive_timeout_s"], hil["max_echo_lag"], hil["max_command_errors_per_s"])
         wall0 = time.monotonic()
         operator = stack.enter_context(StopOnSignal(
@@ -207,6 +213,9 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
                         fmu.fast_step(period)
                         outputs.read()
                         y = outputs.values
+                        fmu_times.append(k * period)
+                        fmu_inputs.append(np.concatenate([v[name] for name in INPUTS]))
+                        fmu_outputs.append(np.concatenate([y[name] for name in OUTPUTS]))
                     except FmuCallError as exc:
                         fmu_error = str(exc)
                         stop_reason = stop_reason or f"FMU error: {fmu_error}"
@@ -287,6 +296,11 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
             if rows.error is not None:
                 raise rows.error
             (folder / "summary.json").write_text(dump_json(summary))
+            io = FmuIo(str(fmu_file), file_sha256(fmu_file), period, scenario.fmu_parameters(),
+                       [(name, fmu.variables[name].size) for name in INPUTS],
+                       [(name, fmu.variables[name].size) for name in OUTPUTS], np.array(fmu_inputs), np.array(fmu_outputs))
+            write_hil_mcap(folder / "run.mcap", io, fmu_times, list(describe(scenario.robot).arm_joints), traffic, scenario.raw,
+                           summary)
             _write_figure(summary, folder, inbox.truth_history)
             _write_report(summary, folder)
             publish_folder(folder, out_dir)

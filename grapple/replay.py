@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from grapple.fmu import FmuCallError, PlannerFmu, file_sha256
-from grapple.mcap_record import FMU_INPUTS, FMU_OUTPUTS
+from grapple.mcap_record import FMU_STEP_TOPIC
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
@@ -60,25 +60,22 @@ def read_record(path: Path) -> Recorded:
         try:
             reader = make_reader(f, decoder_factories=[DecoderFactory()])
             metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-            channels = {}
-            rows: dict[str, list] = {FMU_INPUTS: [], FMU_OUTPUTS: []}
-            times: list[float] = []
-            for _, channel, message, decoded in reader.iter_decoded_messages(topics=[FMU_INPUTS, FMU_OUTPUTS]):
-                channels[channel.topic] = channel
-                rows[channel.topic].append(np.asarray(decoded.values, float))
-                if channel.topic == FMU_INPUTS:
-                    times.append(message.log_time / 1e9)
+            channel_seen = None
+            given, got, times = [], [], []
+            for _, channel, message, decoded in reader.iter_decoded_messages(topics=[FMU_STEP_TOPIC]):
+                channel_seen = channel
+                given.append(np.asarray(decoded.inputs, float))
+                got.append(np.asarray(decoded.outputs, float))
+                times.append(message.log_time / 1e9)
         except (McapError, EOFError, ValueError, KeyError) as exc:  # a killed write: no summary section, or cut mid-record
             raise ReplayError(f"{path}: truncated or damaged MCAP ({type(exc).__name__}: {exc}); "
                               f"{recoverable_messages(path)} messages are recoverable up to the last complete chunk") from None
-    if "fmu" not in metadata or FMU_INPUTS not in channels or FMU_OUTPUTS not in channels:
-        raise ReplayError(f"{path}: holds no planner FMU inputs and outputs (/fmu/inputs, /fmu/outputs and the fmu "
-                          "metadata; records before they were added cannot be replayed)")
-    if len(rows[FMU_INPUTS]) != len(rows[FMU_OUTPUTS]):
-        raise ReplayError(f"{path}: {len(rows[FMU_INPUTS])} input steps but {len(rows[FMU_OUTPUTS])} output steps")
-    return Recorded(metadata["fmu"], [tuple(v) for v in json.loads(channels[FMU_INPUTS].metadata["variables"])],
-                    [tuple(v) for v in json.loads(channels[FMU_OUTPUTS].metadata["variables"])], np.array(times),
-                    np.array(rows[FMU_INPUTS]), np.array(rows[FMU_OUTPUTS]))
+    if "fmu" not in metadata or channel_seen is None:
+        raise ReplayError(f"{path}: holds no planner FMU inputs and outputs ({FMU_STEP_TOPIC} and the fmu metadata; "
+                          "records made before they were added cannot be replayed)")
+    variables = channel_seen.metadata
+    return Recorded(metadata["fmu"], [tuple(v) for v in json.loads(variables["inputs"])],
+                    [tuple(v) for v in json.loads(variables["outputs"])], np.array(times), np.array(given), np.array(got))
 
 
 def recoverable_messages(path: Path) -> int:

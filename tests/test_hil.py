@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import collections
 import csv
 import json
 import os
@@ -151,6 +152,37 @@ def test_rehearsal_captures_the_moving_target_without_contact(tmp_path):
     assert summary["can"]["frames_sent"] > 4000 and summary["can"]["frames_received"] > 4000
     truth = [json.loads(line) for line in (emu_dir / "emulator_truth.jsonl").read_text().splitlines()]
     assert truth[-1]["final"] and truth[-1]["captured"]
+    _assert_the_bus_traffic_is_recorded_and_exports(run.bridge_dir, summary)
+
+
+def _assert_the_bus_traffic_is_recorded_and_exports(bridge_dir: Path, summary: dict) -> None:
+    """run.mcap holds every CAN frame the bridge sent and received (its counters) and the Zenoh samples
+    it received; export-can writes them as ASC and BLF logs that python-can reads back."""
+    import can
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    from grapple.cli import main as cli_main
+
+    record = bridge_dir / "run.mcap"
+    sent = received = 0
+    keys = collections.Counter()
+    with open(record, "rb") as f:
+        for _, channel, _, decoded in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
+                topics=["/can/frames", "/zenoh/samples"]):
+            if channel.topic == "/can/frames":
+                sent += decoded.transmitted
+                received += not decoded.transmitted
+            else:
+                keys[decoded.key.rsplit("/", 1)[-1]] += 1
+    assert sent == summary["can"]["frames_sent"] and received == summary["can"]["frames_received"]
+    assert keys["marker_pose"] >= summary["zenoh"]["poses"] > 100 and keys["imu"] >= summary["zenoh"]["imu"]
+    for fmt, reader in (("asc", can.ASCReader), ("blf", can.BLFReader)):
+        log = bridge_dir / f"can.{fmt}"
+        assert cli_main(["export-can", str(record), "--format", fmt, "--out", str(log)]) == 0
+        frames = list(reader(str(log)))
+        assert len(frames) == sent + received and sum(not m.is_rx for m in frames) == sent
+    assert cli_main(["export-can", str(bridge_dir / "summary.json")]) == 2  # not a record
 
 
 @pytest.mark.parametrize("command", ["rig-emulator", "hil"])
@@ -231,6 +263,7 @@ def test_each_fault_ends_in_a_safe_stop_and_is_counted(tmp_path, kind):
         assert "joint 2 drive silent" in summary["stop_reason"]
     elif kind == "pose_dropout":
         assert summary["fault"] == 2 and emu["poses_dropped"] > 0  # the FMU's own stale-vision stop
+        _assert_replay_reproduces_the_stop(bridge_dir / "run.mcap", fault=2)
     elif kind == "pose_stale":
         assert summary["fault"] == 2 and zen["stale_rejected"] > 0
         assert emu["poses_stale"] - zen["stale_rejected"] <= 1
@@ -238,6 +271,28 @@ def test_each_fault_ends_in_a_safe_stop_and_is_counted(tmp_path, kind):
         assert summary["emulator_lost"] and summary["fault"] == 5
         lines = (emu_dir / "emulator_truth.jsonl").read_text().splitlines()
         assert len(lines) >= 25 and all(json.loads(line) for line in lines)  # what was written survived
+
+
+def _assert_replay_reproduces_the_stop(record: Path, fault: int) -> None:
+    """The bridge's run.mcap replayed offline on a fresh FMU: every output identical, ending in the
+    same safe stop; its joint and status topics decode."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    from grapple.cli import main as cli_main
+    from grapple.replay import locate_fmu, read_record, replay
+
+    recorded = read_record(record)
+    fmu, same = locate_fmu(recorded, None, [])
+    steps, divergence = replay(recorded, fmu)
+    assert same and divergence is None and steps == len(recorded.input_rows) > 100
+    names = [n for n, _ in recorded.outputs]
+    start = sum(size for n, size in recorded.outputs[: names.index("fault")])
+    assert recorded.output_rows[-1, start] == fault
+    assert cli_main(["replay", str(record)]) == 0
+    with open(record, "rb") as f:
+        topics = {channel.topic for _, channel, _, _ in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages()}
+    assert topics == {"/joint_states", "/joint_commands", "/planner/status", "/fmu/step", "/can/frames", "/zenoh/samples"}
 
 
 def test_bridge_survives_the_emulator_being_killed(tmp_path):
