@@ -4,10 +4,11 @@ either FMI version. The master, the HIL bridge, the tests and the benchmarks all
 
 from __future__ import annotations
 
-import atexit
 import ctypes
 import functools
+import os
 import shutil
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -92,25 +93,41 @@ def model_description(path: str | Path):
     return _description(_stamp(Path(path)))
 
 
-_EXTRACTED: dict[tuple, str] = {}
+def cache_folder() -> Path:
+    """The user's cache for Grapple (GRAPPLE_CACHE overrides): the compiled pair loop, unpacked FMUs."""
+    import platformdirs
+
+    return Path(os.environ.get("GRAPPLE_CACHE") or platformdirs.user_cache_dir("grapple"))
 
 
 def _extracted(path: Path, md) -> tuple[str, bool]:
-    """The FMU unpacked, and whether the folder is this instance's own (to delete on close). Unpacked
-    once per file content and process, unless the FMU may be instantiated only once per process (its
+    """The FMU unpacked, and whether the folder is this instance's own (to delete on close). FMUs are
+    unpacked once per content into the cache (shared by every process: campaign workers would
+    otherwise unpack an FMU per run), unless the FMU may be instantiated only once per process (its
     instances then each get their own copy of the binary)."""
     if md.coSimulation.canBeInstantiatedOnlyOncePerProcess:
         return extract(str(path)), True
-    stamp = _stamp(path)
-    if stamp not in _EXTRACTED or not Path(_EXTRACTED[stamp]).is_dir():
-        _EXTRACTED[stamp] = extract(str(path))
-    return _EXTRACTED[stamp], False
+    folder = cache_folder() / "unpacked" / file_sha256(path)[:16]
+    if not folder.is_dir():
+        folder.parent.mkdir(parents=True, exist_ok=True)
+        partial = tempfile.mkdtemp(dir=folder.parent, prefix=".partial-")
+        extract(str(path), unzipdir=partial)
+        try:
+            os.rename(partial, folder)  # atomic: a concurrent unpacking of the same FMU wins or loses whole
+        except OSError:
+            shutil.rmtree(partial, ignore_errors=True)
+        _prune(folder.parent)
+    return str(folder), False
 
 
-@atexit.register
-def _remove_extracted() -> None:
-    for folder in _EXTRACTED.values():
-        shutil.rmtree(folder, ignore_errors=True)
+UNPACKED_KEPT = 64  # the cache keeps this many unpacked FMUs, the most recently unpacked
+
+
+def _prune(unpacked: Path) -> None:
+    folders = sorted((p for p in unpacked.iterdir() if p.is_dir() and not p.name.startswith(".")),
+                     key=lambda p: p.stat().st_mtime, reverse=True)
+    for old in folders[UNPACKED_KEPT:]:
+        shutil.rmtree(old, ignore_errors=True)
 
 
 class FmuCallError(RuntimeError):

@@ -18,10 +18,9 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-import platformdirs
 from fmpy import __file__ as _fmpy_file
 
-from grapple.fmu import FmuCallError, PlannerFmu
+from grapple.fmu import FmuCallError, PlannerFmu, cache_folder
 
 SOURCE = Path(__file__).with_name("pair_loop.c")
 FMI_HEADERS = Path(_fmpy_file).parent / "c-code"
@@ -46,10 +45,6 @@ class _Fmu(ctypes.Structure):
 
 class _Error(ctypes.Structure):
     _fields_ = [("fmu", ctypes.c_int), ("call", ctypes.c_int), ("status", ctypes.c_int), ("step", ctypes.c_long)]
-
-
-def cache_folder() -> Path:
-    return Path(os.environ.get("GRAPPLE_CACHE") or platformdirs.user_cache_dir("grapple"))
 
 
 def library_path() -> Path:
