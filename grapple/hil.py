@@ -32,6 +32,7 @@ from grapple.cosim import parameter_problem
 from grapple.fmu import FmuCallError, PlannerFmu, file_sha256
 from grapple.mcap_record import write_hil_mcap
 from grapple.records import PHASES, FmuIo, check_expectations, dump_json, partial_folder, publish_folder, run_folder_lock
+from grapple.report import expectations_table
 from grapple.scenario import Scenario, ScenarioError
 from grapple.signals import StopOnSignal
 from plants.description import describe
@@ -378,9 +379,5 @@ def _write_report(s: dict, out_dir: Path) -> None:
     lines += ["", "| frames | value |", "|---|---|"] + [f"| can.{k} | {v} |" for k, v in s["can"].items()]
     lines += [f"| drives.{k} | {v} |" for k, v in s["drives"].items()]
     lines += [f"| zenoh.{k} | {v} |" for k, v in s["zenoh"].items()]
-    if s["expectations"]:
-        lines += ["", "| expectation | expected | found | ok |", "|---|---|---|---|"]
-        lines += [f"| {k} | {e['expected']} | {e['found']} | {'yes' if e['ok'] else '**no**'} |"
-                  for k, e in s["expectations"].items()]
-    lines += ["", "![path](path_xy.png)", "", "![loop](hil_timing.png)"]
+    lines += ["", *expectations_table(s["expectations"]), "![path](path_xy.png)", "", "![loop](hil_timing.png)"]
     (out_dir / "report.md").write_text("\n".join(lines) + "\n")

@@ -13,6 +13,19 @@ def _fmt(value) -> str:
     return str(value)
 
 
+def expectations_table(expectations: dict) -> list[str]:
+    """report.md's lines for the [expect] table: met, not met, or not measured (a key this kind of run
+    cannot measure, e.g. ground truth on a HIL bridge, which does not fail the run)."""
+    if not expectations:
+        return []
+    met = all(e["ok"] is not False for e in expectations.values())
+    unmeasured = sum(e["ok"] is None for e in expectations.values())
+    verdict = ("all met" if met else "NOT MET") + (f" ({unmeasured} not measured by this run)" if unmeasured else "")
+    cell = {True: "yes", False: "**no**", None: "not measured"}
+    return [f"Expectations: {verdict}", "", "| key | expected | found | ok |", "|---|---|---|---|",
+            *(f"| {k} | {_fmt(e['expected'])} | {_fmt(e['found'])} | {cell[e['ok']]} |" for k, e in expectations.items()), ""]
+
+
 def write_report(record: RunRecord, out_dir: Path, files: list[str]) -> Path:
     s = record.summary
     outcome = "**captured**" if s["captured"] else "**not captured**"
@@ -20,12 +33,7 @@ def write_report(record: RunRecord, out_dir: Path, files: list[str]) -> Path:
     lines = [f"# Run `{s['scenario']}`", "",
              f"{s['plant']} plant, {s['robot']} robot, mode {s['mode']}, limiter {s['limiter']}, seed {s['seed']}, "
              f"FMI {s['fmi_version']}: {outcome}, {contact}; phases {' -> '.join(s['phases'])}.", ""]
-    if s["expectations"]:
-        ok = all(e["ok"] is not False for e in s["expectations"].values())
-        lines += [f"Expectations: {'all met' if ok else 'NOT MET'}", "", "| key | expected | found | ok |", "|---|---|---|---|"]
-        lines += [f"| {k} | {_fmt(e['expected'])} | {_fmt(e['found'])} | {'yes' if e['ok'] else '**no**'} |"
-                  for k, e in s["expectations"].items()]
-        lines.append("")
+    lines += expectations_table(s["expectations"])
     keys = ("time_to_tracking_point_s", "time_to_capture_s", "max_offset_in_entry_m", "min_clearance_before_capture_m",
             "max_joint_rate_ratio", "max_joint_accel_ratio", "min_joint_limit_margin_rad", "safe_stop", "fault",
             "momentum_drift_linear", "momentum_drift_angular", "sim_time_s", "wall_time_s", "realtime_factor")

@@ -141,3 +141,16 @@ def test_a_parameter_out_of_its_range_stops_the_run_before_it_starts(tmp_path):
     assert proc.wait(timeout=300) == 2
     assert "capture_margin: must be within [0.01, 1]" in proc.stderr.read()
     assert not (tmp_path / "run").exists()
+
+
+def test_an_expectation_a_run_cannot_measure_reads_not_measured_and_does_not_fail():
+    from grapple.records import check_expectations
+    from grapple.report import expectations_table
+
+    results = check_expectations({"captured": True, "min_clearance_before_capture_m": 0.01},
+                                 {"captured": True})  # a HIL bridge's summary has no clearance
+    assert results["min_clearance_before_capture_m"]["ok"] is None
+    lines = expectations_table(results)
+    assert lines[0] == "Expectations: all met (1 not measured by this run)"
+    assert "| min_clearance_before_capture_m | 0.01 | None | not measured |" in lines
+    assert expectations_table(check_expectations({"captured": True}, {"captured": False}))[0] == "Expectations: NOT MET"
