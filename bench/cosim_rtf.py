@@ -7,6 +7,8 @@ FMU by the compiled pair loop; its contact check (pybullet, from the FMU's truth
 and its replay steps the plant FMU from Python (so its ratio exceeds 1: the compiled loop costs less
 than a Python loop around the plant alone).
 cosim throughput / replay throughput shows what the master and the FMU cost next to the physics.
+"back-to-back RTF" is the median of as many runs made one after another with nothing between them,
+as a campaign worker makes them (the alternating runs each start with caches the replay has cooled).
 "run.mcap / run" is the time writing the run's run.mcap takes (after the run) over the run's own
 time, and "RTF with run.mcap" the real-time factor counting both (issue goal: <= 0.10).
 Runs alternate and each figure is the median of the repeats, so machine noise hits both sides alike.
@@ -77,8 +79,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     subprocess.run([sys.executable, str(ROOT / "build.py")], cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
     table = Table(title=f"co-simulation speed (median of {args.repeats}, one core)")
-    for col in ("plant", "scenario", "sim time (s)", "cosim RTF", "goal", "us/step", "RTF with run.mcap", "run.mcap / run",
-                "goal", "plant-alone RTF", "throughput ratio", "goal", "master + FMU (us/step)", "plant (us/step)", "captured"):
+    for col in ("plant", "scenario", "sim time (s)", "cosim RTF", "goal", "back-to-back RTF", "us/step", "RTF with run.mcap",
+                "run.mcap / run", "goal", "plant-alone RTF", "throughput ratio", "goal", "master + FMU (us/step)", "plant (us/step)", "captured"):
         table.add_column(col, justify="right")
     ok = True
     for plant, name, rtf_goal in CASES:
@@ -91,13 +93,14 @@ def main(argv: list[str] | None = None) -> int:
             recording.append(mcap_s / record.summary["wall_time_s"])
             replay.append(replay_once(scenario, record.commands))
         rtf, alone, mcap_share = statistics.median(cosim), statistics.median(replay), statistics.median(recording)
+        warm = statistics.median(cosim_once(scenario, fmu)[0] for _ in range(args.repeats))  # back to back, as campaign workers run
         ratio = rtf / alone
         ok &= ratio >= RATIO_GOAL and (rtf_goal is None or rtf >= rtf_goal)
         h = scenario.timing["communication_step_s"]
         plant_us, cosim_us = h / alone * 1e6, h / rtf * 1e6  # wall time per communication step
         split = plant != KINEMATIC_FMU  # the compiled loop steps plant and planner together: no split to show
         table.add_row(plant, name, f"{record.summary['sim_time_s']:.1f}", f"{rtf:.0f}",
-                      "-" if rtf_goal is None else f">= {rtf_goal:.0f}", f"{cosim_us:.1f}", f"{rtf / (1 + mcap_share):.0f}",
+                      "-" if rtf_goal is None else f">= {rtf_goal:.0f}", f"{warm:.0f}", f"{cosim_us:.1f}", f"{rtf / (1 + mcap_share):.0f}",
                       f"{mcap_share:.2f}", "<= 0.10", f"{alone:.0f}", f"{ratio:.2f}",
                       f">= {RATIO_GOAL}", f"{cosim_us - plant_us:.1f}" if split else "-", f"{plant_us:.1f}" if split else "-",
                       "yes" if record.summary["captured"] else "no")
