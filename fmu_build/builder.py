@@ -35,7 +35,7 @@ import fmpy.validation
 from controller.robot_model import RobotModel, RobotModelError, load_robot
 from controller.step import StepFunction, build_step_function
 from controller.variables import Fault, PlannerDefaults, Variable, variable_table
-from fmu_build.locations import PACKAGES, fmu_folder, fmu_path
+from fmu_build.locations import PACKAGES, fmu_folder, fmu_path, model_identifier
 from plant_fmu.model import build_plant_functions
 from plants.description import describe
 
@@ -90,10 +90,6 @@ def robot_specs_from_table() -> dict[str, RobotSpec]:
 
 
 KINDS = ("planner", "plant")
-
-
-def model_identifier(robot: str, kind: str = "planner") -> str:
-    return f"Grapple{kind.capitalize()}_{robot}"
 
 
 LOG_CATEGORIES = (  # warnings and errors first: fmu_instance.c addresses them by position

@@ -18,9 +18,26 @@ SOURCE_FOLDERS = ("controller", "plant_fmu", "fmu_src", "fmu_build", "plants/mod
 SOURCE_FILES = ("plants/config.py", "plants/description.py")
 
 
+def model_identifier(robot: str, kind: str = "planner") -> str:
+    """The FMU's model identifier (its C symbols' prefix and its file's stem, less the FMI version)."""
+    return f"Grapple{kind.capitalize()}_{robot}"
+
+
 def fmu_path(folder: Path, robot: str, version: int, kind: str = "planner") -> Path:
     """An FMU's file: the planner's, or with kind="plant" the kinematic plant's."""
-    return Path(folder) / f"Grapple{kind.capitalize()}_{robot}_fmi{version}.fmu"
+    return Path(folder) / f"{model_identifier(robot, kind)}_fmi{version}.fmu"
+
+
+def cache_root() -> Path:
+    """The user's cache for Grapple (GRAPPLE_CACHE overrides): built FMUs, unpacked FMUs, the pair loop."""
+    import platformdirs
+
+    return Path(os.environ.get("GRAPPLE_CACHE") or platformdirs.user_cache_dir("grapple"))
+
+
+def fmu_cache() -> Path:
+    """Where an installed package builds FMUs: a folder per sources hash inside it."""
+    return cache_root() / "fmus"
 
 
 def sources_digest() -> str:
@@ -42,6 +59,4 @@ def fmu_folder() -> Path:
         return Path(os.environ["GRAPPLE_FMU_DIR"]).expanduser()
     if CHECKOUT:
         return PACKAGES / "dist"
-    import platformdirs
-
-    return Path(platformdirs.user_cache_dir("grapple")) / "fmus" / sources_digest()
+    return fmu_cache() / sources_digest()

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from multiprocessing.connection import wait
 from pathlib import Path
 
+from grapple.fmu import file_sha256
 from grapple.fmu_plant import KINEMATIC_FMU
 from grapple.sweep import RunSpec, Sweep
 
@@ -80,7 +81,7 @@ def cache_fmu(sha: str, content: bytes) -> None:
 def _fmu_file(path: str, sha: str) -> str:
     """The FMU on this worker: the given path if it is there with that content, else the copy that
     `FmuShipment` put in the worker's cache."""
-    if os.path.isfile(path) and _sha256(Path(path)) == sha:
+    if os.path.isfile(path) and file_sha256(path) == sha:
         return path
     if _cached_fmu(sha).is_file():
         return str(_cached_fmu(sha))
@@ -110,10 +111,6 @@ def run_one(task: Task) -> dict:
     except Exception as exc:  # a run that fails is a result of the campaign, not its end
         return {"index": task.index, "summary": None,
                 "error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc(limit=5)}
-
-
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 # ---------------------------------------------------------------- executors
@@ -293,19 +290,12 @@ def run_campaign(sweep: Sweep, out: Path, fmus: dict[tuple[str, int, str], Path]
         log(f"resuming: {len(results)} of {len(runs)} runs already done")
     by_index = {run.index: run for run in runs}
     tasks = []
-    hashes: dict[Path, str] = {}
-
-    def sha(path: Path) -> str:
-        if path not in hashes:
-            hashes[path] = _sha256(path)
-        return hashes[path]
-
     for run in todo:
         scenario = sweep.scenario(run)
         fmu = fmus[(scenario.robot, scenario.fmi_version, "planner")]
         plant = fmus[(scenario.robot, scenario.fmi_version, "plant")] if scenario.plant == KINEMATIC_FMU else None
-        tasks.append(Task(run.index, scenario.raw, str(sweep.base_path), str(fmu), sha(fmu),
-                          None if plant is None else str(plant), None if plant is None else sha(plant)))
+        tasks.append(Task(run.index, scenario.raw, str(sweep.base_path), str(fmu), file_sha256(fmu),
+                          None if plant is None else str(plant), None if plant is None else file_sha256(plant)))
     for result in results.values():
         if on_result:
             on_result(result)

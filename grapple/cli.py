@@ -18,7 +18,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from fmu_build.locations import CHECKOUT, PACKAGES, fmu_folder, fmu_path
+from fmu_build.locations import CHECKOUT, PACKAGES, fmu_cache, fmu_folder, fmu_path
 from grapple.cosim import CoSimulation
 from grapple.fmu_plant import KINEMATIC_FMU, plant_choices
 from grapple.records import PHASES, RunFolderBusy, RunRecord, run_folder_lock, write_run
@@ -352,11 +352,9 @@ def cmd_envelope(args: argparse.Namespace) -> int:
 
 def cmd_replay(args: argparse.Namespace) -> int:
     """Feed a run.mcap's recorded FMU inputs to a fresh instance of its FMU and compare the outputs."""
-    import platformdirs
-
     from grapple.replay import ReplayError, locate_fmu, read_record, replay
 
-    search = [DIST, *sorted((Path(platformdirs.user_cache_dir("grapple")) / "fmus").glob("*"))]
+    search = [DIST, *sorted(fmu_cache().glob("*"))]
     try:
         recorded = read_record(args.record)
         fmu, same = locate_fmu(recorded, args.fmu, search)

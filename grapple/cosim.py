@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from grapple.fmu import PlannerFmu, file_sha256
+from grapple.fmu import PlannerFmu
 from grapple.fmu_plant import FmuPlant, PlantFmuError, make_any_plant
 from grapple.records import FmuIo, Recorder, RunRecord
 from grapple.scenario import Scenario, ScenarioError
@@ -94,10 +94,8 @@ class CoSimulation:
 
     def fmu_io(self, input_rows: list | np.ndarray, output_rows: list | np.ndarray) -> FmuIo:
         """The planner FMU's inputs and outputs of every step, for run.mcap and replays."""
-        sizes = self.fmu.variables
-        return FmuIo(str(self.fmu.path), file_sha256(self.fmu.path), self.scenario.timing["communication_step_s"], self.fmu_parameters,
-                     [(n, sizes[n].size) for n in READING_INPUTS], [(n, sizes[n].size) for n in COMMAND_OUTPUTS],
-                     np.asarray(input_rows, float), np.asarray(output_rows, float))
+        return FmuIo.of(self.fmu, self.scenario.timing["communication_step_s"], self.fmu_parameters, READING_INPUTS,
+                        COMMAND_OUTPUTS, input_rows, output_rows)
 
     def run(self, progress: Callable[[Progress], None] | None = None, realtime: bool | None = None,
             on_step: Callable[[float, dict], None] | None = None) -> RunRecord:

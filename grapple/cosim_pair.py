@@ -15,7 +15,7 @@ import numpy as np
 from grapple.cosim import COMMAND_OUTPUTS, READING_INPUTS, Progress, finished
 from grapple.fmu_plant import TRUTH, FmuPlant
 from grapple.pair_loop import PairLoop
-from grapple.records import STEP_COLUMNS, Recorder, RunRecord, row_columns
+from grapple.records import STEP_COLUMNS, Recorder, RunRecord, capture_gaps, row_columns
 from plants.geometry import quat_rotations
 from plants.sensors import PLANNER_READINGS
 
@@ -41,14 +41,13 @@ def run_pair(cosim, progress: Callable[[Progress], None] | None = None) -> RunRe
     wall0 = time.perf_counter()
     try:
         rows = _steps(loop, sc, h, steps, settle, name("captured"), progress)
-        _records(recorder, plant, loop, first_row, rows, h)
+        after = np.vstack([first_row[None], rows])  # the plant's outputs at t_0 .. t_K, the planner's inputs at k < K
+        _records(recorder, plant, loop, after, rows, h)
         wall = time.perf_counter() - wall0
     finally:
         gc.enable()
     record = recorder.finish(plant.time, wall)
-    # the planner's inputs at step k are the plant's outputs before it (the first row, then the rows)
-    before = np.vstack([first_row[None], rows[:-1]])
-    record.fmu_io = cosim.fmu_io(np.hstack([before[:, loop.slots[(1, name(r))]] for r in READING_INPUTS]),
+    record.fmu_io = cosim.fmu_io(np.hstack([after[:-1, loop.slots[(1, name(r))]] for r in READING_INPUTS]),
                                  np.hstack([rows[:, loop.slots[(0, c)]] for c in COMMAND_OUTPUTS]))
     if progress is not None:
         progress(Progress(plant.time, sc.duration_s, int(record.steps[-1, 1])))
@@ -81,13 +80,13 @@ def _steps(loop: PairLoop, sc, h: float, steps: int, settle: float, captured_nam
     return np.concatenate(logs)[: kept or done]
 
 
-def _records(recorder: Recorder, plant: FmuPlant, loop: PairLoop, first_row: np.ndarray, rows: np.ndarray,
+def _records(recorder: Recorder, plant: FmuPlant, loop: PairLoop, after: np.ndarray, rows: np.ndarray,
              h: float) -> None:
     """Contacts, plant state and the recorder's tables from the logged rows (row k: the planner's outputs
-    of step k, the plant's outputs after it; the plant's before step 0 are first_row's)."""
+    of step k, the plant's outputs after it; `after`: the rows behind the row before step 0, so its
+    row k holds the plant's outputs at t_k)."""
     n_steps = len(rows)
     slots, name = loop.slots, plant.fmu_name
-    after = np.vstack([first_row[None], rows])  # plant outputs at t_0 .. t_K
 
     def planner(var: str) -> np.ndarray:
         return rows[:, slots[(0, var)]]
@@ -116,8 +115,7 @@ def _records(recorder: Recorder, plant: FmuPlant, loop: PairLoop, first_row: np.
     pos = {f: at(f"{f}_position") for f in ("ee", "interface", "target", "base", "camera")}
     quat = {f: at(f"{f}_orientation") for f in ("ee", "interface", "target", "base", "camera")}
     rot = {f: quat_rotations(quat[f]) for f in ("ee", "interface", "camera")}
-    capture_point = pos["ee"] + plant.robot.capture_offset * rot["ee"][:, :, 0]
-    gap = np.linalg.norm(pos["interface"] - capture_point, axis=1)
+    gap = capture_gaps(pos["ee"], rot["ee"], pos["interface"], plant.robot.capture_offset)
     t = np.arange(n_steps) * h
     vision_valid = at("vision_valid")[:, 0]
     captured = captured_all[:n_steps].astype(float)

@@ -18,7 +18,10 @@ from fmpy.fmi2 import FMU2Slave, defaultCallbacks, fmi2CallbackFunctions, fmi2Ca
 from fmpy.fmi3 import FMU3Slave
 from fmpy.logging import addLoggerProxy
 
-from fmu_build.locations import fmu_path  # noqa: F401 (the file names of the FMUs; grapple.fmu is where the master looks)
+from fmu_build.locations import (
+    cache_root,
+    fmu_path,  # noqa: F401 (the file names of the FMUs; grapple.fmu is where the master looks)
+)
 
 
 @dataclass(frozen=True)
@@ -93,13 +96,6 @@ def model_description(path: str | Path):
     return _description(_stamp(Path(path)))
 
 
-def cache_folder() -> Path:
-    """The user's cache for Grapple (GRAPPLE_CACHE overrides): the compiled pair loop, unpacked FMUs."""
-    import platformdirs
-
-    return Path(os.environ.get("GRAPPLE_CACHE") or platformdirs.user_cache_dir("grapple"))
-
-
 def _extracted(path: Path, md) -> tuple[str, bool]:
     """The FMU unpacked, and whether the folder is this instance's own (to delete on close). FMUs are
     unpacked once per content into the cache (shared by every process: campaign workers would
@@ -107,7 +103,7 @@ def _extracted(path: Path, md) -> tuple[str, bool]:
     instances then each get their own copy of the binary)."""
     if md.coSimulation.canBeInstantiatedOnlyOncePerProcess:
         return extract(str(path)), True
-    folder = cache_folder() / "unpacked" / file_sha256(path)[:16]
+    folder = cache_root() / "unpacked" / file_sha256(path)[:16]
     if not folder.is_dir():
         folder.parent.mkdir(parents=True, exist_ok=True)
         partial = tempfile.mkdtemp(dir=folder.parent, prefix=".partial-")

@@ -29,7 +29,7 @@ from bus_adapters.can_protocol import bridge_side
 from bus_adapters.can_transport import BusConfig, open_bus
 from bus_adapters.traffic import Traffic
 from grapple.cosim import parameter_problem
-from grapple.fmu import FmuCallError, PlannerFmu, file_sha256
+from grapple.fmu import FmuCallError, PlannerFmu
 from grapple.mcap_record import write_hil_mcap
 from grapple.records import PHASES, FmuIo, check_expectations, dump_json, partial_folder, publish_folder, run_folder_lock
 from grapple.report import expectations_table
@@ -297,9 +297,7 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
             if rows.error is not None:
                 raise rows.error
             (folder / "summary.json").write_text(dump_json(summary))
-            io = FmuIo(str(fmu_file), file_sha256(fmu_file), period, scenario.fmu_parameters(),
-                       [(name, fmu.variables[name].size) for name in INPUTS],
-                       [(name, fmu.variables[name].size) for name in OUTPUTS], np.array(fmu_inputs), np.array(fmu_outputs))
+            io = FmuIo.of(fmu, period, scenario.fmu_parameters(), INPUTS, OUTPUTS, fmu_inputs, fmu_outputs)
             write_hil_mcap(folder / "run.mcap", io, fmu_times, list(describe(scenario.robot).arm_joints), traffic, scenario.raw,
                            summary)
             _write_figure(summary, folder, inbox.truth_history)

@@ -206,17 +206,11 @@ def write_hil_mcap(path: Path, io, times: list[float], joint_names: list[str], t
     (the FMU's q and qd inputs), the commands and the planner's status (its outputs); and the bus
     traffic byte for byte (bus_adapters.traffic.Traffic: /can/frames, /zenoh/samples, stamped with the
     bridge's clock since the record began)."""
-    from grapple.records import PHASES
+    from grapple.records import PHASES, variable_slices
     from grapple.scenario import MODES
 
-    def columns(variables, rows) -> dict[str, np.ndarray]:
-        out, start = {}, 0
-        for name, size in variables:
-            out[name] = rows[:, start:start + size] if len(rows) else np.zeros((0, size))
-            start += size
-        return out
-
-    given, got = columns(io.inputs, io.input_rows), columns(io.outputs, io.output_rows)
+    given = {name: io.input_rows[:, part] for name, part in variable_slices(io.inputs)}
+    got = {name: io.output_rows[:, part] for name, part in variable_slices(io.outputs)}
     mode = MODES.get(summary.get("mode"), 0)
     with RunMcap(path) as out:
         T = out.store.types

@@ -44,53 +44,54 @@ typedef struct {
     long step;  /* the step within the chunk */
 } PairError;
 
-static int set_group(const PairFmu *f, const PairGroup *g, const double *row) {
+typedef union {
     double reals[MAX_GROUP_VALUES];
     int ints[MAX_GROUP_VALUES];
     fmi3Boolean bools[MAX_GROUP_VALUES];
     fmi3Int64 longs[MAX_GROUP_VALUES];
+} GroupValues;
+
+static int set_group(const PairFmu *f, const PairGroup *g, const double *row) {
+    GroupValues v; /* one group is of one type: its values in the FMI type the call takes */
     size_t i, n = g->n_values;
     const size_t *at = g->row_index;
     if (g->kind == KIND_REAL) {
-        for (i = 0; i < n; i++) reals[i] = row[at[i]];
-        return f->version == 2 ? ((fmi2SetRealTYPE *)f->set[KIND_REAL])(f->instance, g->vrs, g->n_vrs, reals)
-                               : ((fmi3SetFloat64TYPE *)f->set[KIND_REAL])(f->instance, g->vrs, g->n_vrs, reals, n);
+        for (i = 0; i < n; i++) v.reals[i] = row[at[i]];
+        return f->version == 2 ? ((fmi2SetRealTYPE *)f->set[KIND_REAL])(f->instance, g->vrs, g->n_vrs, v.reals)
+                               : ((fmi3SetFloat64TYPE *)f->set[KIND_REAL])(f->instance, g->vrs, g->n_vrs, v.reals, n);
     }
     if (f->version == 2 || g->kind == KIND_INTEGER) { /* FMI 2 passes booleans and enumerations as int too */
-        for (i = 0; i < n; i++) ints[i] = (int)row[at[i]];
-        if (f->version == 2) return ((fmi2SetIntegerTYPE *)f->set[g->kind])(f->instance, g->vrs, g->n_vrs, ints);
-        return ((fmi3SetInt32TYPE *)f->set[KIND_INTEGER])(f->instance, g->vrs, g->n_vrs, ints, n);
+        for (i = 0; i < n; i++) v.ints[i] = (int)row[at[i]];
+        if (f->version == 2) return ((fmi2SetIntegerTYPE *)f->set[g->kind])(f->instance, g->vrs, g->n_vrs, v.ints);
+        return ((fmi3SetInt32TYPE *)f->set[KIND_INTEGER])(f->instance, g->vrs, g->n_vrs, v.ints, n);
     }
     if (g->kind == KIND_BOOLEAN) {
-        for (i = 0; i < n; i++) bools[i] = row[at[i]] != 0.0;
-        return ((fmi3SetBooleanTYPE *)f->set[KIND_BOOLEAN])(f->instance, g->vrs, g->n_vrs, bools, n);
+        for (i = 0; i < n; i++) v.bools[i] = row[at[i]] != 0.0;
+        return ((fmi3SetBooleanTYPE *)f->set[KIND_BOOLEAN])(f->instance, g->vrs, g->n_vrs, v.bools, n);
     }
-    for (i = 0; i < n; i++) longs[i] = (fmi3Int64)row[at[i]];
-    return ((fmi3SetInt64TYPE *)f->set[KIND_INT64])(f->instance, g->vrs, g->n_vrs, longs, n);
+    for (i = 0; i < n; i++) v.longs[i] = (fmi3Int64)row[at[i]];
+    return ((fmi3SetInt64TYPE *)f->set[KIND_INT64])(f->instance, g->vrs, g->n_vrs, v.longs, n);
 }
 
 static int get_group(const PairFmu *f, const PairGroup *g, double *row) {
-    double reals[MAX_GROUP_VALUES];
-    int ints[MAX_GROUP_VALUES];
-    fmi3Boolean bools[MAX_GROUP_VALUES];
-    fmi3Int64 longs[MAX_GROUP_VALUES];
+    GroupValues v; /* one group is of one type: its values in the FMI type the call takes */
     size_t i, n = g->n_values;
     const size_t *at = g->row_index;
     int status;
     if (g->kind == KIND_REAL) {
-        status = f->version == 2 ? ((fmi2GetRealTYPE *)f->get[KIND_REAL])(f->instance, g->vrs, g->n_vrs, reals)
-                                 : ((fmi3GetFloat64TYPE *)f->get[KIND_REAL])(f->instance, g->vrs, g->n_vrs, reals, n);
-        for (i = 0; i < n; i++) row[at[i]] = reals[i];
+        status = f->version == 2 ? ((fmi2GetRealTYPE *)f->get[KIND_REAL])(f->instance, g->vrs, g->n_vrs, v.reals)
+                                 : ((fmi3GetFloat64TYPE *)f->get[KIND_REAL])(f->instance, g->vrs, g->n_vrs, v.reals, n);
+        for (i = 0; i < n; i++) row[at[i]] = v.reals[i];
     } else if (f->version == 2 || g->kind == KIND_INTEGER) {
-        status = f->version == 2 ? ((fmi2GetIntegerTYPE *)f->get[g->kind])(f->instance, g->vrs, g->n_vrs, ints)
-                                 : ((fmi3GetInt32TYPE *)f->get[KIND_INTEGER])(f->instance, g->vrs, g->n_vrs, ints, n);
-        for (i = 0; i < n; i++) row[at[i]] = ints[i];
+        status = f->version == 2 ? ((fmi2GetIntegerTYPE *)f->get[g->kind])(f->instance, g->vrs, g->n_vrs, v.ints)
+                                 : ((fmi3GetInt32TYPE *)f->get[KIND_INTEGER])(f->instance, g->vrs, g->n_vrs, v.ints, n);
+        for (i = 0; i < n; i++) row[at[i]] = v.ints[i];
     } else if (g->kind == KIND_BOOLEAN) {
-        status = ((fmi3GetBooleanTYPE *)f->get[KIND_BOOLEAN])(f->instance, g->vrs, g->n_vrs, bools, n);
-        for (i = 0; i < n; i++) row[at[i]] = bools[i] ? 1.0 : 0.0;
+        status = ((fmi3GetBooleanTYPE *)f->get[KIND_BOOLEAN])(f->instance, g->vrs, g->n_vrs, v.bools, n);
+        for (i = 0; i < n; i++) row[at[i]] = v.bools[i] ? 1.0 : 0.0;
     } else {
-        status = ((fmi3GetInt64TYPE *)f->get[KIND_INT64])(f->instance, g->vrs, g->n_vrs, longs, n);
-        for (i = 0; i < n; i++) row[at[i]] = (double)longs[i];
+        status = ((fmi3GetInt64TYPE *)f->get[KIND_INT64])(f->instance, g->vrs, g->n_vrs, v.longs, n);
+        for (i = 0; i < n; i++) row[at[i]] = (double)v.longs[i];
     }
     return status;
 }

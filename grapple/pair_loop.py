@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 from fmpy import __file__ as _fmpy_file
 
-from grapple.fmu import FmuCallError, PlannerFmu, cache_folder
+from fmu_build.locations import cache_root
+from grapple.fmu import FmuCallError, PlannerFmu
 
 SOURCE = Path(__file__).with_name("pair_loop.c")
 FMI_HEADERS = Path(_fmpy_file).parent / "c-code"
@@ -51,7 +52,7 @@ def library_path() -> Path:
     """The compiled loop, built when missing (atomically: concurrent first uses do not collide)."""
     digest = hashlib.sha256(SOURCE.read_bytes() + repr(CFLAGS).encode()
                             + (FMI_HEADERS / "fmi3FunctionTypes.h").read_bytes()).hexdigest()[:16]
-    target = cache_folder() / f"pair_loop-{digest}.so"
+    target = cache_root() / f"pair_loop-{digest}.so"
     if not target.exists():
         target.parent.mkdir(parents=True, exist_ok=True)
         fd, partial = tempfile.mkstemp(dir=target.parent, suffix=".so")

@@ -51,6 +51,12 @@ def row_columns(n_joints: int) -> list[str]:
     return names + ["P_x", "P_y", "P_z", "L_x", "L_y", "L_z"]
 
 
+def capture_gaps(ee_position: np.ndarray, ee_rotation: np.ndarray, interface_position: np.ndarray,
+                 capture_offset: float) -> np.ndarray:
+    """Distance of the handle from the capture point at each row (Plant.capture_gap, over a series)."""
+    return np.linalg.norm(ee_position + capture_offset * ee_rotation[:, :, 0] - interface_position, axis=1)
+
+
 def _headings(vectors: np.ndarray) -> np.ndarray:
     """Angles of k x 3 vectors in the world X-Y plane (deg), unwrapped over time."""
     return np.degrees(np.unwrap(np.arctan2(vectors[:, 1], vectors[:, 0])))
@@ -69,6 +75,29 @@ class FmuIo:
     outputs: list[tuple[str, int]]
     input_rows: np.ndarray  # one row per step: the inputs as set before the step
     output_rows: np.ndarray  # the outputs after the step
+
+    @classmethod
+    def of(cls, fmu, step_s: float, parameters: dict, inputs: tuple[str, ...], outputs: tuple[str, ...],
+           input_rows, output_rows) -> FmuIo:
+        """The record of an FMU (a grapple.fmu.PlannerFmu) run with these inputs and outputs, by name."""
+        from grapple.fmu import file_sha256
+
+        ins, outs = ([(n, fmu.variables[n].size) for n in names] for names in (inputs, outputs))
+
+        def table(rows, variables) -> np.ndarray:  # (steps, values), also for a run of no steps
+            return np.asarray(rows, float).reshape(-1, sum(size for _, size in variables))
+
+        return cls(str(fmu.path), file_sha256(fmu.path), step_s, parameters, ins, outs, table(input_rows, ins),
+                   table(output_rows, outs))
+
+
+def variable_slices(variables: list[tuple[str, int]]) -> list[tuple[str, slice]]:
+    """Each (name, size) variable's columns in a row that holds them one after the other."""
+    out, start = [], 0
+    for name, size in variables:
+        out.append((name, slice(start, start + size)))
+        start += size
+    return out
 
 
 @dataclass
@@ -170,12 +199,11 @@ class Recorder:
         rel = pos["ee"] - capture
         offset = np.linalg.norm(rel - np.sum(rel * d, axis=1, keepdims=True) * d, axis=1)
         ee_axis = rot["ee"][:, :, 0]
-        capture_gap = pos["ee"] + self.plant.robot.capture_offset * ee_axis - pos["interface"]
         series.update({f"capture_point_{c}": capture[:, i] for i, c in enumerate("xyz")})
         series.update({f"tracking_point_{c}": tracking[:, i] for i, c in enumerate("xyz")})
         series.update({
             "offset_m": offset, "tracking_point_distance_m": np.linalg.norm(pos["ee"] - tracking, axis=1),
-            "capture_error_m": np.linalg.norm(capture_gap, axis=1),
+            "capture_error_m": capture_gaps(pos["ee"], rot["ee"], pos["interface"], self.plant.robot.capture_offset),
             "ee_attitude_deg": _headings(ee_axis), "line_of_sight_deg": _headings(pos["interface"] - pos["ee"]),
             "interface_attitude_deg": _headings(-rot["interface"][:, :, 0]),
         })

@@ -17,6 +17,7 @@ import numpy as np
 
 from grapple.fmu import FmuCallError, PlannerFmu, file_sha256
 from grapple.mcap_record import FMU_STEP_TOPIC
+from grapple.records import variable_slices
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
@@ -44,8 +45,9 @@ class Divergence:
     replayed: float
 
 
-def read_record(path: Path) -> Recorded:
-    """The FMU inputs and outputs of a run.mcap, checked whole."""
+def decoded_messages(path: Path, topics: list[str]) -> tuple[dict, list]:
+    """A run record's metadata and its decoded messages on these topics, as (channel, message,
+    decoded) tuples; ReplayError for a file that is not MCAP or is truncated or damaged."""
     from mcap.exceptions import McapError
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
@@ -60,22 +62,25 @@ def read_record(path: Path) -> Recorded:
         try:
             reader = make_reader(f, decoder_factories=[DecoderFactory()])
             metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-            channel_seen = None
-            given, got, times = [], [], []
-            for _, channel, message, decoded in reader.iter_decoded_messages(topics=[FMU_STEP_TOPIC]):
-                channel_seen = channel
-                given.append(np.asarray(decoded.inputs, float))
-                got.append(np.asarray(decoded.outputs, float))
-                times.append(message.log_time / 1e9)
+            return metadata, [(channel, message, decoded)
+                              for _, channel, message, decoded in reader.iter_decoded_messages(topics=topics)]
         except (McapError, EOFError, ValueError, KeyError) as exc:  # a killed write: no summary section, or cut mid-record
             raise ReplayError(f"{path}: truncated or damaged MCAP ({type(exc).__name__}: {exc}); "
                               f"{recoverable_messages(path)} messages are recoverable up to the last complete chunk") from None
-    if "fmu" not in metadata or channel_seen is None:
+
+
+def read_record(path: Path) -> Recorded:
+    """The FMU inputs and outputs of a run.mcap, checked whole."""
+    metadata, messages = decoded_messages(path, [FMU_STEP_TOPIC])
+    if "fmu" not in metadata or not messages:
         raise ReplayError(f"{path}: holds no planner FMU inputs and outputs ({FMU_STEP_TOPIC} and the fmu metadata; "
                           "records made before they were added cannot be replayed)")
-    variables = channel_seen.metadata
+    variables = messages[0][0].metadata
     return Recorded(metadata["fmu"], [tuple(v) for v in json.loads(variables["inputs"])],
-                    [tuple(v) for v in json.loads(variables["outputs"])], np.array(times), np.array(given), np.array(got))
+                    [tuple(v) for v in json.loads(variables["outputs"])],
+                    np.array([message.log_time / 1e9 for _, message, _ in messages]),
+                    np.array([np.asarray(d.inputs, float) for _, _, d in messages]),
+                    np.array([np.asarray(d.outputs, float) for _, _, d in messages]))
 
 
 def recoverable_messages(path: Path) -> int:
@@ -121,7 +126,7 @@ def replay(recorded: Recorded, fmu_file: Path) -> tuple[int, Divergence | None]:
             raise ReplayError(f"{fmu_file.name} has no variable {missing[0]!r} that the record holds")
         fmu.initialize(0.0, parameters)
         inputs, outputs = fmu.block(in_names), fmu.block(out_names)
-        in_slices, out_slices = _slices(recorded.inputs), _slices(recorded.outputs)
+        in_slices, out_slices = variable_slices(recorded.inputs), variable_slices(recorded.outputs)
         for k, (given, expected) in enumerate(zip(recorded.input_rows, recorded.output_rows, strict=True)):
             for name, part in in_slices:
                 inputs.values[name][:] = given[part]
@@ -138,20 +143,8 @@ def replay(recorded: Recorded, fmu_file: Path) -> tuple[int, Divergence | None]:
     return len(recorded.input_rows), None
 
 
-def _slices(variables: list[tuple[str, int]]) -> list[tuple[str, slice]]:
-    out, start = [], 0
-    for name, size in variables:
-        out.append((name, slice(start, start + size)))
-        start += size
-    return out
-
-
 def _divergence(k: int, recorded: Recorded, column: int, expected: np.ndarray, got: np.ndarray) -> Divergence:
-    start = 0
-    for name, size in recorded.outputs:
-        if column < start + size:
-            label = name if size == 1 else f"{name}[{column - start + 1}]"
-            break
-        start += size
+    name, part = next((name, part) for name, part in variable_slices(recorded.outputs) if column < part.stop)
+    label = name if part.stop - part.start == 1 else f"{name}[{column - part.start + 1}]"
     t = float(recorded.times[k]) if k < len(recorded.times) else math.nan
     return Divergence(k, t, label, float(expected[column]), float(got[column]))

@@ -104,7 +104,7 @@ class Clearance:
         due_at = [min(next_touch[0], next_value[0])] * n_pairs  # the next row each pair must be asked at
         touching = np.zeros(n, dtype=bool)
         values = np.full(n, CLEARANCE_CAP_M)
-        pairs, robot, target, client = self.pairs, self.scene.robot.uid, self.scene.target.uid, self.scene.client
+        pairs, link_clearance = self.pairs, self.scene.link_clearance
         while (k := min(due_at)) < n:
             due = sorted((distance[p] - _ROUNDING_M - (travel[p][k] - travel[p][found_at[p]]), p)
                          for p in range(n_pairs) if due_at[p] == k)  # the likeliest nearest pair first
@@ -116,9 +116,7 @@ class Clearance:
                     if not posed:
                         self._pose(states[k])
                         posed = True
-                    points = pb.getClosestPoints(robot, target, LOOK_M, linkIndexA=pairs[p][0], linkIndexB=pairs[p][1],
-                                                 physicsClientId=client)
-                    distance[p], found_at[p] = max(0.0, min((pt[8] for pt in points), default=LOOK_M)), k
+                    distance[p], found_at[p] = link_clearance(*pairs[p], LOOK_M), k
                     best = min(best, distance[p])
                     self.queries += 1
                 # the pair's next row: where its travel since its last query reaches its distance

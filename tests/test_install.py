@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import venv
@@ -23,8 +24,11 @@ def installed(tmp_path_factory):
     needs no network), and an environment whose cache and working folder are fresh."""
     base = tmp_path_factory.mktemp("install")
     wheels = base / "wheels"
+    source = base / "source"  # setuptools builds in the tree it is given: not in the checkout
+    shutil.copytree(ROOT, source, ignore=shutil.ignore_patterns(".git", "dist", "runs", "build", "*.egg-info", "__pycache__",
+                                                                ".pytest_cache", ".ruff_cache"))
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheels),
-                    str(ROOT)], check=True, capture_output=True, text=True)
+                    str(source)], check=True, capture_output=True, text=True)
     wheel = next(wheels.glob("grapple-*.whl"))
     env_dir = base / "venv"
     venv.EnvBuilder(system_site_packages=True, with_pip=False).create(env_dir)
