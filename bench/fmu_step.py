@@ -86,7 +86,7 @@ def tick_seconds(fmu: PlannerFmu, inputs: list[dict], ticks: int) -> float:
 
 
 def main() -> None:
-    specs = build.robot_specs_from_table()
+    specs = build.shipped_specs()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)

@@ -57,6 +57,15 @@ class Layout:
         return ca.vertcat(*[values[n] for n, _ in self.fields])
 
 
+TWIST = 6  # rows of the Jacobian: angular and linear EE velocity
+
+
+def gram_size(n: int) -> int:
+    """Size of the Gram matrix whose smallest eigenvalue is the Jacobian's smallest singular value:
+    J^T W J for n <= 6 joints, J W J^T for a redundant arm (J^T W J of 7 joints always has a null space)."""
+    return min(n, TWIST)
+
+
 def state_layout(n: int) -> Layout:
     return Layout([
         ("phase", 1), ("fault", 1), ("started", 1),
@@ -66,7 +75,7 @@ def state_layout(n: int) -> Layout:
         ("int_ang", 3), ("int_lin", 3),
         # capture decision and entry supervision
         ("aborts", 1), ("abort_reason", 1), ("inside_count", 1), ("best_along", 1), ("t_progress", 1), ("t_seek", 1),
-        ("singular_vector", n),
+        ("singular_vector", gram_size(n)),
         *FILTER_STATE,
     ])
 
@@ -75,7 +84,7 @@ def initial_state(n: int) -> np.ndarray:
     """State at t = 0: SEARCH, no samples yet (sequence counters start at 0, as the inputs do)."""
     lay = state_layout(n)
     x = np.zeros(lay.size)
-    x[lay.slices["singular_vector"]] = 1 / np.sqrt(n)  # the start of the smallest-singular-value iteration
+    x[lay.slices["singular_vector"]] = 1 / np.sqrt(gram_size(n))  # the start of the smallest-singular-value iteration
     x[lay.slices["target_rot"]] = np.eye(3).ravel()
     return x
 
@@ -111,12 +120,13 @@ def _reached(elapsed, limit):
 
 
 def _smallest_singular_value(J: ca.SX, ang_weight, v: ca.SX) -> tuple[ca.SX, ca.SX]:
-    """Smallest singular value of the weighted Jacobian diag(ang_weight I3, I3) J, by one step of
-    inverse iteration on J^T W J from the previous step's vector v (the arm moves little per step, so
-    the warm start converges within a few steps). Returns (sigma_min, the new vector)."""
+    """Smallest singular value of the weighted Jacobian W^1/2 J = diag(ang_weight I3, I3) J, by one step of
+    inverse iteration on its Gram matrix (gram_size) from the previous step's vector v (the arm moves
+    little per step, so the warm start converges within a few steps). Returns (sigma_min, the new vector)."""
     n = J.shape[1]
-    w = ca.vertcat(*([ang_weight**2] * 3 + [1] * 3))
-    M = (J * ca.repmat(w, 1, n)).T @ J + 1e-12 * ca.SX.eye(n)
+    WJ = J * ca.repmat(ca.vertcat(*([ang_weight] * 3 + [1] * 3)), 1, n)
+    M = WJ.T @ WJ if n <= TWIST else WJ @ WJ.T
+    M = M + 1e-12 * ca.SX.eye(gram_size(n))
     y = cholesky_solve(M, v)
     v_next = y / norm(y)
     return ca.sqrt(ca.fmax(ca.dot(v_next, M @ v_next), 0)), v_next

@@ -38,10 +38,10 @@ from controller.variables import Fault, PlannerDefaults, Variable, variable_tabl
 from fmu_build.locations import PACKAGES, fmu_folder, fmu_path, model_identifier
 from plant_fmu.model import build_plant_functions
 from plants.description import describe
+from plants.models.catalog import SHIPPED, RobotTableError, resolve_robot, robot_entry, robot_files, robot_name, table_file
 
 FMU_SRC = PACKAGES / "fmu_src"
 FMI_HEADERS = Path(fmpy.__file__).parent / "c-code"
-ROBOT_TABLE = PACKAGES / "plants" / "models" / "robots.toml"
 WRAPPERS = {2: "fmi2_wrapper.c", 3: "fmi3_wrapper.c"}
 PLATFORM_DIRS = {2: "linux64", 3: "x86_64-linux"}
 CFLAGS = ["-std=c99", "-O2", "-fPIC", "-fvisibility=hidden", "-Wall", "-Wno-unused-parameter"]
@@ -65,28 +65,28 @@ class RobotSpec:
     camera_frame: str
     base_joint: str | None
     defaults: PlannerDefaults
+    ref: str | None = None  # a robots-table robot's reference (plants/models/catalog.py); None for --urdf
 
 
-def robot_specs_from_table() -> dict[str, RobotSpec]:
-    """The robots of plants/models/robots.toml, with their planner geometry."""
-    import tomllib
+def shipped_specs() -> dict[str, RobotSpec]:
+    """The robots of plants/models/robots.toml, by name."""
+    return {name: robot_spec(name) for name in SHIPPED}
 
-    with open(ROBOT_TABLE, "rb") as f:
-        table = tomllib.load(f)
-    specs = {}
-    for name, spec in table.items():
-        plan = spec["planner"]
-        handle_to_com = -(spec["target"]["size"][0] / 2 + spec["target"]["handle"]["stalk_length"])
-        specs[name] = RobotSpec(
-            name=name, urdf=PACKAGES / "plants" / "models" / f"{name}_robot.urdf", ee_frame=spec["ee_frame"],
-            camera_frame=spec["camera_frame"], base_joint=spec["base_joint"],
-            defaults=PlannerDefaults(
-                tracking_point_T=(plan["tracking_offset"], 0.0, 0.0),
-                capture_point_T=(plan["capture_offset"], 0.0, 0.0),
-                target_com_T=(handle_to_com, 0.0, 0.0), corridor_L=plan["corridor_L"],
-                capture_radius=plan["capture_radius"],
-                qdd_max=tuple(j["acceleration"] for j in spec["joints"])))
-    return specs
+
+def robot_spec(ref: str) -> RobotSpec:
+    """A robot of a robots table (the shipped one or a user's), with its planner geometry."""
+    entry = robot_entry(ref)
+    plan = entry["planner"]
+    handle_to_com = -(entry["target"]["size"][0] / 2 + entry["target"]["handle"]["stalk_length"])
+    return RobotSpec(
+        name=robot_name(ref), urdf=robot_files(ref)[0], ee_frame=entry["ee_frame"],
+        camera_frame=entry["camera_frame"], base_joint=entry["base_joint"],
+        defaults=PlannerDefaults(
+            tracking_point_T=(plan["tracking_offset"], 0.0, 0.0),
+            capture_point_T=(plan["capture_offset"], 0.0, 0.0),
+            target_com_T=(handle_to_com, 0.0, 0.0), corridor_L=plan["corridor_L"],
+            capture_radius=plan["capture_radius"],
+            qdd_max=tuple(j["acceleration"] for j in entry["joints"])), ref=ref)
 
 
 KINDS = ("planner", "plant")
@@ -141,7 +141,7 @@ def planner_model(robot: str, step: StepFunction) -> FmuModel:
 def plant_model(spec: RobotSpec) -> FmuModel:
     robot = load_spec_robot(spec)
     planner_inputs = [v for v in variable_table(robot, spec.defaults) if v.causality == "input"]
-    plant = build_plant_functions(robot, describe(spec.name), planner_inputs)
+    plant = build_plant_functions(robot, describe(spec.ref), planner_inputs)
     seed = plant.inputs.size + plant.params.slices["seed"].start
     return FmuModel(
         "plant", spec.name, (plant.step, plant.init), plant.table,
@@ -466,7 +466,7 @@ def input_digest(spec: RobotSpec, version: int, kind: str = "planner") -> str:
     h = hashlib.sha256()
     files = sorted((PACKAGES / "controller").glob("*.py")) + sorted(FMU_SRC.iterdir()) + [Path(__file__), spec.urdf]
     if kind == "plant":
-        files += sorted((PACKAGES / "plant_fmu").glob("*.py")) + [PACKAGES / "plants" / "config.py", ROBOT_TABLE]
+        files += sorted((PACKAGES / "plant_fmu").glob("*.py")) + [PACKAGES / "plants" / "config.py", table_file(spec.ref)]
     for path in files:
         if path.is_file():
             h.update(path.name.encode())
@@ -556,7 +556,8 @@ def _positive_list(text: str) -> list[float]:
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="build.py", description=__doc__.splitlines()[0])
-    parser.add_argument("--robot", default="all", help="robot from plants/models/robots.toml, or 'all'")
+    parser.add_argument("--robot", default="all", help="a shipped robot (plants/models/robots.toml), 'all' of them, or "
+                        "a robot of your own robots table: FILE.toml or FILE.toml#NAME (docs/custom_robot.md)")
     parser.add_argument("--fmi", default="all", choices=["2", "3", "all"], help="FMI version")
     parser.add_argument("--out", type=Path, default=None,
                         help="output folder (default: dist/ in a checkout, else the user's cache; GRAPPLE_FMU_DIR)")
@@ -604,12 +605,12 @@ def selected_specs(args: argparse.Namespace) -> list[RobotSpec]:
         defaults = PlannerDefaults((args.tracking_offset, 0.0, 0.0), (args.capture_offset, 0.0, 0.0),
                                    (-args.target_com_offset, 0.0, 0.0), args.corridor, args.capture_radius, tuple(qdd))
         return [RobotSpec(name, args.urdf.resolve(), args.ee_frame, args.camera_frame, args.base_joint, defaults)]
-    table = robot_specs_from_table()
     if args.robot == "all":
-        return list(table.values())
-    if args.robot not in table:
-        raise BuildError(f"--robot {args.robot}: not in {ROBOT_TABLE.name} (have: {', '.join(table)})")
-    return [table[args.robot]]
+        return list(shipped_specs().values())
+    try:
+        return [robot_spec(resolve_robot(args.robot))]
+    except RobotTableError as exc:
+        raise BuildError(f"--robot {args.robot}: {exc}") from None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -619,8 +620,8 @@ def main(argv: list[str] | None = None) -> int:
     kinds = KINDS if args.kind == "all" else (args.kind,)
     try:
         if args.urdf and args.kind == "plant":
-            raise BuildError("--kind plant: plant FMUs are built for the robots of robots.toml (their target, "
-                             "gripper and camera live there), not for --urdf")
+            raise BuildError("--kind plant: plant FMUs are built for the robots of a robots table (their target, "
+                             "gripper and camera live there; --robot FILE.toml), not for --urdf")
         if args.urdf:
             kinds = ("planner",)
         jobs = [(spec, v, args.out, args.force, kind) for spec in selected_specs(args) for kind in kinds for v in versions]

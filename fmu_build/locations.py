@@ -12,6 +12,8 @@ import os
 from importlib import metadata
 from pathlib import Path
 
+from plants.models.catalog import cache_root, robot_name
+
 PACKAGES = Path(__file__).resolve().parents[1]  # the folder holding controller/, fmu_src/, plants/, ...
 CHECKOUT = (PACKAGES / "pyproject.toml").is_file()  # a source tree, not site-packages
 SOURCE_FOLDERS = ("controller", "plant_fmu", "fmu_src", "fmu_build", "plants/models")
@@ -19,20 +21,14 @@ SOURCE_FILES = ("plants/config.py", "plants/description.py")
 
 
 def model_identifier(robot: str, kind: str = "planner") -> str:
-    """The FMU's model identifier (its C symbols' prefix and its file's stem, less the FMI version)."""
-    return f"Grapple{kind.capitalize()}_{robot}"
+    """The FMU's model identifier (its C symbols' prefix and its file's stem, less the FMI version);
+    `robot` a name or a robot reference (plants/models/catalog.py)."""
+    return f"Grapple{kind.capitalize()}_{robot_name(robot)}"
 
 
 def fmu_path(folder: Path, robot: str, version: int, kind: str = "planner") -> Path:
     """An FMU's file: the planner's, or with kind="plant" the kinematic plant's."""
     return Path(folder) / f"{model_identifier(robot, kind)}_fmi{version}.fmu"
-
-
-def cache_root() -> Path:
-    """The user's cache for Grapple (GRAPPLE_CACHE overrides): built FMUs, unpacked FMUs, the pair loop."""
-    import platformdirs
-
-    return Path(os.environ.get("GRAPPLE_CACHE") or platformdirs.user_cache_dir("grapple"))
 
 
 def fmu_cache() -> Path:

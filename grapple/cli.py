@@ -393,7 +393,8 @@ def cmd_validate(args: argparse.Namespace) -> int:
     for name in args.scenarios:
         try:
             s = load_scenario(resolve_scenario(name))
-            console.print(f"[green]ok[/] {name}: {s.name} ({s.plant} plant, {s.robot} robot, {s.duration_s:g} s)")
+            robot = s.robot_name if s.robot == s.robot_name else f"{s.robot_name} ({s.robot.rsplit('#', 1)[0]})"
+            console.print(f"[green]ok[/] {name}: {s.name} ({s.plant} plant, {robot} robot, {s.duration_s:g} s)")
         except ScenarioError as exc:
             console.print(f"[red]rejected[/] {exc}")
             code = 2
@@ -565,7 +566,7 @@ def cmd_ssp(args: argparse.Namespace) -> int:
     if not scenario.plant.startswith(FMU_PLANT):
         if scenario.plant != "kinematic":
             console.print(f"[yellow]note:[/] the {scenario.plant} plant (pybullet) has no FMU: the package carries the "
-                          f"kinematic plant FMU of the {scenario.robot} robot")
+                          f"kinematic plant FMU of the {scenario.robot_name} robot")
         ensure_fmu(scenario.robot, version, kind="plant")
     try:
         out = write_ssp(scenario, ensure_fmu(scenario.robot, version), plant_fmu_of(scenario, DIST, version), args.out)

@@ -277,7 +277,7 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
             time.sleep(0.05)
         truth = _final_truth(inbox, timeout_s=0.0 if emulator_lost else 2.0)
         summary = {
-            "scenario": scenario.name, "plant": scenario.plant, "robot": scenario.robot, "mode": scenario.mode,
+            "scenario": scenario.name, "plant": scenario.plant, "robot": scenario.robot_name, "mode": scenario.mode,
             "limiter": scenario.controller["limiter"], "seed": scenario.seed, "fmi_version": scenario.fmi_version,
             "captured": bool(truth.get("captured", False)),
             "contact_before_capture": bool(truth.get("contact_before_capture", False)),

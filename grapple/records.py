@@ -259,7 +259,7 @@ class Recorder:
             return float(values[where].max()) if where.any() else None
 
         summary = {
-            "scenario": sc.name, "plant": sc.plant, "robot": sc.robot, "mode": sc.mode,
+            "scenario": sc.name, "plant": sc.plant, "robot": sc.robot_name, "mode": sc.mode,
             "limiter": sc.controller["limiter"], "seed": sc.seed, "fmi_version": sc.fmi_version,
             "captured": bool(plant.captured), "contact_before_capture": plant.contact_count > 0,
             "time_to_capture_s": st["t_capture"],

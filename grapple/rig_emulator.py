@@ -255,6 +255,6 @@ def run_emulator(scenario: Scenario, can: BusConfig, zenoh_config, out_dir: Path
 
 def _table_qdd_max(plant) -> np.ndarray:
     """The drives' acceleration limits: the robot table's (the planner's default qdd_max)."""
-    from plants.models.generate import load_table
+    from plants.models.catalog import robot_entry
 
-    return np.array([j["acceleration"] for j in load_table()[plant.robot.name]["joints"]])
+    return np.array([j["acceleration"] for j in robot_entry(plant.robot.ref)["joints"]])

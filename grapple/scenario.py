@@ -19,15 +19,15 @@ from typing import Any
 from grapple.fmu_plant import CONTRACT, FMU_PLANT, KINEMATIC_FMU, plant_choices
 from plants.config import SENSOR_FAULT_KINDS, EncoderModel, GlobalCameraModel, GyroModel, HandEyeCameraModel, PlantConfig, SensorFault
 from plants.description import describe
+from plants.models.catalog import SHIPPED, RobotTableError, resolve_robot, robot_name
 
 MODES = {"pose_only": 0, "velocity_feedback": 1, "baseline": 2}
 # faults that only a HIL rehearsal has (a co-simulation has no transport): they are ignored there
 HIL_FAULT_KINDS = ("can_loss", "can_corrupt", "can_delay", "can_flood", "drive_silent", "pose_dropout", "pose_stale",
                    "emulator_crash")
 LIMITERS = {"table1": 0, "strict": 1, "direction": 2}
-ROBOTS = ("rig", "space")
 PLANT_ROBOTS = {"rig": "rig", "space": "space"}  # plants that model one robot only
-ANY_ROBOT_PLANTS = ("kinematic", KINEMATIC_FMU)  # plants that model the scenario's robot, whichever it is
+ANY_ROBOT_PLANTS = ("kinematic", KINEMATIC_FMU, "pybullet")  # plants that model the scenario's robot, whichever it is
 
 
 class ScenarioError(ValueError):
@@ -67,8 +67,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "plant": Key(str, required=True, doc="Plant model: " + ", ".join(plant_choices()) + " (the kinematic plant "
                      "compiled: Grapple's plant FMU, stepped with the planner by compiled code), or fmu:PATH, a plant FMU "
                      "(docs/plant_fmu.md; a relative PATH from the scenario file's folder)"),
-        "robot": Key(("enum", ROBOTS), None, doc="Robot of robots.toml; default: the plant's own robot (rig for "
-                     "kinematic and kinematic-fmu)"),
+        "robot": Key(str, None, doc="A shipped robot (" + ", ".join(SHIPPED) + "), or one of your own robots table: "
+                     "FILE.toml (its only robot) or FILE.toml#NAME, FILE relative to the scenario file's folder "
+                     "(docs/custom_robot.md); default: the plant's own robot (rig for kinematic, kinematic-fmu and "
+                     "pybullet)"),
         "plant_names": Key(dict, {}, doc="For plant = fmu:PATH: the FMU's name of each plant-contract name it spells "
                            "otherwise, e.g. { q = \"arm_angles\" } (docs/plant_fmu.md)"),
         "duration_s": _positive("Longest simulated time", required=True),
@@ -185,6 +187,11 @@ class Scenario:
     hil: dict = field(default_factory=dict)
     hil_faults: tuple[dict, ...] = ()
     plant_names: dict = field(default_factory=dict)  # a plant FMU's names for contract names (scenario.plant_names)
+
+    @property
+    def robot_name(self) -> str:
+        """The robot's name (`robot` is its reference: a shipped name or a user's FILE.toml#NAME)."""
+        return robot_name(self.robot)
 
     @property
     def mode(self) -> str:
@@ -361,10 +368,20 @@ def _check_plant(plant: str, path: Path | None) -> str:
     return FMU_PLANT + str(fmu.resolve())
 
 
+def _check_robot(robot: str | None, path: Path | None) -> str | None:
+    """The robot's reference (plants/models/catalog.py), or None for the plant's own robot."""
+    if robot is None:
+        return None
+    try:
+        return resolve_robot(robot, path.parent if path else None)
+    except RobotTableError as exc:
+        raise ScenarioError(f"scenario.robot: {exc}") from None
+
+
 def fmu_plant_robot(plant: str) -> str | None:
     """The robot a Grapple plant FMU models, from its file name (GrapplePlant_<robot>_fmi<v>.fmu)."""
     match = re.fullmatch(r"GrapplePlant_(\w+)_fmi[23]\.fmu", Path(plant).name) if plant.startswith(FMU_PLANT) else None
-    return match.group(1) if match and match.group(1) in ROBOTS else None
+    return match.group(1) if match and match.group(1) in SHIPPED else None
 
 
 def parse_scenario(raw: dict, path: Path | None = None) -> Scenario:
@@ -379,13 +396,14 @@ def parse_scenario(raw: dict, path: Path | None = None) -> Scenario:
                 raise ScenarioError(f"scenario.plant_names.{contract}: not a plant-contract name (docs/plant_fmu.md)")
             if not isinstance(fmu_name, str) or not fmu_name:
                 raise ScenarioError(f"scenario.plant_names.{contract}: must be the FMU's variable name, got {fmu_name!r}")
-        robot_name = meta["robot"] or PLANT_ROBOTS.get(meta["plant"]) or fmu_plant_robot(meta["plant"]) or "rig"
-        if meta["plant"] in PLANT_ROBOTS and PLANT_ROBOTS[meta["plant"]] != robot_name:
+        robot_ref = _check_robot(meta["robot"], path) or PLANT_ROBOTS.get(meta["plant"]) \
+            or fmu_plant_robot(meta["plant"]) or "rig"
+        if meta["plant"] in PLANT_ROBOTS and PLANT_ROBOTS[meta["plant"]] != robot_ref:
             raise ScenarioError(f"scenario.robot: plant {meta['plant']!r} models the {PLANT_ROBOTS[meta['plant']]!r} "
-                                f"robot, not {robot_name!r}")
-        n_joints = len(describe(robot_name).arm_joints)
+                                f"robot, not {robot_name(robot_ref)!r} (plant = \"pybullet\" simulates any robot)")
+        n_joints = len(describe(robot_ref).arm_joints)
         if robot["initial_q"] is not None and len(robot["initial_q"]) != n_joints:
-            raise ScenarioError(f"robot.initial_q: the {robot_name!r} robot has {n_joints} arm joints, "
+            raise ScenarioError(f"robot.initial_q: the {robot_name(robot_ref)!r} robot has {n_joints} arm joints, "
                                 f"got {len(robot['initial_q'])} angles")
         _check_timing(meta["duration_s"], timing)
         ratio = timing["communication_step_s"] / timing["physics_step_s"]
@@ -402,7 +420,7 @@ def parse_scenario(raw: dict, path: Path | None = None) -> Scenario:
         if eye["max_range_m"] <= eye["min_range_m"]:
             raise ScenarioError("sensors.hand_eye.max_range_m: must exceed min_range_m")
         config = PlantConfig(
-            robot=robot_name, base_fixed=robot["base_fixed"], initial_q=robot["initial_q"],
+            robot=robot_ref, base_fixed=robot["base_fixed"], initial_q=robot["initial_q"],
             base_position=robot["base_position"], base_rpy=tuple(math.radians(a) for a in robot["base_rpy_deg"]),
             target_position=target["position"], target_rpy=tuple(math.radians(a) for a in target["rpy_deg"]),
             target_linear_velocity=target["linear_velocity"],
@@ -417,7 +435,7 @@ def parse_scenario(raw: dict, path: Path | None = None) -> Scenario:
         raise ScenarioError(f"{label}{exc}") from None
     expect = {k: v for k, v in s["expect"].items() if v is not None}
     hil_faults = tuple(f for f in s["faults"] if f["kind"] in HIL_FAULT_KINDS)
-    return Scenario(path, meta["name"], meta["description"], meta["plant"], robot_name, meta["duration_s"],
+    return Scenario(path, meta["name"], meta["description"], meta["plant"], robot_ref, meta["duration_s"],
                     meta["seed"], meta["fmi_version"], timing, ctrl, config, expect, raw, s["hil"], hil_faults,
                     dict(meta["plant_names"]))
 

@@ -1,4 +1,5 @@
-"""Plant models behind one interface (plants.base.Plant): `kinematic`, `rig` and `space`."""
+"""Plant models behind one interface (plants.base.Plant): `kinematic`, the pybullet `rig` and `space`, and
+`pybullet` (the same physics for any robot, a user's included)."""
 
 from __future__ import annotations
 
@@ -9,15 +10,15 @@ if TYPE_CHECKING:
 
 
 def plant_names() -> tuple[str, ...]:
-    return ("kinematic", "rig", "space")
+    return ("kinematic", "rig", "space", "pybullet")
 
 
 def make_plant(name: str) -> Plant:
     """A new plant by name; reset() it with a PlantConfig before use."""
-    from plants.dynamic import RigPlant, SpacePlant
+    from plants.dynamic import PybulletPlant, RigPlant, SpacePlant
     from plants.kinematic import KinematicPlant
 
-    classes = {"kinematic": KinematicPlant, "rig": RigPlant, "space": SpacePlant}
+    classes = {"kinematic": KinematicPlant, "rig": RigPlant, "space": SpacePlant, "pybullet": PybulletPlant}
     if name not in classes:
         raise KeyError(f"unknown plant {name!r}; choose one of {sorted(classes)}")
     return classes[name]()

@@ -7,7 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from plants.models.generate import finger_travel, load_table, target_urdf_path, urdf_path
+from plants.models.catalog import robot_entry, robot_files, robot_name
+from plants.models.generate import finger_travel
 
 FINGER_SPEED = 0.1  # m/s: how fast the kinematic plants' fingers close and open
 
@@ -15,6 +16,7 @@ FINGER_SPEED = 0.1  # m/s: how fast the kinematic plants' fingers close and open
 @dataclass(frozen=True)
 class RobotDescription:
     name: str
+    ref: str  # the robot's reference (plants/models/catalog.py): what describe() was given
     urdf: Path
     target_urdf: Path
     base_joint: str  # "planar" or "free-flyer"
@@ -36,15 +38,14 @@ class RobotDescription:
 
 
 def describe(robot: str) -> RobotDescription:
-    """The description of a robot of robots.toml; a clear error for an unknown name."""
-    table = load_table()
-    if robot not in table:
-        raise KeyError(f"unknown robot {robot!r}; robots.toml has {sorted(table)}")
-    spec = table[robot]
+    """The description of a robot by reference (plants/models/catalog.py): a shipped robot's name or a
+    user's robot table entry; a clear error for an unknown one."""
+    spec = robot_entry(robot)
+    urdf, target_urdf = robot_files(robot)
     joints = spec["joints"]
     ee, target, plan = spec["end_effector"], spec["target"], spec["planner"]
     return RobotDescription(
-        name=robot, urdf=urdf_path(robot), target_urdf=target_urdf_path(robot),
+        name=robot_name(robot), ref=robot, urdf=urdf, target_urdf=target_urdf,
         base_joint=spec["base_joint"], target_base_joint=target["base_joint"],
         ee_link=spec["ee_frame"], camera_link=spec["camera_frame"], interface_link=target["interface_frame"],
         arm_joints=tuple(j["name"] for j in joints), finger_joints=("finger_left_joint", "finger_right_joint"),

@@ -18,7 +18,7 @@ VERSIONS = (2, 3)
 
 @pytest.fixture(scope="session")
 def specs():
-    return build.robot_specs_from_table()
+    return build.shipped_specs()
 
 
 @pytest.fixture(scope="session")

@@ -126,7 +126,7 @@ def robot_urdf(name: str, spec: dict) -> str:
         limit = (j["lower"], j["upper"], j["effort"], j["velocity"])
         parts.append(_joint(j["name"], "revolute", parent, link, origin, axis=j["axis"], limit=limit))
         parent, origin = link, (j["length"], 0, 0)
-    ee = spec["end_effector"]
+    ee, ee_link = spec["end_effector"], spec["ee_frame"]
     palm_x, _, palm_z = ee["palm_size"]
     ee_body = _inertial(ee["mass"], (-palm_x / 2, 0, 0), _box_inertia(ee["mass"], ee["palm_size"]))
     ee_body += _solid(_box(ee["palm_size"]), (-palm_x / 2, 0, 0))
@@ -135,8 +135,8 @@ def robot_urdf(name: str, spec: dict) -> str:
     for side in (1, -1):
         centre = (ee["groove_depth"] / 2, side * ee["groove_depth"] / 2, 0)
         ee_body += _solid(_box((plate, 0.004, palm_z)), centre, (0, 0, side * math.pi / 4))
-    parts.append(_link("ee", ee_body))
-    parts.append(_joint("ee_mount", "fixed", parent, "ee", origin))
+    parts.append(_link(ee_link, ee_body))
+    parts.append(_joint("ee_mount", "fixed", parent, ee_link, origin))
     # fingers: prismatic, closing toward the ee x axis
     travel = finger_travel(ee)
     for side, label in ((1, "left"), (-1, "right")):
@@ -144,7 +144,7 @@ def robot_urdf(name: str, spec: dict) -> str:
         body = _inertial(0.1, (fl / 2, 0, 0), _box_inertia(0.1, (fl, ft, palm_z)))
         body += _solid(_box((fl, ft, palm_z)), (fl / 2, 0, 0), material="black")
         parts.append(_link(f"finger_{label}", body))
-        parts.append(_joint(f"finger_{label}_joint", "prismatic", "ee", f"finger_{label}",
+        parts.append(_joint(f"finger_{label}_joint", "prismatic", ee_link, f"finger_{label}",
                             (0, side * (ee["finger_gap"] / 2 + ft / 2), 0), axis=(0, -side, 0),
                             limit=(0, travel, 50.0, 0.1)))
     camera_body = _inertial(0.2, (0, 0, 0), _box_inertia(0.2, (0.04, 0.03, 0.03)))
@@ -152,7 +152,7 @@ def robot_urdf(name: str, spec: dict) -> str:
     parts.append(_link(spec["camera_frame"], camera_body))
     camera = spec["camera"]
     rpy = camera_rpy(camera["toe_in_deg"], camera["position"][1])
-    parts.append(_joint("camera_mount", "fixed", "ee", spec["camera_frame"], camera["position"], rpy))
+    parts.append(_joint("camera_mount", "fixed", ee_link, spec["camera_frame"], camera["position"], rpy))
     parts.append("</robot>\n")
     return "".join(parts)
 
