@@ -20,9 +20,10 @@ from rich.table import Table
 
 from fmu_build.locations import CHECKOUT, PACKAGES, fmu_cache, fmu_folder, fmu_path
 from grapple.cosim import CoSimulation
+from grapple.fmu import parameter_problems
 from grapple.fmu_plant import KINEMATIC_FMU, plant_choices
-from grapple.records import PHASES, RunFolderBusy, RunRecord, run_folder_lock, write_run
-from grapple.scenario import ANY_ROBOT_PLANTS, FMU_PLANT, Scenario, ScenarioError, fmu_plant_robot, load_scenario
+from grapple.records import PHASES, RunFolderBusy, RunRecord, run_folder_lock, unwritable, write_run
+from grapple.scenario import ANY_ROBOT_PLANTS, FMU_PLANT, Problems, Scenario, ScenarioError, fmu_plant_robot, load_scenario
 from grapple.sweep import VARIANT_KEY
 
 DIST = fmu_folder()  # dist/ in a checkout, else the user's cache (fmu_build/locations.py)
@@ -42,6 +43,14 @@ def build_fmus(args: list[str]) -> int:
 def runs_folder() -> Path:
     """Where run folders go unless --out says otherwise: ./runs of the current folder."""
     return Path.cwd() / "runs"
+
+
+def refuse_unwritable(out: Path) -> bool:
+    """Say so, in one line, when the outputs at `out` cannot be written: before anything runs."""
+    problem = unwritable(out)
+    if problem:
+        console.print(f"[red]cannot write the outputs:[/] {problem}")
+    return problem is not None
 
 
 def plant_label(plant: str) -> str:
@@ -67,6 +76,12 @@ def resolve_scenario(name: str) -> Path:
         return path
     candidate = SCENARIOS / (name if name.endswith(".toml") else f"{name}.toml")
     return candidate if candidate.is_file() else path
+
+
+def check_parameters(scenario: Scenario, fmu: Path) -> None:
+    """The scenario's parameters against the FMU's, as a run checks them: ScenarioError names every bad one."""
+    problems = Problems(parameter_problems(fmu, scenario.fmu_parameters(), scenario.duration_s))
+    problems.raise_any(f"{scenario.path.name}: " if scenario.path else "")
 
 
 def run_scenario(scenario: Scenario, out_dir: Path, realtime: bool = False, figures: bool = True,
@@ -123,6 +138,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         console.print(f"[red]scenario rejected:[/] {exc}")
         return 2
     out = args.out or runs_folder() / f"{scenario.name}_{plant_label(scenario.plant)}_seed{scenario.seed}"
+    if refuse_unwritable(out):
+        return 2
     if scenario.hil_faults:  # a co-simulation has no buses to break: say so rather than run as if they acted
         kinds = sorted({f["kind"] for f in scenario.hil_faults})
         console.print(f"[yellow]note:[/] faults {', '.join(kinds)} act on the rig's buses: they are injected in HIL "
@@ -141,6 +158,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_paper(args: argparse.Namespace) -> int:
     """The paper's four experiments and the tumbling space target, one after the other."""
     out_root = args.out or runs_folder() / "paper"
+    if refuse_unwritable(out_root):
+        return 2
     records = []
     for name in PAPER_SCENARIOS:
         scenario = load_scenario(SCENARIOS / f"{name}.toml")
@@ -200,12 +219,19 @@ def cmd_campaign(args: argparse.Namespace) -> int:
         console.print(f"[red]sweep rejected:[/] {runs} runs is more than --max-runs {args.max_runs}; "
                       "pass --yes to run them anyway")
         return 2
+    out = args.out or runs_folder() / f"campaign_{sweep.name}"
+    if refuse_unwritable(out):
+        return 2
     fmus = {key: ensure_fmu(*key) for key in _fmu_keys(sweep)}
     unknown = _unknown_parameters(sweep, fmus)
     if unknown:
         console.print(f"[red]sweep rejected:[/] {unknown}")
         return 2
-    out = args.out or runs_folder() / f"campaign_{sweep.name}"
+    try:
+        check_parameters(sweep.base, next(path for (_, _, kind), path in fmus.items() if kind == "planner"))
+    except ScenarioError as exc:
+        console.print(f"[red]sweep rejected:[/] base scenario {escape(str(exc))}")
+        return 2
     workers = args.workers or os.cpu_count() or 1
     executor = "dask" if (args.dask or args.scheduler) else "local"
     captured = done = 0
@@ -281,6 +307,8 @@ def _rerun_one(sweep, args: argparse.Namespace) -> int:
     spec = runs[args.run]
     scenario = sweep.scenario(spec)
     out = args.out or runs_folder() / f"campaign_{sweep.name}_run{spec.index}"
+    if refuse_unwritable(out):
+        return 2
     console.print(f"run {spec.index}: " + ", ".join(f"{k} = {v}" for k, v in spec.point.items()) + f", seed {spec.seed}")
     record = run_scenario(scenario, out)
     report_console().print(summary_table([(record, out)]))
@@ -328,6 +356,8 @@ def cmd_envelope(args: argparse.Namespace) -> int:
         console.print(f"[red]no envelope_*.toml sweeps in {args.campaigns}[/]")
         return 2
     out_root = args.out or runs_folder() / "envelope"
+    if refuse_unwritable(out_root) or refuse_unwritable(args.doc):
+        return 2
     workers = args.workers or os.cpu_count() or 1
     results = []
     for sweep in sweeps:
@@ -379,6 +409,8 @@ def cmd_export_can(args: argparse.Namespace) -> int:
     from grapple.replay import ReplayError
 
     out = args.out or args.record.with_name(f"can.{args.format}")
+    if refuse_unwritable(out):
+        return 2
     try:
         count = export_can(args.record, out, args.format)
     except ReplayError as exc:
@@ -393,6 +425,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
     for name in args.scenarios:
         try:
             s = load_scenario(resolve_scenario(name))
+            check_parameters(s, ensure_fmu(s.robot, s.fmi_version))  # what `run` would check
             robot = s.robot_name if s.robot == s.robot_name else f"{s.robot_name} ({s.robot.rsplit('#', 1)[0]})"
             console.print(f"[green]ok[/] {name}: {s.name} ({s.plant} plant, {robot} robot, {s.duration_s:g} s)")
         except ScenarioError as exc:
@@ -456,6 +489,8 @@ def cmd_rig_emulator(args: argparse.Namespace) -> int:
         return setup
     scenario, zenoh_config = setup
     out = args.out or runs_folder() / f"{scenario.name}_emulator"
+    if refuse_unwritable(out):
+        return 2
     try:
         final = run_emulator(scenario, emulator_bus_config(args.can_interface, args.can_channel, args.can_key), zenoh_config, out,
                              serve_can=args.can_interface is None, log=console.print)
@@ -478,6 +513,8 @@ def cmd_hil(args: argparse.Namespace) -> int:
     scenario, zenoh_config = setup
     hil = scenario.hil
     out = args.out or runs_folder() / f"{scenario.name}_hil"
+    if refuse_unwritable(out):
+        return 2
     fmu = ensure_fmu(scenario.robot, scenario.fmi_version)
     # a slow refresh: the bar's thread shares the GIL with a 100 Hz loop
     with Progress(TextColumn(f"[bold]HIL {scenario.name}[/]"), BarColumn(), TextColumn("{task.fields[status]}"),
@@ -561,6 +598,8 @@ def cmd_ssp(args: argparse.Namespace) -> int:
         scenario = load_scenario(resolve_scenario(args.scenario)).with_overrides(args.plant, None, args.fmi)
     except ScenarioError as exc:
         console.print(f"[red]scenario rejected:[/] {exc}")
+        return 2
+    if refuse_unwritable(args.out):
         return 2
     version = scenario.fmi_version
     if not scenario.plant.startswith(FMU_PLANT):

@@ -15,10 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from grapple.fmu import PlannerFmu
+from grapple.fmu import PlannerFmu, parameter_problems
 from grapple.fmu_plant import FmuPlant, PlantFmuError, make_any_plant
 from grapple.records import FmuIo, Recorder, RunRecord
-from grapple.scenario import Scenario, ScenarioError
+from grapple.scenario import Problems, Scenario, ScenarioError
 from plants.base import Plant
 
 JOINT_AND_GYRO_INPUTS = ("q", "qd", "base_quat", "base_omega")  # new values at every step
@@ -38,26 +38,6 @@ def finished(phase, captured, stopped):
     return ((phase == HOLD) | (phase == SAFE_STOP)) & (captured | ((phase == SAFE_STOP) & stopped))
 
 
-def parameter_problem(fmu: PlannerFmu, params: dict) -> str | None:
-    """'name: what is wrong' for the first parameter value the FMU cannot take as given, else None."""
-    for name, value in params.items():
-        var = fmu.variables.get(name)
-        if var is None or var.causality != "parameter":
-            return f"{name}: {fmu.path.name} has no such parameter"
-        given = len(value) if isinstance(value, list | tuple) else None
-        if var.size > 1 and given != var.size:
-            return f"{name}: {fmu.path.name} takes an array of {var.size} numbers, got {value!r}"
-        if var.size == 1 and given not in (None, 1):
-            return f"{name}: {fmu.path.name} takes one number, got {value!r}"
-        values = [float(v) for v in (value if given else [value])]
-        if var.kind != "real" and any(v != int(v) for v in values):
-            return f"{name}: {fmu.path.name} takes a whole number ({var.kind}), got {value!r}"
-        low, high = var.minimum, var.maximum
-        if low is not None and any(not low <= v <= high for v in values):
-            return f"{name}: must be within [{low:g}, {high:g}] (the FMU refuses it), got {value!r}"
-    return None
-
-
 @dataclass
 class Progress:
     """What a progress callback is told, about every simulated second."""
@@ -74,10 +54,10 @@ class CoSimulation:
         self.scenario = scenario
         self.fmu = PlannerFmu(fmu_file, instance_name=f"planner_{scenario.name}")
         params = scenario.fmu_parameters()
-        problem = parameter_problem(self.fmu, params)
-        if problem:
+        problems = Problems(parameter_problems(fmu_file, params, scenario.duration_s))
+        if problems:
             self.fmu.close()
-            raise ScenarioError(f"controller.parameters.{problem}")
+            problems.raise_any()
         try:
             self.plant = plant or make_any_plant(scenario.plant, scenario.plant_names, Path(fmu_file).parent,
                                                  scenario.robot, scenario.fmi_version)

@@ -33,6 +33,7 @@ class FmuVariable:
     size: int
     minimum: float | None = None  # the declared range (min, max), where there is one
     maximum: float | None = None
+    unit: str | None = None
 
 
 _KINDS = {"Real": "real", "Float64": "real", "Integer": "integer", "Int32": "integer", "Boolean": "boolean"}
@@ -58,9 +59,45 @@ def _variables(md) -> dict[str, FmuVariable]:
         size = len(members) if fmi2 else int(np.prod([int(d.start) for d in first.dimensions]) or 1)
         # an enumeration is an integer to FMI 2's functions, its own (Int64) kind to FMI 3's
         kind = ("integer" if fmi2 else "enumeration") if first.type == "Enumeration" else _KINDS[first.type]
+        unit = first.unit or (first.declaredType.unit if first.declaredType is not None else None)
         out[base] = FmuVariable(base, first.causality, kind, tuple(m.valueReference for m in members),
-                                size, _number(first.min), _number(first.max))
+                                size, _number(first.min), _number(first.max), unit)
     return out
+
+
+def parameter_problems(fmu: str | Path, values: dict, duration_s: float,
+                       where: str = "controller.parameters") -> list[str]:
+    """What is wrong with parameter values for this FMU, each naming its key: a parameter it does not
+    have, the wrong number of values, a fraction for a whole number, a value outside its declared
+    range (the FMU would refuse it), or a time (unit s) longer than the run, which could never elapse."""
+    import difflib
+
+    name_of_fmu = Path(fmu).name
+    variables = variables_of(model_description(fmu))
+    parameters = sorted(n for n, v in variables.items() if v.causality == "parameter")
+    problems = []
+    for name, value in values.items():
+        var = variables.get(name)
+        if var is None or var.causality != "parameter":
+            near = difflib.get_close_matches(name, parameters, n=1)
+            hint = f"; did you mean {near[0]!r}?" if near else ""
+            problems.append(f"{where}.{name}: {name_of_fmu} has no parameter {name!r}{hint}")
+            continue
+        given = len(value) if isinstance(value, list | tuple) else None
+        numbers = [float(v) for v in (value if given else [value])]
+        if var.size > 1 and given != var.size:
+            problems.append(f"{where}.{name}: {name_of_fmu} takes an array of {var.size} numbers, got {value!r}")
+        elif var.size == 1 and given not in (None, 1):
+            problems.append(f"{where}.{name}: {name_of_fmu} takes one number, got {value!r}")
+        elif var.kind != "real" and any(v != int(v) for v in numbers):
+            problems.append(f"{where}.{name}: {name_of_fmu} takes a whole number ({var.kind}), got {value!r}")
+        elif var.minimum is not None and min(numbers) < var.minimum or var.maximum is not None and max(numbers) > var.maximum:
+            problems.append(f"{where}.{name}: must be within [{var.minimum:g}, {var.maximum:g}] (the FMU refuses "
+                            f"it), got {value!r}")
+        elif var.unit == "s" and max(numbers) > duration_s:
+            problems.append(f"{where}.{name}: {value!r} s could never elapse in a {duration_s:g} s run "
+                            "(scenario.duration_s)")
+    return problems
 
 
 def _number(text) -> float | None:

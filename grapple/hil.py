@@ -28,12 +28,11 @@ from bus_adapters.can_link import load_or_create_key
 from bus_adapters.can_protocol import bridge_side
 from bus_adapters.can_transport import BusConfig, open_bus
 from bus_adapters.traffic import Traffic
-from grapple.cosim import parameter_problem
-from grapple.fmu import FmuCallError, PlannerFmu
+from grapple.fmu import FmuCallError, PlannerFmu, parameter_problems
 from grapple.mcap_record import write_hil_mcap
 from grapple.records import PHASES, FmuIo, check_expectations, dump_json, partial_folder, publish_folder, run_folder_lock
 from grapple.report import expectations_table
-from grapple.scenario import Scenario, ScenarioError
+from grapple.scenario import Problems, Scenario
 from grapple.signals import StopOnSignal
 from plants.description import describe
 
@@ -117,9 +116,7 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
         stack.enter_context(run_folder_lock(out_dir))
         fmu = PlannerFmu(fmu_file, instance_name=f"hil_{scenario.name}")
         stack.callback(fmu.close)
-        problem = parameter_problem(fmu, scenario.fmu_parameters())
-        if problem:
-            raise ScenarioError(f"controller.parameters.{problem}")
+        Problems(parameter_problems(fmu_file, scenario.fmu_parameters(), scenario.duration_s)).raise_any()
         n = fmu.n_joints
         session = zt.open_session(zenoh_config)
         stack.callback(session.close)
@@ -135,6 +132,8 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
         if profile == "plain":
             log("HIL bridge: WARNING: CAN profile 'plain' (hil.can_profile): command and state frames carry no MAC, "
                 "anyone on the bus can drive the joints or feed the planner")
+        log(f"HIL bridge: {fmu_file.name}, CAN {can.describe()}, Zenoh prefix {keys.prefix}; waiting up to "
+            f"{hil['startup_timeout_s']:g} s for the rig (hil.startup_timeout_s)")
         bus = _connect_can(can, hil["startup_timeout_s"])
         link = JointLink(bus, n, _transmit_faults(scenario), seed=scenario.seed, side=bridge_side(profile, key, n),
                          traffic=traffic)
@@ -142,7 +141,6 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
         fmu.initialize(0.0, scenario.fmu_parameters())
         inputs, outputs = fmu.block(list(INPUTS)), fmu.block(list(OUTPUTS))
         qd_max, qdd_max = (np.asarray(fmu.get([k])[k]) for k in ("qd_max", "qdd_max"))
-        log(f"HIL bridge: {fmu_file.name}, CAN {can.describe()}, Zenoh prefix {keys.prefix}; waiting for the rig")
         if not link.wait_for_states(-np.inf, time.monotonic() + hil["startup_timeout_s"]):
             raise ConnectionError(f"no joint states from the rig within {hil['startup_timeout_s']:g} s "
                                   f"(CAN {can.describe()}): is the rig emulator running?")

@@ -14,6 +14,7 @@ import json
 import math
 import os
 import shutil
+import tempfile
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -329,6 +330,22 @@ def _strict(value):
 def dump_json(value, indent: int = 2) -> str:
     """Strict JSON (null for NaN and infinities), one trailing newline."""
     return json.dumps(_strict(value), indent=indent, allow_nan=False) + "\n"
+
+
+def unwritable(out_dir: Path) -> str | None:
+    """Why a run folder (or an output file) at out_dir could not be written, or None: checked before a
+    run starts, so a bad --out costs nothing."""
+    out_dir = Path(out_dir).expanduser().absolute()
+    ancestor = out_dir.parent
+    while not ancestor.exists():
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        return f"{ancestor} is a file, so nothing can be written under it"
+    try:
+        tempfile.TemporaryFile(dir=ancestor).close()  # a probe: read-only mounts, quotas and ACLs answer too
+    except OSError as exc:
+        return f"{ancestor} is not writable ({exc.strerror})"
+    return None
 
 
 class RunFolderBusy(RuntimeError):

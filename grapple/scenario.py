@@ -264,54 +264,83 @@ def _check_value(where: str, key: Key, value: Any) -> Any:
     return value
 
 
-def _check_table(where: str, table: Any, schema: dict[str, Key]) -> dict:
+class Problems(list):
+    """Every problem of a file, collected so that one validation names them all."""
+
+    def check(self, check, *args, default=None):
+        """check(*args), or `default` with its ScenarioError noted."""
+        try:
+            return check(*args)
+        except ScenarioError as exc:
+            self.append(str(exc))
+            return default
+
+    def raise_any(self, label: str = "") -> None:
+        if len(self) == 1:
+            raise ScenarioError(f"{label}{self[0]}")
+        if self:
+            raise ScenarioError(f"{label}{len(self)} problems:\n  " + "\n  ".join(self))
+
+
+def _check_table(where: str, table: Any, schema: dict[str, Key], problems: Problems) -> dict:
     if not isinstance(table, dict):
-        raise ScenarioError(f"{where}: must be a table, got {table!r}")
+        problems.append(f"{where}: must be a table, got {table!r}")
+        table = {}
     for name in table:
         if name not in schema:
             near = difflib.get_close_matches(name, list(schema), n=1)
             hint = f"; did you mean {near[0]!r}?" if near else f"; known keys: {', '.join(schema)}"
-            raise ScenarioError(f"{where}.{name}: unknown key{hint}")
+            problems.append(f"{where}.{name}: unknown key{hint}")
     out = {}
     for name, key in schema.items():
         if name in table:
-            out[name] = _check_value(f"{where}.{name}", key, table[name])
-        elif key.required:
-            raise ScenarioError(f"{where}.{name}: required key is missing ({key.doc})")
+            out[name] = problems.check(_check_value, f"{where}.{name}", key, table[name], default=key.default)
         else:
+            if key.required:
+                problems.append(f"{where}.{name}: required key is missing ({key.doc})")
             out[name] = key.default
     return out
 
 
-def _sections(raw: dict) -> dict[str, dict]:
+def check_table(where: str, table: Any, schema: dict[str, Key]) -> dict:
+    """A table's values by its schema; ScenarioError names every bad key."""
+    problems = Problems()
+    out = _check_table(where, table, schema, problems)
+    problems.raise_any()
+    return out
+
+
+def _sections(raw: dict, problems: Problems) -> dict[str, dict]:
     """Flatten the nested TOML tables into the schema's section names ('sensors.hand_eye', ...)."""
     known_top = {s.split(".")[0].removesuffix("[]") for s in SCHEMA}
     for name in raw:
         if name not in known_top:
             near = difflib.get_close_matches(name, sorted(known_top), n=1)
             hint = f"; did you mean [{near[0]}]?" if near else f"; known tables: {', '.join(sorted(known_top))}"
-            raise ScenarioError(f"[{name}]: unknown table{hint}")
+            problems.append(f"[{name}]: unknown table{hint}")
     sensors = raw.get("sensors", {})
     if not isinstance(sensors, dict):
-        raise ScenarioError("sensors: must be a table")
+        problems.append("sensors: must be a table")
+        sensors = {}
     sensor_names = {s.split(".", 1)[1] for s in SCHEMA if s.startswith("sensors.")}
     for name in sensors:
         if name not in sensor_names:
             near = difflib.get_close_matches(name, sorted(sensor_names), n=1)
             hint = f"; did you mean [sensors.{near[0]}]?" if near else f"; known: {', '.join(sorted(sensor_names))}"
-            raise ScenarioError(f"[sensors.{name}]: unknown sensor{hint}")
+            problems.append(f"[sensors.{name}]: unknown sensor{hint}")
     out = {}
     for section, schema in SCHEMA.items():
         if section == "faults[]":
             continue
         if section.startswith("sensors."):
-            out[section] = _check_table(section, sensors.get(section.split(".", 1)[1], {}), schema)
+            out[section] = _check_table(section, sensors.get(section.split(".", 1)[1], {}), schema, problems)
         else:
-            out[section] = _check_table(section, raw.get(section, {}), schema)
+            out[section] = _check_table(section, raw.get(section, {}), schema, problems)
     faults = raw.get("faults", [])
     if not isinstance(faults, list):
-        raise ScenarioError("faults: must be an array of tables ([[faults]])")
-    out["faults"] = [_check_table(f"faults[{i}]", f, SCHEMA["faults[]"]) for i, f in enumerate(faults)]
+        problems.append("faults: must be an array of tables ([[faults]])")
+        faults = []
+    out["faults"] = [_check_table(f"faults[{i}]", f, SCHEMA["faults[]"], problems) for i, f in enumerate(faults)]
     return out
 
 
@@ -387,38 +416,44 @@ def fmu_plant_robot(plant: str) -> str | None:
 def parse_scenario(raw: dict, path: Path | None = None) -> Scenario:
     """Validate a parsed TOML document; ScenarioError names the first bad key."""
     label = f"{path.name}: " if path else ""
+    problems = Problems()
+    s = _sections(raw, problems)
+    problems.raise_any(label)  # the checks below need every key's type right
     try:
-        s = _sections(raw)
         meta, timing, ctrl, robot, target = s["scenario"], s["timing"], s["controller"], s["robot"], s["target"]
-        meta["plant"] = _check_plant(meta["plant"], path)
+        meta["plant"] = problems.check(_check_plant, meta["plant"], path, default="kinematic")
         for contract, fmu_name in meta["plant_names"].items():
             if contract not in CONTRACT:
-                raise ScenarioError(f"scenario.plant_names.{contract}: not a plant-contract name (docs/plant_fmu.md)")
-            if not isinstance(fmu_name, str) or not fmu_name:
-                raise ScenarioError(f"scenario.plant_names.{contract}: must be the FMU's variable name, got {fmu_name!r}")
-        robot_ref = _check_robot(meta["robot"], path) or PLANT_ROBOTS.get(meta["plant"]) \
+                problems.append(f"scenario.plant_names.{contract}: not a plant-contract name (docs/plant_fmu.md)")
+            elif not isinstance(fmu_name, str) or not fmu_name:
+                problems.append(f"scenario.plant_names.{contract}: must be the FMU's variable name, got {fmu_name!r}")
+        robot_problems = len(problems)
+        robot_ref = problems.check(_check_robot, meta["robot"], path) or PLANT_ROBOTS.get(meta["plant"]) \
             or fmu_plant_robot(meta["plant"]) or "rig"
+        robot_known = len(problems) == robot_problems
         if meta["plant"] in PLANT_ROBOTS and PLANT_ROBOTS[meta["plant"]] != robot_ref:
-            raise ScenarioError(f"scenario.robot: plant {meta['plant']!r} models the {PLANT_ROBOTS[meta['plant']]!r} "
-                                f"robot, not {robot_name(robot_ref)!r} (plant = \"pybullet\" simulates any robot)")
+            problems.append(f"scenario.robot: plant {meta['plant']!r} models the {PLANT_ROBOTS[meta['plant']]!r} "
+                            f"robot, not {robot_name(robot_ref)!r} (plant = \"pybullet\" simulates any robot)")
         n_joints = len(describe(robot_ref).arm_joints)
-        if robot["initial_q"] is not None and len(robot["initial_q"]) != n_joints:
-            raise ScenarioError(f"robot.initial_q: the {robot_name(robot_ref)!r} robot has {n_joints} arm joints, "
-                                f"got {len(robot['initial_q'])} angles")
-        _check_timing(meta["duration_s"], timing)
+        if robot_known and robot["initial_q"] is not None and len(robot["initial_q"]) != n_joints:
+            problems.append(f"robot.initial_q: the {robot_name(robot_ref)!r} robot has {n_joints} arm joints, "
+                            f"got {len(robot['initial_q'])} angles")
+        timing_ok = problems.check(_check_timing, meta["duration_s"], timing, default=False) is None
         ratio = timing["communication_step_s"] / timing["physics_step_s"]
-        if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
-            raise ScenarioError(f"timing.physics_step_s: must divide communication_step_s "
-                                f"({timing['communication_step_s']:g} s), got {timing['physics_step_s']:g} s")
+        if timing_ok and (abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1):
+            problems.append(f"timing.physics_step_s: must divide communication_step_s "
+                            f"({timing['communication_step_s']:g} s), got {timing['physics_step_s']:g} s")
         for name, value in ctrl["parameters"].items():
-            _check_parameter_value(f"controller.parameters.{name}", value)
-        _check_zenoh_prefix(s["hil"]["zenoh_prefix"])
+            problems.check(_check_parameter_value, f"controller.parameters.{name}", value)
+        problems.check(_check_zenoh_prefix, s["hil"]["zenoh_prefix"])
         for i, f in enumerate(s["faults"]):
             if f["end_s"] <= f["start_s"]:
-                raise ScenarioError(f"faults[{i}].end_s: must be after start_s ({f['start_s']:g}), got {f['end_s']:g}")
+                problems.append(f"faults[{i}].end_s: must be after start_s ({f['start_s']:g}), got {f['end_s']:g}")
         eye, glob = s["sensors.hand_eye"], s["sensors.global_camera"]
         if eye["max_range_m"] <= eye["min_range_m"]:
-            raise ScenarioError("sensors.hand_eye.max_range_m: must exceed min_range_m")
+            problems.append(f"sensors.hand_eye.max_range_m: must exceed min_range_m ({eye['min_range_m']:g}), "
+                            f"got {eye['max_range_m']:g}")
+        problems.raise_any()
         config = PlantConfig(
             robot=robot_ref, base_fixed=robot["base_fixed"], initial_q=robot["initial_q"],
             base_position=robot["base_position"], base_rpy=tuple(math.radians(a) for a in robot["base_rpy_deg"]),

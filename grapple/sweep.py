@@ -40,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from grapple.scenario import ANY_ROBOT_PLANTS, SCHEMA, VEC3, VECN, Key, Scenario, ScenarioError, _check_table, parse_scenario, read_toml
+from grapple.scenario import ANY_ROBOT_PLANTS, SCHEMA, VEC3, VECN, Key, Scenario, ScenarioError, check_table, parse_scenario, read_toml
 
 DESIGNS = ("grid", "sobol", "lhs")
 SWEEP_SCHEMA: dict[str, Key] = {
@@ -235,7 +235,7 @@ def _check_variants(where: str, values: list) -> None:
 
 def _check_axis(i: int, raw: Any) -> Axis:
     where = f"axes[{i}]"
-    table = _check_table(where, raw, AXIS_SCHEMA)
+    table = check_table(where, raw, AXIS_SCHEMA)
     key = table["key"]
     try:
         _key_spec(key)
@@ -264,7 +264,7 @@ def parse_sweep(raw: dict, path: Path | None, resolve) -> Sweep:
         unknown = set(raw) - {"sweep", "axes"}
         if unknown:
             raise ScenarioError(f"[{sorted(unknown)[0]}]: unknown table; a sweep has [sweep] and [[axes]]")
-        meta = _check_table("sweep", raw.get("sweep", {}), SWEEP_SCHEMA)
+        meta = check_table("sweep", raw.get("sweep", {}), SWEEP_SCHEMA)
         axes_raw = raw.get("axes", [])
         if not isinstance(axes_raw, list):
             raise ScenarioError("axes: must be an array of tables ([[axes]])")

@@ -121,7 +121,9 @@ def test_validator_holes_are_refused_with_the_key(section, key, value, message):
     ("{ qd_max = [0.5, 0.5] }", "takes an array of 3 numbers"),
     ("{ kp_lin = [0.5, 0.5] }", "kp_lin: GrapplePlanner_rig_fmi3.fmu takes one number"),
     ("{ max_attempts = 2.5 }", "max_attempts: GrapplePlanner_rig_fmi3.fmu takes a whole number"),
-    ("{ no_such_gain = 1.0 }", "no_such_gain: GrapplePlanner_rig_fmi3.fmu has no such parameter"),
+    ("{ no_such_gain = 1.0 }", "no_such_gain: GrapplePlanner_rig_fmi3.fmu has no parameter 'no_such_gain'"),
+    ("{ corridor_l = 0.02 }", "has no parameter 'corridor_l'; did you mean 'corridor_L'?"),
+    ("{ track_settle_time = 500.0 }", "track_settle_time: 500.0 s could never elapse in a 90 s run"),
 ])
 def test_parameters_the_fmu_cannot_take_stop_the_run_before_it_starts(tmp_path, parameters, message):
     text = SCENARIO.read_text().replace('limiter = "table1"', f'limiter = "table1"\nparameters = {parameters}')
@@ -141,6 +143,43 @@ def test_a_parameter_out_of_its_range_stops_the_run_before_it_starts(tmp_path):
     assert proc.wait(timeout=300) == 2
     assert "capture_margin: must be within [0.01, 1]" in proc.stderr.read()
     assert not (tmp_path / "run").exists()
+
+
+def test_validate_names_every_problem_of_the_file_and_checks_what_run_would(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(SCENARIO.read_text().replace("duration_s = 90.0", "duration_s = -1\nseedd = 3")
+                   .replace("[target]", "[target]\nspeed = 2"))
+    proc = _grapple("validate", str(bad))
+    assert proc.wait(timeout=300) == 2
+    err = proc.stderr.read()
+    for problem in ("3 problems", "scenario.seedd: unknown key; did you mean 'seed'?",
+                    "scenario.duration_s: must be > 0, got -1.0", "target.speed: unknown key"):
+        assert problem in err
+    # the FMU's parameters, as `run` checks them: names, sizes, ranges and times that cannot elapse
+    bad.write_text(SCENARIO.read_text().replace('limiter = "table1"', 'limiter = "table1"\nparameters = '
+                   '{ bogus = 1.0, qd_max = [1.0, 2.0], ang_weight = 50.0, track_settle_time = 1e3 }'))
+    proc = _grapple("validate", str(bad))
+    assert proc.wait(timeout=300) == 2
+    err = proc.stderr.read().replace("\n", " ")
+    for problem in ("4 problems", "bogus: GrapplePlanner_rig_fmi3.fmu has no parameter", "qd_max: GrapplePlanner_rig_fmi3.fmu "
+                    "takes an array of 3 numbers", "ang_weight: must be within [1e-06, 10]",
+                    "track_settle_time: 1000.0 s could never elapse in a 90 s run"):
+        assert problem in err
+
+
+@pytest.mark.parametrize("command", ["run", "paper", "campaign"])
+def test_outputs_that_cannot_be_written_are_refused_before_anything_runs(tmp_path, command):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    out = blocker / "runs"
+    args = {"run": ["run", str(SCENARIO), "--plant", "kinematic"], "paper": ["paper", "--plant", "kinematic"],
+            "campaign": ["campaign", str(SCENARIO), "--seeds", "2"]}[command]
+    proc = _grapple(*args, "--out", str(out))
+    assert proc.wait(timeout=120) == 2
+    err = proc.stderr.read()
+    assert f"cannot write the outputs: {blocker} is a file, so nothing can be written under it" in err
+    assert "Traceback" not in err
+    assert blocker.read_text() == "" and not out.exists()
 
 
 def test_an_expectation_a_run_cannot_measure_reads_not_measured_and_does_not_fail():
