@@ -14,6 +14,7 @@ import hashlib
 import json
 import multiprocessing as mp
 import os
+import signal
 import tempfile
 import time
 import traceback
@@ -115,6 +116,7 @@ def run_one(task: Task) -> dict:
 
 # ---------------------------------------------------------------- executors
 def _pool_worker(conn) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the campaign's to handle: it keeps what is done
     while True:
         task = conn.recv()
         if task is None:
@@ -260,6 +262,7 @@ class CampaignResult:
     totals: dict
     files: list[Path]
     wall_time_s: float
+    interrupted: bool = False  # Ctrl-C: the runs done by then are in the folder; --resume does the rest
 
 
 def run_campaign(sweep: Sweep, out: Path, fmus: dict[tuple[str, int, str], Path], workers: int, executor: str = "local",
@@ -312,6 +315,7 @@ def run_campaign(sweep: Sweep, out: Path, fmus: dict[tuple[str, int, str], Path]
     out.mkdir(parents=True, exist_ok=True)
     marker.write_text(json.dumps({"name": sweep.name, "fingerprint": fingerprint, "sweep": str(sweep.path),
                                   "runs": len(runs)}, indent=1) + "\n")
+    interrupted = False
     try:
         for result in stream:
             results[result["index"]] = result
@@ -321,13 +325,18 @@ def run_campaign(sweep: Sweep, out: Path, fmus: dict[tuple[str, int, str], Path]
                 (folder / "summary.json").write_text(dump_json(result["summary"], indent=1))
             if on_result:
                 on_result(result)
+    except KeyboardInterrupt:
+        interrupted = True
+        log(f"interrupted: {len(results)} of {len(runs)} runs done; writing their table (--resume runs the rest)")
     finally:
+        getattr(stream, "close", lambda: None)()  # stops the workers of runs in progress
         if closer:
             closer()
     wall = time.perf_counter() - t0
     rows = [table_row(sweep, by_index[i], results[i]) for i in sorted(results)]
     files = write_table(rows, out)
-    total = totals(rows) | {"name": sweep.name, "wall_time_s": wall, "workers": workers, "executor": executor}
+    total = totals(rows) | {"name": sweep.name, "wall_time_s": wall, "workers": workers, "executor": executor,
+                            "planned_runs": len(runs), "interrupted": interrupted}
     (out / "campaign.json").write_text(dump_json(total, indent=1))
     files.append(out / "campaign.json")
     if figures and rows:
@@ -335,7 +344,7 @@ def run_campaign(sweep: Sweep, out: Path, fmus: dict[tuple[str, int, str], Path]
 
         files += campaign_figures(sweep, rows, out)
     files.append(write_campaign_report(sweep, rows, total, out))
-    return CampaignResult(rows, total, files, wall)
+    return CampaignResult(rows, total, files, wall, interrupted)
 
 
 def worst_runs(rows: list[dict], n: int = 10) -> list[dict]:

@@ -22,8 +22,9 @@ from fmu_build.locations import CHECKOUT, PACKAGES, fmu_cache, fmu_folder, fmu_p
 from grapple.cosim import CoSimulation
 from grapple.fmu import parameter_problems
 from grapple.fmu_plant import KINEMATIC_FMU, plant_choices
-from grapple.records import PHASES, RunFolderBusy, RunRecord, run_folder_lock, unwritable, write_run
+from grapple.records import FAULTS, PHASES, RunFolderBusy, RunRecord, run_folder_lock, unwritable, write_run
 from grapple.scenario import ANY_ROBOT_PLANTS, FMU_PLANT, Problems, Scenario, ScenarioError, fmu_plant_robot, load_scenario
+from grapple.signals import RunAbandoned, StopOnSignal
 from grapple.sweep import VARIANT_KEY
 
 DIST = fmu_folder()  # dist/ in a checkout, else the user's cache (fmu_build/locations.py)
@@ -92,7 +93,11 @@ def run_scenario(scenario: Scenario, out_dir: Path, realtime: bool = False, figu
         fmu = ensure_fmu(scenario.robot, scenario.fmi_version)
         if scenario.plant == KINEMATIC_FMU:
             ensure_fmu(scenario.robot, scenario.fmi_version, "plant")  # beside the planner's
-    with run_folder_lock(out_dir), CoSimulation(scenario, fmu) as cosim, Progress(
+    def announce(reason: str) -> None:
+        console.print(f"[yellow]{reason}[/]: keeping the record up to here (again to abandon it)")
+
+    # the first Ctrl-C ends the run with its record; a second, until the record is written, abandons it
+    with StopOnSignal(announce) as operator, run_folder_lock(out_dir), CoSimulation(scenario, fmu) as cosim, Progress(
             TextColumn(f"[bold]{scenario.name}[/] on {scenario.plant}"), BarColumn(), TextColumn("{task.fields[status]}"),
             TimeElapsedColumn(), console=console, disable=not show_progress, transient=True) as bar:
         task = bar.add_task("run", total=scenario.duration_s, status="")
@@ -100,9 +105,19 @@ def run_scenario(scenario: Scenario, out_dir: Path, realtime: bool = False, figu
         def progress(p) -> None:
             bar.update(task, completed=p.sim_time, status=f"t = {p.sim_time:5.1f} s  {PHASES[p.phase]}")
 
-        record = cosim.run(progress=progress, realtime=realtime or None)
+        record = cosim.run(progress=progress, realtime=realtime or None, stop=lambda: operator.reason)
         write_run(record, out_dir, figures=figures)
     return record
+
+
+def interrupted(records: list[tuple[RunRecord, Path]]) -> bool:
+    """Say so when the last run was stopped by the operator: its folder holds the record up to the stop."""
+    record, folder = records[-1]
+    reason = record.summary.get("stop_reason")
+    if reason:
+        console.print(f"[yellow]interrupted[/] ({reason}) at t = {record.summary['sim_time_s']:.2f} s: the record up "
+                      f"to there is in {folder}")
+    return bool(reason)
 
 
 def summary_table(records: list[tuple[RunRecord, Path]]) -> Table:
@@ -117,7 +132,7 @@ def summary_table(records: list[tuple[RunRecord, Path]]) -> Table:
         table.add_row(s["scenario"], plant_label(s["plant"]), s["mode"], "yes" if s["captured"] else "no",
                       "[red]yes[/]" if s["contact_before_capture"] else "no",
                       "-" if s["time_to_capture_s"] is None else f"{s['time_to_capture_s']:.1f}",
-                      f"{1000 * s['max_offset_in_entry_m']:.1f}", "yes" if s["safe_stop"] else "no",
+                      f"{1000 * s['max_offset_in_entry_m']:.1f}", f"yes: {FAULTS[s['fault']]}" if s["safe_stop"] else "no",
                       ("[green]met[/]" if ok else "[red]NOT MET[/]") if exp else "-", f"{s['realtime_factor']:.0f}")
     return table
 
@@ -152,6 +167,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     report_console().print(summary_table([(record, out)]))
     console.print(f"run folder: {out}  (summary.json, timeseries.csv, run.mcap, report.md"
                   f"{')' if args.no_figures else ', figures *.png)'}")
+    if interrupted([(record, out)]):
+        return 130
     return 0 if _expectations_met([(record, out)]) else 1
 
 
@@ -171,7 +188,11 @@ def cmd_paper(args: argparse.Namespace) -> int:
         scenario = scenario.with_overrides(plant=args.plant)
         folder = out_root / scenario.name
         records.append((run_scenario(scenario, folder, figures=not args.no_figures), folder))
+        if records[-1][0].summary["stop_reason"]:
+            break  # the operator stopped this run: the ones after it do not start
     report_console().print(summary_table(records))
+    if records and interrupted(records):
+        return 130
     console.print(f"figures: {out_root}/<scenario>/path_xy.png, attitudes.png, overview.png; reports: report.md")
     return 0 if _expectations_met(records) else 1
 
@@ -258,6 +279,10 @@ def cmd_campaign(args: argparse.Namespace) -> int:
             return 3
     total = result.totals
     report_console().print(campaign_table(sweep, result.rows, total))
+    if result.interrupted:
+        console.print(f"[yellow]interrupted[/]: {total['runs']} of {total['planned_runs']} runs done, their table is in "
+                      f"{out}; `--resume` with the same --out runs the rest")
+        return 130
     console.print(f"campaign folder: {out} ({', '.join(p.name for p in result.files)}); "
                   f"{total['runs']} runs in {result.wall_time_s:.1f} s on {workers} {executor} worker(s)")
     bad = total["expectation_failures"] + total["failed"]
@@ -313,6 +338,8 @@ def _rerun_one(sweep, args: argparse.Namespace) -> int:
     record = run_scenario(scenario, out)
     report_console().print(summary_table([(record, out)]))
     console.print(f"run folder: {out}")
+    if interrupted([(record, out)]):
+        return 130
     return 0 if _expectations_met([(record, out)]) else 1
 
 
@@ -537,7 +564,7 @@ def cmd_hil(args: argparse.Namespace) -> int:
             return 2
     t = summary["timing"]
     console.print(f"HIL: captured {summary['captured']}, contact {summary['contact_before_capture']}, "
-                  f"safe stop {summary['safe_stop']} ({summary['stop_reason'] or 'no stop request'}); "
+                  f"safe stop {summary['safe_stop']} (fault {FAULTS[summary['fault']]}; {summary['stop_reason'] or 'no stop request'}); "
                   f"latency p50/p99 {t['pose_to_command_latency_p50_ms']}/{t['pose_to_command_latency_p99_ms']} ms, "
                   f"jitter p99 {t['period_jitter_p99_ms']} ms, deadline misses {t['deadline_misses']}; run folder {out}")
     return 0 if all(e["ok"] is not False for e in summary["expectations"].values()) else 1
@@ -700,7 +727,7 @@ def main(argv: list[str] | None = None) -> int:
             raise
         console.print(f"[red]cannot write {exc.filename or 'the records'}: {exc.strerror}[/]; nothing half-written was left")
         return EXIT_UNWRITABLE
-    except KeyboardInterrupt:  # Ctrl-C: finished runs keep their folders; the one in progress wrote nothing
+    except (KeyboardInterrupt, RunAbandoned):  # a Ctrl-C outside a run, or a second one (the first keeps the record)
         console.print("[yellow]interrupted[/]")
         return 130
 

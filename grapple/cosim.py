@@ -78,22 +78,25 @@ class CoSimulation:
                         COMMAND_OUTPUTS, input_rows, output_rows)
 
     def run(self, progress: Callable[[Progress], None] | None = None, realtime: bool | None = None,
-            on_step: Callable[[float, dict], None] | None = None) -> RunRecord:
-        """`on_step(t, inputs)` sees the FMU's inputs (name -> values, as written) before each step."""
+            on_step: Callable[[float, dict], None] | None = None,
+            stop: Callable[[], str | None] | None = None) -> RunRecord:
+        """`on_step(t, inputs)` sees the FMU's inputs (name -> values, as written) before each step;
+        `stop()`, asked after each step, ends the run early when it returns a reason (the record up to
+        there is kept, with summary.stop_reason)."""
         sc, plant, fmu = self.scenario, self.plant, self.fmu
         h = sc.timing["communication_step_s"]
         pace = sc.timing["realtime"] if realtime is None else realtime
         if isinstance(plant, FmuPlant) and not pace and on_step is None:
             from grapple.cosim_pair import run_pair  # both sides are FMUs: the compiled loop
 
-            return run_pair(self, progress)
+            return run_pair(self, progress, stop)
         steps = int(round(sc.duration_s / h))
         recorder = Recorder(sc, plant, self.parameters, h)
         values_in, values_out = self.inputs.values, self.outputs.values
         inputs_log, outputs_log = [], []
         settle = sc.timing["stop_after_hold_s"]
         seen_vision = seen_global = seen_grasp = None
-        t_done = None
+        t_done = stop_reason = None
         gc.collect()
         gc.disable()  # the loop makes no reference cycles; a collector pass over the growing record costs ~10 %
         try:
@@ -133,10 +136,12 @@ class CoSimulation:
                     t_done = t
                 if t_done is not None and t - t_done >= settle:
                     break
+                if stop is not None and (stop_reason := stop()):
+                    break
         finally:
             gc.enable()
         wall = time.perf_counter() - wall0
-        record = recorder.finish(plant.time, wall)
+        record = recorder.finish(plant.time, wall, stop_reason)
         record.fmu_io = self.fmu_io(inputs_log, outputs_log)
         if progress is not None:
             progress(Progress(plant.time, sc.duration_s, int(values_out["phase"][0])))

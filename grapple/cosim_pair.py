@@ -22,8 +22,9 @@ from plants.sensors import PLANNER_READINGS
 CHUNK_S = 1.0  # simulated time per call into the loop: the finish rule and progress run between calls
 
 
-def run_pair(cosim, progress: Callable[[Progress], None] | None = None) -> RunRecord:
-    """Run a CoSimulation whose plant is an FmuPlant (see CoSimulation.run)."""
+def run_pair(cosim, progress: Callable[[Progress], None] | None = None,
+             stop: Callable[[], str | None] | None = None) -> RunRecord:
+    """Run a CoSimulation whose plant is an FmuPlant (see CoSimulation.run; `stop` is asked between chunks)."""
     sc, plant, fmu = cosim.scenario, cosim.plant, cosim.fmu
     assert isinstance(plant, FmuPlant)
     h = sc.timing["communication_step_s"]
@@ -40,13 +41,13 @@ def run_pair(cosim, progress: Callable[[Progress], None] | None = None) -> RunRe
     gc.disable()  # as in the step-by-step loop: no reference cycles are made, and a pass costs a run's worth
     wall0 = time.perf_counter()
     try:
-        rows = _steps(loop, sc, h, steps, settle, name("captured"), progress)
+        rows, stop_reason = _steps(loop, sc, h, steps, settle, name("captured"), progress, stop)
         after = np.vstack([first_row[None], rows])  # the plant's outputs at t_0 .. t_K, the planner's inputs at k < K
         _records(recorder, plant, loop, after, rows, h)
         wall = time.perf_counter() - wall0
     finally:
         gc.enable()
-    record = recorder.finish(plant.time, wall)
+    record = recorder.finish(plant.time, wall, stop_reason)
     record.fmu_io = cosim.fmu_io(np.hstack([after[:-1, loop.slots[(1, name(r))]] for r in READING_INPUTS]),
                                  np.hstack([rows[:, loop.slots[(0, c)]] for c in COMMAND_OUTPUTS]))
     if progress is not None:
@@ -54,10 +55,12 @@ def run_pair(cosim, progress: Callable[[Progress], None] | None = None) -> RunRe
     return record
 
 
-def _steps(loop: PairLoop, sc, h: float, steps: int, settle: float, captured_name: str, progress) -> np.ndarray:
-    """Chunks of steps until the finish rule says the run is over: the rows of the steps the run keeps."""
+def _steps(loop: PairLoop, sc, h: float, steps: int, settle: float, captured_name: str, progress,
+           stop) -> tuple[np.ndarray, str | None]:
+    """Chunks of steps until the finish rule says the run is over (or `stop` gives a reason): the rows
+    of the steps the run keeps, and the stop's reason."""
     chunk = max(1, int(round(CHUNK_S / h)))
-    logs, kept, t_done = [], None, None
+    logs, kept, t_done, stop_reason = [], None, None, None
     done = 0
     while done < steps and kept is None:
         log, terminated = loop.run(h, min(chunk, steps - done))
@@ -77,7 +80,9 @@ def _steps(loop: PairLoop, sc, h: float, steps: int, settle: float, captured_nam
             kept = done
         if progress is not None:
             progress(Progress(float(k[-1] * h), sc.duration_s, int(phase[-1])))
-    return np.concatenate(logs)[: kept or done]
+        if kept is None and stop is not None and (stop_reason := stop()):
+            kept = done
+    return np.concatenate(logs)[: kept or done], stop_reason
 
 
 def _records(recorder: Recorder, plant: FmuPlant, loop: PairLoop, after: np.ndarray, rows: np.ndarray,

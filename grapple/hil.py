@@ -30,13 +30,13 @@ from bus_adapters.can_transport import BusConfig, open_bus
 from bus_adapters.traffic import Traffic
 from grapple.fmu import FmuCallError, PlannerFmu, parameter_problems
 from grapple.mcap_record import write_hil_mcap
-from grapple.records import PHASES, FmuIo, check_expectations, dump_json, partial_folder, publish_folder, run_folder_lock
-from grapple.report import expectations_table
+from grapple.records import ENTER, GRASP_PHASES, PHASES, FmuIo, check_expectations, dump_json, partial_folder, publish_folder, run_folder_lock
+from grapple.report import expectations_table, fault_name
 from grapple.scenario import Problems, Scenario
 from grapple.signals import StopOnSignal
 from plants.description import describe
 
-HOLD, SAFE_STOP = 5, 6
+HOLD, SAFE_STOP = PHASES.index("HOLD"), PHASES.index("SAFE_STOP")
 INPUTS = ("q", "qd", "base_quat", "base_omega", "marker_pos_cam", "marker_quat_cam", "marker_vel_cam",
           "marker_omega_cam", "vision_valid", "twist_valid", "vision_seq", "global_pos_base", "global_quat_base",
           "global_valid", "global_seq", "stop_request", "grasp_confirmed")
@@ -154,7 +154,9 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
         timing = LoopTiming(period, [], [], [])
         stop_reason = None
         emulator_lost = False
-        max_rate = max_accel = 0.0
+        max_rate = 0.0
+        max_accel = [0.0, None]  # before the gripper closes (the limiter's work) and after (the grasp's impulse)
+        grasping = False
         max_offset_entry = 0.0
         phases: list[int] = []
         fmu_error = None  # once the FMU fails, the bridge brakes the joints itself
@@ -233,9 +235,11 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
                     phases.append(phase)
                 qd = v["qd"]
                 max_rate = max(max_rate, float(np.max(np.abs(qd) / qd_max)))
-                max_accel = max(max_accel, float(np.max(np.abs(qd - qd_prev) / period / qdd_max)))
+                grasping = grasping or phase in GRASP_PHASES
+                accel = float(np.max(np.abs(qd - qd_prev) / period / qdd_max))
+                max_accel[grasping] = max(max_accel[grasping] or 0.0, accel)
                 qd_prev = qd.copy()
-                if phase == 3:
+                if phase == ENTER:
                     max_offset_entry = max(max_offset_entry, float(y["offset"][0]))
                 rows.write([round(k * period, 6), phase, int(y["fault"][0]), int(stop_reason is not None), vision_seq,
                             int(v["vision_valid"][0]), *v["q"], *qd, *y["qd_cmd"], float(y["offset"][0]),
@@ -280,7 +284,8 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
             "captured": bool(truth.get("captured", False)),
             "contact_before_capture": bool(truth.get("contact_before_capture", False)),
             "time_to_capture_s": truth.get("time_to_capture_s"), "max_offset_in_entry_m": max_offset_entry,
-            "max_joint_rate_ratio": max_rate, "max_joint_accel_ratio": max_accel,
+            "max_joint_rate_ratio": max_rate, "max_joint_accel_ratio": max(max_accel[0], max_accel[1] or 0.0),
+            "max_joint_accel_ratio_before_capture": max_accel[0], "max_joint_accel_ratio_after_capture": max_accel[1],
             "safe_stop": SAFE_STOP in phases, "fault": int(y["fault"][0]), "stop_reason": stop_reason,
             "fmu_error": fmu_error,
             "final_phase": PHASES[phases[-1]] if phases else None, "phases": [PHASES[p] for p in phases],
@@ -369,7 +374,7 @@ def _write_report(s: dict, out_dir: Path) -> None:
     lines = [f"# HIL rehearsal `{s['scenario']}`", "",
              f"{'**captured**' if s['captured'] else '**not captured**'}, "
              f"{'contact before capture' if s['contact_before_capture'] else 'no contact'}; phases "
-             f"{' -> '.join(s['phases'])}; stop reason: {s['stop_reason'] or 'none'}.", "",
+             f"{' -> '.join(s['phases'])}; fault {fault_name(s['fault'])}; stop reason: {s['stop_reason'] or 'none'}.", "",
              "| loop | value |", "|---|---|"]
     lines += [f"| {k} | {v} |" for k, v in t.items()]
     lines += ["", "| frames | value |", "|---|---|"] + [f"| can.{k} | {v} |" for k, v in s["can"].items()]

@@ -30,7 +30,8 @@ PHASES = ("SEARCH", "APPROACH", "TRACK", "ENTER", "CAPTURE", "HOLD", "SAFE_STOP"
 ABORT_REASONS = ("NONE", "NO_PROGRESS", "OFFSET", "SINGULAR", "OUT_OF_REACH", "GRASP_TIMEOUT", "SEEK_TIMEOUT")
 FAULTS = ("NONE", "NON_FINITE_INPUT", "VISION_STALE", "GLOBAL_CAMERA_STALE", "MARKER_LOST", "STOP_REQUESTED",
           "ATTEMPTS_EXHAUSTED", "IMPLAUSIBLE_INPUT")
-ENTER = 3
+ENTER = PHASES.index("ENTER")
+GRASP_PHASES = (PHASES.index("CAPTURE"), PHASES.index("HOLD"))  # from the gripper's close command on
 TRACK_REACHED_M = 0.02  # the EE origin this close to the true tracking point counts as reached
 MOMENTUM_PERIOD_S = 1.0  # momentum is a diagnostic, and costs a full pass over the links: sampled at 1 Hz
 WALL_CLOCK_KEYS = ("wall_time_s", "realtime_factor")  # the only summary keys that differ between identical runs
@@ -225,6 +226,7 @@ class Recorder:
         phase = phase.astype(int)
         changes = np.flatnonzero(np.diff(phase)) + 1
         accel = np.abs(np.diff(qd, axis=0)) / self.h / self.qdd_max if len(qd) > 1 else np.zeros((1, n))
+        grasping = np.maximum.accumulate(np.isin(phase, GRASP_PHASES))[-len(accel):]  # the grasp's impulse is not the limiter's
         entering = phase == ENTER
         faults = fault[fault != 0]
         aborted = np.flatnonzero(np.diff(attempt) > 0) + 1
@@ -237,6 +239,8 @@ class Recorder:
         return {
             "phases": [int(p) for p in phase[np.concatenate([[0], changes])]],
             "rate_ratio": float((np.abs(qd) / self.qd_max).max()), "accel_ratio": float(accel.max()),
+            "accel_ratio_before": float(accel[~grasping].max()) if (~grasping).any() else 0.0,
+            "accel_ratio_after": float(accel[grasping].max()) if grasping.any() else None,
             "limit_margin": float(min((q - self.q_min).min(), (self.q_max - q).min())),
             "max_offset_entry_fmu": float(offset[entering].max()) if entering.any() else 0.0,
             "t_first_view": first(vision > 0.5), "t_capture": first(captured > 0.5),
@@ -247,7 +251,8 @@ class Recorder:
             "gap_at_close": [round(float(gap[k]), 6) for k in closing],
         }
 
-    def finish(self, sim_time: float, wall_time: float) -> RunRecord:
+    def finish(self, sim_time: float, wall_time: float, stop_reason: str | None = None) -> RunRecord:
+        """The run's record; `stop_reason` says why a run ended before its finish rule (an operator's Ctrl-C)."""
         sc, plant = self.sc, self.plant
         s = self._series()
         st = self._step_statistics()
@@ -267,6 +272,8 @@ class Recorder:
             "max_offset_in_entry_m": largest(s["offset_m"], entering) or 0.0,
             "max_offset_in_entry_fmu_m": st["max_offset_entry_fmu"],
             "max_joint_rate_ratio": st["rate_ratio"], "max_joint_accel_ratio": st["accel_ratio"],
+            "max_joint_accel_ratio_before_capture": st["accel_ratio_before"],
+            "max_joint_accel_ratio_after_capture": st["accel_ratio_after"],
             "min_joint_limit_margin_rad": st["limit_margin"],
             "safe_stop": st["safe_stop"], "fault": st["fault"], "final_phase": PHASES[st["phases"][-1]],
             "hold_without_capture": PHASES[st["phases"][-1]] == "HOLD" and not plant.captured,
@@ -285,6 +292,7 @@ class Recorder:
             "camera": {k: int(v) for k, v in vars(plant.sensors.counters).items()},
             "sim_time_s": round(sim_time, 9), "wall_time_s": wall_time,
             "realtime_factor": sim_time / wall_time if wall_time > 0 else None,
+            "stop_reason": stop_reason,
         }
         summary["expectations"] = check_expectations(sc.expect, summary)
         commands = np.column_stack([st["commands"], st["close_gripper"]])
@@ -301,9 +309,12 @@ def check_expectations(expect: dict, summary: dict) -> dict:
             results[key] = {"expected": wanted, "found": None, "ok": None}
             continue
         found = summary[key]
-        ok = found <= wanted if key == "max_offset_in_entry_m" else found == wanted
+        ok = found <= wanted if key in UPPER_BOUND_EXPECTATIONS else found == wanted
         results[key] = {"expected": wanted, "found": found, "ok": bool(ok)}
     return results
+
+
+UPPER_BOUND_EXPECTATIONS = ("max_offset_in_entry_m",)  # [expect] keys that hold when found <= expected
 
 
 def _json_default(value):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from grapple.records import RunRecord
+from grapple.records import FAULTS, UPPER_BOUND_EXPECTATIONS, RunRecord
 
 
 def _fmt(value) -> str:
@@ -22,8 +22,18 @@ def expectations_table(expectations: dict) -> list[str]:
     unmeasured = sum(e["ok"] is None for e in expectations.values())
     verdict = ("all met" if met else "NOT MET") + (f" ({unmeasured} not measured by this run)" if unmeasured else "")
     cell = {True: "yes", False: "**no**", None: "not measured"}
+
+    def expected(key: str, value) -> str:
+        return f"<= {_fmt(value)}" if key in UPPER_BOUND_EXPECTATIONS else _fmt(value)
+
     return [f"Expectations: {verdict}", "", "| key | expected | found | ok |", "|---|---|---|---|",
-            *(f"| {k} | {_fmt(e['expected'])} | {_fmt(e['found'])} | {cell[e['ok']]} |" for k, e in expectations.items()), ""]
+            *(f"| {k} | {expected(k, e['expected'])} | {_fmt(e['found'])} | {cell[e['ok']]} |"
+              for k, e in expectations.items()), ""]
+
+
+def fault_name(code: int) -> str:
+    """A planner fault code as people read it: its name, and the number the FMU's `fault` output gives."""
+    return f"{FAULTS[code]} ({code})" if 0 <= code < len(FAULTS) else f"unknown fault ({code})"
 
 
 def write_report(record: RunRecord, out_dir: Path, files: list[str]) -> Path:
@@ -33,11 +43,18 @@ def write_report(record: RunRecord, out_dir: Path, files: list[str]) -> Path:
     lines = [f"# Run `{s['scenario']}`", "",
              f"{s['plant']} plant, {s['robot']} robot, mode {s['mode']}, limiter {s['limiter']}, seed {s['seed']}, "
              f"FMI {s['fmi_version']}: {outcome}, {contact}; phases {' -> '.join(s['phases'])}.", ""]
+    if s.get("stop_reason"):
+        lines += [f"**Interrupted** ({s['stop_reason']}) at t = {s['sim_time_s']:.2f} s: this record ends there.", ""]
     lines += expectations_table(s["expectations"])
     keys = ("time_to_tracking_point_s", "time_to_capture_s", "max_offset_in_entry_m", "min_clearance_before_capture_m",
-            "max_joint_rate_ratio", "max_joint_accel_ratio", "min_joint_limit_margin_rad", "safe_stop", "fault",
+            "max_joint_rate_ratio", "max_joint_accel_ratio_before_capture", "max_joint_accel_ratio_after_capture",
+            "min_joint_limit_margin_rad", "safe_stop", "fault", "aborts",
             "momentum_drift_linear", "momentum_drift_angular", "sim_time_s", "wall_time_s", "realtime_factor")
-    lines += ["| quantity | value |", "|---|---|"] + [f"| {k} | {_fmt(s[k])} |" for k in keys] + [""]
+    shown = {k: fault_name(s[k]) if k == "fault" else ", ".join(s[k]) or "none" if k == "aborts" else _fmt(s[k])
+             for k in keys}
+    lines += ["| quantity | value |", "|---|---|"] + [f"| {k} | {v} |" for k, v in shown.items()]
+    lines += ["", "max_joint_accel_ratio_after_capture is the grasp's impulse on the joints (the target's momentum "
+              "taken up by the arm), not a command: the limiter bounds the ratio before capture.", ""]
     lines += [f"Camera: {', '.join(f'{k} {v}' for k, v in s['camera'].items())}.", ""]
     lines += [f"![{name}]({name})" for name in files if name.endswith(".png")]
     lines += ["", "Files: " + ", ".join(f"`{name}`" for name in files + ["report.md"]), ""]

@@ -1,5 +1,5 @@
-"""SIGINT and SIGTERM as an operator's request to stop: the HIL processes (bridge and rig emulator)
-end their run cleanly on the first signal, with their records, and abort on the second."""
+"""SIGINT and SIGTERM as an operator's request to stop: runs (co-simulations, the HIL bridge and the
+rig emulator) end cleanly on the first signal, with their records up to it, and are abandoned on the second."""
 
 from __future__ import annotations
 
@@ -8,9 +8,14 @@ import threading
 from collections.abc import Callable
 
 
+class RunAbandoned(BaseException):
+    """The operator's second stop: the run is abandoned, nothing more is written. Not a
+    KeyboardInterrupt, which CPython would turn into a death by SIGINT at exit even once handled."""
+
+
 class StopOnSignal:
     """While entered, the first SIGINT or SIGTERM sets `reason` ("operator stop (SIGINT)") and calls
-    `announce` with it; a second raises KeyboardInterrupt. The previous handlers come back on exit."""
+    `announce` with it; a second raises RunAbandoned. The previous handlers come back on exit."""
 
     def __init__(self, announce: Callable[[str], None] | None = None):
         self.reason: str | None = None
@@ -19,7 +24,7 @@ class StopOnSignal:
 
     def _handle(self, signum, _frame) -> None:
         if self.reason is not None:
-            raise KeyboardInterrupt
+            raise RunAbandoned(self.reason)
         self.reason = f"operator stop ({signal.Signals(signum).name})"
         if self._announce is not None:
             self._announce(self.reason)

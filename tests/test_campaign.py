@@ -244,3 +244,31 @@ def test_the_harshest_corners_of_the_envelope_stay_contact_free(fmus, tmp_path):
     table = envelope_markdown(results, "test")
     assert "| noise x10 | kinematic | yes |" in table and "0 with contact before capture" in table
     assert "Where a capture is possible:" in table and "(goal: below it in every captured run: met)" in table
+
+
+def test_ctrl_c_keeps_the_runs_done_and_resume_finishes_the_campaign(tmp_path):
+    import signal
+    import time
+
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text(f'[sweep]\nname = "ctrl_c"\nbase = "{BASE}"\nseeds_per_point = 12\n\n'
+                     '[[axes]]\nkey = "scenario.plant"\nvalues = ["kinematic"]\n\n'
+                     '[[axes]]\nkey = "scenario.duration_s"\nvalues = [20.0]\n')
+    out = tmp_path / "campaign"
+    command = [sys.executable, "-m", "grapple.cli", "campaign", str(sweep), "--workers", "1", "--no-figures",
+               "--out", str(out)]
+    proc = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 240
+    while len(list(out.glob("runs/*/summary.json"))) < 2 and time.monotonic() < deadline:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    said, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and "Traceback" not in said, said
+    total = json.loads((out / "campaign.json").read_text())
+    assert total["interrupted"] and total["planned_runs"] == 12 and 2 <= total["runs"] < 12
+    assert total["failed"] == 0  # the run in progress is dropped, not recorded as a failure
+    assert "--resume" in said
+    done = subprocess.run(command + ["--resume"], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stdout + done.stderr
+    total = json.loads((out / "campaign.json").read_text())
+    assert not total["interrupted"] and total["runs"] == 12 and total["captured"] == 12

@@ -228,12 +228,32 @@ def test_cli_says_that_bus_faults_do_not_act_in_a_cosimulation(tmp_path):
     assert proc.returncode == 0 and "faults can_loss act on the rig's buses" in said, said
 
 
-def test_ctrl_c_ends_a_run_without_a_traceback_or_a_half_written_folder(tmp_path):
-    out = tmp_path / "run"
+def _interrupted_run(out: Path, signals: int) -> tuple[int, str]:
     proc = subprocess.Popen([sys.executable, "-m", "grapple.cli", "run", "paper_exp3_capture_static", "--realtime",
                              "--out", str(out)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    time.sleep(4)  # well inside the paced run (~18 s of wall clock)
-    proc.send_signal(signal.SIGINT)
+    time.sleep(5)  # well inside the paced run (~18 s of wall clock)
+    for _ in range(signals):
+        proc.send_signal(signal.SIGINT)
+        time.sleep(0.05)
     said, _ = proc.communicate(timeout=60)
-    assert proc.returncode == 130 and "interrupted" in said and "Traceback" not in said, said
+    return proc.returncode, said
+
+
+def test_ctrl_c_keeps_the_record_up_to_the_stop_marked_interrupted(tmp_path):
+    out = tmp_path / "run"
+    code, said = _interrupted_run(out, signals=1)
+    assert code == 130 and "interrupted" in said and "Traceback" not in said, said
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["stop_reason"] == "operator stop (SIGINT)"
+    assert 0.5 < summary["sim_time_s"] < 10.0  # the run's 90 s were not simulated
+    rows = list(csv.DictReader(open(out / "timeseries.csv")))
+    assert abs(float(rows[-1]["t"]) - summary["sim_time_s"]) < 0.2
+    assert "**Interrupted** (operator stop (SIGINT))" in (out / "report.md").read_text()
+    assert (out / "run.mcap").stat().st_size > 0 and (out / "overview.png").is_file()
+
+
+def test_a_second_ctrl_c_abandons_the_run_and_writes_nothing(tmp_path):
+    out = tmp_path / "run"
+    code, said = _interrupted_run(out, signals=2)
+    assert code == 130 and "Traceback" not in said, said
     assert not out.exists()
