@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import html
-import json
 import os
 import re
 import shutil
@@ -555,7 +554,9 @@ def _positive_list(text: str) -> list[float]:
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="build.py", description=__doc__.splitlines()[0])
+    # `grapple build` runs this module and says so in its environment, so that --help names the command typed
+    parser = argparse.ArgumentParser(prog=os.environ.get("GRAPPLE_BUILD_COMMAND", "build.py"),
+                                     description=__doc__.splitlines()[0])
     parser.add_argument("--robot", default="all", help="a shipped robot (plants/models/robots.toml), 'all' of them, or "
                         "a robot of your own robots table: FILE.toml or FILE.toml#NAME (docs/custom_robot.md)")
     parser.add_argument("--fmi", default="all", choices=["2", "3", "all"], help="FMI version")
@@ -629,7 +630,7 @@ def main(argv: list[str] | None = None) -> int:
     except (BuildError, RobotModelError) as exc:
         print(f"build.py: error: {exc}", file=sys.stderr)
         return 2
-    print(json.dumps([str(p) for p in built]))
+    print(f"{len(built)} FMU(s) in {args.out}")
     if args.cross_check:
         if args.urdf or args.robot != "all" or args.fmi != "all":
             print("build.py: error: --cross-check covers every shipped robot and both FMI versions: "

@@ -33,12 +33,13 @@ PAPER_SCENARIOS = ("paper_exp1_direct", "paper_exp2_tracking_point", "paper_exp3
                    "paper_exp4_moving_target", "space_tumbling_target")
 EXIT_UNWRITABLE = 4  # the records could not be written (a full disk, a read-only folder)
 UNWRITABLE = (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM)
+PLANT_HELP = ", ".join(plant_choices()) + " or fmu:PATH (a plant FMU)"
 console = Console(stderr=True, soft_wrap=True)  # messages stay one line, greppable
 
 
 def build_fmus(args: list[str]) -> int:
     """`grapple build ...` is `python -m fmu_build ...` (`python build.py ...` in a checkout)."""
-    return subprocess.call([sys.executable, "-m", "fmu_build", *args])
+    return subprocess.call([sys.executable, "-m", "fmu_build", *args], env=os.environ | {"GRAPPLE_BUILD_COMMAND": "grapple build"})
 
 
 def runs_folder() -> Path:
@@ -79,6 +80,18 @@ def resolve_scenario(name: str) -> Path:
     return candidate if candidate.is_file() else path
 
 
+def shipped_scenarios() -> str:
+    return ", ".join(sorted(p.stem for p in SCENARIOS.glob("*.toml")))
+
+
+def load_named_scenario(name: str) -> Scenario:
+    """A scenario by path or shipped name; an unknown one lists the shipped scenarios."""
+    path = resolve_scenario(name)
+    if not path.is_file():
+        raise ScenarioError(f"{name}: no such scenario file (shipped scenarios: {shipped_scenarios()})")
+    return load_scenario(path)
+
+
 def check_parameters(scenario: Scenario, fmu: Path) -> None:
     """The scenario's parameters against the FMU's, as a run checks them: ScenarioError names every bad one."""
     problems = Problems(parameter_problems(fmu, scenario.fmu_parameters(), scenario.duration_s))
@@ -99,7 +112,8 @@ def run_scenario(scenario: Scenario, out_dir: Path, realtime: bool = False, figu
     # the first Ctrl-C ends the run with its record; a second, until the record is written, abandons it
     with StopOnSignal(announce) as operator, run_folder_lock(out_dir), CoSimulation(scenario, fmu) as cosim, Progress(
             TextColumn(f"[bold]{scenario.name}[/] on {scenario.plant}"), BarColumn(), TextColumn("{task.fields[status]}"),
-            TimeElapsedColumn(), console=console, disable=not show_progress, transient=True) as bar:
+            TimeElapsedColumn(), console=console, disable=not (show_progress and console.is_terminal),
+            transient=True) as bar:  # off the terminal a transient bar leaves only blank lines
         task = bar.add_task("run", total=scenario.duration_s, status="")
 
         def progress(p) -> None:
@@ -107,6 +121,9 @@ def run_scenario(scenario: Scenario, out_dir: Path, realtime: bool = False, figu
 
         record = cosim.run(progress=progress, realtime=realtime or None, stop=lambda: operator.reason)
         write_run(record, out_dir, figures=figures)
+    if show_progress and not console.is_terminal:  # a log gets a line per run instead of a bar
+        console.print(f"{scenario.name} on {plant_label(scenario.plant)}: {record.summary['sim_time_s']:.1f} s simulated "
+                      f"in {record.summary['wall_time_s']:.1f} s, run folder {out_dir}")
     return record
 
 
@@ -148,7 +165,7 @@ def _expectations_met(records) -> bool:
 
 def cmd_run(args: argparse.Namespace) -> int:
     try:
-        scenario = load_scenario(resolve_scenario(args.scenario)).with_overrides(args.plant, args.seed, args.fmi)
+        scenario = load_named_scenario(args.scenario).with_overrides(args.plant, args.seed, args.fmi)
     except ScenarioError as exc:
         console.print(f"[red]scenario rejected:[/] {exc}")
         return 2
@@ -213,7 +230,7 @@ def load_campaign(args: argparse.Namespace):
     else:
         if not path.is_file():
             raise ScenarioError(f"{args.scenario}: no such scenario or sweep file (shipped scenarios: "
-                                f"{', '.join(sorted(p.stem for p in SCENARIOS.glob('*.toml')))})")
+                                f"{shipped_scenarios()})")
         sweep = parse_sweep({"sweep": {"name": f"{path.stem}_seeds", "base": str(path.resolve()),
                                        "seed": args.first_seed, "seeds_per_point": args.seeds}}, None, _resolve_base)
     if args.plant:  # the plant as a one-value axis: every run on it
@@ -451,7 +468,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
     code = 0
     for name in args.scenarios:
         try:
-            s = load_scenario(resolve_scenario(name))
+            s = load_named_scenario(name)
             check_parameters(s, ensure_fmu(s.robot, s.fmi_version))  # what `run` would check
             robot = s.robot_name if s.robot == s.robot_name else f"{s.robot_name} ({s.robot.rsplit('#', 1)[0]})"
             console.print(f"[green]ok[/] {name}: {s.name} ({s.plant} plant, {robot} robot, {s.duration_s:g} s)")
@@ -494,7 +511,7 @@ def _hil_setup(args: argparse.Namespace, own_port: str, peer_port: str, role: st
     """The scenario, the CPU pin and the Zenoh config of an HIL process: (scenario, config), or the exit
     code 2 after saying what is wrong with the input."""
     try:
-        scenario = load_scenario(resolve_scenario(args.scenario))
+        scenario = load_named_scenario(args.scenario)
     except ScenarioError as exc:
         console.print(f"[red]scenario rejected:[/] {exc}")
         return 2
@@ -545,7 +562,8 @@ def cmd_hil(args: argparse.Namespace) -> int:
     fmu = ensure_fmu(scenario.robot, scenario.fmi_version)
     # a slow refresh: the bar's thread shares the GIL with a 100 Hz loop
     with Progress(TextColumn(f"[bold]HIL {scenario.name}[/]"), BarColumn(), TextColumn("{task.fields[status]}"),
-                  TimeElapsedColumn(), console=console, refresh_per_second=2, transient=True) as bar:
+                  TimeElapsedColumn(), console=console, refresh_per_second=2, transient=True,
+                  disable=not console.is_terminal) as bar:
         task = bar.add_task("hil", total=scenario.duration_s, status="waiting for the rig")
 
         def progress(t: float, phase: int, stop_reason: str | None) -> None:
@@ -622,7 +640,7 @@ def cmd_ssp(args: argparse.Namespace) -> int:
     from grapple.ssp import SspError, plant_fmu_of, write_ssp
 
     try:
-        scenario = load_scenario(resolve_scenario(args.scenario)).with_overrides(args.plant, None, args.fmi)
+        scenario = load_named_scenario(args.scenario).with_overrides(args.plant, None, args.fmi)
     except ScenarioError as exc:
         console.print(f"[red]scenario rejected:[/] {exc}")
         return 2
@@ -653,7 +671,7 @@ def main(argv: list[str] | None = None) -> int:
     sub.add_parser("build", help="build the planner and plant FMUs (same options as python build.py)")
     run = sub.add_parser("run", help="run one scenario and write its run folder")
     run.add_argument("scenario", help="scenario file, or a name in hil_scenarios/")
-    run.add_argument("--plant", type=_plant, help="override the scenario's plant: kinematic, kinematic-fmu, rig, space or fmu:PATH")
+    run.add_argument("--plant", type=_plant, help="override the scenario's plant: " + PLANT_HELP)
     run.add_argument("--seed", type=int, help="override the scenario's seed")
     run.add_argument("--fmi", type=int, choices=(2, 3), help="override the scenario's FMI version")
     run.add_argument("--out", type=_folder, help="run folder (default runs/<scenario>_<plant>_seed<N>)")
@@ -664,14 +682,14 @@ def main(argv: list[str] | None = None) -> int:
     run.set_defaults(func=cmd_run)
     paper = sub.add_parser("paper", help="run the paper's experiments 1-4 and the tumbling space target")
     paper.add_argument("--out", type=_folder, help="folder for the run folders (default runs/paper)")
-    paper.add_argument("--plant", type=_plant, help="run every scenario on this plant: kinematic, kinematic-fmu, rig, space or fmu:PATH")
+    paper.add_argument("--plant", type=_plant, help="run every scenario on this plant: " + PLANT_HELP)
     paper.add_argument("--no-figures", action="store_true")
     paper.set_defaults(func=cmd_paper)
     campaign = sub.add_parser("campaign", help="a sweep file (or one scenario over seeds) on every core or a Dask cluster")
     campaign.add_argument("scenario", help="sweep file (docs/sweeps.md), or a scenario file or name run over --seeds")
     campaign.add_argument("--seeds", type=_positive_int, default=20, help="for a scenario: how many seeds (default 20)")
     campaign.add_argument("--first-seed", type=int, default=0, help="for a scenario: the campaign seed (default 0)")
-    campaign.add_argument("--plant", type=_plant, help="run every run on this plant: kinematic, kinematic-fmu, rig, space or fmu:PATH")
+    campaign.add_argument("--plant", type=_plant, help="run every run on this plant: " + PLANT_HELP)
     campaign.add_argument("--out", type=_folder, help="campaign folder (default runs/campaign_<name>)")
     campaign.add_argument("--workers", type=_positive_int, help="worker processes (default: one per CPU)")
     campaign.add_argument("--dask", action="store_true", help="run on a Dask LocalCluster on 127.0.0.1")

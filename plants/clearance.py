@@ -21,10 +21,10 @@ import bisect
 import math
 
 import numpy as np
-import pybullet as pb
 
 from plants.base import CLEARANCE_CAP_M, Truth
 from plants.description import RobotDescription
+from plants.quiet_pybullet import pybullet as pb
 from plants.scene import Scene
 
 LOOK_M = 3 * CLEARANCE_CAP_M  # exact queries look this far, so that far pairs skip many steps

@@ -6,10 +6,10 @@ the air bearings carry the weight), the capture held by a fixed constraint.
 from __future__ import annotations
 
 import numpy as np
-import pybullet as pb
 
 from plants.base import CLEARANCE_CAP_M, Plant, Truth
 from plants.geometry import rpy_to_quat
+from plants.quiet_pybullet import pybullet as pb
 from plants.scene import Scene
 
 _FINGER_FORCE = 50.0

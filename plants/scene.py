@@ -13,10 +13,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pybullet as pb
 
 from plants.base import BodyState
 from plants.geometry import quat_rotations
+from plants.quiet_pybullet import pybullet as pb
 
 PLANAR_JOINTS = ("planar_x", "planar_y", "planar_yaw")
 _SLIDER_MASS = 1e-4  # the slider links of a planar base; small next to any real link
