@@ -44,10 +44,45 @@ def _phase_background(ax, t: np.ndarray, phase: np.ndarray) -> None:
         ax.axvspan(t[s], t[e], color=PHASE_COLOURS[int(phase[s])], alpha=0.08, lw=0)
 
 
-def _phase_legend(ax, phase: np.ndarray) -> None:
+def _phase_legend(ax, phase: np.ndarray, loc: str = "upper right") -> None:
+    """A legend of the phase shading, kept beside any legend the axes get later."""
     seen = sorted({int(p) for p in phase})
     handles = [plt.Line2D([], [], color=PHASE_COLOURS[p], lw=6, alpha=0.4) for p in seen]
-    ax.legend(handles, [PHASES[p] for p in seen], loc="upper right", fontsize=7, ncol=len(seen))
+    ax.add_artist(ax.legend(handles, [PHASES[p] for p in seen], loc=loc, fontsize=7, ncol=len(seen),
+                            title="phase (shading)", title_fontsize=7))
+
+
+def _geometry_row(phase: np.ndarray, captured: np.ndarray | None) -> tuple[int, str]:
+    """The row at which to draw the entry geometry of a (possibly moving) target, and its label: the
+    capture if there was one, else the start of the entry, else the end of the run."""
+    if captured is not None and captured.any():
+        return int(np.argmax(captured)), "at capture"
+    entry = np.flatnonzero(np.isin(phase, [PHASES.index(p) for p in ("ENTER", "CAPTURE", "HOLD")]))
+    return (int(entry[0]), "at the start of the entry") if entry.size else (len(phase) - 1, "at the end")
+
+
+def _entry_geometry(ax, tracking: np.ndarray, capture: np.ndarray, interface: np.ndarray, corridor: float,
+                    radius: float, when: str) -> None:
+    """The ideal entry line, the max-offset lines, the capture zone, the capture interface and the
+    tracking point in the X-Y plane, labelled with when they were (a moving target carries them along)."""
+    d = capture - tracking
+    d /= np.linalg.norm(d)
+    n = np.array([-d[1], d[0], 0.0])
+    ax.plot([tracking[0], capture[0]], [tracking[1], capture[1]], "k-", lw=1.2, label=f"ideal entry line ({when})")
+    for side in (1, -1):
+        a, b = tracking + side * corridor * n, capture + side * corridor * n
+        ax.plot([a[0], b[0]], [a[1], b[1]], "k--", lw=0.8, label="max-offset lines" if side == 1 else None)
+    ax.add_patch(Circle(capture[:2], radius, fill=False, color="tab:red", lw=1.2, label=f"capture zone ({when})"))
+    ax.plot(*interface[:2], "s", color="tab:red", ms=6, label=f"capture interface ({when})")
+    ax.plot(*tracking[:2], "^", color="tab:green", ms=7, label="tracking point")
+
+
+def _contacts(ax, positions: np.ndarray, contact_steps: np.ndarray, captured: np.ndarray) -> None:
+    """Where the EE was when contact steps were counted before the capture: the failures to see first."""
+    hits = np.flatnonzero((np.diff(contact_steps, prepend=0) > 0) & (captured < 0.5))
+    if hits.size:
+        ax.plot(positions[hits, 0], positions[hits, 1], "x", color="tab:red", ms=8, mew=2,
+                label=f"contact before capture ({hits.size} rows)")
 
 
 def path_figure(record: RunRecord, path: Path) -> Path:
@@ -59,23 +94,15 @@ def path_figure(record: RunRecord, path: Path) -> Path:
     tracking = np.stack([s[f"tracking_point_{c}"] for c in "xyz"], axis=1)
     phase = s["phase"].astype(int)
     fig, (ax_w, ax_t) = plt.subplots(1, 2, figsize=(13, 5.6))
-    # (a) world X-Y, with the entry geometry where the target was when the entry began (or at the end)
-    entry = np.flatnonzero(phase >= 3)
-    k = int(entry[0]) if entry.size else len(phase) - 1
+    # (a) world X-Y, with the entry geometry where the target was at capture (or when the entry began)
+    k, when = _geometry_row(phase, s["captured"])
+    when = f"{when}, t = {s['t'][k]:.1f} s"
     for p in sorted(set(phase)):
         m = phase == p
         ax_w.plot(ee[m, 0], ee[m, 1], ".", ms=2, color=PHASE_COLOURS[p], label=f"EE origin: {PHASES[p]}")
     ax_w.plot(iface[:, 0], iface[:, 1], "-", color="0.4", lw=1, label="capture interface (path)")
-    d = capture[k] - tracking[k]
-    d /= np.linalg.norm(d)
-    n = np.array([-d[1], d[0], 0.0])
-    ax_w.plot([tracking[k, 0], capture[k, 0]], [tracking[k, 1], capture[k, 1]], "k-", lw=1.2, label="ideal entry line")
-    for side in (1, -1):
-        a, b = tracking[k] + side * L * n, capture[k] + side * L * n
-        ax_w.plot([a[0], b[0]], [a[1], b[1]], "k--", lw=0.8, label="max-offset line" if side == 1 else None)
-    ax_w.add_patch(Circle(capture[k, :2], radius, fill=False, color="tab:red", lw=1.2, label="capture zone"))
-    ax_w.plot(*iface[k, :2], "s", color="tab:red", ms=6, label="capture interface")
-    ax_w.plot(*tracking[k, :2], "^", color="tab:green", ms=7, label="tracking point")
+    _entry_geometry(ax_w, tracking[k], capture[k], iface[k], L, radius, when)
+    _contacts(ax_w, ee, s["contact_steps"], s["captured"])
     ax_w.plot(*ee[0, :2], "o", color="k", ms=5, label="EE start")
     ax_w.set_aspect("equal", adjustable="datalim")
     ax_w.set_xlabel("X (m)")
@@ -90,12 +117,8 @@ def path_figure(record: RunRecord, path: Path) -> Path:
     for p in sorted(set(phase)):
         m = phase == p
         ax_t.plot(rel[m, 0], rel[m, 1], ".", ms=2, color=PHASE_COLOURS[p])
-    ax_t.plot([trk_T[0], cap_T[0]], [trk_T[1], cap_T[1]], "k-", lw=1.2)
-    ax_t.plot([trk_T[0], cap_T[0]], [L, L], "k--", lw=0.8)
-    ax_t.plot([trk_T[0], cap_T[0]], [-L, -L], "k--", lw=0.8)
-    ax_t.add_patch(Circle(cap_T[:2], radius, fill=False, color="tab:red", lw=1.2))
-    ax_t.plot(0, 0, "s", color="tab:red", ms=6)
-    ax_t.plot(*trk_T[:2], "^", color="tab:green", ms=7)
+    _entry_geometry(ax_t, trk_T, cap_T, np.zeros(3), L, radius, "fixed to the target")
+    _contacts(ax_t, rel, s["contact_steps"], s["captured"])
     ax_t.set_xlabel("x of the capture interface (m)")
     ax_t.set_ylabel("y of the capture interface (m)")
     ax_t.set_title("EE path relative to the target")
@@ -122,6 +145,7 @@ def attitude_figure(record: RunRecord, path: Path) -> Path:
     ax.set_ylabel("heading in the X-Y plane (deg)")
     ax.set_title(f"{record.summary['scenario']}: attitudes (paper Fig. 6)")
     ax.grid(alpha=0.3)
+    _phase_legend(ax, phase)
     ax.legend(fontsize=8, loc="lower left")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -175,23 +199,33 @@ def write_figures(record: RunRecord, out_dir: Path) -> list[Path]:
             overview_figure(record, out_dir / "overview.png")]
 
 
-def hil_path_figure(truth: list[dict], summary: dict, path: Path) -> Path:
+def hil_path_figure(truth: list[dict], summary: dict, geometry: dict, path: Path) -> Path:
     """The EE and the capture interface in the X-Y plane during a HIL rehearsal, from the rig's ground
-    truth (the emulator publishes it at 10 Hz)."""
+    truth (the emulator publishes it at 10 Hz), with the entry geometry of `geometry` (the FMU's
+    capture_point_T, tracking_point_T, corridor_L and capture_radius) as in the co-simulation's figure."""
     rows = [r for r in truth if "ee" in r and r.get("started")]
     fig, ax = plt.subplots(figsize=(7, 5.6))
     if rows:
         ee = np.array([r["ee"] for r in rows])
         iface = np.array([r["interface"] for r in rows])
         ax.plot(ee[:, 0], ee[:, 1], ".", ms=2, color="tab:blue", label="EE origin")
-        ax.plot(iface[:, 0], iface[:, 1], "-", color="tab:red", lw=1, label="capture interface")
+        ax.plot(iface[:, 0], iface[:, 1], "-", color="0.4", lw=1, label="capture interface (path)")
+        captured = np.array([float(r["captured"]) for r in rows])
+        if "interface_quat" in rows[0]:
+            k, when = _geometry_row(np.zeros(len(rows), dtype=int), captured)
+            quat = np.array(rows[k]["interface_quat"])[None]
+            into_world = quat * [-1, -1, -1, 1]  # rotating into the conjugate's frame is rotating by the quaternion
+            point = {name: iface[k] + _rotate_into(into_world, np.asarray(geometry[name], dtype=float)[None])[0]
+                     for name in ("capture_point_T", "tracking_point_T")}
+            _entry_geometry(ax, point["tracking_point_T"], point["capture_point_T"], iface[k], geometry["corridor_L"],
+                            geometry["capture_radius"], f"{when}, t = {rows[k]['t']:.1f} s")
+        _contacts(ax, ee, np.array([r["contact_steps"] for r in rows]), captured)
         ax.plot(*ee[0, :2], "o", color="k", ms=5, label="EE start")
-        ax.plot(*iface[-1, :2], "s", color="tab:red", ms=6, label="interface at the end")
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("X (m)")
     ax.set_ylabel("Y (m)")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7)
     outcome = "captured" if summary["captured"] else "not captured"
     ax.set_title(f"HIL {summary['scenario']}: {outcome}, stop: {summary['stop_reason'] or 'none'}", fontsize=9)
     fig.tight_layout()

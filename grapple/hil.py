@@ -303,7 +303,9 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
             io = FmuIo.of(fmu, period, scenario.fmu_parameters(), INPUTS, OUTPUTS, fmu_inputs, fmu_outputs)
             write_hil_mcap(folder / "run.mcap", io, fmu_times, list(describe(scenario.robot).arm_joints), traffic, scenario.raw,
                            summary)
-            _write_figure(summary, folder, inbox.truth_history)
+            geometry = {name: fmu.get([name])[name].tolist() for name in ("capture_point_T", "tracking_point_T")}
+            geometry |= {name: float(fmu.get([name])[name][0]) for name in ("corridor_L", "capture_radius")}
+            _write_figure(summary, folder, inbox.truth_history, geometry)
             _write_report(summary, folder)
             publish_folder(folder, out_dir)
         except OSError:
@@ -358,10 +360,10 @@ def _final_truth(inbox: PoseInbox, timeout_s: float) -> dict:
         time.sleep(0.02)
 
 
-def _write_figure(summary: dict, out_dir: Path, truth: list[dict]) -> None:
+def _write_figure(summary: dict, out_dir: Path, truth: list[dict], geometry: dict) -> None:
     from grapple.figures import hil_figure, hil_path_figure
 
-    hil_path_figure(truth, summary, out_dir / "path_xy.png")
+    hil_path_figure(truth, summary, geometry, out_dir / "path_xy.png")
     with open(out_dir / "timeseries.csv") as f:
         rows = list(csv.reader(f))
     if len(rows) > 2:

@@ -155,7 +155,8 @@ def run_emulator(scenario: Scenario, can: BusConfig, zenoh_config, out_dir: Path
                     "captured": plant.captured, "contact_steps": plant.contact_count,
                     "contact_before_capture": plant.contact_count > 0,
                     "time_to_capture_s": truth_time["capture"], "ee": truth.ee.position.round(6).tolist(),
-                    "interface": truth.interface.position.round(6).tolist(), "q": truth.q.round(6).tolist(),
+                    "interface": truth.interface.position.round(6).tolist(),
+                    "interface_quat": truth.interface.quat.round(9).tolist(), "q": truth.q.round(6).tolist(),
                     "drives": drives.counters.as_dict(), "camera": dataclasses.asdict(plant.sensors.counters),
                     "flood_frames": flood.sent if floods else 0,
                     "link_frames_filtered": server.counters.frames_filtered if server is not None else 0, **counts}

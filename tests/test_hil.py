@@ -151,7 +151,11 @@ def test_rehearsal_captures_the_moving_target_without_contact(tmp_path):
     assert drives["accepted"] > 4000 and "plain" not in run.logs["bridge"]  # the authenticated profile, by default
     assert summary["can"]["frames_sent"] > 4000 and summary["can"]["frames_received"] > 4000
     truth = [json.loads(line) for line in (emu_dir / "emulator_truth.jsonl").read_text().splitlines()]
-    assert truth[-1]["final"] and truth[-1]["captured"]
+    assert truth[-1]["final"] and truth[-1]["captured"] and len(truth[-1]["interface_quat"]) == 4
+    assert summary["max_joint_accel_ratio_after_capture"] is not None  # the grasp's impulse, apart from the limiter's
+    assert summary["max_joint_accel_ratio"] == max(summary["max_joint_accel_ratio_before_capture"],
+                                                   summary["max_joint_accel_ratio_after_capture"])
+    assert (run.bridge_dir / "path_xy.png").stat().st_size > 20_000  # with the entry line and capture zone
     _assert_the_bus_traffic_is_recorded_and_exports(run.bridge_dir, summary)
 
 
