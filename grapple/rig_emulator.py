@@ -132,6 +132,7 @@ def run_emulator(scenario: Scenario, can: BusConfig, zenoh_config, out_dir: Path
         stack.callback(status_sub.undeclare)
         crash = _faults(scenario, "emulator_crash")
         dropouts, stale = _faults(scenario, "pose_dropout"), _faults(scenario, "pose_stale")
+        created = not out_dir.exists()
         out_dir.mkdir(parents=True, exist_ok=True)
         truth_file = stack.enter_context(open(out_dir / TRUTH_FILE, "w"))
         counts = {"ticks": 0, "overruns": 0, "poses_published": 0, "poses_dropped": 0, "poses_stale": 0,
@@ -239,6 +240,12 @@ def run_emulator(scenario: Scenario, can: BusConfig, zenoh_config, out_dir: Path
             elif delay < -tick:
                 counts["overruns"] += 1
                 next_tick = time.monotonic()
+        if started is None and stop.reason is None:  # no bridge came: a rehearsal that never began leaves nothing
+            truth_file.close()
+            (out_dir / TRUTH_FILE).unlink()
+            if created:
+                out_dir.rmdir()
+            return truth_record(final=True)
         if stop.reason is not None:
             counts["stopped_by_signal"] = True
             log(f"rig emulator: {stop.reason}; the drives hold")

@@ -211,6 +211,16 @@ def test_bridge_without_a_rig_says_so_and_writes_nothing(tmp_path):
     assert not out.exists()
 
 
+def test_emulator_without_a_bridge_gives_up_with_exit_3_and_writes_nothing(tmp_path):
+    scenario = _scenario(tmp_path, hil="startup_timeout_s = 2.0\n")
+    out = tmp_path / "emulator"
+    result = subprocess.run([sys.executable, "-m", "grapple.cli", "rig-emulator", str(scenario), "--out", str(out)],
+                            cwd=ROOT, capture_output=True, text=True, timeout=60)
+    said = result.stdout + result.stderr
+    assert result.returncode == 3 and "no bridge enabled the drives within 2 s" in said and "Traceback" not in said, said
+    assert not out.exists()
+
+
 def test_emulator_on_a_taken_port_says_which_and_writes_nothing(tmp_path):
     scenario = _scenario(tmp_path)
     port = int(next(line for line in scenario.read_text().splitlines() if line.startswith("can_remote_port")).split("=")[1])
