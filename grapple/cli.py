@@ -631,8 +631,9 @@ def _transport_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--can-channel", help="python-can channel (vcan0, tcp://127.0.0.1:54701 for the link, ...)")
     parser.add_argument("--zenoh-config", type=Path, help="Zenoh config file (JSON5); default: loopback peer mode")
     parser.add_argument("--zenoh-router", help="connect as a client to this Zenoh router (e.g. tcp/127.0.0.1:7447)")
-    parser.add_argument("--out", type=_folder, help="run folder")
-    parser.add_argument("--cpu", type=int, help="pin the process to this CPU (Linux); keeps the emulator and the "
+    parser.add_argument("--out", type=_folder, help="run folder (default runs/<scenario>_hil for the bridge, "
+                        "runs/<scenario>_emulator for the emulator)")
+    parser.add_argument("--cpu", type=int, help="pin the process to this CPU (Linux; default: not pinned); keeps the emulator and the "
                         "bridge from preempting each other on a small machine")
 
 
@@ -683,7 +684,7 @@ def main(argv: list[str] | None = None) -> int:
     paper = sub.add_parser("paper", help="run the paper's experiments 1-4 and the tumbling space target")
     paper.add_argument("--out", type=_folder, help="folder for the run folders (default runs/paper)")
     paper.add_argument("--plant", type=_plant, help="run every scenario on this plant: " + PLANT_HELP)
-    paper.add_argument("--no-figures", action="store_true")
+    paper.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     paper.set_defaults(func=cmd_paper)
     campaign = sub.add_parser("campaign", help="a sweep file (or one scenario over seeds) on every core or a Dask cluster")
     campaign.add_argument("scenario", help="sweep file (docs/sweeps.md), or a scenario file or name run over --seeds")
@@ -702,7 +703,8 @@ def main(argv: list[str] | None = None) -> int:
     campaign.add_argument("--no-figures", action="store_true", help="skip rates.png and outcomes.png")
     campaign.set_defaults(func=cmd_campaign)
     envelope = sub.add_parser("envelope", help="run the envelope sweeps (campaigns/envelope_*.toml) and write docs/envelope.md")
-    envelope.add_argument("--campaigns", type=Path, default=PACKAGES / "campaigns", help="folder of envelope_*.toml sweeps")
+    envelope.add_argument("--campaigns", type=Path, default=PACKAGES / "campaigns",
+                          help="folder of envelope_*.toml sweeps (default: the shipped campaigns/)")
     envelope.add_argument("--doc", type=Path, default=PACKAGES / "docs" / "envelope.md" if CHECKOUT else Path("envelope.md"),
                           help="where the table goes (default: docs/envelope.md in a checkout, else ./envelope.md)")
     envelope.add_argument("--out", type=_folder, help="folder for the campaign folders (default runs/envelope)")
