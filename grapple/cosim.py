@@ -69,7 +69,8 @@ class CoSimulation:
         self.inputs = self.fmu.block(list(READING_INPUTS))
         self.outputs = self.fmu.block(list(COMMAND_OUTPUTS))
         self.parameters = {n: self.fmu.get([n])[n] for n in ("qd_max", "qdd_max", "capture_point_T",
-                                                             "tracking_point_T", "corridor_L", "capture_radius", "q_min", "q_max")}
+                                                             "tracking_point_T", "corridor_L", "capture_radius", "q_min", "q_max",
+                                                             "cam_pos_ee", "cam_quat_ee")}
         self.fmu_parameters = params
 
     def fmu_io(self, input_rows: list | np.ndarray, output_rows: list | np.ndarray) -> FmuIo:

@@ -10,15 +10,19 @@ Topics (CDR-encoded, ROS 2 message definitions embedded as schemas):
                                                         attempt, abort reason, every step
 - /hand_eye/marker_pose    geometry_msgs/msg/PoseStamped  each camera sample as the FMU received it
                                                         (frame hand_eye_camera; valid samples only)
-- /tf                      tf2_msgs/msg/TFMessage       world -> base, ee, target, capture_interface, at
-                                                        the record rate (ground truth)
+- /tf                      tf2_msgs/msg/TFMessage       world -> base_link, ee, target, capture_interface
+                                                        (and urdf/base_link, urdf/target_body: the models'
+                                                        roots), at the record rate (ground truth)
+- /tf_static               tf2_msgs/msg/TFMessage       ee -> hand_eye_camera (the FMU's camera extrinsics)
+- /robot_description, /target_description  std_msgs/msg/String  the URDFs, once (a viewer draws them)
 - /fmu/step                grapple_msgs/msg/FmuStep      every input the planner FMU was given before a step
                                                         and every output it gave after it (the channel's
                                                         metadata `inputs` and `outputs` name the columns:
                                                         [name, size] pairs)
 Metadata `scenario` (the scenario file's keys, as JSON), `summary` (summary.json) and `fmu` (the planner
 FMU's file, its sha256, the step and the parameters set: what grapple replay needs), the first two also
-as attachments. Messages are serialised with rosbags' typestore; the file is written by the mcap package.
+as attachments. Messages are serialised with rosbags' typestore (per topic in bulk, CdrBatch: rosbags
+lays out one message, numpy fills in the numbers of all); the file is written by the mcap package.
 """
 
 from __future__ import annotations
@@ -67,9 +71,15 @@ string key
 uint8[] payload
 """
 CAN_TOPIC, ZENOH_TOPIC = "/can/frames", "/zenoh/samples"
+JOINT_STATE = "sensor_msgs/msg/JointState"
+STAMP = {"sec": ("<u4", 1), "nanosec": ("<u4", 1)}  # a header's stamp, as CdrBatch leaves
 CHUNK_BYTES = 64 * 1024
-FRAMES = ("ee", "interface", "target", "base")  # the Recorder's pose columns
-TF_CHILD = {"ee": "ee", "interface": "capture_interface", "target": "target", "base": "base_link"}
+# /tf: (the Recorder's pose columns, the child frame). The urdf/ frames carry the robot and target models of
+# /robot_description and /target_description (a viewer's URDF layer with frame prefix urdf/), apart from the
+# truth frames, which the models would otherwise give a second parent.
+TF_FRAMES = (("ee", "ee"), ("interface", "capture_interface"), ("target", "target"), ("base", "base_link"),
+             ("base", "urdf/base_link"), ("target", "urdf/target_body"))
+CAMERA_FRAME = "hand_eye_camera"
 
 
 @cache
@@ -97,6 +107,57 @@ def _stamp(store: Typestore, t: float):
     return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
 
 
+# two values of each leaf type whose every byte differs: serialising the template with one and then the
+# other shows exactly the bytes of that leaf
+_PATTERNS = {np.dtype("<f8"): (b"\x01" * 8, b"\x02" * 8), np.dtype("<u4"): (b"\x01" * 4, b"\x02" * 4),
+             np.dtype("<u1"): (b"\x01", b"\x02"), np.dtype("?"): (b"\x00", b"\x01")}
+
+
+class CdrBatch:
+    """Many messages of one type and one shape (the same string and sequence lengths: a run's joint
+    states, its FMU steps) serialised at once. rosbags serialises a template message; each numeric
+    leaf's bytes are found by serialising it again with that leaf changed; the messages are copies of
+    the template with their numbers written there, as rows of a numpy array. The layout is rosbags'
+    (CDR, little-endian, with its alignment); tests/test_mcap.py decodes every message back.
+
+    `build(leaf_values)` makes the message from each leaf's values (a 1-D array of `count` items);
+    `leaves` names each leaf's dtype and count."""
+
+    def __init__(self, store: Typestore, typename: str, build, leaves: dict[str, tuple[str, int]]):
+        self.leaves = {name: (np.dtype(dtype), count) for name, (dtype, count) in leaves.items()}
+
+        def serialised(changed: str | None) -> np.ndarray:
+            values = {name: np.frombuffer(_PATTERNS[dtype][name == changed] * count, dtype)
+                      for name, (dtype, count) in self.leaves.items()}
+            return np.frombuffer(store.serialize_cdr(build(values), typename), np.uint8)
+
+        self.template = serialised(None)
+        self.offsets = {}
+        for name, (dtype, count) in self.leaves.items():
+            other = serialised(name)
+            where = np.flatnonzero(other != self.template)
+            size = dtype.itemsize * count
+            if other.size != self.template.size or where.size != size or where[-1] - where[0] != size - 1:
+                raise ValueError(f"{typename}.{name}: not a fixed-size leaf of {size} bytes")
+            self.offsets[name] = int(where[0])
+
+    def rows(self, values: dict[str, np.ndarray]) -> np.ndarray:
+        """The serialised messages, one per row: `values[leaf]` has a row of `count` items per message."""
+        n = len(next(iter(values.values())))
+        out = np.tile(self.template, (n, 1))
+        for name, (dtype, count) in self.leaves.items():
+            column = np.ascontiguousarray(np.asarray(values[name]).reshape(n, count), dtype=dtype)
+            start = self.offsets[name]
+            out[:, start:start + dtype.itemsize * count] = column.view(np.uint8).reshape(n, -1)
+        return out
+
+
+def stamps(times: np.ndarray) -> dict[str, np.ndarray]:
+    """builtin_interfaces/msg/Time leaves for times in seconds."""
+    ns = np.round(np.asarray(times, dtype=float) * 1e9).astype(np.int64)
+    return {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000}
+
+
 class RunMcap:
     """An open run.mcap: channels by key, ROS 2 messages serialised with the typestore, and the run's
     metadata (scenario, summary, the FMU) written at the end. Used as a context manager."""
@@ -118,6 +179,16 @@ class RunMcap:
         self.writer.add_message(self.ids[key], log_time=ns, data=self.store.serialize_cdr(message, typename),
                                 publish_time=ns, sequence=sequence)
 
+    def put_rows(self, key: str, times: np.ndarray, rows: list[bytes] | np.ndarray) -> None:
+        """Messages already serialised (CdrBatch rows, or bytes each), stamped `times` (s), in order."""
+        ns = np.round(np.asarray(times, dtype=float) * 1e9).astype(np.int64).tolist()
+        if isinstance(rows, np.ndarray):
+            block, width = rows.tobytes(), rows.shape[1]
+            rows = [block[k * width:(k + 1) * width] for k in range(len(ns))]
+        channel, add = self.ids[key], self.writer.add_message
+        for k, (t, data) in enumerate(zip(ns, rows, strict=True)):
+            add(channel, log_time=t, data=data, publish_time=t, sequence=k)
+
     def header(self, t: float, frame_id: str = ""):
         return self.store.types["std_msgs/msg/Header"](stamp=_stamp(self.store, t), frame_id=frame_id)
 
@@ -125,10 +196,65 @@ class RunMcap:
         """Every planner FMU step, inputs and outputs (what grapple replay feeds and checks)."""
         self.channel("fmu", FMU_STEP_TOPIC, FMU_STEP, {"inputs": json.dumps(io.inputs), "outputs": json.dumps(io.outputs)})
         FmuStep = self.store.types[FMU_STEP]
-        for k, (t, given, got) in enumerate(zip(times, io.input_rows, io.output_rows, strict=True)):
-            self.put("fmu", t, FmuStep(header=self.header(t), inputs=given, outputs=got), FMU_STEP, k)
+        steps = CdrBatch(self.store, FMU_STEP, lambda v: FmuStep(header=self.header_of(v), inputs=v["inputs"],
+                                                                 outputs=v["outputs"]),
+                         STAMP | {"inputs": ("<f8", io.input_rows.shape[1]), "outputs": ("<f8", io.output_rows.shape[1])})
+        self.put_rows("fmu", times, steps.rows(stamps(times) | {"inputs": io.input_rows, "outputs": io.output_rows}))
         self.writer.add_metadata("fmu", {"file": io.fmu_file, "sha256": io.fmu_sha256, "step_s": repr(io.step_s),
                                          "parameters": json.dumps(io.parameters)})
+
+    def header_of(self, values: dict, frame_id: str = "", prefix: str = ""):
+        """A std_msgs/Header from a CdrBatch's stamp leaves (`prefix`sec, `prefix`nanosec)."""
+        Time = self.store.types["builtin_interfaces/msg/Time"]
+        stamp = Time(sec=int(values[prefix + "sec"][0]), nanosec=int(values[prefix + "nanosec"][0]))
+        return self.store.types["std_msgs/msg/Header"](stamp=stamp, frame_id=frame_id)
+
+    def joint_topics(self, times: np.ndarray, joint_names: list[str], q: np.ndarray, qd: np.ndarray,
+                     qd_cmd: np.ndarray) -> None:
+        """/joint_states (measured angles and rates) and /joint_commands (the commanded rates)."""
+        JointState, n, empty = self.store.types[JOINT_STATE], len(joint_names), np.zeros(0)
+        self.channel("joints", "/joint_states", JOINT_STATE)
+        self.channel("commands", "/joint_commands", JOINT_STATE)
+        measured = CdrBatch(self.store, JOINT_STATE, lambda v: JointState(
+            header=self.header_of(v), name=joint_names, position=v["position"], velocity=v["velocity"], effort=empty),
+            STAMP | {"position": ("<f8", n), "velocity": ("<f8", n)})
+        commanded = CdrBatch(self.store, JOINT_STATE, lambda v: JointState(
+            header=self.header_of(v), name=joint_names, position=empty, velocity=v["velocity"], effort=empty),
+            STAMP | {"velocity": ("<f8", n)})
+        self.put_rows("joints", times, measured.rows(stamps(times) | {"position": q, "velocity": qd}))
+        self.put_rows("commands", times, commanded.rows(stamps(times) | {"velocity": qd_cmd}))
+
+    def status_topic(self, times: np.ndarray, mode: int, columns: dict[str, np.ndarray]) -> None:
+        """/planner/status: `columns` holds phase, fault, offset, capture_error, attempt, abort_reason,
+        close_gripper and captured, one value per step. A template per phase (its name is a string)."""
+        from grapple.records import PHASES
+
+        Status = self.store.types[PLANNER_STATUS]
+        self.channel("status", "/planner/status", PLANNER_STATUS)
+        leaves = STAMP | {"fault": ("<u1", 1), "offset": ("<f8", 1), "capture_error": ("<f8", 1), "attempt": ("<u1", 1),
+                          "abort_reason": ("<u1", 1), "close_gripper": ("?", 1), "captured": ("?", 1)}
+        values = stamps(times) | {name: columns[name] for name in leaves if name in columns}
+        phase = np.asarray(columns["phase"]).astype(int)
+        rows: list[bytes] = [b""] * len(phase)
+        for p in np.unique(phase).tolist():
+            batch = CdrBatch(self.store, PLANNER_STATUS, lambda v, p=p: Status(
+                header=self.header_of(v), phase=p, phase_name=PHASES[p], mode=mode, fault=int(v["fault"][0]),
+                offset=float(v["offset"][0]), capture_error=float(v["capture_error"][0]), attempt=int(v["attempt"][0]),
+                abort_reason=int(v["abort_reason"][0]), close_gripper=bool(v["close_gripper"][0]),
+                captured=bool(v["captured"][0])), leaves)
+            where = np.flatnonzero(phase == p)
+            block = batch.rows({name: np.asarray(column)[where] for name, column in values.items()})
+            for k, row in zip(where.tolist(), block, strict=True):
+                rows[k] = row.tobytes()
+        self.put_rows("status", times, rows)
+
+    def robot_descriptions(self, files: tuple) -> None:
+        """/robot_description and /target_description (std_msgs/msg/String, the URDFs), once at t = 0:
+        what a viewer's URDF layer draws (docs/foxglove_layout.json)."""
+        String = self.store.types["std_msgs/msg/String"]
+        for topic, file in zip(("/robot_description", "/target_description"), files, strict=False):
+            self.channel(topic, topic, "std_msgs/msg/String")
+            self.put(topic, 0.0, String(data=Path(file).read_text()), "std_msgs/msg/String", 0)
 
     def finish(self, scenario_raw: dict, summary: dict) -> Path:
         scenario_text = json.dumps(scenario_raw, sort_keys=True, default=str)
@@ -150,53 +276,61 @@ class RunMcap:
 def write_mcap(path: Path, record) -> Path:
     """Write run.mcap from a co-simulation's RunRecord: its step table, camera samples, time series
     and FMU steps."""
-    from grapple.records import PHASES
     from grapple.scenario import MODES
 
     steps, samples, series, joint_names = record.steps, record.samples, record.series, record.joint_names
-    summary = record.summary
+    summary, n = record.summary, len(record.joint_names)
     with RunMcap(path) as out:
         T = out.store.types
-        JointState, Status = T["sensor_msgs/msg/JointState"], T[PLANNER_STATUS]
+        times = steps[:, 0]
+        out.joint_topics(times, joint_names, steps[:, 12:12 + n], steps[:, 12 + n:12 + 2 * n], steps[:, 12 + 2 * n:12 + 3 * n])
+        columns = dict(zip(("phase", "fault", "captured", "offset", "close_gripper", "attempt", "abort_reason",
+                            "capture_error"), steps[:, [1, 2, 5, 6, 7, 8, 9, 11]].T, strict=True))
+        out.status_topic(times, MODES.get(summary.get("mode"), 0), columns)
+        if record.fmu_io is not None:
+            out.fmu_steps(record.fmu_io, times)
         PoseStamped, Pose = T["geometry_msgs/msg/PoseStamped"], T["geometry_msgs/msg/Pose"]
         Point, Quaternion = T["geometry_msgs/msg/Point"], T["geometry_msgs/msg/Quaternion"]
+        out.channel("marker", "/hand_eye/marker_pose", "geometry_msgs/msg/PoseStamped")
+        marker = CdrBatch(out.store, "geometry_msgs/msg/PoseStamped", lambda v: PoseStamped(
+            header=out.header_of(v, CAMERA_FRAME),
+            pose=Pose(position=Point(x=v["position"][0], y=v["position"][1], z=v["position"][2]),
+                      orientation=Quaternion(x=v["orientation"][0], y=v["orientation"][1], z=v["orientation"][2],
+                                             w=v["orientation"][3]))),
+            STAMP | {"position": ("<f8", 3), "orientation": ("<f8", 4)})
+        sample_times = np.array([t for t, _, _ in samples], dtype=float)
+        out.put_rows("marker", sample_times, marker.rows(stamps(sample_times) | {
+            "position": np.array([p for _, p, _ in samples], dtype=float).reshape(-1, 3),
+            "orientation": np.array([q for _, _, q in samples], dtype=float).reshape(-1, 4)}))
         TFMessage, TransformStamped = T["tf2_msgs/msg/TFMessage"], T["geometry_msgs/msg/TransformStamped"]
         Transform, Vector3 = T["geometry_msgs/msg/Transform"], T["geometry_msgs/msg/Vector3"]
-        mode = MODES.get(summary.get("mode"), 0)
-        empty = np.zeros(0)
-        out.channel("joints", "/joint_states", "sensor_msgs/msg/JointState")
-        out.channel("commands", "/joint_commands", "sensor_msgs/msg/JointState")
-        out.channel("status", "/planner/status", PLANNER_STATUS)
-        out.channel("marker", "/hand_eye/marker_pose", "geometry_msgs/msg/PoseStamped")
         out.channel("tf", "/tf", "tf2_msgs/msg/TFMessage")
-        n = len(joint_names)
-        for k, row in enumerate(steps):
-            t, phase, fault, _, _, captured, offset, close, attempt, abort, _, error = row[:12].tolist()
-            q, qd, qd_cmd = row[12:12 + n], row[12 + n:12 + 2 * n], row[12 + 2 * n:12 + 3 * n]
-            header = out.header(t)
-            out.put("joints", t, JointState(header=header, name=joint_names, position=np.asarray(q, float),
-                                            velocity=np.asarray(qd, float), effort=empty), "sensor_msgs/msg/JointState", k)
-            out.put("commands", t, JointState(header=header, name=joint_names, position=empty,
-                                              velocity=np.asarray(qd_cmd, float), effort=empty), "sensor_msgs/msg/JointState", k)
-            out.put("status", t, Status(header=header, phase=int(phase), phase_name=PHASES[int(phase)], mode=mode,
-                                        fault=int(fault), offset=float(offset), capture_error=float(error),
-                                        attempt=int(attempt), abort_reason=int(abort), close_gripper=bool(close),
-                                        captured=bool(captured)), PLANNER_STATUS, k)
-        if record.fmu_io is not None:
-            out.fmu_steps(record.fmu_io, steps[:, 0].tolist())
-        for k, (t, position, quat) in enumerate(samples):
-            pose = Pose(position=Point(x=float(position[0]), y=float(position[1]), z=float(position[2])),
-                        orientation=Quaternion(x=float(quat[0]), y=float(quat[1]), z=float(quat[2]), w=float(quat[3])))
-            out.put("marker", t, PoseStamped(header=out.header(t, "hand_eye_camera"), pose=pose),
-                    "geometry_msgs/msg/PoseStamped", k)
-        for k, t in enumerate(series["t"]):
-            transforms = []
-            for frame in FRAMES:
-                x, y, z, qx, qy, qz, qw = (float(series[f"{frame}_{c}"][k]) for c in ("x", "y", "z", "qx", "qy", "qz", "qw"))
-                transforms.append(TransformStamped(
-                    header=out.header(float(t), "world"), child_frame_id=TF_CHILD[frame],
-                    transform=Transform(translation=Vector3(x=x, y=y, z=z), rotation=Quaternion(x=qx, y=qy, z=qz, w=qw))))
-            out.put("tf", float(t), TFMessage(transforms=transforms), "tf2_msgs/msg/TFMessage", k)
+
+        def transforms(v: dict):
+            return TFMessage(transforms=[TransformStamped(
+                header=out.header_of(v, "world", f"{child}."), child_frame_id=child,
+                transform=Transform(translation=Vector3(*v[f"{child}.translation"].tolist()),
+                                    rotation=Quaternion(*v[f"{child}.rotation"].tolist())))
+                for _, child in TF_FRAMES])
+
+        tf = CdrBatch(out.store, "tf2_msgs/msg/TFMessage", transforms, {
+            f"{child}.{leaf}": kind for _, child in TF_FRAMES
+            for leaf, kind in (("sec", STAMP["sec"]), ("nanosec", STAMP["nanosec"]), ("translation", ("<f8", 3)),
+                               ("rotation", ("<f8", 4)))})
+        record_times, tf_values = np.asarray(series["t"], dtype=float), {}
+        for frame, child in TF_FRAMES:
+            tf_values |= {f"{child}.{k}": v for k, v in stamps(record_times).items()}
+            tf_values[f"{child}.translation"] = np.stack([series[f"{frame}_{c}"] for c in "xyz"], axis=1)
+            tf_values[f"{child}.rotation"] = np.stack([series[f"{frame}_{c}"] for c in ("qx", "qy", "qz", "qw")], axis=1)
+        out.put_rows("tf", record_times, tf.rows(tf_values))
+        if "camera_in_ee" in record.geometry:  # the hand-eye camera rides on the EE: one static transform
+            x, y, z, qx, qy, qz, qw = record.geometry["camera_in_ee"]
+            out.channel("tf_static", "/tf_static", "tf2_msgs/msg/TFMessage")
+            out.put("tf_static", 0.0, TFMessage(transforms=[TransformStamped(
+                header=out.header(0.0, "ee"), child_frame_id=CAMERA_FRAME,
+                transform=Transform(translation=Vector3(x=x, y=y, z=z), rotation=Quaternion(x=qx, y=qy, z=qz, w=qw)))]),
+                "tf2_msgs/msg/TFMessage", 0)
+        out.robot_descriptions(record.robot_files)
         return out.finish(record.scenario_raw, summary)
 
 
@@ -206,30 +340,20 @@ def write_hil_mcap(path: Path, io, times: list[float], joint_names: list[str], t
     (the FMU's q and qd inputs), the commands and the planner's status (its outputs); and the bus
     traffic byte for byte (bus_adapters.traffic.Traffic: /can/frames, /zenoh/samples, stamped with the
     bridge's clock since the record began)."""
-    from grapple.records import PHASES, variable_slices
+    from grapple.records import variable_slices
     from grapple.scenario import MODES
 
     given = {name: io.input_rows[:, part] for name, part in variable_slices(io.inputs)}
     got = {name: io.output_rows[:, part] for name, part in variable_slices(io.outputs)}
-    mode = MODES.get(summary.get("mode"), 0)
+    times = np.asarray(times, dtype=float)
     with RunMcap(path) as out:
         T = out.store.types
-        JointState, Status = T["sensor_msgs/msg/JointState"], T[PLANNER_STATUS]
-        out.channel("joints", "/joint_states", "sensor_msgs/msg/JointState")
-        out.channel("commands", "/joint_commands", "sensor_msgs/msg/JointState")
-        out.channel("status", "/planner/status", PLANNER_STATUS)
-        empty = np.zeros(0)
-        for k, t in enumerate(times):
-            header = out.header(t)
-            out.put("joints", t, JointState(header=header, name=joint_names, position=given["q"][k],
-                                            velocity=given["qd"][k], effort=empty), "sensor_msgs/msg/JointState", k)
-            out.put("commands", t, JointState(header=header, name=joint_names, position=empty,
-                                              velocity=got["qd_cmd"][k], effort=empty), "sensor_msgs/msg/JointState", k)
-            phase = int(got["phase"][k, 0])
-            out.put("status", t, Status(header=header, phase=phase, phase_name=PHASES[phase], mode=mode,
-                                        fault=int(got["fault"][k, 0]), offset=float(got["offset"][k, 0]),
-                                        capture_error=float(got["capture_error"][k, 0]), attempt=0, abort_reason=0,
-                                        close_gripper=bool(got["close_gripper"][k, 0]), captured=False), PLANNER_STATUS, k)
+        out.joint_topics(times, joint_names, given["q"], given["qd"], got["qd_cmd"])
+        zeros = np.zeros(len(times))  # the bridge has no attempt count, abort reason or capture truth
+        out.status_topic(times, MODES.get(summary.get("mode"), 0), {
+            "phase": got["phase"][:, 0], "fault": got["fault"][:, 0], "offset": got["offset"][:, 0],
+            "capture_error": got["capture_error"][:, 0], "close_gripper": got["close_gripper"][:, 0],
+            "attempt": zeros, "abort_reason": zeros, "captured": zeros})
         out.fmu_steps(io, times)
         CanFrame, ZenohSample = T[CAN_FRAME], T[ZENOH_SAMPLE]
         out.channel("can", CAN_TOPIC, CAN_FRAME)

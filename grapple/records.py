@@ -113,6 +113,7 @@ class RunRecord:
     joint_names: list = field(default_factory=list)
     scenario_raw: dict = field(default_factory=dict)
     fmu_io: FmuIo | None = None
+    robot_files: tuple = ()  # the robot's and the target's URDF (run.mcap's robot descriptions, for viewers)
 
 
 class Recorder:
@@ -124,7 +125,8 @@ class Recorder:
         self.q_min, self.q_max = parameters["q_min"], parameters["q_max"]
         self.capture_T, self.tracking_T = parameters["capture_point_T"], parameters["tracking_point_T"]
         self.geometry = {"corridor_L": float(parameters["corridor_L"][0]),
-                         "capture_radius": float(parameters["capture_radius"][0])}
+                         "capture_radius": float(parameters["capture_radius"][0]),
+                         "camera_in_ee": [*map(float, parameters["cam_pos_ee"]), *map(float, parameters["cam_quat_ee"])]}
         self.every = max(1, int(round(1.0 / (scenario.timing["record_rate_hz"] * h))))
         self.momentum_every = max(1, int(round(MOMENTUM_PERIOD_S / h)))
         self.n = len(plant.truth().q)
@@ -297,7 +299,7 @@ class Recorder:
         summary["expectations"] = check_expectations(sc.expect, summary)
         commands = np.column_stack([st["commands"], st["close_gripper"]])
         return RunRecord(summary, s, self.geometry, commands, self.step_table(), self.samples, list(plant.robot.arm_joints),
-                         sc.raw)
+                         sc.raw, robot_files=(plant.robot.urdf, plant.robot.target_urdf))
 
 
 def check_expectations(expect: dict, summary: dict) -> dict:

@@ -33,19 +33,44 @@ def test_a_cosimulation_run_writes_an_mcap_that_ros2_readers_decode(fmus, tmp_pa
     steps, n = record.steps, len(record.joint_names)
     assert len(topics["/joint_states"]) == len(topics["/joint_commands"]) == len(topics["/planner/status"]) == len(steps)
     assert topics["/joint_states"][0][0] == "sensor_msgs/msg/JointState"
-    for k in (0, len(steps) // 2, len(steps) - 1):  # the decoded values are the recorded ones
+    from grapple.records import PHASES
+
+    for k, row in enumerate(steps):  # every decoded value is the recorded one, bit for bit
         _, log_time, joints = topics["/joint_states"][k]
-        assert log_time == round(steps[k][0] * 1e9)
-        assert list(joints.name) == record.joint_names and np.allclose(joints.position, steps[k][12:12 + n])
-        assert np.allclose(topics["/joint_commands"][k][2].velocity, steps[k][12 + 2 * n:])
+        assert log_time == round(row[0] * 1e9) == joints.header.stamp.sec * 10**9 + joints.header.stamp.nanosec
+        assert list(joints.name) == record.joint_names and len(joints.effort) == 0
+        assert np.array_equal(joints.position, row[12:12 + n]) and np.array_equal(joints.velocity, row[12 + n:12 + 2 * n])
+        command = topics["/joint_commands"][k][2]
+        assert np.array_equal(command.velocity, row[12 + 2 * n:]) and len(command.position) == 0
         status = topics["/planner/status"][k][2]
-        assert status.phase == steps[k][1] and status.attempt == steps[k][8]
+        assert (status.phase, status.phase_name, status.fault, status.attempt, status.abort_reason) == (
+            row[1], PHASES[int(row[1])], row[2], row[8], row[9])
+        assert (status.offset, status.capture_error, status.close_gripper, status.captured) == (
+            row[6], row[11], bool(row[7]), bool(row[5]))
+    fmu_steps = topics["/fmu/step"]
+    assert len(fmu_steps) == len(steps)
+    assert all(np.array_equal(m[2].inputs, given) and np.array_equal(m[2].outputs, got) for m, given, got in
+               zip(fmu_steps, record.fmu_io.input_rows, record.fmu_io.output_rows, strict=True))
+    for (_, log_time, pose), (t, position, quat) in zip(topics["/hand_eye/marker_pose"], record.samples, strict=True):
+        assert log_time == round(t * 1e9) and pose.header.frame_id == "hand_eye_camera"
+        p, q = pose.pose.position, pose.pose.orientation
+        assert [p.x, p.y, p.z, q.x, q.y, q.z, q.w] == [*map(float, position), *map(float, quat)]
     phases = [s[2].phase_name for s in topics["/planner/status"]]
     assert phases[-1] == "HOLD" and "ENTER" in phases
     assert len(topics["/hand_eye/marker_pose"]) == len(record.samples) > 0
     tf = topics["/tf"]
     assert len(tf) == len(record.series["t"])
-    k = len(tf) // 2
-    ee = next(t for t in tf[k][2].transforms if t.child_frame_id == "ee")
-    assert np.isclose(ee.transform.translation.x, record.series["ee_x"][k])
-    assert np.isclose(ee.transform.rotation.w, record.series["ee_qw"][k])
+    series = record.series
+    for k, (_, _, message) in enumerate(tf):
+        assert [t.child_frame_id for t in message.transforms] == ["ee", "capture_interface", "target", "base_link",
+                                                                  "urdf/base_link", "urdf/target_body"]
+        for transform, frame in zip(message.transforms, ("ee", "interface", "target", "base", "base", "target"), strict=True):
+            v, r = transform.transform.translation, transform.transform.rotation
+            assert transform.header.frame_id == "world"
+            assert [v.x, v.y, v.z, r.x, r.y, r.z, r.w] == [float(series[f"{frame}_{c}"][k])
+                                                            for c in ("x", "y", "z", "qx", "qy", "qz", "qw")]
+    (camera,) = topics["/tf_static"][0][2].transforms
+    assert (camera.header.frame_id, camera.child_frame_id) == ("ee", "hand_eye_camera")
+    assert np.allclose([camera.transform.translation.x, camera.transform.rotation.w], record.geometry["camera_in_ee"][::6])
+    for topic, file in zip(("/robot_description", "/target_description"), record.robot_files, strict=True):
+        assert topics[topic][0][2].data == Path(file).read_text() and "<robot" in topics[topic][0][2].data
