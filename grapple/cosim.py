@@ -98,8 +98,9 @@ class CoSimulation:
         settle = sc.timing["stop_after_hold_s"]
         seen_vision = seen_global = seen_grasp = None
         t_done = stop_reason = None
-        gc.collect()
-        gc.disable()  # the loop makes no reference cycles; a collector pass over the growing record costs ~10 %
+        # the loop makes no reference cycles, and a collector pass over the growing record costs ~10 %; nor is
+        # there a gc.collect() first: over a campaign worker's heap it cost a third of a kinematic-fmu run
+        gc.disable()
         try:
             wall0 = time.perf_counter()
             next_report = 0.0

@@ -37,7 +37,6 @@ def run_pair(cosim, progress: Callable[[Progress], None] | None = None,
                     ({r: name(r) for r in READING_INPUTS}, {name("qd_cmd"): "qd_cmd", name("close_gripper"): "close_gripper"}))
     loop.read_outputs(1)
     first_row = loop.row.copy()
-    gc.collect()
     gc.disable()  # as in the step-by-step loop: no reference cycles are made, and a pass costs a run's worth
     wall0 = time.perf_counter()
     try:
