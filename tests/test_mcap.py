@@ -74,3 +74,39 @@ def test_a_cosimulation_run_writes_an_mcap_that_ros2_readers_decode(fmus, tmp_pa
     assert np.allclose([camera.transform.translation.x, camera.transform.rotation.w], record.geometry["camera_in_ee"][::6])
     for topic, file in zip(("/robot_description", "/target_description"), record.robot_files, strict=True):
         assert topics[topic][0][2].data == Path(file).read_text() and "<robot" in topics[topic][0][2].data
+
+
+def test_the_foxglove_layout_names_only_topics_and_fields_a_run_mcap_has(fmus, tmp_path):
+    """docs/foxglove_layout.json: every topic its panels and layers read is in a co-simulation's run.mcap,
+    and every message path names a field of that topic's messages."""
+    import json
+    import re
+
+    layout = json.loads((ROOT / "docs" / "foxglove_layout.json").read_text())
+    scenario = load_scenario(ROOT / "hil_scenarios" / "paper_exp3_capture_static.toml").with_overrides(plant="kinematic")
+    with CoSimulation(scenario, fmus[("rig", 3)]) as cosim:
+        record = cosim.run()
+    write_run(record, tmp_path / "run", figures=False)
+    first = {}
+    with open(tmp_path / "run" / "run.mcap", "rb") as f:
+        for _, channel, _, decoded in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+            first.setdefault(channel.topic, decoded)
+    wanted: set[str] = set()
+    paths = []
+    for config in layout["configById"].values():
+        wanted |= set(config.get("topics", {}))
+        for layer in config.get("layers", {}).values():
+            wanted |= {layer[k] for k in ("topic", "jointStatesTopic") if layer.get(k)}
+        paths += [p["value"] for p in config.get("paths", [])] + ([config["topicPath"]] if "topicPath" in config else [])
+    for path in paths:
+        topic, _, field = path.partition(".")
+        wanted.add(topic)
+        if field:
+            name, index = re.fullmatch(r"(\w+)(?:\[(\d+)\])?", field).groups()
+            value = getattr(first[topic], name)  # AttributeError: a field the message does not have
+            assert index is None or int(index) < 6 or len(value) > int(index)
+    assert wanted and wanted <= set(first), wanted - set(first)
+    prefixes = {layer["framePrefix"] for config in layout["configById"].values()
+                for layer in config.get("layers", {}).values() if layer["layerId"] == "foxglove.Urdf"}
+    tf_children = {t.child_frame_id for t in first["/tf"].transforms}
+    assert {f"{p}{root}" for p in prefixes for root in ("base_link", "target_body")} <= tf_children  # models placed
