@@ -21,15 +21,15 @@ from pathlib import Path
 
 import numpy as np
 
+from controller.enums import AbortReason, Fault, Phase
 from grapple.scenario import Scenario
 from plants.base import Plant, Truth
 from plants.geometry import quat_rotations
 from plants.sensors import Readings
 
-PHASES = ("SEARCH", "APPROACH", "TRACK", "ENTER", "CAPTURE", "HOLD", "SAFE_STOP", "RETREAT")
-ABORT_REASONS = ("NONE", "NO_PROGRESS", "OFFSET", "SINGULAR", "OUT_OF_REACH", "GRASP_TIMEOUT", "SEEK_TIMEOUT")
-FAULTS = ("NONE", "NON_FINITE_INPUT", "VISION_STALE", "GLOBAL_CAMERA_STALE", "MARKER_LOST", "STOP_REQUESTED",
-          "ATTEMPTS_EXHAUSTED", "IMPLAUSIBLE_INPUT")
+PHASES = tuple(p.name for p in Phase)  # by code: the FMU's phase, fault and abort_reason outputs
+ABORT_REASONS = tuple(r.name for r in AbortReason)
+FAULTS = tuple(f.name for f in Fault)
 ENTER = PHASES.index("ENTER")
 GRASP_PHASES = (PHASES.index("CAPTURE"), PHASES.index("HOLD"))  # from the gripper's close command on
 TRACK_REACHED_M = 0.02  # the EE origin this close to the true tracking point counts as reached

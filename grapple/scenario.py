@@ -16,16 +16,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from controller.enums import Limiter, Mode
 from grapple.fmu_plant import CONTRACT, FMU_PLANT, KINEMATIC_FMU, plant_choices
 from plants.config import SENSOR_FAULT_KINDS, EncoderModel, GlobalCameraModel, GyroModel, HandEyeCameraModel, PlantConfig, SensorFault
 from plants.description import describe
 from plants.models.catalog import SHIPPED, RobotTableError, resolve_robot, robot_name
 
-MODES = {"pose_only": 0, "velocity_feedback": 1, "baseline": 2}
+MODES = {m.name.lower(): int(m) for m in Mode}  # the scenario's controller.mode -> the FMU's mode
 # faults that only a HIL rehearsal has (a co-simulation has no transport): they are ignored there
 HIL_FAULT_KINDS = ("can_loss", "can_corrupt", "can_delay", "can_flood", "drive_silent", "pose_dropout", "pose_stale",
                    "emulator_crash")
-LIMITERS = {"table1": 0, "strict": 1, "direction": 2}
+LIMITERS = {m.name.lower(): int(m) for m in Limiter}
 PLANT_ROBOTS = {"rig": "rig", "space": "space"}  # plants that model one robot only
 ANY_ROBOT_PLANTS = ("kinematic", KINEMATIC_FMU, "pybullet")  # plants that model the scenario's robot, whichever it is
 

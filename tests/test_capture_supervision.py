@@ -15,7 +15,7 @@ import pytest
 
 from controller.limiter import apply_limiter
 from controller.target_filter import STATE_FIELDS, target_filter
-from controller.variables import AbortReason, Fault, Phase
+from controller.variables import Fault, Phase
 from grapple.cosim import CoSimulation
 from grapple.fmu import PlannerFmu
 from grapple.scenario import parse_scenario
@@ -252,14 +252,6 @@ def test_a_target_drifting_into_reach_is_waited_for_at_the_tracking_point(fmus):
     assert s["aborts"] and set(s["aborts"]) == {"OUT_OF_REACH"} and s["phases"].count("ENTER") == 1, s["phases"]
     assert s["time_to_capture_s"] > 50.0  # the arm could not have reached it earlier (plants/reach.py)
     assert not s["contact_before_capture"]
-
-
-def test_abort_reason_codes_match_the_records():
-    from grapple.records import ABORT_REASONS, FAULTS, PHASES
-
-    assert ABORT_REASONS == tuple(r.name for r in AbortReason)
-    assert PHASES == tuple(p.name for p in Phase)
-    assert FAULTS == tuple(f.name for f in Fault)
 
 
 # ---------------------------------------------------------------- bad input and limiter bounds
