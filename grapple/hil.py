@@ -31,9 +31,10 @@ from bus_adapters.traffic import Traffic
 from grapple.fmu import FmuCallError, PlannerFmu, parameter_problems
 from grapple.mcap_record import write_hil_mcap
 from grapple.records import ENTER, GRASP_PHASES, PHASES, FmuIo, check_expectations, dump_json, partial_folder, publish_folder, run_folder_lock
-from grapple.report import expectations_table, fault_name
+from grapple.report import write_report
 from grapple.scenario import Problems, Scenario
 from grapple.signals import StopOnSignal
+from grapple.summary import RunSummary
 from plants.description import describe
 
 HOLD, SAFE_STOP = PHASES.index("HOLD"), PHASES.index("SAFE_STOP")
@@ -154,7 +155,7 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
         timing = LoopTiming(period, [], [], [])
         stop_reason = None
         emulator_lost = False
-        max_rate = 0.0
+        max_rate, first_fault = 0.0, 0
         max_accel = [0.0, None]  # before the gripper closes (the limiter's work) and after (the grasp's impulse)
         grasping = False
         max_offset_entry = 0.0
@@ -241,6 +242,7 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
                 qd_prev = qd.copy()
                 if phase == ENTER:
                     max_offset_entry = max(max_offset_entry, float(y["offset"][0]))
+                first_fault = first_fault or int(y["fault"][0])
                 rows.write([round(k * period, 6), phase, int(y["fault"][0]), int(stop_reason is not None), vision_seq,
                             int(v["vision_valid"][0]), *v["q"], *qd, *y["qd_cmd"], float(y["offset"][0]),
                             int(y["close_gripper"][0]), round((sent - start) * 1e3, 4)], flush=k % 10 == 0)
@@ -278,23 +280,22 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
             status_pub.put(zt.encode_status("controller", 0, "finished", {"finished": True}))
             time.sleep(0.05)
         truth = _final_truth(inbox, timeout_s=0.0 if emulator_lost else 2.0)
-        summary = {
-            "scenario": scenario.name, "plant": scenario.plant, "robot": scenario.robot_name, "mode": scenario.mode,
-            "limiter": scenario.controller["limiter"], "seed": scenario.seed, "fmi_version": scenario.fmi_version,
-            "captured": bool(truth.get("captured", False)),
-            "contact_before_capture": bool(truth.get("contact_before_capture", False)),
-            "time_to_capture_s": truth.get("time_to_capture_s"), "max_offset_in_entry_m": max_offset_entry,
-            "max_joint_rate_ratio": max_rate, "max_joint_accel_ratio": max(max_accel[0], max_accel[1] or 0.0),
-            "max_joint_accel_ratio_before_capture": max_accel[0], "max_joint_accel_ratio_after_capture": max_accel[1],
-            "safe_stop": SAFE_STOP in phases, "fault": int(y["fault"][0]), "stop_reason": stop_reason,
-            "fmu_error": fmu_error,
-            "final_phase": PHASES[phases[-1]] if phases else None, "phases": [PHASES[p] for p in phases],
-            "sim_time_s": round(sim_time, 6), "wall_time_s": wall, "realtime_factor": sim_time / wall if wall else None,
-            "emulator_lost": emulator_lost, "emulator_truth_final": bool(truth.get("final", False)),
-            "timing": timing.summary(), "can": link.counters.as_dict(), "drives": truth.get("drives", {}),
-            "zenoh": inbox.counters.as_dict(),
-            "emulator": {k: truth.get(k) for k in ("ticks", "overruns", "poses_published", "poses_dropped", "poses_stale")},
-        }
+        summary = RunSummary(
+            scenario=scenario.name, plant=scenario.plant, robot=scenario.robot_name, mode=scenario.mode,
+            limiter=scenario.controller["limiter"], seed=scenario.seed, fmi_version=scenario.fmi_version,
+            captured=bool(truth.get("captured", False)),
+            contact_before_capture=bool(truth.get("contact_before_capture", False)),
+            time_to_capture_s=truth.get("time_to_capture_s"), max_offset_in_entry_m=max_offset_entry,
+            max_joint_rate_ratio=max_rate, max_joint_accel_ratio=max(max_accel[0], max_accel[1] or 0.0),
+            max_joint_accel_ratio_before_capture=max_accel[0], max_joint_accel_ratio_after_capture=max_accel[1],
+            safe_stop=SAFE_STOP in phases, fault=first_fault, stop_reason=stop_reason, fmu_error=fmu_error,
+            final_phase=PHASES[phases[-1]] if phases else None, phases=[PHASES[p] for p in phases],
+            sim_time_s=round(sim_time, 6), wall_time_s=wall, realtime_factor=sim_time / wall if wall else None,
+            emulator_lost=emulator_lost, emulator_truth_final=bool(truth.get("final", False)),
+            timing=timing.summary(), can=link.counters.as_dict(), drives=truth.get("drives", {}),
+            zenoh=inbox.counters.as_dict(),
+            emulator={k: truth.get(k) for k in ("ticks", "overruns", "poses_published", "poses_dropped", "poses_stale")},
+        ).to_dict()
         summary["expectations"] = check_expectations(scenario.expect, summary)
         try:
             if rows.error is not None:
@@ -306,7 +307,7 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
             geometry = {name: fmu.get([name])[name].tolist() for name in ("capture_point_T", "tracking_point_T")}
             geometry |= {name: float(fmu.get([name])[name][0]) for name in ("corridor_L", "capture_radius")}
             _write_figure(summary, folder, inbox.truth_history, geometry)
-            _write_report(summary, folder)
+            write_report(summary, folder, sorted(p.name for p in folder.iterdir()))
             publish_folder(folder, out_dir)
         except OSError:
             shutil.rmtree(folder, ignore_errors=True)  # the joints are at rest; nothing half-written stays
@@ -371,16 +372,3 @@ def _write_figure(summary: dict, out_dir: Path, truth: list[dict], geometry: dic
         hil_figure({name: data[:, i] for i, name in enumerate(rows[0])}, summary, out_dir / "hil_timing.png")
 
 
-def _write_report(s: dict, out_dir: Path) -> None:
-    t = s["timing"]
-    lines = [f"# HIL rehearsal `{s['scenario']}`", "",
-             f"{'**captured**' if s['captured'] else '**not captured**'}, "
-             f"{'contact before capture' if s['contact_before_capture'] else 'no contact'}; phases "
-             f"{' -> '.join(s['phases'])}; fault {fault_name(s['fault'])}; stop reason: {s['stop_reason'] or 'none'}.", "",
-             "| loop | value |", "|---|---|"]
-    lines += [f"| {k} | {v} |" for k, v in t.items()]
-    lines += ["", "| frames | value |", "|---|---|"] + [f"| can.{k} | {v} |" for k, v in s["can"].items()]
-    lines += [f"| drives.{k} | {v} |" for k, v in s["drives"].items()]
-    lines += [f"| zenoh.{k} | {v} |" for k, v in s["zenoh"].items()]
-    lines += ["", *expectations_table(s["expectations"]), "![path](path_xy.png)", "", "![loop](hil_timing.png)"]
-    (out_dir / "report.md").write_text("\n".join(lines) + "\n")

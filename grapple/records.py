@@ -23,6 +23,7 @@ import numpy as np
 
 from controller.enums import AbortReason, Fault, Phase
 from grapple.scenario import Scenario
+from grapple.summary import RunSummary
 from plants.base import Plant, Truth
 from plants.geometry import quat_rotations
 from plants.sensors import Readings
@@ -266,36 +267,36 @@ class Recorder:
         def largest(values: np.ndarray, where: np.ndarray) -> float | None:
             return float(values[where].max()) if where.any() else None
 
-        summary = {
-            "scenario": sc.name, "plant": sc.plant, "robot": sc.robot_name, "mode": sc.mode,
-            "limiter": sc.controller["limiter"], "seed": sc.seed, "fmi_version": sc.fmi_version,
-            "captured": bool(plant.captured), "contact_before_capture": plant.contact_count > 0,
-            "time_to_capture_s": st["t_capture"],
-            "max_offset_in_entry_m": largest(s["offset_m"], entering) or 0.0,
-            "max_offset_in_entry_fmu_m": st["max_offset_entry_fmu"],
-            "max_joint_rate_ratio": st["rate_ratio"], "max_joint_accel_ratio": st["accel_ratio"],
-            "max_joint_accel_ratio_before_capture": st["accel_ratio_before"],
-            "max_joint_accel_ratio_after_capture": st["accel_ratio_after"],
-            "min_joint_limit_margin_rad": st["limit_margin"],
-            "safe_stop": st["safe_stop"], "fault": st["fault"], "final_phase": PHASES[st["phases"][-1]],
-            "hold_without_capture": PHASES[st["phases"][-1]] == "HOLD" and not plant.captured,
-            "attempts": st["attempts"], "aborts": st["aborts"],
-            "capture_gap_at_close_m": st["gap_at_close"],
-            "phases": [PHASES[p] for p in st["phases"]],
-            "reached_tracking_point": bool(reached.size),
-            "time_to_tracking_point_s": float(s["t"][reached[0]]) if reached.size else None,
-            "min_tracking_point_distance_m": float(s["tracking_point_distance_m"].min()),
-            "marker_initially_visible": bool(self.marker_initially_visible),
-            "time_marker_first_seen_s": st["t_first_view"],
-            "min_clearance_before_capture_m": -largest(-s["clearance_m"], before_capture) if before_capture.any() else None,
-            "contact_steps": plant.contact_count,
-            "momentum_drift_linear": largest(s["momentum_drift_linear"], untouched),
-            "momentum_drift_angular": largest(s["momentum_drift_angular"], untouched),
-            "camera": {k: int(v) for k, v in vars(plant.sensors.counters).items()},
-            "sim_time_s": round(sim_time, 9), "wall_time_s": wall_time,
-            "realtime_factor": sim_time / wall_time if wall_time > 0 else None,
-            "stop_reason": stop_reason,
-        }
+        summary = RunSummary(
+            scenario=sc.name, plant=sc.plant, robot=sc.robot_name, mode=sc.mode,
+            limiter=sc.controller["limiter"], seed=sc.seed, fmi_version=sc.fmi_version,
+            captured=bool(plant.captured), contact_before_capture=plant.contact_count > 0,
+            time_to_capture_s=st["t_capture"],
+            max_offset_in_entry_m=largest(s["offset_m"], entering) or 0.0,
+            max_offset_in_entry_fmu_m=st["max_offset_entry_fmu"],
+            max_joint_rate_ratio=st["rate_ratio"], max_joint_accel_ratio=st["accel_ratio"],
+            max_joint_accel_ratio_before_capture=st["accel_ratio_before"],
+            max_joint_accel_ratio_after_capture=st["accel_ratio_after"],
+            min_joint_limit_margin_rad=st["limit_margin"],
+            safe_stop=st["safe_stop"], fault=st["fault"], final_phase=PHASES[st["phases"][-1]],
+            hold_without_capture=PHASES[st["phases"][-1]] == "HOLD" and not plant.captured,
+            attempts=st["attempts"], aborts=st["aborts"],
+            capture_gap_at_close_m=st["gap_at_close"],
+            phases=[PHASES[p] for p in st["phases"]],
+            reached_tracking_point=bool(reached.size),
+            time_to_tracking_point_s=float(s["t"][reached[0]]) if reached.size else None,
+            min_tracking_point_distance_m=float(s["tracking_point_distance_m"].min()),
+            marker_initially_visible=bool(self.marker_initially_visible),
+            time_marker_first_seen_s=st["t_first_view"],
+            min_clearance_before_capture_m=-largest(-s["clearance_m"], before_capture) if before_capture.any() else None,
+            contact_steps=plant.contact_count,
+            momentum_drift_linear=largest(s["momentum_drift_linear"], untouched),
+            momentum_drift_angular=largest(s["momentum_drift_angular"], untouched),
+            camera={k: int(v) for k, v in vars(plant.sensors.counters).items()},
+            sim_time_s=round(sim_time, 9), wall_time_s=wall_time,
+            realtime_factor=sim_time / wall_time if wall_time > 0 else None,
+            stop_reason=stop_reason,
+        ).to_dict()
         summary["expectations"] = check_expectations(sc.expect, summary)
         commands = np.column_stack([st["commands"], st["close_gripper"]])
         return RunRecord(summary, s, self.geometry, commands, self.step_table(), self.samples, list(plant.robot.arm_joints),
@@ -307,7 +308,7 @@ def check_expectations(expect: dict, summary: dict) -> dict:
     measure (a HIL bridge has no ground-truth path) is listed with ok = None and does not fail."""
     results = {}
     for key, wanted in expect.items():
-        if key not in summary:
+        if summary.get(key) is None:  # a key this path does not measure (docs/run_summary.md)
             results[key] = {"expected": wanted, "found": None, "ok": None}
             continue
         found = summary[key]
@@ -446,5 +447,5 @@ def _write_files(record: RunRecord, folder: Path, figures: bool) -> list[str]:
         written += write_figures(record, folder)
     from grapple.report import write_report
 
-    written.append(write_report(record, folder, [p.name for p in written]))
+    written.append(write_report(record.summary, folder, [p.name for p in written]))
     return [p.name for p in written]

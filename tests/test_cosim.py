@@ -257,3 +257,15 @@ def test_a_second_ctrl_c_abandons_the_run_and_writes_nothing(tmp_path):
     code, said = _interrupted_run(out, signals=2)
     assert code == 130 and "Traceback" not in said, said
     assert not out.exists()
+
+
+def test_summary_json_is_the_run_summary_contract_and_its_page_is_current(fmus, tmp_path):
+    from grapple.summary import RunSummary, contract_markdown
+
+    scenario = load_scenario(SCENARIOS / "paper_exp3_capture_static.toml").with_overrides(plant="kinematic")
+    with CoSimulation(scenario, fmus[("rig", 3)]) as cosim:
+        summary = cosim.run().summary
+    assert tuple(summary) == RunSummary.keys()  # every key, in order; the HIL bridge's too (tests/test_hil.py)
+    assert summary["timing"] is None and summary["can"] is None  # a co-simulation has no buses: null, not absent
+    assert (ROOT / "docs" / "run_summary.md").read_text() == contract_markdown() + "\n", \
+        "run: python -m grapple.summary > docs/run_summary.md"

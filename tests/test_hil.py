@@ -156,6 +156,9 @@ def test_rehearsal_captures_the_moving_target_without_contact(tmp_path):
     assert summary["max_joint_accel_ratio"] == max(summary["max_joint_accel_ratio_before_capture"],
                                                    summary["max_joint_accel_ratio_after_capture"])
     assert (run.bridge_dir / "path_xy.png").stat().st_size > 20_000  # with the entry line and capture zone
+    from grapple.summary import RunSummary
+
+    assert tuple(summary) == RunSummary.keys() and summary["camera"] is None  # the co-simulation's keys, in order
     _assert_the_bus_traffic_is_recorded_and_exports(run.bridge_dir, summary)
 
 
