@@ -224,6 +224,13 @@ class JointLink:
         except Exception:  # noqa: BLE001 - a dead transport's shutdown error is of no interest
             pass
 
+    def describe(self) -> str:
+        return f"CAN {self.bus.channel_info}"
+
+    def last_received(self) -> float:
+        """When the newest joint state arrived (monotonic s)."""
+        return max(j.received_at for j in self.joints)
+
     def positions(self) -> np.ndarray:
         return np.array([j.position for j in self.joints])
 
@@ -320,6 +327,11 @@ class PoseInbox:
         self._handlers = {k.marker_pose: self._on_pose, k.marker_twist: self._on_twist, k.empty_frame: self._on_empty_frame,
                           k.imu: self._on_imu, k.global_pose: self._on_global, k.truth: self._on_truth}
         self._subs = [self.session.declare_subscriber(f"{k.prefix}/rig/**", self._dispatch)]
+        self._status = self.session.declare_publisher(k.status, express=True)
+
+    def publish_status(self, level: int, name: str, values: dict) -> None:
+        """The controller's status to the rig (the emulator ends its run on `finished`)."""
+        self._status.put(zt.encode_status("controller", level, name, values))
 
     def _dispatch(self, sample) -> None:
         key = str(sample.key_expr)
@@ -445,3 +457,4 @@ class PoseInbox:
     def close(self) -> None:
         for sub in self._subs:
             sub.undeclare()
+        self._status.undeclare()

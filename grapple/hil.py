@@ -27,7 +27,9 @@ from bus_adapters.bridge_io import JointLink, PoseInbox, TransmitFaults
 from bus_adapters.can_link import load_or_create_key
 from bus_adapters.can_protocol import bridge_side
 from bus_adapters.can_transport import BusConfig, open_bus
+from bus_adapters.interfaces import JointBus, PoseSource
 from bus_adapters.traffic import Traffic
+from grapple.cosim import finished
 from grapple.fmu import FmuCallError, PlannerFmu, parameter_problems
 from grapple.mcap_record import write_hil_mcap
 from grapple.records import ENTER, GRASP_PHASES, PHASES, FmuIo, check_expectations, dump_json, partial_folder, publish_folder, run_folder_lock
@@ -110,205 +112,259 @@ def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config,
                progress=None) -> dict:
     """Run the rehearsal from the bridge's side; returns summary.json's content. `progress(t, phase,
     stop_reason)` is called once per second of rehearsal."""
+    with HilBridge(scenario, fmu_file, out_dir, log, progress) as bridge:
+        bridge.open(*open_rig_interface(scenario, can, zenoh_config, bridge.stack, log))
+        while bridge.cycle():
+            pass
+        return bridge.close()
+
+
+def open_rig_interface(scenario: Scenario, can: BusConfig, zenoh_config, stack: contextlib.ExitStack,
+                       log=print) -> tuple[JointBus, PoseSource, Traffic]:
+    """The rig's interface as the bridge uses it: the joints on CAN (JointLink) and the cameras, gyro and
+    ground truth on Zenoh (PoseInbox), both recording their traffic, closed by `stack`. Another
+    transport is another JointBus or PoseSource (bus_adapters/interfaces.py) handed to HilBridge.open."""
     hil = scenario.hil
-    period = hil["control_period_s"]
-    # whatever opens is closed in reverse order, also when the start fails (no rig, no bus)
-    with contextlib.ExitStack() as stack:
-        stack.enter_context(run_folder_lock(out_dir))
-        fmu = PlannerFmu(fmu_file, instance_name=f"hil_{scenario.name}")
-        stack.callback(fmu.close)
+    n = len(describe(scenario.robot).arm_joints)
+    session = zt.open_session(zenoh_config)
+    stack.callback(session.close)
+    keys = zt.Keys(hil["zenoh_prefix"])
+    traffic = Traffic()  # every frame and sample, for run.mcap
+    inbox = PoseInbox(session, keys, max_age_s=hil["stale_pose_s"], rate_limits=_rate_limits(scenario, keys),
+                      expect_twist=scenario.plant_config.hand_eye.measures_twist, traffic=traffic)
+    stack.callback(inbox.close)
+    profile = hil["can_profile"]
+    key = load_or_create_key(can.key_file, create=False) if profile == "secoc" else None
+    if profile == "plain":
+        log("HIL bridge: WARNING: CAN profile 'plain' (hil.can_profile): command and state frames carry no MAC, "
+            "anyone on the bus can drive the joints or feed the planner")
+    log(f"HIL bridge: CAN {can.describe()}, Zenoh prefix {keys.prefix}; waiting up to "
+        f"{hil['startup_timeout_s']:g} s for the rig (hil.startup_timeout_s)")
+    bus = _connect_can(can, hil["startup_timeout_s"])
+    link = JointLink(bus, n, _transmit_faults(scenario), seed=scenario.seed, side=bridge_side(profile, key, n),
+                     traffic=traffic)
+    stack.callback(link.close)
+    warm = bridge_side(profile, key, n)  # the codecs' first use is slow: warm them off the loop (throwaway: no gaps)
+    for j in range(1, n + 1):
+        warm.joint_command(j, 0.0)
+    warm.gripper_command(False)
+    return link, inbox, traffic
+
+
+class HilBridge:
+    """The bridge as an object: `open` (the FMU, the rig interface, the records), `cycle` (one control
+    period: readings in, one FMU step, commands out; False once the run is over) and `close` (the
+    summary and every record). The transports come in through `open` as a JointBus and a PoseSource."""
+
+    def __init__(self, scenario: Scenario, fmu_file: Path, out_dir: Path, log=print, progress=None):
+        self.scenario, self.fmu_file, self.out_dir, self.log, self.progress = scenario, fmu_file, out_dir, log, progress
+        self.hil, self.period = scenario.hil, scenario.hil["control_period_s"]
+        # whatever opens is closed in reverse order, also when the start fails (no rig, no bus)
+        self.stack = contextlib.ExitStack()
+        self.stack.enter_context(run_folder_lock(out_dir))
+        self.fmu = PlannerFmu(fmu_file, instance_name=f"hil_{scenario.name}")
+        self.stack.callback(self.fmu.close)
         Problems(parameter_problems(fmu_file, scenario.fmu_parameters(), scenario.duration_s)).raise_any()
-        n = fmu.n_joints
-        session = zt.open_session(zenoh_config)
-        stack.callback(session.close)
-        keys = zt.Keys(hil["zenoh_prefix"])
-        traffic = Traffic()  # every frame and sample, for run.mcap
-        inbox = PoseInbox(session, keys, max_age_s=hil["stale_pose_s"], rate_limits=_rate_limits(scenario, keys),
-                          expect_twist=scenario.plant_config.hand_eye.measures_twist, traffic=traffic)
-        stack.callback(inbox.close)
-        status_pub = session.declare_publisher(keys.status, express=True)
-        stack.callback(status_pub.undeclare)
-        profile = hil["can_profile"]
-        key = load_or_create_key(can.key_file, create=False) if profile == "secoc" else None
-        if profile == "plain":
-            log("HIL bridge: WARNING: CAN profile 'plain' (hil.can_profile): command and state frames carry no MAC, "
-                "anyone on the bus can drive the joints or feed the planner")
-        log(f"HIL bridge: {fmu_file.name}, CAN {can.describe()}, Zenoh prefix {keys.prefix}; waiting up to "
-            f"{hil['startup_timeout_s']:g} s for the rig (hil.startup_timeout_s)")
-        bus = _connect_can(can, hil["startup_timeout_s"])
-        link = JointLink(bus, n, _transmit_faults(scenario), seed=scenario.seed, side=bridge_side(profile, key, n),
-                         traffic=traffic)
-        stack.callback(link.close)
+
+    def __enter__(self) -> HilBridge:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        gc.enable()
+        self.stack.close()
+
+    def open(self, link: JointBus, inbox: PoseSource, traffic: Traffic) -> None:
+        """Initialize the FMU, wait for the rig's first joint states, open the records, enable the drives."""
+        scenario, fmu, hil, n = self.scenario, self.fmu, self.hil, self.fmu.n_joints
+        self.link, self.inbox, self.traffic = link, inbox, traffic
         fmu.initialize(0.0, scenario.fmu_parameters())
-        inputs, outputs = fmu.block(list(INPUTS)), fmu.block(list(OUTPUTS))
-        qd_max, qdd_max = (np.asarray(fmu.get([k])[k]) for k in ("qd_max", "qdd_max"))
+        self.inputs, self.outputs = fmu.block(list(INPUTS)), fmu.block(list(OUTPUTS))
+        self.qd_max, self.qdd_max = (np.asarray(fmu.get([k])[k]) for k in ("qd_max", "qdd_max"))
         if not link.wait_for_states(-np.inf, time.monotonic() + hil["startup_timeout_s"]):
             raise ConnectionError(f"no joint states from the rig within {hil['startup_timeout_s']:g} s "
-                                  f"(CAN {can.describe()}): is the rig emulator running?")
-        folder = partial_folder(out_dir)  # published as out_dir once every record is written
-        series = stack.enter_context(open(folder / "timeseries.csv", "w", newline=""))
-        writer = csv.writer(series)
-        rows = SeriesWriter(series, writer)
+                                  f"({link.describe()}): is the rig emulator running?")
+        self.log(f"HIL bridge: {self.fmu_file.name} on the rig")
+        self.folder = partial_folder(self.out_dir)  # published as out_dir once every record is written
+        self.series = self.stack.enter_context(open(self.folder / "timeseries.csv", "w", newline=""))
+        writer = csv.writer(self.series)
+        self.rows = SeriesWriter(self.series, writer)
         writer.writerow(["t", "phase", "fault", "stop_request", "vision_seq", "vision_valid"]
                         + [f"q{i + 1}" for i in range(n)] + [f"qd{i + 1}" for i in range(n)]
                         + [f"qd_cmd{i + 1}" for i in range(n)] + ["offset_fmu_m", "close_gripper", "compute_ms"])
-        timing = LoopTiming(period, [], [], [])
-        stop_reason = None
-        emulator_lost = False
-        max_rate, first_fault = 0.0, 0
-        max_accel = [0.0, None]  # before the gripper closes (the limiter's work) and after (the grasp's impulse)
-        grasping = False
-        max_offset_entry = 0.0
-        phases: list[int] = []
-        fmu_error = None  # once the FMU fails, the bridge brakes the joints itself
-        fmu_times, fmu_inputs, fmu_outputs = [], [], []  # every FMU step, for run.mcap and grapple replay
-        health_limits = (hil["drive_timeout_s"], hil["max_echo_lag"], hil["max_command_errors_per_s"])
-        wall0 = time.monotonic()
-        operator = stack.enter_context(StopOnSignal(
-            lambda reason: log(f"HIL bridge: {reason}: braking to a safe stop (send it again to abort)")))
-        try:
-            link.enable(True)
-            warm = bridge_side(profile, key, n)  # the codecs' first use is slow: warm them off the loop (throwaway: no gaps)
-            for j in range(1, n + 1):
-                warm.joint_command(j, 0.0)
-            warm.gripper_command(False)
-            inputs.write()
-            outputs.read()
-            gc.collect()
-            gc.disable()  # no collector pauses inside the loop (it makes no reference cycles); back on after it
-            last_start = time.monotonic()
-            seen_seq = 0
-            qd_prev = link.velocities()
-            t_done = None
-            k = 0
-            while k * period < scenario.duration_s:
-                synced = link.wait_for_states(last_start, last_start + 1.5 * period)
-                start = time.monotonic()
-                if not synced:
-                    timing.missed_syncs += 1
-                timing.starts.append(start)
-                last_start = start
-                inbox.wait_for_tick(last_start - 0.5 * period)
-                vision, vision_seq, imu, global_pose, global_seq, truth = inbox.snapshot()
-                reason = link.health(start, *health_limits) or operator.reason
-                if reason and stop_reason is None:
-                    stop_reason = reason
-                    log(f"HIL bridge: safe stop requested at t = {k * period:.2f} s: {reason}")
-                v = inputs.values
-                v["q"][:], v["qd"][:] = link.positions(), link.velocities()
-                if imu is not None:
-                    v["base_quat"][:], v["base_omega"][:] = imu[1], imu[2]
-                if vision is not None:
-                    v["marker_pos_cam"][:], v["marker_quat_cam"][:] = vision.position, vision.quat
-                    v["marker_vel_cam"][:], v["marker_omega_cam"][:] = vision.velocity, vision.omega
-                    v["vision_valid"][:], v["twist_valid"][:] = vision.valid, vision.twist_valid
-                v["vision_seq"][:] = vision_seq
-                if global_pose is not None:
-                    v["global_pos_base"][:], v["global_quat_base"][:] = global_pose[1], global_pose[2]
-                    v["global_valid"][:] = True
-                v["global_seq"][:] = global_seq
-                v["stop_request"][:] = stop_reason is not None
-                v["grasp_confirmed"][:] = link.grasped
-                if fmu_error is None:
-                    try:
-                        inputs.write()
-                        fmu.fast_step(period)
-                        outputs.read()
-                        y = outputs.values
-                        fmu_times.append(k * period)
-                        fmu_inputs.append(np.concatenate([v[name] for name in INPUTS]))
-                        fmu_outputs.append(np.concatenate([y[name] for name in OUTPUTS]))
-                    except FmuCallError as exc:
-                        fmu_error = str(exc)
-                        stop_reason = stop_reason or f"FMU error: {fmu_error}"
-                        log(f"HIL bridge: the FMU failed at t = {k * period:.2f} s ({fmu_error}): the bridge brakes the joints")
-                        y = braking_outputs(outputs.values, period, qdd_max)
-                else:
-                    y = braking_outputs(y, period, qdd_max)
-                sent = link.send_commands(y["qd_cmd"], y["qdd_cmd"], bool(y["close_gripper"][0]))
-                if vision is not None and vision_seq != seen_seq:
-                    timing.latencies.append(time.time() - vision.stamp - (time.monotonic() - sent))
-                    timing.waits.append(sent - vision.received_at)
-                seen_seq = vision_seq
-                timing.compute.append(sent - start)
-                phase = int(y["phase"][0])
-                if not phases or phases[-1] != phase:
-                    phases.append(phase)
-                qd = v["qd"]
-                max_rate = max(max_rate, float(np.max(np.abs(qd) / qd_max)))
-                grasping = grasping or phase in GRASP_PHASES
-                accel = float(np.max(np.abs(qd - qd_prev) / period / qdd_max))
-                max_accel[grasping] = max(max_accel[grasping] or 0.0, accel)
-                qd_prev = qd.copy()
-                if phase == ENTER:
-                    max_offset_entry = max(max_offset_entry, float(y["offset"][0]))
-                first_fault = first_fault or int(y["fault"][0])
-                rows.write([round(k * period, 6), phase, int(y["fault"][0]), int(stop_reason is not None), vision_seq,
-                            int(v["vision_valid"][0]), *v["q"], *qd, *y["qd_cmd"], float(y["offset"][0]),
-                            int(y["close_gripper"][0]), round((sent - start) * 1e3, 4)], flush=k % 10 == 0)
-                if rows.error is not None and stop_reason is None:  # a full disk: brake first, say so after
-                    stop_reason = f"records cannot be written ({rows.error.strerror})"
-                    log(f"HIL bridge: {stop_reason}: braking to a safe stop")
-                if progress is not None and k % 100 == 0:
-                    progress(k * period, phase, stop_reason)
-                if k % 10 == 0:
-                    status_pub.put(zt.encode_status("controller", 2 if phase == SAFE_STOP else 0, PHASES[phase],
-                                                    {"t": round(k * period, 3), "phase": phase, "fault": int(y["fault"][0]),
-                                                     "finished": False}))
-                k += 1
-                if link.transport_error or start - max(j.received_at for j in link.joints) > EMULATOR_LOST_S:
-                    emulator_lost = True
-                    stop_reason = stop_reason or link.health(start, *health_limits) or "emulator lost"
-                done = (phase == HOLD and truth.get("captured")) or (phase == SAFE_STOP and not np.any(y["qd_cmd"]))
-                if done and t_done is None:
-                    t_done = k * period
-                if (t_done is not None and k * period - t_done >= hil["settle_s"]) or (emulator_lost and phase == SAFE_STOP
-                                                                                       and not np.any(y["qd_cmd"])):
-                    break
-                next_start = start + period
-                if (delay := next_start - time.monotonic()) > 0 and not synced:
-                    time.sleep(delay)  # no rig clock this cycle: keep our own period
-            sim_time = k * period
-        finally:
-            gc.enable()
-            with contextlib.suppress(OSError):  # a full disk: the error is rows.error, raised below
-                series.close()
-        wall = time.monotonic() - wall0
-        timing.transport = list(inbox.transport_delays)
+        self.timing = LoopTiming(self.period, [], [], [])
+        self.stop_reason = None
+        self.emulator_lost = False
+        self.max_rate, self.first_fault = 0.0, 0
+        self.max_accel = [0.0, None]  # before the gripper closes (the limiter's work) and after (the grasp's impulse)
+        self.grasping = False
+        self.max_offset_entry = 0.0
+        self.phases: list[int] = []
+        self.fmu_error = None  # once the FMU fails, the bridge brakes the joints itself
+        self.fmu_times, self.fmu_inputs, self.fmu_outputs = [], [], []  # every FMU step, for run.mcap and replay
+        self.health_limits = (hil["drive_timeout_s"], hil["max_echo_lag"], hil["max_command_errors_per_s"])
+        self.wall0 = time.monotonic()
+        self.operator = self.stack.enter_context(StopOnSignal(
+            lambda reason: self.log(f"HIL bridge: {reason}: braking to a safe stop (send it again to abort)")))
+        link.enable(True)
+        self.inputs.write()
+        self.outputs.read()
+        gc.collect()
+        gc.disable()  # no collector pauses inside the loop (it makes no reference cycles); back on in close
+        self.last_start = time.monotonic()
+        self.seen_seq = 0
+        self.qd_prev = link.velocities()
+        self.t_done = None
+        self.k = 0
+        self.y = self.outputs.values
+
+    def cycle(self) -> bool:
+        """One control period; False when the run is over (its duration, the finish rule, a lost rig)."""
+        k, period, link, inbox, timing = self.k, self.period, self.link, self.inbox, self.timing
+        if k * period >= self.scenario.duration_s:
+            return False
+        synced = link.wait_for_states(self.last_start, self.last_start + 1.5 * period)
+        start = time.monotonic()
+        if not synced:
+            timing.missed_syncs += 1
+        timing.starts.append(start)
+        self.last_start = start
+        inbox.wait_for_tick(start - 0.5 * period)
+        vision, vision_seq, imu, global_pose, global_seq, truth = inbox.snapshot()
+        reason = link.health(start, *self.health_limits) or self.operator.reason
+        if reason and self.stop_reason is None:
+            self.stop_reason = reason
+            self.log(f"HIL bridge: safe stop requested at t = {k * period:.2f} s: {reason}")
+        v = self.inputs.values
+        v["q"][:], v["qd"][:] = link.positions(), link.velocities()
+        if imu is not None:
+            v["base_quat"][:], v["base_omega"][:] = imu[1], imu[2]
+        if vision is not None:
+            v["marker_pos_cam"][:], v["marker_quat_cam"][:] = vision.position, vision.quat
+            v["marker_vel_cam"][:], v["marker_omega_cam"][:] = vision.velocity, vision.omega
+            v["vision_valid"][:], v["twist_valid"][:] = vision.valid, vision.twist_valid
+        v["vision_seq"][:] = vision_seq
+        if global_pose is not None:
+            v["global_pos_base"][:], v["global_quat_base"][:] = global_pose[1], global_pose[2]
+            v["global_valid"][:] = True
+        v["global_seq"][:] = global_seq
+        v["stop_request"][:] = self.stop_reason is not None
+        v["grasp_confirmed"][:] = link.grasped
+        y = self._step(v, k)
+        sent = link.send_commands(y["qd_cmd"], y["qdd_cmd"], bool(y["close_gripper"][0]))
+        if vision is not None and vision_seq != self.seen_seq:
+            timing.latencies.append(time.time() - vision.stamp - (time.monotonic() - sent))
+            timing.waits.append(sent - vision.received_at)
+        self.seen_seq = vision_seq
+        timing.compute.append(sent - start)
+        phase = int(y["phase"][0])
+        self._statistics(v["qd"], y, phase)
+        self.rows.write([round(k * period, 6), phase, int(y["fault"][0]), int(self.stop_reason is not None), vision_seq,
+                         int(v["vision_valid"][0]), *v["q"], *v["qd"], *y["qd_cmd"], float(y["offset"][0]),
+                         int(y["close_gripper"][0]), round((sent - start) * 1e3, 4)], flush=k % 10 == 0)
+        if self.rows.error is not None and self.stop_reason is None:  # a full disk: brake first, say so after
+            self.stop_reason = f"records cannot be written ({self.rows.error.strerror})"
+            self.log(f"HIL bridge: {self.stop_reason}: braking to a safe stop")
+        if self.progress is not None and k % 100 == 0:
+            self.progress(k * period, phase, self.stop_reason)
+        if k % 10 == 0:
+            inbox.publish_status(2 if phase == SAFE_STOP else 0, PHASES[phase],
+                                 {"t": round(k * period, 3), "phase": phase, "fault": int(y["fault"][0]), "finished": False})
+        self.k = k = k + 1
+        if link.transport_error or start - link.last_received() > EMULATOR_LOST_S:
+            self.emulator_lost = True
+            self.stop_reason = self.stop_reason or link.health(start, *self.health_limits) or "emulator lost"
+        at_rest = not np.any(y["qd_cmd"])
+        if self.t_done is None and finished(phase, bool(truth.get("captured")), at_rest):
+            self.t_done = k * period
+        if (self.t_done is not None and k * period - self.t_done >= self.hil["settle_s"]) or (
+                self.emulator_lost and phase == SAFE_STOP and at_rest):
+            return False
+        if (delay := start + period - time.monotonic()) > 0 and not synced:
+            time.sleep(delay)  # no rig clock this cycle: keep our own period
+        return True
+
+    def _step(self, v: dict, k: int) -> dict:
+        """One FMU step, logged; once the FMU has failed, the bridge's own braking."""
+        if self.fmu_error is None:
+            try:
+                self.inputs.write()
+                self.fmu.fast_step(self.period)
+                self.outputs.read()
+                y = self.outputs.values
+                self.fmu_times.append(k * self.period)
+                self.fmu_inputs.append(np.concatenate([v[name] for name in INPUTS]))
+                self.fmu_outputs.append(np.concatenate([y[name] for name in OUTPUTS]))
+                self.y = y
+                return y
+            except FmuCallError as exc:
+                self.fmu_error = str(exc)
+                self.stop_reason = self.stop_reason or f"FMU error: {self.fmu_error}"
+                self.log(f"HIL bridge: the FMU failed at t = {k * self.period:.2f} s ({self.fmu_error}): "
+                         "the bridge brakes the joints")
+                self.y = braking_outputs(self.outputs.values, self.period, self.qdd_max)
+                return self.y
+        self.y = braking_outputs(self.y, self.period, self.qdd_max)
+        return self.y
+
+    def _statistics(self, qd: np.ndarray, y: dict, phase: int) -> None:
+        if not self.phases or self.phases[-1] != phase:
+            self.phases.append(phase)
+        self.max_rate = max(self.max_rate, float(np.max(np.abs(qd) / self.qd_max)))
+        self.grasping = self.grasping or phase in GRASP_PHASES
+        accel = float(np.max(np.abs(qd - self.qd_prev) / self.period / self.qdd_max))
+        self.max_accel[self.grasping] = max(self.max_accel[self.grasping] or 0.0, accel)
+        self.qd_prev = qd.copy()
+        if phase == ENTER:
+            self.max_offset_entry = max(self.max_offset_entry, float(y["offset"][0]))
+        self.first_fault = self.first_fault or int(y["fault"][0])
+
+    def close(self) -> dict:
+        """End the run: the drives disabled, the emulator told, the summary and every record written
+        (run folder published whole); returns summary.json's content."""
+        gc.enable()
+        scenario, fmu, link, inbox = self.scenario, self.fmu, self.link, self.inbox
+        with contextlib.suppress(OSError):  # a full disk: the error is rows.error, raised below
+            self.series.close()
+        sim_time = self.k * self.period
+        wall = time.monotonic() - self.wall0
+        self.timing.transport = list(inbox.transport_delays)
         link.enable(False)  # the last frame, before the emulator is told: it is counted like every other
         for _ in range(3):
-            status_pub.put(zt.encode_status("controller", 0, "finished", {"finished": True}))
+            inbox.publish_status(0, "finished", {"finished": True})
             time.sleep(0.05)
-        truth = _final_truth(inbox, timeout_s=0.0 if emulator_lost else 2.0)
+        truth = _final_truth(inbox, timeout_s=0.0 if self.emulator_lost else 2.0)
+        max_accel, phases = self.max_accel, self.phases
         summary = RunSummary(
             scenario=scenario.name, plant=scenario.plant, robot=scenario.robot_name, mode=scenario.mode,
             limiter=scenario.controller["limiter"], seed=scenario.seed, fmi_version=scenario.fmi_version,
             captured=bool(truth.get("captured", False)),
             contact_before_capture=bool(truth.get("contact_before_capture", False)),
-            time_to_capture_s=truth.get("time_to_capture_s"), max_offset_in_entry_m=max_offset_entry,
-            max_joint_rate_ratio=max_rate, max_joint_accel_ratio=max(max_accel[0], max_accel[1] or 0.0),
+            time_to_capture_s=truth.get("time_to_capture_s"), max_offset_in_entry_m=self.max_offset_entry,
+            max_joint_rate_ratio=self.max_rate, max_joint_accel_ratio=max(max_accel[0], max_accel[1] or 0.0),
             max_joint_accel_ratio_before_capture=max_accel[0], max_joint_accel_ratio_after_capture=max_accel[1],
-            safe_stop=SAFE_STOP in phases, fault=first_fault, stop_reason=stop_reason, fmu_error=fmu_error,
-            final_phase=PHASES[phases[-1]] if phases else None, phases=[PHASES[p] for p in phases],
+            safe_stop=SAFE_STOP in phases, fault=self.first_fault, stop_reason=self.stop_reason,
+            fmu_error=self.fmu_error, final_phase=PHASES[phases[-1]] if phases else None,
+            phases=[PHASES[p] for p in phases],
             sim_time_s=round(sim_time, 6), wall_time_s=wall, realtime_factor=sim_time / wall if wall else None,
-            emulator_lost=emulator_lost, emulator_truth_final=bool(truth.get("final", False)),
-            timing=timing.summary(), can=link.counters.as_dict(), drives=truth.get("drives", {}),
+            emulator_lost=self.emulator_lost, emulator_truth_final=bool(truth.get("final", False)),
+            timing=self.timing.summary(), can=link.counters.as_dict(), drives=truth.get("drives", {}),
             zenoh=inbox.counters.as_dict(),
             emulator={k: truth.get(k) for k in ("ticks", "overruns", "poses_published", "poses_dropped", "poses_stale")},
         ).to_dict()
         summary["expectations"] = check_expectations(scenario.expect, summary)
+        folder = self.folder
         try:
-            if rows.error is not None:
-                raise rows.error
+            if self.rows.error is not None:
+                raise self.rows.error
             (folder / "summary.json").write_text(dump_json(summary))
-            io = FmuIo.of(fmu, period, scenario.fmu_parameters(), INPUTS, OUTPUTS, fmu_inputs, fmu_outputs)
-            write_hil_mcap(folder / "run.mcap", io, fmu_times, list(describe(scenario.robot).arm_joints), traffic, scenario.raw,
-                           summary)
+            io = FmuIo.of(fmu, self.period, scenario.fmu_parameters(), INPUTS, OUTPUTS, self.fmu_inputs, self.fmu_outputs)
+            write_hil_mcap(folder / "run.mcap", io, self.fmu_times, list(describe(scenario.robot).arm_joints),
+                           self.traffic, scenario.raw, summary)
             geometry = {name: fmu.get([name])[name].tolist() for name in ("capture_point_T", "tracking_point_T")}
             geometry |= {name: float(fmu.get([name])[name][0]) for name in ("corridor_L", "capture_radius")}
             _write_figure(summary, folder, inbox.truth_history, geometry)
             write_report(summary, folder, sorted(p.name for p in folder.iterdir()))
-            publish_folder(folder, out_dir)
+            publish_folder(folder, self.out_dir)
         except OSError:
             shutil.rmtree(folder, ignore_errors=True)  # the joints are at rest; nothing half-written stays
             raise
