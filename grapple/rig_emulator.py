@@ -88,176 +88,216 @@ class CanFlood:
 def run_emulator(scenario: Scenario, can: BusConfig, zenoh_config, out_dir: Path, serve_can: bool,
                  log=print) -> dict:
     """Serve the rig interface until the run ends; returns the final truth record."""
-    hil = scenario.hil
-    tick = hil["control_period_s"]
-    step = min(scenario.plant_config.physics_step_s, tick)
-    config = dataclasses.replace(scenario.plant_config, physics_step_s=tick / max(1, round(tick / step)))
-    # whatever opens is closed in reverse order, also when the start fails
-    with contextlib.ExitStack() as stack:
-        stop = stack.enter_context(StopOnSignal())
-        plant = make_any_plant(scenario.plant, scenario.plant_names)
+    with RigEmulator(scenario, out_dir, log) as emulator:
+        emulator.open(can, zenoh_config, serve_can)
+        while emulator.cycle():
+            pass
+        return emulator.close()
+
+
+class RigEmulator:
+    """The rig as an object: `open` (the plant, the drives on CAN, the cameras and gyro on Zenoh, the
+    truth file), `cycle` (one tick of the rig: drive commands in, the plant advanced, joint states and
+    samples out; False once the run is over) and `close` (the final truth record, to the bridge too)."""
+
+    def __init__(self, scenario: Scenario, out_dir: Path, log=print):
+        self.scenario, self.out_dir, self.log = scenario, out_dir, log
+        self.hil, self.tick = scenario.hil, scenario.hil["control_period_s"]
+        self.stack = contextlib.ExitStack()  # whatever opens is closed in reverse order, also when the start fails
+        self.stop = self.stack.enter_context(StopOnSignal())
+
+    def __enter__(self) -> RigEmulator:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        gc.enable()
+        self.stack.close()
+
+    def open(self, can: BusConfig, zenoh_config, serve_can: bool) -> None:
+        scenario, hil, stack, tick = self.scenario, self.hil, self.stack, self.tick
+        step = min(scenario.plant_config.physics_step_s, tick)
+        config = dataclasses.replace(scenario.plant_config, physics_step_s=tick / max(1, round(tick / step)))
+        self.plant = plant = make_any_plant(scenario.plant, scenario.plant_names)
         stack.callback(plant.close)
         plant.reset(config)
         secoc = hil["can_profile"] == "secoc"
         rig_key = load_or_create_key(can.key_file) if serve_can or secoc else None
         if not secoc:
-            log("rig emulator: WARNING: CAN profile 'plain' (hil.can_profile): the drives accept any frame with a right CRC")
-        server = CanLinkServer(can.channel, hil["can_remote_port"], rig_key) if serve_can else None
+            self.log("rig emulator: WARNING: CAN profile 'plain' (hil.can_profile): the drives accept any frame with a "
+                     "right CRC")
+        self.server = server = CanLinkServer(can.channel, hil["can_remote_port"], rig_key) if serve_can else None
         if server is not None:
             stack.callback(server.close)
         bus = open_bus(can)
         stack.callback(bus.shutdown)
-        silent_faults = _faults(scenario, "drive_silent")
+        self.silent_faults = _faults(scenario, "drive_silent")
         qdd_max = np.array(scenario.controller["parameters"].get("qdd_max", _table_qdd_max(plant)))
         n = len(plant.robot.arm_joints)
-        drives = DriveSet(bus, n, qdd_max, hil["drive_timeout_s"], qd_max=plant.robot.qd_max,
-                          side=drive_side(hil["can_profile"], rig_key, n))
+        self.drives = DriveSet(bus, n, qdd_max, hil["drive_timeout_s"], qd_max=plant.robot.qd_max,
+                               side=drive_side(hil["can_profile"], rig_key, n))
         session = zt.open_session(zenoh_config)
         stack.callback(session.close)
         keys = zt.Keys(hil["zenoh_prefix"])
         # express: each sample goes out at once instead of waiting to be batched (the samples are small, latency counts)
-        pubs = {name: session.declare_publisher(getattr(keys, name), express=True)
-                for name in ("empty_frame", "marker_pose", "marker_twist", "imu", "global_pose", "truth")}
-        for pub in pubs.values():
+        self.pubs = {name: session.declare_publisher(getattr(keys, name), express=True)
+                     for name in ("empty_frame", "marker_pose", "marker_twist", "imu", "global_pose", "truth")}
+        for pub in self.pubs.values():
             stack.callback(pub.undeclare)
-        finished = {"bridge": False}
+        self.bridge_finished = False
 
         def on_status(sample) -> None:
             try:
-                finished["bridge"] = bool(zt.decode_status(sample.payload.to_bytes())[3].get("finished"))
+                self.bridge_finished = bool(zt.decode_status(sample.payload.to_bytes())[3].get("finished"))
             except Exception:  # a status payload we cannot read does not end the run
                 pass
 
         status_sub = session.declare_subscriber(keys.status, on_status)
         stack.callback(status_sub.undeclare)
-        crash = _faults(scenario, "emulator_crash")
-        dropouts, stale = _faults(scenario, "pose_dropout"), _faults(scenario, "pose_stale")
-        created = not out_dir.exists()
-        out_dir.mkdir(parents=True, exist_ok=True)
-        truth_file = stack.enter_context(open(out_dir / TRUTH_FILE, "w"))
-        counts = {"ticks": 0, "overruns": 0, "poses_published": 0, "poses_dropped": 0, "poses_stale": 0,
-                  "bridge_lost": False, "stopped_by_signal": False}
-        seen_vision = seen_global = 0
-        started = None
+        self.crash = _faults(scenario, "emulator_crash")
+        self.dropouts, self.stale = _faults(scenario, "pose_dropout"), _faults(scenario, "pose_stale")
+        self.created = not self.out_dir.exists()
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.truth_file = stack.enter_context(open(self.out_dir / TRUTH_FILE, "w"))
+        self.counts = {"ticks": 0, "overruns": 0, "poses_published": 0, "poses_dropped": 0, "poses_stale": 0,
+                       "bridge_lost": False, "stopped_by_signal": False}
+        self.seen_vision = self.seen_global = 0
+        self.started = None
         floods = _faults(scenario, "can_flood")
-        if floods:
-            flood = CanFlood(can, floods, lambda: plant.time if started is not None else None)
-            stack.callback(flood.close)
-        wall0 = time.monotonic()
-        next_tick = wall0
-        next_truth = 0.0
+        self.flood = CanFlood(can, floods, lambda: plant.time if self.started is not None else None) if floods else None
+        if self.flood is not None:
+            stack.callback(self.flood.close)
+        self.wall0 = time.monotonic()
+        self.next_tick = self.wall0
+        self.next_truth = 0.0
         served = f" (served on 127.0.0.1:{server.port})" if server else ""
-        log(f"rig emulator: {scenario.name} on the {scenario.plant} plant; CAN {can.describe()}{served}; "
-            f"Zenoh prefix {keys.prefix}")
-
-        def truth_record(final: bool = False) -> dict:
-            truth = plant.truth()
-            return {"t": round(plant.time, 6), "final": final, "started": started is not None,
-                    "captured": plant.captured, "contact_steps": plant.contact_count,
-                    "contact_before_capture": plant.contact_count > 0,
-                    "time_to_capture_s": truth_time["capture"], "ee": truth.ee.position.round(6).tolist(),
-                    "interface": truth.interface.position.round(6).tolist(),
-                    "interface_quat": truth.interface.quat.round(9).tolist(), "q": truth.q.round(6).tolist(),
-                    "drives": drives.counters.as_dict(), "camera": dataclasses.asdict(plant.sensors.counters),
-                    "flood_frames": flood.sent if floods else 0,
-                    "link_frames_filtered": server.counters.frames_filtered if server is not None else 0, **counts}
-
-        truth_time = {"capture": None}
+        self.log(f"rig emulator: {scenario.name} on the {scenario.plant} plant; CAN {can.describe()}{served}; "
+                 f"Zenoh prefix {keys.prefix}")
+        self.capture_time = None
         gc.collect()
-        gc.disable()  # no collector pauses in the paced loop; back on after it
-        stack.callback(gc.enable)
-        while stop.reason is None:
-            now = time.monotonic()
-            drives.poll(now)
-            if started is None:
-                if drives.enabled:
-                    started = now
-                    log("rig emulator: drives enabled, the plant runs")
-                elif now - wall0 > hil["startup_timeout_s"]:
-                    log(f"rig emulator: no bridge enabled the drives within {hil['startup_timeout_s']:g} s; giving up")
-                    break
-            t = plant.time
-            drives.silent = {f["joint"] for f in silent_faults if f["start_s"] <= t < f["end_s"]}
-            if started is not None:
-                if _active(crash, t):
-                    truth_file.flush()
-                    os._exit(3)  # the rehearsal's "emulator dies": no cleanup, like a crash
-                plant.command(drives.step(now, tick), drives.close_gripper)
-                plant.advance(tick)
-                if plant.captured and truth_time["capture"] is None:
-                    truth_time["capture"] = round(plant.time, 6)
-            readings = plant.readings()
-            truth = plant.truth()
-            # the joint states first: CAN through the loopback server is the slower path, so they travel
-            # while the Zenoh samples are published
-            drives.publish(now, truth.q, truth.qd, truth.gripper_closed, readings.grasp_confirmed)
-            stamp = time.time()
-            if readings.global_seq != seen_global:
-                seen_global = readings.global_seq
-                pubs["global_pose"].put(zt.encode_pose(stamp, zt.BASE_FRAME, readings.global_pos_base,
-                                                       readings.global_quat_base))
-            if readings.vision_seq != seen_vision:
-                seen_vision = readings.vision_seq
-                if _active(dropouts, t):
-                    counts["poses_dropped"] += 1
+        gc.disable()  # no collector pauses in the paced loop; back on in close
+
+    def truth_record(self, final: bool = False) -> dict:
+        plant, truth = self.plant, self.plant.truth()
+        return {"t": round(plant.time, 6), "final": final, "started": self.started is not None,
+                "captured": plant.captured, "contact_steps": plant.contact_count,
+                "contact_before_capture": plant.contact_count > 0,
+                "time_to_capture_s": self.capture_time, "ee": truth.ee.position.round(6).tolist(),
+                "interface": truth.interface.position.round(6).tolist(),
+                "interface_quat": truth.interface.quat.round(9).tolist(), "q": truth.q.round(6).tolist(),
+                "drives": self.drives.counters.as_dict(), "camera": dataclasses.asdict(plant.sensors.counters),
+                "flood_frames": self.flood.sent if self.flood is not None else 0,
+                "link_frames_filtered": self.server.counters.frames_filtered if self.server is not None else 0,
+                **self.counts}
+
+    def cycle(self) -> bool:
+        """One tick of the rig; False when the run is over (the bridge finished or went quiet, no bridge
+        came, the duration passed, an operator's stop)."""
+        plant, drives, hil, tick, counts, pubs = self.plant, self.drives, self.hil, self.tick, self.counts, self.pubs
+        if self.stop.reason is not None:
+            return False
+        now = time.monotonic()
+        drives.poll(now)
+        if self.started is None:
+            if drives.enabled:
+                self.started = now
+                self.log("rig emulator: drives enabled, the plant runs")
+            elif now - self.wall0 > hil["startup_timeout_s"]:
+                self.log(f"rig emulator: no bridge enabled the drives within {hil['startup_timeout_s']:g} s; giving up")
+                return False
+        t = plant.time
+        drives.silent = {f["joint"] for f in self.silent_faults if f["start_s"] <= t < f["end_s"]}
+        if self.started is not None:
+            if _active(self.crash, t):
+                self.truth_file.flush()
+                os._exit(3)  # the rehearsal's "emulator dies": no cleanup, like a crash
+            plant.command(drives.step(now, tick), drives.close_gripper)
+            plant.advance(tick)
+            if plant.captured and self.capture_time is None:
+                self.capture_time = round(plant.time, 6)
+        readings = plant.readings()
+        truth = plant.truth()
+        # the joint states first: CAN through the loopback server is the slower path, so they travel
+        # while the Zenoh samples are published
+        drives.publish(now, truth.q, truth.qd, truth.gripper_closed, readings.grasp_confirmed)
+        self._publish_samples(readings, t)
+        if self.started is not None and counts["ticks"] % STATUS_EVERY_TICKS == 0:
+            self.log(f"rig emulator: t = {plant.time:6.1f} s, captured {plant.captured}, contact steps "
+                     f"{plant.contact_count}, rejected frames {drives.counters.rejected.rejected}")
+        if plant.time >= self.next_truth:
+            self.next_truth += TRUTH_PERIOD_S
+            record = self.truth_record()
+            self.truth_file.write(json.dumps(record) + "\n")
+            self.truth_file.flush()
+            pubs["truth"].put(zt.encode_status("rig_emulator", 0, "running", record))
+        counts["ticks"] += 1
+        if self.bridge_finished or plant.time >= self.scenario.duration_s + hil["settle_s"]:
+            return False
+        if self.started is not None and now - max(drives.last_seen, self.started) > BRIDGE_LOST_S:
+            self.log("rig emulator: the bridge has gone quiet; the drives hold and the run ends")
+            counts["bridge_lost"] = True
+            return False
+        self.next_tick += tick
+        delay = self.next_tick - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        elif delay < -tick:
+            counts["overruns"] += 1
+            self.next_tick = time.monotonic()
+        return True
+
+    def _publish_samples(self, readings, t: float) -> None:
+        """The global camera's and the hand-eye camera's new samples (with the pose faults), then the
+        gyro sample that closes the tick."""
+        pubs, counts = self.pubs, self.counts
+        stamp = time.time()
+        if readings.global_seq != self.seen_global:
+            self.seen_global = readings.global_seq
+            pubs["global_pose"].put(zt.encode_pose(stamp, zt.BASE_FRAME, readings.global_pos_base,
+                                                   readings.global_quat_base))
+        if readings.vision_seq != self.seen_vision:
+            self.seen_vision = readings.vision_seq
+            if _active(self.dropouts, t):
+                counts["poses_dropped"] += 1
+            else:
+                frame_stamp = stamp
+                if _active(self.stale, t):
+                    frame_stamp = stamp - 1.0  # the driver republishes with an old stamp
+                    counts["poses_stale"] += 1
+                if readings.vision_valid:
+                    if readings.twist_valid:
+                        pubs["marker_twist"].put(zt.encode_twist(frame_stamp, zt.CAMERA_FRAME, readings.marker_vel_cam,
+                                                                 readings.marker_omega_cam))
+                    pubs["marker_pose"].put(zt.encode_pose(frame_stamp, zt.CAMERA_FRAME, readings.marker_pos_cam,
+                                                           readings.marker_quat_cam))
                 else:
-                    frame_stamp = stamp
-                    if _active(stale, t):
-                        frame_stamp = stamp - 1.0  # the driver republishes with an old stamp
-                        counts["poses_stale"] += 1
-                    if readings.vision_valid:
-                        if readings.twist_valid:
-                            pubs["marker_twist"].put(zt.encode_twist(frame_stamp, zt.CAMERA_FRAME, readings.marker_vel_cam,
-                                                                     readings.marker_omega_cam))
-                        pubs["marker_pose"].put(zt.encode_pose(frame_stamp, zt.CAMERA_FRAME, readings.marker_pos_cam,
-                                                               readings.marker_quat_cam))
-                    else:
-                        pubs["empty_frame"].put(zt.encode_header(frame_stamp, zt.CAMERA_FRAME))
-                    counts["poses_published"] += 1
-            # the gyro sample closes the tick on Zenoh: the bridge's cycle waits for it and for the joint
-            # states, so the camera samples published before it are there when the cycle runs
-            pubs["imu"].put(zt.encode_imu(stamp, readings.base_quat, readings.base_omega))
-            if started is not None and counts["ticks"] % STATUS_EVERY_TICKS == 0:
-                log(f"rig emulator: t = {plant.time:6.1f} s, captured {plant.captured}, contact steps "
-                    f"{plant.contact_count}, rejected frames {drives.counters.rejected.rejected}")
-            if plant.time >= next_truth:
-                next_truth += TRUTH_PERIOD_S
-                record = truth_record()
-                truth_file.write(json.dumps(record) + "\n")
-                truth_file.flush()
-                pubs["truth"].put(zt.encode_status("rig_emulator", 0, "running", record))
-            counts["ticks"] += 1
-            if finished["bridge"] or plant.time >= scenario.duration_s + hil["settle_s"]:
-                break
-            if started is not None and now - max(drives.last_seen, started) > BRIDGE_LOST_S:
-                log("rig emulator: the bridge has gone quiet; the drives hold and the run ends")
-                counts["bridge_lost"] = True
-                break
-            next_tick += tick
-            delay = next_tick - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            elif delay < -tick:
-                counts["overruns"] += 1
-                next_tick = time.monotonic()
-        if started is None and stop.reason is None:  # no bridge came: a rehearsal that never began leaves nothing
-            truth_file.close()
-            (out_dir / TRUTH_FILE).unlink()
-            if created:
-                out_dir.rmdir()
-            return truth_record(final=True)
-        if stop.reason is not None:
-            counts["stopped_by_signal"] = True
-            log(f"rig emulator: {stop.reason}; the drives hold")
+                    pubs["empty_frame"].put(zt.encode_header(frame_stamp, zt.CAMERA_FRAME))
+                counts["poses_published"] += 1
+        # the gyro sample closes the tick on Zenoh: the bridge's cycle waits for it and for the joint
+        # states, so the camera samples published before it are there when the cycle runs
+        pubs["imu"].put(zt.encode_imu(stamp, readings.base_quat, readings.base_omega))
+
+    def close(self) -> dict:
+        """The final truth record, in the truth file and to the bridge; a rehearsal that never began
+        (no bridge came) leaves nothing."""
+        gc.enable()
+        if self.started is None and self.stop.reason is None:
+            self.truth_file.close()
+            (self.out_dir / TRUTH_FILE).unlink()
+            if self.created:
+                self.out_dir.rmdir()
+            return self.truth_record(final=True)
+        if self.stop.reason is not None:
+            self.counts["stopped_by_signal"] = True
+            self.log(f"rig emulator: {self.stop.reason}; the drives hold")
         time.sleep(0.05)
-        drives.poll(time.monotonic())  # the bridge's last frames, so the counts are complete
-        final = truth_record(final=True)
-        truth_file.write(json.dumps(final) + "\n")
+        self.drives.poll(time.monotonic())  # the bridge's last frames, so the counts are complete
+        final = self.truth_record(final=True)
+        self.truth_file.write(json.dumps(final) + "\n")
         for _ in range(3):  # the bridge may be waiting for it; repeat in case one is missed
-            pubs["truth"].put(zt.encode_status("rig_emulator", 0, "finished", final))
+            self.pubs["truth"].put(zt.encode_status("rig_emulator", 0, "finished", final))
             time.sleep(0.02)
-        log(f"rig emulator: ended at t = {plant.time:.2f} s; captured {plant.captured}, "
-            f"contact steps {plant.contact_count}")
+        self.log(f"rig emulator: ended at t = {self.plant.time:.2f} s; captured {self.plant.captured}, "
+                 f"contact steps {self.plant.contact_count}")
         return final
 
 
