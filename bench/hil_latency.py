@@ -129,7 +129,8 @@ def rehearsal(seconds: float, cpus: tuple[int, ...] = (), profile: str = "secoc"
     can_port, emu_port, bridge_port = _ports(3)
     text = (ROOT / "hil_scenarios" / "paper_exp4_moving_target.toml").read_text()
     text = text.replace("duration_s = 90.0", f"duration_s = {seconds}")
-    text = text.replace('limiter = "table1"', 'limiter = "table1"\nparameters = { track_settle_time = 100000.0 }')
+    # holds at the tracking point the whole rehearsal (a settle time longer than the run is refused)
+    text = text.replace('limiter = "table1"', f'limiter = "table1"\nparameters = {{ track_settle_time = {float(seconds)} }}')
     text += (f"\n[hil]\ncan_remote_port = {can_port}\nzenoh_emulator_port = {emu_port}\nzenoh_bridge_port = {bridge_port}\n"
              f'can_profile = "{profile}"\n')
     scenario = tmp / "scenario.toml"
