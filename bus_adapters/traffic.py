@@ -1,19 +1,21 @@
 """What crossed the rig's buses, byte for byte, for the run's record: every CAN frame the bridge sent
 or received and every Zenoh sample it received, with the time it saw each (seconds on the bridge's
-monotonic clock since the record began). Appends only: the bus threads and the loop add to it
-without a lock (a list append is atomic), the record is written once the run is over."""
+monotonic clock since the record began). The bus threads and the loop append without a lock, and the
+record takes what has come in a block at a time (a deque's append and popleft are atomic), so a long
+rig day does not pile up in memory."""
 
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 
 @dataclass
 class Traffic:
     t0: float = field(default_factory=time.monotonic)
-    frames: list[tuple[float, int, bool, bool, bytes]] = field(default_factory=list)  # t, id, extended, sent, data
-    samples: list[tuple[float, str, bytes]] = field(default_factory=list)  # t, key, payload
+    frames: deque[tuple[float, int, bool, bool, bytes]] = field(default_factory=deque)  # t, id, extended, sent, data
+    samples: deque[tuple[float, str, bytes]] = field(default_factory=deque)  # t, key, payload
 
     def frame(self, msg, sent: bool) -> None:
         """A python-can Message the bridge sent (sent=True) or received."""
@@ -21,3 +23,11 @@ class Traffic:
 
     def sample(self, key: str, payload: bytes) -> None:
         self.samples.append((time.monotonic() - self.t0, key, payload))
+
+    def take(self) -> tuple[list, list]:
+        """The frames and samples that came since the last take, in order of arrival."""
+        return _drain(self.frames), _drain(self.samples)
+
+
+def _drain(queue: deque) -> list:
+    return [queue.popleft() for _ in range(len(queue))]  # only what is there now: the bus threads go on adding

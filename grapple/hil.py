@@ -30,11 +30,11 @@ from bus_adapters.can_transport import BusConfig, open_bus
 from bus_adapters.interfaces import JointBus, PoseSource
 from bus_adapters.traffic import Traffic
 from grapple.cosim import finished
-from grapple.fmu import FmuCallError, PlannerFmu, parameter_problems
-from grapple.mcap_record import write_hil_mcap
-from grapple.records import ENTER, GRASP_PHASES, PHASES, FmuIo, check_expectations, dump_json, partial_folder, publish_folder, run_folder_lock
+from grapple.fmu import FmuCallError, PlannerFmu, file_sha256, parameter_problems
+from grapple.mcap_record import HilRecord
+from grapple.records import ENTER, GRASP_PHASES, PHASES, check_expectations, dump_json, partial_folder, publish_folder, run_folder_lock
 from grapple.report import write_report
-from grapple.scenario import Problems, Scenario
+from grapple.scenario import MODES, Problems, Scenario
 from grapple.signals import StopOnSignal
 from grapple.summary import RunSummary
 from plants.description import describe
@@ -45,6 +45,7 @@ INPUTS = ("q", "qd", "base_quat", "base_omega", "marker_pos_cam", "marker_quat_c
           "global_valid", "global_seq", "stop_request", "grasp_confirmed")
 OUTPUTS = ("qd_cmd", "qdd_cmd", "phase", "offset", "capture_error", "close_gripper", "safe_stop", "fault")
 EMULATOR_LOST_S = 2.0  # no joint state for this long: the emulator is gone
+RECORD_BLOCK_CYCLES = 10  # run.mcap takes the FMU steps and bus traffic of this many cycles at a time
 WARMUP_CYCLES = 10  # left out of the loop statistics
 
 
@@ -200,7 +201,12 @@ class HilBridge:
         self.max_offset_entry = 0.0
         self.phases: list[int] = []
         self.fmu_error = None  # once the FMU fails, the bridge brakes the joints itself
-        self.fmu_times, self.fmu_inputs, self.fmu_outputs = [], [], []  # every FMU step, for run.mcap and replay
+        self.fmu_times, self.fmu_inputs, self.fmu_outputs = [], [], []  # the FMU steps not yet in run.mcap
+        self.record = HilRecord(self.folder / "run.mcap", list(describe(scenario.robot).arm_joints),
+                                [(name, fmu.variables[name].size) for name in INPUTS],
+                                [(name, fmu.variables[name].size) for name in OUTPUTS], MODES[scenario.mode])
+        self.stack.callback(self.record.close)
+        self.record_error: OSError | None = None
         self.health_limits = (hil["drive_timeout_s"], hil["max_echo_lag"], hil["max_command_errors_per_s"])
         self.wall0 = time.monotonic()
         self.operator = self.stack.enter_context(StopOnSignal(
@@ -261,8 +267,11 @@ class HilBridge:
         self.rows.write([round(k * period, 6), phase, int(y["fault"][0]), int(self.stop_reason is not None), vision_seq,
                          int(v["vision_valid"][0]), *v["q"], *v["qd"], *y["qd_cmd"], float(y["offset"][0]),
                          int(y["close_gripper"][0]), round((sent - start) * 1e3, 4)], flush=k % 10 == 0)
-        if self.rows.error is not None and self.stop_reason is None:  # a full disk: brake first, say so after
-            self.stop_reason = f"records cannot be written ({self.rows.error.strerror})"
+        if k % RECORD_BLOCK_CYCLES == RECORD_BLOCK_CYCLES - 1:  # after the commands went out: in the cycle's slack
+            self._record_block()
+        error = self.rows.error or self.record_error
+        if error is not None and self.stop_reason is None:  # a full disk: brake first, say so after
+            self.stop_reason = f"records cannot be written ({error.strerror})"
             self.log(f"HIL bridge: {self.stop_reason}: braking to a safe stop")
         if self.progress is not None and k % 100 == 0:
             self.progress(k * period, phase, self.stop_reason)
@@ -282,6 +291,16 @@ class HilBridge:
         if (delay := start + period - time.monotonic()) > 0 and not synced:
             time.sleep(delay)  # no rig clock this cycle: keep our own period
         return True
+
+    def _record_block(self) -> None:
+        """The FMU steps and bus traffic since the last block, into run.mcap."""
+        if self.record_error is not None:
+            return
+        try:
+            self.record.block(self.fmu_times, self.fmu_inputs, self.fmu_outputs, *self.traffic.take())
+        except OSError as exc:
+            self.record_error = exc
+        self.fmu_times, self.fmu_inputs, self.fmu_outputs = [], [], []
 
     def _step(self, v: dict, k: int) -> dict:
         """One FMU step, logged; once the FMU has failed, the bridge's own braking."""
@@ -354,12 +373,12 @@ class HilBridge:
         summary["expectations"] = check_expectations(scenario.expect, summary)
         folder = self.folder
         try:
-            if self.rows.error is not None:
-                raise self.rows.error
+            self._record_block()  # the last steps, and the final frames
+            if self.rows.error is not None or self.record_error is not None:
+                raise self.rows.error or self.record_error
             (folder / "summary.json").write_text(dump_json(summary))
-            io = FmuIo.of(fmu, self.period, scenario.fmu_parameters(), INPUTS, OUTPUTS, self.fmu_inputs, self.fmu_outputs)
-            write_hil_mcap(folder / "run.mcap", io, self.fmu_times, list(describe(scenario.robot).arm_joints),
-                           self.traffic, scenario.raw, summary)
+            self.record.finish({"file": str(fmu.path), "sha256": file_sha256(fmu.path), "step_s": self.period,
+                                "parameters": scenario.fmu_parameters()}, scenario.raw, summary)
             geometry = {name: fmu.get([name])[name].tolist() for name in ("capture_point_T", "tracking_point_T")}
             geometry |= {name: float(fmu.get([name])[name][0]) for name in ("corridor_L", "capture_radius")}
             _write_figure(summary, folder, inbox.truth_history, geometry)

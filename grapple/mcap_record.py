@@ -1,7 +1,8 @@
 """run.mcap: a run (co-simulation or HIL) as ROS 2 messages in MCAP, for Foxglove, ROS 2 bag tools
-and `mcap` readers, without our code. A HIL bridge's file has the joint, command, status and FMU
-topics, and the bus traffic byte for byte (/can/frames grapple_msgs/msg/CanFrame, /zenoh/samples
-grapple_msgs/msg/ZenohSample); no camera samples or TF (the bridge has no ground truth).
+and `mcap` readers, without our code. A HIL bridge's file (HilRecord, written block by block while
+the rehearsal runs) has the joint, command, status and FMU topics, and the bus traffic byte for
+byte (/can/frames grapple_msgs/msg/CanFrame, /zenoh/samples grapple_msgs/msg/ZenohSample); no
+camera samples or TF (the bridge has no ground truth).
 
 Topics (CDR-encoded, ROS 2 message definitions embedded as schemas):
 - /joint_states            sensor_msgs/msg/JointState   measured angles and rates, every communication step
@@ -73,6 +74,8 @@ uint8[] payload
 CAN_TOPIC, ZENOH_TOPIC = "/can/frames", "/zenoh/samples"
 JOINT_STATE = "sensor_msgs/msg/JointState"
 STAMP = {"sec": ("<u4", 1), "nanosec": ("<u4", 1)}  # a header's stamp, as CdrBatch leaves
+STATUS_LEAVES = STAMP | {"fault": ("<u1", 1), "offset": ("<f8", 1), "capture_error": ("<f8", 1), "attempt": ("<u1", 1),
+                         "abort_reason": ("<u1", 1), "close_gripper": ("?", 1), "captured": ("?", 1)}
 CHUNK_BYTES = 64 * 1024
 # /tf: (the Recorder's pose columns, the child frame). The urdf/ frames carry the robot and target models of
 # /robot_description and /target_description (a viewer's URDF layer with frame prefix urdf/), apart from the
@@ -147,8 +150,8 @@ class CdrBatch:
         out = np.tile(self.template, (n, 1))
         for name, (dtype, count) in self.leaves.items():
             column = np.ascontiguousarray(np.asarray(values[name]).reshape(n, count), dtype=dtype)
-            start = self.offsets[name]
-            out[:, start:start + dtype.itemsize * count] = column.view(np.uint8).reshape(n, -1)
+            start, size = self.offsets[name], dtype.itemsize * count
+            out[:, start:start + size] = column.view(np.uint8).reshape(n, size)
         return out
 
 
@@ -169,6 +172,7 @@ class RunMcap:
         self.writer = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=CHUNK_BYTES)
         self.writer.start(profile="ros2", library="grapple")
         self.ids: dict[str, int] = {}
+        self.sequence: dict[str, int] = {}  # the next sequence number of each channel written in blocks
 
     def channel(self, key: str, topic: str, typename: str, metadata: dict | None = None) -> None:
         schema = self.writer.register_schema(typename, "ros2msg", _definition(typename))
@@ -185,23 +189,34 @@ class RunMcap:
         if isinstance(rows, np.ndarray):
             block, width = rows.tobytes(), rows.shape[1]
             rows = [block[k * width:(k + 1) * width] for k in range(len(ns))]
-        channel, add = self.ids[key], self.writer.add_message
-        for k, (t, data) in enumerate(zip(ns, rows, strict=True)):
+        channel, add, first = self.ids[key], self.writer.add_message, self.sequence.get(key, 0)
+        for k, (t, data) in enumerate(zip(ns, rows, strict=True), start=first):
             add(channel, log_time=t, data=data, publish_time=t, sequence=k)
+        self.sequence[key] = first + len(ns)
 
     def header(self, t: float, frame_id: str = ""):
         return self.store.types["std_msgs/msg/Header"](stamp=_stamp(self.store, t), frame_id=frame_id)
 
     def fmu_steps(self, io, times) -> None:
         """Every planner FMU step, inputs and outputs (what grapple replay feeds and checks)."""
-        self.channel("fmu", FMU_STEP_TOPIC, FMU_STEP, {"inputs": json.dumps(io.inputs), "outputs": json.dumps(io.outputs)})
+        self.open_fmu_topic(io.inputs, io.outputs)
+        self.fmu_block(times, io.input_rows, io.output_rows)
+        self.fmu_metadata(io.fmu_file, io.fmu_sha256, io.step_s, io.parameters)
+
+    def open_fmu_topic(self, inputs: list[tuple[str, int]], outputs: list[tuple[str, int]]) -> None:
+        self.channel("fmu", FMU_STEP_TOPIC, FMU_STEP, {"inputs": json.dumps(inputs), "outputs": json.dumps(outputs)})
         FmuStep = self.store.types[FMU_STEP]
-        steps = CdrBatch(self.store, FMU_STEP, lambda v: FmuStep(header=self.header_of(v), inputs=v["inputs"],
-                                                                 outputs=v["outputs"]),
-                         STAMP | {"inputs": ("<f8", io.input_rows.shape[1]), "outputs": ("<f8", io.output_rows.shape[1])})
-        self.put_rows("fmu", times, steps.rows(stamps(times) | {"inputs": io.input_rows, "outputs": io.output_rows}))
-        self.writer.add_metadata("fmu", {"file": io.fmu_file, "sha256": io.fmu_sha256, "step_s": repr(io.step_s),
-                                         "parameters": json.dumps(io.parameters)})
+        self._fmu_batch = CdrBatch(self.store, FMU_STEP, lambda v: FmuStep(header=self.header_of(v), inputs=v["inputs"],
+                                                                           outputs=v["outputs"]),
+                                   STAMP | {"inputs": ("<f8", sum(n for _, n in inputs)),
+                                            "outputs": ("<f8", sum(n for _, n in outputs))})
+
+    def fmu_block(self, times: np.ndarray, input_rows: np.ndarray, output_rows: np.ndarray) -> None:
+        self.put_rows("fmu", times, self._fmu_batch.rows(stamps(times) | {"inputs": input_rows, "outputs": output_rows}))
+
+    def fmu_metadata(self, file: str, sha256: str, step_s: float, parameters: dict) -> None:
+        self.writer.add_metadata("fmu", {"file": file, "sha256": sha256, "step_s": repr(step_s),
+                                         "parameters": json.dumps(parameters)})
 
     def header_of(self, values: dict, frame_id: str = "", prefix: str = ""):
         """A std_msgs/Header from a CdrBatch's stamp leaves (`prefix`sec, `prefix`nanosec)."""
@@ -212,41 +227,70 @@ class RunMcap:
     def joint_topics(self, times: np.ndarray, joint_names: list[str], q: np.ndarray, qd: np.ndarray,
                      qd_cmd: np.ndarray) -> None:
         """/joint_states (measured angles and rates) and /joint_commands (the commanded rates)."""
+        self.open_joint_topics(joint_names)
+        self.joint_block(times, q, qd, qd_cmd)
+
+    def open_joint_topics(self, joint_names: list[str]) -> None:
         JointState, n, empty = self.store.types[JOINT_STATE], len(joint_names), np.zeros(0)
         self.channel("joints", "/joint_states", JOINT_STATE)
         self.channel("commands", "/joint_commands", JOINT_STATE)
-        measured = CdrBatch(self.store, JOINT_STATE, lambda v: JointState(
+        self._measured = CdrBatch(self.store, JOINT_STATE, lambda v: JointState(
             header=self.header_of(v), name=joint_names, position=v["position"], velocity=v["velocity"], effort=empty),
             STAMP | {"position": ("<f8", n), "velocity": ("<f8", n)})
-        commanded = CdrBatch(self.store, JOINT_STATE, lambda v: JointState(
+        self._commanded = CdrBatch(self.store, JOINT_STATE, lambda v: JointState(
             header=self.header_of(v), name=joint_names, position=empty, velocity=v["velocity"], effort=empty),
             STAMP | {"velocity": ("<f8", n)})
-        self.put_rows("joints", times, measured.rows(stamps(times) | {"position": q, "velocity": qd}))
-        self.put_rows("commands", times, commanded.rows(stamps(times) | {"velocity": qd_cmd}))
+
+    def joint_block(self, times: np.ndarray, q: np.ndarray, qd: np.ndarray, qd_cmd: np.ndarray) -> None:
+        self.put_rows("joints", times, self._measured.rows(stamps(times) | {"position": q, "velocity": qd}))
+        self.put_rows("commands", times, self._commanded.rows(stamps(times) | {"velocity": qd_cmd}))
 
     def status_topic(self, times: np.ndarray, mode: int, columns: dict[str, np.ndarray]) -> None:
         """/planner/status: `columns` holds phase, fault, offset, capture_error, attempt, abort_reason,
         close_gripper and captured, one value per step. A template per phase (its name is a string)."""
+        self.open_status_topic(mode)
+        self.status_block(times, columns)
+
+    def open_status_topic(self, mode: int) -> None:
+        self.channel("status", "/planner/status", PLANNER_STATUS)
+        self._status_mode, self._status_batches = mode, {}
+
+    def _status_batch(self, phase: int) -> CdrBatch:
         from grapple.records import PHASES
 
-        Status = self.store.types[PLANNER_STATUS]
-        self.channel("status", "/planner/status", PLANNER_STATUS)
-        leaves = STAMP | {"fault": ("<u1", 1), "offset": ("<f8", 1), "capture_error": ("<f8", 1), "attempt": ("<u1", 1),
-                          "abort_reason": ("<u1", 1), "close_gripper": ("?", 1), "captured": ("?", 1)}
-        values = stamps(times) | {name: columns[name] for name in leaves if name in columns}
+        if phase not in self._status_batches:
+            Status, mode = self.store.types[PLANNER_STATUS], self._status_mode
+            self._status_batches[phase] = CdrBatch(self.store, PLANNER_STATUS, lambda v: Status(
+                header=self.header_of(v), phase=phase, phase_name=PHASES[phase], mode=mode, fault=int(v["fault"][0]),
+                offset=float(v["offset"][0]), capture_error=float(v["capture_error"][0]), attempt=int(v["attempt"][0]),
+                abort_reason=int(v["abort_reason"][0]), close_gripper=bool(v["close_gripper"][0]),
+                captured=bool(v["captured"][0])), STATUS_LEAVES)
+        return self._status_batches[phase]
+
+    def status_block(self, times: np.ndarray, columns: dict[str, np.ndarray]) -> None:
+        values = stamps(times) | {name: columns[name] for name in STATUS_LEAVES if name in columns}
         phase = np.asarray(columns["phase"]).astype(int)
         rows: list[bytes] = [b""] * len(phase)
         for p in np.unique(phase).tolist():
-            batch = CdrBatch(self.store, PLANNER_STATUS, lambda v, p=p: Status(
-                header=self.header_of(v), phase=p, phase_name=PHASES[p], mode=mode, fault=int(v["fault"][0]),
-                offset=float(v["offset"][0]), capture_error=float(v["capture_error"][0]), attempt=int(v["attempt"][0]),
-                abort_reason=int(v["abort_reason"][0]), close_gripper=bool(v["close_gripper"][0]),
-                captured=bool(v["captured"][0])), leaves)
             where = np.flatnonzero(phase == p)
-            block = batch.rows({name: np.asarray(column)[where] for name, column in values.items()})
+            block = self._status_batch(p).rows({name: np.asarray(column)[where] for name, column in values.items()})
             for k, row in zip(where.tolist(), block, strict=True):
                 rows[k] = row.tobytes()
         self.put_rows("status", times, rows)
+
+    def open_traffic_topics(self) -> None:
+        self.channel("can", CAN_TOPIC, CAN_FRAME)
+        self.channel("zenoh", ZENOH_TOPIC, ZENOH_SAMPLE)
+
+    def traffic_block(self, frames: list, samples: list) -> None:
+        """Bus traffic byte for byte (bus_adapters.traffic.Traffic's frames and samples)."""
+        CanFrame, ZenohSample = self.store.types[CAN_FRAME], self.store.types[ZENOH_SAMPLE]
+        self.put_rows("can", np.array([f[0] for f in frames], dtype=float), [self.store.serialize_cdr(CanFrame(
+            header=self.header(t), id=can_id, is_extended=extended, transmitted=sent, data=np.frombuffer(data, np.uint8)),
+            CAN_FRAME) for t, can_id, extended, sent, data in frames])
+        self.put_rows("zenoh", np.array([s[0] for s in samples], dtype=float), [self.store.serialize_cdr(ZenohSample(
+            header=self.header(t), key=key, payload=np.frombuffer(payload, np.uint8)), ZENOH_SAMPLE)
+            for t, key, payload in samples])
 
     def robot_descriptions(self, files: tuple) -> None:
         """/robot_description and /target_description (std_msgs/msg/String, the URDFs), once at t = 0:
@@ -270,6 +314,9 @@ class RunMcap:
         return self
 
     def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
         self._file.close()
 
 
@@ -334,34 +381,45 @@ def write_mcap(path: Path, record) -> Path:
         return out.finish(record.scenario_raw, summary)
 
 
-def write_hil_mcap(path: Path, io, times: list[float], joint_names: list[str], traffic, scenario_raw: dict,
-                   summary: dict) -> Path:
-    """Write a HIL bridge's run.mcap: every FMU step, and from it the joint states the drives reported
-    (the FMU's q and qd inputs), the commands and the planner's status (its outputs); and the bus
-    traffic byte for byte (bus_adapters.traffic.Traffic: /can/frames, /zenoh/samples, stamped with the
-    bridge's clock since the record began)."""
-    from grapple.records import variable_slices
-    from grapple.scenario import MODES
+class HilRecord:
+    """A HIL bridge's run.mcap, written while the rehearsal runs: each block of FMU steps (and from it
+    the joint states the drives reported, the commands and the planner's status) and the bus traffic
+    since the last block, byte for byte (/can/frames, /zenoh/samples, stamped with the bridge's clock
+    since the record began). A bridge killed mid-run leaves a file that readers recover up to its last
+    complete chunk; the FMU's metadata, the scenario and the summary come at the end."""
 
-    given = {name: io.input_rows[:, part] for name, part in variable_slices(io.inputs)}
-    got = {name: io.output_rows[:, part] for name, part in variable_slices(io.outputs)}
-    times = np.asarray(times, dtype=float)
-    with RunMcap(path) as out:
-        T = out.store.types
-        out.joint_topics(times, joint_names, given["q"], given["qd"], got["qd_cmd"])
+    def __init__(self, path: Path, joint_names: list[str], inputs: list[tuple[str, int]],
+                 outputs: list[tuple[str, int]], mode: int):
+        from grapple.records import variable_slices
+
+        self.out = RunMcap(path)
+        self.given, self.got = dict(variable_slices(inputs)), dict(variable_slices(outputs))
+        self.widths = (sum(n for _, n in inputs), sum(n for _, n in outputs))
+        self.out.open_joint_topics(joint_names)
+        self.out.open_status_topic(mode)
+        self.out.open_fmu_topic(inputs, outputs)
+        self.out.open_traffic_topics()
+
+    def block(self, times: list[float], input_rows: list, output_rows: list, frames: list, samples: list) -> None:
+        """FMU steps (their times, the inputs given and the outputs got, a row each) and bus traffic."""
+        given, got = self.given, self.got
+        times = np.asarray(times, dtype=float)
+        input_rows = np.asarray(input_rows, dtype=float).reshape(-1, self.widths[0])
+        output_rows = np.asarray(output_rows, dtype=float).reshape(-1, self.widths[1])
+        self.out.joint_block(times, input_rows[:, given["q"]], input_rows[:, given["qd"]], output_rows[:, got["qd_cmd"]])
         zeros = np.zeros(len(times))  # the bridge has no attempt count, abort reason or capture truth
-        out.status_topic(times, MODES.get(summary.get("mode"), 0), {
-            "phase": got["phase"][:, 0], "fault": got["fault"][:, 0], "offset": got["offset"][:, 0],
-            "capture_error": got["capture_error"][:, 0], "close_gripper": got["close_gripper"][:, 0],
-            "attempt": zeros, "abort_reason": zeros, "captured": zeros})
-        out.fmu_steps(io, times)
-        CanFrame, ZenohSample = T[CAN_FRAME], T[ZENOH_SAMPLE]
-        out.channel("can", CAN_TOPIC, CAN_FRAME)
-        out.channel("zenoh", ZENOH_TOPIC, ZENOH_SAMPLE)
-        for k, (t, can_id, extended, sent, data) in enumerate(list(traffic.frames)):  # a copy: bus threads may add
-            out.put("can", t, CanFrame(header=out.header(t), id=can_id, is_extended=extended, transmitted=sent,
-                                       data=np.frombuffer(data, np.uint8)), CAN_FRAME, k)
-        for k, (t, key, payload) in enumerate(list(traffic.samples)):
-            out.put("zenoh", t, ZenohSample(header=out.header(t), key=key, payload=np.frombuffer(payload, np.uint8)),
-                    ZENOH_SAMPLE, k)
-        return out.finish(scenario_raw, summary)
+        self.out.status_block(times, {
+            "phase": output_rows[:, got["phase"]][:, 0], "fault": output_rows[:, got["fault"]][:, 0],
+            "offset": output_rows[:, got["offset"]][:, 0], "capture_error": output_rows[:, got["capture_error"]][:, 0],
+            "close_gripper": output_rows[:, got["close_gripper"]][:, 0], "attempt": zeros, "abort_reason": zeros,
+            "captured": zeros})
+        self.out.fmu_block(times, input_rows, output_rows)
+        self.out.traffic_block(frames, samples)
+
+    def finish(self, fmu: dict, scenario_raw: dict, summary: dict) -> Path:
+        """`fmu`: file, sha256, step_s and parameters (what grapple replay needs)."""
+        self.out.fmu_metadata(fmu["file"], fmu["sha256"], fmu["step_s"], fmu["parameters"])
+        return self.out.finish(scenario_raw, summary)
+
+    def close(self) -> None:
+        self.out.close()

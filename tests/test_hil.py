@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import collections
+import contextlib
 import csv
 import json
 import os
@@ -379,3 +380,41 @@ def test_a_full_disk_on_the_bridge_brakes_first_and_leaves_nothing(tmp_path, tin
     assert sorted(p.name for p in tiny_disk.iterdir() if not p.name.endswith(".lock")) == ["filler"]
     truth = [json.loads(line) for line in (tmp_path / "emulator" / "emulator_truth.jsonl").read_text().splitlines()]
     assert not truth[-1]["captured"] and truth[-1]["contact_steps"] == 0
+
+
+def test_a_bridge_killed_mid_run_leaves_a_record_that_readers_recover(tmp_path):
+    """run.mcap is written while the rehearsal runs (blocks of 10 cycles): a bridge killed at 5 s has
+    left the chunks completed by then, which a streaming reader recovers."""
+    from mcap.records import Channel, Message
+    from mcap.stream_reader import StreamReader
+
+    scenario = _scenario(tmp_path)
+    cli = [sys.executable, "-m", "grapple.cli"]
+    emulator = subprocess.Popen(cli + ["rig-emulator", str(scenario), "--out", str(tmp_path / "emulator")], cwd=ROOT,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    bridge = subprocess.Popen(cli + ["hil", str(scenario), "--out", str(tmp_path / "bridge")], cwd=ROOT,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60
+        while not list(tmp_path.glob(".bridge.partial-*/timeseries.csv")) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(5.0)
+        os.kill(bridge.pid, signal.SIGKILL)
+        bridge.wait()
+    finally:
+        for proc in (bridge, emulator):
+            if proc.poll() is None:
+                os.kill(proc.pid, signal.SIGTERM)
+                proc.wait(timeout=30)
+    (record,) = tmp_path.glob(".bridge.partial-*/run.mcap")
+    topics, counts = {}, collections.Counter()
+    with open(record, "rb") as f:
+        with contextlib.suppress(Exception):  # the file ends inside a chunk: read up to there
+            for item in StreamReader(f).records:
+                if isinstance(item, Channel):
+                    topics[item.id] = item.topic
+                elif isinstance(item, Message):
+                    counts[topics[item.channel_id]] += 1
+    assert counts["/fmu/step"] >= 200  # 2 s or more of the run (the last chunk may end inside a block of 10)
+    assert abs(counts["/joint_states"] - counts["/fmu/step"]) <= 10
+    assert counts["/can/frames"] > counts["/fmu/step"]  # the bus traffic went in block by block too
