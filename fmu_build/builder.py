@@ -319,13 +319,19 @@ def _start_text(var: Variable, value: float) -> str:
     return repr(float(value))
 
 
+def _initial_and_unit(var: Variable) -> tuple[str, str]:
+    """A variable's initial and unit attributes, the same in both FMI versions' model descriptions."""
+    initial = ' initial="exact"' if var.causality != "input" else ""
+    unit = f' unit="{var.unit}"' if var.unit and var.kind == "real" else ""
+    return initial, unit
+
+
 def model_description_fmi2(model: FmuModel, token: str, source_files: list[str]) -> str:
     lines, outputs, vr, index = [], [], 0, 1
     for var in model.table:
         for k, start in enumerate(var.start):
             name = f"{var.name}[{k + 1}]" if var.size > 1 else var.name
-            initial = ' initial="exact"' if var.causality != "input" else ""
-            unit = f' unit="{var.unit}"' if var.unit and var.kind == "real" else ""
+            initial, unit = _initial_and_unit(var)
             element, declared = _type_element(var, 2)
             lines.append(f'    <ScalarVariable name="{name}" valueReference="{vr}" causality="{var.causality}" '
                          f'variability="{_variability(var)}"{initial} description={quoteattr(var.description)}>'
@@ -357,8 +363,7 @@ def model_description_fmi3(model: FmuModel, token: str) -> str:
     outputs = []
     for k, var in enumerate(model.table, start=1):
         start = " ".join(_start_text(var, s) for s in var.start)
-        initial = ' initial="exact"' if var.causality != "input" else ""
-        unit = f' unit="{var.unit}"' if var.unit and var.kind == "real" else ""
+        initial, unit = _initial_and_unit(var)
         dim = f'<Dimension start="{var.size}"/>' if var.size > 1 else ""
         tag, declared = _type_element(var, 3)
         lines.append(f'    <{tag} name="{var.name}" valueReference="{k}"{declared} causality="{var.causality}" '
