@@ -428,10 +428,9 @@ def parse_scenario(raw: dict, path: Path | None = None) -> Scenario:
                 problems.append(f"scenario.plant_names.{contract}: not a plant-contract name (docs/plant_fmu.md)")
             elif not isinstance(fmu_name, str) or not fmu_name:
                 problems.append(f"scenario.plant_names.{contract}: must be the FMU's variable name, got {fmu_name!r}")
-        robot_problems = len(problems)
-        robot_ref = problems.check(_check_robot, meta["robot"], path) or PLANT_ROBOTS.get(meta["plant"]) \
-            or fmu_plant_robot(meta["plant"]) or "rig"
-        robot_known = len(problems) == robot_problems
+        chosen = problems.check(_check_robot, meta["robot"], path, default=False)  # False: a bad robot, noted
+        robot_known = chosen is not False
+        robot_ref = chosen or PLANT_ROBOTS.get(meta["plant"]) or fmu_plant_robot(meta["plant"]) or "rig"
         if meta["plant"] in PLANT_ROBOTS and PLANT_ROBOTS[meta["plant"]] != robot_ref:
             problems.append(f"scenario.robot: plant {meta['plant']!r} models the {PLANT_ROBOTS[meta['plant']]!r} "
                             f"robot, not {robot_name(robot_ref)!r} (plant = \"pybullet\" simulates any robot)")
