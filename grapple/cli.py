@@ -26,6 +26,7 @@ from grapple.records import FAULTS, PHASES, RunFolderBusy, RunRecord, run_folder
 from grapple.scenario import ANY_ROBOT_PLANTS, FMU_PLANT, Problems, Scenario, ScenarioError, fmu_plant_robot, load_scenario
 from grapple.signals import RunAbandoned, StopOnSignal
 from grapple.sweep import VARIANT_KEY
+from plants.models.catalog import split_ref
 
 DIST = fmu_folder()  # dist/ in a checkout, else the user's cache (fmu_build/locations.py)
 SCENARIOS = PACKAGES / "hil_scenarios"
@@ -127,9 +128,8 @@ def run_scenario(scenario: Scenario, out_dir: Path, realtime: bool = False, figu
     return record
 
 
-def interrupted(records: list[tuple[RunRecord, Path]]) -> bool:
-    """Say so when the last run was stopped by the operator: its folder holds the record up to the stop."""
-    record, folder = records[-1]
+def interrupted(record: RunRecord, folder: Path) -> bool:
+    """Say so when the run was stopped by the operator: its folder holds the record up to the stop."""
     reason = record.summary.get("stop_reason")
     if reason:
         console.print(f"[yellow]interrupted[/] ({reason}) at t = {record.summary['sim_time_s']:.2f} s: the record up "
@@ -184,7 +184,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     report_console().print(summary_table([(record, out)]))
     console.print(f"run folder: {out}  (summary.json, timeseries.csv, run.mcap, report.md"
                   f"{')' if args.no_figures else ', figures *.png)'}")
-    if interrupted([(record, out)]):
+    if interrupted(record, out):
         return 130
     return 0 if _expectations_met([(record, out)]) else 1
 
@@ -208,7 +208,7 @@ def cmd_paper(args: argparse.Namespace) -> int:
         if records[-1][0].summary["stop_reason"]:
             break  # the operator stopped this run: the ones after it do not start
     report_console().print(summary_table(records))
-    if records and interrupted(records):
+    if records and interrupted(*records[-1]):
         return 130
     console.print(f"figures: {out_root}/<scenario>/path_xy.png, attitudes.png, overview.png; reports: report.md")
     return 0 if _expectations_met(records) else 1
@@ -355,7 +355,7 @@ def _rerun_one(sweep, args: argparse.Namespace) -> int:
     record = run_scenario(scenario, out)
     report_console().print(summary_table([(record, out)]))
     console.print(f"run folder: {out}")
-    if interrupted([(record, out)]):
+    if interrupted(record, out):
         return 130
     return 0 if _expectations_met([(record, out)]) else 1
 
@@ -470,7 +470,8 @@ def cmd_validate(args: argparse.Namespace) -> int:
         try:
             s = load_named_scenario(name)
             check_parameters(s, ensure_fmu(s.robot, s.fmi_version))  # what `run` would check
-            robot = s.robot_name if s.robot == s.robot_name else f"{s.robot_name} ({s.robot.rsplit('#', 1)[0]})"
+            table = split_ref(s.robot)[0]
+            robot = s.robot_name if table is None else f"{s.robot_name} ({table})"
             console.print(f"[green]ok[/] {name}: {s.name} ({s.plant} plant, {robot} robot, {s.duration_s:g} s)")
         except ScenarioError as exc:
             console.print(f"[red]rejected[/] {exc}")
