@@ -13,7 +13,7 @@ from collections.abc import Callable
 import numpy as np
 
 from grapple.cosim import COMMAND_OUTPUTS, READING_INPUTS, Progress, finished
-from grapple.fmu_plant import TRUTH, FmuPlant
+from grapple.fmu_plant import MOMENTUM_OUTPUTS, TRUTH, FmuPlant
 from grapple.pair_loop import PairLoop
 from grapple.records import STEP_COLUMNS, Recorder, RunRecord, capture_gaps, row_columns
 from plants.geometry import quat_rotations
@@ -113,7 +113,8 @@ def _records(recorder: Recorder, plant: FmuPlant, loop: PairLoop, after: np.ndar
     row_steps = np.arange(0, n_steps, recorder.every)
     before_capture = ~captured_all
     before_capture[0] = False  # contacts count after each step
-    touching, clearance = plant.clearances.series(states, row_steps, before_capture)
+    ee_poses = np.hstack([at("ee_position", n_steps + 1), at("ee_orientation", n_steps + 1)])
+    touching, clearance = plant.clearances.series(states, row_steps, before_capture, ee_poses)
     contacts = np.concatenate([[0], np.cumsum(touching[1:] & ~captured_all[1:])])  # contact steps up to t_k
 
     pos = {f: at(f"{f}_position") for f in ("ee", "interface", "target", "base", "camera")}
@@ -142,8 +143,7 @@ def _records(recorder: Recorder, plant: FmuPlant, loop: PairLoop, after: np.ndar
     momentum = np.full((len(r), 6), np.nan)
     for i, k in enumerate(r):
         if k % recorder.momentum_every == 0:
-            plant.show(outputs_at(k), qd[k])
-            momentum[i] = np.concatenate(plant.momentum())
+            momentum[i] = np.concatenate(plant.momentum_of({c: after[k, slots[(1, name(c))]] for c in MOMENTUM_OUTPUTS}, qd[k]))
     row_values = {"t": t[r], "phase": step_columns["phase"][r], "fault": step_columns["fault"][r],
                   "vision_valid": vision_valid[r], "marker_in_view": at("marker_in_view")[r, 0],
                   "offset_fmu_m": step_columns["offset_fmu"][r], "capture_error_fmu_m": step_columns["capture_error_fmu"][r],

@@ -32,6 +32,8 @@ FRAMES = ("base", "ee", "camera", "interface", "target")
 FLAGS = ("vision_valid", "twist_valid", "global_valid", "grasp_confirmed")
 COUNTERS = tuple(CameraCounters().__dict__)
 INPUTS = ("qd_cmd", "close_gripper")
+MOMENTUM_OUTPUTS = ("q_true", "finger_position", *[f"{f}_{part}" for f in ("base", "target")
+                                                   for part in ("position", "orientation", "velocity", "angular_velocity")])
 TRUTH = ("q_true", "finger_position", "gripper_closed", "captured", "marker_in_view", *COUNTERS,
          *[f"{f}_{part}" for f in FRAMES for part in ("position", "orientation", "velocity", "angular_velocity")])
 
@@ -103,6 +105,11 @@ class FmuPlant(Plant):
         self.clearances.reset()
         self.model = floating_model(robot)
         self.data = self.model.createData()
+        self._neutral = pin.neutral(self.model)
+        joint = {name: self.model.joints[self.model.getJointId(name)] for name in (*robot.arm_joints, *robot.finger_joints)}
+        self._arm_q = [joint[name].idx_q for name in robot.arm_joints]
+        self._arm_v = [joint[name].idx_v for name in robot.arm_joints]
+        self._finger_q = [joint[name].idx_q for name in robot.finger_joints]
         self._target_body_inertia = rigid_inertia(str(robot.target_urdf))
         self.captured = False
 
@@ -151,33 +158,35 @@ class FmuPlant(Plant):
                                 float(out["gripper_closed"][0]), frames.__getitem__)
         return self._truth
 
-    def _configuration(self, truth: Truth) -> tuple[np.ndarray, np.ndarray]:
-        """pinocchio q and v of the robot from the FMU's truth (the base twist in base axes)."""
-        model, robot, base = self.model, self.robot, truth.base
-        q, v = pin.neutral(model), np.zeros(model.nv)
+    def _configuration(self, base: BodyState, q_arm: np.ndarray, qd_arm: np.ndarray,
+                       finger: float) -> tuple[np.ndarray, np.ndarray]:
+        """pinocchio q and v of the robot (the base twist in base axes)."""
+        q, v = self._neutral.copy(), np.zeros(self.model.nv)
         R = base.rotation
         v_local, w_local = R.T @ base.linear_velocity, R.T @ base.angular_velocity
-        if robot.base_joint == "planar":
+        if self.robot.base_joint == "planar":
             q[:4] = [base.position[0], base.position[1], R[0, 0], R[1, 0]]
             v[:3] = [v_local[0], v_local[1], w_local[2]]
         else:
             q[:7] = np.concatenate([base.position, base.quat])
             v[:6] = np.concatenate([v_local, w_local])
-        for k, name in enumerate(robot.arm_joints):
-            joint = model.joints[model.getJointId(name)]
-            q[joint.idx_q], v[joint.idx_v] = truth.q[k], truth.qd[k]
-        finger = float(self.out["finger_position"][0])
-        for name in robot.finger_joints:
-            q[model.joints[model.getJointId(name)].idx_q] = finger
+        q[self._arm_q], v[self._arm_v] = q_arm, qd_arm
+        q[self._finger_q] = finger
         return q, v
 
     def momentum(self) -> tuple[np.ndarray, np.ndarray]:
         """pinocchio's centroidal momentum of the configuration the FMU reports, plus the target's: an
         independent check of the FMU's momentum conservation."""
-        truth = self.truth()
-        q, v = self._configuration(truth)
-        height = truth.base.position[2] if self.robot.base_joint == "planar" else 0.0
-        return total_momentum(self.model, self.data, q, v, height, truth.target, self.robot.target_mass,
+        return self.momentum_of(self.out, self._qd_cmd)
+
+    def momentum_of(self, out: dict[str, np.ndarray], qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """momentum() of a logged state: `out` holds the FMU's outputs MOMENTUM_OUTPUTS (by contract
+        name), `qd` the joint rates."""
+        base, target = (BodyState(out[f"{f}_position"], out[f"{f}_orientation"], out[f"{f}_velocity"],
+                                  out[f"{f}_angular_velocity"]) for f in ("base", "target"))
+        q, v = self._configuration(base, out["q_true"], qd, float(out["finger_position"][0]))
+        height = base.position[2] if self.robot.base_joint == "planar" else 0.0
+        return total_momentum(self.model, self.data, q, v, height, target, self.robot.target_mass,
                               self._target_body_inertia)
 
     def _clearance_state(self) -> np.ndarray:

@@ -13,12 +13,19 @@ at full travel, so it holds in every configuration), the fingers f slide, and R_
 points from the target frame. After an exact query of a pair at distance d, later configurations
 within the bound of d cannot make that pair touch, and those within d - CLEARANCE_CAP_M of it keep
 it at or beyond the cap: no query is needed. The skipped queries change no answer.
+
+A link held rigidly by the end-effector frame (up to the sliding fingers) has a second bound when
+the EE frame's pose is known (a run's series): |dp_ee| + R_ee,l * angle(ee) + sum_f |df|, far
+tighter than the chain's while the joints move together to carry the EE slowly (the approach).
+The series checks those poses against the model at every row it poses, and falls back to the
+chain's bound for the whole series if they disagree.
 """
 
 from __future__ import annotations
 
 import bisect
 import math
+from pathlib import Path
 
 import numpy as np
 
@@ -30,6 +37,17 @@ from plants.scene import Scene
 LOOK_M = 3 * CLEARANCE_CAP_M  # exact queries look this far, so that far pairs skip many steps
 _ROUNDING_M = 1e-9  # kept off every bound: the sums are floating point
 _TOUCH, _VALUE = 1, 2  # what a row of a series asks: whether the shapes touch, or the clearance itself
+# reach weights by geometry (the URDF files as they are, the links and joints): they depend on the shapes
+# alone, and finding them costs as much as a tenth of a compiled run
+_WEIGHTS: dict[tuple, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+# how closely given EE poses must match the model's (m, rad); the bound allows for that much at both ends
+# of every step. A plant FMU's forward kinematics and pybullet's agree to about 2e-8 (pybullet keeps a
+# URDF's origins in single precision).
+EE_AGREEMENT = 1e-6
+
+
+class _EeDisagrees(Exception):
+    """The EE poses given to a series are not the model's: its EE bound does not hold."""
 
 
 def quaternion_angles(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -54,9 +72,12 @@ class Clearance:
         self.joints = tuple(robot.arm_joints) + tuple(robot.finger_joints)
         self.pairs = [(a, b) for a in scene.robot.colliding_links for b in scene.target.colliding_links]
         self._joint_indices = [scene.robot.joints[name] for name in self.joints]
+        self._pair_robot = np.array([scene.robot.colliding_links.index(a) for a, _ in self.pairs])
+        self._pair_target = np.array([scene.target.colliding_links.index(b) for _, b in self.pairs])
         self._target_placed: list[float] | None = None  # the target pose the scene holds (only this class moves it)
         self._weights: tuple[np.ndarray, np.ndarray] | None = None  # found at the first query
         self.queries = 0  # link-pair queries made
+        self.ee_disagreements = 0  # series whose EE poses were not the model's (answered by the chain's bound)
         self.reset()
 
     def reset(self) -> None:
@@ -80,19 +101,35 @@ class Clearance:
         due = np.flatnonzero(self._lower_bounds(state) <= 0.0)
         return bool(due.size) and min(self._query(state, due)) <= 0.0
 
-    def series(self, states: np.ndarray, values_at: np.ndarray, touch_at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def series(self, states: np.ndarray, values_at: np.ndarray, touch_at: np.ndarray,
+               ee_poses: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """For a run's configurations (rows of states): whether the shapes touch, at the rows where
-        touch_at (a mask) asks, and the clearance at the rows values_at (indices) names.
+        touch_at (a mask) asks, and the clearance at the rows values_at (indices) names. `ee_poses`
+        (rows of EE frame position and xyzw quaternion, if known) tighten the bound of the links the
+        EE holds.
 
         A pair's bound from one row to a later one is taken as the sum of its bounds between
         consecutive rows (never smaller than the direct bound), so the next row at which a pair needs
         a query is found by bisection."""
-        n, n_pairs = len(states), len(self.pairs)
         if self._weights is None:
-            self._weights = self._reach_weights(states[0])
+            self._weights = self._known_weights(states[0])
+        if ee_poses is not None:
+            try:
+                return self._series(states, values_at, touch_at, ee_poses)
+            except _EeDisagrees:
+                self.ee_disagreements += 1
+        return self._series(states, values_at, touch_at, None)
+
+    def _series(self, states: np.ndarray, values_at: np.ndarray, touch_at: np.ndarray,
+                ee_poses: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        n, n_pairs = len(states), len(self.pairs)
         travel = np.zeros((n_pairs, n))
         if n > 1:
-            travel[:, 1:] = np.cumsum(self._pair_motion(states[:-1], states[1:]), axis=0).T
+            ee = None if ee_poses is None else (ee_poses[:-1], ee_poses[1:])
+            travel[:, 1:] = np.cumsum(self._pair_motion(states[:-1], states[1:], ee), axis=0).T
+        if ee_poses is not None:
+            self._pose(states[0])
+            self._check_ee(ee_poses[0])
         travel = travel.tolist()  # the loop below touches a few values per row: lists beat arrays there
         asks = np.zeros(n, dtype=np.int8)
         asks[touch_at] = _TOUCH
@@ -116,6 +153,8 @@ class Clearance:
                     if not posed:
                         self._pose(states[k])
                         posed = True
+                        if ee_poses is not None:
+                            self._check_ee(ee_poses[k])
                     distance[p], found_at[p] = link_clearance(*pairs[p], LOOK_M), k
                     best = min(best, distance[p])
                     self.queries += 1
@@ -132,24 +171,33 @@ class Clearance:
     def _lower_bounds(self, state: np.ndarray) -> np.ndarray:
         """Each pair's smallest possible distance in this configuration, from its last query."""
         if self._weights is None:
-            self._weights = self._reach_weights(state)
+            self._weights = self._known_weights(state)
         links, target = self._link_motion(self._state, np.broadcast_to(state, self._state.shape))
         rows = np.arange(len(self.pairs))  # row p: from pair p's own last configuration
         return self._distance - _ROUNDING_M - links[rows, self._pair_robot] - target[rows, self._pair_target]
 
-    def _pair_motion(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """Bound on how far any point of each link pair moves between configurations a and b (rows):
-        one column per pair."""
-        links, target = self._link_motion(a, b)
+    def _pair_motion(self, a: np.ndarray, b: np.ndarray,
+                     ee: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+        """Bound on how far any point of each link pair moves between configurations a and b (rows),
+        and the EE poses in them if known: one column per pair."""
+        links, target = self._link_motion(a, b, ee)
         return links[:, self._pair_robot] + target[:, self._pair_target]
 
-    def _link_motion(self, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _link_motion(self, a: np.ndarray, b: np.ndarray,
+                     ee: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Bounds on how far the points of each robot link, and of each target link, move between
-        configurations a and b (rows; one column per link)."""
-        (robot_w, target_w), nj = self._weights, len(self.joints)
+        configurations a and b (rows; one column per link), and between EE poses a and b if given."""
+        (robot_w, target_w, ee_w), nj = self._weights, len(self.joints)
+        joints = np.abs(b[:, 7:7 + nj] - a[:, 7:7 + nj])
         links = (np.linalg.norm(b[:, 0:3] - a[:, 0:3], axis=1)[:, None]
-                 + quaternion_angles(a[:, 3:7], b[:, 3:7])[:, None] * robot_w[0]
-                 + np.abs(b[:, 7:7 + nj] - a[:, 7:7 + nj]) @ robot_w[1:])
+                 + quaternion_angles(a[:, 3:7], b[:, 3:7])[:, None] * robot_w[0] + joints @ robot_w[1:])
+        held = np.flatnonzero(np.isfinite(ee_w))
+        if ee is not None and held.size:
+            (ee_a, ee_b), n_arm = ee, len(self.robot.arm_joints)
+            by_ee = (np.linalg.norm(ee_b[:, 0:3] - ee_a[:, 0:3], axis=1)[:, None]
+                     + quaternion_angles(ee_a[:, 3:7], ee_b[:, 3:7])[:, None] * ee_w[held]
+                     + joints[:, n_arm:] @ robot_w[1 + n_arm:, held] + 2 * EE_AGREEMENT * (1 + ee_w[held]))
+            links[:, held] = np.minimum(links[:, held], by_ee)
         target = (np.linalg.norm(b[:, 7 + nj:10 + nj] - a[:, 7 + nj:10 + nj], axis=1)[:, None]
                   + quaternion_angles(a[:, 10 + nj:14 + nj], b[:, 10 + nj:14 + nj])[:, None] * target_w)
         return links, target
@@ -164,6 +212,14 @@ class Clearance:
         self.queries += len(pairs)
         return distances
 
+    def _check_ee(self, ee_pose: np.ndarray) -> None:
+        """Raise _EeDisagrees unless the posed scene's EE frame is at ee_pose (position, xyzw)."""
+        model, given = self.scene.poses(self.scene.robot, (self.robot.ee_link,)), ee_pose.tolist()
+        sign = math.copysign(1.0, sum(a * b for a, b in zip(model[3:], given[3:], strict=True)))
+        chord = math.dist(model[3:], [sign * v for v in given[3:]])  # the angle is 4 asin(chord / 2)
+        if not (math.dist(model[:3], given[:3]) <= EE_AGREEMENT and 4 * math.asin(min(1.0, chord / 2)) <= EE_AGREEMENT):
+            raise _EeDisagrees
+
     def _pose(self, state: np.ndarray) -> None:
         nj, scene = len(self.joints), self.scene
         values = state.tolist()
@@ -172,9 +228,18 @@ class Clearance:
             scene.place(scene.target, values[7 + nj:10 + nj], values[10 + nj:14 + nj], [], [])
             self._target_placed = values[7 + nj:]
 
-    def _reach_weights(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _known_weights(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        files = tuple((str(f), f.stat().st_mtime_ns) for f in map(Path, (self.robot.urdf, self.robot.target_urdf)))
+        key = (files, self.joints, self.scene.robot.root, tuple(self.scene.robot.colliding_links),
+               tuple(self.scene.target.colliding_links))
+        if key not in _WEIGHTS:
+            _WEIGHTS[key] = self._reach_weights(state)
+        return _WEIGHTS[key]
+
+    def _reach_weights(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per robot link (columns): [R_base, R per joint (1 for sliding fingers beyond which it is)];
-        per target link: R_target. From the scene posed at any state: the shapes are rigid."""
+        per target link: R_target; per robot link: R_ee if the EE frame holds it (only fixed joints
+        and fingers between them), else inf. From the scene posed at any state: the shapes are rigid."""
         self._pose(state)
         nj = len(self.joints)
         scene, c = self.scene, self.scene.client
@@ -206,9 +271,29 @@ class Clearance:
                 robot_w[row, col] = (1.0 if below else 0.0) if name in self.robot.finger_joints else below
         target_position = np.asarray(state[7 + nj:10 + nj], float)
         target_w = np.array([_farthest_corner(target.uid, link, target_position, c) for link in target.colliding_links])
-        self._pair_robot = np.array([colliding.index(a) for a, _ in self.pairs])
-        self._pair_target = np.array([target.colliding_links.index(b) for _, b in self.pairs])
-        return robot_w, target_w
+        return robot_w, target_w, self._ee_reach(origin, parent)
+
+    def _ee_reach(self, origin: dict[int, np.ndarray], parent: dict[int, int]) -> np.ndarray:
+        """R_ee of each colliding robot link the EE frame holds (inf for the others): the farthest its
+        points are from the EE frame's origin, with the fingers anywhere in their travel."""
+        robot, c = self.scene.robot, self.scene.client
+        ee = robot.links[self.robot.ee_link]
+
+        def chain(link: int) -> list[int]:  # the link and its ancestors, up to the root
+            out = [link]
+            while out[-1] in parent:
+                out.append(parent[out[-1]])
+            return out
+
+        reach = np.full(len(robot.colliding_links), np.inf)
+        for col, link in enumerate(robot.colliding_links):
+            up, down = chain(link), chain(ee)
+            path = [m for m in up if m not in down] + [m for m in down if m not in up]  # each link's own joint
+            info = [pb.getJointInfo(robot.uid, m, physicsClientId=c) for m in path]
+            if all(i[2] == pb.JOINT_FIXED or i[1].decode() in self.robot.finger_joints for i in info):
+                slides = sum(abs(i[9] - i[8]) for i in info if i[2] == pb.JOINT_PRISMATIC)
+                reach[col] = _farthest_corner(robot.uid, link, origin[ee], c) + slides
+        return reach
 
 
 def _farthest_corner(uid: int, link: int, point: np.ndarray, client: int) -> float:

@@ -24,9 +24,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _both_loops(scenario, planner: Path):
     """The same run through the compiled loop and through the step-by-step one (an on_step callback
-    keeps a run in Python)."""
+    keeps a run in Python). The compiled run's clearance series used the EE frame's bound (the plant
+    FMU's EE poses are pybullet's)."""
     with CoSimulation(scenario, planner) as cosim:
         compiled = cosim.run()
+        assert cosim.plant.clearances.ee_disagreements == 0
     with CoSimulation(scenario, planner) as cosim:
         stepped = cosim.run(on_step=lambda t, values: None)
     return compiled, stepped
@@ -124,7 +126,9 @@ def _sweep_states(plant, clearance: Clearance, n: int, rng) -> np.ndarray:
 @pytest.mark.parametrize("robot", ["rig", "space"])
 def test_skipping_clearance_queries_changes_no_answer(robot):
     """Over configurations that come from far through contact and back out: touching at every row and
-    the clearance at every third row equal a whole-body query at every row, with far fewer queries."""
+    the clearance at every third row equal a whole-body query at every row, with far fewer queries;
+    knowing the EE frame's poses skips more, and EE poses that are not the model's are caught (the
+    series falls back to the chain's bound and still answers exactly)."""
     rng = np.random.default_rng(5)
     plant = make_plant("kinematic")
     try:
@@ -133,18 +137,26 @@ def test_skipping_clearance_queries_changes_no_answer(robot):
         states = _sweep_states(plant, clearance, 600, rng)
         values_at = np.arange(0, 600, 3)
         touch_at = np.ones(600, dtype=bool)
-        touching, values = clearance.series(states, values_at, touch_at)
-        expected = []
+        expected, ee_poses = [], []
         for state in states:
             clearance._pose(state)
+            ee_poses.append(plant.scene.poses(plant.scene.robot, (plant.robot.ee_link,)))
             full = pb.getClosestPoints(plant.scene.robot.uid, plant.scene.target.uid, CLEARANCE_CAP_M,
                                        physicsClientId=plant.scene.client)
             expected.append(max(0.0, min((p[8] for p in full), default=CLEARANCE_CAP_M)))
-        expected = np.array(expected)
+        expected, ee_poses = np.array(expected), np.array(ee_poses)
         assert (expected <= 0).sum() >= 20 and (expected >= CLEARANCE_CAP_M).sum() >= 100  # it did touch, and was far
-        assert np.array_equal(touching, expected <= 0.0)
-        np.testing.assert_allclose(values, expected[values_at], rtol=0, atol=1e-12)
-        assert clearance.queries < 0.5 * 600 * len(clearance.pairs)
+        queries = {}
+        for case, poses in (("chain", None), ("ee", ee_poses), ("wrong ee", ee_poses + [0.01, 0, 0, 0, 0, 0, 0])):
+            clearance.reset()
+            before = clearance.queries
+            touching, values = clearance.series(states, values_at, touch_at, poses)
+            queries[case] = clearance.queries - before
+            assert np.array_equal(touching, expected <= 0.0), case
+            np.testing.assert_allclose(values, expected[values_at], rtol=0, atol=1e-12, err_msg=case)
+        assert queries["chain"] < 0.5 * 600 * len(clearance.pairs)
+        assert queries["ee"] < queries["chain"], queries
+        assert queries["wrong ee"] == queries["chain"] and clearance.ee_disagreements == 1, queries
         # the one-state-at-a-time path (the Python plants' per-step use) agrees too
         clearance.reset()
         assert [clearance.touching(s) for s in states] == list(expected <= 0.0)
