@@ -16,10 +16,13 @@ Topics (CDR-encoded, ROS 2 message definitions embedded as schemas):
                                                         roots), at the record rate (ground truth)
 - /tf_static               tf2_msgs/msg/TFMessage       ee -> hand_eye_camera (the FMU's camera extrinsics)
 - /robot_description, /target_description  std_msgs/msg/String  the URDFs, once (a viewer draws them)
-- /fmu/step                grapple_msgs/msg/FmuStep      every input the planner FMU was given before a step
-                                                        and every output it gave after it (the channel's
-                                                        metadata `inputs` and `outputs` name the columns:
-                                                        [name, size] pairs)
+- /fmu/steps               grapple_msgs/msg/FmuSteps     every input the planner FMU was given before a step
+                                                        and every output it gave after it, a block of steps
+                                                        a message (FMU_BLOCK_STEPS; a HIL record block's):
+                                                        their times, then the rows one after another (the
+                                                        channel's metadata `inputs` and `outputs` name the
+                                                        columns: [name, size] pairs). Only grapple replay
+                                                        reads them: blocks cost a message each, not a step
 Metadata `scenario` (the scenario file's keys, as JSON), `summary` (summary.json) and `fmu` (the planner
 FMU's file, its sha256, the step and the parameters set: what grapple replay needs), the first two also
 as attachments. Messages are serialised with rosbags' typestore (per topic in bulk, CdrBatch: rosbags
@@ -51,13 +54,15 @@ uint8 abort_reason
 bool close_gripper
 bool captured
 """
-FMU_STEP = "grapple_msgs/msg/FmuStep"
-FMU_STEP_DEFINITION = """\
+FMU_STEPS = "grapple_msgs/msg/FmuSteps"
+FMU_STEPS_DEFINITION = """\
 std_msgs/Header header
+float64[] times
 float64[] inputs
 float64[] outputs
 """
-FMU_STEP_TOPIC = "/fmu/step"
+FMU_STEPS_TOPIC = "/fmu/steps"
+FMU_BLOCK_STEPS = 50  # FMU steps per /fmu/steps message
 CAN_FRAME, ZENOH_SAMPLE = "grapple_msgs/msg/CanFrame", "grapple_msgs/msg/ZenohSample"
 CAN_FRAME_DEFINITION = """\
 std_msgs/Header header
@@ -92,7 +97,7 @@ def typestore() -> Typestore:
 
     store = get_typestore(Stores.ROS2_HUMBLE)
     store.register(get_types_from_msg(PLANNER_STATUS_DEFINITION, PLANNER_STATUS))
-    store.register(get_types_from_msg(FMU_STEP_DEFINITION, FMU_STEP))
+    store.register(get_types_from_msg(FMU_STEPS_DEFINITION, FMU_STEPS))
     store.register(get_types_from_msg(CAN_FRAME_DEFINITION, CAN_FRAME))
     store.register(get_types_from_msg(ZENOH_SAMPLE_DEFINITION, ZENOH_SAMPLE))
     return store
@@ -204,15 +209,30 @@ class RunMcap:
         self.fmu_metadata(io.fmu_file, io.fmu_sha256, io.step_s, io.parameters)
 
     def open_fmu_topic(self, inputs: list[tuple[str, int]], outputs: list[tuple[str, int]]) -> None:
-        self.channel("fmu", FMU_STEP_TOPIC, FMU_STEP, {"inputs": json.dumps(inputs), "outputs": json.dumps(outputs)})
-        FmuStep = self.store.types[FMU_STEP]
-        self._fmu_batch = CdrBatch(self.store, FMU_STEP, lambda v: FmuStep(header=self.header_of(v), inputs=v["inputs"],
-                                                                           outputs=v["outputs"]),
-                                   STAMP | {"inputs": ("<f8", sum(n for _, n in inputs)),
-                                            "outputs": ("<f8", sum(n for _, n in outputs))})
+        self.channel("fmu", FMU_STEPS_TOPIC, FMU_STEPS, {"inputs": json.dumps(inputs), "outputs": json.dumps(outputs)})
+        self._fmu_widths, self._fmu_batches = (sum(n for _, n in inputs), sum(n for _, n in outputs)), {}
+
+    def _fmu_batch(self, steps: int) -> CdrBatch:
+        """The layout of a /fmu/steps message of this many steps."""
+        if steps not in self._fmu_batches:
+            FmuSteps, (n_in, n_out) = self.store.types[FMU_STEPS], self._fmu_widths
+            self._fmu_batches[steps] = CdrBatch(self.store, FMU_STEPS, lambda v: FmuSteps(
+                header=self.header_of(v), times=v["times"], inputs=v["inputs"], outputs=v["outputs"]),
+                STAMP | {"times": ("<f8", steps), "inputs": ("<f8", steps * n_in), "outputs": ("<f8", steps * n_out)})
+        return self._fmu_batches[steps]
 
     def fmu_block(self, times: np.ndarray, input_rows: np.ndarray, output_rows: np.ndarray) -> None:
-        self.put_rows("fmu", times, self._fmu_batch.rows(stamps(times) | {"inputs": input_rows, "outputs": output_rows}))
+        """FMU steps (a row each) as /fmu/steps messages of FMU_BLOCK_STEPS steps, the last one shorter,
+        each stamped with its first step's time."""
+        n = len(times)
+        full = n - n % FMU_BLOCK_STEPS
+        for start, stop, size in ((0, full, FMU_BLOCK_STEPS), (full, n, n - full)):
+            if stop > start:
+                blocks = (stop - start) // size
+                t = np.asarray(times[start:stop], dtype=float).reshape(blocks, size)
+                self.put_rows("fmu", t[:, 0], self._fmu_batch(size).rows(stamps(t[:, 0]) | {
+                    "times": t, "inputs": input_rows[start:stop].reshape(blocks, -1),
+                    "outputs": output_rows[start:stop].reshape(blocks, -1)}))
 
     def fmu_metadata(self, file: str, sha256: str, step_s: float, parameters: dict) -> None:
         self.writer.add_metadata("fmu", {"file": file, "sha256": sha256, "step_s": repr(step_s),

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from grapple.fmu import FmuCallError, PlannerFmu, file_sha256
-from grapple.mcap_record import FMU_STEP_TOPIC
+from grapple.mcap_record import FMU_STEPS_TOPIC
 from grapple.records import variable_slices
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -71,16 +71,19 @@ def decoded_messages(path: Path, topics: list[str]) -> tuple[dict, list]:
 
 def read_record(path: Path) -> Recorded:
     """The FMU inputs and outputs of a run.mcap, checked whole."""
-    metadata, messages = decoded_messages(path, [FMU_STEP_TOPIC])
+    metadata, messages = decoded_messages(path, [FMU_STEPS_TOPIC])
     if "fmu" not in metadata or not messages:
-        raise ReplayError(f"{path}: holds no planner FMU inputs and outputs ({FMU_STEP_TOPIC} and the fmu metadata; "
+        raise ReplayError(f"{path}: holds no planner FMU inputs and outputs ({FMU_STEPS_TOPIC} and the fmu metadata; "
                           "records made before they were added cannot be replayed)")
     variables = messages[0][0].metadata
-    return Recorded(metadata["fmu"], [tuple(v) for v in json.loads(variables["inputs"])],
-                    [tuple(v) for v in json.loads(variables["outputs"])],
-                    np.array([message.log_time / 1e9 for _, message, _ in messages]),
-                    np.array([np.asarray(d.inputs, float) for _, _, d in messages]),
-                    np.array([np.asarray(d.outputs, float) for _, _, d in messages]))
+    inputs, outputs = ([tuple(v) for v in json.loads(variables[key])] for key in ("inputs", "outputs"))
+
+    def rows(field: str, columns: list[tuple[str, int]]) -> np.ndarray:
+        return np.concatenate([np.asarray(getattr(d, field), float) for _, _, d in messages]).reshape(
+            -1, sum(n for _, n in columns))
+
+    return Recorded(metadata["fmu"], inputs, outputs, np.concatenate([np.asarray(d.times, float) for _, _, d in messages]),
+                    rows("inputs", inputs), rows("outputs", outputs))
 
 
 def recoverable_messages(path: Path) -> int:

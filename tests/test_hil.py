@@ -310,7 +310,7 @@ def _assert_replay_reproduces_the_stop(record: Path, fault: int) -> None:
     assert cli_main(["replay", str(record)]) == 0
     with open(record, "rb") as f:
         topics = {channel.topic for _, channel, _, _ in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages()}
-    assert topics == {"/joint_states", "/joint_commands", "/planner/status", "/fmu/step", "/can/frames", "/zenoh/samples"}
+    assert topics == {"/joint_states", "/joint_commands", "/planner/status", "/fmu/steps", "/can/frames", "/zenoh/samples"}
 
 
 def test_bridge_survives_the_emulator_being_killed(tmp_path):
@@ -415,6 +415,7 @@ def test_a_bridge_killed_mid_run_leaves_a_record_that_readers_recover(tmp_path):
                     topics[item.id] = item.topic
                 elif isinstance(item, Message):
                     counts[topics[item.channel_id]] += 1
-    assert counts["/fmu/step"] >= 200  # 2 s or more of the run (the last chunk may end inside a block of 10)
-    assert abs(counts["/joint_states"] - counts["/fmu/step"]) <= 10
-    assert counts["/can/frames"] > counts["/fmu/step"]  # the bus traffic went in block by block too
+    # 2 s or more of the run, in blocks of 10 steps a /fmu/steps message (the last chunk may end inside a block)
+    assert counts["/fmu/steps"] >= 20
+    assert abs(counts["/joint_states"] - 10 * counts["/fmu/steps"]) <= 10
+    assert counts["/can/frames"] > counts["/joint_states"]  # the bus traffic went in block by block too

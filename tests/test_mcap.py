@@ -47,10 +47,13 @@ def test_a_cosimulation_run_writes_an_mcap_that_ros2_readers_decode(fmus, tmp_pa
             row[1], PHASES[int(row[1])], row[2], row[8], row[9])
         assert (status.offset, status.capture_error, status.close_gripper, status.captured) == (
             row[6], row[11], bool(row[7]), bool(row[5]))
-    fmu_steps = topics["/fmu/step"]
-    assert len(fmu_steps) == len(steps)
-    assert all(np.array_equal(m[2].inputs, given) and np.array_equal(m[2].outputs, got) for m, given, got in
-               zip(fmu_steps, record.fmu_io.input_rows, record.fmu_io.output_rows, strict=True))
+    fmu_blocks = topics["/fmu/steps"]  # blocks of 50 steps, the last one shorter
+    assert len(fmu_blocks) == -(-len(steps) // 50) and all(len(m[2].times) == 50 for m in fmu_blocks[:-1])
+    assert all(log_time == round(m.times[0] * 1e9) for _, log_time, m in fmu_blocks)
+    assert np.array_equal(np.concatenate([m[2].times for m in fmu_blocks]), steps[:, 0])
+    io = record.fmu_io
+    assert np.array_equal(np.concatenate([m[2].inputs for m in fmu_blocks]), io.input_rows.ravel())
+    assert np.array_equal(np.concatenate([m[2].outputs for m in fmu_blocks]), io.output_rows.ravel())
     for (_, log_time, pose), (t, position, quat) in zip(topics["/hand_eye/marker_pose"], record.samples, strict=True):
         assert log_time == round(t * 1e9) and pose.header.frame_id == "hand_eye_camera"
         p, q = pose.pose.position, pose.pose.orientation
