@@ -26,17 +26,22 @@ Topics (CDR-encoded, ROS 2 message definitions embedded as schemas):
 Metadata `scenario` (the scenario file's keys, as JSON), `summary` (summary.json) and `fmu` (the planner
 FMU's file, its sha256, the step and the parameters set: what grapple replay needs), the first two also
 as attachments. Messages are serialised with rosbags' typestore (per topic in bulk, CdrBatch: rosbags
-lays out one message, numpy fills in the numbers of all); the file is written by the mcap package.
+lays out one message, numpy fills in the numbers of all). The file is written by Foxglove's SDK
+(foxglove-sdk, its MCAP writer in compiled code: a message costs half what the mcap package's pure
+Python Writer takes, bench/cosim_rtf.py) and read by the mcap package (grapple replay, export-can, the
+tests).
 """
 
 from __future__ import annotations
 
 import json
+import logging
 from functools import cache
 from pathlib import Path
 
+import foxglove
 import numpy as np
-from mcap.writer import CompressionType, Writer
+from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
@@ -88,6 +93,8 @@ CHUNK_BYTES = 64 * 1024
 TF_FRAMES = (("ee", "ee"), ("interface", "capture_interface"), ("target", "target"), ("base", "base_link"),
              ("base", "urdf/base_link"), ("target", "urdf/target_body"))
 CAMERA_FRAME = "hand_eye_camera"
+# The SDK logs each message its writer cannot write; RunMcap raises the first failed write's OSError itself
+logging.getLogger("foxglove").setLevel(logging.CRITICAL)
 
 
 @cache
@@ -166,38 +173,73 @@ def stamps(times: np.ndarray) -> dict[str, np.ndarray]:
     return {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000}
 
 
+class _McapFile:
+    """The file the SDK's writer writes run.mcap through, keeping the first OSError a write raised
+    (the writer itself tells only that a write failed, and that later)."""
+
+    def __init__(self, path: Path):
+        self._file, self.error = open(path, "wb"), None
+
+    def _kept(self, call, *args):
+        try:
+            return call(*args)
+        except OSError as exc:
+            self.error = self.error or exc
+            raise
+
+    def write(self, data) -> int:
+        return self._kept(self._file.write, data)
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        return self._kept(self._file.seek, offset, whence)
+
+    def flush(self) -> None:
+        self._kept(self._file.flush)
+
+    def close(self) -> None:
+        self._file.close()
+
+
 class RunMcap:
     """An open run.mcap: channels by key, ROS 2 messages serialised with the typestore, and the run's
     metadata (scenario, summary, the FMU) written at the end. Used as a context manager."""
 
     def __init__(self, path: Path):
         self.path, self.store = Path(path), typestore()
-        self._file = open(self.path, "wb")
-        # small chunks: a write cut short (a killed HIL process) loses only the chunk it was in
-        self.writer = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=CHUNK_BYTES)
-        self.writer.start(profile="ros2", library="grapple")
-        self.ids: dict[str, int] = {}
-        self.sequence: dict[str, int] = {}  # the next sequence number of each channel written in blocks
+        self._context = foxglove.Context()  # the file's own: no other file's channels log into it
+        self._file = _McapFile(self.path)
+        # small chunks: a write cut short (a killed HIL process) loses only the chunk it was in; one
+        # compression thread, as a campaign's workers already use every core
+        self.writer = self._checked(foxglove.open_mcap, self._file, context=self._context, writer_options=MCAPWriteOptions(
+            compression=MCAPCompression.Zstd, chunk_size=CHUNK_BYTES, profile="ros2", compression_threads=0))
+        self.channels: dict[str, foxglove.Channel] = {}  # by key; each numbers its messages from 1
 
     def channel(self, key: str, topic: str, typename: str, metadata: dict | None = None) -> None:
-        schema = self.writer.register_schema(typename, "ros2msg", _definition(typename))
-        self.ids[key] = self.writer.register_channel(topic, "cdr", schema, metadata or {})
+        schema = foxglove.Schema(name=typename, encoding="ros2msg", data=_definition(typename))
+        self.channels[key] = foxglove.Channel(topic, message_encoding="cdr", schema=schema, metadata=metadata or {},
+                                              context=self._context)
 
-    def put(self, key: str, t: float, message, typename: str, sequence: int) -> None:
-        ns = int(round(t * 1e9))
-        self.writer.add_message(self.ids[key], log_time=ns, data=self.store.serialize_cdr(message, typename),
-                                publish_time=ns, sequence=sequence)
+    def put(self, key: str, t: float, message, typename: str) -> None:
+        self.put_rows(key, np.array([t]), [bytes(self.store.serialize_cdr(message, typename))])
 
     def put_rows(self, key: str, times: np.ndarray, rows: list[bytes] | np.ndarray) -> None:
-        """Messages already serialised (CdrBatch rows, or bytes each), stamped `times` (s), in order."""
+        """Messages already serialised (CdrBatch rows, or a bytes object each), stamped `times` (s), in order."""
         ns = np.round(np.asarray(times, dtype=float) * 1e9).astype(np.int64).tolist()
         if isinstance(rows, np.ndarray):
             block, width = rows.tobytes(), rows.shape[1]
             rows = [block[k * width:(k + 1) * width] for k in range(len(ns))]
-        channel, add, first = self.ids[key], self.writer.add_message, self.sequence.get(key, 0)
-        for k, (t, data) in enumerate(zip(ns, rows, strict=True), start=first):
-            add(channel, log_time=t, data=data, publish_time=t, sequence=k)
-        self.sequence[key] = first + len(ns)
+        log = self.channels[key].log
+        for t, data in zip(ns, rows, strict=True):
+            log(data, log_time=t)
+        if self._file.error is not None:  # a chunk these messages completed could not be written
+            raise self._file.error
+
+    def _checked(self, call, *args, **kwargs):
+        """A writer call, its failure raised as the OSError behind it."""
+        try:
+            return call(*args, **kwargs)
+        except RuntimeError as exc:
+            raise self._file.error or OSError(f"{self.path}: {exc}") from None
 
     def header(self, t: float, frame_id: str = ""):
         return self.store.types["std_msgs/msg/Header"](stamp=_stamp(self.store, t), frame_id=frame_id)
@@ -235,7 +277,7 @@ class RunMcap:
                     "outputs": output_rows[start:stop].reshape(blocks, -1)}))
 
     def fmu_metadata(self, file: str, sha256: str, step_s: float, parameters: dict) -> None:
-        self.writer.add_metadata("fmu", {"file": file, "sha256": sha256, "step_s": repr(step_s),
+        self._checked(self.writer.write_metadata, "fmu", {"file": file, "sha256": sha256, "step_s": repr(step_s),
                                          "parameters": json.dumps(parameters)})
 
     def header_of(self, values: dict, frame_id: str = "", prefix: str = ""):
@@ -305,11 +347,11 @@ class RunMcap:
     def traffic_block(self, frames: list, samples: list) -> None:
         """Bus traffic byte for byte (bus_adapters.traffic.Traffic's frames and samples)."""
         CanFrame, ZenohSample = self.store.types[CAN_FRAME], self.store.types[ZENOH_SAMPLE]
-        self.put_rows("can", np.array([f[0] for f in frames], dtype=float), [self.store.serialize_cdr(CanFrame(
+        self.put_rows("can", np.array([f[0] for f in frames], dtype=float), [bytes(self.store.serialize_cdr(CanFrame(
             header=self.header(t), id=can_id, is_extended=extended, transmitted=sent, data=np.frombuffer(data, np.uint8)),
-            CAN_FRAME) for t, can_id, extended, sent, data in frames])
-        self.put_rows("zenoh", np.array([s[0] for s in samples], dtype=float), [self.store.serialize_cdr(ZenohSample(
-            header=self.header(t), key=key, payload=np.frombuffer(payload, np.uint8)), ZENOH_SAMPLE)
+            CAN_FRAME)) for t, can_id, extended, sent, data in frames])
+        self.put_rows("zenoh", np.array([s[0] for s in samples], dtype=float), [bytes(self.store.serialize_cdr(ZenohSample(
+            header=self.header(t), key=key, payload=np.frombuffer(payload, np.uint8)), ZENOH_SAMPLE))
             for t, key, payload in samples])
 
     def robot_descriptions(self, files: tuple) -> None:
@@ -318,16 +360,17 @@ class RunMcap:
         String = self.store.types["std_msgs/msg/String"]
         for topic, file in zip(("/robot_description", "/target_description"), files, strict=False):
             self.channel(topic, topic, "std_msgs/msg/String")
-            self.put(topic, 0.0, String(data=Path(file).read_text()), "std_msgs/msg/String", 0)
+            self.put(topic, 0.0, String(data=Path(file).read_text()), "std_msgs/msg/String")
 
     def finish(self, scenario_raw: dict, summary: dict) -> Path:
         scenario_text = json.dumps(scenario_raw, sort_keys=True, default=str)
         summary_text = json.dumps(summary, default=str)
-        self.writer.add_metadata("scenario", {"name": str(summary.get("scenario")), "keys": scenario_text})
-        self.writer.add_metadata("summary", {"summary.json": summary_text})
-        self.writer.add_attachment(0, 0, "scenario.json", "application/json", scenario_text.encode())
-        self.writer.add_attachment(0, 0, "summary.json", "application/json", summary_text.encode())
-        self.writer.finish()
+        self._checked(self.writer.write_metadata, "scenario", {"name": str(summary.get("scenario")), "keys": scenario_text})
+        self._checked(self.writer.write_metadata, "summary", {"summary.json": summary_text})
+        for name, text in (("scenario.json", scenario_text), ("summary.json", summary_text)):
+            self._checked(self.writer.attach, log_time=0, create_time=0, name=name, media_type="application/json",
+                          data=text.encode())
+        self.close()
         return self.path
 
     def __enter__(self) -> RunMcap:
@@ -337,7 +380,14 @@ class RunMcap:
         self.close()
 
     def close(self) -> None:
-        self._file.close()
+        """Finish the file (its summary and index), as it is; once."""
+        for channel in self.channels.values():
+            channel.close()
+        self.channels = {}
+        try:
+            self._checked(self.writer.close)
+        finally:
+            self._file.close()
 
 
 def write_mcap(path: Path, record) -> Path:
@@ -396,7 +446,7 @@ def write_mcap(path: Path, record) -> Path:
             out.put("tf_static", 0.0, TFMessage(transforms=[TransformStamped(
                 header=out.header(0.0, "ee"), child_frame_id=CAMERA_FRAME,
                 transform=Transform(translation=Vector3(x=x, y=y, z=z), rotation=Quaternion(x=qx, y=qy, z=qz, w=qw)))]),
-                "tf2_msgs/msg/TFMessage", 0)
+                "tf2_msgs/msg/TFMessage")
         out.robot_descriptions(record.robot_files)
         return out.finish(record.scenario_raw, summary)
 
