@@ -116,12 +116,6 @@ def _definition(typename: str) -> bytes:
     return typestore().generate_msgdef(typename, ros_version=2)[0].encode()
 
 
-def _stamp(store: Typestore, t: float):
-    Time = store.types["builtin_interfaces/msg/Time"]
-    ns = int(round(t * 1e9))
-    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
-
-
 # two values of each leaf type whose every byte differs: serialising the template with one and then the
 # other shows exactly the bytes of that leaf
 _PATTERNS = {np.dtype("<f8"): (b"\x01" * 8, b"\x02" * 8), np.dtype("<u4"): (b"\x01" * 4, b"\x02" * 4),
@@ -139,15 +133,16 @@ class CdrBatch:
     `leaves` names each leaf's dtype and count."""
 
     def __init__(self, store: Typestore, typename: str, build, leaves: dict[str, tuple[str, int]]):
-        self.leaves = {name: (np.dtype(dtype), count) for name, (dtype, count) in leaves.items()}
+        every = {name: (np.dtype(dtype), count) for name, (dtype, count) in leaves.items()}
 
         def serialised(changed: str | None) -> np.ndarray:
             values = {name: np.frombuffer(_PATTERNS[dtype][name == changed] * count, dtype)
-                      for name, (dtype, count) in self.leaves.items()}
+                      for name, (dtype, count) in every.items()}
             return np.frombuffer(store.serialize_cdr(build(values), typename), np.uint8)
 
         self.template = serialised(None)
         self.offsets = {}
+        self.leaves = {name: leaf for name, leaf in every.items() if leaf[1] > 0}  # an empty one is the template's
         for name, (dtype, count) in self.leaves.items():
             other = serialised(name)
             where = np.flatnonzero(other != self.template)
@@ -158,7 +153,8 @@ class CdrBatch:
 
     def rows(self, values: dict[str, np.ndarray]) -> np.ndarray:
         """The serialised messages, one per row: `values[leaf]` has a row of `count` items per message."""
-        n = len(next(iter(values.values())))
+        first, (_, count) = next(iter(self.leaves.items()))
+        n = np.asarray(values[first]).size // count
         out = np.tile(self.template, (n, 1))
         for name, (dtype, count) in self.leaves.items():
             column = np.ascontiguousarray(np.asarray(values[name]).reshape(n, count), dtype=dtype)
@@ -171,6 +167,109 @@ def stamps(times: np.ndarray) -> dict[str, np.ndarray]:
     """builtin_interfaces/msg/Time leaves for times in seconds."""
     ns = np.round(np.asarray(times, dtype=float) * 1e9).astype(np.int64)
     return {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000}
+
+
+def header_of(values: dict, frame_id: str = "", prefix: str = ""):
+    """A std_msgs/Header from a CdrBatch's stamp leaves (`prefix`sec, `prefix`nanosec)."""
+    types = typestore().types
+    stamp = types["builtin_interfaces/msg/Time"](sec=int(values[prefix + "sec"][0]), nanosec=int(values[prefix + "nanosec"][0]))
+    return types["std_msgs/msg/Header"](stamp=stamp, frame_id=frame_id)
+
+
+# Message layouts, made once per process: finding a layout serialises its message once per leaf
+@cache
+def joint_state_layout(joint_names: tuple[str, ...], measured: bool) -> CdrBatch:
+    """sensor_msgs/msg/JointState: position and velocity (measured), or velocity only (a command)."""
+    JointState, n, empty = typestore().types[JOINT_STATE], len(joint_names), np.zeros(0)
+    leaves = STAMP | ({"position": ("<f8", n)} if measured else {}) | {"velocity": ("<f8", n)}
+    return CdrBatch(typestore(), JOINT_STATE, lambda v: JointState(
+        header=header_of(v), name=list(joint_names), position=v["position"] if measured else empty, velocity=v["velocity"],
+        effort=empty), leaves)
+
+
+@cache
+def status_layout(phase: int, mode: int) -> CdrBatch:
+    """grapple_msgs/msg/PlannerStatus in one phase (its name is a string: a layout per phase)."""
+    from grapple.records import PHASES
+
+    Status = typestore().types[PLANNER_STATUS]
+    return CdrBatch(typestore(), PLANNER_STATUS, lambda v: Status(
+        header=header_of(v), phase=phase, phase_name=PHASES[phase], mode=mode, fault=int(v["fault"][0]),
+        offset=float(v["offset"][0]), capture_error=float(v["capture_error"][0]), attempt=int(v["attempt"][0]),
+        abort_reason=int(v["abort_reason"][0]), close_gripper=bool(v["close_gripper"][0]),
+        captured=bool(v["captured"][0])), STATUS_LEAVES)
+
+
+@cache
+def fmu_steps_layout(steps: int, n_inputs: int, n_outputs: int) -> CdrBatch:
+    """grapple_msgs/msg/FmuSteps of this many steps and input and output values a step."""
+    FmuSteps = typestore().types[FMU_STEPS]
+    return CdrBatch(typestore(), FMU_STEPS, lambda v: FmuSteps(
+        header=header_of(v), times=v["times"], inputs=v["inputs"], outputs=v["outputs"]),
+        STAMP | {"times": ("<f8", steps), "inputs": ("<f8", steps * n_inputs), "outputs": ("<f8", steps * n_outputs)})
+
+
+@cache
+def marker_pose_layout() -> CdrBatch:
+    """geometry_msgs/msg/PoseStamped in the hand-eye camera's frame."""
+    T = typestore().types
+    PoseStamped, Pose = T["geometry_msgs/msg/PoseStamped"], T["geometry_msgs/msg/Pose"]
+    Point, Quaternion = T["geometry_msgs/msg/Point"], T["geometry_msgs/msg/Quaternion"]
+    return CdrBatch(typestore(), "geometry_msgs/msg/PoseStamped", lambda v: PoseStamped(
+        header=header_of(v, CAMERA_FRAME),
+        pose=Pose(position=Point(x=v["position"][0], y=v["position"][1], z=v["position"][2]),
+                  orientation=Quaternion(x=v["orientation"][0], y=v["orientation"][1], z=v["orientation"][2],
+                                         w=v["orientation"][3]))),
+        STAMP | {"position": ("<f8", 3), "orientation": ("<f8", 4)})
+
+
+@cache
+def tf_layout(parent: str, children: tuple[str, ...]) -> CdrBatch:
+    """tf2_msgs/msg/TFMessage: parent to each child frame (leaves `child`.sec, .nanosec, .translation, .rotation)."""
+    T = typestore().types
+    TFMessage, TransformStamped = T["tf2_msgs/msg/TFMessage"], T["geometry_msgs/msg/TransformStamped"]
+    Transform, Vector3, Quaternion = T["geometry_msgs/msg/Transform"], T["geometry_msgs/msg/Vector3"], T["geometry_msgs/msg/Quaternion"]
+    return CdrBatch(typestore(), "tf2_msgs/msg/TFMessage", lambda v: TFMessage(transforms=[TransformStamped(
+        header=header_of(v, parent, f"{child}."), child_frame_id=child,
+        transform=Transform(translation=Vector3(*v[f"{child}.translation"].tolist()),
+                            rotation=Quaternion(*v[f"{child}.rotation"].tolist()))) for child in children]), {
+        f"{child}.{leaf}": kind for child in children
+        for leaf, kind in (("sec", STAMP["sec"]), ("nanosec", STAMP["nanosec"]), ("translation", ("<f8", 3)),
+                           ("rotation", ("<f8", 4)))})
+
+
+@cache
+def can_frame_layout(data_length: int) -> CdrBatch:
+    """grapple_msgs/msg/CanFrame with this many data bytes."""
+    CanFrame = typestore().types[CAN_FRAME]
+    return CdrBatch(typestore(), CAN_FRAME, lambda v: CanFrame(
+        header=header_of(v), id=int(v["id"][0]), is_extended=bool(v["is_extended"][0]), transmitted=bool(v["transmitted"][0]),
+        data=v["data"]), STAMP | {"id": ("<u4", 1), "is_extended": ("?", 1), "transmitted": ("?", 1),
+                                  "data": ("<u1", data_length)})
+
+
+@cache
+def zenoh_sample_layout(key: str, payload_length: int) -> CdrBatch:
+    """grapple_msgs/msg/ZenohSample on this key with this many payload bytes."""
+    ZenohSample = typestore().types[ZENOH_SAMPLE]
+    return CdrBatch(typestore(), ZENOH_SAMPLE, lambda v: ZenohSample(header=header_of(v), key=key, payload=v["payload"]),
+                    STAMP | {"payload": ("<u1", payload_length)})
+
+
+def rows_by_layout(kinds: list, layout_and_values) -> list[bytes]:
+    """Messages whose layouts differ (a phase name, a data length): kinds[k] names message k's layout;
+    layout_and_values(kind, where) gives that layout and the leaf values of the messages `where`
+    (indices). The serialised messages, in the order of `kinds`."""
+    groups: dict = {}
+    for k, kind in enumerate(kinds):
+        groups.setdefault(kind, []).append(k)
+    rows: list[bytes] = [b""] * len(kinds)
+    for kind, where in groups.items():
+        layout, values = layout_and_values(kind, np.array(where))
+        block = layout.rows(values)
+        for k, row in zip(where, block, strict=True):
+            rows[k] = row.tobytes()
+    return rows
 
 
 class _McapFile:
@@ -228,9 +327,9 @@ class RunMcap:
         if isinstance(rows, np.ndarray):
             block, width = rows.tobytes(), rows.shape[1]
             rows = [block[k * width:(k + 1) * width] for k in range(len(ns))]
-        log = self.channels[key].log
+        log = self.channels[key].base.log  # the compiled channel's own: Channel.log adds a third to each call
         for t, data in zip(ns, rows, strict=True):
-            log(data, log_time=t)
+            log(data, t, None)
         if self._file.error is not None:  # a chunk these messages completed could not be written
             raise self._file.error
 
@@ -241,9 +340,6 @@ class RunMcap:
         except RuntimeError as exc:
             raise self._file.error or OSError(f"{self.path}: {exc}") from None
 
-    def header(self, t: float, frame_id: str = ""):
-        return self.store.types["std_msgs/msg/Header"](stamp=_stamp(self.store, t), frame_id=frame_id)
-
     def fmu_steps(self, io, times) -> None:
         """Every planner FMU step, inputs and outputs (what grapple replay feeds and checks)."""
         self.open_fmu_topic(io.inputs, io.outputs)
@@ -252,16 +348,7 @@ class RunMcap:
 
     def open_fmu_topic(self, inputs: list[tuple[str, int]], outputs: list[tuple[str, int]]) -> None:
         self.channel("fmu", FMU_STEPS_TOPIC, FMU_STEPS, {"inputs": json.dumps(inputs), "outputs": json.dumps(outputs)})
-        self._fmu_widths, self._fmu_batches = (sum(n for _, n in inputs), sum(n for _, n in outputs)), {}
-
-    def _fmu_batch(self, steps: int) -> CdrBatch:
-        """The layout of a /fmu/steps message of this many steps."""
-        if steps not in self._fmu_batches:
-            FmuSteps, (n_in, n_out) = self.store.types[FMU_STEPS], self._fmu_widths
-            self._fmu_batches[steps] = CdrBatch(self.store, FMU_STEPS, lambda v: FmuSteps(
-                header=self.header_of(v), times=v["times"], inputs=v["inputs"], outputs=v["outputs"]),
-                STAMP | {"times": ("<f8", steps), "inputs": ("<f8", steps * n_in), "outputs": ("<f8", steps * n_out)})
-        return self._fmu_batches[steps]
+        self._fmu_widths = (sum(n for _, n in inputs), sum(n for _, n in outputs))
 
     def fmu_block(self, times: np.ndarray, input_rows: np.ndarray, output_rows: np.ndarray) -> None:
         """FMU steps (a row each) as /fmu/steps messages of FMU_BLOCK_STEPS steps, the last one shorter,
@@ -272,19 +359,13 @@ class RunMcap:
             if stop > start:
                 blocks = (stop - start) // size
                 t = np.asarray(times[start:stop], dtype=float).reshape(blocks, size)
-                self.put_rows("fmu", t[:, 0], self._fmu_batch(size).rows(stamps(t[:, 0]) | {
+                self.put_rows("fmu", t[:, 0], fmu_steps_layout(size, *self._fmu_widths).rows(stamps(t[:, 0]) | {
                     "times": t, "inputs": input_rows[start:stop].reshape(blocks, -1),
                     "outputs": output_rows[start:stop].reshape(blocks, -1)}))
 
     def fmu_metadata(self, file: str, sha256: str, step_s: float, parameters: dict) -> None:
         self._checked(self.writer.write_metadata, "fmu", {"file": file, "sha256": sha256, "step_s": repr(step_s),
                                          "parameters": json.dumps(parameters)})
-
-    def header_of(self, values: dict, frame_id: str = "", prefix: str = ""):
-        """A std_msgs/Header from a CdrBatch's stamp leaves (`prefix`sec, `prefix`nanosec)."""
-        Time = self.store.types["builtin_interfaces/msg/Time"]
-        stamp = Time(sec=int(values[prefix + "sec"][0]), nanosec=int(values[prefix + "nanosec"][0]))
-        return self.store.types["std_msgs/msg/Header"](stamp=stamp, frame_id=frame_id)
 
     def joint_topics(self, times: np.ndarray, joint_names: list[str], q: np.ndarray, qd: np.ndarray,
                      qd_cmd: np.ndarray) -> None:
@@ -293,19 +374,14 @@ class RunMcap:
         self.joint_block(times, q, qd, qd_cmd)
 
     def open_joint_topics(self, joint_names: list[str]) -> None:
-        JointState, n, empty = self.store.types[JOINT_STATE], len(joint_names), np.zeros(0)
         self.channel("joints", "/joint_states", JOINT_STATE)
         self.channel("commands", "/joint_commands", JOINT_STATE)
-        self._measured = CdrBatch(self.store, JOINT_STATE, lambda v: JointState(
-            header=self.header_of(v), name=joint_names, position=v["position"], velocity=v["velocity"], effort=empty),
-            STAMP | {"position": ("<f8", n), "velocity": ("<f8", n)})
-        self._commanded = CdrBatch(self.store, JOINT_STATE, lambda v: JointState(
-            header=self.header_of(v), name=joint_names, position=empty, velocity=v["velocity"], effort=empty),
-            STAMP | {"velocity": ("<f8", n)})
+        self._joint_names = tuple(joint_names)
 
     def joint_block(self, times: np.ndarray, q: np.ndarray, qd: np.ndarray, qd_cmd: np.ndarray) -> None:
-        self.put_rows("joints", times, self._measured.rows(stamps(times) | {"position": q, "velocity": qd}))
-        self.put_rows("commands", times, self._commanded.rows(stamps(times) | {"velocity": qd_cmd}))
+        names = self._joint_names
+        self.put_rows("joints", times, joint_state_layout(names, True).rows(stamps(times) | {"position": q, "velocity": qd}))
+        self.put_rows("commands", times, joint_state_layout(names, False).rows(stamps(times) | {"velocity": qd_cmd}))
 
     def status_topic(self, times: np.ndarray, mode: int, columns: dict[str, np.ndarray]) -> None:
         """/planner/status: `columns` holds phase, fault, offset, capture_error, attempt, abort_reason,
@@ -315,44 +391,31 @@ class RunMcap:
 
     def open_status_topic(self, mode: int) -> None:
         self.channel("status", "/planner/status", PLANNER_STATUS)
-        self._status_mode, self._status_batches = mode, {}
-
-    def _status_batch(self, phase: int) -> CdrBatch:
-        from grapple.records import PHASES
-
-        if phase not in self._status_batches:
-            Status, mode = self.store.types[PLANNER_STATUS], self._status_mode
-            self._status_batches[phase] = CdrBatch(self.store, PLANNER_STATUS, lambda v: Status(
-                header=self.header_of(v), phase=phase, phase_name=PHASES[phase], mode=mode, fault=int(v["fault"][0]),
-                offset=float(v["offset"][0]), capture_error=float(v["capture_error"][0]), attempt=int(v["attempt"][0]),
-                abort_reason=int(v["abort_reason"][0]), close_gripper=bool(v["close_gripper"][0]),
-                captured=bool(v["captured"][0])), STATUS_LEAVES)
-        return self._status_batches[phase]
+        self._status_mode = mode
 
     def status_block(self, times: np.ndarray, columns: dict[str, np.ndarray]) -> None:
-        values = stamps(times) | {name: columns[name] for name in STATUS_LEAVES if name in columns}
-        phase = np.asarray(columns["phase"]).astype(int)
-        rows: list[bytes] = [b""] * len(phase)
-        for p in np.unique(phase).tolist():
-            where = np.flatnonzero(phase == p)
-            block = self._status_batch(p).rows({name: np.asarray(column)[where] for name, column in values.items()})
-            for k, row in zip(where.tolist(), block, strict=True):
-                rows[k] = row.tobytes()
-        self.put_rows("status", times, rows)
+        values = stamps(times) | {name: np.asarray(columns[name]) for name in STATUS_LEAVES if name in columns}
+        phase = np.asarray(columns["phase"]).astype(int).tolist()
+        self.put_rows("status", times, rows_by_layout(phase, lambda p, where: (
+            status_layout(p, self._status_mode), {name: column[where] for name, column in values.items()})))
 
     def open_traffic_topics(self) -> None:
         self.channel("can", CAN_TOPIC, CAN_FRAME)
         self.channel("zenoh", ZENOH_TOPIC, ZENOH_SAMPLE)
 
     def traffic_block(self, frames: list, samples: list) -> None:
-        """Bus traffic byte for byte (bus_adapters.traffic.Traffic's frames and samples)."""
-        CanFrame, ZenohSample = self.store.types[CAN_FRAME], self.store.types[ZENOH_SAMPLE]
-        self.put_rows("can", np.array([f[0] for f in frames], dtype=float), [bytes(self.store.serialize_cdr(CanFrame(
-            header=self.header(t), id=can_id, is_extended=extended, transmitted=sent, data=np.frombuffer(data, np.uint8)),
-            CAN_FRAME)) for t, can_id, extended, sent, data in frames])
-        self.put_rows("zenoh", np.array([s[0] for s in samples], dtype=float), [bytes(self.store.serialize_cdr(ZenohSample(
-            header=self.header(t), key=key, payload=np.frombuffer(payload, np.uint8)), ZENOH_SAMPLE))
-            for t, key, payload in samples])
+        """Bus traffic byte for byte (bus_adapters.traffic.Traffic's frames and samples), a layout per
+        data length (and key)."""
+        times = np.array([f[0] for f in frames], dtype=float)
+        ids, extended, sent = (np.array([f[k] for f in frames]) for k in (1, 2, 3))
+        self.put_rows("can", times, rows_by_layout([len(f[4]) for f in frames], lambda n, where: (
+            can_frame_layout(n), stamps(times[where]) | {"id": ids[where], "is_extended": extended[where],
+                                                         "transmitted": sent[where],
+                                                         "data": np.frombuffer(b"".join(frames[k][4] for k in where), np.uint8)})))
+        times = np.array([s[0] for s in samples], dtype=float)
+        self.put_rows("zenoh", times, rows_by_layout([(s[1], len(s[2])) for s in samples], lambda key, where: (
+            zenoh_sample_layout(*key), stamps(times[where]) | {
+                "payload": np.frombuffer(b"".join(samples[k][2] for k in where), np.uint8)})))
 
     def robot_descriptions(self, files: tuple) -> None:
         """/robot_description and /target_description (std_msgs/msg/String, the URDFs), once at t = 0:
@@ -381,8 +444,10 @@ class RunMcap:
 
     def close(self) -> None:
         """Finish the file (its summary and index), as it is; once."""
+        registry = getattr(foxglove.channel, "_channels_by_id", {})  # the SDK keeps every channel made, for good
         for channel in self.channels.values():
             channel.close()
+            registry.pop(channel.base.id(), None)
         self.channels = {}
         try:
             self._checked(self.writer.close)
@@ -398,7 +463,6 @@ def write_mcap(path: Path, record) -> Path:
     steps, samples, series, joint_names = record.steps, record.samples, record.series, record.joint_names
     summary, n = record.summary, len(record.joint_names)
     with RunMcap(path) as out:
-        T = out.store.types
         times = steps[:, 0]
         out.joint_topics(times, joint_names, steps[:, 12:12 + n], steps[:, 12 + n:12 + 2 * n], steps[:, 12 + 2 * n:12 + 3 * n])
         columns = dict(zip(("phase", "fault", "captured", "offset", "close_gripper", "attempt", "abort_reason",
@@ -406,47 +470,24 @@ def write_mcap(path: Path, record) -> Path:
         out.status_topic(times, MODES.get(summary.get("mode"), 0), columns)
         if record.fmu_io is not None:
             out.fmu_steps(record.fmu_io, times)
-        PoseStamped, Pose = T["geometry_msgs/msg/PoseStamped"], T["geometry_msgs/msg/Pose"]
-        Point, Quaternion = T["geometry_msgs/msg/Point"], T["geometry_msgs/msg/Quaternion"]
         out.channel("marker", "/hand_eye/marker_pose", "geometry_msgs/msg/PoseStamped")
-        marker = CdrBatch(out.store, "geometry_msgs/msg/PoseStamped", lambda v: PoseStamped(
-            header=out.header_of(v, CAMERA_FRAME),
-            pose=Pose(position=Point(x=v["position"][0], y=v["position"][1], z=v["position"][2]),
-                      orientation=Quaternion(x=v["orientation"][0], y=v["orientation"][1], z=v["orientation"][2],
-                                             w=v["orientation"][3]))),
-            STAMP | {"position": ("<f8", 3), "orientation": ("<f8", 4)})
         sample_times = np.array([t for t, _, _ in samples], dtype=float)
-        out.put_rows("marker", sample_times, marker.rows(stamps(sample_times) | {
+        out.put_rows("marker", sample_times, marker_pose_layout().rows(stamps(sample_times) | {
             "position": np.array([p for _, p, _ in samples], dtype=float).reshape(-1, 3),
             "orientation": np.array([q for _, _, q in samples], dtype=float).reshape(-1, 4)}))
-        TFMessage, TransformStamped = T["tf2_msgs/msg/TFMessage"], T["geometry_msgs/msg/TransformStamped"]
-        Transform, Vector3 = T["geometry_msgs/msg/Transform"], T["geometry_msgs/msg/Vector3"]
         out.channel("tf", "/tf", "tf2_msgs/msg/TFMessage")
-
-        def transforms(v: dict):
-            return TFMessage(transforms=[TransformStamped(
-                header=out.header_of(v, "world", f"{child}."), child_frame_id=child,
-                transform=Transform(translation=Vector3(*v[f"{child}.translation"].tolist()),
-                                    rotation=Quaternion(*v[f"{child}.rotation"].tolist())))
-                for _, child in TF_FRAMES])
-
-        tf = CdrBatch(out.store, "tf2_msgs/msg/TFMessage", transforms, {
-            f"{child}.{leaf}": kind for _, child in TF_FRAMES
-            for leaf, kind in (("sec", STAMP["sec"]), ("nanosec", STAMP["nanosec"]), ("translation", ("<f8", 3)),
-                               ("rotation", ("<f8", 4)))})
         record_times, tf_values = np.asarray(series["t"], dtype=float), {}
         for frame, child in TF_FRAMES:
             tf_values |= {f"{child}.{k}": v for k, v in stamps(record_times).items()}
             tf_values[f"{child}.translation"] = np.stack([series[f"{frame}_{c}"] for c in "xyz"], axis=1)
             tf_values[f"{child}.rotation"] = np.stack([series[f"{frame}_{c}"] for c in ("qx", "qy", "qz", "qw")], axis=1)
-        out.put_rows("tf", record_times, tf.rows(tf_values))
+        out.put_rows("tf", record_times, tf_layout("world", tuple(child for _, child in TF_FRAMES)).rows(tf_values))
         if "camera_in_ee" in record.geometry:  # the hand-eye camera rides on the EE: one static transform
-            x, y, z, qx, qy, qz, qw = record.geometry["camera_in_ee"]
+            pose = np.asarray(record.geometry["camera_in_ee"], dtype=float)[None]
             out.channel("tf_static", "/tf_static", "tf2_msgs/msg/TFMessage")
-            out.put("tf_static", 0.0, TFMessage(transforms=[TransformStamped(
-                header=out.header(0.0, "ee"), child_frame_id=CAMERA_FRAME,
-                transform=Transform(translation=Vector3(x=x, y=y, z=z), rotation=Quaternion(x=qx, y=qy, z=qz, w=qw)))]),
-                "tf2_msgs/msg/TFMessage")
+            out.put_rows("tf_static", np.zeros(1), tf_layout("ee", (CAMERA_FRAME,)).rows({
+                f"{CAMERA_FRAME}.sec": [0], f"{CAMERA_FRAME}.nanosec": [0], f"{CAMERA_FRAME}.translation": pose[:, :3],
+                f"{CAMERA_FRAME}.rotation": pose[:, 3:]}))
         out.robot_descriptions(record.robot_files)
         return out.finish(record.scenario_raw, summary)
 
