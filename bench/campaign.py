@@ -5,8 +5,9 @@ factors against the pybullet rig's on the same scenario.
 
     python bench/campaign.py
 
-Prints runs per second for each, the ratios 2 workers / 1 worker (goal >= 1.8 on 2 cores) and
-Dask / local pool (goal >= 0.9) on the Python kinematic plant (runs of about half a second: the
+Prints runs per second for each (the 2-worker local and Dask campaigns alternate, three rounds, medians),
+the ratios 2 workers / 1 worker (goal >= 1.8 on 2 cores) and Dask / local pool (goal >= 0.9) on the
+Python kinematic plant (runs of about half a second: the
 executors' own costs show), the same on kinematic-fmu (runs of about 50 ms: a few seconds of
 work, so the executors' start-up weighs in), and kinematic-fmu / rig real-time factor (goal >= 10).
 """
@@ -33,6 +34,7 @@ from grapple.fmu import fmu_path  # noqa: E402
 from grapple.scenario import load_scenario  # noqa: E402
 from grapple.sweep import parse_sweep  # noqa: E402
 
+ROUNDS = 3  # 2-worker local and Dask campaigns, alternating: each figure is the median of its rounds
 SWEEP = {"sweep": {"name": "bench", "base": "paper_exp4_moving_target", "seeds_per_point": 4},
          "axes": [{"key": "scenario.plant", "values": ["kinematic"]},
                   {"key": "scenario.duration_s", "values": [30.0]},
@@ -64,9 +66,14 @@ def main() -> int:
                           stdout=subprocess.DEVNULL)
     fmu = fmu_path(ROOT / "dist", "rig", 3)
     fmus = {("rig", 3, "planner"): fmu, ("rig", 3, "plant"): fmu_path(ROOT / "dist", "rig", 3, "plant")}
-    runs = {plant: [throughput(executor, workers, fmus, plant) for executor, workers in (("local", 1), ("local", 2), ("dask", 2))]
-            for plant in ("kinematic", "kinematic-fmu")}
-    rtf = {plant: statistics.median(realtime_factor(plant, fmu) for _ in range(5)) for plant in ("kinematic-fmu", "kinematic", "rig")}
+    runs = {}
+    for plant in ("kinematic", "kinematic-fmu"):
+        one = throughput("local", 1, fmus, plant)
+        pairs = [(throughput("local", 2, fmus, plant), throughput("dask", 2, fmus, plant)) for _ in range(ROUNDS)]
+        runs[plant] = (one, statistics.median(p[0] for p in pairs), statistics.median(p[1] for p in pairs))
+    plants = ("kinematic-fmu", "kinematic", "rig")
+    samples = [[realtime_factor(plant, fmu) for plant in plants] for _ in range(5)]  # alternating
+    rtf = {plant: statistics.median(row[k] for row in samples) for k, plant in enumerate(plants)}
     table = Table(title="campaign throughput (64 runs, paper_exp4_moving_target 30 s)")
     for col in ("figure", "measured", "goal"):
         table.add_column(col)

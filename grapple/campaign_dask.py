@@ -12,7 +12,10 @@ from grapple.campaign import Task, cache_fmu, run_one
 
 # A worker samples its threads' stacks every 10 ms for the dashboard's profile: with runs of a few
 # tens of milliseconds that costs a third of each run (the GIL), so a campaign's workers do not
-QUIET_WORKERS = {"distributed.worker.profile.enabled": False}
+QUIET_WORKERS = {"distributed.worker.profile.enabled": False,
+                 # nor do they trim the heap at every 64 kB freed (Dask's default MALLOC_TRIM_THRESHOLD_): runs
+                 # allocate and free arrays all the time, and handing pages back costs about 5 % of each run
+                 "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
 
 
 class FmuShipment(WorkerPlugin):
