@@ -10,12 +10,22 @@ from distributed import Client, LocalCluster, WorkerPlugin, as_completed
 
 from grapple.campaign import Task, cache_fmu, run_one
 
-# A worker samples its threads' stacks every 10 ms for the dashboard's profile: with runs of a few
-# tens of milliseconds that costs a third of each run (the GIL), so a campaign's workers do not
-QUIET_WORKERS = {"distributed.worker.profile.enabled": False,
-                 # nor do they trim the heap at every 64 kB freed (Dask's default MALLOC_TRIM_THRESHOLD_): runs
-                 # allocate and free arrays all the time, and handing pages back costs about 5 % of each run
-                 "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
+# What a cluster that runs only campaigns can go without (measured idle, 2 workers: the master 5.2 % of a
+# core and each worker 2.1 % with Dask's defaults; 1.0 % and 0.3 % with these):
+QUIET_CLUSTER = {
+    # a worker samples its threads' stacks every 10 ms for the dashboard's profile: with runs of a few tens
+    # of milliseconds that costs a third of each run (the GIL)
+    "distributed.worker.profile.enabled": False,
+    # a 20 ms tick per server to detect a blocked event loop; memory (100 ms) and system (500 ms) monitors
+    "distributed.admin.tick.interval": "1s",
+    "distributed.worker.memory.monitor-interval": "1s",
+    "distributed.admin.system-monitor.interval": "2s",
+    # stealing's 100 ms balancing pass: runs are queued on the scheduler and handed to whichever worker is free
+    "distributed.scheduler.work-stealing": False,
+    # heap trimming at every 64 kB freed (Dask's MALLOC_TRIM_THRESHOLD_): runs allocate and free arrays all
+    # the time, and handing pages back costs about 5 % of each run
+    "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+}
 
 
 class FmuShipment(WorkerPlugin):
@@ -41,7 +51,7 @@ class DaskExecutor:
         self.retries = retries
         self.cluster = None
         if scheduler is None:
-            with dask.config.set({"distributed.scheduler.allowed-failures": retries, **QUIET_WORKERS}):
+            with dask.config.set({"distributed.scheduler.allowed-failures": retries, **QUIET_CLUSTER}):
                 self.cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1, processes=True,
                                             host="127.0.0.1", dashboard_address="127.0.0.1:0" if dashboard else None,
                                             silence_logs=40)
