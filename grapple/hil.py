@@ -32,7 +32,7 @@ from bus_adapters.traffic import Traffic
 from grapple.cosim import finished
 from grapple.fmu import FmuCallError, PlannerFmu, file_sha256, parameter_problems
 from grapple.mcap_record import HilRecord
-from grapple.records import ENTER, GRASP_PHASES, PHASES, check_expectations, dump_json, partial_folder, publish_folder, run_folder_lock
+from grapple.records import PHASES, StepStatistics, check_expectations, dump_json, partial_folder, publish_folder, run_folder_lock
 from grapple.report import write_report
 from grapple.scenario import MODES, Problems, Scenario
 from grapple.signals import StopOnSignal
@@ -195,11 +195,6 @@ class HilBridge:
         self.timing = LoopTiming(self.period, [], [], [])
         self.stop_reason = None
         self.emulator_lost = False
-        self.max_rate, self.first_fault = 0.0, 0
-        self.max_accel = [0.0, None]  # before the gripper closes (the limiter's work) and after (the grasp's impulse)
-        self.grasping = False
-        self.max_offset_entry = 0.0
-        self.phases: list[int] = []
         self.fmu_error = None  # once the FMU fails, the bridge brakes the joints itself
         self.fmu_times, self.fmu_inputs, self.fmu_outputs = [], [], []  # the FMU steps not yet in run.mcap
         self.record = HilRecord(self.folder / "run.mcap", list(describe(scenario.robot).arm_joints),
@@ -218,7 +213,7 @@ class HilBridge:
         gc.disable()  # no collector pauses inside the loop (it makes no reference cycles); back on in close
         self.last_start = time.monotonic()
         self.seen_seq = 0
-        self.qd_prev = link.velocities()
+        self.motion = StepStatistics(self.period, self.qd_max, self.qdd_max, link.velocities())
         self.t_done = None
         self.k = 0
         self.y = self.outputs.values
@@ -263,7 +258,7 @@ class HilBridge:
         self.seen_seq = vision_seq
         timing.compute.append(sent - start)
         phase = int(y["phase"][0])
-        self._statistics(v["qd"], y, phase)
+        self.motion.add(v["qd"], y["phase"], y["offset"], y["fault"])
         self.rows.write([round(k * period, 6), phase, int(y["fault"][0]), int(self.stop_reason is not None), vision_seq,
                          int(v["vision_valid"][0]), *v["q"], *v["qd"], *y["qd_cmd"], float(y["offset"][0]),
                          int(y["close_gripper"][0]), round((sent - start) * 1e3, 4)], flush=k % 10 == 0)
@@ -325,18 +320,6 @@ class HilBridge:
         self.y = braking_outputs(self.y, self.period, self.qdd_max)
         return self.y
 
-    def _statistics(self, qd: np.ndarray, y: dict, phase: int) -> None:
-        if not self.phases or self.phases[-1] != phase:
-            self.phases.append(phase)
-        self.max_rate = max(self.max_rate, float(np.max(np.abs(qd) / self.qd_max)))
-        self.grasping = self.grasping or phase in GRASP_PHASES
-        accel = float(np.max(np.abs(qd - self.qd_prev) / self.period / self.qdd_max))
-        self.max_accel[self.grasping] = max(self.max_accel[self.grasping] or 0.0, accel)
-        self.qd_prev = qd.copy()
-        if phase == ENTER:
-            self.max_offset_entry = max(self.max_offset_entry, float(y["offset"][0]))
-        self.first_fault = self.first_fault or int(y["fault"][0])
-
     def close(self) -> dict:
         """End the run: the drives disabled, the emulator told, the summary and every record written
         (run folder published whole); returns summary.json's content."""
@@ -352,16 +335,16 @@ class HilBridge:
             inbox.publish_status(0, "finished", {"finished": True})
             time.sleep(0.05)
         truth = _final_truth(inbox, timeout_s=0.0 if self.emulator_lost else 2.0)
-        max_accel, phases = self.max_accel, self.phases
+        motion, phases = self.motion, self.motion.phases
         summary = RunSummary(
             scenario=scenario.name, plant=scenario.plant, robot=scenario.robot_name, mode=scenario.mode,
             limiter=scenario.controller["limiter"], seed=scenario.seed, fmi_version=scenario.fmi_version,
             captured=bool(truth.get("captured", False)),
             contact_before_capture=bool(truth.get("contact_before_capture", False)),
-            time_to_capture_s=truth.get("time_to_capture_s"), max_offset_in_entry_m=self.max_offset_entry,
-            max_joint_rate_ratio=self.max_rate, max_joint_accel_ratio=max(max_accel[0], max_accel[1] or 0.0),
-            max_joint_accel_ratio_before_capture=max_accel[0], max_joint_accel_ratio_after_capture=max_accel[1],
-            safe_stop=SAFE_STOP in phases, fault=self.first_fault, stop_reason=self.stop_reason,
+            time_to_capture_s=truth.get("time_to_capture_s"), max_offset_in_entry_m=motion.max_offset_entry,
+            max_joint_rate_ratio=motion.rate_ratio, max_joint_accel_ratio=motion.accel_ratio,
+            max_joint_accel_ratio_before_capture=motion.accel_before, max_joint_accel_ratio_after_capture=motion.accel_after,
+            safe_stop=SAFE_STOP in phases, fault=motion.fault, stop_reason=self.stop_reason,
             fmu_error=self.fmu_error, final_phase=PHASES[phases[-1]] if phases else None,
             phases=[PHASES[p] for p in phases],
             sim_time_s=round(sim_time, 6), wall_time_s=wall, realtime_factor=sim_time / wall if wall else None,

@@ -33,6 +33,53 @@ ABORT_REASONS = tuple(r.name for r in AbortReason)
 FAULTS = tuple(f.name for f in Fault)
 ENTER = PHASES.index("ENTER")
 GRASP_PHASES = (PHASES.index("CAPTURE"), PHASES.index("HOLD"))  # from the gripper's close command on
+
+
+class StepStatistics:
+    """The summary's joint-motion maxima and phase sequence over a run's communication steps, fed in
+    blocks of consecutive steps (a co-simulation's whole step table at once, a HIL bridge's cycles one
+    by one; both paths use this one class): the largest joint-rate ratio, the largest joint-acceleration
+    ratio before the gripper's close (the limiter's work) and from it on (the grasp's impulse), the
+    largest FMU offset in ENTER, the first fault and the phases in order. `qd_start`: the joint rates
+    before the first step, if known (else its acceleration is not counted)."""
+
+    def __init__(self, h: float, qd_max: np.ndarray, qdd_max: np.ndarray, qd_start: np.ndarray | None = None):
+        self.h, self.qd_max, self.qdd_max = h, np.asarray(qd_max, float), np.asarray(qdd_max, float)
+        self._qd_prev = None if qd_start is None else np.asarray(qd_start, float).copy()
+        self._grasping = False
+        self.phases: list[int] = []
+        self.rate_ratio, self.accel_before, self.accel_after = 0.0, 0.0, None
+        self.max_offset_entry, self.fault = 0.0, 0
+
+    def add(self, qd: np.ndarray, phase: np.ndarray, offset: np.ndarray, fault: np.ndarray) -> None:
+        """Steps in order: measured joint rates (a row a step), the FMU's phase, offset and fault."""
+        qd, phase = np.atleast_2d(np.asarray(qd, float)), np.asarray(phase).astype(int).ravel()
+        offset, fault = np.asarray(offset, float).ravel(), np.asarray(fault).astype(int).ravel()
+        if not phase.size:
+            return
+        for p in phase[np.concatenate([[0], np.flatnonzero(np.diff(phase)) + 1])].tolist():
+            if not self.phases or self.phases[-1] != p:
+                self.phases.append(p)
+        self.rate_ratio = max(self.rate_ratio, float((np.abs(qd) / self.qd_max).max()))
+        grasping = self._grasping | np.maximum.accumulate(np.isin(phase, GRASP_PHASES))  # a step's, from its phase on
+        before = qd[:-1] if self._qd_prev is None else np.vstack([self._qd_prev[None], qd[:-1]])
+        if len(before):
+            accel = (np.abs(qd[-len(before):] - before) / self.h / self.qdd_max).max(axis=1)
+            late = grasping[-len(before):]  # a step's acceleration counts where the step ends
+            if (~late).any():
+                self.accel_before = max(self.accel_before, float(accel[~late].max()))
+            if late.any():
+                self.accel_after = max(self.accel_after or 0.0, float(accel[late].max()))
+        self._qd_prev, self._grasping = qd[-1].copy(), bool(grasping[-1])
+        entering = phase == ENTER
+        if entering.any():
+            self.max_offset_entry = max(self.max_offset_entry, float(offset[entering].max()))
+        if not self.fault and fault.any():
+            self.fault = int(fault[fault != 0][0])
+
+    @property
+    def accel_ratio(self) -> float:
+        return max(self.accel_before, self.accel_after or 0.0)
 TRACK_REACHED_M = 0.02  # the EE origin this close to the true tracking point counts as reached
 MOMENTUM_PERIOD_S = 1.0  # momentum is a diagnostic, and costs a full pass over the links: sampled at 1 Hz
 WALL_CLOCK_KEYS = ("wall_time_s", "realtime_factor")  # the only summary keys that differ between identical runs
@@ -227,11 +274,8 @@ class Recorder:
         t, phase, fault, safe_stop, vision, captured, offset, close, attempt, abort, gap = (a[:, i] for i in range(11))
         q, qd = a[:, 12:12 + n], a[:, 12 + n:12 + 2 * n]
         phase = phase.astype(int)
-        changes = np.flatnonzero(np.diff(phase)) + 1
-        accel = np.abs(np.diff(qd, axis=0)) / self.h / self.qdd_max if len(qd) > 1 else np.zeros((1, n))
-        grasping = np.maximum.accumulate(np.isin(phase, GRASP_PHASES))[-len(accel):]  # the grasp's impulse is not the limiter's
-        entering = phase == ENTER
-        faults = fault[fault != 0]
+        motion = StepStatistics(self.h, self.qd_max, self.qdd_max)
+        motion.add(qd, phase, offset, fault)
         aborted = np.flatnonzero(np.diff(attempt) > 0) + 1
         closing = np.flatnonzero(np.diff(close) > 0) + 1  # steps at which a close command starts
 
@@ -240,14 +284,12 @@ class Recorder:
             return round(float(t[hits[0]]), 6) if hits.size else None
 
         return {
-            "phases": [int(p) for p in phase[np.concatenate([[0], changes])]],
-            "rate_ratio": float((np.abs(qd) / self.qd_max).max()), "accel_ratio": float(accel.max()),
-            "accel_ratio_before": float(accel[~grasping].max()) if (~grasping).any() else 0.0,
-            "accel_ratio_after": float(accel[grasping].max()) if grasping.any() else None,
+            "phases": motion.phases, "rate_ratio": motion.rate_ratio, "accel_ratio": motion.accel_ratio,
+            "accel_ratio_before": motion.accel_before, "accel_ratio_after": motion.accel_after,
             "limit_margin": float(min((q - self.q_min).min(), (self.q_max - q).min())),
-            "max_offset_entry_fmu": float(offset[entering].max()) if entering.any() else 0.0,
+            "max_offset_entry_fmu": motion.max_offset_entry,
             "t_first_view": first(vision > 0.5), "t_capture": first(captured > 0.5),
-            "safe_stop": bool(safe_stop.any()), "fault": int(faults[0]) if faults.size else 0,
+            "safe_stop": bool(safe_stop.any()), "fault": motion.fault,
             "commands": a[:, 12 + 2 * n:12 + 3 * n], "close_gripper": close,
             "attempts": int(attempt.max()), "aborts": [ABORT_REASONS[int(abort[k])] for k in aborted]
             + ([ABORT_REASONS[int(abort[-1])]] if FAULTS[int(fault[-1])] == "ATTEMPTS_EXHAUSTED" else []),

@@ -269,3 +269,33 @@ def test_summary_json_is_the_run_summary_contract_and_its_page_is_current(fmus, 
     assert summary["timing"] is None and summary["can"] is None  # a co-simulation has no buses: null, not absent
     assert (ROOT / "docs" / "run_summary.md").read_text() == contract_markdown() + "\n", \
         "run: python -m grapple.summary > docs/run_summary.md"
+
+
+def test_step_statistics_are_the_same_fed_whole_or_cycle_by_cycle():
+    """The co-simulation feeds StepStatistics its whole step table, a HIL bridge one cycle at a time:
+    every figure agrees, the acceleration at the close counts after it, and a rate before the first
+    step counts only when given."""
+    from grapple.records import GRASP_PHASES, PHASES, StepStatistics
+
+    rng = np.random.default_rng(3)
+    n, h = 3, 0.02
+    qd_max, qdd_max = np.full(n, 0.5), np.full(n, 2.0)
+    phase = np.repeat([PHASES.index("TRACK"), PHASES.index("ENTER"), GRASP_PHASES[0], GRASP_PHASES[1]], 25)
+    qd = np.cumsum(rng.normal(0, 0.01, (100, n)), axis=0)
+    qd[50:] += 0.2  # a jump as the gripper closes: the grasp's, not the limiter's
+    offset, fault = rng.uniform(0, 0.01, 100), np.zeros(100, dtype=int)
+    fault[80:] = 7
+    whole = StepStatistics(h, qd_max, qdd_max)
+    whole.add(qd, phase, offset, fault)
+    by_cycle = StepStatistics(h, qd_max, qdd_max)
+    for k in range(100):
+        by_cycle.add(qd[k], phase[k:k + 1], offset[k:k + 1], fault[k:k + 1])
+    figures = ("phases", "rate_ratio", "accel_before", "accel_after", "accel_ratio", "max_offset_entry", "fault")
+    assert [getattr(whole, f) for f in figures] == [getattr(by_cycle, f) for f in figures]
+    jump = np.abs(qd[50] - qd[49]).max() / h / 2.0
+    assert whole.accel_after == pytest.approx(jump) and whole.accel_before < jump / 2
+    assert whole.phases == [PHASES.index("TRACK"), PHASES.index("ENTER"), *GRASP_PHASES] and whole.fault == 7
+    assert whole.max_offset_entry == offset[25:50].max()
+    started = StepStatistics(h, qd_max, qdd_max, qd_start=qd[0] - 1.0)  # the rates before the run began
+    started.add(qd, phase, offset, fault)
+    assert started.accel_before == pytest.approx(1.0 / h / 2.0)
