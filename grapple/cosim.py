@@ -1,7 +1,8 @@
 """The co-simulation master: steps the planner FMU (through fmpy) alongside a plant.
 
-It is the only place that knows both sides: plant readings go to FMU inputs by name, FMU joint
-commands go back to the plant, and a Recorder keeps what the run folder needs. Deterministic for
+It is the only place that knows both sides: plant readings go to FMU inputs by name and FMU joint
+commands go back to the plant (grapple.planner_io, which the HIL bridge uses too), and a Recorder
+keeps what the run folder needs. Deterministic for
 a scenario and seed; as fast as possible unless the scenario (or --realtime) asks for wall-clock pace.
 """
 
@@ -17,25 +18,10 @@ import numpy as np
 
 from grapple.fmu import PlannerFmu, parameter_problems
 from grapple.fmu_plant import FmuPlant, PlantFmuError, make_any_plant
+from grapple.planner_io import COMMAND_OUTPUTS, READING_INPUTS, PlannerIo
 from grapple.records import FmuIo, Recorder, RunRecord
 from grapple.scenario import Problems, Scenario, ScenarioError
 from plants.base import Plant
-
-JOINT_AND_GYRO_INPUTS = ("q", "qd", "base_quat", "base_omega")  # new values at every step
-HAND_EYE_INPUTS = ("marker_pos_cam", "marker_quat_cam", "marker_vel_cam", "marker_omega_cam", "vision_valid",
-                   "twist_valid", "vision_seq")  # change only when vision_seq does
-GLOBAL_INPUTS = ("global_pos_base", "global_quat_base", "global_valid", "global_seq")  # change with global_seq
-READING_INPUTS = JOINT_AND_GYRO_INPUTS + HAND_EYE_INPUTS + GLOBAL_INPUTS + ("grasp_confirmed",)
-COMMAND_OUTPUTS = ("qd_cmd", "qdd_cmd", "phase", "offset", "capture_error", "in_corridor", "close_gripper",
-                   "safe_stop", "fault", "ee_twist_cmd", "attempt", "abort_reason", "capture_error_predicted",
-                   "interface_pos_est", "reach_left")
-HOLD, SAFE_STOP = 5, 6
-
-
-def finished(phase, captured, stopped):
-    """The finish rule (scalars or arrays alike): HOLD with the target captured, or SAFE_STOP with the
-    arm at rest (every joint command zero); the run ends stop_after_hold_s later."""
-    return ((phase == HOLD) | (phase == SAFE_STOP)) & (captured | ((phase == SAFE_STOP) & stopped))
 
 
 @dataclass
@@ -66,8 +52,7 @@ class CoSimulation:
             self.fmu.close()
             raise ScenarioError(f"scenario.plant: {exc}") from None
         self.fmu.initialize(0.0, params)
-        self.inputs = self.fmu.block(list(READING_INPUTS))
-        self.outputs = self.fmu.block(list(COMMAND_OUTPUTS))
+        self.io = PlannerIo(self.fmu)
         self.parameters = {n: self.fmu.get([n])[n] for n in ("qd_max", "qdd_max", "capture_point_T",
                                                              "tracking_point_T", "corridor_L", "capture_radius", "q_min", "q_max",
                                                              "cam_pos_ee", "cam_quat_ee")}
@@ -84,7 +69,7 @@ class CoSimulation:
         """`on_step(t, inputs)` sees the FMU's inputs (name -> values, as written) before each step;
         `stop()`, asked after each step, ends the run early when it returns a reason (the record up to
         there is kept, with summary.stop_reason)."""
-        sc, plant, fmu = self.scenario, self.plant, self.fmu
+        sc, plant = self.scenario, self.plant
         h = sc.timing["communication_step_s"]
         pace = sc.timing["realtime"] if realtime is None else realtime
         if isinstance(plant, FmuPlant) and not pace and on_step is None:
@@ -93,10 +78,8 @@ class CoSimulation:
             return run_pair(self, progress, stop)
         steps = int(round(sc.duration_s / h))
         recorder = Recorder(sc, plant, self.parameters, h)
-        values_in, values_out = self.inputs.values, self.outputs.values
-        inputs_log, outputs_log = [], []
+        io = self.io
         settle = sc.timing["stop_after_hold_s"]
-        seen_vision = seen_global = seen_grasp = None
         t_done = stop_reason = None
         # the loop makes no reference cycles, and a collector pass over the growing record costs ~10 %; nor is
         # there a gc.collect() first: over a campaign worker's heap it cost a third of a kinematic-fmu run
@@ -107,34 +90,21 @@ class CoSimulation:
             for k in range(steps):
                 t = k * h
                 readings = plant.readings()
-                for name in JOINT_AND_GYRO_INPUTS:
-                    values_in[name][:] = getattr(readings, name)
-                new_sample = (readings.vision_seq != seen_vision or readings.global_seq != seen_global
-                              or readings.grasp_confirmed != seen_grasp)
-                if new_sample:
-                    seen_vision, seen_global, seen_grasp = readings.vision_seq, readings.global_seq, readings.grasp_confirmed
-                    for name in HAND_EYE_INPUTS + GLOBAL_INPUTS:
-                        values_in[name][:] = getattr(readings, name)
-                    values_in["grasp_confirmed"][0] = readings.grasp_confirmed
-                self.inputs.write(reals_only=not new_sample)  # the integer and boolean inputs change with samples only
+                io.give(readings)
                 if on_step is not None:
-                    on_step(t, values_in)
-                fmu.fast_step(h)
-                self.outputs.read()
-                inputs_log.append(np.concatenate([values_in[n] for n in READING_INPUTS]))
-                outputs_log.append(np.concatenate([values_out[n] for n in COMMAND_OUTPUTS]))
-                phase = int(values_out["phase"][0])
-                recorder.step(t, readings, values_out)
-                plant.command(values_out["qd_cmd"], bool(values_out["close_gripper"][0]))
+                    on_step(t, io.given)
+                out = io.step(t, h)
+                recorder.step(t, readings, out)
+                plant.command(out["qd_cmd"], bool(out["close_gripper"][0]))
                 plant.advance(h)
                 if pace:
                     lag = (t + h) - (time.perf_counter() - wall0)
                     if lag > 0:
                         time.sleep(lag)
                 if progress is not None and t >= next_report:
-                    progress(Progress(t, sc.duration_s, phase))
+                    progress(Progress(t, sc.duration_s, int(out["phase"][0])))
                     next_report += 1.0
-                if t_done is None and finished(phase, plant.captured, not values_out["qd_cmd"].any()):
+                if t_done is None and io.done(plant.captured):
                     t_done = t
                 if t_done is not None and t - t_done >= settle:
                     break
@@ -144,9 +114,10 @@ class CoSimulation:
             gc.enable()
         wall = time.perf_counter() - wall0
         record = recorder.finish(plant.time, wall, stop_reason)
+        _, inputs_log, outputs_log = io.take()
         record.fmu_io = self.fmu_io(inputs_log, outputs_log)
         if progress is not None:
-            progress(Progress(plant.time, sc.duration_s, int(values_out["phase"][0])))
+            progress(Progress(plant.time, sc.duration_s, int(io.got["phase"][0])))
         return record
 
     def close(self) -> None:

@@ -12,9 +12,10 @@ from collections.abc import Callable
 
 import numpy as np
 
-from grapple.cosim import COMMAND_OUTPUTS, READING_INPUTS, Progress, finished
+from grapple.cosim import Progress
 from grapple.fmu_plant import MOMENTUM_OUTPUTS, TRUTH, FmuPlant
 from grapple.pair_loop import PairLoop
+from grapple.planner_io import COMMAND_OUTPUTS, READING_INPUTS, finished
 from grapple.records import STEP_COLUMNS, Recorder, RunRecord, capture_gaps, row_columns
 from plants.geometry import quat_rotations
 from plants.sensors import PLANNER_READINGS

@@ -29,20 +29,18 @@ from bus_adapters.can_protocol import bridge_side
 from bus_adapters.can_transport import BusConfig, open_bus
 from bus_adapters.interfaces import JointBus, PoseSource
 from bus_adapters.traffic import Traffic
-from grapple.cosim import finished
 from grapple.fmu import FmuCallError, PlannerFmu, file_sha256, parameter_problems
 from grapple.mcap_record import HilRecord
+from grapple.planner_io import PlannerIo, finished
 from grapple.records import PHASES, StepStatistics, check_expectations, dump_json, partial_folder, publish_folder, run_folder_lock
 from grapple.report import write_report
 from grapple.scenario import MODES, Problems, Scenario
 from grapple.signals import StopOnSignal
 from grapple.summary import RunSummary
 from plants.description import describe
+from plants.sensors import Readings
 
 HOLD, SAFE_STOP = PHASES.index("HOLD"), PHASES.index("SAFE_STOP")
-INPUTS = ("q", "qd", "base_quat", "base_omega", "marker_pos_cam", "marker_quat_cam", "marker_vel_cam",
-          "marker_omega_cam", "vision_valid", "twist_valid", "vision_seq", "global_pos_base", "global_quat_base",
-          "global_valid", "global_seq", "stop_request", "grasp_confirmed")
 OUTPUTS = ("qd_cmd", "qdd_cmd", "phase", "offset", "capture_error", "close_gripper", "safe_stop", "fault")
 EMULATOR_LOST_S = 2.0  # no joint state for this long: the emulator is gone
 RECORD_BLOCK_CYCLES = 10  # run.mcap takes the FMU steps and bus traffic of this many cycles at a time
@@ -179,7 +177,8 @@ class HilBridge:
         scenario, fmu, hil, n = self.scenario, self.fmu, self.hil, self.fmu.n_joints
         self.link, self.inbox, self.traffic = link, inbox, traffic
         fmu.initialize(0.0, scenario.fmu_parameters())
-        self.inputs, self.outputs = fmu.block(list(INPUTS)), fmu.block(list(OUTPUTS))
+        self.io = PlannerIo(fmu, OUTPUTS, ("stop_request",))
+        self.readings = Readings(q=np.zeros(n), qd=np.zeros(n))  # the rig's, as its transports last told them
         self.qd_max, self.qdd_max = (np.asarray(fmu.get([k])[k]) for k in ("qd_max", "qdd_max"))
         if not link.wait_for_states(-np.inf, time.monotonic() + hil["startup_timeout_s"]):
             raise ConnectionError(f"no joint states from the rig within {hil['startup_timeout_s']:g} s "
@@ -196,9 +195,8 @@ class HilBridge:
         self.stop_reason = None
         self.emulator_lost = False
         self.fmu_error = None  # once the FMU fails, the bridge brakes the joints itself
-        self.fmu_times, self.fmu_inputs, self.fmu_outputs = [], [], []  # the FMU steps not yet in run.mcap
         self.record = HilRecord(self.folder / "run.mcap", list(describe(scenario.robot).arm_joints),
-                                [(name, fmu.variables[name].size) for name in INPUTS],
+                                [(name, fmu.variables[name].size) for name in self.io.input_names],
                                 [(name, fmu.variables[name].size) for name in OUTPUTS], MODES[scenario.mode])
         self.stack.callback(self.record.close)
         self.record_error: OSError | None = None
@@ -207,8 +205,6 @@ class HilBridge:
         self.operator = self.stack.enter_context(StopOnSignal(
             lambda reason: self.log(f"HIL bridge: {reason}: braking to a safe stop (send it again to abort)")))
         link.enable(True)
-        self.inputs.write()
-        self.outputs.read()
         gc.collect()
         gc.disable()  # no collector pauses inside the loop (it makes no reference cycles); back on in close
         self.last_start = time.monotonic()
@@ -216,7 +212,7 @@ class HilBridge:
         self.motion = StepStatistics(self.period, self.qd_max, self.qdd_max, link.velocities())
         self.t_done = None
         self.k = 0
-        self.y = self.outputs.values
+        self.y = self.io.got
 
     def cycle(self) -> bool:
         """One control period; False when the run is over (its duration, the finish rule, a lost rig)."""
@@ -235,22 +231,20 @@ class HilBridge:
         if reason and self.stop_reason is None:
             self.stop_reason = reason
             self.log(f"HIL bridge: safe stop requested at t = {k * period:.2f} s: {reason}")
-        v = self.inputs.values
-        v["q"][:], v["qd"][:] = link.positions(), link.velocities()
+        r = self.readings
+        r.q, r.qd = link.positions(), link.velocities()
         if imu is not None:
-            v["base_quat"][:], v["base_omega"][:] = imu[1], imu[2]
+            r.base_quat, r.base_omega = imu[1], imu[2]
         if vision is not None:
-            v["marker_pos_cam"][:], v["marker_quat_cam"][:] = vision.position, vision.quat
-            v["marker_vel_cam"][:], v["marker_omega_cam"][:] = vision.velocity, vision.omega
-            v["vision_valid"][:], v["twist_valid"][:] = vision.valid, vision.twist_valid
-        v["vision_seq"][:] = vision_seq
+            r.marker_pos_cam, r.marker_quat_cam = vision.position, vision.quat
+            r.marker_vel_cam, r.marker_omega_cam = vision.velocity, vision.omega
+            r.vision_valid, r.twist_valid = bool(vision.valid), bool(vision.twist_valid)
+        r.vision_seq = vision_seq
         if global_pose is not None:
-            v["global_pos_base"][:], v["global_quat_base"][:] = global_pose[1], global_pose[2]
-            v["global_valid"][:] = True
-        v["global_seq"][:] = global_seq
-        v["stop_request"][:] = self.stop_reason is not None
-        v["grasp_confirmed"][:] = link.grasped
-        y = self._step(v, k)
+            r.global_pos_base, r.global_quat_base, r.global_valid = global_pose[1], global_pose[2], True
+        r.global_seq = global_seq
+        r.grasp_confirmed = bool(link.grasped)
+        y = self._step(r, k)
         sent = link.send_commands(y["qd_cmd"], y["qdd_cmd"], bool(y["close_gripper"][0]))
         if vision is not None and vision_seq != self.seen_seq:
             timing.latencies.append(time.time() - vision.stamp - (time.monotonic() - sent))
@@ -258,9 +252,9 @@ class HilBridge:
         self.seen_seq = vision_seq
         timing.compute.append(sent - start)
         phase = int(y["phase"][0])
-        self.motion.add(v["qd"], y["phase"], y["offset"], y["fault"])
+        self.motion.add(r.qd, y["phase"], y["offset"], y["fault"])
         self.rows.write([round(k * period, 6), phase, int(y["fault"][0]), int(self.stop_reason is not None), vision_seq,
-                         int(v["vision_valid"][0]), *v["q"], *v["qd"], *y["qd_cmd"], float(y["offset"][0]),
+                         int(r.vision_valid), *r.q, *r.qd, *y["qd_cmd"], float(y["offset"][0]),
                          int(y["close_gripper"][0]), round((sent - start) * 1e3, 4)], flush=k % 10 == 0)
         if k % RECORD_BLOCK_CYCLES == RECORD_BLOCK_CYCLES - 1:  # after the commands went out: in the cycle's slack
             self._record_block()
@@ -292,30 +286,23 @@ class HilBridge:
         if self.record_error is not None:
             return
         try:
-            self.record.block(self.fmu_times, self.fmu_inputs, self.fmu_outputs, *self.traffic.take())
+            self.record.block(*self.io.take(), *self.traffic.take())
         except OSError as exc:
             self.record_error = exc
-        self.fmu_times, self.fmu_inputs, self.fmu_outputs = [], [], []
 
-    def _step(self, v: dict, k: int) -> dict:
-        """One FMU step, logged; once the FMU has failed, the bridge's own braking."""
+    def _step(self, readings: Readings, k: int) -> dict:
+        """One FMU step on these readings, kept for run.mcap; once the FMU has failed, the bridge's own braking."""
         if self.fmu_error is None:
             try:
-                self.inputs.write()
-                self.fmu.fast_step(self.period)
-                self.outputs.read()
-                y = self.outputs.values
-                self.fmu_times.append(k * self.period)
-                self.fmu_inputs.append(np.concatenate([v[name] for name in INPUTS]))
-                self.fmu_outputs.append(np.concatenate([y[name] for name in OUTPUTS]))
-                self.y = y
-                return y
+                self.io.give(readings, stop_request=self.stop_reason is not None)
+                self.y = self.io.step(k * self.period, self.period)
+                return self.y
             except FmuCallError as exc:
                 self.fmu_error = str(exc)
                 self.stop_reason = self.stop_reason or f"FMU error: {self.fmu_error}"
                 self.log(f"HIL bridge: the FMU failed at t = {k * self.period:.2f} s ({self.fmu_error}): "
                          "the bridge brakes the joints")
-                self.y = braking_outputs(self.outputs.values, self.period, self.qdd_max)
+                self.y = braking_outputs(self.io.got, self.period, self.qdd_max)
                 return self.y
         self.y = braking_outputs(self.y, self.period, self.qdd_max)
         return self.y
