@@ -75,7 +75,7 @@ class Clearance:
         self._pair_robot = np.array([scene.robot.colliding_links.index(a) for a, _ in self.pairs])
         self._pair_target = np.array([scene.target.colliding_links.index(b) for _, b in self.pairs])
         self._target_placed: list[float] | None = None  # the target pose the scene holds (only this class moves it)
-        self._weights: tuple[np.ndarray, np.ndarray] | None = None  # found at the first query
+        self._weights: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # found at the first query
         self.queries = 0  # link-pair queries made
         self.ee_disagreements = 0  # series whose EE poses were not the model's (answered by the chain's bound)
         self.reset()
