@@ -197,7 +197,8 @@ class HilBridge:
         self.fmu_error = None  # once the FMU fails, the bridge brakes the joints itself
         self.record = HilRecord(self.folder / "run.mcap", list(describe(scenario.robot).arm_joints),
                                 [(name, fmu.variables[name].size) for name in self.io.input_names],
-                                [(name, fmu.variables[name].size) for name in OUTPUTS], MODES[scenario.mode])
+                                [(name, fmu.variables[name].size) for name in OUTPUTS], MODES[scenario.mode],
+                                RECORD_BLOCK_CYCLES)
         self.stack.callback(self.record.close)
         self.record_error: OSError | None = None
         self.health_limits = (hil["drive_timeout_s"], hil["max_echo_lag"], hil["max_command_errors_per_s"])

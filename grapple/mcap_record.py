@@ -500,8 +500,8 @@ class HilRecord:
     complete chunk; the FMU's metadata, the scenario and the summary come at the end."""
 
     def __init__(self, path: Path, joint_names: list[str], inputs: list[tuple[str, int]],
-                 outputs: list[tuple[str, int]], mode: int):
-        from grapple.records import variable_slices
+                 outputs: list[tuple[str, int]], mode: int, block_steps: int):
+        from grapple.records import PHASES, variable_slices
 
         self.out = RunMcap(path)
         self.given, self.got = dict(variable_slices(inputs)), dict(variable_slices(outputs))
@@ -510,6 +510,15 @@ class HilRecord:
         self.out.open_status_topic(mode)
         self.out.open_fmu_topic(inputs, outputs)
         self.out.open_traffic_topics()
+        # the layouts the blocks need, made now rather than in the control loop's first blocks (about 20 ms)
+        for measured in (True, False):
+            joint_state_layout(tuple(joint_names), measured)
+        for phase in range(len(PHASES)):
+            status_layout(phase, mode)
+        fmu_steps_layout(block_steps, *self.widths)
+        for length in range(9):  # classic CAN frames
+            can_frame_layout(length)
+        zenoh_sample_layout("", 0)  # rosbags makes a type's serialiser on first use; a key's layout is cheap after
 
     def block(self, times: list[float], input_rows: list, output_rows: list, frames: list, samples: list) -> None:
         """FMU steps (their times, the inputs given and the outputs got, a row each) and bus traffic."""
