@@ -36,8 +36,10 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Callable
 from functools import cache
 from pathlib import Path
+from typing import Any
 
 import foxglove
 import numpy as np
@@ -256,7 +258,7 @@ def zenoh_sample_layout(key: str, payload_length: int) -> CdrBatch:
                     STAMP | {"payload": ("<u1", payload_length)})
 
 
-def rows_by_layout(kinds: list, layout_and_values) -> list[bytes]:
+def rows_by_layout(kinds: list, layout_and_values: Callable[[Any, np.ndarray], tuple[CdrBatch, dict]]) -> list[bytes]:
     """Messages whose layouts differ (a phase name, a data length): kinds[k] names message k's layout;
     layout_and_values(kind, where) gives that layout and the leaf values of the messages `where`
     (indices). The serialised messages, in the order of `kinds`."""
