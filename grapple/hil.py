@@ -31,7 +31,7 @@ from bus_adapters.interfaces import JointBus, PoseSource
 from bus_adapters.traffic import Traffic
 from grapple.fmu import FmuCallError, PlannerFmu, file_sha256, parameter_problems
 from grapple.mcap_record import HilRecord
-from grapple.planner_io import PlannerIo, finished
+from grapple.planner_io import SAFE_STOP, PlannerIo, finished
 from grapple.records import PHASES, StepStatistics, check_expectations, dump_json, partial_folder, publish_folder, run_folder_lock
 from grapple.report import write_report
 from grapple.scenario import MODES, Problems, Scenario
@@ -40,7 +40,6 @@ from grapple.summary import RunSummary
 from plants.description import describe
 from plants.sensors import Readings
 
-HOLD, SAFE_STOP = PHASES.index("HOLD"), PHASES.index("SAFE_STOP")
 OUTPUTS = ("qd_cmd", "qdd_cmd", "phase", "offset", "capture_error", "close_gripper", "safe_stop", "fault")
 EMULATOR_LOST_S = 2.0  # no joint state for this long: the emulator is gone
 RECORD_BLOCK_CYCLES = 10  # run.mcap takes the FMU steps and bus traffic of this many cycles at a time

@@ -350,7 +350,7 @@ class RunMcap:
 
     def open_fmu_topic(self, inputs: list[tuple[str, int]], outputs: list[tuple[str, int]]) -> None:
         self.channel("fmu", FMU_STEPS_TOPIC, FMU_STEPS, {"inputs": json.dumps(inputs), "outputs": json.dumps(outputs)})
-        self._fmu_widths = (sum(n for _, n in inputs), sum(n for _, n in outputs))
+        self.fmu_widths = (sum(n for _, n in inputs), sum(n for _, n in outputs))  # values a step, in and out
 
     def fmu_block(self, times: np.ndarray, input_rows: np.ndarray, output_rows: np.ndarray) -> None:
         """FMU steps (a row each) as /fmu/steps messages of FMU_BLOCK_STEPS steps, the last one shorter,
@@ -361,7 +361,7 @@ class RunMcap:
             if stop > start:
                 blocks = (stop - start) // size
                 t = np.asarray(times[start:stop], dtype=float).reshape(blocks, size)
-                self.put_rows("fmu", t[:, 0], fmu_steps_layout(size, *self._fmu_widths).rows(stamps(t[:, 0]) | {
+                self.put_rows("fmu", t[:, 0], fmu_steps_layout(size, *self.fmu_widths).rows(stamps(t[:, 0]) | {
                     "times": t, "inputs": input_rows[start:stop].reshape(blocks, -1),
                     "outputs": output_rows[start:stop].reshape(blocks, -1)}))
 
@@ -507,7 +507,6 @@ class HilRecord:
 
         self.out = RunMcap(path)
         self.given, self.got = dict(variable_slices(inputs)), dict(variable_slices(outputs))
-        self.widths = (sum(n for _, n in inputs), sum(n for _, n in outputs))
         self.out.open_joint_topics(joint_names)
         self.out.open_status_topic(mode)
         self.out.open_fmu_topic(inputs, outputs)
@@ -517,7 +516,7 @@ class HilRecord:
             joint_state_layout(tuple(joint_names), measured)
         for phase in range(len(PHASES)):
             status_layout(phase, mode)
-        fmu_steps_layout(block_steps, *self.widths)
+        fmu_steps_layout(block_steps, *self.out.fmu_widths)
         for length in range(9):  # classic CAN frames
             can_frame_layout(length)
         zenoh_sample_layout("", 0)  # rosbags makes a type's serialiser on first use; a key's layout is cheap after
@@ -526,8 +525,9 @@ class HilRecord:
         """FMU steps (their times, the inputs given and the outputs got, a row each) and bus traffic."""
         given, got = self.given, self.got
         times = np.asarray(times, dtype=float)
-        input_rows = np.asarray(input_rows, dtype=float).reshape(-1, self.widths[0])
-        output_rows = np.asarray(output_rows, dtype=float).reshape(-1, self.widths[1])
+        n_inputs, n_outputs = self.out.fmu_widths
+        input_rows = np.asarray(input_rows, dtype=float).reshape(-1, n_inputs)
+        output_rows = np.asarray(output_rows, dtype=float).reshape(-1, n_outputs)
         self.out.joint_block(times, input_rows[:, given["q"]], input_rows[:, given["qd"]], output_rows[:, got["qd_cmd"]])
         zeros = np.zeros(len(times))  # the bridge has no attempt count, abort reason or capture truth
         self.out.status_block(times, {

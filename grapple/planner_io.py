@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from controller.enums import Phase
 from grapple.fmu import PlannerFmu
 from plants.sensors import Readings
 
@@ -21,7 +22,7 @@ READING_INPUTS = JOINT_AND_GYRO_INPUTS + HAND_EYE_INPUTS + GLOBAL_INPUTS + ("gra
 COMMAND_OUTPUTS = ("qd_cmd", "qdd_cmd", "phase", "offset", "capture_error", "in_corridor", "close_gripper",
                    "safe_stop", "fault", "ee_twist_cmd", "attempt", "abort_reason", "capture_error_predicted",
                    "interface_pos_est", "reach_left")
-HOLD, SAFE_STOP = 5, 6
+HOLD, SAFE_STOP = Phase.HOLD, Phase.SAFE_STOP
 
 
 def finished(phase, captured, stopped):

@@ -33,6 +33,10 @@ ABORT_REASONS = tuple(r.name for r in AbortReason)
 FAULTS = tuple(f.name for f in Fault)
 ENTER = PHASES.index("ENTER")
 GRASP_PHASES = (PHASES.index("CAPTURE"), PHASES.index("HOLD"))  # from the gripper's close command on
+TRACK_REACHED_M = 0.02  # the EE origin this close to the true tracking point counts as reached
+MOMENTUM_PERIOD_S = 1.0  # momentum is a diagnostic, and costs a full pass over the links: sampled at 1 Hz
+WALL_CLOCK_KEYS = ("wall_time_s", "realtime_factor")  # the only summary keys that differ between identical runs
+_FRAMES = ("ee", "interface", "target", "base")  # frames whose poses every row keeps (Plant.poses order)
 
 
 class StepStatistics:
@@ -80,10 +84,6 @@ class StepStatistics:
     @property
     def accel_ratio(self) -> float:
         return max(self.accel_before, self.accel_after or 0.0)
-TRACK_REACHED_M = 0.02  # the EE origin this close to the true tracking point counts as reached
-MOMENTUM_PERIOD_S = 1.0  # momentum is a diagnostic, and costs a full pass over the links: sampled at 1 Hz
-WALL_CLOCK_KEYS = ("wall_time_s", "realtime_factor")  # the only summary keys that differ between identical runs
-_FRAMES = ("ee", "interface", "target", "base")  # frames whose poses every row keeps (Plant.poses order)
 
 
 STEP_COLUMNS = ("t", "phase", "fault", "safe_stop", "vision_valid", "captured", "offset_fmu", "close_gripper", "attempt",
