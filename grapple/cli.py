@@ -22,7 +22,8 @@ from fmu_build.locations import CHECKOUT, PACKAGES, fmu_cache, fmu_folder, fmu_p
 from grapple.cosim import CoSimulation
 from grapple.fmu import parameter_problems
 from grapple.fmu_plant import KINEMATIC_FMU, plant_choices
-from grapple.records import FAULTS, PHASES, RunFolderBusy, RunRecord, run_folder_lock, unwritable, write_run
+from grapple.records import FAULTS, PHASES, RunRecord
+from grapple.run_folder import RunFolderBusy, run_folder_lock, unwritable, write_run
 from grapple.scenario import ANY_ROBOT_PLANTS, FMU_PLANT, Problems, Scenario, ScenarioError, fmu_plant_robot, load_scenario
 from grapple.signals import RunAbandoned, StopOnSignal
 from grapple.sweep import VARIANT_KEY

@@ -15,7 +15,6 @@ from __future__ import annotations
 import contextlib
 import csv
 import gc
-import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,17 +29,17 @@ from bus_adapters.can_transport import BusConfig, open_bus
 from bus_adapters.interfaces import JointBus, PoseSource
 from bus_adapters.traffic import Traffic
 from grapple.fmu import FmuCallError, PlannerFmu, file_sha256, parameter_problems
-from grapple.mcap_record import HilRecord
 from grapple.planner_io import SAFE_STOP, PlannerIo, finished
-from grapple.records import PHASES, StepStatistics, check_expectations, dump_json, partial_folder, publish_folder, run_folder_lock
-from grapple.report import write_report
+from grapple.records import PHASES, StepStatistics, check_expectations
+from grapple.run_folder import RunWriter, run_folder_lock
 from grapple.scenario import MODES, Problems, Scenario
 from grapple.signals import StopOnSignal
 from grapple.summary import RunSummary
 from plants.description import describe
 from plants.sensors import Readings
 
-OUTPUTS = ("qd_cmd", "qdd_cmd", "phase", "offset", "capture_error", "close_gripper", "safe_stop", "fault")
+OUTPUTS = ("qd_cmd", "qdd_cmd", "phase", "offset", "capture_error", "close_gripper", "safe_stop", "fault", "attempt",
+           "abort_reason")
 EMULATOR_LOST_S = 2.0  # no joint state for this long: the emulator is gone
 RECORD_BLOCK_CYCLES = 10  # run.mcap takes the FMU steps and bus traffic of this many cycles at a time
 WARMUP_CYCLES = 10  # left out of the loop statistics
@@ -183,23 +182,21 @@ class HilBridge:
             raise ConnectionError(f"no joint states from the rig within {hil['startup_timeout_s']:g} s "
                                   f"({link.describe()}): is the rig emulator running?")
         self.log(f"HIL bridge: {self.fmu_file.name} on the rig")
-        self.folder = partial_folder(self.out_dir)  # published as out_dir once every record is written
-        self.series = self.stack.enter_context(open(self.folder / "timeseries.csv", "w", newline=""))
-        writer = csv.writer(self.series)
-        self.rows = SeriesWriter(self.series, writer)
-        writer.writerow(["t", "phase", "fault", "stop_request", "vision_seq", "vision_valid"]
-                        + [f"q{i + 1}" for i in range(n)] + [f"qd{i + 1}" for i in range(n)]
-                        + [f"qd_cmd{i + 1}" for i in range(n)] + ["offset_fmu_m", "close_gripper", "compute_ms"])
+        # the run folder, streamed (published once every record is written): the time series a row a
+        # cycle, run.mcap a block of cycles at a time with the bus traffic
+        self.writer = RunWriter(self.out_dir, ["t", "phase", "fault", "stop_request", "vision_seq", "vision_valid"]
+                                + [f"q{i + 1}" for i in range(n)] + [f"qd{i + 1}" for i in range(n)]
+                                + [f"qd_cmd{i + 1}" for i in range(n)] + ["offset_fmu_m", "close_gripper", "compute_ms"])
+        self.stack.callback(self.writer.close)
+        self.writer.mcap.open_step_topics(list(describe(scenario.robot).arm_joints),
+                                          [(name, fmu.variables[name].size) for name in self.io.input_names],
+                                          [(name, fmu.variables[name].size) for name in OUTPUTS], MODES[scenario.mode])
+        self.writer.mcap.open_traffic_topics()
+        self.writer.mcap.prepare_step_layouts(RECORD_BLOCK_CYCLES)
         self.timing = LoopTiming(self.period, [], [], [])
         self.stop_reason = None
         self.emulator_lost = False
         self.fmu_error = None  # once the FMU fails, the bridge brakes the joints itself
-        self.record = HilRecord(self.folder / "run.mcap", list(describe(scenario.robot).arm_joints),
-                                [(name, fmu.variables[name].size) for name in self.io.input_names],
-                                [(name, fmu.variables[name].size) for name in OUTPUTS], MODES[scenario.mode],
-                                RECORD_BLOCK_CYCLES)
-        self.stack.callback(self.record.close)
-        self.record_error: OSError | None = None
         self.health_limits = (hil["drive_timeout_s"], hil["max_echo_lag"], hil["max_command_errors_per_s"])
         self.wall0 = time.monotonic()
         self.operator = self.stack.enter_context(StopOnSignal(
@@ -253,12 +250,12 @@ class HilBridge:
         timing.compute.append(sent - start)
         phase = int(y["phase"][0])
         self.motion.add(r.qd, y["phase"], y["offset"], y["fault"])
-        self.rows.write([round(k * period, 6), phase, int(y["fault"][0]), int(self.stop_reason is not None), vision_seq,
-                         int(r.vision_valid), *r.q, *r.qd, *y["qd_cmd"], float(y["offset"][0]),
-                         int(y["close_gripper"][0]), round((sent - start) * 1e3, 4)], flush=k % 10 == 0)
+        self.writer.rows([(round(k * period, 6), phase, int(y["fault"][0]), int(self.stop_reason is not None), vision_seq,
+                           int(r.vision_valid), *r.q, *r.qd, *y["qd_cmd"], float(y["offset"][0]),
+                           int(y["close_gripper"][0]), round((sent - start) * 1e3, 4))], flush=k % 10 == 0)
         if k % RECORD_BLOCK_CYCLES == RECORD_BLOCK_CYCLES - 1:  # after the commands went out: in the cycle's slack
             self._record_block()
-        error = self.rows.error or self.record_error
+        error = self.writer.error
         if error is not None and self.stop_reason is None:  # a full disk: brake first, say so after
             self.stop_reason = f"records cannot be written ({error.strerror})"
             self.log(f"HIL bridge: {self.stop_reason}: braking to a safe stop")
@@ -283,12 +280,8 @@ class HilBridge:
 
     def _record_block(self) -> None:
         """The FMU steps and bus traffic since the last block, into run.mcap."""
-        if self.record_error is not None:
-            return
-        try:
-            self.record.block(*self.io.take(), *self.traffic.take())
-        except OSError as exc:
-            self.record_error = exc
+        self.writer.steps(*self.io.take())
+        self.writer.traffic(*self.traffic.take())
 
     def _step(self, readings: Readings, k: int) -> dict:
         """One FMU step on these readings, kept for run.mcap; once the FMU has failed, the bridge's own braking."""
@@ -312,8 +305,6 @@ class HilBridge:
         (run folder published whole); returns summary.json's content."""
         gc.enable()
         scenario, fmu, link, inbox = self.scenario, self.fmu, self.link, self.inbox
-        with contextlib.suppress(OSError):  # a full disk: the error is rows.error, raised below
-            self.series.close()
         sim_time = self.k * self.period
         wall = time.monotonic() - self.wall0
         self.timing.transport = list(inbox.transport_delays)
@@ -341,42 +332,13 @@ class HilBridge:
             emulator={k: truth.get(k) for k in ("ticks", "overruns", "poses_published", "poses_dropped", "poses_stale")},
         ).to_dict()
         summary["expectations"] = check_expectations(scenario.expect, summary)
-        folder = self.folder
-        try:
-            self._record_block()  # the last steps, and the final frames
-            if self.rows.error is not None or self.record_error is not None:
-                raise self.rows.error or self.record_error
-            (folder / "summary.json").write_text(dump_json(summary))
-            self.record.finish({"file": str(fmu.path), "sha256": file_sha256(fmu.path), "step_s": self.period,
-                                "parameters": scenario.fmu_parameters()}, scenario.raw, summary)
-            geometry = {name: fmu.get([name])[name].tolist() for name in ("capture_point_T", "tracking_point_T")}
-            geometry |= {name: float(fmu.get([name])[name][0]) for name in ("corridor_L", "capture_radius")}
-            _write_figure(summary, folder, inbox.truth_history, geometry)
-            write_report(summary, folder, sorted(p.name for p in folder.iterdir()))
-            publish_folder(folder, self.out_dir)
-        except OSError:
-            shutil.rmtree(folder, ignore_errors=True)  # the joints are at rest; nothing half-written stays
-            raise
+        self._record_block()  # the last steps, and the final frames
+        self.writer.fmu_metadata(str(fmu.path), file_sha256(fmu.path), self.period, scenario.fmu_parameters())
+        geometry = {name: fmu.get([name])[name].tolist() for name in ("capture_point_T", "tracking_point_T")}
+        geometry |= {name: float(fmu.get([name])[name][0]) for name in ("corridor_L", "capture_radius")}
+        # a failed write removes the folder (the joints are at rest; nothing half-written stays) and is raised
+        self.writer.finish(summary, scenario.raw, lambda folder: _write_figures(summary, folder, inbox.truth_history, geometry))
         return summary
-
-
-class SeriesWriter:
-    """The time series, row by row; a write that fails (a full disk) is kept as `error`, and later
-    rows are dropped, so that the loop goes on braking instead of dying."""
-
-    def __init__(self, handle, writer):
-        self.handle, self.writer = handle, writer
-        self.error: OSError | None = None
-
-    def write(self, row: list, flush: bool) -> None:
-        if self.error is not None:
-            return
-        try:
-            self.writer.writerow(row)
-            if flush:
-                self.handle.flush()
-        except OSError as exc:
-            self.error = exc
 
 
 def braking_outputs(last: dict, h: float, qdd_max: np.ndarray) -> dict:
@@ -406,14 +368,15 @@ def _final_truth(inbox: PoseInbox, timeout_s: float) -> dict:
         time.sleep(0.02)
 
 
-def _write_figure(summary: dict, out_dir: Path, truth: list[dict], geometry: dict) -> None:
+def _write_figures(summary: dict, out_dir: Path, truth: list[dict], geometry: dict) -> list[Path]:
     from grapple.figures import hil_figure, hil_path_figure
 
-    hil_path_figure(truth, summary, geometry, out_dir / "path_xy.png")
+    written = [hil_path_figure(truth, summary, geometry, out_dir / "path_xy.png")]
     with open(out_dir / "timeseries.csv") as f:
         rows = list(csv.reader(f))
     if len(rows) > 2:
         data = np.array(rows[1:], dtype=float)
-        hil_figure({name: data[:, i] for i, name in enumerate(rows[0])}, summary, out_dir / "hil_timing.png")
+        written.append(hil_figure({name: data[:, i] for i, name in enumerate(rows[0])}, summary, out_dir / "hil_timing.png"))
+    return written
 
 

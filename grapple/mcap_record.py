@@ -1,11 +1,14 @@
 """run.mcap: a run (co-simulation or HIL) as ROS 2 messages in MCAP, for Foxglove, ROS 2 bag tools
-and `mcap` readers, without our code. A HIL bridge's file (HilRecord, written block by block while
-the rehearsal runs) has the joint, command, status and FMU topics, and the bus traffic byte for
-byte (/can/frames grapple_msgs/msg/CanFrame, /zenoh/samples grapple_msgs/msg/ZenohSample); no
-camera samples or TF (the bridge has no ground truth).
+and `mcap` readers, without our code. Both paths make the step topics (joint states, commands,
+status, FMU steps) the same way, from the planner FMU's inputs and outputs of each step
+(RunMcap.step_block): a co-simulation all at once when it ends (record_cosimulation, with its
+ground-truth topics), a HIL bridge block by block while the rehearsal runs (grapple.run_folder's
+RunWriter, with the bus traffic byte for byte: /can/frames grapple_msgs/msg/CanFrame, /zenoh/samples
+grapple_msgs/msg/ZenohSample; no camera samples or TF, as the bridge has no ground truth).
 
 Topics (CDR-encoded, ROS 2 message definitions embedded as schemas):
-- /joint_states            sensor_msgs/msg/JointState   measured angles and rates, every communication step
+- /joint_states            sensor_msgs/msg/JointState   measured angles and rates (as the FMU was given them),
+                                                        every communication step
 - /joint_commands          sensor_msgs/msg/JointState   the FMU's commanded rates (velocity), every step
 - /planner/status          grapple_msgs/msg/PlannerStatus  phase, mode, fault, offset, capture error,
                                                         attempt, abort reason, every step
@@ -46,6 +49,8 @@ import numpy as np
 from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
+
+from controller.enums import Phase
 
 PLANNER_STATUS = "grapple_msgs/msg/PlannerStatus"
 PLANNER_STATUS_DEFINITION = """\
@@ -88,6 +93,8 @@ JOINT_STATE = "sensor_msgs/msg/JointState"
 STAMP = {"sec": ("<u4", 1), "nanosec": ("<u4", 1)}  # a header's stamp, as CdrBatch leaves
 STATUS_LEAVES = STAMP | {"fault": ("<u1", 1), "offset": ("<f8", 1), "capture_error": ("<f8", 1), "attempt": ("<u1", 1),
                          "abort_reason": ("<u1", 1), "close_gripper": ("?", 1), "captured": ("?", 1)}
+# /planner/status leaves the FMU's outputs of the same name give (`captured` is the ground truth's)
+STATUS_OUTPUTS = ("phase", "fault", "offset", "capture_error", "close_gripper", "attempt", "abort_reason")
 CHUNK_BYTES = 64 * 1024
 # /tf: (the Recorder's pose columns, the child frame). The urdf/ frames carry the robot and target models of
 # /robot_description and /target_description (a viewer's URDF layer with frame prefix urdf/), apart from the
@@ -192,11 +199,9 @@ def joint_state_layout(joint_names: tuple[str, ...], measured: bool) -> CdrBatch
 @cache
 def status_layout(phase: int, mode: int) -> CdrBatch:
     """grapple_msgs/msg/PlannerStatus in one phase (its name is a string: a layout per phase)."""
-    from grapple.records import PHASES
-
     Status = typestore().types[PLANNER_STATUS]
     return CdrBatch(typestore(), PLANNER_STATUS, lambda v: Status(
-        header=header_of(v), phase=phase, phase_name=PHASES[phase], mode=mode, fault=int(v["fault"][0]),
+        header=header_of(v), phase=phase, phase_name=Phase(phase).name, mode=mode, fault=int(v["fault"][0]),
         offset=float(v["offset"][0]), capture_error=float(v["capture_error"][0]), attempt=int(v["attempt"][0]),
         abort_reason=int(v["abort_reason"][0]), close_gripper=bool(v["close_gripper"][0]),
         captured=bool(v["captured"][0])), STATUS_LEAVES)
@@ -258,6 +263,16 @@ def zenoh_sample_layout(key: str, payload_length: int) -> CdrBatch:
                     STAMP | {"payload": ("<u1", payload_length)})
 
 
+def variable_slices(variables: list[tuple[str, int]]) -> list[tuple[str, slice]]:
+    """Each (name, size) variable's columns in a row that holds them one after the other (an FMU step's
+    inputs or outputs)."""
+    out, start = [], 0
+    for name, size in variables:
+        out.append((name, slice(start, start + size)))
+        start += size
+    return out
+
+
 def rows_by_layout(kinds: list, layout_and_values: Callable[[Any, np.ndarray], tuple[CdrBatch, dict]]) -> list[bytes]:
     """Messages whose layouts differ (a phase name, a data length): kinds[k] names message k's layout;
     layout_and_values(kind, where) gives that layout and the leaf values of the messages `where`
@@ -314,6 +329,7 @@ class RunMcap:
         self.writer = self._checked(foxglove.open_mcap, self._file, context=self._context, writer_options=MCAPWriteOptions(
             compression=MCAPCompression.Zstd, chunk_size=CHUNK_BYTES, profile="ros2", compression_threads=0))
         self.channels: dict[str, foxglove.Channel] = {}  # by key; each numbers its messages from 1
+        self._closed = False
 
     def channel(self, key: str, topic: str, typename: str, metadata: dict | None = None) -> None:
         schema = foxglove.Schema(name=typename, encoding="ros2msg", data=_definition(typename))
@@ -342,25 +358,60 @@ class RunMcap:
         except RuntimeError as exc:
             raise self._file.error or OSError(f"{self.path}: {exc}") from None
 
-    def fmu_steps(self, io, times) -> None:
-        """Every planner FMU step, inputs and outputs (what grapple replay feeds and checks)."""
-        self.open_fmu_topic(io.inputs, io.outputs)
-        self.fmu_block(times, io.input_rows, io.output_rows)
-        self.fmu_metadata(io.fmu_file, io.fmu_sha256, io.step_s, io.parameters)
-
-    def open_fmu_topic(self, inputs: list[tuple[str, int]], outputs: list[tuple[str, int]]) -> None:
+    def open_step_topics(self, joint_names: list[str], inputs: list[tuple[str, int]], outputs: list[tuple[str, int]],
+                         mode: int) -> None:
+        """/joint_states, /joint_commands, /planner/status and /fmu/steps, all four made from the planner
+        FMU's inputs and outputs (name, size) of each step, on both paths: its inputs hold the joint
+        states as they were measured, its outputs the commands and the status."""
+        self.channel("joints", "/joint_states", JOINT_STATE)
+        self.channel("commands", "/joint_commands", JOINT_STATE)
+        self.channel("status", "/planner/status", PLANNER_STATUS)
         self.channel("fmu", FMU_STEPS_TOPIC, FMU_STEPS, {"inputs": json.dumps(inputs), "outputs": json.dumps(outputs)})
         self.fmu_widths = (sum(n for _, n in inputs), sum(n for _, n in outputs))  # values a step, in and out
+        self._joint_names, self._mode = tuple(joint_names), mode
+        self._given, self._got = dict(variable_slices(inputs)), dict(variable_slices(outputs))
 
-    def fmu_block(self, times: np.ndarray, input_rows: np.ndarray, output_rows: np.ndarray) -> None:
-        """FMU steps (a row each) as /fmu/steps messages of FMU_BLOCK_STEPS steps, the last one shorter,
-        each stamped with its first step's time."""
+    def prepare_step_layouts(self, block_steps: int) -> None:
+        """Make now every layout blocks of `block_steps` steps can need (each phase's status, the FMU
+        steps), rather than when a phase is first met: a streaming writer's blocks then cost the same
+        from the first (about 20 ms less for the first ones)."""
+        for measured in (True, False):
+            joint_state_layout(self._joint_names, measured)
+        for phase in Phase:
+            status_layout(phase, self._mode)
+        fmu_steps_layout(block_steps, *self.fmu_widths)
+
+    def step_block(self, times: np.ndarray, input_rows: np.ndarray, output_rows: np.ndarray,
+                   captured: np.ndarray | None = None) -> None:
+        """Steps in order (their times, and a row each of the FMU's inputs and outputs) on the four step
+        topics. `captured`: the ground truth's capture flag at each step, where the run has one (a
+        co-simulation); status fields the FMU was not asked for (a bridge's attempt count) are zero."""
+        given, got = self._given, self._got
+        times = np.asarray(times, dtype=float)
+        n_inputs, n_outputs = self.fmu_widths
+        input_rows = np.asarray(input_rows, dtype=float).reshape(-1, n_inputs)
+        output_rows = np.asarray(output_rows, dtype=float).reshape(-1, n_outputs)
+        names, stamp = self._joint_names, stamps(times)
+        self.put_rows("joints", times, joint_state_layout(names, True).rows(
+            stamp | {"position": input_rows[:, given["q"]], "velocity": input_rows[:, given["qd"]]}))
+        self.put_rows("commands", times, joint_state_layout(names, False).rows(stamp | {"velocity": output_rows[:, got["qd_cmd"]]}))
+        zeros = np.zeros(len(times))
+        status = {name: output_rows[:, got[name].start] if name in got else zeros for name in STATUS_OUTPUTS}
+        status["captured"] = zeros if captured is None else np.asarray(captured)
+        values = stamp | {name: status[name] for name in STATUS_LEAVES if name in status}
+        self.put_rows("status", times, rows_by_layout(status["phase"].astype(int).tolist(), lambda p, where: (
+            status_layout(p, self._mode), {name: column[where] for name, column in values.items()})))
+        self._fmu_block(times, input_rows, output_rows)
+
+    def _fmu_block(self, times: np.ndarray, input_rows: np.ndarray, output_rows: np.ndarray) -> None:
+        """FMU steps as /fmu/steps messages of FMU_BLOCK_STEPS steps, the last one shorter, each stamped
+        with its first step's time."""
         n = len(times)
         full = n - n % FMU_BLOCK_STEPS
         for start, stop, size in ((0, full, FMU_BLOCK_STEPS), (full, n, n - full)):
             if stop > start:
                 blocks = (stop - start) // size
-                t = np.asarray(times[start:stop], dtype=float).reshape(blocks, size)
+                t = times[start:stop].reshape(blocks, size)
                 self.put_rows("fmu", t[:, 0], fmu_steps_layout(size, *self.fmu_widths).rows(stamps(t[:, 0]) | {
                     "times": t, "inputs": input_rows[start:stop].reshape(blocks, -1),
                     "outputs": output_rows[start:stop].reshape(blocks, -1)}))
@@ -368,38 +419,6 @@ class RunMcap:
     def fmu_metadata(self, file: str, sha256: str, step_s: float, parameters: dict) -> None:
         self._checked(self.writer.write_metadata, "fmu", {"file": file, "sha256": sha256, "step_s": repr(step_s),
                                          "parameters": json.dumps(parameters)})
-
-    def joint_topics(self, times: np.ndarray, joint_names: list[str], q: np.ndarray, qd: np.ndarray,
-                     qd_cmd: np.ndarray) -> None:
-        """/joint_states (measured angles and rates) and /joint_commands (the commanded rates)."""
-        self.open_joint_topics(joint_names)
-        self.joint_block(times, q, qd, qd_cmd)
-
-    def open_joint_topics(self, joint_names: list[str]) -> None:
-        self.channel("joints", "/joint_states", JOINT_STATE)
-        self.channel("commands", "/joint_commands", JOINT_STATE)
-        self._joint_names = tuple(joint_names)
-
-    def joint_block(self, times: np.ndarray, q: np.ndarray, qd: np.ndarray, qd_cmd: np.ndarray) -> None:
-        names = self._joint_names
-        self.put_rows("joints", times, joint_state_layout(names, True).rows(stamps(times) | {"position": q, "velocity": qd}))
-        self.put_rows("commands", times, joint_state_layout(names, False).rows(stamps(times) | {"velocity": qd_cmd}))
-
-    def status_topic(self, times: np.ndarray, mode: int, columns: dict[str, np.ndarray]) -> None:
-        """/planner/status: `columns` holds phase, fault, offset, capture_error, attempt, abort_reason,
-        close_gripper and captured, one value per step. A template per phase (its name is a string)."""
-        self.open_status_topic(mode)
-        self.status_block(times, columns)
-
-    def open_status_topic(self, mode: int) -> None:
-        self.channel("status", "/planner/status", PLANNER_STATUS)
-        self._status_mode = mode
-
-    def status_block(self, times: np.ndarray, columns: dict[str, np.ndarray]) -> None:
-        values = stamps(times) | {name: np.asarray(columns[name]) for name in STATUS_LEAVES if name in columns}
-        phase = np.asarray(columns["phase"]).astype(int).tolist()
-        self.put_rows("status", times, rows_by_layout(phase, lambda p, where: (
-            status_layout(p, self._status_mode), {name: column[where] for name, column in values.items()})))
 
     def open_traffic_topics(self) -> None:
         self.channel("can", CAN_TOPIC, CAN_FRAME)
@@ -445,7 +464,10 @@ class RunMcap:
         self.close()
 
     def close(self) -> None:
-        """Finish the file (its summary and index), as it is; once."""
+        """Finish the file (its summary and index), as it is; again, nothing."""
+        if self._closed:
+            return
+        self._closed = True
         registry = getattr(foxglove.channel, "_channels_by_id", {})  # the SDK keeps every channel made, for good
         for channel in self.channels.values():
             channel.close()
@@ -457,91 +479,46 @@ class RunMcap:
             self._file.close()
 
 
-def write_mcap(path: Path, record) -> Path:
-    """Write run.mcap from a co-simulation's RunRecord: its step table, camera samples, time series
-    and FMU steps."""
+def write_truth_topics(out: RunMcap, record) -> None:
+    """A co-simulation's own topics (RunRecord): the camera samples as the FMU received them, the
+    ground truth's frames at the record rate, the camera's extrinsics and the robot descriptions."""
+    samples, series = record.samples, record.series
+    out.channel("marker", "/hand_eye/marker_pose", "geometry_msgs/msg/PoseStamped")
+    sample_times = np.array([t for t, _, _ in samples], dtype=float)
+    out.put_rows("marker", sample_times, marker_pose_layout().rows(stamps(sample_times) | {
+        "position": np.array([p for _, p, _ in samples], dtype=float).reshape(-1, 3),
+        "orientation": np.array([q for _, _, q in samples], dtype=float).reshape(-1, 4)}))
+    out.channel("tf", "/tf", "tf2_msgs/msg/TFMessage")
+    record_times, tf_values = np.asarray(series["t"], dtype=float), {}
+    for frame, child in TF_FRAMES:
+        tf_values |= {f"{child}.{k}": v for k, v in stamps(record_times).items()}
+        tf_values[f"{child}.translation"] = np.stack([series[f"{frame}_{c}"] for c in "xyz"], axis=1)
+        tf_values[f"{child}.rotation"] = np.stack([series[f"{frame}_{c}"] for c in ("qx", "qy", "qz", "qw")], axis=1)
+    out.put_rows("tf", record_times, tf_layout("world", tuple(child for _, child in TF_FRAMES)).rows(tf_values))
+    if "camera_in_ee" in record.geometry:  # the hand-eye camera rides on the EE: one static transform
+        pose = np.asarray(record.geometry["camera_in_ee"], dtype=float)[None]
+        out.channel("tf_static", "/tf_static", "tf2_msgs/msg/TFMessage")
+        out.put_rows("tf_static", np.zeros(1), tf_layout("ee", (CAMERA_FRAME,)).rows({
+            f"{CAMERA_FRAME}.sec": [0], f"{CAMERA_FRAME}.nanosec": [0], f"{CAMERA_FRAME}.translation": pose[:, :3],
+            f"{CAMERA_FRAME}.rotation": pose[:, 3:]}))
+    out.robot_descriptions(record.robot_files)
+
+
+def record_cosimulation(out: RunMcap, record) -> None:
+    """A co-simulation's RunRecord into an open run.mcap, all at once: the step topics from its FMU
+    inputs and outputs, its ground-truth topics and the FMU's metadata (the scenario and the summary
+    come with RunMcap.finish)."""
     from grapple.scenario import MODES
 
-    steps, samples, series, joint_names = record.steps, record.samples, record.series, record.joint_names
-    summary, n = record.summary, len(record.joint_names)
+    io = record.fmu_io
+    out.open_step_topics(record.joint_names, io.inputs, io.outputs, MODES.get(record.summary.get("mode"), 0))
+    out.step_block(record.steps[:, 0], io.input_rows, io.output_rows, captured=record.steps[:, 5])
+    write_truth_topics(out, record)
+    out.fmu_metadata(io.fmu_file, io.fmu_sha256, io.step_s, io.parameters)
+
+
+def write_mcap(path: Path, record) -> Path:
+    """run.mcap of a co-simulation's RunRecord on its own (a run folder's comes with grapple.run_writer)."""
     with RunMcap(path) as out:
-        times = steps[:, 0]
-        out.joint_topics(times, joint_names, steps[:, 12:12 + n], steps[:, 12 + n:12 + 2 * n], steps[:, 12 + 2 * n:12 + 3 * n])
-        columns = dict(zip(("phase", "fault", "captured", "offset", "close_gripper", "attempt", "abort_reason",
-                            "capture_error"), steps[:, [1, 2, 5, 6, 7, 8, 9, 11]].T, strict=True))
-        out.status_topic(times, MODES.get(summary.get("mode"), 0), columns)
-        if record.fmu_io is not None:
-            out.fmu_steps(record.fmu_io, times)
-        out.channel("marker", "/hand_eye/marker_pose", "geometry_msgs/msg/PoseStamped")
-        sample_times = np.array([t for t, _, _ in samples], dtype=float)
-        out.put_rows("marker", sample_times, marker_pose_layout().rows(stamps(sample_times) | {
-            "position": np.array([p for _, p, _ in samples], dtype=float).reshape(-1, 3),
-            "orientation": np.array([q for _, _, q in samples], dtype=float).reshape(-1, 4)}))
-        out.channel("tf", "/tf", "tf2_msgs/msg/TFMessage")
-        record_times, tf_values = np.asarray(series["t"], dtype=float), {}
-        for frame, child in TF_FRAMES:
-            tf_values |= {f"{child}.{k}": v for k, v in stamps(record_times).items()}
-            tf_values[f"{child}.translation"] = np.stack([series[f"{frame}_{c}"] for c in "xyz"], axis=1)
-            tf_values[f"{child}.rotation"] = np.stack([series[f"{frame}_{c}"] for c in ("qx", "qy", "qz", "qw")], axis=1)
-        out.put_rows("tf", record_times, tf_layout("world", tuple(child for _, child in TF_FRAMES)).rows(tf_values))
-        if "camera_in_ee" in record.geometry:  # the hand-eye camera rides on the EE: one static transform
-            pose = np.asarray(record.geometry["camera_in_ee"], dtype=float)[None]
-            out.channel("tf_static", "/tf_static", "tf2_msgs/msg/TFMessage")
-            out.put_rows("tf_static", np.zeros(1), tf_layout("ee", (CAMERA_FRAME,)).rows({
-                f"{CAMERA_FRAME}.sec": [0], f"{CAMERA_FRAME}.nanosec": [0], f"{CAMERA_FRAME}.translation": pose[:, :3],
-                f"{CAMERA_FRAME}.rotation": pose[:, 3:]}))
-        out.robot_descriptions(record.robot_files)
-        return out.finish(record.scenario_raw, summary)
-
-
-class HilRecord:
-    """A HIL bridge's run.mcap, written while the rehearsal runs: each block of FMU steps (and from it
-    the joint states the drives reported, the commands and the planner's status) and the bus traffic
-    since the last block, byte for byte (/can/frames, /zenoh/samples, stamped with the bridge's clock
-    since the record began). A bridge killed mid-run leaves a file that readers recover up to its last
-    complete chunk; the FMU's metadata, the scenario and the summary come at the end."""
-
-    def __init__(self, path: Path, joint_names: list[str], inputs: list[tuple[str, int]],
-                 outputs: list[tuple[str, int]], mode: int, block_steps: int):
-        from grapple.records import PHASES, variable_slices
-
-        self.out = RunMcap(path)
-        self.given, self.got = dict(variable_slices(inputs)), dict(variable_slices(outputs))
-        self.out.open_joint_topics(joint_names)
-        self.out.open_status_topic(mode)
-        self.out.open_fmu_topic(inputs, outputs)
-        self.out.open_traffic_topics()
-        # the layouts the blocks need, made now rather than in the control loop's first blocks (about 20 ms)
-        for measured in (True, False):
-            joint_state_layout(tuple(joint_names), measured)
-        for phase in range(len(PHASES)):
-            status_layout(phase, mode)
-        fmu_steps_layout(block_steps, *self.out.fmu_widths)
-        for length in range(9):  # classic CAN frames
-            can_frame_layout(length)
-        zenoh_sample_layout("", 0)  # rosbags makes a type's serialiser on first use; a key's layout is cheap after
-
-    def block(self, times: list[float], input_rows: list, output_rows: list, frames: list, samples: list) -> None:
-        """FMU steps (their times, the inputs given and the outputs got, a row each) and bus traffic."""
-        given, got = self.given, self.got
-        times = np.asarray(times, dtype=float)
-        n_inputs, n_outputs = self.out.fmu_widths
-        input_rows = np.asarray(input_rows, dtype=float).reshape(-1, n_inputs)
-        output_rows = np.asarray(output_rows, dtype=float).reshape(-1, n_outputs)
-        self.out.joint_block(times, input_rows[:, given["q"]], input_rows[:, given["qd"]], output_rows[:, got["qd_cmd"]])
-        zeros = np.zeros(len(times))  # the bridge has no attempt count, abort reason or capture truth
-        self.out.status_block(times, {
-            "phase": output_rows[:, got["phase"]][:, 0], "fault": output_rows[:, got["fault"]][:, 0],
-            "offset": output_rows[:, got["offset"]][:, 0], "capture_error": output_rows[:, got["capture_error"]][:, 0],
-            "close_gripper": output_rows[:, got["close_gripper"]][:, 0], "attempt": zeros, "abort_reason": zeros,
-            "captured": zeros})
-        self.out.fmu_block(times, input_rows, output_rows)
-        self.out.traffic_block(frames, samples)
-
-    def finish(self, fmu: dict, scenario_raw: dict, summary: dict) -> Path:
-        """`fmu`: file, sha256, step_s and parameters (what grapple replay needs)."""
-        self.out.fmu_metadata(fmu["file"], fmu["sha256"], fmu["step_s"], fmu["parameters"])
-        return self.out.finish(scenario_raw, summary)
-
-    def close(self) -> None:
-        self.out.close()
+        record_cosimulation(out, record)
+        return out.finish(record.scenario_raw, record.summary)

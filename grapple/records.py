@@ -8,16 +8,9 @@ poses (entry-line offsets, line of sight, attitudes) is computed over the whole 
 
 from __future__ import annotations
 
-import csv
-import fcntl
 import json
 import math
-import os
-import shutil
-import tempfile
-from contextlib import contextmanager
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -139,15 +132,6 @@ class FmuIo:
 
         return cls(str(fmu.path), file_sha256(fmu.path), step_s, parameters, ins, outs, table(input_rows, ins),
                    table(output_rows, outs))
-
-
-def variable_slices(variables: list[tuple[str, int]]) -> list[tuple[str, slice]]:
-    """Each (name, size) variable's columns in a row that holds them one after the other."""
-    out, start = [], 0
-    for name, size in variables:
-        out.append((name, slice(start, start + size)))
-        start += size
-    return out
 
 
 @dataclass
@@ -386,108 +370,3 @@ def _strict(value):
 def dump_json(value, indent: int = 2) -> str:
     """Strict JSON (null for NaN and infinities), one trailing newline."""
     return json.dumps(_strict(value), indent=indent, allow_nan=False) + "\n"
-
-
-def unwritable(out_dir: Path) -> str | None:
-    """Why a run folder (or an output file) at out_dir could not be written, or None: checked before a
-    run starts, so a bad --out costs nothing."""
-    out_dir = Path(out_dir).expanduser().absolute()
-    ancestor = out_dir.parent
-    while not ancestor.exists():
-        ancestor = ancestor.parent
-    if not ancestor.is_dir():
-        return f"{ancestor} is a file, so nothing can be written under it"
-    try:
-        tempfile.TemporaryFile(dir=ancestor).close()  # a probe: read-only mounts, quotas and ACLs answer too
-    except OSError as exc:
-        return f"{ancestor} is not writable ({exc.strerror})"
-    return None
-
-
-class RunFolderBusy(RuntimeError):
-    """Another run is writing to the same --out."""
-
-
-@contextmanager
-def run_folder_lock(out_dir: Path):
-    """Hold the lock of a run folder (a sibling .lock file) for the whole run: a second run on the same
-    --out is refused instead of mixing its files with the first one's."""
-    out_dir = Path(out_dir)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    path = out_dir.parent / f".{out_dir.name}.lock"
-    with open(path, "a+") as handle:
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            handle.seek(0)
-            raise RunFolderBusy(f"{out_dir} is in use by another run (pid {handle.read().strip() or '?'})") from None
-        handle.seek(0)
-        handle.truncate()
-        handle.write(str(os.getpid()))
-        handle.flush()
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
-
-
-def publish_folder(partial: Path, out_dir: Path) -> None:
-    """Move a completely written folder into place, replacing an older run there: at no time does
-    `out_dir` hold a half-written run."""
-    old = out_dir.parent / f".{out_dir.name}.old-{os.getpid()}"
-    if out_dir.exists():
-        out_dir.rename(old)
-    partial.rename(out_dir)
-    shutil.rmtree(old, ignore_errors=True)
-
-
-def partial_folder(out_dir: Path) -> Path:
-    """A fresh hidden sibling of `out_dir` to write a run into; the leftovers of killed runs (the
-    caller holds the folder's lock, so no other writer is alive) are removed."""
-    for leftover in out_dir.parent.glob(f".{out_dir.name}.partial-*"):
-        shutil.rmtree(leftover, ignore_errors=True)
-    partial = out_dir.parent / f".{out_dir.name}.partial-{os.getpid()}"
-    partial.mkdir(parents=True)
-    return partial
-
-
-def write_run(record: RunRecord, out_dir: Path, figures: bool = True) -> list[Path]:
-    """Write the run folder, atomically: into a hidden sibling, renamed into place once complete (a
-    killed or failing write leaves no folder that looks finished). Returns the files written."""
-    out_dir = Path(out_dir)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    partial = partial_folder(out_dir)
-    try:
-        names = _write_files(record, partial, figures)
-        publish_folder(partial, out_dir)
-    except BaseException:
-        shutil.rmtree(partial, ignore_errors=True)
-        raise
-    return [out_dir / name for name in names]
-
-
-def _write_files(record: RunRecord, folder: Path, figures: bool) -> list[str]:
-    written = []
-    summary_path = folder / "summary.json"
-    summary_path.write_text(dump_json(record.summary))
-    written.append(summary_path)
-    if record.series:
-        csv_path = folder / "timeseries.csv"
-        names = list(record.series)
-        with open(csv_path, "w", newline="") as f:
-            writer = csv.writer(f)
-            writer.writerow(names)
-            writer.writerows(zip(*(record.series[n] for n in names), strict=True))
-        written.append(csv_path)
-    if record.steps is not None and len(record.steps):
-        from grapple.mcap_record import write_mcap
-
-        written.append(write_mcap(folder / "run.mcap", record))
-    if figures and record.series:
-        from grapple.figures import write_figures
-
-        written += write_figures(record, folder)
-    from grapple.report import write_report
-
-    written.append(write_report(record.summary, folder, [p.name for p in written]))
-    return [p.name for p in written]

@@ -16,8 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from grapple.fmu import FmuCallError, PlannerFmu, file_sha256
-from grapple.mcap_record import FMU_STEPS_TOPIC
-from grapple.records import variable_slices
+from grapple.mcap_record import FMU_STEPS_TOPIC, variable_slices
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 

@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 
 from grapple.cosim import CoSimulation
-from grapple.records import WALL_CLOCK_KEYS, write_run
+from grapple.records import WALL_CLOCK_KEYS
+from grapple.run_folder import write_run
 from grapple.scenario import ScenarioError, load_scenario, parse_scenario
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -161,6 +161,31 @@ def test_rehearsal_captures_the_moving_target_without_contact(tmp_path):
 
     assert tuple(summary) == RunSummary.keys() and summary["camera"] is None  # the co-simulation's keys, in order
     _assert_the_bus_traffic_is_recorded_and_exports(run.bridge_dir, summary)
+    _assert_the_step_topics_decode_to_the_time_series(run.bridge_dir)
+
+
+def _assert_the_step_topics_decode_to_the_time_series(bridge_dir: Path) -> None:
+    """The bridge's run.mcap and timeseries.csv come from one writer: every joint state, command and
+    status message decodes to its cycle's row."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    series, n = _series(bridge_dir), len(QDD_MAX)
+    topics = collections.defaultdict(list)
+    with open(bridge_dir / "run.mcap", "rb") as f:
+        for _, channel, message, decoded in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
+                topics=["/joint_states", "/joint_commands", "/planner/status"]):
+            topics[channel.topic].append((message.log_time, decoded))
+    assert len(topics["/joint_states"]) == len(topics["/joint_commands"]) == len(topics["/planner/status"]) == len(series["t"])
+    for k, ((stamp, joints), (_, command), (_, status)) in enumerate(zip(*topics.values(), strict=True)):
+        assert stamp == round(series["t"][k] * 1e9)
+        # bit for bit: the CSV holds each float's shortest exact repr
+        assert list(joints.position) == [series[f"q{i + 1}"][k] for i in range(n)]
+        assert list(joints.velocity) == [series[f"qd{i + 1}"][k] for i in range(n)]
+        assert list(command.velocity) == [series[f"qd_cmd{i + 1}"][k] for i in range(n)]
+        assert (status.phase, status.fault, status.close_gripper, status.offset) == (
+            series["phase"][k], series["fault"][k], bool(series["close_gripper"][k]), series["offset_fmu_m"][k])
+    assert max(s.attempt for _, s in topics["/planner/status"]) >= 1  # the FMU's own count, no longer left at zero
 
 
 def _assert_the_bus_traffic_is_recorded_and_exports(bridge_dir: Path, summary: dict) -> None:

@@ -10,7 +10,8 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
 from grapple.cosim import CoSimulation
-from grapple.records import write_run
+from grapple.mcap_record import variable_slices
+from grapple.run_folder import write_run
 from grapple.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -35,11 +36,14 @@ def test_a_cosimulation_run_writes_an_mcap_that_ros2_readers_decode(fmus, tmp_pa
     assert topics["/joint_states"][0][0] == "sensor_msgs/msg/JointState"
     from grapple.records import PHASES
 
+    io = record.fmu_io
+    given = dict(variable_slices(io.inputs))
+    measured = io.input_rows[:, given["q"]], io.input_rows[:, given["qd"]]  # the joint states as the FMU was given them
     for k, row in enumerate(steps):  # every decoded value is the recorded one, bit for bit
         _, log_time, joints = topics["/joint_states"][k]
         assert log_time == round(row[0] * 1e9) == joints.header.stamp.sec * 10**9 + joints.header.stamp.nanosec
         assert list(joints.name) == record.joint_names and len(joints.effort) == 0
-        assert np.array_equal(joints.position, row[12:12 + n]) and np.array_equal(joints.velocity, row[12 + n:12 + 2 * n])
+        assert np.array_equal(joints.position, measured[0][k]) and np.array_equal(joints.velocity, measured[1][k])
         command = topics["/joint_commands"][k][2]
         assert np.array_equal(command.velocity, row[12 + 2 * n:]) and len(command.position) == 0
         status = topics["/planner/status"][k][2]
@@ -51,7 +55,6 @@ def test_a_cosimulation_run_writes_an_mcap_that_ros2_readers_decode(fmus, tmp_pa
     assert len(fmu_blocks) == -(-len(steps) // 50) and all(len(m[2].times) == 50 for m in fmu_blocks[:-1])
     assert all(log_time == round(m.times[0] * 1e9) for _, log_time, m in fmu_blocks)
     assert np.array_equal(np.concatenate([m[2].times for m in fmu_blocks]), steps[:, 0])
-    io = record.fmu_io
     assert np.array_equal(np.concatenate([m[2].inputs for m in fmu_blocks]), io.input_rows.ravel())
     assert np.array_equal(np.concatenate([m[2].outputs for m in fmu_blocks]), io.output_rows.ravel())
     for (_, log_time, pose), (t, position, quat) in zip(topics["/hand_eye/marker_pose"], record.samples, strict=True):

@@ -10,12 +10,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
+from mcap.writer import Writer
 
 from grapple.cli import main as cli_main
 from grapple.cosim import CoSimulation
-from grapple.mcap_record import write_mcap
-from grapple.records import write_run
+from grapple.mcap_record import FMU_STEPS_TOPIC, write_mcap
 from grapple.replay import ReplayError, locate_fmu, read_record, recoverable_messages, replay
+from grapple.run_folder import write_run
 from grapple.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -35,6 +37,26 @@ def records(fmus, plant_fmus, tmp_path_factory):
         write_run(record, base / label, figures=False)
         out[label] = (base / label / "run.mcap", record)
     return out
+
+
+def _without_fmu_steps(path: Path, copy: Path) -> Path:
+    """A copy of a run.mcap with every topic but /fmu/steps, and no metadata (as a tool that keeps only
+    the standard topics leaves it)."""
+    with open(path, "rb") as source, open(copy, "wb") as target:
+        writer = Writer(target)
+        writer.start(profile="ros2")
+        schemas, channels = {}, {}
+        for schema, channel, message in make_reader(source).iter_messages():
+            if channel.topic == FMU_STEPS_TOPIC:
+                continue
+            if schema.id not in schemas:
+                schemas[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in channels:
+                channels[channel.id] = writer.register_channel(channel.topic, channel.message_encoding, schemas[schema.id],
+                                                               channel.metadata)
+            writer.add_message(channels[channel.id], message.log_time, message.data, message.publish_time)
+        writer.finish()
+    return copy
 
 
 @pytest.mark.parametrize("label", ["stepped", "compiled"])
@@ -76,7 +98,7 @@ def test_records_that_cannot_be_replayed_say_why(records, tmp_path, fmus):
     with pytest.raises(ReplayError, match=r"truncated or damaged MCAP.*recoverable up to the last complete chunk"):
         read_record(cut)
     assert 0 < recoverable_messages(cut) < recoverable_messages(path)
-    old = write_mcap(tmp_path / "old.mcap", dataclasses.replace(record, fmu_io=None))
+    old = _without_fmu_steps(path, tmp_path / "old.mcap")
     with pytest.raises(ReplayError, match="holds no planner FMU inputs"):
         read_record(old)
     moved = tmp_path / "elsewhere"

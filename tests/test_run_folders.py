@@ -72,16 +72,15 @@ def test_a_full_disk_gives_its_exit_code_and_leaves_nothing(tiny_disk):
 
 
 def test_full_disk_mocked(tmp_path, monkeypatch):
-    """The same without a tmpfs: the first file write of the run folder raises ENOSPC."""
+    """The same without a tmpfs: the run folder's run.mcap raises ENOSPC on its first write."""
     import errno
 
-    from grapple import cli, records
+    from grapple import cli, run_folder
 
-    def no_space(record, folder, figures):
-        (folder / "summary.json").write_text("{")
-        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(folder / "timeseries.csv"))
+    def no_space(out, record):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(out.path))
 
-    monkeypatch.setattr(records, "_write_files", no_space)
+    monkeypatch.setattr(run_folder, "record_cosimulation", no_space)
     out = tmp_path / "run"
     assert cli.main(["run", str(SCENARIO), "--plant", "kinematic", "--out", str(out), "--no-figures"]) == 4
     assert [p.name for p in tmp_path.iterdir() if not p.name.endswith(".lock")] == []

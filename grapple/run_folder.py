@@ -1,0 +1,188 @@
+"""Run folders, for the co-simulation and the HIL bridge alike: the one writer of their files
+(RunWriter), the lock that keeps one run per folder, and their publication whole.
+
+A run folder holds summary.json (grapple.summary.RunSummary), timeseries.csv, run.mcap
+(grapple.mcap_record), the figures and report.md. RunWriter writes them into a hidden sibling of the
+folder and renames it into place once complete, so no reader ever sees half a run. Its sinks take
+blocks of rows: a HIL bridge streams them while the rig moves (a killed bridge leaves the rows and
+the MCAP chunks written so far in the hidden folder, for `mcap` readers to recover), a co-simulation
+hands over its whole record when it ends (write_run). A write that fails (a full disk) is kept as
+`RunWriter.error` and later writes are dropped, so that a bridge can go on braking; `finish` raises
+it and leaves nothing behind.
+"""
+
+from __future__ import annotations
+
+import csv
+import fcntl
+import os
+import shutil
+import tempfile
+from collections.abc import Callable, Iterable, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+
+from grapple.mcap_record import RunMcap, record_cosimulation
+from grapple.records import RunRecord, dump_json
+from grapple.report import write_report
+
+
+class RunWriter:
+    """A run folder being written: timeseries.csv with `columns`, run.mcap (`mcap`, whose topics the
+    caller opens), then summary.json, the figures and report.md at `finish`, which publishes it."""
+
+    def __init__(self, out_dir: Path, columns: Sequence[str]):
+        self.out_dir = Path(out_dir)
+        self.out_dir.parent.mkdir(parents=True, exist_ok=True)
+        self.folder = partial_folder(self.out_dir)
+        self.error: OSError | None = None
+        self._series = None
+        try:
+            self._series = open(self.folder / "timeseries.csv", "w", newline="")
+            self._csv = csv.writer(self._series)
+            self._csv.writerow(columns)
+            self.mcap = RunMcap(self.folder / "run.mcap")
+        except BaseException:
+            self.discard()
+            raise
+
+    def _kept(self, write: Callable, *args, **kwargs) -> None:
+        if self.error is None:
+            try:
+                write(*args, **kwargs)
+            except OSError as exc:
+                self.error = exc
+
+    def rows(self, rows: Iterable[Sequence], flush: bool = False) -> None:
+        """timeseries.csv rows, in order; `flush`: hand them to the system now (a streaming run)."""
+        self._kept(self._write_rows, rows, flush)
+
+    def _write_rows(self, rows: Iterable[Sequence], flush: bool) -> None:
+        self._csv.writerows(rows)
+        if flush:
+            self._series.flush()
+
+    def steps(self, times: Sequence[float], input_rows, output_rows, captured: np.ndarray | None = None) -> None:
+        """Planner FMU steps onto run.mcap's step topics (RunMcap.step_block)."""
+        self._kept(self.mcap.step_block, times, input_rows, output_rows, captured)
+
+    def traffic(self, frames: list, samples: list) -> None:
+        """Bus traffic, byte for byte, onto run.mcap (RunMcap.traffic_block)."""
+        self._kept(self.mcap.traffic_block, frames, samples)
+
+    def fmu_metadata(self, file: str, sha256: str, step_s: float, parameters: dict) -> None:
+        """The planner FMU run.mcap's steps came from (what grapple replay needs)."""
+        self._kept(self.mcap.fmu_metadata, file, sha256, step_s, parameters)
+
+    def finish(self, summary: dict, scenario_raw: dict, figures: Callable[[Path], list[Path]] | None = None) -> list[Path]:
+        """summary.json, run.mcap's metadata and index, the figures `figures(folder)` draws and report.md;
+        then the folder in place of `out_dir`. A write that failed, now or before, removes it all and is
+        raised. Returns the files written."""
+        try:
+            if self.error is not None:
+                raise self.error
+            self._series.close()
+            summary_path = self.folder / "summary.json"
+            summary_path.write_text(dump_json(summary))
+            written = [summary_path, self.folder / "timeseries.csv", self.mcap.finish(scenario_raw, summary)]
+            written += figures(self.folder) if figures is not None else []
+            written.append(write_report(summary, self.folder, [p.name for p in written]))
+            publish_folder(self.folder, self.out_dir)
+        except BaseException:
+            self.discard()
+            raise
+        return [self.out_dir / p.name for p in written]
+
+    def close(self) -> None:
+        """Close the files and leave the hidden folder as it is (a crashed run's records; the next run
+        on the same folder removes them)."""
+        if self._series is not None:
+            self._series.close()
+        if hasattr(self, "mcap"):
+            self.mcap.close()
+
+    def discard(self) -> None:
+        """Close the files and remove the hidden folder."""
+        try:
+            self.close()
+        finally:
+            shutil.rmtree(self.folder, ignore_errors=True)
+
+
+def write_run(record: RunRecord, out_dir: Path, figures: bool = True) -> list[Path]:
+    """A co-simulation's run folder from its record, written at once. Returns the files written."""
+    from grapple.figures import write_figures
+
+    writer = RunWriter(out_dir, list(record.series))
+    try:
+        writer.rows(zip(*record.series.values(), strict=True))
+        record_cosimulation(writer.mcap, record)
+    except BaseException:
+        writer.discard()
+        raise
+    return writer.finish(record.summary, record.scenario_raw, (lambda folder: write_figures(record, folder)) if figures else None)
+
+
+def unwritable(out_dir: Path) -> str | None:
+    """Why a run folder (or an output file) at out_dir could not be written, or None: checked before a
+    run starts, so a bad --out costs nothing."""
+    out_dir = Path(out_dir).expanduser().absolute()
+    ancestor = out_dir.parent
+    while not ancestor.exists():
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        return f"{ancestor} is a file, so nothing can be written under it"
+    try:
+        tempfile.TemporaryFile(dir=ancestor).close()  # a probe: read-only mounts, quotas and ACLs answer too
+    except OSError as exc:
+        return f"{ancestor} is not writable ({exc.strerror})"
+    return None
+
+
+class RunFolderBusy(RuntimeError):
+    """Another run is writing to the same --out."""
+
+
+@contextmanager
+def run_folder_lock(out_dir: Path):
+    """Hold the lock of a run folder (a sibling .lock file) for the whole run: a second run on the same
+    --out is refused instead of mixing its files with the first one's."""
+    out_dir = Path(out_dir)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    path = out_dir.parent / f".{out_dir.name}.lock"
+    with open(path, "a+") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            raise RunFolderBusy(f"{out_dir} is in use by another run (pid {handle.read().strip() or '?'})") from None
+        handle.seek(0)
+        handle.truncate()
+        handle.write(str(os.getpid()))
+        handle.flush()
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def publish_folder(partial: Path, out_dir: Path) -> None:
+    """Move a completely written folder into place, replacing an older run there: at no time does
+    `out_dir` hold a half-written run."""
+    old = out_dir.parent / f".{out_dir.name}.old-{os.getpid()}"
+    if out_dir.exists():
+        out_dir.rename(old)
+    partial.rename(out_dir)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def partial_folder(out_dir: Path) -> Path:
+    """A fresh hidden sibling of `out_dir` to write a run into; the leftovers of killed runs (the
+    caller holds the folder's lock, so no other writer is alive) are removed."""
+    for leftover in out_dir.parent.glob(f".{out_dir.name}.partial-*"):
+        shutil.rmtree(leftover, ignore_errors=True)
+    partial = out_dir.parent / f".{out_dir.name}.partial-{os.getpid()}"
+    partial.mkdir(parents=True)
+    return partial
