@@ -16,7 +16,7 @@ from grapple.cosim import Progress
 from grapple.fmu_plant import MOMENTUM_OUTPUTS, TRUTH, FmuPlant
 from grapple.pair_loop import PairLoop
 from grapple.planner_io import COMMAND_OUTPUTS, READING_INPUTS, finished
-from grapple.records import STEP_COLUMNS, Recorder, RunRecord, capture_gaps, row_columns
+from grapple.records import STEP_COLUMNS, Recorder, RunRecord, capture_gaps, closing_steps, row_columns
 from plants.geometry import quat_rotations
 from plants.sensors import PLANNER_READINGS
 
@@ -129,7 +129,7 @@ def _records(recorder: Recorder, plant: FmuPlant, loop: PairLoop, after: np.ndar
                     "safe_stop": planner("safe_stop")[:, 0], "vision_valid": vision_valid, "captured": captured,
                     "offset_fmu": planner("offset")[:, 0], "close_gripper": planner("close_gripper")[:, 0],
                     "attempt": planner("attempt")[:, 0], "abort_reason": planner("abort_reason")[:, 0],
-                    "capture_gap": gap, "capture_error_fmu": planner("capture_error")[:, 0]}
+                    "capture_error_fmu": planner("capture_error")[:, 0]}
     step_table = np.column_stack([*(step_columns[c] for c in STEP_COLUMNS), at("q_true"), qd, qd_cmd])
 
     seq = at("vision_seq")[:, 0]
@@ -155,7 +155,7 @@ def _records(recorder: Recorder, plant: FmuPlant, loop: PairLoop, after: np.ndar
     blocks += [np.hstack([pos[f][r], quat[f][r]]) for f in ("ee", "interface", "target", "base")]
     blocks += [at("q_true")[r], qd[r], qd_cmd[r], np.linalg.norm(estimate - pos["interface"][r], axis=1)[:, None],
                np.linalg.norm(sample - pos["interface"][r], axis=1)[:, None], momentum]
-    recorder.load(step_table, np.hstack(blocks), samples)
+    recorder.load(step_table, np.hstack(blocks), samples, gap[closing_steps(step_columns["close_gripper"])].tolist())
 
     # the plant as the step-by-step loop leaves it: counters as last read, state after the last step
     plant.show(outputs_at(n_steps - 1), qd[-1])

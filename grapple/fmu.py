@@ -184,6 +184,8 @@ class VariableBlock:
     def __init__(self, fmu: PlannerFmu, names: list[str]):
         self._groups = []
         self.values: dict[str, np.ndarray] = {}
+        self._stagings: list[np.ndarray] = []
+        self._flat_at: dict[str, int] = {}  # each variable's first column in flat()
         kinds = {}
         for name in names:
             if name not in fmu.variables:
@@ -196,10 +198,12 @@ class VariableBlock:
             # reals are read and written in place; integers and booleans go through a float staging array
             as_numpy = np.ctypeslib.as_array(buffer)
             staging = as_numpy if kind == "real" else np.zeros(n_values)
-            offset = 0
+            offset, flat_start = 0, sum(block.size for block in self._stagings)
             for var in members:
                 self.values[var.name] = staging[offset: offset + var.size]
+                self._flat_at[var.name] = flat_start + offset
                 offset += var.size
+            self._stagings.append(staging)
             prefix = f"fmi{fmu.version}"
             fname = _FUNCTION_KINDS[fmu.version][kind]
             setter = getattr(fmu.slave.dll, f"{prefix}Set{fname}")
@@ -208,6 +212,14 @@ class VariableBlock:
             args = (ctypes.c_void_p(fmu.slave.component), (ctypes.c_uint * len(vrs))(*vrs), ctypes.c_size_t(len(vrs)),
                     buffer) + ((ctypes.c_size_t(n_values),) if fmu.version == 3 else ())
             self._groups.append((args, staging, as_numpy, setter, getter, kind))
+
+    def flat(self) -> np.ndarray:
+        """A copy of every value in one row, grouped by type (`order` gives the names' order)."""
+        return np.concatenate(self._stagings)
+
+    def order(self, names: list[str]) -> np.ndarray:
+        """The columns of `flat()` rows that hold these variables, one after the other."""
+        return np.concatenate([np.arange(self._flat_at[n], self._flat_at[n] + self.values[n].size) for n in names])
 
     def write(self, reals_only: bool = False) -> None:
         """Transfer the values; `reals_only` skips the integer and boolean groups, for a caller that

@@ -23,6 +23,7 @@ COMMAND_OUTPUTS = ("qd_cmd", "qdd_cmd", "phase", "offset", "capture_error", "in_
                    "safe_stop", "fault", "ee_twist_cmd", "attempt", "abort_reason", "capture_error_predicted",
                    "interface_pos_est", "reach_left")
 HOLD, SAFE_STOP = Phase.HOLD, Phase.SAFE_STOP
+_FINISHING = frozenset({float(HOLD), float(SAFE_STOP)})  # the phases the finish rule can end in, as the FMU gives them
 
 
 def finished(phase, captured, stopped):
@@ -42,8 +43,10 @@ class PlannerIo:
         self.outputs.read()
         self.given, self.got = self.inputs.values, self.outputs.values
         self.times: list[float] = []
+        # each step's values as the blocks hold them (one copy a step); put in the names' order by take()
         self.input_rows: list[np.ndarray] = []
         self.output_rows: list[np.ndarray] = []
+        self._input_order, self._output_order = self.inputs.order(list(self.input_names)), self.outputs.order(list(outputs))
         self._sample = None  # the camera, global and grasp samples last given, by their counters
 
     def give(self, readings: Readings, **extra) -> None:
@@ -68,19 +71,25 @@ class PlannerIo:
         the step's inputs and outputs kept."""
         self.fmu.fast_step(h)
         self.outputs.read()
-        values, got = self.given, self.got
         self.times.append(t)
-        self.input_rows.append(np.concatenate([values[n] for n in self.input_names]))
-        self.output_rows.append(np.concatenate([got[n] for n in self.output_names]))
-        return got
+        self.input_rows.append(self.inputs.flat())
+        self.output_rows.append(self.outputs.flat())
+        return self.got
 
-    def take(self) -> tuple[list[float], list[np.ndarray], list[np.ndarray]]:
-        """The steps kept since the last take: their times, inputs and outputs (a row each)."""
-        taken = self.times, self.input_rows, self.output_rows
+    def take(self) -> tuple[list[float], np.ndarray, np.ndarray]:
+        """The steps kept since the last take: their times, and their inputs and outputs (a row each, the
+        variables in the order of input_names and output_names)."""
+        n = len(self.times)
+        inputs = np.array(self.input_rows).reshape(n, self._input_order.size)[:, self._input_order]
+        outputs = np.array(self.output_rows).reshape(n, self._output_order.size)[:, self._output_order]
+        taken = self.times, inputs, outputs
         self.times, self.input_rows, self.output_rows = [], [], []
         return taken
 
     def done(self, captured: bool) -> bool:
         """The finish rule on the outputs of the last step."""
         got = self.got
-        return bool(finished(int(got["phase"][0]), captured, not np.any(got["qd_cmd"])))
+        phase = got["phase"][0]
+        if phase not in _FINISHING:  # most steps: the rule's numpy costs as much as the FMU's step
+            return False
+        return bool(finished(int(phase), captured, not np.any(got["qd_cmd"])))

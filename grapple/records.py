@@ -80,7 +80,8 @@ class StepStatistics:
 
 
 STEP_COLUMNS = ("t", "phase", "fault", "safe_stop", "vision_valid", "captured", "offset_fmu", "close_gripper", "attempt",
-                "abort_reason", "capture_gap", "capture_error_fmu")  # then q, qd and qd_cmd of every joint
+                "abort_reason", "capture_error_fmu")  # then q, qd and qd_cmd of every joint
+JOINTS_AT = len(STEP_COLUMNS)  # the step table's first joint column
 
 
 def row_columns(n_joints: int) -> list[str]:
@@ -98,6 +99,12 @@ def capture_gaps(ee_position: np.ndarray, ee_rotation: np.ndarray, interface_pos
                  capture_offset: float) -> np.ndarray:
     """Distance of the handle from the capture point at each row (Plant.capture_gap, over a series)."""
     return np.linalg.norm(ee_position + capture_offset * ee_rotation[:, :, 0] - interface_position, axis=1)
+
+
+def closing_steps(close_gripper: np.ndarray) -> np.ndarray:
+    """The steps at which a close command starts (the gripper output rises; never the first step)."""
+    closed = np.asarray(close_gripper) > 0.5
+    return np.flatnonzero(closed[1:] & ~closed[:-1]) + 1
 
 
 def _headings(vectors: np.ndarray) -> np.ndarray:
@@ -140,7 +147,7 @@ class RunRecord:
     series: dict[str, np.ndarray]
     geometry: dict = field(default_factory=dict)  # capture_radius, corridor_L, ... for the figures
     commands: np.ndarray | None = None  # per communication step: qd_cmd..., close_gripper (for replays)
-    steps: np.ndarray | None = None  # one row per communication step: STEP_COLUMNS, q, qd, qd_cmd (for run.mcap)
+    steps: np.ndarray | None = None  # one row per communication step: STEP_COLUMNS, q, qd, qd_cmd
     samples: list = field(default_factory=list)  # (t, marker_pos_cam, marker_quat_cam) of each valid camera sample
     joint_names: list = field(default_factory=list)
     scenario_raw: dict = field(default_factory=dict)
@@ -163,9 +170,11 @@ class Recorder:
         self.momentum_every = max(1, int(round(MOMENTUM_PERIOD_S / h)))
         self.n = len(plant.truth().q)
         self.rows: list[tuple] = []
-        # every step: t, phase, fault, safe_stop, vision_valid, captured, FMU offset, close_gripper, attempt,
-        # abort_reason, true capture gap, FMU capture error, q, qd, qd_cmd
-        self.steps: list[tuple] = []
+        self.steps: list[tuple] = []  # every step: STEP_COLUMNS, then q, qd and qd_cmd (whole arrays)
+        # the true handle-to-capture-point gap where each close command starts (asked of the plant then
+        # only: the frames it needs cost more than the rest of a step's record)
+        self.gaps_at_close: list[float] = []
+        self._closing = False
         self.samples: list[tuple] = []  # camera samples as the FMU received them
         self._steps: np.ndarray | None = None  # the whole run at once (load), instead of steps and rows
         self._rows: np.ndarray | None = None
@@ -178,11 +187,14 @@ class Recorder:
     def step(self, t: float, readings: Readings, out: dict[str, np.ndarray]) -> None:
         """Called at every communication step: a tuple append; the analysis waits for finish()."""
         truth = self.plant.truth()
+        close = out["close_gripper"][0]
         # scalars and whole arrays, no unpacking: the plant's arrays are new every step, the FMU's are reused
         self.steps.append((t, out["phase"][0], out["fault"][0], out["safe_stop"][0], readings.vision_valid,
-                           truth.captured, out["offset"][0], out["close_gripper"][0], out["attempt"][0],
-                           out["abort_reason"][0], self.plant.capture_gap(truth), out["capture_error"][0], truth.q, truth.qd,
-                           out["qd_cmd"].copy()))
+                           truth.captured, out["offset"][0], close, out["attempt"][0], out["abort_reason"][0],
+                           out["capture_error"][0], truth.q, truth.qd, out["qd_cmd"].copy()))
+        if close > 0.5 and not self._closing and self.k > 0:  # as closing_steps counts them
+            self.gaps_at_close.append(self.plant.capture_gap(truth))
+        self._closing = close > 0.5
         if readings.vision_seq != self._seen_seq:
             self._seen_seq = readings.vision_seq
             if readings.vision_valid:
@@ -191,15 +203,17 @@ class Recorder:
             self._row(t, truth, readings, out, int(out["phase"][0]))
         self.k += 1
 
-    def load(self, steps: np.ndarray, rows: np.ndarray, samples: list[tuple]) -> None:
+    def load(self, steps: np.ndarray, rows: np.ndarray, samples: list[tuple], gaps_at_close: list[float]) -> None:
         """The whole run at once, for a loop that does not call step(): the step table (step_table's
-        layout), the rows at the record rate (row_columns) and the camera samples received."""
-        self._steps, self._rows, self.samples = steps, rows, samples
+        layout), the rows at the record rate (row_columns), the camera samples received and the capture
+        gaps at the close commands (closing_steps)."""
+        self._steps, self._rows, self.samples, self.gaps_at_close = steps, rows, samples, gaps_at_close
 
     def step_table(self) -> np.ndarray:
         """One row per communication step: STEP_COLUMNS, then q, qd and qd_cmd."""
         if self._steps is None:
-            self._steps = np.array([(*row[:12], *row[12], *row[13], *row[14]) for row in self.steps], dtype=float)
+            self._steps = np.array([(*row[:JOINTS_AT], *row[JOINTS_AT], *row[JOINTS_AT + 1], *row[JOINTS_AT + 2])
+                                    for row in self.steps], dtype=float)
         return self._steps
 
     def _row(self, t: float, truth: Truth, readings: Readings, out: dict, phase: int) -> None:
@@ -255,13 +269,12 @@ class Recorder:
         """Maxima, first times and phase sequence over every communication step."""
         n = self.n
         a = self.step_table()
-        t, phase, fault, safe_stop, vision, captured, offset, close, attempt, abort, gap = (a[:, i] for i in range(11))
-        q, qd = a[:, 12:12 + n], a[:, 12 + n:12 + 2 * n]
+        t, phase, fault, safe_stop, vision, captured, offset, close, attempt, abort = (a[:, i] for i in range(10))
+        q, qd = a[:, JOINTS_AT:JOINTS_AT + n], a[:, JOINTS_AT + n:JOINTS_AT + 2 * n]
         phase = phase.astype(int)
         motion = StepStatistics(self.h, self.qd_max, self.qdd_max)
         motion.add(qd, phase, offset, fault)
         aborted = np.flatnonzero(np.diff(attempt) > 0) + 1
-        closing = np.flatnonzero(np.diff(close) > 0) + 1  # steps at which a close command starts
 
         def first(mask: np.ndarray) -> float | None:
             hits = np.flatnonzero(mask)
@@ -274,10 +287,10 @@ class Recorder:
             "max_offset_entry_fmu": motion.max_offset_entry,
             "t_first_view": first(vision > 0.5), "t_capture": first(captured > 0.5),
             "safe_stop": bool(safe_stop.any()), "fault": motion.fault,
-            "commands": a[:, 12 + 2 * n:12 + 3 * n], "close_gripper": close,
+            "commands": a[:, JOINTS_AT + 2 * n:JOINTS_AT + 3 * n], "close_gripper": close,
             "attempts": int(attempt.max()), "aborts": [ABORT_REASONS[int(abort[k])] for k in aborted]
             + ([ABORT_REASONS[int(abort[-1])]] if FAULTS[int(fault[-1])] == "ATTEMPTS_EXHAUSTED" else []),
-            "gap_at_close": [round(float(gap[k]), 6) for k in closing],
+            "gap_at_close": [round(float(gap), 6) for gap in self.gaps_at_close],
         }
 
     def finish(self, sim_time: float, wall_time: float, stop_reason: str | None = None) -> RunRecord:

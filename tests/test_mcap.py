@@ -11,6 +11,7 @@ from mcap_ros2.decoder import DecoderFactory
 
 from grapple.cosim import CoSimulation
 from grapple.mcap_record import variable_slices
+from grapple.records import JOINTS_AT
 from grapple.run_folder import write_run
 from grapple.scenario import load_scenario
 
@@ -45,12 +46,12 @@ def test_a_cosimulation_run_writes_an_mcap_that_ros2_readers_decode(fmus, tmp_pa
         assert list(joints.name) == record.joint_names and len(joints.effort) == 0
         assert np.array_equal(joints.position, measured[0][k]) and np.array_equal(joints.velocity, measured[1][k])
         command = topics["/joint_commands"][k][2]
-        assert np.array_equal(command.velocity, row[12 + 2 * n:]) and len(command.position) == 0
+        assert np.array_equal(command.velocity, row[JOINTS_AT + 2 * n:]) and len(command.position) == 0
         status = topics["/planner/status"][k][2]
         assert (status.phase, status.phase_name, status.fault, status.attempt, status.abort_reason) == (
             row[1], PHASES[int(row[1])], row[2], row[8], row[9])
         assert (status.offset, status.capture_error, status.close_gripper, status.captured) == (
-            row[6], row[11], bool(row[7]), bool(row[5]))
+            row[6], row[10], bool(row[7]), bool(row[5]))
     fmu_blocks = topics["/fmu/steps"]  # blocks of 50 steps, the last one shorter
     assert len(fmu_blocks) == -(-len(steps) // 50) and all(len(m[2].times) == 50 for m in fmu_blocks[:-1])
     assert all(log_time == round(m.times[0] * 1e9) for _, log_time, m in fmu_blocks)
