@@ -449,7 +449,7 @@ def build_plant_functions(robot_model: RobotModel, robot: RobotDescription, plan
     x = model.read_sensors(x, qd, p, t + h, uniform, normal)
     step = ca.Function(f"{name}_step", [x_sym, u_sym, p_sym, t, h, noise],
                        [ca.densify(lay_x.pack(x)), ca.densify(lay["output"].pack(model.outputs(x, qd, p)))],
-                       ["x", "u", "p", "t", "h", "noise"], ["x_next", "y"])
+                       ["x", "u", "p", "t", "h", "noise"], ["x_next", "y"], {"cse": True})
 
     R_b0 = rpy_matrix(p["initial_base_rpy"])
     if model.planar:  # a planar base keeps only the yaw
