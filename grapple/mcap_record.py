@@ -421,8 +421,13 @@ class RunMcap:
                                          "parameters": json.dumps(parameters)})
 
     def open_traffic_topics(self) -> None:
+        """/can/frames and /zenoh/samples, with the layouts a streaming writer's blocks need made now
+        (see prepare_step_layouts)."""
         self.channel("can", CAN_TOPIC, CAN_FRAME)
         self.channel("zenoh", ZENOH_TOPIC, ZENOH_SAMPLE)
+        for length in range(9):  # classic CAN frames
+            can_frame_layout(length)
+        zenoh_sample_layout("", 0)  # rosbags makes a type's serialiser on first use; a key's layout is cheap after
 
     def traffic_block(self, frames: list, samples: list) -> None:
         """Bus traffic byte for byte (bus_adapters.traffic.Traffic's frames and samples), a layout per
