@@ -13,6 +13,7 @@ it and leaves nothing behind.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import fcntl
 import os
@@ -97,11 +98,12 @@ class RunWriter:
 
     def close(self) -> None:
         """Close the files and leave the hidden folder as it is (a crashed run's records; the next run
-        on the same folder removes them)."""
-        if self._series is not None:
-            self._series.close()
-        if hasattr(self, "mcap"):
-            self.mcap.close()
+        on the same folder removes them). Raises nothing: a write that failed was kept, or is on its way
+        up already."""
+        for handle in (self._series, getattr(self, "mcap", None)):
+            if handle is not None:
+                with contextlib.suppress(OSError):  # a full disk: the last buffered bytes cannot go
+                    handle.close()
 
     def discard(self) -> None:
         """Close the files and remove the hidden folder."""

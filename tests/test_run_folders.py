@@ -86,6 +86,43 @@ def test_full_disk_mocked(tmp_path, monkeypatch):
     assert [p.name for p in tmp_path.iterdir() if not p.name.endswith(".lock")] == []
 
 
+def test_the_run_writer_keeps_a_failed_write_and_its_finish_leaves_nothing(tiny_disk):
+    """The writer both paths use: once a write fails (the disk is full) it is kept and later writes
+    are dropped, so a streaming caller goes on (the bridge brakes); finish raises it and removes the
+    hidden folder; nothing looks like a run."""
+    import errno
+
+    from grapple.run_folder import RunWriter
+
+    writer = RunWriter(tiny_disk / "run", ["t", "value"])
+    row = (0.0, "x" * 1000)
+    for _ in range(400):  # 400 kB into a 256 kB disk
+        writer.rows([row], flush=True)
+    assert writer.error is not None and writer.error.errno == errno.ENOSPC
+    writer.rows([row], flush=True)  # dropped, not raised
+    with pytest.raises(OSError) as raised:
+        writer.finish({"scenario": "none"}, {})
+    assert raised.value is writer.error
+    assert [p.name for p in tiny_disk.iterdir()] == []
+
+
+def test_a_run_writer_closed_without_finishing_leaves_its_records_hidden(tmp_path):
+    """A run that stops before its finish (a crash) leaves what it streamed in the hidden folder,
+    which readers can open and the next run on the same folder removes; it never publishes."""
+    from grapple.run_folder import RunWriter
+
+    writer = RunWriter(tmp_path / "run", ["t", "value"])
+    writer.rows([(0.0, 1.5), (0.01, 2.5)], flush=True)
+    writer.close()
+    (hidden,) = tmp_path.glob(".run.partial-*")
+    assert (hidden / "timeseries.csv").read_text().splitlines() == ["t,value", "0.0,1.5", "0.01,2.5"]
+    assert not (tmp_path / "run").exists()
+    again = RunWriter(tmp_path / "run", ["t"])
+    assert not hidden.exists() or hidden == again.folder  # the leftovers are gone (or reused by this process)
+    again.discard()
+    assert not list(tmp_path.glob(".run.partial-*"))
+
+
 def test_summary_json_is_strict():
     text = dump_json({"a": math.nan, "b": [1.0, math.inf], "c": {"d": -math.inf}})
     assert json.loads(text) == {"a": None, "b": [1.0, None], "c": {"d": None}}
