@@ -1,9 +1,9 @@
-"""Run records: what the master keeps during a run, and the run folder it writes.
+"""Run records: what a run keeps and what it makes of it, for the run folder (grapple.run_folder).
 
-A run folder holds summary.json (the keys of docs/architecture.md plus more), timeseries.csv at the
-scenario's record rate, the figures (grapple.figures) and report.md. During the run the Recorder
-keeps cheap per-step maxima and raw rows (poses, joints, FMU outputs); everything derived from
-poses (entry-line offsets, line of sight, attitudes) is computed over the whole series at the end.
+During a co-simulation the Recorder keeps cheap per-step values and raw rows at the scenario's record
+rate (poses, joints, FMU outputs); everything derived from poses (entry-line offsets, line of sight,
+attitudes) is computed over the whole series at the end, with the summary (grapple.summary) and its
+expectations. StepStatistics, the expectations check and strict JSON serve the HIL bridge too.
 """
 
 from __future__ import annotations
