@@ -45,7 +45,9 @@ def tiny_disk(tmp_path):
     if made.returncode != 0:
         pytest.skip(f"no tmpfs can be made here ({made.stderr.decode().strip()})")
     yield mount
-    subprocess.run(["umount", str(mount)], check=False)
+    if subprocess.run(["umount", str(mount)], capture_output=True).returncode != 0:
+        # a file left open on it (a test that failed midway): detach it now, or it outlives the session
+        subprocess.run(["umount", "-l", str(mount)], check=False)
 
 
 @pytest.fixture(scope="session")
