@@ -416,9 +416,13 @@ def cmd_envelope(args: argparse.Namespace) -> int:
             except CampaignError as exc:
                 console.print(f"[red]campaign refused:[/] {exc}")
                 return 2
-        console.print(f"{sweep.name}: judging which cells a capture is physically possible in (plants/reach.py)")
         fmu = fmus[(sweep.base.robot, sweep.base.fmi_version, "planner")]
-        results.append((sweep, result.rows, possible_verdicts(sweep, fmu), corridor_width(sweep, fmu)))
+        with Progress(TextColumn(f"[bold]{sweep.name}[/] reach check"), BarColumn(),
+                      TextColumn("{task.completed}/{task.total} questions"), TimeElapsedColumn(), console=console) as bar:
+            task = bar.add_task("reach", total=None)
+            verdicts = possible_verdicts(sweep, fmu, workers, on_judged=lambda done, total, task=task: bar.update(
+                task, completed=done, total=total))
+        results.append((sweep, result.rows, verdicts, corridor_width(sweep, fmu)))
     args.doc.parent.mkdir(parents=True, exist_ok=True)
     args.doc.write_text(envelope_markdown(results, "grapple envelope"))
     console.print(f"envelope table: {args.doc}; campaign folders under {out_root}")

@@ -6,10 +6,14 @@ HOLD without capture, aborts, time to capture, largest entry offset) written to 
 from __future__ import annotations
 
 import collections
+import contextlib
 import dataclasses
 import functools
 import json
+import multiprocessing
 import statistics
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 from fmpy import read_model_description
@@ -37,23 +41,48 @@ def corridor_width(sweep: Sweep, fmu: Path) -> float:
     return float(sweep.base.fmu_parameters().get("corridor_L", fmu_start_value(fmu, "corridor_L")))
 
 
-def possible_verdicts(sweep: Sweep, fmu: Path) -> dict[tuple[str, str], bool]:
+def possible_verdicts(sweep: Sweep, fmu: Path, workers: int = 1,
+                      on_judged: Callable[[int, int], None] | None = None) -> dict[tuple[str, str], bool]:
     """(variant, plant) -> whether a capture is physically possible (plants/reach.py), judged once per
-    cell: seeds change noise and dropout, not where the target is or how it moves."""
+    cell: seeds change noise and dropout, not where the target is or how it moves. The distinct
+    questions are answered in `workers` processes (a moving target's can take seconds each);
+    `on_judged(answered, questions)` is called before the first answer and after each."""
     default_speed = fmu_start_value(fmu, "v_lin_max")
     first: dict[tuple[str, str], RunSpec] = {}
     for run in sweep.runs():
         first.setdefault((run.point.get("variant", ""), run.point.get("scenario.plant", sweep.base.plant)), run)
-    verdicts, judged = {}, {}
+    questions, asked = {}, {}  # capture_possible's arguments by key; each cell's key
     for cell, run in first.items():
         scenario = sweep.scenario(run)
         speed = float(scenario.fmu_parameters().get("v_lin_max", default_speed))
         # plants that model the same scenario share a verdict (the check reads neither the plant nor the seed)
         key = (dataclasses.replace(scenario.plant_config, seed=0, physics_step_s=0.0), scenario.duration_s, speed)
-        if key not in judged:
-            judged[key] = capture_possible(scenario.plant_config, scenario.duration_s, speed)
-        verdicts[cell] = judged[key]
-    return verdicts
+        questions.setdefault(key, (scenario.plant_config, scenario.duration_s, speed))
+        asked[cell] = key
+    judged = dict(zip(questions, _answers(list(questions.values()), workers, on_judged), strict=True))
+    return {cell: judged[key] for cell, key in asked.items()}
+
+
+def _answers(questions: list[tuple], workers: int, on_judged) -> list[bool]:
+    answers: list[bool] = []
+
+    def report() -> None:
+        if on_judged is not None:
+            on_judged(len(answers), len(questions))
+
+    report()
+    parallel = workers > 1 and len(questions) > 1
+    # spawned, as the campaign's workers are: nothing of the parent's pybullet or FMU state is inherited
+    with (ProcessPoolExecutor(min(workers, len(questions)), mp_context=multiprocessing.get_context("spawn"))
+          if parallel else contextlib.nullcontext()) as pool:
+        for verdict in (pool.map if parallel else map)(_capture_possible, questions):
+            answers.append(verdict)
+            report()
+    return answers
+
+
+def _capture_possible(question: tuple) -> bool:
+    return capture_possible(*question)
 
 
 def _cell_stats(rows: list[dict]) -> dict:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pinocchio as pin
+from scipy.linalg.lapack import dgesv
 
 from plants.base import BodyState, Plant, Truth
 from plants.clearance import Clearance
@@ -22,7 +23,12 @@ def momentum_base_velocity(model: pin.Model, data: pin.Data, q: np.ndarray, v: n
     """The base velocity that keeps the robot's momentum zero (it starts at rest) while the joints move
     at v[nb:]; `rows` are the momentum components that are free (a planar base: x, y and yaw)."""
     Ag = pin.computeCentroidalMap(model, data, q)[rows]
-    return -np.linalg.solve(Ag[:, :nb], Ag[:, nb:] @ v[nb:])
+    # LAPACK's gesv, as numpy.linalg.solve calls it, without the wrapper's checks: a quarter of the cost
+    # of the inner loop of plants/reach.py, which calls this a million times per envelope campaign
+    _, _, base_v, info = dgesv(Ag[:, :nb], Ag[:, nb:] @ v[nb:])
+    if info != 0:
+        raise np.linalg.LinAlgError("the base's centroidal map is singular")
+    return -base_v
 
 
 def rigid_inertia(urdf: str) -> np.ndarray:

@@ -233,7 +233,10 @@ def test_the_harshest_corners_of_the_envelope_stay_contact_free(fmus, tmp_path):
                         {"key": "variant", "values": harsh[:2] + (harsh[2:] if plant == "rig" else [])}]}
         sweep = parse(raw)
         result = run_campaign(sweep, tmp_path / plant, {(robot, 3, "planner"): fmus[(robot, 3)]}, workers=2, figures=False)
-        verdicts = possible_verdicts(sweep, fmus[(robot, 3)])
+        told = []
+        verdicts = possible_verdicts(sweep, fmus[(robot, 3)], workers=2, on_judged=lambda done, total, told=told: told.append((done, total)))
+        assert verdicts == possible_verdicts(sweep, fmus[(robot, 3)])  # the worker processes answer as the master does
+        assert told[0][0] == 0 and told[-1][0] == told[-1][1] == len(told) - 1  # progress: every answer, in order
         assert all(verdicts.values()), verdicts  # each corner is one a capture is possible in
         results.append((sweep, result.rows, verdicts, corridor_width(sweep, fmus[(robot, 3)])))
         t = result.totals
