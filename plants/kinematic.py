@@ -22,7 +22,9 @@ def momentum_base_velocity(model: pin.Model, data: pin.Data, q: np.ndarray, v: n
                            rows: list[int]) -> np.ndarray:
     """The base velocity that keeps the robot's momentum zero (it starts at rest) while the joints move
     at v[nb:]; `rows` are the momentum components that are free (a planar base: x, y and yaw)."""
-    Ag = pin.computeCentroidalMap(model, data, q)[rows]
+    Ag = pin.computeCentroidalMap(model, data, q)
+    if len(rows) < len(Ag):  # a planar base: the free components only (take: a fifth of fancy indexing's cost)
+        Ag = Ag.take(rows, axis=0)
     # LAPACK's gesv, as numpy.linalg.solve calls it, without the wrapper's checks: a quarter of the cost
     # of the inner loop of plants/reach.py, which calls this a million times per envelope campaign
     _, _, base_v, info = dgesv(Ag[:, :nb], Ag[:, nb:] @ v[nb:])
