@@ -20,7 +20,6 @@ import os
 import shutil
 import tempfile
 from collections.abc import Callable, Iterable, Sequence
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -147,7 +146,7 @@ class RunFolderBusy(RuntimeError):
     """Another run is writing to the same --out."""
 
 
-@contextmanager
+@contextlib.contextmanager
 def run_folder_lock(out_dir: Path):
     """Hold the lock of a run folder (a sibling .lock file) for the whole run: a second run on the same
     --out is refused instead of mixing its files with the first one's."""
