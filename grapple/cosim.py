@@ -18,7 +18,7 @@ import numpy as np
 
 from grapple.fmu import PlannerFmu, parameter_problems
 from grapple.fmu_plant import FmuPlant, PlantFmuError, make_any_plant
-from grapple.planner_io import COMMAND_OUTPUTS, READING_INPUTS, PlannerIo
+from grapple.planner_io import PlannerIo
 from grapple.records import FmuIo, Recorder, RunRecord
 from grapple.scenario import Problems, Scenario, ScenarioError
 from plants.base import Plant
@@ -60,8 +60,8 @@ class CoSimulation:
 
     def fmu_io(self, input_rows: list | np.ndarray, output_rows: list | np.ndarray) -> FmuIo:
         """The planner FMU's inputs and outputs of every step, for run.mcap and replays."""
-        return FmuIo.of(self.fmu, self.scenario.timing["communication_step_s"], self.fmu_parameters, READING_INPUTS,
-                        COMMAND_OUTPUTS, input_rows, output_rows)
+        return FmuIo.of(self.fmu, self.scenario.timing["communication_step_s"], self.fmu_parameters, self.io.input_variables,
+                        self.io.output_variables, input_rows, output_rows)
 
     def run(self, progress: Callable[[Progress], None] | None = None, realtime: bool | None = None,
             on_step: Callable[[float, dict], None] | None = None,

@@ -188,9 +188,8 @@ class HilBridge:
                                 + [f"q{i + 1}" for i in range(n)] + [f"qd{i + 1}" for i in range(n)]
                                 + [f"qd_cmd{i + 1}" for i in range(n)] + ["offset_fmu_m", "close_gripper", "compute_ms"])
         self.stack.callback(self.writer.close)
-        self.writer.mcap.open_step_topics(list(describe(scenario.robot).arm_joints),
-                                          [(name, fmu.variables[name].size) for name in self.io.input_names],
-                                          [(name, fmu.variables[name].size) for name in OUTPUTS], MODES[scenario.mode])
+        self.writer.mcap.open_step_topics(list(describe(scenario.robot).arm_joints), self.io.input_variables,
+                                          self.io.output_variables, MODES[scenario.mode])
         self.writer.mcap.open_traffic_topics()
         self.writer.mcap.prepare_step_layouts(RECORD_BLOCK_CYCLES)
         self.timing = LoopTiming(self.period, [], [], [])

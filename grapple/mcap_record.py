@@ -523,7 +523,7 @@ def record_cosimulation(out: RunMcap, record) -> None:
 
 
 def write_mcap(path: Path, record) -> Path:
-    """run.mcap of a co-simulation's RunRecord on its own (a run folder's comes with grapple.run_writer)."""
+    """run.mcap of a co-simulation's RunRecord on its own (a run folder's comes with grapple.run_folder.write_run)."""
     with RunMcap(path) as out:
         record_cosimulation(out, record)
         return out.finish(record.scenario_raw, record.summary)

@@ -40,6 +40,9 @@ class PlannerIo:
         self.fmu = fmu
         self.input_names, self.output_names = READING_INPUTS + extra_inputs, outputs
         self.inputs, self.outputs = fmu.block(list(self.input_names)), fmu.block(list(outputs))
+        # (name, size) of each, in order: the columns of the rows take() gives (run.mcap's /fmu/steps metadata)
+        self.input_variables, self.output_variables = ([(name, fmu.variables[name].size) for name in names]
+                                                       for names in (self.input_names, outputs))
         self.outputs.read()
         self.given, self.got = self.inputs.values, self.outputs.values
         self.times: list[float] = []

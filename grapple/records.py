@@ -127,18 +127,17 @@ class FmuIo:
     output_rows: np.ndarray  # the outputs after the step
 
     @classmethod
-    def of(cls, fmu, step_s: float, parameters: dict, inputs: tuple[str, ...], outputs: tuple[str, ...],
+    def of(cls, fmu, step_s: float, parameters: dict, inputs: list[tuple[str, int]], outputs: list[tuple[str, int]],
            input_rows, output_rows) -> FmuIo:
-        """The record of an FMU (a grapple.fmu.PlannerFmu) run with these inputs and outputs, by name."""
+        """The record of an FMU (a grapple.fmu.PlannerFmu) run with these inputs and outputs, (name, size)
+        each (grapple.planner_io.PlannerIo's input_variables and output_variables)."""
         from grapple.fmu import file_sha256
-
-        ins, outs = ([(n, fmu.variables[n].size) for n in names] for names in (inputs, outputs))
 
         def table(rows, variables) -> np.ndarray:  # (steps, values), also for a run of no steps
             return np.asarray(rows, float).reshape(-1, sum(size for _, size in variables))
 
-        return cls(str(fmu.path), file_sha256(fmu.path), step_s, parameters, ins, outs, table(input_rows, ins),
-                   table(output_rows, outs))
+        return cls(str(fmu.path), file_sha256(fmu.path), step_s, parameters, inputs, outputs, table(input_rows, inputs),
+                   table(output_rows, outputs))
 
 
 @dataclass

@@ -18,12 +18,18 @@ from plants.scene import Scene
 _KINEMATIC_STEP = 0.01  # s: integration step of the base reaction
 
 
+def free_momentum_rows(planar: bool) -> list[int]:
+    """The momentum components a base is free in: x, y and yaw for a planar base, all six (in order)
+    for a floating one."""
+    return [0, 1, 5] if planar else list(range(6))
+
+
 def momentum_base_velocity(model: pin.Model, data: pin.Data, q: np.ndarray, v: np.ndarray, nb: int,
                            rows: list[int]) -> np.ndarray:
     """The base velocity that keeps the robot's momentum zero (it starts at rest) while the joints move
-    at v[nb:]; `rows` are the momentum components that are free (a planar base: x, y and yaw)."""
+    at v[nb:]; `rows`: free_momentum_rows."""
     Ag = pin.computeCentroidalMap(model, data, q)
-    if len(rows) < len(Ag):  # a planar base: the free components only (take: a fifth of fancy indexing's cost)
+    if len(rows) < len(Ag):  # a planar base: its free components (take: a fifth of fancy indexing's cost)
         Ag = Ag.take(rows, axis=0)
     # LAPACK's gesv, as numpy.linalg.solve calls it, without the wrapper's checks: a quarter of the cost
     # of the inner loop of plants/reach.py, which calls this a million times per envelope campaign
@@ -72,7 +78,7 @@ class KinematicPlant(Plant):
         self.data = self.model.createData()
         # a planar base moves in the table's plane at the base's height; momentum normal to it goes to the table
         self._plane_height = cfg.base_position[2] if robot.base_joint == "planar" else 0.0
-        self._momentum_rows = [0, 1, 5] if robot.base_joint == "planar" else list(range(6))
+        self._momentum_rows = free_momentum_rows(robot.base_joint == "planar")
         q = pin.neutral(self.model)
         R0 = quat_to_matrix(rpy_to_quat(cfg.base_rpy))
         if robot.base_joint == "planar":

@@ -28,7 +28,7 @@ import pinocchio as pin
 from plants.config import PlantConfig
 from plants.description import describe
 from plants.geometry import quat_to_matrix, rpy_to_quat
-from plants.kinematic import momentum_base_velocity
+from plants.kinematic import free_momentum_rows, momentum_base_velocity
 
 POSITION_TOLERANCE_M = 0.002
 ANGLE_TOLERANCE_RAD = np.radians(2.0)
@@ -91,7 +91,7 @@ def _robot(config: PlantConfig) -> _Robot:
     arm_q = [model.joints[model.getJointId(n)].idx_q for n in robot.arm_joints]
     arm_v = [model.joints[model.getJointId(n)].idx_v for n in robot.arm_joints]
     q[arm_q] = robot.initial_q if config.initial_q is None else np.asarray(config.initial_q, float)
-    return _Robot(model, model.createData(), q, arm_q, arm_v, model.joints[1].nv, [0, 1, 5] if planar else list(range(6)),
+    return _Robot(model, model.createData(), q, arm_q, arm_v, model.joints[1].nv, free_momentum_rows(planar),
                   model.getFrameId(robot.ee_link), config.base_position[2] if planar else 0.0, config.base_fixed)
 
 
