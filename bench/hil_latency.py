@@ -73,7 +73,7 @@ def bare_transports(n: int = 500, cpus: tuple[int, ...] = ()) -> dict[str, np.nd
     """One-way latencies (half the round trip) of each transport alone, across two processes (pinned
     like the rehearsal's when `cpus` has two entries: the echo on the first, this side on the second)."""
     main_port, echo_port, can_port = _ports(3)
-    server = CanLinkServer("grapple_bench", can_port, load_or_create_key())
+    server = CanLinkServer("grapple_bench", can_port, load_or_create_key(create=True))
     local = open_bus(BusConfig("virtual", "grapple_bench"))
     session = zt.open_session(zt.loopback_config(main_port, (echo_port,)))
     pinned = len(cpus) >= 2

@@ -16,11 +16,34 @@ import can
 import numpy as np
 
 from bus_adapters import zenoh_topics as zt
-from bus_adapters.can_protocol import DISABLE, ENABLE, NMT_OPERATIONAL, CommandSigner, heartbeat
-from bus_adapters.dbc import BRIDGE_NODE, GRIPPER_STATE_ID, HEARTBEAT_BASE, JOINT_STATE_BASE
+from bus_adapters.can_protocol import DISABLE, ENABLE, NMT_OPERATIONAL, CommandSigner, database, heartbeat
+from bus_adapters.dbc import (
+    BRIDGE_NODE,
+    GRIPPER_STATE_ID,
+    HEARTBEAT_BASE,
+    JOINT_RATE_BASE,
+    JOINT_STATE_BASE,
+    STATE_SYNC_BASE,
+    state_node,
+)
 from bus_adapters.traffic import Traffic
 
 REFRESH_S = 0.1  # the bridge's heartbeat period, and the longest gap between gripper commands
+# the plausibility gate on measured states: a rate above GATE_RATE_FACTOR x the joint's limit (+ margin),
+# or a position step larger than that rate allows since the last state, is no drive's
+GATE_RATE_FACTOR, GATE_RATE_MARGIN = 1.5, 0.1  # -, rad/s
+GATE_SLACK_S, GATE_STEP_RAD = 0.05, 1e-3  # arrival jitter allowed, and the encoders' own step
+OTHER_PROFILE = {"secoc": "plain", "plain": "secoc"}
+
+
+def _rate_range(profile: str) -> float:
+    """The largest joint rate a state frame of the profile can carry (rad/s)."""
+    rates = [s for m in database(profile).messages for s in m.signals if s.name == "Velocity"]
+    return max(s.maximum for s in rates)
+
+
+def _heartbeat_length(profile: str) -> int:
+    return next(m.length for m in database(profile).messages if m.frame_id == HEARTBEAT_BASE + 1)
 
 
 @dataclass
@@ -53,7 +76,8 @@ class LinkCounters:
 class JointReading:
     position: float = 0.0
     velocity: float = 0.0
-    received_at: float = -np.inf
+    received_at: float = -np.inf  # when the position came (and, plain, the rate with it)
+    rate_at: float = -np.inf  # when the rate came (secoc: its own frame, JointRate)
     enabled: bool = False
     watchdog: bool = False
     estopped: bool = False
@@ -65,9 +89,10 @@ class JointLink:
     """The joint drives and the gripper as the bridge sees them over CAN."""
 
     def __init__(self, bus: can.BusABC, n_joints: int, faults: list[TransmitFaults] | None = None, seed: int = 0,
-                 side=None, traffic: Traffic | None = None):
+                 side=None, traffic: Traffic | None = None, qd_max: np.ndarray | None = None):
         """`side`: the bridge's side of the CAN profile (can_protocol.bridge_side); plain by default.
-        `traffic`: where every frame sent and received is recorded."""
+        `traffic`: where every frame sent and received is recorded. `qd_max`: the joints' rate limits,
+        for the plausibility gate on measured states (default: the DBC's range)."""
         self.bus, self.n = bus, n_joints
         self.traffic = traffic
         self.signer = side if side is not None else CommandSigner()
@@ -88,9 +113,21 @@ class JointLink:
         # one is counted, only a sustained rate stops the run (see health)
         self.error_events: deque[tuple[float, int]] = deque()
         self._reported_errors: list[int | None] = [None] * n_joints
+        # state frames that failed their MAC or the plausibility gate (arrival times): a burst stops the run
+        self.state_failures: deque[float] = deque()
+        self.implausible = 0  # verified states the gate refused (a step or a rate no drive can make)
+        limit = np.full(n_joints, _rate_range(self.signer.profile)) if qd_max is None else np.asarray(qd_max, float)
+        self.gate_rate = GATE_RATE_FACTOR * limit + GATE_RATE_MARGIN
+        self.heard_drives = False  # a heartbeat of this profile came (the drives speak it)
+        self._other_heartbeat = _heartbeat_length(OTHER_PROFILE[self.signer.profile])
+        self.profile_mismatch: str | None = None
         # only the frames the bridge reads reach it (kernel filters on SocketCAN): floods of other IDs do not
-        bus.set_filters([{"can_id": JOINT_STATE_BASE, "can_mask": 0x7F8}, {"can_id": GRIPPER_STATE_ID, "can_mask": 0x7FF},
-                         {"can_id": HEARTBEAT_BASE, "can_mask": 0x7F8}])
+        try:
+            bus.set_filters([{"can_id": base, "can_mask": 0x7F8} for base in (JOINT_STATE_BASE, JOINT_RATE_BASE,
+                                                                               STATE_SYNC_BASE, HEARTBEAT_BASE)]
+                            + [{"can_id": GRIPPER_STATE_ID, "can_mask": 0x7FF}])
+        except Exception as exc:  # noqa: BLE001 - as in _transmit: a rig that closed the link at once
+            self.transport_error = f"{type(exc).__name__}: {exc}"
 
     def _fault(self, now: float) -> TransmitFaults | None:
         t = now - self.t0
@@ -144,6 +181,10 @@ class JointLink:
             self._transmit(self._delayed.popleft()[1])
 
     def enable(self, on: bool = True) -> None:
+        """Enable (or disable) every drive; enabling starts the run, so state failures before it (a
+        bridge that joined a running bus before its first StateSync) are not held against it."""
+        if on:
+            self.state_failures.clear()
         now = time.monotonic()
         for frame in self.signer.enable_frames(ENABLE if on else DISABLE):
             self._send(frame, now)
@@ -163,6 +204,8 @@ class JointLink:
             self.heartbeats[BRIDGE_NODE] = now
             self._heartbeat_counter += 1
             self._transmit(heartbeat(BRIDGE_NODE, NMT_OPERATIONAL, self._heartbeat_counter))
+            for frame in self.signer.sync_frames():  # the drives catch up after lost commands (secoc); as the
+                self._transmit(frame)  # heartbeat, outside the rehearsal's command faults
         return time.monotonic()
 
     def _command_errors(self, j: int, reported: int, now: float) -> None:
@@ -173,40 +216,71 @@ class JointLink:
         self._reported_errors[j] = reported
 
     def _take(self, msg: can.Message) -> bool:
-        """File one received frame (states only if they verify); True if it was a joint state."""
+        """File one received frame (states only if they verify and pass the gate); True if it was a
+        joint state."""
         self.counters.frames_received += 1
+        fid, now = msg.arbitration_id, time.monotonic()
         decoded = self.signer.read(msg)
         if decoded is None:
             self.counters.frames_rejected += 1
+            if state_node(fid) is not None and self.signer.last_reject in ("bad_mac", "malformed"):
+                self.state_failures.append(now)
+            elif HEARTBEAT_BASE <= fid <= HEARTBEAT_BASE + 0x7F and len(msg.data) == self._other_heartbeat:
+                self.profile_mismatch = (f"the drives speak CAN profile {OTHER_PROFILE[self.signer.profile]!r}, this "
+                                         f"bridge {self.signer.profile!r} (hil.can_profile): make them the same")
             return False
         _, signals = decoded
-        fid, now = msg.arbitration_id, time.monotonic()
         if JOINT_STATE_BASE < fid <= JOINT_STATE_BASE + self.n:
             j = fid - JOINT_STATE_BASE - 1
             if "CommandErrors" in signals:  # plain profile: in every state frame (secoc: in the heartbeat)
                 self._command_errors(j, int(signals["CommandErrors"]), now)
-            self.joints[j] = JointReading(
-                signals["Position"], signals["Velocity"], now, bool(signals["Enabled"]),
-                bool(signals["WatchdogTripped"]), bool(signals["EStopped"]), int(signals["CounterEcho"]),
-                self.signer.last_counter(j + 1))
+            r = self.joints[j]
+            velocity = signals.get("Velocity", r.velocity)  # secoc: in its own frame, JointRate
+            if not self._plausible(j, signals["Position"], velocity, now):
+                return False
+            r.position, r.received_at = signals["Position"], now
+            if "Velocity" in signals:
+                r.velocity, r.rate_at = velocity, now
+            r.enabled, r.watchdog, r.estopped = (bool(signals[k]) for k in ("Enabled", "WatchdogTripped", "EStopped"))
+            r.counter_echo, r.sent_counter = int(signals["CounterEcho"]), self.signer.last_counter(j + 1)
             return True
-        if fid == GRIPPER_STATE_ID:
+        if JOINT_RATE_BASE < fid <= JOINT_RATE_BASE + self.n:
+            j = fid - JOINT_RATE_BASE - 1
+            r = self.joints[j]
+            if self._plausible(j, r.position, signals["Velocity"], now, rate_only=True):
+                r.velocity, r.rate_at = signals["Velocity"], now
+        elif fid == GRIPPER_STATE_ID:
             self.gripper_closed = float(signals["ClosedFraction"])
             self.grasped = bool(signals["Grasped"])
         elif HEARTBEAT_BASE <= fid <= HEARTBEAT_BASE + 0x7F:
             node = fid - HEARTBEAT_BASE
             self.heartbeats[node] = now
+            self.heard_drives = True
             if "CommandErrors" in signals and 1 <= node <= self.n:
                 self._command_errors(node - 1, int(signals["CommandErrors"]), now)
-        else:
+        elif state_node(fid) is None:
             self.counters.frames_rejected += 1  # a frame the drives do not send
+        return False
+
+    def _plausible(self, j: int, position: float, velocity: float, now: float, rate_only: bool = False) -> bool:
+        """Whether a verified state is one the drive can have reached: a rate within the gate, and a
+        position no farther from the last one than that rate allows since it came (with GATE_SLACK_S
+        for arrival jitter); a refused one counts as a failed state frame."""
+        r = self.joints[j]
+        step_ok = rate_only or not np.isfinite(r.received_at) or \
+            abs(position - r.position) <= self.gate_rate[j] * (now - r.received_at + GATE_SLACK_S) + GATE_STEP_RAD
+        if step_ok and abs(velocity) <= self.gate_rate[j] and np.isfinite(position) and np.isfinite(velocity):
+            return True
+        self.implausible += 1
+        self.state_failures.append(now)
         return False
 
     def wait_for_states(self, since: float, deadline: float) -> bool:
         """Receive until every joint has a state newer than `since` (and, first, every node's
         challenge is known: secoc), or the deadline passes (False)."""
-        while True:
-            if all(j.received_at > since for j in self.joints) and self.signer.ready():
+        while self.transport_error is None and self.profile_mismatch is None:
+            if all(j.received_at > since and j.rate_at > since for j in self.joints) and self.signer.ready() \
+                    and (self.heard_drives or since > -np.inf):
                 while (msg := self._receive(0.0)) is not None:  # whatever else is queued
                     self._take(msg)
                 return True
@@ -216,6 +290,7 @@ class JointLink:
             msg = self._receive(remaining)
             if msg is not None:
                 self._take(msg)
+        return False
 
     def close(self) -> None:
         """Shut the bus down; a bus that has already failed may fail again doing so, which changes nothing."""
@@ -237,12 +312,19 @@ class JointLink:
     def velocities(self) -> np.ndarray:
         return np.array([j.velocity for j in self.joints])
 
-    def health(self, now: float, timeout_s: float, max_echo_lag: int, max_errors_per_s: int = 3) -> str | None:
+    def health(self, now: float, timeout_s: float, max_echo_lag: int, max_errors_per_s: int = 3,
+               max_state_errors_per_s: int = 3) -> str | None:
         """Why the bridge must stop, or None: a drive silent for timeout_s, drives that rejected or
-        missed more than max_errors_per_s command frames within the last second, a drive whose accepted
-        commands lag ours, an e-stop, or a failed bus."""
+        missed more than max_errors_per_s command frames within the last second, more than
+        max_state_errors_per_s state frames that failed their MAC or the gate within it (forged or
+        corrupted states), a drive whose accepted commands lag ours, an e-stop, or a failed bus."""
         if self.transport_error is not None:
             return f"CAN transport failed ({self.transport_error})"
+        while self.state_failures and now - self.state_failures[0] > 1.0:
+            self.state_failures.popleft()
+        if len(self.state_failures) > max_state_errors_per_s:
+            return (f"{len(self.state_failures)} state frames failed their MAC or the plausibility gate in the last "
+                    "second (forged or corrupted states on the bus)")
         for j, r in enumerate(self.joints, start=1):
             if now - r.received_at > timeout_s:
                 return f"joint {j} drive silent for {now - r.received_at:.3f} s"
@@ -285,6 +367,8 @@ class InboxCounters:
     stale_rejected: int = 0  # samples whose stamp was older than the limit on arrival
     future_rejected: int = 0  # samples stamped later than now plus the clock skew allowed
     rate_dropped: int = 0  # samples that came faster than their key's rate limit (a flood), dropped unread
+    oversize_dropped: int = 0  # samples larger than max_sample_bytes, dropped before anything was kept
+    unread_keys: int = 0  # samples on rig keys the bridge does not read: counted, neither kept nor recorded
     undecodable: int = 0
 
     def as_dict(self) -> dict:
@@ -304,6 +388,7 @@ class PoseInbox:
     max_age_s: float = 0.3
     max_skew_s: float = 0.05  # the clocks of the rig's computers may differ by this much
     rate_limits: dict[str, float] = field(default_factory=dict)  # key -> most samples per second taken
+    max_sample_bytes: int = 16384  # a larger sample is dropped unread (hil.max_sample_bytes)
     expect_twist: bool = False  # the camera measures the marker's twist: a pose waits briefly for it
     counters: InboxCounters = field(default_factory=InboxCounters)
     traffic: Traffic | None = None  # where every sample received is recorded, as received
@@ -334,11 +419,15 @@ class PoseInbox:
         self._status.put(zt.encode_status("controller", level, name, values))
 
     def _dispatch(self, sample) -> None:
+        """Zenoh's callback: what is not read, too large or too frequent is counted and dropped before
+        its payload is copied; the rest is recorded as received and handed to its key's handler."""
         key = str(sample.key_expr)
-        if self.traffic is not None:
-            self.traffic.sample(key, sample.payload.to_bytes())
         handler = self._handlers.get(key)
         if handler is None:
+            self.counters.unread_keys += 1
+            return
+        if len(sample.payload) > self.max_sample_bytes:
+            self.counters.oversize_dropped += 1
             return
         limit = self.rate_limits.get(key)
         if limit:  # a flood on a key costs a comparison per sample, not a decode
@@ -347,7 +436,10 @@ class PoseInbox:
                 self.counters.rate_dropped += 1
                 return
             self._last_taken[key] = now
-        handler(sample)
+        payload = sample.payload.to_bytes()
+        if self.traffic is not None:
+            self.traffic.sample(key, payload)
+        handler(payload)
 
     def _fresh(self, stamp: float) -> bool:
         age = time.time() - stamp
@@ -359,15 +451,15 @@ class PoseInbox:
             return False
         return True
 
-    def _decode(self, decoder, sample):
+    def _decode(self, decoder, payload: bytes):
         try:
-            return decoder(sample.payload.to_bytes())
+            return decoder(payload)
         except Exception:  # a payload that is not the CDR message it should be: counted, dropped
             self.counters.undecodable += 1
             return None
 
-    def _on_pose(self, sample) -> None:
-        if (m := self._decode(zt.decode_pose, sample)) is not None:
+    def _on_pose(self, payload: bytes) -> None:
+        if (m := self._decode(zt.decode_pose, payload)) is not None:
             with self._lock:
                 self.counters.poses += 1
                 if self._fresh(m[0]):
@@ -375,15 +467,15 @@ class PoseInbox:
                     self.transport_delays.append(time.time() - m[0])
                 self._changed.notify_all()
 
-    def _on_twist(self, sample) -> None:
-        if (m := self._decode(zt.decode_twist, sample)) is not None:
+    def _on_twist(self, payload: bytes) -> None:
+        if (m := self._decode(zt.decode_twist, payload)) is not None:
             with self._lock:
                 self.counters.twists += 1
                 self._parts.setdefault(m[0], {"arrived": time.monotonic()})["twist"] = m
                 self._changed.notify_all()
 
-    def _on_empty_frame(self, sample) -> None:
-        if (m := self._decode(zt.decode_header, sample)) is not None:
+    def _on_empty_frame(self, payload: bytes) -> None:
+        if (m := self._decode(zt.decode_header, payload)) is not None:
             with self._lock:
                 self.counters.frames += 1
                 if self._fresh(m[0]):
@@ -425,16 +517,16 @@ class PoseInbox:
                 self._changed.wait(left)
             return self.imu_arrived > since
 
-    def _on_imu(self, sample) -> None:
-        if (m := self._decode(zt.decode_imu, sample)) is not None:
+    def _on_imu(self, payload: bytes) -> None:
+        if (m := self._decode(zt.decode_imu, payload)) is not None:
             with self._lock:
                 self.imu = m
                 self.imu_arrived = time.monotonic()
                 self.counters.imu += 1
                 self._changed.notify_all()
 
-    def _on_global(self, sample) -> None:
-        m = self._decode(zt.decode_pose, sample)
+    def _on_global(self, payload: bytes) -> None:
+        m = self._decode(zt.decode_pose, payload)
         if m is None:
             return
         with self._lock:
@@ -443,8 +535,8 @@ class PoseInbox:
                 self.global_seq += 1
                 self.counters.global_poses += 1
 
-    def _on_truth(self, sample) -> None:
-        if (m := self._decode(zt.decode_status, sample)) is not None:
+    def _on_truth(self, payload: bytes) -> None:
+        if (m := self._decode(zt.decode_status, payload)) is not None:
             with self._lock:
                 self.status = m[3]
                 self.truth_history.append(m[3])

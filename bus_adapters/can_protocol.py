@@ -35,6 +35,10 @@ NMT_OPERATIONAL = 5
 MAX_COUNTER_STEP = 7  # a counter may skip lost frames, but not by half its range or more
 
 
+class ProfileMismatch(Exception):
+    """The rig and the bridge speak different CAN profiles (hil.can_profile): refused at start."""
+
+
 def _crc8_table() -> tuple[int, ...]:
     table = []
     for byte in range(256):
@@ -78,6 +82,7 @@ class CommandSigner:
 
     def __init__(self) -> None:
         self.counters: dict[int, int] = {}
+        self.last_reject: str | None = None  # why read() refused its last frame
         db = database()
         self._msgs = {m.frame_id: m for m in db.messages}
 
@@ -93,7 +98,12 @@ class CommandSigner:
         return self.counters.get(JOINT_COMMAND_BASE + joint, 0)
 
     def read(self, msg: can.Message) -> tuple[str, dict] | None:
-        return decode(msg)
+        decoded = decode(msg)
+        self.last_reject = None if decoded is not None else "malformed"
+        return decoded
+
+    def sync_frames(self) -> list[can.Message]:
+        return []  # no freshness to resynchronise
 
     def _signed(self, frame_id: int, signals: dict) -> can.Message:
         counter = (self.counters.get(frame_id, 0) + 1) & 0xF
@@ -122,6 +132,7 @@ class RejectCounters:
     bad_mac: int = 0  # secoc: forged, corrupted, replayed or reordered
     no_session: int = 0  # secoc: a command for a node that no session has enabled
     counter_gaps: int = 0  # frames that never arrived (accepted frames with a skipped counter)
+    resyncs: int = 0  # secoc: sync frames that moved a receiver's freshness forward past lost frames
     accepted: int = 0
 
     @property
@@ -191,11 +202,14 @@ class PlainDriveSide:
         pass  # no sessions
 
     def joint_state(self, joint: int, position: float, velocity: float, enabled: bool, watchdog: bool, estopped: bool,
-                    command_errors: int) -> can.Message:
-        return joint_state(joint, position, velocity, enabled, watchdog, estopped, self.echo(joint), command_errors)
+                    command_errors: int) -> list[can.Message]:
+        return [joint_state(joint, position, velocity, enabled, watchdog, estopped, self.echo(joint), command_errors)]
 
-    def gripper_state(self, closed_fraction: float, closing: bool, watchdog: bool, grasped: bool) -> can.Message:
-        return gripper_state(closed_fraction, closing, watchdog, grasped)
+    def gripper_state(self, closed_fraction: float, closing: bool, watchdog: bool, grasped: bool) -> list[can.Message]:
+        return [gripper_state(closed_fraction, closing, watchdog, grasped)]
+
+    def sync_frames(self) -> list[can.Message]:
+        return []  # no freshness to resynchronise
 
     def heartbeat(self, node: int, state: int, counter: int, command_errors: int) -> can.Message:
         return heartbeat(node, state, counter)

@@ -30,8 +30,38 @@ GRIPPER_COMMAND_ID = 0x120
 JOINT_STATE_BASE = 0x180  # + joint number
 GRIPPER_STATE_ID = 0x1A0
 SESSION_ENABLE_BASE = 0x020  # + node number (secoc): opens, enables, disables or e-stops one node's session
+COMMAND_SYNC_BASE = 0x040  # + node number (secoc): the bridge's whole command freshness, at 10 Hz
+JOINT_RATE_BASE = 0x190  # + joint number (secoc): the measured rate, beside the JointState
+STATE_SYNC_BASE = 0x1B0  # + node number (secoc): the node's whole state freshness, at 10 Hz
 HEARTBEAT_BASE = 0x700  # + node number; the bridge is node 0x70
 BRIDGE_NODE = 0x70
+
+
+
+def state_node(frame_id: int) -> int | None:
+    """The node a state frame (JointState, JointRate, GripperState, StateSync) comes from; None for
+    any other frame."""
+    for base in (JOINT_STATE_BASE, JOINT_RATE_BASE):
+        if base < frame_id <= base + MAX_JOINTS:
+            return frame_id - base
+    if frame_id == GRIPPER_STATE_ID:
+        return GRIPPER_NODE
+    if STATE_SYNC_BASE < frame_id <= STATE_SYNC_BASE + GRIPPER_NODE:
+        return frame_id - STATE_SYNC_BASE
+    return None
+
+
+def state_frame_ids(node: int) -> tuple[int, ...]:
+    """The frames a node reports its state in, signed with its one state freshness counter."""
+    if node == GRIPPER_NODE:
+        return (GRIPPER_STATE_ID,)
+    return (JOINT_STATE_BASE + node, JOINT_RATE_BASE + node)
+
+
+def command_frame_id(node: int) -> int:
+    """The frame the bridge commands a node with."""
+    return GRIPPER_COMMAND_ID if node == GRIPPER_NODE else JOINT_COMMAND_BASE + node
+
 
 # (name, start bit, length, signed, scale, offset, minimum, maximum, unit, comment)
 JOINT_COMMAND_SIGNALS = (
@@ -93,18 +123,32 @@ SECOC_GRIPPER_COMMAND_SIGNALS = (
     ("MAC", 16, 24, False, 1, 0, 0, 2**24 - 1, "", _MAC + " to 24 bits, under the session key"),
 )
 SECOC_JOINT_STATE_SIGNALS = (
-    ("Position", 0, 22, True, 5e-5, 0, -100, 100, "rad", "measured joint angle"),
-    ("Velocity", 22, 15, True, 2e-4, 0, -3.2768, 3.2766, "rad/s", "measured joint rate"),
-    ("Enabled", 37, 1, False, 1, 0, 0, 1, "", "the drive follows commands"),
-    ("WatchdogTripped", 38, 1, False, 1, 0, 0, 1, "", "no valid command within the timeout: holding"),
-    ("EStopped", 39, 1, False, 1, 0, 0, 1, "", "emergency stop latched"),
-    ("CounterEcho", 40, 4, False, 1, 0, 0, 15, "", "low 4 bits of the freshness of the last accepted command"),
-    ("Freshness", 44, 4, False, 1, 0, 0, 15, "", _FRESH),
-    ("MAC", 48, 16, False, 1, 0, 0, 2**16 - 1, "", _MAC + " to 16 bits, under the node's state key"),
+    ("Position", 0, 21, True, 5e-5, 0, -50, 50, "rad", "measured joint angle"),
+    ("Enabled", 21, 1, False, 1, 0, 0, 1, "", "the drive follows commands"),
+    ("WatchdogTripped", 22, 1, False, 1, 0, 0, 1, "", "no valid command within the timeout: holding"),
+    ("EStopped", 23, 1, False, 1, 0, 0, 1, "", "emergency stop latched"),
+    ("CounterEcho", 24, 4, False, 1, 0, 0, 15, "", "low 4 bits of the freshness of the last accepted command"),
+    ("Freshness", 28, 4, False, 1, 0, 0, 15, "", _FRESH + " (the node's one state counter)"),
+    ("MAC", 32, 32, False, 1, 0, 0, 2**32 - 1, "", _MAC + " to 32 bits, under the node's state key"),
+)
+SECOC_JOINT_RATE_SIGNALS = (
+    ("Velocity", 0, 20, True, 1e-5, 0, -5, 5, "rad/s", "measured joint rate (sent with the JointState of the same tick)"),
+    ("Freshness", 20, 4, False, 1, 0, 0, 15, "", _FRESH + " (the node's one state counter: the JointState's value)"),
+    ("MAC", 24, 32, False, 1, 0, 0, 2**32 - 1, "", _MAC + " to 32 bits, under the node's state key"),
 )
 SECOC_GRIPPER_STATE_SIGNALS = GRIPPER_STATE_SIGNALS + (
-    ("Freshness", 16, 8, False, 1, 0, 0, 255, "", _FRESH),
-    ("MAC", 24, 24, False, 1, 0, 0, 2**24 - 1, "", _MAC + " to 24 bits, under the node's state key"),
+    ("Freshness", 12, 4, False, 1, 0, 0, 15, "", _FRESH + " (the node's one state counter)"),
+    ("MAC", 16, 32, False, 1, 0, 0, 2**32 - 1, "", _MAC + " to 32 bits, under the node's state key"),
+)
+_SYNC = ("the low 32 bits of the sender's whole freshness counter (its last value sent): resynchronises a receiver "
+         "that lost more frames than the truncated freshness tells apart")
+SECOC_STATE_SYNC_SIGNALS = (
+    ("Freshness", 0, 32, False, 1, 0, 0, 2**32 - 1, "", _SYNC),
+    ("MAC", 32, 32, False, 1, 0, 0, 2**32 - 1, "", _MAC + " to 32 bits, under the node's state key"),
+)
+SECOC_COMMAND_SYNC_SIGNALS = (
+    ("Freshness", 0, 32, False, 1, 0, 0, 2**32 - 1, "", _SYNC + " for the node's command frame"),
+    ("MAC", 32, 32, False, 1, 0, 0, 2**32 - 1, "", _MAC + " to 32 bits, under the session key"),
 )
 SECOC_HEARTBEAT_SIGNALS = HEARTBEAT_SIGNALS + (
     ("Challenge", 16, 32, False, 1, 0, 0, 2**32 - 1, "", "the node's random challenge: new at boot and after each session"),
@@ -125,11 +169,14 @@ def _dlc(signals) -> int:
 def dbc_text(profile: str = "secoc") -> str:
     secoc = profile == "secoc"
     drives = [f"Drive{j}" for j in range(1, MAX_JOINTS + 1)]
-    lines = [f'VERSION "grapple-rig 2 {profile}"', "", "NS_ :", "", "BS_:", "", "BU_: Bridge " + " ".join(drives) + " Gripper", ""]
+    lines = [f'VERSION "grapple-rig 3 {profile}"', "", "NS_ :", "", "BS_:", "", "BU_: Bridge " + " ".join(drives) + " Gripper", ""]
     comments = []
+    nodes = [(j, f"Drive{j}") for j in range(1, MAX_JOINTS + 1)] + [(GRIPPER_NODE, "Gripper")]
     if secoc:
-        messages = [(SESSION_ENABLE_BASE + node, f"SessionEnable{node}", SECOC_SESSION_SIGNALS, "Bridge", receiver)
-                    for node, receiver in [(j, f"Drive{j}") for j in range(1, MAX_JOINTS + 1)] + [(GRIPPER_NODE, "Gripper")]]
+        messages = [(SESSION_ENABLE_BASE + node, f"SessionEnable{node}", SECOC_SESSION_SIGNALS, "Bridge", name)
+                    for node, name in nodes]
+        messages += [(COMMAND_SYNC_BASE + node, f"CommandSync{node}", SECOC_COMMAND_SYNC_SIGNALS, "Bridge", name)
+                     for node, name in nodes]
     else:
         messages = [(ENABLE_ID, "EnableEStop", ENABLE_SIGNALS, "Bridge", ",".join(drives + ["Gripper"]))]
     messages += [(JOINT_COMMAND_BASE + j, f"JointCommand{j}", SECOC_JOINT_COMMAND_SIGNALS if secoc else JOINT_COMMAND_SIGNALS,
@@ -140,6 +187,11 @@ def dbc_text(profile: str = "secoc") -> str:
                   f"Drive{j}", "Bridge") for j in range(1, MAX_JOINTS + 1)]
     messages.append((GRIPPER_STATE_ID, "GripperState", SECOC_GRIPPER_STATE_SIGNALS if secoc else GRIPPER_STATE_SIGNALS,
                      "Gripper", "Bridge"))
+    if secoc:
+        messages += [(JOINT_RATE_BASE + j, f"JointRate{j}", SECOC_JOINT_RATE_SIGNALS, f"Drive{j}", "Bridge")
+                     for j in range(1, MAX_JOINTS + 1)]
+        messages += [(STATE_SYNC_BASE + node, f"StateSync{node}", SECOC_STATE_SYNC_SIGNALS, name, "Bridge")
+                     for node, name in nodes]
     beat = SECOC_HEARTBEAT_SIGNALS if secoc else HEARTBEAT_SIGNALS
     messages += [(HEARTBEAT_BASE + j, f"HeartbeatDrive{j}", beat, f"Drive{j}", "Bridge") for j in range(1, MAX_JOINTS + 1)]
     messages.append((HEARTBEAT_BASE + GRIPPER_NODE, "HeartbeatGripper", beat, "Gripper", "Bridge"))

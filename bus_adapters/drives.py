@@ -37,7 +37,7 @@ class DriveCounters:
                 "unknown_frames": self.unknown_frames, "watchdog_trips": self.watchdog_trips,
                 "accepted": r.accepted, "rejected_bad_crc": r.bad_crc, "rejected_stale_counter": r.stale_counter,
                 "rejected_malformed": r.malformed, "rejected_bad_mac": r.bad_mac, "rejected_no_session": r.no_session,
-                "counter_gaps": r.counter_gaps}
+                "counter_gaps": r.counter_gaps, "resyncs": r.resyncs}
 
 
 class DriveSet:
@@ -125,15 +125,20 @@ class DriveSet:
         errors = self.side.counts.rejected + self.side.counts.counter_gaps
         side = self.side
         frames = []
-        if now >= self._next_heartbeat:  # first: a bridge that has just started learns the challenges (secoc)
+        beat = now >= self._next_heartbeat
+        if beat:  # first: a bridge that has just started learns the challenges (secoc)
             self._next_heartbeat = now + HEARTBEAT_PERIOD_S
             self._heartbeat_counter += 1
             frames += [side.heartbeat(j + 1, NMT_OPERATIONAL, self._heartbeat_counter, errors) for j in range(self.n)
                        if j + 1 not in self.silent]
             frames.append(side.heartbeat(GRIPPER_NODE, NMT_OPERATIONAL, self._heartbeat_counter, errors))
-        frames += [side.joint_state(j + 1, q[j], qd[j], bool(self.joint_enabled[j]), bool(self.tripped[j]), self.estopped,
-                                    errors) for j in range(self.n) if j + 1 not in self.silent]
-        frames.append(side.gripper_state(gripper_closed, self.close_gripper, False, grasped))
+        for j in range(self.n):
+            if j + 1 not in self.silent:
+                frames += side.joint_state(j + 1, q[j], qd[j], bool(self.joint_enabled[j]), bool(self.tripped[j]),
+                                           self.estopped, errors)
+        frames += side.gripper_state(gripper_closed, self.close_gripper, False, grasped)
+        if beat:  # last: each node's whole state freshness, after this tick's states (secoc)
+            frames += [f for f in side.sync_frames() if (f.arbitration_id & 0xF) not in self.silent]
         for frame in frames:
             self.bus.send(frame)
             self.counters.frames_sent += 1

@@ -27,7 +27,8 @@ class JointBus(Protocol):
     def last_received(self) -> float: ...
     def send_commands(self, qd_cmd: np.ndarray, qdd_cmd: np.ndarray, close_gripper: bool) -> float:
         """Send the commands; returns when the last frame was handed over (monotonic s)."""
-    def health(self, now: float, timeout_s: float, max_echo_lag: int, max_errors_per_s: int = 3) -> str | None:
+    def health(self, now: float, timeout_s: float, max_echo_lag: int, max_errors_per_s: int = 3,
+               max_state_errors_per_s: int = 3) -> str | None:
         """Why the bridge must stop (a silent drive, rejected commands, ...), or None."""
     def close(self) -> None: ...
 

@@ -9,11 +9,15 @@ Keys, all derived from the rig secret K (the key file of bus_adapters/can_link.p
   node is signed with K_session. A node accepts commands only from the session that enabled it; a
   disable or an e-stop ends the session and draws a new challenge, so no recorded frame of any
   earlier session verifies again.
-Every signed frame carries the low bits of a 64-bit freshness counter per identifier (the receiver
-rebuilds the rest: the next value with those low bits after the last one accepted) and a truncated
-MAC over identifier, full freshness and the bytes before the MAC, in the frame's last bytes. A
-corrupted, forged, replayed or reordered frame does not verify and is counted; a skipped freshness
-value is a lost frame, counted as a gap (what the plain profile's CRC and counter did).
+Every signed frame carries the low bits of a 64-bit freshness counter (the receiver rebuilds the
+rest: the next value with those low bits after the last one accepted) and a truncated MAC over
+identifier, full freshness and the bytes before the MAC, in the frame's last bytes. A corrupted,
+forged, replayed or reordered frame does not verify and is counted; a skipped freshness value is a
+lost frame, counted as a gap (what the plain profile's CRC and counter did). Commands count per
+identifier; a node's state frames (JointState and JointRate of one tick, or GripperState) share one
+counter. A receiver that lost more frames than the low bits tell apart would verify nothing again,
+so each sender also sends its counter's low 32 bits, signed, at 10 Hz (StateSync from the nodes,
+CommandSync from the bridge): the receiver moves forward to it and counts the frames between as lost.
 """
 
 from __future__ import annotations
@@ -27,13 +31,19 @@ import can
 
 from bus_adapters.can_protocol import DISABLE, ENABLE, RejectCounters, database
 from bus_adapters.dbc import (
+    COMMAND_SYNC_BASE,
     GRIPPER_COMMAND_ID,
     GRIPPER_NODE,
     GRIPPER_STATE_ID,
     HEARTBEAT_BASE,
     JOINT_COMMAND_BASE,
+    JOINT_RATE_BASE,
     JOINT_STATE_BASE,
     SESSION_ENABLE_BASE,
+    STATE_SYNC_BASE,
+    command_frame_id,
+    state_frame_ids,
+    state_node,
 )
 
 LABEL = b"grapple-secoc/1 "
@@ -100,8 +110,10 @@ class _Codec:
         payload[-layout.mac_bytes:] = frame_mac(key, frame_id, freshness, head, layout.mac_bytes)
         return can.Message(arbitration_id=frame_id, data=bytes(payload), is_extended_id=False)
 
-    def verify(self, msg: can.Message, key: bytes | None, last: int) -> tuple[int, dict] | str:
-        """(full freshness, signals) of a frame that verifies under key after freshness `last`; else why not."""
+    def verify(self, msg: can.Message, key: bytes | None, last: int, sync: bool = False) -> tuple[int, dict] | str:
+        """(full freshness, signals) of a frame that verifies under key after freshness `last`; else why
+        not. `sync`: a sync frame, whose freshness carries the sender's counter as it is (the low 32
+        bits): not behind `last` (a replayed older sync is "stale")."""
         frame_id, data = msg.arbitration_id, bytes(msg.data)
         message, layout = self.messages.get(frame_id), self.layouts.get(frame_id)
         if message is None or layout is None or len(data) != message.length:
@@ -109,7 +121,13 @@ class _Codec:
         if key is None:
             return "no_session"
         signals = message.decode(data, scaling=True, decode_choices=False)
-        freshness = next_freshness(last, int(signals["Freshness"]), layout.fresh_bits)
+        low = int(signals["Freshness"])
+        if sync:
+            freshness = (last & ~((1 << layout.fresh_bits) - 1)) | low
+            if freshness < last:
+                return "stale"
+        else:
+            freshness = next_freshness(last, low, layout.fresh_bits)
         expected = frame_mac(key, frame_id, freshness, data[: -layout.mac_bytes], layout.mac_bytes)
         if not hmac.compare_digest(expected, data[-layout.mac_bytes:]):
             return "bad_mac"
@@ -118,11 +136,6 @@ class _Codec:
     def plain(self, frame_id: int, signals: dict) -> can.Message:
         return can.Message(arbitration_id=frame_id, data=self.messages[frame_id].encode(signals, strict=False),
                            is_extended_id=False)
-
-
-def state_frame_id(node: int) -> int:
-    """The frame a node reports its state in."""
-    return GRIPPER_STATE_ID if node == GRIPPER_NODE else JOINT_STATE_BASE + node
 
 
 @dataclass
@@ -146,6 +159,7 @@ class SecocBridge:
         self.sessions: dict[int, _BridgeSession] = {}
         self.nodes = nodes  # the nodes to enable (set by the link: its joints and the gripper)
         self.rejected = RejectCounters()
+        self.last_reject: str | None = None  # why read() refused its last frame
 
     def ready(self) -> bool:
         """Whether every node's challenge is known (sessions can be opened)."""
@@ -190,13 +204,41 @@ class SecocBridge:
         session = self.sessions.get(joint)
         return 0 if session is None else session.sent.get(JOINT_COMMAND_BASE + joint, 0) & 0xF
 
+    def sync_frames(self) -> list[can.Message]:
+        """A CommandSync per node in session: the whole freshness of its commands, signed."""
+        frames = []
+        for node, session in self.sessions.items():
+            sent = session.sent.get(command_frame_id(node), 0)
+            if sent:
+                frames.append(self.codec.sign(COMMAND_SYNC_BASE + node, {}, session.key, sent))
+        return frames
+
+    def _refuse(self, verdict: str) -> None:
+        self.last_reject = verdict
+        setattr(self.rejected, verdict, getattr(self.rejected, verdict) + 1)
+
+    def _resync(self, msg: can.Message, node: int) -> tuple[str, dict] | None:
+        ids = state_frame_ids(node)
+        last = max(self.received.get(i, 0) for i in ids)
+        verdict = self.codec.verify(msg, self.state_keys.get(node), last, sync=True)
+        if isinstance(verdict, str):
+            self._refuse("stale_counter" if verdict == "stale" else verdict)
+            return None
+        freshness, signals = verdict
+        if freshness > last:
+            self.rejected.counter_gaps += freshness - last
+            self.rejected.resyncs += 1
+        for i in ids:
+            self.received[i] = max(self.received.get(i, 0), freshness)
+        return self.codec.messages[msg.arbitration_id].name, signals
+
     def read(self, msg: can.Message) -> tuple[str, dict] | None:
         """(message name, signals) of a frame from the drives that verifies (heartbeats carry no MAC:
-        a forged one can at most stop the run); None otherwise, counted by reason."""
+        a forged one can at most stop the run); None otherwise, counted by reason (`last_reject`)."""
         frame_id = msg.arbitration_id
         message = self.codec.messages.get(frame_id)
         if message is None or len(msg.data) != message.length:
-            self.rejected.malformed += 1
+            self._refuse("malformed")
             return None
         if frame_id >= HEARTBEAT_BASE:
             signals = message.decode(bytes(msg.data), scaling=True, decode_choices=False)
@@ -205,15 +247,22 @@ class SecocBridge:
             if "Challenge" in signals and self.challenges.get(node) != challenge:
                 self.challenges[node] = challenge
                 self.state_keys[node] = state_key(self.rig_key, node, challenge)
-                self.received.pop(state_frame_id(node), None)
+                for i in state_frame_ids(node):
+                    self.received.pop(i, None)
                 self.sessions.pop(node, None)  # the node has left our session (restarted, or ended it)
             return message.name, signals
-        node = GRIPPER_NODE if frame_id == GRIPPER_STATE_ID else frame_id - JOINT_STATE_BASE
+        node = state_node(frame_id)
+        if node is None:
+            self._refuse("malformed")  # a frame the drives do not send
+            return None
+        if STATE_SYNC_BASE < frame_id:
+            return self._resync(msg, node)
         verdict = self.codec.verify(msg, self.state_keys.get(node), self.received.get(frame_id, 0))
         if isinstance(verdict, str):
-            setattr(self.rejected, verdict, getattr(self.rejected, verdict) + 1)
+            self._refuse(verdict)
             return None
         freshness, signals = verdict
+        self.rejected.counter_gaps += freshness - self.received.get(frame_id, 0) - 1
         self.received[frame_id] = freshness
         return message.name, signals
 
@@ -229,7 +278,7 @@ class SecocDrives:
         self.counts = RejectCounters()
         self.challenges: dict[int, int] = {}
         self.state_keys: dict[int, bytes] = {}
-        self.sent: dict[int, int] = {}  # state frame id -> last freshness sent
+        self.sent: dict[int, int] = {}  # node -> last freshness of its state frames
         self.sessions: dict[int, _BridgeSession] = {}
         self.received: dict[int, dict[int, int]] = {}  # node -> command frame id -> last freshness accepted
         self.echoes: dict[int, int] = {}
@@ -242,12 +291,14 @@ class SecocDrives:
     def _new_challenge(self, node: int) -> None:
         self.challenges[node] = int.from_bytes(os.urandom(4), "big")
         self.state_keys[node] = state_key(self.rig_key, node, self.challenges[node])
-        self.sent.pop(state_frame_id(node), None)
+        self.sent.pop(node, None)
 
     def node_of(self, frame_id: int) -> tuple[str, int] | None:
-        """("enable", node), ("joint", j) or ("gripper", 7) for a command frame; None for any other."""
-        if SESSION_ENABLE_BASE < frame_id <= SESSION_ENABLE_BASE + self.n or frame_id == SESSION_ENABLE_BASE + GRIPPER_NODE:
-            return "enable", frame_id - SESSION_ENABLE_BASE
+        """("enable", node), ("sync", node), ("joint", j) or ("gripper", 7) for a frame of the bridge's;
+        None for any other."""
+        for kind, base in (("enable", SESSION_ENABLE_BASE), ("sync", COMMAND_SYNC_BASE)):
+            if base < frame_id <= base + self.n or frame_id == base + GRIPPER_NODE:
+                return kind, frame_id - base
         if frame_id == GRIPPER_COMMAND_ID:
             return "gripper", GRIPPER_NODE
         if JOINT_COMMAND_BASE < frame_id <= JOINT_COMMAND_BASE + self.n:
@@ -272,6 +323,9 @@ class SecocDrives:
             self.counts.malformed += 1
             return None
         session = self.sessions.get(node)
+        if kind == "sync":
+            self._resync(msg, node, session)
+            return None
         if kind == "enable":
             signals = message.decode(bytes(msg.data), scaling=True, decode_choices=False)
             nonce = int(signals["BridgeNonce"])
@@ -300,26 +354,49 @@ class SecocDrives:
         self.counts.accepted += 1
         return signals
 
+    def _resync(self, msg: can.Message, node: int, session: _BridgeSession | None) -> None:
+        """A CommandSync: the node's command freshness moved forward to the bridge's (the frames between
+        were lost), if it verifies in the node's session."""
+        received = self.received.setdefault(node, {})
+        frame_id = command_frame_id(node)
+        last = received.get(frame_id, 0)
+        verdict = self.codec.verify(msg, None if session is None else session.key, last, sync=True)
+        if isinstance(verdict, str):
+            name = "stale_counter" if verdict == "stale" else verdict
+            setattr(self.counts, name, getattr(self.counts, name) + 1)
+            return
+        freshness = verdict[0]
+        if freshness > last:
+            self.counts.counter_gaps += freshness - last
+            self.counts.resyncs += 1
+            received[frame_id] = freshness
+
     def echo(self, joint: int) -> int:
         return self.echoes.get(JOINT_COMMAND_BASE + joint, 0)
 
-    def _signed_state(self, node: int, frame_id: int, signals: dict) -> can.Message:
+    def _next_state_freshness(self, node: int) -> int:
         self._challenge(node)
-        freshness = self.sent.get(frame_id, 0) + 1
-        self.sent[frame_id] = freshness
-        return self.codec.sign(frame_id, signals, self.state_keys[node], freshness)
+        self.sent[node] = self.sent.get(node, 0) + 1
+        return self.sent[node]
 
     def joint_state(self, joint: int, position: float, velocity: float, enabled: bool, watchdog: bool, estopped: bool,
-                    command_errors: int) -> can.Message:
-        return self._signed_state(joint, JOINT_STATE_BASE + joint, {
-            "Position": position, "Velocity": velocity,
-            "Enabled": int(enabled), "WatchdogTripped": int(watchdog), "EStopped": int(estopped),
-            "CounterEcho": self.echo(joint)})
+                    command_errors: int) -> list[can.Message]:
+        """The JointState and the JointRate of one tick, under one freshness value."""
+        freshness, key = self._next_state_freshness(joint), self.state_keys[joint]
+        return [self.codec.sign(JOINT_STATE_BASE + joint, {
+                    "Position": position, "Enabled": int(enabled), "WatchdogTripped": int(watchdog),
+                    "EStopped": int(estopped), "CounterEcho": self.echo(joint)}, key, freshness),
+                self.codec.sign(JOINT_RATE_BASE + joint, {"Velocity": velocity}, key, freshness)]
 
-    def gripper_state(self, closed_fraction: float, closing: bool, watchdog: bool, grasped: bool) -> can.Message:
-        return self._signed_state(GRIPPER_NODE, GRIPPER_STATE_ID, {
+    def gripper_state(self, closed_fraction: float, closing: bool, watchdog: bool, grasped: bool) -> list[can.Message]:
+        freshness = self._next_state_freshness(GRIPPER_NODE)
+        return [self.codec.sign(GRIPPER_STATE_ID, {
             "ClosedFraction": closed_fraction, "Closing": int(closing),
-            "WatchdogTripped": int(watchdog), "Grasped": int(grasped)})
+            "WatchdogTripped": int(watchdog), "Grasped": int(grasped)}, self.state_keys[GRIPPER_NODE], freshness)]
+
+    def sync_frames(self) -> list[can.Message]:
+        """A StateSync per node that has sent states: the whole freshness of its state frames, signed."""
+        return [self.codec.sign(STATE_SYNC_BASE + node, {}, self.state_keys[node], sent) for node, sent in self.sent.items()]
 
     def heartbeat(self, node: int, state: int, counter: int, command_errors: int) -> can.Message:
         return self.codec.plain(HEARTBEAT_BASE + node, {"State": state, "Counter": counter & 0xFF,

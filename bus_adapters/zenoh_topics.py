@@ -31,6 +31,8 @@ import numpy as np
 import zenoh
 from rosbags.typesys import Stores, get_typestore
 
+from bus_adapters.can_link import check_private_folder, read_private_file
+
 DEFAULT_PREFIX = "grapple"
 CAMERA_FRAME, BASE_FRAME = "hand_eye_camera", "base_link"
 
@@ -68,7 +70,8 @@ class Keys:
         return f"{self.prefix}/controller/status"
 
 
-RIG_USERS = ("grapple-rig", "grapple-bridge")
+RIG_USER, BRIDGE_USER = "grapple-rig", "grapple-bridge"
+RIG_USERS = (RIG_USER, BRIDGE_USER)
 
 
 @dataclass(frozen=True)
@@ -82,8 +85,8 @@ class SessionAuth:
 
 def rig_auth(key: bytes, role: str, folder: Path) -> SessionAuth:
     """Credentials derived from the rig key for `role` ("grapple-rig" or "grapple-bridge"), and the
-    dictionary of both, written (mode 600) into `folder`: only holders of the rig key can open a
-    session with the emulator or the bridge, so only they publish on or read the rig's keys."""
+    dictionary of both, written (mode 600) into `folder` (which must be private: the key's): only
+    holders of the rig key can open a session with the emulator or the bridge."""
     if role not in RIG_USERS:
         raise ValueError(f"role must be one of {RIG_USERS}, got {role!r}")
 
@@ -91,6 +94,7 @@ def rig_auth(key: bytes, role: str, folder: Path) -> SessionAuth:
         return hmac.new(key, b"grapple zenoh " + user.encode(), hashlib.sha256).hexdigest()[:32]
 
     folder.mkdir(parents=True, exist_ok=True, mode=0o700)
+    check_private_folder(folder, "the Zenoh user dictionary")
     dictionary = folder / "zenoh-users"
     fd, temporary = tempfile.mkstemp(dir=folder, prefix=".zenoh-users-")
     with os.fdopen(fd, "w") as f:
@@ -99,10 +103,27 @@ def rig_auth(key: bytes, role: str, folder: Path) -> SessionAuth:
     return SessionAuth(role, password(role), dictionary)
 
 
+def role_access(prefix: str = DEFAULT_PREFIX) -> dict:
+    """Zenoh access control by authenticated user: a peer that logged in as the bridge may not publish
+    the rig's keys (`<prefix>/rig/**`), one that logged in as the rig may not publish the controller's
+    (`<prefix>/controller/**`). A session learns the user only of peers that connect to it (Zenoh's
+    user/password is checked by the side that accepts), so the rules deny by role rather than allow by
+    it; a peer without the dictionary's credentials cannot connect at all."""
+    return {"enabled": True, "default_permission": "allow",
+            "rules": [{"id": "rig-keys", "messages": ["put", "delete"], "flows": ["ingress"], "permission": "deny",
+                       "key_exprs": [f"{prefix}/rig/**"]},
+                      {"id": "controller-keys", "messages": ["put", "delete"], "flows": ["ingress"], "permission": "deny",
+                       "key_exprs": [f"{prefix}/controller/**"]}],
+            "subjects": [{"id": "rig", "usernames": [RIG_USER]}, {"id": "bridge", "usernames": [BRIDGE_USER]}],
+            "policies": [{"rules": ["controller-keys"], "subjects": ["rig"]},
+                         {"rules": ["rig-keys"], "subjects": ["bridge"]}]}
+
+
 def loopback_config(listen_port: int, connect_ports: tuple[int, ...] = (), mode: str = "peer",
-                    auth: SessionAuth | None = None) -> zenoh.Config:
+                    auth: SessionAuth | None = None, prefix: str = DEFAULT_PREFIX) -> zenoh.Config:
     """Peer mode, multicast and gossip scouting off, explicit loopback listen and connect endpoints;
-    with `auth`, user/password authentication of every link."""
+    with `auth`, user/password authentication of every link and, between peers, access control by
+    role (`role_access`)."""
     config = zenoh.Config()
     config.insert_json5("mode", json.dumps(mode))
     config.insert_json5("scouting/multicast/enabled", "false")
@@ -112,16 +133,30 @@ def loopback_config(listen_port: int, connect_ports: tuple[int, ...] = (), mode:
     if auth is not None:
         config.insert_json5("transport/auth/usrpwd", json.dumps(
             {"user": auth.user, "password": auth.password, "dictionary_file": str(auth.dictionary_file)}))
+        if mode == "peer":
+            config.insert_json5("access_control", json.dumps(role_access(prefix)))
     return config
 
 
 def router_config(router: str, listen_port: int, auth: SessionAuth | None = None) -> zenoh.Config:
     """Client of a Zenoh router at `router` (an endpoint such as tcp/127.0.0.1:7447), no scouting; the
-    router must know the rig's users (its own usrpwd dictionary) when `auth` is given."""
+    router must know the rig's users (its own usrpwd dictionary) when `auth` is given, and applies the
+    access control by role itself (`role_access` is the block for its config)."""
     config = loopback_config(listen_port, mode="client", auth=auth)
     config.insert_json5("connect/endpoints", json.dumps([router]))
     config.insert_json5("listen/endpoints", "[]")
     return config
+
+
+def check_credentials(config: zenoh.Config, path: Path) -> bool:
+    """Whether a Zenoh config file authenticates its sessions; its password and user dictionary,
+    when it names them, must be private (can_link.read_private_file), else KeyFileError."""
+    usrpwd = json.loads(config.get_json("transport/auth/usrpwd")) or {}
+    if usrpwd.get("password"):
+        read_private_file(Path(path), "the Zenoh config (it holds a password)")
+    if usrpwd.get("dictionary_file"):
+        read_private_file(Path(usrpwd["dictionary_file"]), "the Zenoh user dictionary")
+    return bool(usrpwd.get("user"))
 
 
 def load_config(path: str | Path | None, default: zenoh.Config) -> zenoh.Config:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import errno
 import faulthandler
-import json
 import os
 import signal
 import subprocess
@@ -18,6 +17,8 @@ from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
+from bus_adapters.can_link import KeyFileError, load_or_create_key
+from bus_adapters.can_protocol import ProfileMismatch
 from fmu_build.locations import CHECKOUT, PACKAGES, fmu_cache, fmu_folder, fmu_path
 from grapple.cosim import CoSimulation
 from grapple.fmu import parameter_problems
@@ -34,7 +35,7 @@ SCENARIOS = PACKAGES / "hil_scenarios"
 PAPER_SCENARIOS = ("paper_exp1_direct", "paper_exp2_tracking_point", "paper_exp3_capture_static",
                    "paper_exp4_moving_target", "space_tumbling_target")
 EXIT_UNWRITABLE = 4  # the records could not be written (a full disk, a read-only folder)
-UNWRITABLE = (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM)
+UNWRITABLE = (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.ELOOP)
 PLANT_HELP = ", ".join(plant_choices()) + " or fmu:PATH (a plant FMU)"
 console = Console(stderr=True, soft_wrap=True)  # messages stay one line, greppable
 
@@ -484,23 +485,23 @@ def cmd_validate(args: argparse.Namespace) -> int:
     return code
 
 
-def _zenoh_config(args: argparse.Namespace, listen_port: int, peer_port: int, role: str):
+def _zenoh_config(args: argparse.Namespace, listen_port: int, peer_port: int, role: str, prefix: str):
     """--zenoh-config FILE (taken as it is), else --zenoh-router ENDPOINT (client mode), else loopback
     peer mode; the last two authenticate with credentials derived from the rig key."""
     from bus_adapters import zenoh_topics as zt
-    from bus_adapters.can_link import default_key_path, load_or_create_key
+    from bus_adapters.can_link import default_key_path
 
     if args.zenoh_config is not None:
         config = zt.load_config(args.zenoh_config, None)
-        if not json.loads(config.get_json("transport/auth/usrpwd")).get("user"):
+        if not zt.check_credentials(config, args.zenoh_config):
             console.print(f"[yellow]warning:[/] {args.zenoh_config} sets no Zenoh authentication: any process that "
                           "reaches these endpoints can publish on the rig's keys")
         return config
     key_path = args.can_key or default_key_path()
-    auth = zt.rig_auth(load_or_create_key(key_path), role, key_path.parent)
+    auth = zt.rig_auth(load_or_create_key(key_path, create=role == zt.RIG_USER), role, key_path.parent)
     if args.zenoh_router:
         return zt.router_config(args.zenoh_router, listen_port, auth)
-    return zt.loopback_config(listen_port, (peer_port,), auth=auth)
+    return zt.loopback_config(listen_port, (peer_port,), auth=auth, prefix=prefix)
 
 
 def _pin_to_cpu(cpu: int | None) -> None:
@@ -523,7 +524,8 @@ def _hil_setup(args: argparse.Namespace, own_port: str, peer_port: str, role: st
         return 2
     try:
         _pin_to_cpu(args.cpu)
-        return scenario, _zenoh_config(args, scenario.hil[own_port], scenario.hil[peer_port], role)
+        return scenario, _zenoh_config(args, scenario.hil[own_port], scenario.hil[peer_port], role,
+                                       scenario.hil["zenoh_prefix"])
     except (ValueError, PermissionError) as exc:
         console.print(f"[red]{exc}[/]")
         return 2
@@ -544,13 +546,34 @@ def cmd_rig_emulator(args: argparse.Namespace) -> int:
     try:
         final = run_emulator(scenario, emulator_bus_config(args.can_interface, args.can_channel, args.can_key), zenoh_config, out,
                              serve_can=args.can_interface is None, log=console.print)
+    except KeyFileError as exc:
+        console.print(f"[red]rig emulator: {escape(str(exc))}[/]")
+        return 2
     except OSError as exc:  # a CAN channel or port that cannot be opened or served
-        console.print(f"[red]rig emulator: {exc}[/]")
+        if exc.errno in UNWRITABLE:
+            raise  # the records' folder: main says which file and why
+        console.print(f"[red]rig emulator: {escape(str(exc))}[/]")
         return 3
     except PlantFmuError as exc:  # scenario.plant = "fmu:PATH" that breaks the plant contract
         console.print(f"[red]scenario rejected:[/] scenario.plant: {exc}")
         return 2
     return 0 if final["started"] or final["stopped_by_signal"] else 3  # 3: no bridge ever enabled the drives
+
+
+def cmd_rig_key(args: argparse.Namespace) -> int:
+    """Provision the rig key on the rig: create it when missing (mode 600, in a folder of mode 700)."""
+    from bus_adapters.can_link import default_key_path
+
+    path = args.key or default_key_path()
+    existed = path.exists()
+    try:
+        load_or_create_key(path, create=True)
+    except KeyFileError as exc:
+        console.print(f"[red]rig key: {escape(str(exc))}[/]")
+        return 2
+    console.print(f"rig key: {path} ({'exists' if existed else 'created'}, mode 600); copy it to the bridge computer "
+                  "over an authenticated channel (scp), mode 600 there too")
+    return 0
 
 
 def cmd_hil(args: argparse.Namespace) -> int:
@@ -577,12 +600,16 @@ def cmd_hil(args: argparse.Namespace) -> int:
                        + (f"  (stop: {stop_reason})" if stop_reason else ""))
 
         try:
-            can_config = bridge_bus_config(args.can_interface, args.can_channel, hil["can_remote_port"], args.can_key)
+            can_config = bridge_bus_config(args.can_interface, args.can_channel, hil["can_remote_port"], args.can_key,
+                                           hil["can_profile"])
             summary = run_bridge(scenario, fmu, can_config,
                                  zenoh_config, out, log=console.print, progress=progress)
         except ConnectionError as exc:  # no rig on the bus: nothing ran, nothing is written
-            console.print(f"[red]HIL bridge: {exc}[/]")
+            console.print(f"[red]HIL bridge: {escape(str(exc))}[/]")
             return 3
+        except (KeyFileError, ProfileMismatch) as exc:  # the bridge's own set-up: mended by the user, not by waiting
+            console.print(f"[red]HIL bridge: {escape(str(exc))}[/]")
+            return 2
         except ScenarioError as exc:
             console.print(f"[red]scenario rejected:[/] {escape(str(exc))}")
             return 2
@@ -631,7 +658,7 @@ def _positive_int(text: str) -> int:
 def _transport_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scenario", help="scenario file, or a name in hil_scenarios/")
     parser.add_argument("--can-key", type=Path, help="the rig key file of the CAN link (default: $GRAPPLE_RIG_KEY, "
-                        "else ~/.config/grapple/rig.key; the emulator creates it, mode 600, on first use)")
+                        "else ~/.config/grapple/rig.key; the emulator or `grapple rig-key` creates it, mode 600; the bridge never does)")
     parser.add_argument("--can-interface", help="python-can interface (socketcan, virtual, ...); "
                         "default: the cross-process loopback transport")
     parser.add_argument("--can-channel", help="python-can channel (vcan0, tcp://127.0.0.1:54701 for the link, ...)")
@@ -736,6 +763,9 @@ def main(argv: list[str] | None = None) -> int:
     validate = sub.add_parser("validate", help="check scenario files and say what is wrong")
     validate.add_argument("scenarios", nargs="+")
     validate.set_defaults(func=cmd_validate)
+    rig_key = sub.add_parser("rig-key", help="provision the rig key (on the rig): create it when missing, mode 600")
+    rig_key.add_argument("--key", type=Path, help="the key file (default: $GRAPPLE_RIG_KEY, else ~/.config/grapple/rig.key)")
+    rig_key.set_defaults(func=cmd_rig_key)
     emulator = sub.add_parser("rig-emulator", help="serve the rig interface (CAN drives, Zenoh cameras) from a plant")
     _transport_options(emulator)
     emulator.set_defaults(func=cmd_rig_emulator)

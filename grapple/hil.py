@@ -24,14 +24,14 @@ import numpy as np
 from bus_adapters import zenoh_topics as zt
 from bus_adapters.bridge_io import JointLink, PoseInbox, TransmitFaults
 from bus_adapters.can_link import load_or_create_key
-from bus_adapters.can_protocol import bridge_side
+from bus_adapters.can_protocol import ProfileMismatch, bridge_side
 from bus_adapters.can_transport import BusConfig, open_bus
 from bus_adapters.interfaces import JointBus, PoseSource
 from bus_adapters.traffic import Traffic
 from grapple.fmu import FmuCallError, PlannerFmu, file_sha256, parameter_problems
 from grapple.planner_io import SAFE_STOP, PlannerIo, finished
 from grapple.records import PHASES, StepStatistics, check_expectations
-from grapple.run_folder import RunWriter, run_folder_lock
+from grapple.run_folder import RunWriter, WriterThread, run_folder_lock
 from grapple.scenario import MODES, Problems, Scenario
 from grapple.signals import StopOnSignal
 from grapple.summary import RunSummary
@@ -95,6 +95,7 @@ class LoopTiming:
         return {"cycles": len(self.starts), "warmup_cycles_excluded": WARMUP_CYCLES, "period_ms": ms(self.period),
                 "period_jitter_p50_ms": ms(np.percentile(jitter, 50)), "period_jitter_p99_ms": ms(np.percentile(jitter, 99)),
                 "period_jitter_max_ms": ms(jitter.max()), "compute_p99_ms": ms(np.percentile(compute, 99)),
+                "compute_max_ms": ms(compute.max()),
                 "pose_to_command_latency_p50_ms": ms(np.nanpercentile(lat, 50)),
                 "pose_to_command_latency_p99_ms": ms(np.nanpercentile(lat, 99)),
                 "pose_to_command_latency_max_ms": ms(np.nanmax(lat)), "pose_samples": len(self.latencies),
@@ -122,13 +123,14 @@ def open_rig_interface(scenario: Scenario, can: BusConfig, zenoh_config, stack: 
     ground truth on Zenoh (PoseInbox), both recording their traffic, closed by `stack`. Another
     transport is another JointBus or PoseSource (bus_adapters/interfaces.py) handed to HilBridge.open."""
     hil = scenario.hil
-    n = len(describe(scenario.robot).arm_joints)
+    robot = describe(scenario.robot)
+    n = len(robot.arm_joints)
     session = zt.open_session(zenoh_config)
     stack.callback(session.close)
     keys = zt.Keys(hil["zenoh_prefix"])
     traffic = Traffic()  # every frame and sample, for run.mcap
     inbox = PoseInbox(session, keys, max_age_s=hil["stale_pose_s"], rate_limits=_rate_limits(scenario, keys),
-                      expect_twist=scenario.plant_config.hand_eye.measures_twist, traffic=traffic)
+                      max_sample_bytes=hil["max_sample_bytes"], expect_twist=scenario.plant_config.hand_eye.measures_twist, traffic=traffic)
     stack.callback(inbox.close)
     profile = hil["can_profile"]
     key = load_or_create_key(can.key_file, create=False) if profile == "secoc" else None
@@ -139,7 +141,7 @@ def open_rig_interface(scenario: Scenario, can: BusConfig, zenoh_config, stack: 
         f"{hil['startup_timeout_s']:g} s for the rig (hil.startup_timeout_s)")
     bus = _connect_can(can, hil["startup_timeout_s"])
     link = JointLink(bus, n, _transmit_faults(scenario), seed=scenario.seed, side=bridge_side(profile, key, n),
-                     traffic=traffic)
+                     traffic=traffic, qd_max=np.asarray(robot.qd_max))
     stack.callback(link.close)
     warm = bridge_side(profile, key, n)  # the codecs' first use is slow: warm them off the loop (throwaway: no gaps)
     for j in range(1, n + 1):
@@ -179,6 +181,10 @@ class HilBridge:
         self.readings = Readings(q=np.zeros(n), qd=np.zeros(n))  # the rig's, as its transports last told them
         self.qd_max, self.qdd_max = (np.asarray(fmu.get([k])[k]) for k in ("qd_max", "qdd_max"))
         if not link.wait_for_states(-np.inf, time.monotonic() + hil["startup_timeout_s"]):
+            if link.transport_error is not None:
+                raise ConnectionError(f"the rig's CAN bus failed at the start ({link.transport_error})")
+            if link.profile_mismatch is not None:
+                raise ProfileMismatch(link.profile_mismatch)
             raise ConnectionError(f"no joint states from the rig within {hil['startup_timeout_s']:g} s "
                                   f"({link.describe()}): is the rig emulator running?")
         self.log(f"HIL bridge: {self.fmu_file.name} on the rig")
@@ -188,6 +194,9 @@ class HilBridge:
                                 + [f"q{i + 1}" for i in range(n)] + [f"qd{i + 1}" for i in range(n)]
                                 + [f"qd_cmd{i + 1}" for i in range(n)] + ["offset_fmu_m", "close_gripper", "compute_ms"])
         self.stack.callback(self.writer.close)
+        # every record write happens on this thread, off the control loop (a full queue drops and counts)
+        self.records = WriterThread()
+        self.stack.callback(self.records.drain)
         self.writer.mcap.open_step_topics(list(describe(scenario.robot).arm_joints), self.io.input_variables,
                                           self.io.output_variables, MODES[scenario.mode])
         self.writer.mcap.open_traffic_topics()
@@ -196,7 +205,8 @@ class HilBridge:
         self.stop_reason = None
         self.emulator_lost = False
         self.fmu_error = None  # once the FMU fails, the bridge brakes the joints itself
-        self.health_limits = (hil["drive_timeout_s"], hil["max_echo_lag"], hil["max_command_errors_per_s"])
+        self.health_limits = (hil["drive_timeout_s"], hil["max_echo_lag"], hil["max_command_errors_per_s"],
+                              hil["max_state_errors_per_s"])
         self.wall0 = time.monotonic()
         self.operator = self.stack.enter_context(StopOnSignal(
             lambda reason: self.log(f"HIL bridge: {reason}: braking to a safe stop (send it again to abort)")))
@@ -249,10 +259,11 @@ class HilBridge:
         timing.compute.append(sent - start)
         phase = int(y["phase"][0])
         self.motion.add(r.qd, y["phase"], y["offset"], y["fault"])
-        self.writer.rows([(round(k * period, 6), phase, int(y["fault"][0]), int(self.stop_reason is not None), vision_seq,
-                           int(r.vision_valid), *r.q, *r.qd, *y["qd_cmd"], float(y["offset"][0]),
-                           int(y["close_gripper"][0]), round((sent - start) * 1e3, 4))], flush=k % 10 == 0)
-        if k % RECORD_BLOCK_CYCLES == RECORD_BLOCK_CYCLES - 1:  # after the commands went out: in the cycle's slack
+        self.records.submit(self.writer.rows, [(
+            round(k * period, 6), phase, int(y["fault"][0]), int(self.stop_reason is not None), vision_seq,
+            int(r.vision_valid), *r.q, *r.qd, *y["qd_cmd"], float(y["offset"][0]), int(y["close_gripper"][0]),
+            round((sent - start) * 1e3, 4))], k % 10 == 0)
+        if k % RECORD_BLOCK_CYCLES == RECORD_BLOCK_CYCLES - 1:
             self._record_block()
         error = self.writer.error
         if error is not None and self.stop_reason is None:  # a full disk: brake first, say so after
@@ -278,9 +289,12 @@ class HilBridge:
         return True
 
     def _record_block(self) -> None:
-        """The FMU steps and bus traffic since the last block, into run.mcap."""
-        self.writer.steps(*self.io.take())
-        self.writer.traffic(*self.traffic.take())
+        """The FMU steps and bus traffic since the last block, handed to the record thread for run.mcap."""
+        self.records.submit(self._write_block, self.io.take(), self.traffic.take())
+
+    def _write_block(self, steps: tuple, traffic: tuple) -> None:
+        self.writer.steps(*steps)
+        self.writer.traffic(*traffic)
 
     def _step(self, readings: Readings, k: int) -> dict:
         """One FMU step on these readings, kept for run.mcap; once the FMU has failed, the bridge's own braking."""
@@ -332,6 +346,8 @@ class HilBridge:
         ).to_dict()
         summary["expectations"] = check_expectations(scenario.expect, summary)
         self._record_block()  # the last steps, and the final frames
+        self.records.drain()
+        summary["timing"]["record_writes_dropped"] = self.records.dropped  # a full queue: the loop did not wait
         self.writer.fmu_metadata(str(fmu.path), file_sha256(fmu.path), self.period, scenario.fmu_parameters())
         geometry = {name: fmu.get([name])[name].tolist() for name in ("capture_point_T", "tracking_point_T")}
         geometry |= {name: float(fmu.get([name])[name][0]) for name in ("corridor_L", "capture_radius")}

@@ -28,6 +28,7 @@ from bus_adapters.can_protocol import drive_side
 from bus_adapters.can_transport import BusConfig, open_bus
 from bus_adapters.drives import DriveSet
 from grapple.fmu_plant import make_any_plant
+from grapple.run_folder import open_no_follow
 from grapple.scenario import Scenario
 from grapple.signals import StopOnSignal
 
@@ -121,11 +122,12 @@ class RigEmulator:
         stack.callback(plant.close)
         plant.reset(config)
         secoc = hil["can_profile"] == "secoc"
-        rig_key = load_or_create_key(can.key_file) if serve_can or secoc else None
+        rig_key = load_or_create_key(can.key_file, create=True) if serve_can or secoc else None
         if not secoc:
             self.log("rig emulator: WARNING: CAN profile 'plain' (hil.can_profile): the drives accept any frame with a "
                      "right CRC")
-        self.server = server = CanLinkServer(can.channel, hil["can_remote_port"], rig_key) if serve_can else None
+        self.server = server = CanLinkServer(can.channel, hil["can_remote_port"], rig_key, profile=hil["can_profile"],
+                                             log=self.log) if serve_can else None
         if server is not None:
             stack.callback(server.close)
         bus = open_bus(can)
@@ -157,7 +159,8 @@ class RigEmulator:
         self.dropouts, self.stale = _faults(scenario, "pose_dropout"), _faults(scenario, "pose_stale")
         self.created = not self.out_dir.exists()
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        self.truth_file = stack.enter_context(open(self.out_dir / TRUTH_FILE, "w"))
+        self.truth_file = stack.enter_context(os.fdopen(open_no_follow(
+            self.out_dir / TRUTH_FILE, os.O_WRONLY | os.O_CREAT | os.O_TRUNC), "w"))
         self.counts = {"ticks": 0, "overruns": 0, "poses_published": 0, "poses_dropped": 0, "poses_stale": 0,
                        "bridge_lost": False, "stopped_by_signal": False}
         self.seen_vision = self.seen_global = 0

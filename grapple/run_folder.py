@@ -15,10 +15,13 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import errno
 import fcntl
 import os
+import queue
 import shutil
 import tempfile
+import threading
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
@@ -112,6 +115,44 @@ class RunWriter:
             shutil.rmtree(self.folder, ignore_errors=True)
 
 
+class WriterThread:
+    """Writes handed over by a real-time loop (the HIL bridge's), done in order by one thread of their
+    own: `submit` never blocks; when `capacity` writes are already waiting it drops this one and
+    counts it (`dropped`). `drain` waits for what was handed over and ends the thread."""
+
+    def __init__(self, capacity: int = 256, name: str = "run-writer"):
+        self.dropped = 0
+        self.failure: Exception | None = None
+        self._queue: queue.Queue = queue.Queue(maxsize=capacity)
+        self._thread = threading.Thread(target=self._work, name=name, daemon=True)
+        self._thread.start()
+
+    def submit(self, write: Callable, *args) -> bool:
+        try:
+            self._queue.put_nowait((write, args))
+            return True
+        except queue.Full:
+            self.dropped += 1
+            return False
+
+    def _work(self) -> None:
+        while (job := self._queue.get()) is not None:
+            write, args = job
+            if self.failure is None:
+                try:
+                    write(*args)
+                except Exception as exc:  # noqa: BLE001 - kept, raised by drain on the loop's thread
+                    self.failure = exc
+
+    def drain(self) -> None:
+        """Wait for every write handed over; the first that raised is raised here."""
+        if self._thread.is_alive():
+            self._queue.put(None)
+            self._thread.join()
+        if self.failure is not None:
+            raise self.failure
+
+
 def write_run(record: RunRecord, out_dir: Path, figures: bool = True) -> list[Path]:
     """A co-simulation's run folder from its record, written at once. Returns the files written."""
     from grapple.figures import write_figures
@@ -153,7 +194,7 @@ def run_folder_lock(out_dir: Path):
     out_dir = Path(out_dir)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     path = out_dir.parent / f".{out_dir.name}.lock"
-    with open(path, "a+") as handle:
+    with os.fdopen(open_no_follow(path, os.O_RDWR | os.O_CREAT), "r+") as handle:
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -184,6 +225,17 @@ def partial_folder(out_dir: Path) -> Path:
     caller holds the folder's lock, so no other writer is alive) are removed."""
     for leftover in out_dir.parent.glob(f".{out_dir.name}.partial-*"):
         shutil.rmtree(leftover, ignore_errors=True)
-    partial = out_dir.parent / f".{out_dir.name}.partial-{os.getpid()}"
-    partial.mkdir(parents=True)
-    return partial
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    return Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.partial-", dir=out_dir.parent))  # new, private, unguessable
+
+
+def open_no_follow(path: Path, flags: int, mode: int = 0o644) -> int:
+    """os.open that refuses a symbolic link in the file's place (one planted to make this process
+    overwrite another file): OSError ELOOP naming the file."""
+    try:
+        return os.open(path, flags | os.O_NOFOLLOW | os.O_CLOEXEC, mode)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise OSError(errno.ELOOP, "it is a symbolic link, refused (remove it: it could point at any file)",
+                          str(path)) from None
+        raise

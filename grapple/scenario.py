@@ -137,7 +137,13 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "max_echo_lag": Key(int, 3, minimum=1, maximum=7, doc="Command frames a drive may lag behind before the bridge stops"),
         "max_command_errors_per_s": Key(int, 3, minimum=0, maximum=1000,
                                         doc="Command frames the drives may reject or miss within a second before the bridge stops"),
+        "max_state_errors_per_s": Key(int, 3, minimum=0, maximum=1000,
+                                      doc="Joint and gripper state frames that may fail their MAC or the plausibility "
+                                          "gate within a second before the bridge stops (forged or corrupted states)"),
         "stale_pose_s": _positive("Oldest camera sample (by its stamp) the bridge accepts as new", 0.3),
+        "max_sample_bytes": Key(int, 16384, minimum=64, maximum=16 * 1024 * 1024,
+                                doc="Largest Zenoh sample the bridge takes on a rig key: a larger one is counted and "
+                                    "dropped before anything is kept or recorded"),
         "startup_timeout_s": _positive("How long each side waits for the other to appear", 20.0),
         "settle_s": _positive("How long after a capture (or a settled safe stop) the rehearsal ends", 2.0),
         "zenoh_prefix": Key(str, "grapple", doc="Prefix of every Zenoh key"),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -14,6 +15,20 @@ from fmu_build import builder as build  # noqa: E402
 
 ROBOTS = ("rig", "space")
 VERSIONS = (2, 3)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def rig_key(tmp_path_factory):
+    """A rig key provisioned for the session (as `grapple rig-key` does on a rig): every emulator and
+    bridge the tests start, and the bench helpers they call, find it through $GRAPPLE_RIG_KEY."""
+    from bus_adapters.can_link import KEY_ENV, load_or_create_key
+
+    folder = tmp_path_factory.mktemp("rig_key")
+    folder.chmod(0o700)
+    path = folder / "rig.key"
+    load_or_create_key(path, create=True)
+    os.environ[KEY_ENV] = str(path)
+    return path
 
 
 @pytest.fixture(scope="session")

@@ -191,29 +191,32 @@ def test_samples_from_the_future_are_rejected_like_stale_ones():
 
 
 def test_only_holders_of_the_rig_key_reach_the_bridge_over_zenoh(tmp_path):
-    """An unauthenticated session, and one with a wrong password, connect to both rig endpoints and
+    """An unauthenticated session, one with a wrong password, and one with the bridge's own credentials
+    (access control by role: they may not publish the rig's keys) connect to both rig endpoints and
     publish a forged truth record saying captured: the bridge's inbox never sees it; the rig's does."""
     from bus_adapters.bridge_io import PoseInbox
     from bus_adapters.can_link import load_or_create_key
 
-    key = load_or_create_key(tmp_path / "rig.key")
-    rig_port, bridge_port, evil_port, evil2_port = (_free_port() for _ in range(4))
-    rig = zt.open_session(zt.loopback_config(rig_port, auth=zt.rig_auth(key, "grapple-rig", tmp_path)))
-    bridge = zt.open_session(zt.loopback_config(bridge_port, (rig_port,), auth=zt.rig_auth(key, "grapple-bridge", tmp_path)))
-    stranger = zt.open_session(zt.loopback_config(evil_port, (rig_port, bridge_port)))
-    wrong = zt.SessionAuth("grapple-rig", "guessed", zt.rig_auth(key, "grapple-rig", tmp_path).dictionary_file)
-    impostor = zt.open_session(zt.loopback_config(evil2_port, (rig_port, bridge_port), auth=wrong))
+    key = load_or_create_key(tmp_path / "rig.key", create=True)
     keys = zt.Keys("grapple_auth")
+    rig_port, bridge_port, evil_port, evil2_port, evil3_port = (_free_port() for _ in range(5))
+    rig_auth, bridge_auth = zt.rig_auth(key, zt.RIG_USER, tmp_path), zt.rig_auth(key, zt.BRIDGE_USER, tmp_path)
+    rig = zt.open_session(zt.loopback_config(rig_port, auth=rig_auth, prefix=keys.prefix))
+    bridge = zt.open_session(zt.loopback_config(bridge_port, (rig_port,), auth=bridge_auth, prefix=keys.prefix))
+    stranger = zt.open_session(zt.loopback_config(evil_port, (rig_port, bridge_port)))
+    wrong = zt.SessionAuth(zt.RIG_USER, "guessed", rig_auth.dictionary_file)
+    impostor = zt.open_session(zt.loopback_config(evil2_port, (rig_port, bridge_port), auth=wrong))
+    posing = zt.open_session(zt.loopback_config(evil3_port, (rig_port, bridge_port), auth=bridge_auth, prefix=keys.prefix))
     inbox = PoseInbox(bridge, keys)
     forged = zt.encode_status("rig", 0, "truth", {"captured": True, "final": True})
     try:
-        for session in (stranger, impostor):
+        for session in (stranger, impostor, posing):
             pub = session.declare_publisher(keys.truth)
             for _ in range(20):
                 pub.put(forged)
                 time.sleep(0.02)
             pub.undeclare()
-        assert inbox.snapshot()[5] == {}  # nothing from either
+        assert inbox.snapshot()[5] == {}  # nothing from any of them
         genuine = rig.declare_publisher(keys.truth)
         deadline = time.monotonic() + 5
         while not inbox.snapshot()[5] and time.monotonic() < deadline:
@@ -223,7 +226,7 @@ def test_only_holders_of_the_rig_key_reach_the_bridge_over_zenoh(tmp_path):
         genuine.undeclare()
     finally:
         inbox.close()
-        for session in (impostor, stranger, bridge, rig):
+        for session in (posing, impostor, stranger, bridge, rig):
             session.close()
 
 

@@ -4,6 +4,7 @@ bridge, forged and replayed frames; and the drives' own clamp on what arrives.""
 
 from __future__ import annotations
 
+import os
 import socket
 import subprocess
 import sys
@@ -14,7 +15,7 @@ import can
 import numpy as np
 import pytest
 
-from bus_adapters.can_link import NONCE, RECORD, CanLinkBus, CanLinkServer, KeyFileError, _pack, _Sealer, load_or_create_key
+from bus_adapters.can_link import HELLO, RECORD, CanLinkBus, CanLinkServer, KeyFileError, _pack, _Sealer, load_or_create_key
 from bus_adapters.can_protocol import CommandSigner
 from bus_adapters.can_transport import BusConfig, open_bus
 from bus_adapters.drives import DriveSet
@@ -24,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture
 def key(tmp_path) -> bytes:
-    return load_or_create_key(tmp_path / "rig.key")
+    return load_or_create_key(tmp_path / "rig.key", create=True)
 
 
 @pytest.fixture
@@ -57,7 +58,7 @@ def _read_until_closed(s: socket.socket) -> bytes:
 
 def test_the_key_file_is_made_private_and_refused_when_it_is_not(tmp_path):
     path = tmp_path / "sub" / "rig.key"
-    key = load_or_create_key(path)
+    key = load_or_create_key(path, create=True)
     assert len(key) == 32 and path.stat().st_mode & 0o777 == 0o600
     assert load_or_create_key(path) == key
     path.chmod(0o644)
@@ -102,9 +103,9 @@ def test_the_server_serves_no_files_and_trusts_no_length(link):
     with socket.create_connection(("127.0.0.1", server.port), timeout=5) as s:
         s.sendall(b"GET /../../../../etc/hostname HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\n\r\n")
         got = _read_until_closed(s)
-    assert len(got) == NONCE and Path("/etc/hostname").read_bytes().strip() not in got
+    assert len(got) == HELLO and Path("/etc/hostname").read_bytes().strip() not in got
     with socket.create_connection(("127.0.0.1", server.port), timeout=5) as s:
-        s.recv(NONCE)
+        s.recv(HELLO)
         s.sendall(b"\x82\x7f" + (1 << 28).to_bytes(8, "big"))  # a websocket frame header announcing 256 MiB
         assert _read_until_closed(s) == b""  # closed after a short wait: nothing is allocated for it
     assert _wait(lambda: server.counters.clients_refused == 2)
@@ -183,3 +184,166 @@ def test_the_bridges_filters_keep_other_frames_off_the_link(link, key):
         assert bridge.recv(2.0).arbitration_id == 0x321
     finally:
         bridge.shutdown()
+
+
+SERVER_UNDER_LIMIT = """
+import json, os, resource, sys, threading, time
+resource.setrlimit(resource.RLIMIT_NOFILE, (1024, resource.getrlimit(resource.RLIMIT_NOFILE)[1]))
+from bus_adapters.can_link import CanLinkServer, load_or_create_key
+server = CanLinkServer("drip_flood", 0, load_or_create_key(sys.argv[1]))
+print(server.port, flush=True)
+while True:
+    counters = dict(vars(server.counters), pending=server.pending, threads=threading.active_count(),
+                    fds=len(os.listdir("/proc/self/fd")))
+    print(json.dumps(counters), flush=True)
+    time.sleep(0.25)
+"""
+
+
+def test_a_drip_flood_of_1100_connections_under_1024_descriptors_lets_the_key_holder_in(key, tmp_path):
+    """1100 connections that each drip a byte a second, against a server limited to 1024 descriptors:
+    the handshakes are held by one thread, at most MAX_PENDING at once, each for HANDSHAKE_TIMEOUT_S
+    in all, so the server neither runs out of descriptors nor spawns threads, and the bridge gets in
+    during the flood."""
+    import json
+    import selectors
+    import threading
+
+    from bus_adapters.can_link import MAX_PENDING
+
+    server = subprocess.Popen([sys.executable, "-c", SERVER_UNDER_LIMIT, str(tmp_path / "rig.key")], cwd=ROOT,
+                              stdout=subprocess.PIPE, text=True)
+    latest: dict = {}
+    peak = {"threads": 0, "fds": 0}
+
+    def watch():
+        for line in server.stdout:
+            latest.update(json.loads(line))
+            peak["threads"] = max(peak["threads"], latest["threads"])
+            peak["fds"] = max(peak["fds"], latest["fds"])
+
+    flooding = threading.Event()
+    flooding.set()
+    try:
+        port = int(server.stdout.readline())
+        threading.Thread(target=watch, daemon=True).start()
+        assert _wait(lambda: latest, 10)
+        idle_threads = latest["threads"]
+        drips: list[socket.socket] = []
+
+        def flood():
+            selector = selectors.DefaultSelector()
+            while flooding.is_set():
+                while len(drips) < 1100:  # the attacker keeps 1100 open, reconnecting those the server closed
+                    s = socket.socket()
+                    s.setblocking(False)
+                    s.connect_ex(("127.0.0.1", port))
+                    drips.append(s)
+                for s in list(drips):
+                    try:
+                        s.send(b"x")
+                    except OSError:
+                        drips.remove(s)
+                        s.close()
+                time.sleep(1.0)
+            selector.close()
+            for s in drips:
+                s.close()
+
+        attacker = threading.Thread(target=flood, daemon=True)
+        attacker.start()
+        time.sleep(3.0)  # the flood has filled everything it can
+        started = time.monotonic()
+        bridge = None
+        while bridge is None and time.monotonic() - started < 20:
+            try:
+                bridge = CanLinkBus(f"tcp://127.0.0.1:{port}", key=key, connect_timeout=2.0)
+            except ConnectionError:
+                time.sleep(0.1)
+        waited = time.monotonic() - started
+        assert bridge is not None, latest
+        bridge.shutdown()
+        print(f"bridge in after {waited:.2f} s of a 1100-connection drip flood; server peak {peak}; {latest}")
+        assert waited < 5.0
+        assert _wait(lambda: latest["clients_accepted"] == 1)
+        time.sleep(1.0)  # the flood goes on a while after
+        assert latest["handshakes_evicted"] + latest["clients_refused"] > 1000
+        assert peak["threads"] <= idle_threads + 2  # the bridge's reader and writer, nothing per connection
+        assert peak["fds"] < 1024 - 100 and latest["accept_errors"] == 0
+        assert latest["pending"] <= MAX_PENDING
+    finally:
+        flooding.clear()
+        server.kill()
+        server.wait()
+
+
+def test_accept_failures_are_survived_and_the_key_holder_gets_in_after_them(key, tmp_path):
+    """Out of descriptors at accept (EMFILE, here by a limit lowered below what is open): counted,
+    logged and retried after a back-off, instead of ending the server's accept loop for good."""
+    import resource
+
+    logs: list[str] = []
+    server = CanLinkServer("emfile", 0, key, log=logs.append)
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    blocked = [socket.socket() for _ in range(3)]  # made now: connecting takes no new descriptor
+    limit = max(int(fd) for fd in os.listdir("/proc/self/fd")) + 1
+    fillers = []
+    while (fd := os.open("/dev/null", os.O_RDONLY)) < limit:  # every free number below the limit taken
+        fillers.append(fd)
+    os.close(fd)
+    try:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (limit, hard))
+        try:
+            for s in blocked:
+                s.connect(("127.0.0.1", server.port))
+            assert _wait(lambda: server.counters.accept_errors >= 1, 5)
+        finally:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
+            for fd in fillers:
+                os.close(fd)
+        for s in blocked:
+            s.close()
+        bridge = CanLinkBus(f"tcp://127.0.0.1:{server.port}", key=key)
+        bridge.shutdown()
+        assert server.counters.clients_accepted == 1 and any("accept failed" in line for line in logs)
+    finally:
+        server.close()
+
+
+def test_a_bridge_of_another_can_profile_is_refused_naming_both(key):
+    from bus_adapters.can_protocol import ProfileMismatch
+
+    server = CanLinkServer("profiles", 0, key, profile="secoc")
+    try:
+        with pytest.raises(ProfileMismatch, match="speaks CAN profile 'secoc', this bridge 'plain'"):
+            CanLinkBus(f"tcp://127.0.0.1:{server.port}", key=key, profile="plain")
+        CanLinkBus(f"tcp://127.0.0.1:{server.port}", key=key, profile="secoc").shutdown()
+    finally:
+        server.close()
+
+
+def test_key_files_someone_else_could_have_written_are_refused(tmp_path):
+    """As ssh does for its keys: a key owned by another user, a key in a folder others can write, and a
+    symbolic link in the key's place are refused, naming the file and the fix."""
+    import os
+
+    if os.geteuid() != 0:
+        pytest.skip("needs root to make a file owned by another user (chown)")
+    folder = tmp_path / "keys"
+    folder.mkdir(mode=0o700)
+    path = folder / "rig.key"
+    load_or_create_key(path, create=True)
+    os.chown(path, 65534, 65534)  # nobody wrote it
+    with pytest.raises(KeyFileError, match="belongs to .*65534.*not to you"):
+        load_or_create_key(path)
+    os.chown(path, 0, 0)
+    folder.chmod(0o777)  # a world-writable folder: anyone could have swapped the key in
+    with pytest.raises(KeyFileError, match="can be written by others .*chmod go-w"):
+        load_or_create_key(path)
+    folder.chmod(0o700)
+    (folder / "link.key").symlink_to(path)
+    with pytest.raises(KeyFileError, match="symbolic link"):
+        load_or_create_key(folder / "link.key")
+    with pytest.raises(KeyFileError, match="no rig key; provision it on the rig"):
+        load_or_create_key(folder / "absent.key")  # the bridge's side never creates one
+    assert not (folder / "absent.key").exists()

@@ -12,6 +12,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -57,7 +58,7 @@ class Rehearsal:
 
 
 def rehearse(tmp_path: Path, faults: str = "", signal_after: tuple[str, signal.Signals, float] | None = None,
-             source: Path = SCENARIO, pin: bool = False, hil: str = "") -> Rehearsal:
+             source: Path = SCENARIO, pin: bool = False, hil: str = "", during=None) -> Rehearsal:
     """Run emulator and bridge as two processes; both must end by themselves.
 
     `signal_after` = (process, signal, seconds): send that process the signal once it has run that long
@@ -84,6 +85,11 @@ def rehearse(tmp_path: Path, faults: str = "", signal_after: tuple[str, signal.S
                 time.sleep(0.1)
             time.sleep(seconds)
             os.kill(proc.pid, sig)
+        if during is not None:  # once the bridge's loop runs: `during(scenario file)`, in this process
+            deadline = time.monotonic() + 60
+            while not list(tmp_path.glob(f".{bridge_dir.name}.partial-*/timeseries.csv")) and time.monotonic() < deadline:
+                time.sleep(0.1)
+            during(scenario)
         bridge_out, _ = bridge.communicate(timeout=PROCESS_LIMIT_S)
         emulator_out, _ = emulator.communicate(timeout=30)
     finally:
@@ -444,3 +450,123 @@ def test_a_bridge_killed_mid_run_leaves_a_record_that_readers_recover(tmp_path):
     assert counts["/fmu/steps"] >= 20
     assert abs(counts["/joint_states"] - 10 * counts["/fmu/steps"]) <= 10
     assert counts["/can/frames"] > counts["/joint_states"]  # the bus traffic went in block by block too
+
+
+def _cli(args: list[str], env: dict | None = None, timeout: float = 60) -> tuple[int, str]:
+    result = subprocess.run([sys.executable, "-m", "grapple.cli", *args], cwd=ROOT, capture_output=True, text=True,
+                            timeout=timeout, env=env)
+    return result.returncode, result.stdout + result.stderr
+
+
+def _one_line(said: str) -> bool:
+    """A start failure said in one line (the CLI's warnings and the bridge's first notes aside)."""
+    return "Traceback" not in said and sum("HIL bridge:" in line or "rig emulator:" in line or "rig key:" in line
+                                           for line in said.splitlines() if "waiting up to" not in line) <= 1
+
+
+def _serve_one_handshake(key: bytes, profile: bytes = b"secoc") -> tuple[socket.socket, threading.Thread]:
+    """A 'rig' that completes the CAN link's handshake and closes at once."""
+    import hmac as _hmac
+
+    from bus_adapters.can_link import ANSWER, MAGIC, NONCE, PROFILE, _proof
+
+    listener = socket.create_server(("127.0.0.1", 0))
+
+    def serve():
+        conn, _ = listener.accept()
+        nonce = os.urandom(NONCE)
+        conn.sendall(MAGIC + nonce + profile.ljust(PROFILE, b"\0"))
+        answer = b""
+        while len(answer) < ANSWER:
+            answer += conn.recv(ANSWER - len(answer))
+        client_nonce = answer[:NONCE]
+        assert _hmac.compare_digest(answer[NONCE + PROFILE:], _proof(key, b"client", nonce, client_nonce,
+                                                                     answer[NONCE:NONCE + PROFILE], profile.ljust(PROFILE, b"\0")))
+        conn.sendall(_proof(key, b"server", client_nonce, nonce, profile.ljust(PROFILE, b"\0")))
+        conn.close()
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    return listener, thread
+
+
+def test_every_start_failure_is_one_line_and_a_documented_exit_code(tmp_path, rig_key):
+    """No key, a key open to others, the same through --zenoh-config, another CAN profile, and a rig
+    that closes the link right after the handshake: one line each, exit 2 (mend the set-up) or 3 (the
+    rig), never a traceback; the bridge never creates the rig's key."""
+    from bus_adapters.can_link import load_or_create_key
+
+    scenario = _scenario(tmp_path, hil="startup_timeout_s = 3.0\n")
+    absent = tmp_path / "keys" / "rig.key"
+    code, said = _cli(["hil", str(scenario), "--can-key", str(absent), "--out", str(tmp_path / "b1")])
+    assert code == 2 and "no rig key; provision it on the rig" in said and _one_line(said), said
+    assert not absent.exists()
+    loose = tmp_path / "loose" / "rig.key"
+    load_or_create_key(loose, create=True)
+    loose.chmod(0o644)
+    code, said = _cli(["hil", str(scenario), "--can-key", str(loose), "--out", str(tmp_path / "b2")])
+    assert code == 2 and "open to others (mode 644)" in said and _one_line(said), said
+    zenoh_config = tmp_path / "zenoh.json5"
+    zenoh_config.write_text('{mode: "peer", listen: {endpoints: ["tcp/127.0.0.1:0"]}, scouting: {multicast: {enabled: false}}}')
+    env = dict(os.environ, GRAPPLE_RIG_KEY=str(absent))
+    code, said = _cli(["hil", str(scenario), "--zenoh-config", str(zenoh_config), "--out", str(tmp_path / "b3")], env)
+    assert code == 2 and "no rig key" in said and _one_line(said), said
+    key = load_or_create_key(rig_key)
+    for profile, expected_code, problem in ((b"plain", 2, "speaks CAN profile 'plain', this bridge 'secoc'"),
+                                            (b"secoc", 3, "CAN bus failed at the start")):
+        listener, server = _serve_one_handshake(key, profile)
+        port = listener.getsockname()[1]
+        code, said = _cli(["hil", str(scenario), "--can-channel", f"tcp://127.0.0.1:{port}", "--can-interface", "grapple",
+                           "--out", str(tmp_path / "b4")])
+        server.join(5)
+        listener.close()
+        assert code == expected_code and problem in said and _one_line(said), said
+    assert not any((tmp_path / f"b{k}").exists() for k in range(1, 5))
+
+
+def test_symlinks_planted_for_the_lock_and_the_truth_file_are_refused(tmp_path):
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious\n")
+    scenario = _scenario(tmp_path, hil="startup_timeout_s = 2.0\n")
+    (tmp_path / ".bridge.lock").symlink_to(victim)
+    code, said = _cli(["hil", str(scenario), "--out", str(tmp_path / "bridge")])
+    assert code == 4 and "symbolic link" in said and ".bridge.lock" in said and "Traceback" not in said, said
+    emulator = tmp_path / "emulator"
+    emulator.mkdir()
+    (emulator / "emulator_truth.jsonl").symlink_to(victim)
+    code, said = _cli(["rig-emulator", str(scenario), "--out", str(emulator)])
+    assert code == 4 and "symbolic link" in said and "emulator_truth.jsonl" in said and "Traceback" not in said, said
+    assert victim.read_text() == "precious\n"
+
+
+def test_huge_zenoh_samples_on_any_rig_key_neither_stall_the_loop_nor_reach_the_record(tmp_path):
+    """A process with the rig's credentials publishes one 10 MB sample on a key the bridge never reads,
+    then 1 MB samples on it and on the marker pose for 3 s: each is counted and dropped before its
+    payload is copied (hil.max_sample_bytes), none is recorded, and the control loop's compute stays
+    under 10 ms while the capture goes on."""
+    from bus_adapters import zenoh_topics as zt
+    from bus_adapters.can_link import default_key_path, load_or_create_key
+
+    def flood(scenario: Path) -> None:
+        ports = {line.split("=")[0].strip(): int(line.split("=")[1]) for line in scenario.read_text().splitlines()
+                 if line.startswith("zenoh_")}
+        auth = zt.rig_auth(load_or_create_key(default_key_path()), zt.RIG_USER, tmp_path / "outsider")
+        config = zt.loopback_config(_free_ports(1)[0], (ports["zenoh_emulator_port"], ports["zenoh_bridge_port"]), auth=auth)
+        session = zt.open_session(config)
+        try:
+            time.sleep(0.5)
+            keys = zt.Keys()
+            session.put(f"{keys.prefix}/rig/junk", bytes(10_000_000))
+            for _ in range(30):
+                session.put(f"{keys.prefix}/rig/junk", bytes(1_000_000))
+                session.put(keys.marker_pose, bytes(1_000_000))
+                time.sleep(0.1)
+        finally:
+            session.close()
+
+    run = rehearse(tmp_path, during=flood, pin=True)
+    summary, zen = run.summary, run.summary["zenoh"]
+    assert summary["captured"] and not summary["contact_before_capture"], summary["stop_reason"]
+    assert zen["unread_keys"] >= 31 and zen["oversize_dropped"] >= 30, zen
+    assert summary["timing"]["compute_max_ms"] < 10.0, summary["timing"]
+    assert (run.bridge_dir / "run.mcap").stat().st_size < 5_000_000  # nothing of the flood was recorded

@@ -28,7 +28,7 @@ def rig(request):
     buses = [can.Bus(interface="virtual", channel=channel) for _ in range(3)]
     drives = DriveSet(buses[1], N, qdd_max=np.full(N, 100.0), watchdog_s=10.0, qd_max=np.full(N, 0.5),
                       side=drive_side("secoc", KEY, N))
-    link = JointLink(buses[0], N, side=bridge_side("secoc", KEY, N))
+    link = JointLink(buses[0], N, side=bridge_side("secoc", KEY, N), qd_max=np.full(N, 0.5))
     drives.publish(0.0, np.array([0.1, -0.2, 0.3]), np.zeros(N), 0.0)
     assert link.wait_for_states(-np.inf, time.monotonic() + 1.0)  # heartbeats first: the challenges are known
     yield link, drives, buses[2]
@@ -148,7 +148,8 @@ def test_forged_states_never_reach_the_bridge(rig):
     link, drives, attacker = rig
     impostor = SecocDrives(bytes(32), N)  # drive logic with the wrong key
     before = link.positions().copy()
-    attacker.send(impostor.joint_state(1, 1.5, 0.0, True, False, False, 0))
+    for frame in impostor.joint_state(1, 1.5, 0.0, True, False, False, 0):
+        attacker.send(frame)
     attacker.send(can.Message(arbitration_id=JOINT_STATE_BASE + 2, data=bytes(8), is_extended_id=False))
     time.sleep(0.01)
     link.wait_for_states(time.monotonic(), time.monotonic() + 0.05)  # reads what is queued
@@ -177,3 +178,104 @@ def test_disable_ends_the_session_for_every_node(rig):
     assert all(drives.side.session_open(n) for n in (1, 2, 3, 7))
     frames = link.signer.enable_frames(DISABLE)
     assert len(frames) == N + 1 and not link.signer.sessions
+
+
+def _random_mac_states(joint: int, position: float, count: int, rng: np.random.Generator) -> list[can.Message]:
+    """JointState frames an outsider on the bus forges: a chosen position, random freshness bits and a
+    random MAC (without the node's state key, a MAC is a guess)."""
+    message = database("secoc").get_message_by_frame_id(JOINT_STATE_BASE + joint)
+    template = bytearray(message.encode({"Position": position, "Enabled": 1, "WatchdogTripped": 0, "EStopped": 0,
+                                         "CounterEcho": 0, "Freshness": 0, "MAC": 0}))
+    frames = []
+    for mac, fresh in zip(rng.integers(0, 2**32, count), rng.integers(0, 16, count), strict=True):
+        data = bytearray(template)
+        data[3] = (data[3] & 0x0F) | (int(fresh) << 4)
+        data[4:8] = int(mac).to_bytes(4, "little")
+        frames.append(can.Message(arbitration_id=message.frame_id, data=bytes(data), is_extended_id=False))
+    return frames
+
+
+def test_a_random_mac_flood_of_forged_states_never_reaches_the_reading_and_stops_the_run(rig):
+    """270 000 forged JointState frames (the issue's attack: 90 s at 3000 frames/s) between the drives'
+    genuine states: no forged position is ever in the bridge's reading (32-bit MACs: 270 000 x 2^-32
+    = 6e-5 expected forgeries, and the plausibility gate behind them), and the burst of failed frames
+    is a reason to stop."""
+    link, drives, _ = rig
+    forged = 1.234
+    frames = _random_mac_states(2, forged, 270_000, np.random.default_rng(7))
+    q = np.array([0.1, -0.2, 0.3])
+    for start in range(0, len(frames), 3000):
+        drives.publish(time.monotonic(), q, np.zeros(N), 0.0)  # a genuine tick, as the drives keep sending
+        link.wait_for_states(time.monotonic(), time.monotonic() + 1.0)
+        for frame in frames[start:start + 3000]:
+            link._take(frame)
+            assert link.joints[1].position != pytest.approx(forged)
+    assert link.positions() == pytest.approx(q, abs=1e-4)
+    assert link.signer.rejected.bad_mac >= 270_000 and link.implausible == 0  # none verified: the gate had no work
+    assert "state frames failed their MAC" in link.health(time.monotonic(), 10.0, 7, 1000)
+
+
+def test_a_verified_state_no_drive_can_reach_is_refused_by_the_gate(rig):
+    """A state under the node's own key (a faulty or compromised drive) whose position jumps faster than
+    the joint's rate limit allows, or whose rate is beyond it: refused, counted, a failed state."""
+    link, drives, _ = rig
+    before = link.positions().copy()
+    drives.publish(time.monotonic(), before + [1.1, 0.0, 0.0], np.zeros(N), 0.0)  # 1.1 rad in one tick
+    link.wait_for_states(time.monotonic(), time.monotonic() + 0.05)
+    assert link.positions()[0] == pytest.approx(before[0]) and link.implausible >= 1
+    drives.publish(time.monotonic(), before + [0.01, 0.0, 0.0], np.array([0.0, 4.0, 0.0]), 0.0)  # 4 rad/s: beyond 1.5 qd_max
+    link.wait_for_states(time.monotonic(), time.monotonic() + 0.05)
+    assert link.positions()[0] == pytest.approx(before[0] + 0.01, abs=1e-4)  # a small step is taken
+    assert link.velocities()[1] == 0.0 and link.implausible >= 2 and len(link.state_failures) >= 2
+
+
+def test_a_bridge_that_lost_100_ticks_of_states_resynchronises_at_the_next_heartbeat(rig):
+    link, drives, _ = rig
+    for _ in range(100):  # ticks whose frames never reach the bridge: each node's counter moves on by 100
+        for j in range(1, N + 1):
+            drives.side.joint_state(j, 0.1, 0.0, False, False, False, 0)
+        drives.side.gripper_state(0.0, False, False, False)
+    q = np.array([0.11, -0.21, 0.31])
+    drives.publish(0.05, q, np.zeros(N), 0.0)  # before the heartbeat: 100 > 16 lost, nothing verifies
+    link.wait_for_states(time.monotonic(), time.monotonic() + 0.05)
+    assert link.positions() == pytest.approx([0.1, -0.2, 0.3], abs=1e-4)
+    drives.publish(0.1, q, np.zeros(N), 0.0)  # the heartbeat's tick: states (still lost), then each StateSync
+    link.wait_for_states(time.monotonic(), time.monotonic() + 0.05)
+    drives.publish(0.11, q, np.zeros(N), 0.0)
+    assert link.wait_for_states(time.monotonic() - 0.01, time.monotonic() + 0.5)
+    assert link.positions() == pytest.approx(q, abs=1e-4)
+    assert link.signer.rejected.resyncs == N + 1 and link.signer.rejected.counter_gaps >= 100 * (N + 1)  # a tick per node
+
+
+def test_drives_that_lost_1000_commands_resynchronise_at_the_bridges_next_sync(rig):
+    link, drives, _ = rig
+    link.enable(True)
+    _poll(drives)
+    for _ in range(1000):  # commands that never arrive: 1000 > 256, the truncated freshness cannot tell
+        link.signer.joint_command(1, 0.3)
+    link.bus.send(link.signer.joint_command(1, 0.2))
+    _poll(drives)
+    assert drives.target[0] == 0.0 and drives.counters.rejected.bad_mac == 1
+    for frame in link.signer.sync_frames():  # what the bridge sends with its heartbeat
+        link.bus.send(frame)
+    link.bus.send(link.signer.joint_command(1, 0.2))
+    _poll(drives)
+    assert drives.target[0] == pytest.approx(0.2, abs=2e-5)
+    counts = drives.counters.rejected
+    assert counts.resyncs == 1 and counts.counter_gaps >= 1000 and counts.bad_mac == 1
+
+
+def test_an_old_sync_replayed_changes_nothing(rig):
+    link, drives, attacker = rig
+    link.enable(True)
+    _poll(drives)
+    link.bus.send(link.signer.joint_command(1, 0.1))
+    old = link.signer.sync_frames()
+    for _ in range(5):
+        link.bus.send(link.signer.joint_command(1, 0.2))
+    _poll(drives)
+    for frame in old:
+        attacker.send(frame)
+    link.bus.send(link.signer.joint_command(1, 0.25))
+    _poll(drives)
+    assert drives.target[0] == pytest.approx(0.25, abs=2e-5) and drives.counters.rejected.resyncs == 0
