@@ -226,16 +226,41 @@ In the manner of AUTOSAR SecOC; keys derived from the rig secret K (the key file
   A node takes commands only from the session that enabled it; a disable or an e-stop ends the session
   and the node draws a new challenge, so no recorded frame of an earlier session verifies again. An
   e-stop latches every drive (one e-stop chain).
-- **Freshness**: each signed frame carries the low bits of a 64-bit counter per identifier; the
-  receiver takes the next value with those bits after the last one it accepted. The **MAC** is
+- **Freshness**: each signed frame carries the low bits of a 64-bit counter (per identifier for
+  commands; one per node for its state frames: the JointState and JointRate of a tick share a value);
+  the receiver takes the next value with those bits after the last one it accepted. The **MAC** is
   HMAC-SHA256(key, identifier | full freshness | the bytes before the MAC), truncated, in the frame's
   last bytes. A corrupted, forged, replayed or reordered frame does not verify and is counted
   (`rejected_bad_mac`, `rejected_no_session`); a skipped freshness value is a lost frame
   (`counter_gaps`). This replaces the plain profile's CRC (transmission errors fail the MAC too) and
   rolling counter.
-- Precision traded for the MAC: commanded rate 20 bits (2e-5 rad/s), measured angle 22 bits
-  (5e-5 rad), measured rate 15 bits (2e-4 rad/s); the drives report rejected command frames in their
-  heartbeat.
+- **Resync**: a receiver that lost more frames than the low bits tell apart (16 states, 256
+  commands) would verify nothing again. So at 10 Hz each node sends `StateSync<node>` and the bridge
+  `CommandSync<node>`: the low 32 bits of the whole counter (the last value sent), MAC'd under the
+  state or session key. A receiver moves forward to it (never back: a replayed older sync is stale)
+  and counts the frames between as lost (`resyncs`, `counter_gaps`), so it verifies again within one
+  heartbeat period.
+- **States** carry 32-bit MACs: the measured angle (JointState, 21 bits, 5e-5 rad, with the drive's
+  flags and the command echo) and the measured rate (JointRate, 20 bits, 1e-5 rad/s) are two frames
+  of one tick; the gripper's state (with the grasp sensor) one. The bridge also gates what verifies:
+  a rate above 1.5 x the joint's limit + 0.1 rad/s, or a position farther from the last one than that
+  rate allows since it came (+ 50 ms of arrival jitter + 1 mrad), is no drive's and is not taken.
+  A failed MAC or a refused state is a failed state frame; more than `hil.max_state_errors_per_s`
+  (3) within a second stops the run (a safe stop naming the reason), as failed commands do through
+  the drives' `CommandErrors`.
+- **Forgery odds.** A frame forged without the key carries a guessed MAC: it verifies with
+  probability 2^-32 = 2.3e-10 for states and syncs, 2^-24 = 6.0e-8 for joint and gripper commands
+  (2^-32 for SessionEnable). At full load of a 1 Mbit/s classic bus (about 8 000 frames/s of 8 bytes,
+  all forged), the expected time to one accepted forgery is 2^32 / 8000 s = 6.2 days for a state and
+  2^24 / 8000 s = 35 min for a command, were nothing to stop the run. But the fourth failed state
+  within a second stops it, so a run gives a state forger about four guesses (4 x 2^-32 = 9e-10), and
+  a forged state must also pass the gate; failed commands reach the bridge in the drives' next
+  heartbeat (within 0.1 s), so a command forger gets about 800 guesses at full load before the stop
+  (800 x 2^-24 = 4.8e-5 a run). A forged command that does verify is still clamped by the drive to
+  its rate limit.
+- Precision traded for the MAC: commanded rate 20 bits (2e-5 rad/s), measured angle 21 bits
+  (5e-5 rad, +-50 rad), measured rate 20 bits (1e-5 rad/s, +-5 rad/s); the drives report rejected
+  command frames in their heartbeat.
 
 ## plain: for drives that cannot verify a MAC
 

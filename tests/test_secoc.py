@@ -279,3 +279,21 @@ def test_an_old_sync_replayed_changes_nothing(rig):
     link.bus.send(link.signer.joint_command(1, 0.25))
     _poll(drives)
     assert drives.target[0] == pytest.approx(0.25, abs=2e-5) and drives.counters.rejected.resyncs == 0
+
+
+@pytest.mark.parametrize("bridge_profile,drives_profile", [("plain", "secoc"), ("secoc", "plain")])
+def test_a_bridge_of_the_other_profile_on_the_bus_refuses_to_start(bridge_profile, drives_profile, request):
+    """On SocketCAN there is no link handshake: the drives' heartbeats tell their profile (their length),
+    and the bridge refuses to start, naming both, instead of decoding the other profile's states."""
+    channel = f"profiles_{request.node.name}"
+    buses = [can.Bus(interface="virtual", channel=channel) for _ in range(2)]
+    try:
+        drives = DriveSet(buses[1], N, qdd_max=np.ones(N), side=drive_side(drives_profile, KEY, N))
+        link = JointLink(buses[0], N, side=bridge_side(bridge_profile, KEY, N))
+        drives.publish(0.0, np.array([0.1, -0.2, 0.3]), np.zeros(N), 0.0)
+        assert not link.wait_for_states(-np.inf, time.monotonic() + 1.0)
+        assert link.profile_mismatch == (f"the drives speak CAN profile {drives_profile!r}, this bridge "
+                                         f"{bridge_profile!r} (hil.can_profile): make them the same")
+    finally:
+        for bus in buses:
+            bus.shutdown()
