@@ -27,12 +27,12 @@ sys.path.insert(0, str(ROOT))
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
-from grapple.campaign import run_campaign  # noqa: E402
+from grapple.campaign.runner import run_campaign  # noqa: E402
 from grapple.cli import _resolve_base  # noqa: E402
-from grapple.cosim import CoSimulation  # noqa: E402
-from grapple.fmu import fmu_path  # noqa: E402
-from grapple.scenario import load_scenario  # noqa: E402
-from grapple.sweep import parse_sweep  # noqa: E402
+from grapple.cosim.master import CoSimulation  # noqa: E402
+from grapple.fmi.fmu import fmu_path  # noqa: E402
+from grapple.spec.scenario import load_scenario  # noqa: E402
+from grapple.spec.sweep import parse_sweep  # noqa: E402
 
 ROUNDS = 3  # 2-worker local and Dask campaigns, alternating: each figure is the median of its rounds
 SWEEP = {"sweep": {"name": "bench", "base": "paper_exp4_moving_target", "seeds_per_point": 4},

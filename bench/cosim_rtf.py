@@ -38,11 +38,12 @@ from mcap.reader import make_reader  # noqa: E402
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
-from grapple.cosim import CoSimulation  # noqa: E402
-from grapple.fmu import fmu_path  # noqa: E402
-from grapple.fmu_plant import KINEMATIC_FMU, make_any_plant  # noqa: E402
-from grapple.mcap_record import write_mcap  # noqa: E402
-from grapple.scenario import load_scenario  # noqa: E402
+from grapple.cosim.master import CoSimulation  # noqa: E402
+from grapple.fmi.fmu import fmu_path  # noqa: E402
+from grapple.fmi.fmu_plant import make_any_plant  # noqa: E402
+from grapple.records.mcap_record import write_mcap  # noqa: E402
+from grapple.spec.plant_names import KINEMATIC_FMU  # noqa: E402
+from grapple.spec.scenario import load_scenario  # noqa: E402
 
 CASES = (("rig", "paper_exp3_capture_static", 100.0), ("space", "space_tumbling_target", 30.0),
          ("kinematic", "paper_exp3_capture_static", None),

@@ -26,7 +26,7 @@ sys.path.insert(0, str(ROOT))
 
 from controller.step import build_step_function  # noqa: E402
 from fmu_build import builder as build  # noqa: E402
-from grapple.fmu import PlannerFmu  # noqa: E402
+from grapple.fmi.fmu import PlannerFmu  # noqa: E402
 from tests.fmu_sequence import H, input_sequence  # noqa: E402
 
 HARNESS = r"""

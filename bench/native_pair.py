@@ -28,9 +28,9 @@ from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
 from fmu_build import builder as build  # noqa: E402
-from grapple.cosim import CoSimulation  # noqa: E402
-from grapple.fmu_plant import plant_parameters  # noqa: E402
-from grapple.scenario import load_scenario  # noqa: E402
+from grapple.cosim.master import CoSimulation  # noqa: E402
+from grapple.fmi.fmu_plant import plant_parameters  # noqa: E402
+from grapple.spec.scenario import load_scenario  # noqa: E402
 from plants.description import describe  # noqa: E402
 
 SCENARIO = "paper_exp3_capture_static"

@@ -1,4 +1,4 @@
-"""The two interfaces through which the HIL bridge (grapple/hil.py) reaches a rig: a joint bus and a
+"""The two interfaces through which the HIL bridge (grapple/hil/bridge.py) reaches a rig: a joint bus and a
 pose source. The shipped transports are CAN (bridge_io.JointLink) and Zenoh (bridge_io.PoseInbox);
 another transport is another class with these methods, handed to HilBridge.open, and no edit of the
 bridge's loop.

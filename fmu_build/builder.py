@@ -13,7 +13,6 @@ then moved into place. An FMU whose inputs (sources, model, options) are unchang
 from __future__ import annotations
 
 import argparse
-import hashlib
 import html
 import os
 import re
@@ -34,13 +33,13 @@ import fmpy.validation
 from controller.robot_model import RobotModel, RobotModelError, load_robot
 from controller.step import StepFunction, build_step_function
 from controller.variables import Fault, PlannerDefaults, Variable, variable_table
-from fmu_build.locations import PACKAGES, fmu_folder, fmu_path, model_identifier
+from fmu_build.locations import PACKAGES, fmi_headers, fmu_folder, fmu_path, inputs_digest, model_identifier, stamp_path
 from plant_fmu.model import build_plant_functions
 from plants.description import describe
 from plants.models.catalog import SHIPPED, RobotTableError, resolve_robot, robot_entry, robot_files, robot_name, table_file
 
 FMU_SRC = PACKAGES / "fmu_src"
-FMI_HEADERS = Path(fmpy.__file__).parent / "c-code"
+FMI_HEADERS = fmi_headers()
 WRAPPERS = {2: "fmi2_wrapper.c", 3: "fmi3_wrapper.c"}
 PLATFORM_DIRS = {2: "linux64", 3: "x86_64-linux"}
 CFLAGS = ["-std=c99", "-O2", "-fPIC", "-fvisibility=hidden", "-Wall", "-Wno-unused-parameter"]
@@ -466,18 +465,10 @@ def build_description(identifier: str) -> str:
 
 # ---------------------------------------------------------------- one FMU
 def input_digest(spec: RobotSpec, version: int, kind: str = "planner") -> str:
-    """Hash of everything an FMU is made from: skip the build when it is unchanged."""
-    h = hashlib.sha256()
-    files = sorted((PACKAGES / "controller").glob("*.py")) + sorted(FMU_SRC.iterdir()) + [Path(__file__), spec.urdf]
-    if kind == "plant":
-        files += sorted((PACKAGES / "plant_fmu").glob("*.py")) + [PACKAGES / "plants" / "config.py", table_file(spec.ref)]
-    for path in files:
-        if path.is_file():
-            h.update(path.name.encode())
-            h.update(path.read_bytes())
-    h.update(repr((spec, version, kind, casadi.__version__, fmpy.__version__)).encode())
-    h.update((FMI_HEADERS / f"fmi{version}Functions.h").read_bytes())
-    return h.hexdigest()
+    """Hash of everything an FMU is made from (locations.inputs_digest): skip the build when it is
+    unchanged. A robots-table robot is known by its reference and table, a --urdf one by its options."""
+    key, table = (spec.ref, table_file(spec.ref)) if spec.ref else (repr(spec), None)
+    return inputs_digest(key, spec.urdf, version, kind, table)
 
 
 def load_spec_robot(spec: RobotSpec) -> RobotModel:
@@ -489,7 +480,7 @@ def build_fmu(spec: RobotSpec, version: int, dist: Path, force: bool = False, st
     """Build one FMU (the planner's, or with kind="plant" the kinematic plant's) into dist/ (skipped
     when up to date) and return its path."""
     target = fmu_path(dist, spec.name, version, kind)
-    stamp = dist / ".stamps" / f"{target.name}.sha256"
+    stamp = stamp_path(dist, target)
     digest = input_digest(spec, version, kind)
     if not force and step is None and target.exists() and stamp.exists() and stamp.read_text() == digest:
         log(f"{target.name}: up to date")
@@ -642,7 +633,7 @@ def main(argv: list[str] | None = None) -> int:
                   "drop --urdf, --robot and --fmi", file=sys.stderr)
             return 2
         # the package runs a capture per robot: the master's business, not the builder's (one-way imports)
-        return subprocess.call([sys.executable, "-m", "grapple.cross_check", str(args.cross_check),
+        return subprocess.call([sys.executable, "-m", "grapple.export.cross_check", str(args.cross_check),
                                 "--dist", str(args.out)])
     return 0
 

@@ -8,11 +8,12 @@ from, so a new version of the package never picks up an old FMU. GRAPPLE_FMU_DIR
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import os
 from importlib import metadata
 from pathlib import Path
 
-from plants.models.catalog import cache_root, robot_name
+from plants.models.catalog import cache_root, robot_files, robot_name, table_file
 
 PACKAGES = Path(__file__).resolve().parents[1]  # the folder holding controller/, fmu_src/, plants/, ...
 CHECKOUT = (PACKAGES / "pyproject.toml").is_file()  # a source tree, not site-packages
@@ -47,6 +48,46 @@ def sources_digest() -> str:
     for package in ("casadi", "fmpy"):
         h.update(metadata.version(package).encode())
     return h.hexdigest()[:16]
+
+
+def fmi_headers() -> Path:
+    """fmpy's FMI headers (found without importing fmpy)."""
+    return Path(importlib.util.find_spec("fmpy").origin).parent / "c-code"
+
+
+def inputs_digest(spec_key: str, urdf: Path, version: int, kind: str, table: Path | None) -> str:
+    """Hash of everything one FMU is made from: the control law's and the builder's sources, the robot's
+    URDF and table, the plant's sources for a plant FMU, the FMI headers and the code generator's and
+    FMI tool's versions. Light (no CasADi, no fmpy import), so that a run checks it in-process."""
+    h = hashlib.sha256()
+    files = [*sorted((PACKAGES / "controller").glob("*.py")), *sorted((PACKAGES / "fmu_src").iterdir()),
+             PACKAGES / "fmu_build" / "builder.py", urdf, *([table] if table else [])]
+    if kind == "plant":
+        files += [*sorted((PACKAGES / "plant_fmu").glob("*.py")), PACKAGES / "plants" / "config.py"]
+    for path in files:
+        if path.is_file():
+            h.update(path.name.encode())
+            h.update(path.read_bytes())
+    h.update(repr((spec_key, version, kind, metadata.version("casadi"), metadata.version("fmpy"))).encode())
+    h.update((fmi_headers() / f"fmi{version}Functions.h").read_bytes())
+    return h.hexdigest()
+
+
+def stamp_path(folder: Path, fmu: Path) -> Path:
+    """Where the builder keeps the inputs digest an FMU was built from."""
+    return Path(folder) / ".stamps" / f"{fmu.name}.sha256"
+
+
+def built_fmu(robot: str, version: int, kind: str = "planner", folder: Path | None = None) -> Path | None:
+    """The FMU of a robots-table robot in `folder` (default fmu_folder()) if it was built from the
+    sources as they are now; None when it must be built (missing, or its inputs changed)."""
+    folder = Path(folder) if folder is not None else fmu_folder()
+    path = fmu_path(folder, robot, version, kind)
+    stamp = stamp_path(folder, path)
+    if not (path.is_file() and stamp.is_file()):
+        return None
+    digest = inputs_digest(robot, robot_files(robot)[0], version, kind, table_file(robot))
+    return path if stamp.read_text() == digest else None
 
 
 def fmu_folder() -> Path:

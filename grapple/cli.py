@@ -19,15 +19,14 @@ from rich.table import Table
 
 from bus_adapters.can_link import KeyFileError, load_or_create_key
 from bus_adapters.can_protocol import ProfileMismatch
-from fmu_build.locations import CHECKOUT, PACKAGES, fmu_cache, fmu_folder, fmu_path
-from grapple.cosim import CoSimulation
-from grapple.fmu import parameter_problems
-from grapple.fmu_plant import KINEMATIC_FMU, plant_choices
-from grapple.records import FAULTS, PHASES, RunRecord
-from grapple.run_folder import RunFolderBusy, run_folder_lock, unwritable, write_run
-from grapple.scenario import ANY_ROBOT_PLANTS, FMU_PLANT, Problems, Scenario, ScenarioError, fmu_plant_robot, load_scenario
-from grapple.signals import RunAbandoned, StopOnSignal
-from grapple.sweep import VARIANT_KEY
+from fmu_build.locations import CHECKOUT, PACKAGES, built_fmu, fmu_cache, fmu_folder, fmu_path
+from grapple.cosim.master import CoSimulation
+from grapple.fmi.fmu import parameter_problems
+from grapple.records.run_folder import RunFolderBusy, run_folder_lock, unwritable, write_run
+from grapple.records.run_record import FAULTS, PHASES, RunRecord
+from grapple.spec.plant_names import KINEMATIC_FMU, plant_choices
+from grapple.spec.scenario import ANY_ROBOT_PLANTS, FMU_PLANT, Problems, Scenario, ScenarioError, fmu_plant_robot, load_scenario
+from grapple.spec.signals import RunAbandoned, StopOnSignal
 from plants.models.catalog import split_ref
 
 DIST = fmu_folder()  # dist/ in a checkout, else the user's cache (fmu_build/locations.py)
@@ -64,14 +63,21 @@ def plant_label(plant: str) -> str:
 
 
 def ensure_fmu(robot: str, version: int, kind: str = "planner") -> Path:
-    """The FMU a scenario needs (the planner's, or kind="plant" the kinematic plant's), built (or
-    refreshed) first: the builder skips unchanged FMUs."""
-    code = subprocess.call([sys.executable, "-m", "fmu_build", "--robot", robot, "--fmi", str(version), "--kind", kind,
-                            "--out", str(DIST)], stdout=subprocess.DEVNULL)
-    path = fmu_path(DIST, robot, version, kind)
-    if code != 0 or not path.is_file():
-        raise SystemExit(f"building {path.name} failed (run `grapple build` to see why)")
-    return path
+    """The FMU a scenario needs (the planner's, or kind="plant" the kinematic plant's): checked in this
+    process against the hash of its sources (no CasADi, no subprocess), and built here, saying so,
+    only when it is missing or its sources changed."""
+    path = built_fmu(robot, version, kind, DIST)
+    if path is not None:
+        return path
+    from controller.robot_model import RobotModelError
+    from fmu_build.builder import BuildError, build_fmu, robot_spec
+
+    target = fmu_path(DIST, robot, version, kind)
+    console.print(f"building {target.name} into {DIST} (first use, or its sources changed: up to a minute or two)")
+    try:
+        return build_fmu(robot_spec(robot), version, DIST, kind=kind, log=lambda *_: None)
+    except (BuildError, RobotModelError, OSError) as exc:
+        raise SystemExit(f"building {target.name} failed: {exc}") from None
 
 
 def resolve_scenario(name: str) -> Path:
@@ -224,7 +230,7 @@ def _resolve_base(name: str, relative_to: Path) -> Path:
 
 def load_campaign(args: argparse.Namespace):
     """The sweep of `grapple campaign`: a sweep file, or a scenario name or file run over --seeds."""
-    from grapple.sweep import Axis, is_sweep_file, load_sweep, parse_sweep
+    from grapple.spec.sweep import Axis, is_sweep_file, load_sweep, parse_sweep
 
     path = resolve_scenario(args.scenario)
     if is_sweep_file(path):
@@ -245,7 +251,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     """A sweep (or one scenario over seeds) on every core or a Dask cluster: the campaign folder holds
     campaign.parquet / campaign.csv (one row per run), campaign.json (totals), rates.png,
     outcomes.png and report.md (the worst runs, each with the command that reruns it alone)."""
-    from grapple.campaign import CampaignError, run_campaign
+    from grapple.campaign.runner import CampaignError, fmus_needed, run_campaign
 
     try:
         sweep = load_campaign(args)
@@ -262,7 +268,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     out = args.out or runs_folder() / f"campaign_{sweep.name}"
     if refuse_unwritable(out):
         return 2
-    fmus = {key: ensure_fmu(*key) for key in _fmu_keys(sweep)}
+    fmus = {key: ensure_fmu(*key) for key in fmus_needed(sweep)}
     unknown = _unknown_parameters(sweep, fmus)
     if unknown:
         console.print(f"[red]sweep rejected:[/] {unknown}")
@@ -308,22 +314,6 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     if bad:
         console.print(f"[red]{total['expectation_failures']} run(s) did not meet \\[expect], {total['failed']} failed[/]")
     return 1 if bad else 0
-
-
-def _fmu_keys(sweep) -> set[tuple[str, int, str]]:
-    """(robot, FMI version, kind) of every FMU the runs need: the planner's, and the plant FMU where a
-    run is on kinematic-fmu (an axis may change the version or the plant)."""
-    versions = {sweep.base.fmi_version}
-    plants = {sweep.base.plant}
-    for axis in sweep.axes:
-        if axis.key == "scenario.fmi_version" and axis.values is not None:
-            versions = {int(v) for v in axis.values}
-        if axis.key == "scenario.plant" and axis.values is not None:
-            plants |= set(axis.values)
-        if axis.key == VARIANT_KEY:
-            plants |= {v["scenario.plant"] for v in axis.values if "scenario.plant" in v}
-    kinds = ("planner", "plant") if KINEMATIC_FMU in plants else ("planner",)
-    return {(sweep.base.robot, v, kind) for v in versions for kind in kinds}
 
 
 def _unknown_parameters(sweep, fmus: dict) -> str | None:
@@ -390,8 +380,8 @@ def campaign_table(sweep, rows: list[dict], total: dict) -> Table:
 
 def cmd_envelope(args: argparse.Namespace) -> int:
     """Every campaigns/envelope_*.toml sweep, then docs/envelope.md (the envelope table)."""
-    from grapple.campaign import CampaignError, run_campaign
-    from grapple.envelope import corridor_width, envelope_markdown, envelope_sweeps, possible_verdicts
+    from grapple.campaign.envelope import corridor_width, envelope_markdown, envelope_sweeps, possible_verdicts
+    from grapple.campaign.runner import CampaignError, fmus_needed, run_campaign
 
     try:
         sweeps = envelope_sweeps(args.campaigns, _resolve_base)
@@ -407,7 +397,7 @@ def cmd_envelope(args: argparse.Namespace) -> int:
     workers = args.workers or os.cpu_count() or 1
     results = []
     for sweep in sweeps:
-        fmus = {key: ensure_fmu(*key) for key in _fmu_keys(sweep)}
+        fmus = {key: ensure_fmu(*key) for key in fmus_needed(sweep)}
         with Progress(TextColumn(f"[bold]{sweep.name}[/]"), BarColumn(), TextColumn("{task.completed}/{task.total} runs"),
                       TimeElapsedColumn(), TextColumn("left"), TimeRemainingColumn(), console=console) as bar:
             task = bar.add_task("envelope", total=sweep.run_count())
@@ -432,7 +422,7 @@ def cmd_envelope(args: argparse.Namespace) -> int:
 
 def cmd_replay(args: argparse.Namespace) -> int:
     """Feed a run.mcap's recorded FMU inputs to a fresh instance of its FMU and compare the outputs."""
-    from grapple.replay import ReplayError, locate_fmu, read_record, replay
+    from grapple.records.replay import ReplayError, locate_fmu, read_record, replay
 
     search = [DIST, *sorted(fmu_cache().glob("*"))]
     try:
@@ -455,8 +445,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def cmd_export_can(args: argparse.Namespace) -> int:
-    from grapple.can_export import export_can
-    from grapple.replay import ReplayError
+    from grapple.export.can_export import export_can
+    from grapple.records.replay import ReplayError
 
     out = args.out or args.record.with_name(f"can.{args.format}")
     if refuse_unwritable(out):
@@ -533,8 +523,8 @@ def _hil_setup(args: argparse.Namespace, own_port: str, peer_port: str, role: st
 
 def cmd_rig_emulator(args: argparse.Namespace) -> int:
     from bus_adapters.can_transport import emulator_bus_config
-    from grapple.fmu_plant import PlantFmuError
-    from grapple.rig_emulator import run_emulator
+    from grapple.fmi.fmu_plant import PlantFmuError
+    from grapple.hil.rig_emulator import run_emulator
 
     setup = _hil_setup(args, "zenoh_emulator_port", "zenoh_bridge_port", "grapple-rig")
     if isinstance(setup, int):
@@ -578,7 +568,7 @@ def cmd_rig_key(args: argparse.Namespace) -> int:
 
 def cmd_hil(args: argparse.Namespace) -> int:
     from bus_adapters.can_transport import bridge_bus_config
-    from grapple.hil import run_bridge
+    from grapple.hil.bridge import run_bridge
 
     setup = _hil_setup(args, "zenoh_bridge_port", "zenoh_emulator_port", "grapple-bridge")
     if isinstance(setup, int):
@@ -671,7 +661,7 @@ def _transport_options(parser: argparse.ArgumentParser) -> None:
 
 
 def cmd_ssp(args: argparse.Namespace) -> int:
-    from grapple.ssp import SspError, plant_fmu_of, write_ssp
+    from grapple.export.ssp import SspError, plant_fmu_of, write_ssp
 
     try:
         scenario = load_named_scenario(args.scenario).with_overrides(args.plant, None, args.fmi)

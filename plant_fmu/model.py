@@ -29,7 +29,8 @@ from controller.symbolic import cholesky_solve, rotation_about, skew
 from controller.variables import Variable
 from plants.config import SENSOR_FAULT_KINDS, EncoderModel, GlobalCameraModel, GyroModel, HandEyeCameraModel
 from plants.description import FINGER_SPEED, RobotDescription
-from plants.sensors import GRASP_CLOSED_FRACTION, PLANNER_READINGS
+from plants.readings import PLANNER_READINGS
+from plants.sensors import GRASP_CLOSED_FRACTION
 
 SUBSTEPS = 2  # midpoint substeps per communication step (0.01 s at the shipped 0.02 s)
 QUEUE_SLOTS = 16  # hand-eye frames in flight: latency x rate must stay below this

@@ -14,7 +14,8 @@ import numpy as np
 from plants.config import PlantConfig
 from plants.description import RobotDescription, describe
 from plants.geometry import cross, quat_to_matrix
-from plants.sensors import Readings, SensorSuite
+from plants.readings import Readings
+from plants.sensors import SensorSuite
 
 
 @dataclass

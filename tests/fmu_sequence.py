@@ -57,7 +57,7 @@ def main(path: str) -> None:
     """Exercise one FMU file: two instances, NaN input, bad calls, reset (for the sanitizer build)."""
     from fmpy.fmi1 import FMICallException
 
-    from grapple.fmu import PlannerFmu
+    from grapple.fmi.fmu import PlannerFmu
 
     a, b = PlannerFmu(path, "a"), PlannerFmu(path, "b")
     seq = input_sequence(a.n_joints, 120)

@@ -8,14 +8,15 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
 
-from grapple.campaign import FAULTS_ENV, run_campaign
+from grapple.campaign.runner import FAULTS_ENV, run_campaign
 from grapple.cli import _resolve_base
-from grapple.scenario import ScenarioError
-from grapple.sweep import parse_sweep, run_seed
+from grapple.spec.scenario import ScenarioError
+from grapple.spec.sweep import parse_sweep, run_seed
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE = str(ROOT / "hil_scenarios" / "paper_exp3_capture_static.toml")
@@ -141,7 +142,7 @@ def test_resume_runs_only_what_is_missing(reference, fmus, tmp_path):
 
 
 def test_a_campaign_folder_is_not_reused_without_resume(reference, fmus):
-    from grapple.campaign import CampaignError
+    from grapple.campaign.runner import CampaignError
 
     with pytest.raises(CampaignError, match="--resume"):
         run_campaign(parse(sweep_raw()), reference.files[0].parent, {("rig", 3, "planner"): fmus[("rig", 3)]}, workers=1)
@@ -210,16 +211,16 @@ def _toml(raw: dict) -> str:
 
 
 def test_sweep_docs_are_current():
-    from grapple.sweep import schema_markdown
+    from grapple.spec.sweep import schema_markdown
 
-    assert (ROOT / "docs" / "sweeps.md").read_text() == schema_markdown() + "\n", "run: python -m grapple.sweep > docs/sweeps.md"
+    assert (ROOT / "docs" / "sweeps.md").read_text() == schema_markdown() + "\n", "run: python -m grapple.spec.sweep > docs/sweeps.md"
 
 
 def test_the_harshest_corners_of_the_envelope_stay_contact_free(fmus, tmp_path):
     """Noise x10, every camera degradation at once, a fast target, on the kinematic plant, then the
     same corners on the pybullet rig and space robot: no contact before capture, no HOLD without a
     capture, and every run that does not capture ends in a named safe stop."""
-    from grapple.envelope import corridor_width, envelope_markdown, possible_verdicts
+    from grapple.campaign.envelope import corridor_width, envelope_markdown, possible_verdicts
 
     harsh = [{"name": "noise x10", "sensors.hand_eye.position_noise_m": 0.005, "sensors.hand_eye.angle_noise_rad": 0.02,
               "sensors.hand_eye.velocity_noise_m_s": 0.005, "sensors.hand_eye.omega_noise_rad_s": 0.02},
@@ -275,3 +276,67 @@ def test_ctrl_c_keeps_the_runs_done_and_resume_finishes_the_campaign(tmp_path):
     assert done.returncode == 0, done.stdout + done.stderr
     total = json.loads((out / "campaign.json").read_text())
     assert not total["interrupted"] and total["runs"] == 12 and total["captured"] == 12
+
+
+def test_the_fmus_a_sweep_needs_follow_every_axis_that_decides_them():
+    """An axis on the robot (or a variant that bundles the plant) changes which FMUs the runs need:
+    each run's own (robot, FMI version) planner FMU, and the plant FMU where it runs on kinematic-fmu,
+    are among those the campaign builds (an axis on scenario.robot once passed and then failed)."""
+    from grapple.campaign.runner import fmus_needed
+    from grapple.spec.sweep import VARIANT_KEY
+
+    raw = sweep_raw()
+    raw["axes"] = [{"key": VARIANT_KEY, "values": [
+        {"name": "rig", "scenario.plant": "kinematic"},
+        {"name": "rig-fmu", "scenario.plant": "kinematic-fmu", "scenario.fmi_version": 2},
+        {"name": "space-fmu", "scenario.robot": "space", "scenario.plant": "kinematic-fmu",
+         "robot.initial_q": [0.0, 0.3, -0.6, 0.0, 0.3, 0.0]}]}]
+    sweep = parse(raw)
+    needed = fmus_needed(sweep)
+    for run in sweep.runs():
+        scenario = sweep.scenario(run)
+        assert (scenario.robot, scenario.fmi_version, "planner") in needed
+        if scenario.plant == "kinematic-fmu":
+            assert (scenario.robot, scenario.fmi_version, "plant") in needed
+    assert len({robot for robot, _, _ in needed}) == 2 and len(needed) == 1 + 2 + 2, needed
+
+
+def test_a_dask_cluster_whose_workers_lack_grapple_is_refused_naming_them(tmp_path):
+    """A scheduler reached, but its worker started from an environment without grapple: the campaign
+    is refused at the start (exit 2), naming the worker and what it lacks, instead of failing later as
+    if the scheduler could not be reached."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    address = f"tcp://127.0.0.1:{port}"
+    scheduler = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port",
+                                  str(port), "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    without_grapple = ("import sys; sys.modules['grapple'] = None; "  # an environment where grapple cannot be imported
+                       f"sys.argv = ['dask-worker', '{address}', '--no-nanny', '--host', '127.0.0.1', '--nthreads', '1', "
+                       "'--no-dashboard']; from distributed.cli.dask_worker import main; main()")
+    worker = subprocess.Popen([sys.executable, "-c", without_grapple], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              cwd=tmp_path)
+    try:
+        from distributed import Client
+
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            try:
+                with Client(address, timeout="2s") as client:
+                    if client.scheduler_info()["workers"]:
+                        break
+            except OSError:
+                pass
+            time.sleep(0.5)
+        proc = subprocess.run([sys.executable, "-m", "grapple.cli", "campaign", BASE, "--seeds", "2", "--plant", "kinematic",
+                               "--scheduler", address, "--out", str(tmp_path / "c")], cwd=ROOT, capture_output=True,
+                              text=True, timeout=300)
+        said = proc.stdout + proc.stderr
+        assert proc.returncode == 2 and "1 of 1 Dask workers cannot run this campaign's runs" in said, said
+        assert "ModuleNotFoundError" in said and "Install grapple" in said and "Traceback" not in said
+    finally:
+        for p in (worker, scheduler):
+            p.kill()
+            p.wait()

@@ -16,9 +16,9 @@ import pytest
 from controller.limiter import apply_limiter
 from controller.target_filter import STATE_FIELDS, target_filter
 from controller.variables import Fault, Phase
-from grapple.cosim import CoSimulation
-from grapple.fmu import PlannerFmu
-from grapple.scenario import parse_scenario
+from grapple.cosim.master import CoSimulation
+from grapple.fmi.fmu import PlannerFmu
+from grapple.spec.scenario import parse_scenario
 from plants.geometry import matrix_to_quat, quat_to_matrix
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "hil_scenarios"
@@ -299,7 +299,7 @@ def test_first_step_starts_from_the_measured_rate_within_limits(steps):
 
 
 def test_the_corridor_switch_holds_the_advance_until_the_ee_is_back_inside(fmus):
-    from grapple.scenario import load_scenario
+    from grapple.spec.scenario import load_scenario
 
     scenario = load_scenario(SCENARIOS / "corridor_switch_entry.toml")
     with CoSimulation(scenario, fmus[("rig", scenario.fmi_version)]) as cosim:

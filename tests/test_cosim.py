@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from grapple.cosim import CoSimulation
-from grapple.records import WALL_CLOCK_KEYS
-from grapple.run_folder import write_run
-from grapple.scenario import ScenarioError, load_scenario, parse_scenario
+from grapple.cosim.master import CoSimulation
+from grapple.records.run_folder import write_run
+from grapple.records.run_record import WALL_CLOCK_KEYS
+from grapple.spec.scenario import ScenarioError, load_scenario, parse_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "hil_scenarios"
@@ -189,9 +189,9 @@ def test_run_folder_has_the_contract(fmus, tmp_path):
 
 
 def test_scenario_docs_are_current():
-    from grapple.scenario import schema_markdown
+    from grapple.spec.scenario import schema_markdown
 
-    assert (ROOT / "docs" / "scenarios.md").read_text() == schema_markdown() + "\n", "run: python -m grapple.scenario > docs/scenarios.md"
+    assert (ROOT / "docs" / "scenarios.md").read_text() == schema_markdown() + "\n", "run: python -m grapple.spec.scenario > docs/scenarios.md"
 
 
 def test_realtime_pacing_follows_the_wall_clock(fmus):
@@ -204,7 +204,7 @@ def test_realtime_pacing_follows_the_wall_clock(fmus):
 
 
 def test_campaign_of_a_scenario_runs_every_seed_and_tabulates(tmp_path):
-    from grapple.sweep import run_seed
+    from grapple.spec.sweep import run_seed
 
     out = tmp_path / "campaign"
     proc = subprocess.run([sys.executable, "-m", "grapple.cli", "campaign", "paper_exp3_capture_static", "--plant",
@@ -261,7 +261,7 @@ def test_a_second_ctrl_c_abandons_the_run_and_writes_nothing(tmp_path):
 
 
 def test_summary_json_is_the_run_summary_contract_and_its_page_is_current(fmus, tmp_path):
-    from grapple.summary import RunSummary, contract_markdown
+    from grapple.records.summary import RunSummary, contract_markdown
 
     scenario = load_scenario(SCENARIOS / "paper_exp3_capture_static.toml").with_overrides(plant="kinematic")
     with CoSimulation(scenario, fmus[("rig", 3)]) as cosim:
@@ -269,14 +269,14 @@ def test_summary_json_is_the_run_summary_contract_and_its_page_is_current(fmus, 
     assert tuple(summary) == RunSummary.keys()  # every key, in order; the HIL bridge's too (tests/test_hil.py)
     assert summary["timing"] is None and summary["can"] is None  # a co-simulation has no buses: null, not absent
     assert (ROOT / "docs" / "run_summary.md").read_text() == contract_markdown() + "\n", \
-        "run: python -m grapple.summary > docs/run_summary.md"
+        "run: python -m grapple.records.summary > docs/run_summary.md"
 
 
 def test_step_statistics_are_the_same_fed_whole_or_cycle_by_cycle():
     """The co-simulation feeds StepStatistics its whole step table, a HIL bridge one cycle at a time:
     every figure agrees, the acceleration at the close counts after it, and a rate before the first
     step counts only when given."""
-    from grapple.records import GRASP_PHASES, PHASES, StepStatistics
+    from grapple.records.run_record import GRASP_PHASES, PHASES, StepStatistics
 
     rng = np.random.default_rng(3)
     n, h = 3, 0.02

@@ -1,4 +1,4 @@
-"""The compiled pair loop (planner and plant FMU stepped by grapple/pair_loop.c, records made in bulk)
+"""The compiled pair loop (planner and plant FMU stepped by grapple/fmi/pair_loop.c, records made in bulk)
 against the step-by-step loop on the same scenario, and the clearance bound that lets a kinematic
 plant skip pybullet queries, against a query at every step."""
 
@@ -10,10 +10,10 @@ import numpy as np
 import pybullet as pb
 import pytest
 
-from grapple.cosim import CoSimulation
-from grapple.fmu import FmuCallError
-from grapple.records import WALL_CLOCK_KEYS
-from grapple.scenario import load_scenario
+from grapple.cosim.master import CoSimulation
+from grapple.fmi.fmu import FmuCallError
+from grapple.records.run_record import WALL_CLOCK_KEYS
+from grapple.spec.scenario import load_scenario
 from plants import make_plant
 from plants.base import CLEARANCE_CAP_M
 from plants.clearance import Clearance
@@ -61,8 +61,8 @@ def test_the_compiled_pair_loop_records_what_the_step_by_step_loop_records(fmus,
 
 
 def test_a_failing_fmu_call_in_the_compiled_loop_raises_and_names_the_call(fmus, plant_fmus):
-    from grapple.fmu_plant import TRUTH
-    from grapple.pair_loop import PairLoop
+    from grapple.fmi.pair_loop import PairLoop
+    from grapple.spec.plant_names import TRUTH
 
     scenario = load_scenario(ROOT / "hil_scenarios" / "paper_exp3_capture_static.toml").with_overrides(
         plant=f"fmu:{plant_fmus[('rig', 3)]}")
@@ -82,7 +82,7 @@ def test_a_failing_fmu_call_in_the_compiled_loop_raises_and_names_the_call(fmus,
 def test_the_compiled_kinematic_plant_is_found_beside_the_planner_fmu(fmus, plant_fmus, tmp_path):
     import shutil
 
-    from grapple.scenario import ScenarioError
+    from grapple.spec.scenario import ScenarioError
 
     scenario = load_scenario(ROOT / "hil_scenarios" / "paper_exp3_capture_static.toml").with_overrides(
         plant="kinematic-fmu")

@@ -13,8 +13,8 @@ from fmpy.cross_check import validate_result
 from fmpy.cross_check.validate_vendor_repo import validate_test_fmu
 from fmpy.util import read_csv, read_ref_opt_file
 
-from grapple.cross_check import InputTrace, read_inputs, record_inputs, replay, write_package
-from grapple.fmu import PlannerFmu
+from grapple.export.cross_check import InputTrace, read_inputs, record_inputs, replay, write_package
+from grapple.fmi.fmu import PlannerFmu
 from tests.system_tools import require_program
 
 ROBOTS = ("rig", "space")

@@ -16,7 +16,7 @@ import fmpy
 import numpy as np
 import pytest
 
-from grapple.scenario import ScenarioError, load_scenario
+from grapple.spec.scenario import ScenarioError, load_scenario
 from plants.description import describe
 from plants.models.catalog import RobotTableError, resolve_robot
 

@@ -16,7 +16,7 @@ from fmpy.validation import validate_fmu
 
 from controller.variables import by_causality, start_vector
 from fmu_build import builder as build
-from grapple.fmu import PlannerFmu
+from grapple.fmi.fmu import PlannerFmu
 from tests.fmu_sequence import H, input_sequence, run_fmu
 
 CASES = [(r, v) for r in ("rig", "space") for v in (2, 3)]

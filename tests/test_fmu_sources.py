@@ -14,7 +14,7 @@ import pytest
 from fmpy import read_model_description
 
 from fmu_build import builder as build
-from grapple.fmu import PlannerFmu
+from grapple.fmi.fmu import PlannerFmu
 
 STEPS, H = 120, 0.01
 MAIN = r"""

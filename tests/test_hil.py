@@ -163,7 +163,7 @@ def test_rehearsal_captures_the_moving_target_without_contact(tmp_path):
     assert summary["max_joint_accel_ratio"] == max(summary["max_joint_accel_ratio_before_capture"],
                                                    summary["max_joint_accel_ratio_after_capture"])
     assert (run.bridge_dir / "path_xy.png").stat().st_size > 20_000  # with the entry line and capture zone
-    from grapple.summary import RunSummary
+    from grapple.records.summary import RunSummary
 
     assert tuple(summary) == RunSummary.keys() and summary["camera"] is None  # the co-simulation's keys, in order
     _assert_the_bus_traffic_is_recorded_and_exports(run.bridge_dir, summary)
@@ -329,7 +329,7 @@ def _assert_replay_reproduces_the_stop(record: Path, fault: int) -> None:
     from mcap_ros2.decoder import DecoderFactory
 
     from grapple.cli import main as cli_main
-    from grapple.replay import locate_fmu, read_record, replay
+    from grapple.records.replay import locate_fmu, read_record, replay
 
     recorded = read_record(record)
     fmu, same = locate_fmu(recorded, None, [])
@@ -372,8 +372,8 @@ def test_the_emulator_stops_cleanly_on_sigterm_and_the_bridge_stops_safely(tmp_p
 
 
 def test_the_bridge_brakes_on_its_own_within_the_limits_after_an_fmu_failure():
-    from grapple.hil import SAFE_STOP as STOPPED
-    from grapple.hil import braking_outputs
+    from grapple.hil.bridge import SAFE_STOP as STOPPED
+    from grapple.hil.bridge import braking_outputs
 
     qdd_max = np.array([1.0, 1.0, 1.2])
     y = {"qd_cmd": np.array([0.5, -0.3, 0.05]), "fault": np.array([0.0]), "close_gripper": np.array([1.0])}

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import site
 import subprocess
 import sys
 import venv
@@ -20,8 +21,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def installed(tmp_path_factory):
-    """A venv holding the wheel (its dependencies from this interpreter's site-packages, so the test
-    needs no network), and an environment whose cache and working folder are fresh."""
+    """A venv holding the wheel (its dependencies from the running interpreter's site-packages, whether
+    that is the system's or a venv's, so the test needs no network), and an environment whose cache and
+    working folder are fresh."""
     base = tmp_path_factory.mktemp("install")
     wheels = base / "wheels"
     source = base / "source"  # setuptools builds in the tree it is given: not in the checkout
@@ -31,8 +33,14 @@ def installed(tmp_path_factory):
                     str(source)], check=True, capture_output=True, text=True)
     wheel = next(wheels.glob("grapple-*.whl"))
     env_dir = base / "venv"
-    venv.EnvBuilder(system_site_packages=True, with_pip=False).create(env_dir)
+    venv.EnvBuilder(system_site_packages=False, with_pip=False).create(env_dir)
     python = env_dir / "bin" / "python"
+    # the dependencies are this interpreter's (a plain venv's too, not only the system's): its site folders
+    # come after the venv's own, with their .pth files (cmeel's for pinocchio), so the wheel's grapple wins
+    inner = subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                           check=True, capture_output=True, text=True).stdout.strip()
+    outer = [p for p in (*site.getsitepackages(), site.getusersitepackages()) if Path(p).is_dir()]
+    (Path(inner) / "_running_environment.pth").write_text("".join(f"import site; site.addsitedir({p!r})\n" for p in outer))
     subprocess.run([sys.executable, "-m", "pip", "--python", str(python), "install", "--no-deps", "-q", str(wheel)],
                    check=True, capture_output=True, text=True)
     home = base / "home"
@@ -54,7 +62,7 @@ def test_the_wheel_carries_the_data_the_package_needs(installed):
     names = set(zipfile.ZipFile(installed["wheel"]).namelist())
     for needed in ("hil_scenarios/paper_exp3_capture_static.toml", "campaigns/paper_claim_rig_target_speed.toml",
                    "plants/models/robots.toml", "plants/models/rig_robot.urdf", "fmu_src/fmu_instance.c",
-                   "fmu_src/fmi3_wrapper.c", "bus_adapters/grapple_rig.dbc", "grapple/pair_loop.c", "fmu_build/builder.py"):
+                   "fmu_src/fmi3_wrapper.c", "bus_adapters/grapple_rig.dbc", "grapple/fmi/pair_loop.c", "fmu_build/builder.py"):
         assert needed in names, needed
     assert not any(n.startswith(("tests/", "dist/", "runs/")) for n in names)
 

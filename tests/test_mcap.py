@@ -9,11 +9,11 @@ import numpy as np
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
-from grapple.cosim import CoSimulation
-from grapple.mcap_record import variable_slices
-from grapple.records import JOINTS_AT
-from grapple.run_folder import write_run
-from grapple.scenario import load_scenario
+from grapple.cosim.master import CoSimulation
+from grapple.records.mcap_record import variable_slices
+from grapple.records.run_folder import write_run
+from grapple.records.run_record import JOINTS_AT
+from grapple.spec.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -35,7 +35,7 @@ def test_a_cosimulation_run_writes_an_mcap_that_ros2_readers_decode(fmus, tmp_pa
     steps, n = record.steps, len(record.joint_names)
     assert len(topics["/joint_states"]) == len(topics["/joint_commands"]) == len(topics["/planner/status"]) == len(steps)
     assert topics["/joint_states"][0][0] == "sensor_msgs/msg/JointState"
-    from grapple.records import PHASES
+    from grapple.records.run_record import PHASES
 
     io = record.fmu_io
     given = dict(variable_slices(io.inputs))

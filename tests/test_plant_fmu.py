@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from fmpy.fmi1 import FMICallException
 
-from grapple.cosim import CoSimulation
-from grapple.fmu import PlannerFmu
-from grapple.scenario import ScenarioError, load_scenario, parse_scenario
+from grapple.cosim.master import CoSimulation
+from grapple.fmi.fmu import PlannerFmu
+from grapple.spec.scenario import ScenarioError, load_scenario, parse_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 QUIET = {"sensors": {"hand_eye": {"position_noise_m": 0.0, "angle_noise_rad": 0.0, "velocity_noise_m_s": 0.0,

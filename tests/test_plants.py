@@ -181,7 +181,7 @@ def test_the_reach_check_tells_a_reachable_capture_pose_from_an_unreachable_one(
 def test_the_reach_check_counts_the_base_recoil_and_a_target_drifting_into_reach():
     import dataclasses
 
-    from grapple.scenario import load_scenario
+    from grapple.spec.scenario import load_scenario
     from plants.reach import capture_possible, capture_reachable
 
     exp4 = Path(__file__).resolve().parents[1] / "hil_scenarios" / "paper_exp4_moving_target.toml"

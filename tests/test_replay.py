@@ -14,11 +14,11 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from grapple.cli import main as cli_main
-from grapple.cosim import CoSimulation
-from grapple.mcap_record import FMU_STEPS_TOPIC, write_mcap
-from grapple.replay import ReplayError, locate_fmu, read_record, recoverable_messages, replay
-from grapple.run_folder import write_run
-from grapple.scenario import load_scenario
+from grapple.cosim.master import CoSimulation
+from grapple.records.mcap_record import FMU_STEPS_TOPIC, write_mcap
+from grapple.records.replay import ReplayError, locate_fmu, read_record, recoverable_messages, replay
+from grapple.records.run_folder import write_run
+from grapple.spec.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import pytest
 
-from grapple.records import dump_json
-from grapple.scenario import ScenarioError, parse_scenario
+from grapple.records.run_record import dump_json
+from grapple.spec.scenario import ScenarioError, parse_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = ROOT / "hil_scenarios" / "paper_exp3_capture_static.toml"
@@ -92,7 +92,7 @@ def test_the_run_writer_keeps_a_failed_write_and_its_finish_leaves_nothing(tiny_
     hidden folder; nothing looks like a run."""
     import errno
 
-    from grapple.run_folder import RunWriter
+    from grapple.records.run_folder import RunWriter
 
     writer = RunWriter(tiny_disk / "run", ["t", "value"])
     row = (0.0, "x" * 1000)
@@ -109,7 +109,7 @@ def test_the_run_writer_keeps_a_failed_write_and_its_finish_leaves_nothing(tiny_
 def test_a_run_writer_closed_without_finishing_leaves_its_records_hidden(tmp_path):
     """A run that stops before its finish (a crash) leaves what it streamed in the hidden folder,
     which readers can open and the next run on the same folder removes; it never publishes."""
-    from grapple.run_folder import RunWriter
+    from grapple.records.run_folder import RunWriter
 
     writer = RunWriter(tmp_path / "run", ["t", "value"])
     writer.rows([(0.0, 1.5), (0.01, 2.5)], flush=True)
@@ -213,14 +213,23 @@ def test_outputs_that_cannot_be_written_are_refused_before_anything_runs(tmp_pat
     proc = _grapple(*args, "--out", str(out))
     assert proc.wait(timeout=120) == 2
     err = proc.stderr.read()
-    assert f"cannot write the outputs: {blocker} is a file, so nothing can be written under it" in err
+    assert f"cannot write the outputs: {out}: {blocker} is a file, so nothing can be made under it" in err
     assert "Traceback" not in err
     assert blocker.read_text() == "" and not out.exists()
 
 
+def test_an_out_folder_that_cannot_be_made_names_itself_and_why():
+    """--out under a folder that takes no new entries (/proc, or a read-only folder) names the path asked
+    for and the folder that keeps it from being made, with that folder's own error."""
+    from grapple.records.run_folder import unwritable
+
+    said = unwritable(Path("/proc/forbidden/x"))
+    assert said.startswith("/proc/forbidden/x: cannot be made: its nearest existing folder, /proc, takes no new")
+
+
 def test_an_expectation_a_run_cannot_measure_reads_not_measured_and_does_not_fail():
-    from grapple.records import check_expectations
-    from grapple.report import expectations_table
+    from grapple.records.report import expectations_table
+    from grapple.records.run_record import check_expectations
 
     results = check_expectations({"captured": True, "min_clearance_before_capture_m": 0.01},
                                  {"captured": True})  # a HIL bridge's summary has no clearance

@@ -12,8 +12,8 @@ import pytest
 from fmpy import read_model_description
 from lxml import etree
 
-from grapple.scenario import load_scenario
-from grapple.ssp import SSD, SspError, connections, system_structure, write_ssp
+from grapple.export.ssp import SSD, SspError, connections, system_structure, write_ssp
+from grapple.spec.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -96,7 +96,7 @@ def test_libcosim_runs_the_capture_from_the_package_as_our_master_does(packages,
     """The static and the moving target: libcosim (FMI 2, from the .ssd) captures, as our master does
     with the same two FMUs."""
     pytest.importorskip("libcosimpy")
-    from grapple.cosim import CoSimulation
+    from grapple.cosim.master import CoSimulation
 
     scenario, path = packages[name]
     with zipfile.ZipFile(path) as zf:

@@ -1,0 +1,1 @@
+"""Campaigns: sweeps run on local processes or Dask, their tables and figures, the envelope."""

@@ -1,0 +1,177 @@
+"""The capture envelope: every `campaigns/envelope_*.toml` sweep as a campaign, and one Markdown table
+per base scenario (variation x plant: whether a capture is physically possible, captured, contacts,
+HOLD without capture, aborts, time to capture, largest entry offset) written to docs/envelope.md.
+`grapple envelope` regenerates it."""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import dataclasses
+import functools
+import json
+import multiprocessing
+import statistics
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+from fmpy import read_model_description
+
+from grapple.records.run_record import FAULTS
+from grapple.spec.sweep import RunSpec, Sweep
+from plants.reach import capture_possible
+
+GOAL_CAPTURE_RATE = 0.99  # of the runs where a capture is physically possible
+GOAL_NOISE_OFFSET_RATIO = 1.5  # largest entry offset at 3x noise over the noise-free one, 6-DOF
+
+
+@functools.cache
+def _start_values(fmu: Path) -> dict[str, str]:
+    return {v.name: v.start for v in read_model_description(str(fmu)).modelVariables}
+
+
+def fmu_start_value(fmu: Path, name: str) -> float:
+    """A scalar parameter's start value, as the FMU declares it."""
+    return float(_start_values(fmu)[name])
+
+
+def corridor_width(sweep: Sweep, fmu: Path) -> float:
+    """The base scenario's corridor_L (its override, else the FMU's start value)."""
+    return float(sweep.base.fmu_parameters().get("corridor_L", fmu_start_value(fmu, "corridor_L")))
+
+
+def possible_verdicts(sweep: Sweep, fmu: Path, workers: int = 1,
+                      on_judged: Callable[[int, int], None] | None = None) -> dict[tuple[str, str], bool]:
+    """(variant, plant) -> whether a capture is physically possible (plants/reach.py), judged once per
+    cell: seeds change noise and dropout, not where the target is or how it moves. The distinct
+    questions are answered in `workers` processes (a moving target's can take seconds each);
+    `on_judged(answered, questions)` is called before the first answer and after each."""
+    default_speed = fmu_start_value(fmu, "v_lin_max")
+    first: dict[tuple[str, str], RunSpec] = {}
+    for run in sweep.runs():
+        first.setdefault((run.point.get("variant", ""), run.point.get("scenario.plant", sweep.base.plant)), run)
+    questions, asked = {}, {}  # capture_possible's arguments by key; each cell's key
+    for cell, run in first.items():
+        scenario = sweep.scenario(run)
+        speed = float(scenario.fmu_parameters().get("v_lin_max", default_speed))
+        # plants that model the same scenario share a verdict (the check reads neither the plant nor the seed)
+        key = (dataclasses.replace(scenario.plant_config, seed=0, physics_step_s=0.0), scenario.duration_s, speed)
+        questions.setdefault(key, (scenario.plant_config, scenario.duration_s, speed))
+        asked[cell] = key
+    judged = dict(zip(questions, _answers(list(questions.values()), workers, on_judged), strict=True))
+    return {cell: judged[key] for cell, key in asked.items()}
+
+
+def _answers(questions: list[tuple], workers: int, on_judged) -> list[bool]:
+    answers: list[bool] = []
+
+    def report() -> None:
+        if on_judged is not None:
+            on_judged(len(answers), len(questions))
+
+    report()
+    parallel = workers > 1 and len(questions) > 1
+    # spawned, as the campaign's workers are: nothing of the parent's pybullet or FMU state is inherited
+    with (ProcessPoolExecutor(min(workers, len(questions)), mp_context=multiprocessing.get_context("spawn"))
+          if parallel else contextlib.nullcontext()) as pool:
+        for verdict in (pool.map if parallel else map)(_capture_possible, questions):
+            answers.append(verdict)
+            report()
+    return answers
+
+
+def _capture_possible(question: tuple) -> bool:
+    return capture_possible(*question)
+
+
+def _cell_stats(rows: list[dict]) -> dict:
+    done = [r for r in rows if r["error"] is None]
+    aborts = collections.Counter(a for r in done for a in json.loads(r["aborts"] or "[]"))
+    times = [r["time_to_capture_s"] for r in done if r["time_to_capture_s"] is not None]
+    offsets = [r["max_offset_in_entry_m"] for r in done if r["captured"] and r["max_offset_in_entry_m"] is not None]
+    # how an uncaptured run ended: its fault, or the phase it was in when the time ran out
+    stops = collections.Counter(FAULTS[int(r["fault"])] if r["fault"] else f"{r['final_phase']} at time-out"
+                                for r in done if not r["captured"])
+    return {"n": len(rows), "captured": sum(bool(r["captured"]) for r in done),
+            "contacts": sum(bool(r["contact_before_capture"]) for r in done),
+            "hold_without": sum(bool(r["hold_without_capture"]) for r in done),
+            "failed": len(rows) - len(done), "aborts": aborts, "stops": stops,
+            "time": statistics.median(times) if times else None, "offset": max(offsets) if offsets else None}
+
+
+
+
+def _noise_ratio_lines(sweep: Sweep, rows: list[dict]) -> list[str]:
+    """The 6-DOF goal on noise: the largest entry offset at 3x noise against the noise-free one."""
+    lines = []
+    for plant in sorted({r["scenario.plant"] for r in rows}, key=lambda p: p != "kinematic"):
+        free, noisy = (_cell_stats([r for r in rows if r["variant"] == v and r["scenario.plant"] == plant])["offset"]
+                       for v in ("noise-free", "noise x3"))
+        if free and noisy:
+            ratio = noisy / free
+            verdict = "met" if ratio <= GOAL_NOISE_OFFSET_RATIO else "**missed**"
+            lines.append(f"- {plant}: largest entry offset {1000 * noisy:.1f} mm at 3x noise against {1000 * free:.1f} mm "
+                         f"noise-free: {ratio:.2f}x (goal <= {GOAL_NOISE_OFFSET_RATIO}x: {verdict})")
+    return lines + [""] if lines else []
+
+
+def _offset_line(rows: list[dict], corridor: float) -> list[str]:
+    """The goal on the entry: every captured run's offset below corridor_L."""
+    offsets = [r["max_offset_in_entry_m"] for r in rows if r["captured"] and r["max_offset_in_entry_m"] is not None]
+    if not offsets:
+        return []
+    verdict = "met" if max(offsets) < corridor else "**missed**"
+    return [f"- Largest entry offset of a captured run: {1000 * max(offsets):.1f} mm, against corridor_L "
+            f"{1000 * corridor:.0f} mm (goal: below it in every captured run: {verdict})"]
+
+
+def envelope_markdown(results: list[tuple[Sweep, list[dict], dict, float]], command: str) -> str:
+    """`results`: per sweep, its rows, its possible_verdicts and its corridor_L."""
+    lines = ["# The capture envelope", "",
+             f"Generated by `{command}` from the sweeps `campaigns/envelope_*.toml` (each variation on the",
+             "kinematic plant and on pybullet, over seeds; the seeds derive from each sweep's seed, so the",
+             "table is the same on any machine up to floating point). Columns per plant: whether a capture",
+             "is physically possible (an inverse-kinematics check independent of the planner, the floating",
+             "base recoiling, a moving target within the EE's speed bound: `plants/reach.py`), runs",
+             "captured, contacts before capture, runs ending in HOLD without a capture, entry aborts by",
+             "reason, how the runs that did not capture ended, median time to capture, and the largest",
+             "offset from the entry line during ENTER in captured runs.", ""]
+    grand = collections.Counter()
+    for sweep, rows, verdicts, corridor in results:
+        plants = sorted({r["scenario.plant"] for r in rows}, key=lambda p: p != "kinematic")
+        lines += [f"## {sweep.base.name}: {sweep.description}", "",
+                  "| variation | plant | possible | captured | contacts | HOLD w/o capture | aborts | not captured: ended in "
+                  "| t capture (s) | max offset (mm) |", "|---|---|---|---|---|---|---|---|---|---|"]
+        variants = list(dict.fromkeys(r["variant"] for r in sorted(rows, key=lambda r: r["index"])))
+        for variant in variants:
+            for plant in plants:
+                st = _cell_stats([r for r in rows if r["variant"] == variant and r["scenario.plant"] == plant])
+                possible = verdicts[(variant, plant)]
+                grand.update({"runs": st["n"], "captured": st["captured"], "contacts": st["contacts"],
+                              "hold_without": st["hold_without"], "failed": st["failed"],
+                              "possible": st["n"] if possible else 0, "captured_possible": st["captured"] if possible else 0})
+                aborts = ", ".join(f"{k} {v}" for k, v in sorted(st["aborts"].items())) or "-"
+                stops = ", ".join(f"{k} {v}" for k, v in sorted(st["stops"].items())) or "-"
+                if st["failed"]:
+                    stops += f", {st['failed']} failed"
+                time = "-" if st["time"] is None else f"{st['time']:.1f}"
+                offset = "-" if st["offset"] is None else f"{1000 * st['offset']:.1f}"
+                lines.append(f"| {variant} | {plant} | {'yes' if possible else 'no'} | {st['captured']}/{st['n']} | "
+                             f"{st['contacts']} | {st['hold_without']} | {aborts} | {stops} | {time} | {offset} |")
+        lines.append("")
+        lines += _offset_line(rows, corridor) + _noise_ratio_lines(sweep, rows)
+    rate = grand["captured_possible"] / grand["possible"] if grand["possible"] else 0.0
+    verdict = "met" if rate >= GOAL_CAPTURE_RATE else "**missed**"
+    first_section = next(i for i, line in enumerate(lines) if line.startswith("## "))
+    lines[first_section:first_section] = [f"In all: {grand['runs']} runs, {grand['captured']} captured, {grand['contacts']} with contact "
+                    f"before capture, {grand['hold_without']} in HOLD without a capture, {grand['failed']} failed. "
+                    f"Where a capture is possible: {grand['captured_possible']} of {grand['possible']} captured "
+                    f"({100 * rate:.1f} %; goal >= {100 * GOAL_CAPTURE_RATE:.0f} %: {verdict}).", ""]
+    return "\n".join(lines) + "\n"
+
+
+def envelope_sweeps(folder: Path, resolve) -> list[Sweep]:
+    from grapple.spec.sweep import load_sweep
+
+    return [load_sweep(path, resolve) for path in sorted(folder.glob("envelope_*.toml"))]

@@ -1,0 +1,168 @@
+"""The co-simulation loop when the plant is an FMU too: both FMUs stepped by compiled code
+(grapple.fmi.pair_loop) one simulated second at a time, and the run's records made from the logged rows
+in bulk, with the same values, finish rule and contact count as CoSimulation's step-by-step loop
+(tests/test_cosim_pair.py holds them equal).
+"""
+
+from __future__ import annotations
+
+import gc
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from grapple.cosim.master import Progress
+from grapple.fmi.fmu_plant import FmuPlant
+from grapple.fmi.pair_loop import PairLoop
+from grapple.fmi.planner_io import COMMAND_OUTPUTS, READING_INPUTS, finished
+from grapple.records.run_record import STEP_COLUMNS, Recorder, RunRecord, capture_gaps, closing_steps, row_columns
+from grapple.spec.plant_names import MOMENTUM_OUTPUTS, TRUTH
+from plants.geometry import quat_rotations
+from plants.readings import PLANNER_READINGS
+
+CHUNK_S = 1.0  # simulated time per call into the loop: the finish rule and progress run between calls
+
+
+def run_pair(cosim, progress: Callable[[Progress], None] | None = None,
+             stop: Callable[[], str | None] | None = None) -> RunRecord:
+    """Run a CoSimulation whose plant is an FmuPlant (see CoSimulation.run; `stop` is asked between chunks)."""
+    sc, plant, fmu = cosim.scenario, cosim.plant, cosim.fmu
+    assert isinstance(plant, FmuPlant)
+    h = sc.timing["communication_step_s"]
+    steps = int(round(sc.duration_s / h))
+    settle = sc.timing["stop_after_hold_s"]
+    recorder = Recorder(sc, plant, cosim.parameters, h)
+    name = plant.fmu_name
+    plant_outputs = [name(c) for c in (*PLANNER_READINGS, *TRUTH)]
+    loop = PairLoop((fmu, plant.fmu), (list(COMMAND_OUTPUTS), plant_outputs),
+                    ({r: name(r) for r in READING_INPUTS}, {name("qd_cmd"): "qd_cmd", name("close_gripper"): "close_gripper"}))
+    loop.read_outputs(1)
+    first_row = loop.row.copy()
+    gc.disable()  # as in the step-by-step loop: no reference cycles are made, and a pass costs a run's worth
+    wall0 = time.perf_counter()
+    try:
+        rows, stop_reason = _steps(loop, sc, h, steps, settle, name("captured"), progress, stop)
+        after = np.vstack([first_row[None], rows])  # the plant's outputs at t_0 .. t_K, the planner's inputs at k < K
+        _records(recorder, plant, loop, after, rows, h)
+        wall = time.perf_counter() - wall0
+    finally:
+        gc.enable()
+    record = recorder.finish(plant.time, wall, stop_reason)
+    record.fmu_io = cosim.fmu_io(np.hstack([after[:-1, loop.slots[(1, name(r))]] for r in READING_INPUTS]),
+                                 np.hstack([rows[:, loop.slots[(0, c)]] for c in COMMAND_OUTPUTS]))
+    if progress is not None:
+        progress(Progress(plant.time, sc.duration_s, int(record.steps[-1, 1])))
+    return record
+
+
+def _steps(loop: PairLoop, sc, h: float, steps: int, settle: float, captured_name: str, progress,
+           stop) -> tuple[np.ndarray, str | None]:
+    """Chunks of steps until the finish rule says the run is over (or `stop` gives a reason): the rows
+    of the steps the run keeps, and the stop's reason."""
+    chunk = max(1, int(round(CHUNK_S / h)))
+    logs, kept, t_done, stop_reason = [], None, None, None
+    done = 0
+    while done < steps and kept is None:
+        log, terminated = loop.run(h, min(chunk, steps - done))
+        logs.append(log)
+        k = done + np.arange(len(log))
+        phase = log[:, loop.slots[(0, "phase")]][:, 0]
+        captured = log[:, loop.slots[(1, captured_name)]][:, 0] > 0.5
+        stopped = ~log[:, loop.slots[(0, "qd_cmd")]].any(axis=1)
+        if t_done is None:
+            hits = np.flatnonzero(finished(phase, captured, stopped))
+            t_done = float(k[hits[0]] * h) if hits.size else None
+        if t_done is not None:
+            over = np.flatnonzero(k * h - t_done >= settle)
+            kept = int(k[over[0]]) + 1 if over.size else None
+        done += len(log)
+        if terminated and kept is None:
+            kept = done
+        if progress is not None:
+            progress(Progress(float(k[-1] * h), sc.duration_s, int(phase[-1])))
+        if kept is None and stop is not None and (stop_reason := stop()):
+            kept = done
+    return np.concatenate(logs)[: kept or done], stop_reason
+
+
+def _records(recorder: Recorder, plant: FmuPlant, loop: PairLoop, after: np.ndarray, rows: np.ndarray,
+             h: float) -> None:
+    """Contacts, plant state and the recorder's tables from the logged rows (row k: the planner's outputs
+    of step k, the plant's outputs after it; `after`: the rows behind the row before step 0, so its
+    row k holds the plant's outputs at t_k)."""
+    n_steps = len(rows)
+    slots, name = loop.slots, plant.fmu_name
+
+    def planner(var: str) -> np.ndarray:
+        return rows[:, slots[(0, var)]]
+
+    def at(var: str, upto: int = n_steps) -> np.ndarray:
+        """A plant output at t_0 .. t_{upto - 1}."""
+        return after[:upto, slots[(1, name(var))]]
+
+    def outputs_at(k: int) -> dict[str, np.ndarray]:
+        return {var: after[k, slot] for (side, var), slot in slots.items() if side == 1}
+
+    n = len(plant.robot.arm_joints)
+    qd_cmd = planner("qd_cmd")
+    qd = np.vstack([np.zeros((1, n)), qd_cmd[:-1]])  # the kinematic plant's joint rates: last step's command
+    captured_all = at("captured", n_steps + 1)[:, 0] > 0.5
+    fingers = np.repeat(at("finger_position", n_steps + 1), len(plant.robot.finger_joints), axis=1)
+    states = np.hstack([at("base_position", n_steps + 1), at("base_orientation", n_steps + 1),
+                        at("q_true", n_steps + 1), fingers, at("target_position", n_steps + 1),
+                        at("target_orientation", n_steps + 1)])
+    row_steps = np.arange(0, n_steps, recorder.every)
+    before_capture = ~captured_all
+    before_capture[0] = False  # contacts count after each step
+    ee_poses = np.hstack([at("ee_position", n_steps + 1), at("ee_orientation", n_steps + 1)])
+    touching, clearance = plant.clearances.series(states, row_steps, before_capture, ee_poses)
+    contacts = np.concatenate([[0], np.cumsum(touching[1:] & ~captured_all[1:])])  # contact steps up to t_k
+
+    pos = {f: at(f"{f}_position") for f in ("ee", "interface", "target", "base", "camera")}
+    quat = {f: at(f"{f}_orientation") for f in ("ee", "interface", "target", "base", "camera")}
+    rot = {f: quat_rotations(quat[f]) for f in ("ee", "interface", "camera")}
+    gap = capture_gaps(pos["ee"], rot["ee"], pos["interface"], plant.robot.capture_offset)
+    t = np.arange(n_steps) * h
+    vision_valid = at("vision_valid")[:, 0]
+    captured = captured_all[:n_steps].astype(float)
+    step_columns = {"t": t, "phase": planner("phase")[:, 0], "fault": planner("fault")[:, 0],
+                    "safe_stop": planner("safe_stop")[:, 0], "vision_valid": vision_valid, "captured": captured,
+                    "offset_fmu": planner("offset")[:, 0], "close_gripper": planner("close_gripper")[:, 0],
+                    "attempt": planner("attempt")[:, 0], "abort_reason": planner("abort_reason")[:, 0],
+                    "capture_error_fmu": planner("capture_error")[:, 0]}
+    step_table = np.column_stack([*(step_columns[c] for c in STEP_COLUMNS), at("q_true"), qd, qd_cmd])
+
+    seq = at("vision_seq")[:, 0]
+    new = np.concatenate([[True], seq[1:] != seq[:-1]]) & (vision_valid > 0.5)
+    marker_pos, marker_quat = at("marker_pos_cam"), at("marker_quat_cam")
+    samples = [(float(t[k]), marker_pos[k].copy(), marker_quat[k].copy()) for k in np.flatnonzero(new)]
+
+    r = row_steps
+    estimate = pos["ee"][r] + np.einsum("kij,kj->ki", rot["ee"][r], planner("interface_pos_est")[r])
+    sample = pos["camera"][r] + np.einsum("kij,kj->ki", rot["camera"][r], marker_pos[r])
+    sample[vision_valid[r] < 0.5] = np.nan
+    momentum = np.full((len(r), 6), np.nan)
+    for i, k in enumerate(r):
+        if k % recorder.momentum_every == 0:
+            momentum[i] = np.concatenate(plant.momentum_of({c: after[k, slots[(1, name(c))]] for c in MOMENTUM_OUTPUTS}, qd[k]))
+    row_values = {"t": t[r], "phase": step_columns["phase"][r], "fault": step_columns["fault"][r],
+                  "vision_valid": vision_valid[r], "marker_in_view": at("marker_in_view")[r, 0],
+                  "offset_fmu_m": step_columns["offset_fmu"][r], "capture_error_fmu_m": step_columns["capture_error_fmu"][r],
+                  "reach_left_fmu_m": planner("reach_left")[r, 0], "in_corridor": planner("in_corridor")[r, 0],
+                  "close_gripper": step_columns["close_gripper"][r], "safe_stop": step_columns["safe_stop"][r],
+                  "captured": captured[r], "clearance_m": clearance, "contact_steps": contacts[r]}
+    blocks = [np.column_stack([row_values[c] for c in row_columns(n)[:14]])]
+    blocks += [np.hstack([pos[f][r], quat[f][r]]) for f in ("ee", "interface", "target", "base")]
+    blocks += [at("q_true")[r], qd[r], qd_cmd[r], np.linalg.norm(estimate - pos["interface"][r], axis=1)[:, None],
+               np.linalg.norm(sample - pos["interface"][r], axis=1)[:, None], momentum]
+    recorder.load(step_table, np.hstack(blocks), samples, gap[closing_steps(step_columns["close_gripper"])].tolist())
+
+    # the plant as the step-by-step loop leaves it: counters as last read, state after the last step
+    plant.show(outputs_at(n_steps - 1), qd[-1])
+    plant.readings()
+    plant.show(outputs_at(n_steps), qd_cmd[-1])
+    for _ in range(n_steps):
+        plant.time += h  # summed step by step, as the other loop does
+    plant.captured = bool(captured_all[-1])
+    plant.contact_count = int(contacts[-1])

@@ -1,0 +1,397 @@
+"""The HIL bridge: the same planner FMU (through fmpy) at wall-clock rate against the rig interface.
+
+Each cycle waits for the drives' joint states of the rig's tick (the bus is the clock, as on the rig;
+without them the cycle goes on at its own period), takes the newest camera, gyro and global-camera
+samples from Zenoh, steps the FMU once, and sends the signed joint and gripper commands. When the
+transport or a drive fails (silent drive, rejected or missing command frames, lagging drive, lost
+emulator) the bridge sets the FMU's `stop_request` input: the FMU brakes to zero within its limits
+and the drives hold. The run folder has the co-simulation's summary keys (the capture outcome from
+the emulator's ground truth) plus loop timing and frame counters; the time series is written row by
+row, so a crash loses nothing already written.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import gc
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from bus_adapters import zenoh_topics as zt
+from bus_adapters.bridge_io import JointLink, PoseInbox, TransmitFaults
+from bus_adapters.can_link import load_or_create_key
+from bus_adapters.can_protocol import ProfileMismatch, bridge_side
+from bus_adapters.can_transport import BusConfig, open_bus
+from bus_adapters.interfaces import JointBus, PoseSource
+from bus_adapters.traffic import Traffic
+from grapple.fmi.fmu import FmuCallError, PlannerFmu, file_sha256, parameter_problems
+from grapple.fmi.planner_io import SAFE_STOP, PlannerIo, finished
+from grapple.records.run_folder import RunWriter, WriterThread, run_folder_lock
+from grapple.records.run_record import PHASES, StepStatistics, check_expectations
+from grapple.records.summary import RunSummary
+from grapple.spec.scenario import MODES, Problems, Scenario
+from grapple.spec.signals import StopOnSignal
+from plants.description import describe
+from plants.readings import Readings
+
+OUTPUTS = ("qd_cmd", "qdd_cmd", "phase", "offset", "capture_error", "close_gripper", "safe_stop", "fault", "attempt",
+           "abort_reason")
+EMULATOR_LOST_S = 2.0  # no joint state for this long: the emulator is gone
+RECORD_BLOCK_CYCLES = 10  # run.mcap takes the FMU steps and bus traffic of this many cycles at a time
+WARMUP_CYCLES = 10  # left out of the loop statistics
+
+
+def _transmit_faults(scenario: Scenario) -> list[TransmitFaults]:
+    out = []
+    for f in scenario.hil_faults:
+        window = {"start_s": f["start_s"], "end_s": f["end_s"]}
+        if f["kind"] == "can_loss":
+            out.append(TransmitFaults(loss=f["probability"], **window))
+        elif f["kind"] == "can_corrupt":
+            out.append(TransmitFaults(corrupt=f["probability"], **window))
+        elif f["kind"] == "can_delay":
+            out.append(TransmitFaults(delay_s=f["delay_s"], **window))
+    return out
+
+
+def _connect_can(config: BusConfig, timeout_s: float):
+    """Open the bus, retrying while the emulator's loopback server comes up."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return open_bus(config)
+        except ConnectionError as exc:
+            if time.monotonic() > deadline:
+                raise ConnectionError(f"{exc} (is the rig, or `grapple rig-emulator`, up?)") from exc
+            time.sleep(0.2)
+
+
+@dataclass
+class LoopTiming:
+    period: float
+    starts: list
+    compute: list  # cycle start to last command frame handed over (s)
+    latencies: list  # pose stamp to the command that used it (s)
+    waits: list = field(default_factory=list)  # pose arrival to that command (s): the bridge's own share
+    transport: list = field(default_factory=list)  # pose stamp to its arrival (s): Zenoh's share
+    missed_syncs: int = 0
+
+    def summary(self) -> dict:
+        """Loop statistics; the first WARMUP_CYCLES cycles (first sends, first Zenoh routes) are left out."""
+        starts = np.array(self.starts[WARMUP_CYCLES:])
+        intervals = np.diff(starts) if len(starts) > 1 else np.zeros(1)
+        jitter = np.abs(intervals - self.period)
+        compute = np.array(self.compute[WARMUP_CYCLES:]) if len(self.compute) > WARMUP_CYCLES else np.zeros(1)
+        lat = np.array(self.latencies) if self.latencies else np.full(1, np.nan)
+        misses = int(np.sum(compute > self.period) + np.sum(intervals > 2 * self.period))
+
+        def ms(x) -> float:
+            return round(float(x) * 1e3, 4)
+
+        return {"cycles": len(self.starts), "warmup_cycles_excluded": WARMUP_CYCLES, "period_ms": ms(self.period),
+                "period_jitter_p50_ms": ms(np.percentile(jitter, 50)), "period_jitter_p99_ms": ms(np.percentile(jitter, 99)),
+                "period_jitter_max_ms": ms(jitter.max()), "compute_p99_ms": ms(np.percentile(compute, 99)),
+                "compute_max_ms": ms(compute.max()),
+                "pose_to_command_latency_p50_ms": ms(np.nanpercentile(lat, 50)),
+                "pose_to_command_latency_p99_ms": ms(np.nanpercentile(lat, 99)),
+                "pose_to_command_latency_max_ms": ms(np.nanmax(lat)), "pose_samples": len(self.latencies),
+                "pose_arrival_to_command_p50_ms": ms(np.percentile(self.waits or [np.nan], 50)),
+                "pose_arrival_to_command_p99_ms": ms(np.percentile(self.waits or [np.nan], 99)),
+                "pose_transport_p50_ms": ms(np.percentile(self.transport or [np.nan], 50)),
+                "pose_transport_p99_ms": ms(np.percentile(self.transport or [np.nan], 99)),
+                "deadline_misses": misses, "missed_syncs": self.missed_syncs}
+
+
+def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config, out_dir: Path, log=print,
+               progress=None) -> dict:
+    """Run the rehearsal from the bridge's side; returns summary.json's content. `progress(t, phase,
+    stop_reason)` is called once per second of rehearsal."""
+    with HilBridge(scenario, fmu_file, out_dir, log, progress) as bridge:
+        bridge.open(*open_rig_interface(scenario, can, zenoh_config, bridge.stack, log))
+        while bridge.cycle():
+            pass
+        return bridge.close()
+
+
+def open_rig_interface(scenario: Scenario, can: BusConfig, zenoh_config, stack: contextlib.ExitStack,
+                       log=print) -> tuple[JointBus, PoseSource, Traffic]:
+    """The rig's interface as the bridge uses it: the joints on CAN (JointLink) and the cameras, gyro and
+    ground truth on Zenoh (PoseInbox), both recording their traffic, closed by `stack`. Another
+    transport is another JointBus or PoseSource (bus_adapters/interfaces.py) handed to HilBridge.open."""
+    hil = scenario.hil
+    robot = describe(scenario.robot)
+    n = len(robot.arm_joints)
+    session = zt.open_session(zenoh_config)
+    stack.callback(session.close)
+    keys = zt.Keys(hil["zenoh_prefix"])
+    traffic = Traffic()  # every frame and sample, for run.mcap
+    inbox = PoseInbox(session, keys, max_age_s=hil["stale_pose_s"], rate_limits=_rate_limits(scenario, keys),
+                      max_sample_bytes=hil["max_sample_bytes"], expect_twist=scenario.plant_config.hand_eye.measures_twist, traffic=traffic)
+    stack.callback(inbox.close)
+    profile = hil["can_profile"]
+    key = load_or_create_key(can.key_file, create=False) if profile == "secoc" else None
+    if profile == "plain":
+        log("HIL bridge: WARNING: CAN profile 'plain' (hil.can_profile): command and state frames carry no MAC, "
+            "anyone on the bus can drive the joints or feed the planner")
+    log(f"HIL bridge: CAN {can.describe()}, Zenoh prefix {keys.prefix}; waiting up to "
+        f"{hil['startup_timeout_s']:g} s for the rig (hil.startup_timeout_s)")
+    bus = _connect_can(can, hil["startup_timeout_s"])
+    link = JointLink(bus, n, _transmit_faults(scenario), seed=scenario.seed, side=bridge_side(profile, key, n),
+                     traffic=traffic, qd_max=np.asarray(robot.qd_max))
+    stack.callback(link.close)
+    warm = bridge_side(profile, key, n)  # the codecs' first use is slow: warm them off the loop (throwaway: no gaps)
+    for j in range(1, n + 1):
+        warm.joint_command(j, 0.0)
+    warm.gripper_command(False)
+    return link, inbox, traffic
+
+
+class HilBridge:
+    """The bridge as an object: `open` (the FMU, the rig interface, the records), `cycle` (one control
+    period: readings in, one FMU step, commands out; False once the run is over) and `close` (the
+    summary and every record). The transports come in through `open` as a JointBus and a PoseSource."""
+
+    def __init__(self, scenario: Scenario, fmu_file: Path, out_dir: Path, log=print, progress=None):
+        self.scenario, self.fmu_file, self.out_dir, self.log, self.progress = scenario, fmu_file, out_dir, log, progress
+        self.hil, self.period = scenario.hil, scenario.hil["control_period_s"]
+        # whatever opens is closed in reverse order, also when the start fails (no rig, no bus)
+        self.stack = contextlib.ExitStack()
+        self.stack.enter_context(run_folder_lock(out_dir))
+        self.fmu = PlannerFmu(fmu_file, instance_name=f"hil_{scenario.name}")
+        self.stack.callback(self.fmu.close)
+        Problems(parameter_problems(fmu_file, scenario.fmu_parameters(), scenario.duration_s)).raise_any()
+
+    def __enter__(self) -> HilBridge:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        gc.enable()
+        self.stack.close()
+
+    def open(self, link: JointBus, inbox: PoseSource, traffic: Traffic) -> None:
+        """Initialize the FMU, wait for the rig's first joint states, open the records, enable the drives."""
+        scenario, fmu, hil, n = self.scenario, self.fmu, self.hil, self.fmu.n_joints
+        self.link, self.inbox, self.traffic = link, inbox, traffic
+        fmu.initialize(0.0, scenario.fmu_parameters())
+        self.io = PlannerIo(fmu, OUTPUTS, ("stop_request",))
+        self.readings = Readings(q=np.zeros(n), qd=np.zeros(n))  # the rig's, as its transports last told them
+        self.qd_max, self.qdd_max = (np.asarray(fmu.get([k])[k]) for k in ("qd_max", "qdd_max"))
+        if not link.wait_for_states(-np.inf, time.monotonic() + hil["startup_timeout_s"]):
+            if link.transport_error is not None:
+                raise ConnectionError(f"the rig's CAN bus failed at the start ({link.transport_error})")
+            if link.profile_mismatch is not None:
+                raise ProfileMismatch(link.profile_mismatch)
+            raise ConnectionError(f"no joint states from the rig within {hil['startup_timeout_s']:g} s "
+                                  f"({link.describe()}): is the rig emulator running?")
+        self.log(f"HIL bridge: {self.fmu_file.name} on the rig")
+        # the run folder, streamed (published once every record is written): the time series a row a
+        # cycle, run.mcap a block of cycles at a time with the bus traffic
+        self.writer = RunWriter(self.out_dir, ["t", "phase", "fault", "stop_request", "vision_seq", "vision_valid"]
+                                + [f"q{i + 1}" for i in range(n)] + [f"qd{i + 1}" for i in range(n)]
+                                + [f"qd_cmd{i + 1}" for i in range(n)] + ["offset_fmu_m", "close_gripper", "compute_ms"])
+        self.stack.callback(self.writer.close)
+        # every record write happens on this thread, off the control loop (a full queue drops and counts)
+        self.records = WriterThread()
+        self.stack.callback(self.records.drain)
+        self.writer.mcap.open_step_topics(list(describe(scenario.robot).arm_joints), self.io.input_variables,
+                                          self.io.output_variables, MODES[scenario.mode])
+        self.writer.mcap.open_traffic_topics()
+        self.writer.mcap.prepare_step_layouts(RECORD_BLOCK_CYCLES)
+        self.timing = LoopTiming(self.period, [], [], [])
+        self.stop_reason = None
+        self.emulator_lost = False
+        self.fmu_error = None  # once the FMU fails, the bridge brakes the joints itself
+        self.health_limits = (hil["drive_timeout_s"], hil["max_echo_lag"], hil["max_command_errors_per_s"],
+                              hil["max_state_errors_per_s"])
+        self.wall0 = time.monotonic()
+        self.operator = self.stack.enter_context(StopOnSignal(
+            lambda reason: self.log(f"HIL bridge: {reason}: braking to a safe stop (send it again to abort)")))
+        link.enable(True)
+        gc.collect()
+        gc.disable()  # no collector pauses inside the loop (it makes no reference cycles); back on in close
+        self.last_start = time.monotonic()
+        self.seen_seq = 0
+        self.motion = StepStatistics(self.period, self.qd_max, self.qdd_max, link.velocities())
+        self.t_done = None
+        self.k = 0
+        self.y = self.io.got
+
+    def cycle(self) -> bool:
+        """One control period; False when the run is over (its duration, the finish rule, a lost rig)."""
+        k, period, link, inbox, timing = self.k, self.period, self.link, self.inbox, self.timing
+        if k * period >= self.scenario.duration_s:
+            return False
+        synced = link.wait_for_states(self.last_start, self.last_start + 1.5 * period)
+        start = time.monotonic()
+        if not synced:
+            timing.missed_syncs += 1
+        timing.starts.append(start)
+        self.last_start = start
+        inbox.wait_for_tick(start - 0.5 * period)
+        vision, vision_seq, imu, global_pose, global_seq, truth = inbox.snapshot()
+        reason = link.health(start, *self.health_limits) or self.operator.reason
+        if reason and self.stop_reason is None:
+            self.stop_reason = reason
+            self.log(f"HIL bridge: safe stop requested at t = {k * period:.2f} s: {reason}")
+        r = self.readings
+        r.q, r.qd = link.positions(), link.velocities()
+        if imu is not None:
+            r.base_quat, r.base_omega = imu[1], imu[2]
+        if vision is not None:
+            r.marker_pos_cam, r.marker_quat_cam = vision.position, vision.quat
+            r.marker_vel_cam, r.marker_omega_cam = vision.velocity, vision.omega
+            r.vision_valid, r.twist_valid = bool(vision.valid), bool(vision.twist_valid)
+        r.vision_seq = vision_seq
+        if global_pose is not None:
+            r.global_pos_base, r.global_quat_base, r.global_valid = global_pose[1], global_pose[2], True
+        r.global_seq = global_seq
+        r.grasp_confirmed = bool(link.grasped)
+        y = self._step(r, k)
+        sent = link.send_commands(y["qd_cmd"], y["qdd_cmd"], bool(y["close_gripper"][0]))
+        if vision is not None and vision_seq != self.seen_seq:
+            timing.latencies.append(time.time() - vision.stamp - (time.monotonic() - sent))
+            timing.waits.append(sent - vision.received_at)
+        self.seen_seq = vision_seq
+        timing.compute.append(sent - start)
+        phase = int(y["phase"][0])
+        self.motion.add(r.qd, y["phase"], y["offset"], y["fault"])
+        self.records.submit(self.writer.rows, [(
+            round(k * period, 6), phase, int(y["fault"][0]), int(self.stop_reason is not None), vision_seq,
+            int(r.vision_valid), *r.q, *r.qd, *y["qd_cmd"], float(y["offset"][0]), int(y["close_gripper"][0]),
+            round((sent - start) * 1e3, 4))], k % 10 == 0)
+        if k % RECORD_BLOCK_CYCLES == RECORD_BLOCK_CYCLES - 1:
+            self._record_block()
+        error = self.writer.error
+        if error is not None and self.stop_reason is None:  # a full disk: brake first, say so after
+            self.stop_reason = f"records cannot be written ({error.strerror})"
+            self.log(f"HIL bridge: {self.stop_reason}: braking to a safe stop")
+        if self.progress is not None and k % 100 == 0:
+            self.progress(k * period, phase, self.stop_reason)
+        if k % 10 == 0:
+            inbox.publish_status(2 if phase == SAFE_STOP else 0, PHASES[phase],
+                                 {"t": round(k * period, 3), "phase": phase, "fault": int(y["fault"][0]), "finished": False})
+        self.k = k = k + 1
+        if link.transport_error or start - link.last_received() > EMULATOR_LOST_S:
+            self.emulator_lost = True
+            self.stop_reason = self.stop_reason or link.health(start, *self.health_limits) or "emulator lost"
+        at_rest = not np.any(y["qd_cmd"])
+        if self.t_done is None and finished(phase, bool(truth.get("captured")), at_rest):
+            self.t_done = k * period
+        if (self.t_done is not None and k * period - self.t_done >= self.hil["settle_s"]) or (
+                self.emulator_lost and phase == SAFE_STOP and at_rest):
+            return False
+        if (delay := start + period - time.monotonic()) > 0 and not synced:
+            time.sleep(delay)  # no rig clock this cycle: keep our own period
+        return True
+
+    def _record_block(self) -> None:
+        """The FMU steps and bus traffic since the last block, handed to the record thread for run.mcap."""
+        self.records.submit(self._write_block, self.io.take(), self.traffic.take())
+
+    def _write_block(self, steps: tuple, traffic: tuple) -> None:
+        self.writer.steps(*steps)
+        self.writer.traffic(*traffic)
+
+    def _step(self, readings: Readings, k: int) -> dict:
+        """One FMU step on these readings, kept for run.mcap; once the FMU has failed, the bridge's own braking."""
+        if self.fmu_error is None:
+            try:
+                self.io.give(readings, stop_request=self.stop_reason is not None)
+                self.y = self.io.step(k * self.period, self.period)
+                return self.y
+            except FmuCallError as exc:
+                self.fmu_error = str(exc)
+                self.stop_reason = self.stop_reason or f"FMU error: {self.fmu_error}"
+                self.log(f"HIL bridge: the FMU failed at t = {k * self.period:.2f} s ({self.fmu_error}): "
+                         "the bridge brakes the joints")
+                self.y = braking_outputs(self.io.got, self.period, self.qdd_max)
+                return self.y
+        self.y = braking_outputs(self.y, self.period, self.qdd_max)
+        return self.y
+
+    def close(self) -> dict:
+        """End the run: the drives disabled, the emulator told, the summary and every record written
+        (run folder published whole); returns summary.json's content."""
+        gc.enable()
+        scenario, fmu, link, inbox = self.scenario, self.fmu, self.link, self.inbox
+        sim_time = self.k * self.period
+        wall = time.monotonic() - self.wall0
+        self.timing.transport = list(inbox.transport_delays)
+        link.enable(False)  # the last frame, before the emulator is told: it is counted like every other
+        for _ in range(3):
+            inbox.publish_status(0, "finished", {"finished": True})
+            time.sleep(0.05)
+        truth = _final_truth(inbox, timeout_s=0.0 if self.emulator_lost else 2.0)
+        motion, phases = self.motion, self.motion.phases
+        summary = RunSummary(
+            scenario=scenario.name, plant=scenario.plant, robot=scenario.robot_name, mode=scenario.mode,
+            limiter=scenario.controller["limiter"], seed=scenario.seed, fmi_version=scenario.fmi_version,
+            captured=bool(truth.get("captured", False)),
+            contact_before_capture=bool(truth.get("contact_before_capture", False)),
+            time_to_capture_s=truth.get("time_to_capture_s"), max_offset_in_entry_m=motion.max_offset_entry,
+            max_joint_rate_ratio=motion.rate_ratio, max_joint_accel_ratio=motion.accel_ratio,
+            max_joint_accel_ratio_before_capture=motion.accel_before, max_joint_accel_ratio_after_capture=motion.accel_after,
+            safe_stop=SAFE_STOP in phases, fault=motion.fault, stop_reason=self.stop_reason,
+            fmu_error=self.fmu_error, final_phase=PHASES[phases[-1]] if phases else None,
+            phases=[PHASES[p] for p in phases],
+            sim_time_s=round(sim_time, 6), wall_time_s=wall, realtime_factor=sim_time / wall if wall else None,
+            emulator_lost=self.emulator_lost, emulator_truth_final=bool(truth.get("final", False)),
+            timing=self.timing.summary(), can=link.counters.as_dict(), drives=truth.get("drives", {}),
+            zenoh=inbox.counters.as_dict(),
+            emulator={k: truth.get(k) for k in ("ticks", "overruns", "poses_published", "poses_dropped", "poses_stale")},
+        ).to_dict()
+        summary["expectations"] = check_expectations(scenario.expect, summary)
+        self._record_block()  # the last steps, and the final frames
+        self.records.drain()
+        summary["timing"]["record_writes_dropped"] = self.records.dropped  # a full queue: the loop did not wait
+        self.writer.fmu_metadata(str(fmu.path), file_sha256(fmu.path), self.period, scenario.fmu_parameters())
+        geometry = {name: fmu.get([name])[name].tolist() for name in ("capture_point_T", "tracking_point_T")}
+        geometry |= {name: float(fmu.get([name])[name][0]) for name in ("corridor_L", "capture_radius")}
+        # a failed write removes the folder (the joints are at rest; nothing half-written stays) and is raised
+        self.writer.finish(summary, scenario.raw, lambda folder: _write_figures(summary, folder, inbox.truth_history, geometry))
+        return summary
+
+
+def braking_outputs(last: dict, h: float, qdd_max: np.ndarray) -> dict:
+    """The bridge's own safe stop, after the FMU failed: every joint rate toward zero by at most
+    qdd_max h per cycle from the last command, fingers as they were, phase SAFE_STOP."""
+    qd = np.asarray(last["qd_cmd"], dtype=float)
+    step = np.clip(qd, -qdd_max * h, qdd_max * h)
+    return {"qd_cmd": qd - step, "qdd_cmd": -step / h, "phase": np.array([SAFE_STOP]), "fault": np.array(last["fault"]),
+            "offset": np.array([0.0]), "close_gripper": np.array(last["close_gripper"]), "safe_stop": np.array([1.0])}
+
+
+def _rate_limits(scenario: Scenario, keys: zt.Keys) -> dict[str, float]:
+    """Twice the rate each rig key is published at: anything faster is a flood and is dropped."""
+    camera, glob = scenario.plant_config.hand_eye.rate_hz, scenario.plant_config.global_camera.rate_hz
+    tick = 1.0 / scenario.hil["control_period_s"]
+    return {keys.marker_pose: 2 * camera, keys.marker_twist: 2 * camera, keys.empty_frame: 2 * camera,
+            keys.imu: 2 * tick, keys.global_pose: 2 * glob, keys.truth: 100.0}
+
+
+def _final_truth(inbox: PoseInbox, timeout_s: float) -> dict:
+    """The emulator's last truth record: wait for its final one, else take the newest."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        truth = inbox.snapshot()[5]
+        if truth.get("final") or time.monotonic() >= deadline:
+            return truth
+        time.sleep(0.02)
+
+
+def _write_figures(summary: dict, out_dir: Path, truth: list[dict], geometry: dict) -> list[Path]:
+    from grapple.records.figures import hil_figure, hil_path_figure
+
+    written = [hil_path_figure(truth, summary, geometry, out_dir / "path_xy.png")]
+    with open(out_dir / "timeseries.csv") as f:
+        rows = list(csv.reader(f))
+    if len(rows) > 2:
+        data = np.array(rows[1:], dtype=float)
+        written.append(hil_figure({name: data[:, i] for i, name in enumerate(rows[0])}, summary, out_dir / "hil_timing.png"))
+    return written
+
+

@@ -1,0 +1,48 @@
+"""The layout is the architecture (docs/architecture.md): grapple's subpackages in one order, each
+importing only its own and those below it, and the lower packages never importing grapple. Every
+import counts, also those inside functions, so no circle hides behind a late import."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+LAYERS = ("spec", "fmi", "records", "cosim", "hil", "campaign", "export")  # lowest first; cli.py and demo.py above all
+LOWER = ("controller", "plants", "plant_fmu", "bus_adapters", "fmu_build", "fmu_src")
+
+
+def _imports(path: Path) -> list[str]:
+    modules = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            modules += [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            modules.append(node.module)
+    return modules
+
+
+def test_grapple_subpackages_import_only_their_own_and_those_below():
+    wrong = []
+    for layer in LAYERS:
+        for path in sorted((ROOT / "grapple" / layer).glob("*.py")):
+            for module in _imports(path):
+                parts = module.split(".")
+                if parts[0] != "grapple" or len(parts) < 2:
+                    continue
+                target = parts[1]
+                if target not in LAYERS or LAYERS.index(target) > LAYERS.index(layer):
+                    wrong.append(f"{path.relative_to(ROOT)} imports {module}")
+    assert not wrong, "\n".join(wrong)
+
+
+def test_every_grapple_module_lives_in_a_subpackage_but_the_command_line():
+    loose = {p.name for p in (ROOT / "grapple").glob("*.py")}
+    assert loose == {"__init__.py", "cli.py", "demo.py"}, loose
+    assert {p.name for p in (ROOT / "grapple").iterdir() if p.is_dir() and p.name != "__pycache__"} == set(LAYERS)
+
+
+def test_the_lower_packages_never_import_grapple():
+    wrong = [f"{path.relative_to(ROOT)} imports {module}" for package in LOWER for path in (ROOT / package).rglob("*.py")
+             for module in _imports(path) if module.split(".")[0] == "grapple"]
+    assert not wrong, "\n".join(wrong)
