@@ -28,7 +28,7 @@ from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
 from grapple.campaign.runner import run_campaign  # noqa: E402
-from grapple.cli import _resolve_base  # noqa: E402
+from grapple.cli.campaign import resolve_base  # noqa: E402
 from grapple.cosim.master import CoSimulation  # noqa: E402
 from grapple.fmi.fmu import fmu_path  # noqa: E402
 from grapple.spec.scenario import load_scenario  # noqa: E402
@@ -44,7 +44,7 @@ SWEEP = {"sweep": {"name": "bench", "base": "paper_exp4_moving_target", "seeds_p
 
 def throughput(executor: str, workers: int, fmus: dict, plant: str) -> float:
     raw = {**SWEEP, "axes": [{"key": "scenario.plant", "values": [plant]}, *SWEEP["axes"][1:]]}
-    sweep = parse_sweep(raw, None, _resolve_base)
+    sweep = parse_sweep(raw, None, resolve_base)
     out = Path(tempfile.mkdtemp(prefix="grapple-bench-"))
     try:
         result = run_campaign(sweep, out / "c", fmus, workers, executor, figures=False, log=lambda _: None)

@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import sys
 
-from grapple.cli import build_fmus, console
-from grapple.cli import main as cli_main
+from grapple.cli.common import build_fmus, console
+from grapple.cli.main import main as cli_main
 
 
 def main() -> int:

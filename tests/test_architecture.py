@@ -8,7 +8,7 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-LAYERS = ("spec", "fmi", "records", "cosim", "hil", "campaign", "export")  # lowest first; cli.py and demo.py above all
+LAYERS = ("spec", "fmi", "records", "cosim", "hil", "campaign", "export")  # lowest first; cli/ and demo.py above all
 LOWER = ("controller", "plants", "plant_fmu", "bus_adapters", "fmu_build", "fmu_src")
 
 
@@ -36,10 +36,24 @@ def test_grapple_subpackages_import_only_their_own_and_those_below():
     assert not wrong, "\n".join(wrong)
 
 
-def test_every_grapple_module_lives_in_a_subpackage_but_the_command_line():
+def test_every_grapple_module_lives_in_a_subpackage_but_the_demo():
     loose = {p.name for p in (ROOT / "grapple").glob("*.py")}
-    assert loose == {"__init__.py", "cli.py", "demo.py"}, loose
-    assert {p.name for p in (ROOT / "grapple").iterdir() if p.is_dir() and p.name != "__pycache__"} == set(LAYERS)
+    assert loose == {"__init__.py", "demo.py"}, loose
+    assert {p.name for p in (ROOT / "grapple").iterdir() if p.is_dir() and p.name != "__pycache__"} == {*LAYERS, "cli"}
+
+
+def test_the_command_line_loads_only_the_command_that_runs():
+    """`grapple --help` and the parser import no command's module (the physics, fmpy, Dask stay out)."""
+    import subprocess
+    import sys
+
+    probe = ("import sys; from grapple.cli.main import main\n"
+             "try:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
+             "heavy = [m for m in ('pybullet', 'pinocchio', 'fmpy', 'casadi', 'distributed', 'zenoh', 'matplotlib', 'can', "
+             "'grapple.cli.run', 'grapple.cli.campaign', 'grapple.cli.hil', 'grapple.cli.tools') if m in sys.modules]\n"
+             "print(heavy)")
+    result = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, check=True)
+    assert result.stdout.strip().splitlines()[-1] == "[]", result.stdout
 
 
 def test_the_lower_packages_never_import_grapple():

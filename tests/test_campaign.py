@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from grapple.campaign.runner import FAULTS_ENV, run_campaign
-from grapple.cli import _resolve_base
+from grapple.cli.campaign import resolve_base
 from grapple.spec.scenario import ScenarioError
 from grapple.spec.sweep import parse_sweep, run_seed
 
@@ -33,7 +33,7 @@ def sweep_raw(**sweep) -> dict:
 
 
 def parse(raw: dict):
-    return parse_sweep(raw, None, _resolve_base)
+    return parse_sweep(raw, None, resolve_base)
 
 
 def comparable(rows: list[dict]) -> list[dict]:

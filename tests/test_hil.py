@@ -201,7 +201,7 @@ def _assert_the_bus_traffic_is_recorded_and_exports(bridge_dir: Path, summary: d
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
-    from grapple.cli import main as cli_main
+    from grapple.cli.main import main as cli_main
 
     record = bridge_dir / "run.mcap"
     sent = received = 0
@@ -328,7 +328,7 @@ def _assert_replay_reproduces_the_stop(record: Path, fault: int) -> None:
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
-    from grapple.cli import main as cli_main
+    from grapple.cli.main import main as cli_main
     from grapple.records.replay import locate_fmu, read_record, replay
 
     recorded = read_record(record)

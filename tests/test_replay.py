@@ -13,7 +13,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-from grapple.cli import main as cli_main
+from grapple.cli.main import main as cli_main
 from grapple.cosim.master import CoSimulation
 from grapple.records.mcap_record import FMU_STEPS_TOPIC, write_mcap
 from grapple.records.replay import ReplayError, locate_fmu, read_record, recoverable_messages, replay

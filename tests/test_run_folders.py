@@ -75,14 +75,15 @@ def test_full_disk_mocked(tmp_path, monkeypatch):
     """The same without a tmpfs: the run folder's run.mcap raises ENOSPC on its first write."""
     import errno
 
-    from grapple import cli, run_folder
+    from grapple.cli.main import main
+    from grapple.records import run_folder
 
     def no_space(out, record):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(out.path))
 
     monkeypatch.setattr(run_folder, "record_cosimulation", no_space)
     out = tmp_path / "run"
-    assert cli.main(["run", str(SCENARIO), "--plant", "kinematic", "--out", str(out), "--no-figures"]) == 4
+    assert main(["run", str(SCENARIO), "--plant", "kinematic", "--out", str(out), "--no-figures"]) == 4
     assert [p.name for p in tmp_path.iterdir() if not p.name.endswith(".lock")] == []
 
 
@@ -221,7 +222,7 @@ def test_outputs_that_cannot_be_written_are_refused_before_anything_runs(tmp_pat
 def test_an_out_folder_that_cannot_be_made_names_itself_and_why():
     """--out under a folder that takes no new entries (/proc, or a read-only folder) names the path asked
     for and the folder that keeps it from being made, with that folder's own error."""
-    from grapple.records.run_folder import unwritable
+    from grapple.records.folders import unwritable
 
     said = unwritable(Path("/proc/forbidden/x"))
     assert said.startswith("/proc/forbidden/x: cannot be made: its nearest existing folder, /proc, takes no new")

@@ -22,6 +22,7 @@ from fmu_build.locations import (
     cache_root,
     fmu_path,  # noqa: F401 (the file names of the FMUs; grapple.fmi.fmu is where the master looks)
 )
+from grapple.spec.scenario import Problems, Scenario
 
 
 @dataclass(frozen=True)
@@ -374,3 +375,9 @@ class PlannerFmu:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def check_parameters(scenario: Scenario, fmu: Path) -> None:
+    """The scenario's parameters against the FMU's, as a run checks them: ScenarioError names every bad one."""
+    problems = Problems(parameter_problems(fmu, scenario.fmu_parameters(), scenario.duration_s))
+    problems.raise_any(f"{scenario.path.name}: " if scenario.path else "")

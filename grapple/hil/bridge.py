@@ -30,7 +30,8 @@ from bus_adapters.interfaces import JointBus, PoseSource
 from bus_adapters.traffic import Traffic
 from grapple.fmi.fmu import FmuCallError, PlannerFmu, file_sha256, parameter_problems
 from grapple.fmi.planner_io import SAFE_STOP, PlannerIo, finished
-from grapple.records.run_folder import RunWriter, WriterThread, run_folder_lock
+from grapple.records.folders import run_folder_lock
+from grapple.records.run_folder import RunWriter, WriterThread
 from grapple.records.run_record import PHASES, StepStatistics, check_expectations
 from grapple.records.summary import RunSummary
 from grapple.spec.scenario import MODES, Problems, Scenario

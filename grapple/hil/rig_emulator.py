@@ -28,7 +28,7 @@ from bus_adapters.can_protocol import drive_side
 from bus_adapters.can_transport import BusConfig, open_bus
 from bus_adapters.drives import DriveSet
 from grapple.fmi.fmu_plant import make_any_plant
-from grapple.records.run_folder import open_no_follow
+from grapple.records.folders import open_no_follow
 from grapple.spec.scenario import Scenario
 from grapple.spec.signals import StopOnSignal
 

@@ -1,5 +1,5 @@
 """Run folders, for the co-simulation and the HIL bridge alike: the one writer of their files
-(RunWriter), the lock that keeps one run per folder, and their publication whole.
+(RunWriter; the folder's lock and its publication whole are grapple/records/folders.py's).
 
 A run folder holds summary.json (grapple.records.summary.RunSummary), timeseries.csv, run.mcap
 (grapple.records.mcap_record), the figures and report.md. RunWriter writes them into a hidden sibling of the
@@ -15,18 +15,15 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import errno
-import fcntl
-import os
 import queue
 import shutil
-import tempfile
 import threading
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
 
+from grapple.records.folders import partial_folder, publish_folder
 from grapple.records.mcap_record import RunMcap, record_cosimulation
 from grapple.records.report import write_report
 from grapple.records.run_record import RunRecord, dump_json
@@ -165,80 +162,3 @@ def write_run(record: RunRecord, out_dir: Path, figures: bool = True) -> list[Pa
         writer.discard()
         raise
     return writer.finish(record.summary, record.scenario_raw, (lambda folder: write_figures(record, folder)) if figures else None)
-
-
-def unwritable(out_dir: Path) -> str | None:
-    """Why a run folder (or an output file) at out_dir could not be written, or None: checked before a
-    run starts, so a bad --out costs nothing. The message names the path asked for, and the folder
-    (itself, or its nearest existing parent) that keeps it from being made."""
-    asked = Path(out_dir).expanduser().absolute()
-    ancestor = asked.parent
-    while not ancestor.exists():
-        ancestor = ancestor.parent
-    if not ancestor.is_dir():
-        return f"{asked}: {ancestor} is a file, so nothing can be made under it"
-    try:
-        tempfile.TemporaryFile(dir=ancestor).close()  # a probe: read-only mounts, quotas and ACLs answer too
-        os.rmdir(tempfile.mkdtemp(dir=ancestor))  # and folders (what a run folder needs)
-    except OSError as exc:
-        where = "its folder" if ancestor == asked.parent else f"its nearest existing folder, {ancestor},"
-        return f"{asked}: cannot be made: {where} takes no new files or folders ({exc.strerror})"
-    return None
-
-
-class RunFolderBusy(RuntimeError):
-    """Another run is writing to the same --out."""
-
-
-@contextlib.contextmanager
-def run_folder_lock(out_dir: Path):
-    """Hold the lock of a run folder (a sibling .lock file) for the whole run: a second run on the same
-    --out is refused instead of mixing its files with the first one's."""
-    out_dir = Path(out_dir)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    path = out_dir.parent / f".{out_dir.name}.lock"
-    with os.fdopen(open_no_follow(path, os.O_RDWR | os.O_CREAT), "r+") as handle:
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            handle.seek(0)
-            raise RunFolderBusy(f"{out_dir} is in use by another run (pid {handle.read().strip() or '?'})") from None
-        handle.seek(0)
-        handle.truncate()
-        handle.write(str(os.getpid()))
-        handle.flush()
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
-
-
-def publish_folder(partial: Path, out_dir: Path) -> None:
-    """Move a completely written folder into place, replacing an older run there: at no time does
-    `out_dir` hold a half-written run."""
-    old = out_dir.parent / f".{out_dir.name}.old-{os.getpid()}"
-    if out_dir.exists():
-        out_dir.rename(old)
-    partial.rename(out_dir)
-    shutil.rmtree(old, ignore_errors=True)
-
-
-def partial_folder(out_dir: Path) -> Path:
-    """A fresh hidden sibling of `out_dir` to write a run into; the leftovers of killed runs (the
-    caller holds the folder's lock, so no other writer is alive) are removed."""
-    for leftover in out_dir.parent.glob(f".{out_dir.name}.partial-*"):
-        shutil.rmtree(leftover, ignore_errors=True)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.partial-", dir=out_dir.parent))  # new, private, unguessable
-
-
-def open_no_follow(path: Path, flags: int, mode: int = 0o644) -> int:
-    """os.open that refuses a symbolic link in the file's place (one planted to make this process
-    overwrite another file): OSError ELOOP naming the file."""
-    try:
-        return os.open(path, flags | os.O_NOFOLLOW | os.O_CLOEXEC, mode)
-    except OSError as exc:
-        if exc.errno == errno.ELOOP:
-            raise OSError(errno.ELOOP, "it is a symbolic link, refused (remove it: it could point at any file)",
-                          str(path)) from None
-        raise

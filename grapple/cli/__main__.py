@@ -1,0 +1,7 @@
+"""`python -m grapple.cli`."""
+
+import sys
+
+from grapple.cli.main import main
+
+sys.exit(main())

@@ -1,0 +1,223 @@
+"""`grapple campaign` and `grapple envelope`: sweeps on local processes or Dask, and the envelope table."""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+import numpy as np
+from rich.markup import escape
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+from grapple.cli.common import (
+    console,
+    ensure_fmu,
+    refuse_unwritable,
+    report_console,
+    resolve_scenario,
+    runs_folder,
+    shipped_scenarios,
+)
+from grapple.cli.run import expectations_met, interrupted, run_scenario, summary_table
+from grapple.fmi.fmu import check_parameters
+from grapple.spec.scenario import ScenarioError
+
+
+def resolve_base(name: str, relative_to: Path) -> Path:
+    """A sweep's base scenario: a path relative to the sweep file, or a name in hil_scenarios/."""
+    candidate = relative_to / name
+    return candidate if candidate.is_file() else resolve_scenario(name)
+
+
+def load_campaign(args: argparse.Namespace):
+    """The sweep of `grapple campaign`: a sweep file, or a scenario name or file run over --seeds."""
+    from grapple.spec.sweep import Axis, is_sweep_file, load_sweep, parse_sweep
+
+    path = resolve_scenario(args.scenario)
+    if is_sweep_file(path):
+        sweep = load_sweep(path, resolve_base)
+    else:
+        if not path.is_file():
+            raise ScenarioError(f"{args.scenario}: no such scenario or sweep file (shipped scenarios: "
+                                f"{shipped_scenarios()})")
+        sweep = parse_sweep({"sweep": {"name": f"{path.stem}_seeds", "base": str(path.resolve()),
+                                       "seed": args.first_seed, "seeds_per_point": args.seeds}}, None, resolve_base)
+    if args.plant:  # the plant as a one-value axis: every run on it
+        sweep.axes = [a for a in sweep.axes if a.key != "scenario.plant"] + [Axis("scenario.plant", (args.plant,))]
+        sweep.scenario(sweep.runs()[0])  # the plant must model the base scenario's robot (else ScenarioError)
+    return sweep
+
+
+def cmd_campaign(args: argparse.Namespace) -> int:
+    """A sweep (or one scenario over seeds) on every core or a Dask cluster: the campaign folder holds
+    campaign.parquet / campaign.csv (one row per run), campaign.json (totals), rates.png,
+    outcomes.png and report.md (the worst runs, each with the command that reruns it alone)."""
+    from grapple.campaign.runner import CampaignError, fmus_needed, run_campaign
+
+    try:
+        sweep = load_campaign(args)
+    except ScenarioError as exc:
+        console.print(f"[red]sweep rejected:[/] {escape(str(exc))}")
+        return 2
+    runs = sweep.run_count()
+    if args.run is not None:
+        return _rerun_one(sweep, args)
+    if runs > args.max_runs and not args.yes:
+        console.print(f"[red]sweep rejected:[/] {runs} runs is more than --max-runs {args.max_runs}; "
+                      "pass --yes to run them anyway")
+        return 2
+    out = args.out or runs_folder() / f"campaign_{sweep.name}"
+    if refuse_unwritable(out):
+        return 2
+    fmus = {key: ensure_fmu(*key) for key in fmus_needed(sweep)}
+    unknown = _unknown_parameters(sweep, fmus)
+    if unknown:
+        console.print(f"[red]sweep rejected:[/] {unknown}")
+        return 2
+    try:
+        check_parameters(sweep.base, next(path for (_, _, kind), path in fmus.items() if kind == "planner"))
+    except ScenarioError as exc:
+        console.print(f"[red]sweep rejected:[/] base scenario {escape(str(exc))}")
+        return 2
+    workers = args.workers or os.cpu_count() or 1
+    executor = "dask" if (args.dask or args.scheduler) else "local"
+    captured = done = 0
+    with Progress(TextColumn(f"[bold]campaign {sweep.name}[/]"), BarColumn(),
+                  TextColumn("{task.completed}/{task.total} runs, {task.fields[status]}"), TimeElapsedColumn(),
+                  TextColumn("left"), TimeRemainingColumn(), console=console) as bar:
+        task = bar.add_task("campaign", total=runs, status="")
+
+        def on_result(result: dict) -> None:
+            nonlocal captured, done
+            done += 1
+            captured += bool(result["summary"] and result["summary"]["captured"])
+            bar.update(task, advance=1, status=f"{captured} captured")
+
+        try:
+            result = run_campaign(sweep, out, fmus, workers, executor, args.scheduler, args.resume,
+                                  dashboard=args.dashboard, on_result=on_result, log=console.print,
+                                  figures=not args.no_figures)
+        except CampaignError as exc:
+            console.print(f"[red]campaign refused:[/] {exc}")
+            return 2
+        except OSError as exc:  # a scheduler that cannot be reached
+            console.print(f"[red]campaign: cannot reach the Dask scheduler {args.scheduler}: {exc}[/]")
+            return 3
+    total = result.totals
+    report_console().print(campaign_table(sweep, result.rows, total))
+    if result.interrupted:
+        console.print(f"[yellow]interrupted[/]: {total['runs']} of {total['planned_runs']} runs done, their table is in "
+                      f"{out}; `--resume` with the same --out runs the rest")
+        return 130
+    console.print(f"campaign folder: {out} ({', '.join(p.name for p in result.files)}); "
+                  f"{total['runs']} runs in {result.wall_time_s:.1f} s on {workers} {executor} worker(s)")
+    bad = total["expectation_failures"] + total["failed"]
+    if bad:
+        console.print(f"[red]{total['expectation_failures']} run(s) did not meet \\[expect], {total['failed']} failed[/]")
+    return 1 if bad else 0
+
+
+def _unknown_parameters(sweep, fmus: dict) -> str | None:
+    """An FMU parameter axis that the FMU does not have, named; None if all exist."""
+    from fmpy import read_model_description
+
+    for (_, _, kind), path in fmus.items():
+        if kind != "planner":
+            continue
+        names = {v.name.split("[")[0] for v in read_model_description(str(path)).modelVariables
+                 if v.causality == "parameter"}
+        for axis in sweep.axes:
+            parts = axis.key.split(".")
+            if parts[:2] == ["controller", "parameters"] and parts[2].split("[")[0] not in names:
+                return f"{axis.key}: {path.name} has no parameter {parts[2].split('[')[0]!r}"
+    return None
+
+
+def _rerun_one(sweep, args: argparse.Namespace) -> int:
+    """--run INDEX: one run of the campaign alone, with its full run folder and figures."""
+    runs = sweep.runs()
+    if not 0 <= args.run < len(runs):
+        console.print(f"[red]--run {args.run}: the campaign has runs 0 to {len(runs) - 1}[/]")
+        return 2
+    spec = runs[args.run]
+    scenario = sweep.scenario(spec)
+    out = args.out or runs_folder() / f"campaign_{sweep.name}_run{spec.index}"
+    if refuse_unwritable(out):
+        return 2
+    console.print(f"run {spec.index}: " + ", ".join(f"{k} = {v}" for k, v in spec.point.items()) + f", seed {spec.seed}")
+    record = run_scenario(scenario, out)
+    report_console().print(summary_table([(record, out)]))
+    console.print(f"run folder: {out}")
+    if interrupted(record, out):
+        return 130
+    return 0 if expectations_met([(record, out)]) else 1
+
+
+def campaign_table(sweep, rows: list[dict], total: dict) -> Table:
+    done = [r for r in rows if r["error"] is None]
+    times = np.array([r["time_to_capture_s"] for r in done if r["time_to_capture_s"] is not None])
+    offsets = np.array([r["max_offset_in_entry_m"] for r in done if r["max_offset_in_entry_m"] is not None]) * 1000
+    clear = np.array([r["min_clearance_before_capture_m"] for r in done
+                      if r["min_clearance_before_capture_m"] is not None]) * 1000
+    n = total["runs"]
+    table = Table(title=f"campaign: {sweep.name} ({sweep.base.name}), {n} runs")
+    table.add_column("quantity")
+    table.add_column("value", justify="right")
+
+    def spread(x: np.ndarray, unit: str) -> str:
+        return f"{x.mean():.2f} {unit} (min {x.min():.2f}, max {x.max():.2f})" if x.size else "-"
+
+    table.add_row("captured", f"{total['captured']} / {n}")
+    table.add_row("contact before capture", f"{total['contacts_before_capture']} / {n}")
+    table.add_row("HOLD without capture", f"{total['hold_without_capture']} / {n}")
+    table.add_row("safe stop", f"{total['safe_stops']} / {n}")
+    table.add_row("failed (error)", f"{total['failed']} / {n}")
+    table.add_row("expectations not met", f"{total['expectation_failures']} / {n}")
+    table.add_row("time to capture", spread(times, "s"))
+    table.add_row("max offset in the entry", spread(offsets, "mm"))
+    table.add_row("min clearance before capture", spread(clear, "mm"))
+    return table
+
+
+def cmd_envelope(args: argparse.Namespace) -> int:
+    """Every campaigns/envelope_*.toml sweep, then docs/envelope.md (the envelope table)."""
+    from grapple.campaign.envelope import corridor_width, envelope_markdown, envelope_sweeps, possible_verdicts
+    from grapple.campaign.runner import CampaignError, fmus_needed, run_campaign
+
+    try:
+        sweeps = envelope_sweeps(args.campaigns, resolve_base)
+    except ScenarioError as exc:
+        console.print(f"[red]sweep rejected:[/] {escape(str(exc))}")
+        return 2
+    if not sweeps:
+        console.print(f"[red]no envelope_*.toml sweeps in {args.campaigns}[/]")
+        return 2
+    out_root = args.out or runs_folder() / "envelope"
+    if refuse_unwritable(out_root) or refuse_unwritable(args.doc):
+        return 2
+    workers = args.workers or os.cpu_count() or 1
+    results = []
+    for sweep in sweeps:
+        fmus = {key: ensure_fmu(*key) for key in fmus_needed(sweep)}
+        with Progress(TextColumn(f"[bold]{sweep.name}[/]"), BarColumn(), TextColumn("{task.completed}/{task.total} runs"),
+                      TimeElapsedColumn(), TextColumn("left"), TimeRemainingColumn(), console=console) as bar:
+            task = bar.add_task("envelope", total=sweep.run_count())
+            try:
+                result = run_campaign(sweep, out_root / sweep.name, fmus, workers, resume=args.resume,
+                                      on_result=lambda _, task=task: bar.update(task, advance=1), log=console.print)
+            except CampaignError as exc:
+                console.print(f"[red]campaign refused:[/] {exc}")
+                return 2
+        fmu = fmus[(sweep.base.robot, sweep.base.fmi_version, "planner")]
+        with Progress(TextColumn(f"[bold]{sweep.name}[/] reach check"), BarColumn(),
+                      TextColumn("{task.completed}/{task.total} questions"), TimeElapsedColumn(), console=console) as bar:
+            task = bar.add_task("reach", total=None)
+            verdicts = possible_verdicts(sweep, fmu, workers, on_judged=lambda done, total, task=task: bar.update(
+                task, completed=done, total=total))
+        results.append((sweep, result.rows, verdicts, corridor_width(sweep, fmu)))
+    args.doc.parent.mkdir(parents=True, exist_ok=True)
+    args.doc.write_text(envelope_markdown(results, "grapple envelope"))
+    console.print(f"envelope table: {args.doc}; campaign folders under {out_root}")
+    return 0

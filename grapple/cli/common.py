@@ -1,0 +1,139 @@
+"""What every command shares: the console, where runs and FMUs go, scenario look-up, argument types."""
+
+from __future__ import annotations
+
+import argparse
+import errno
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from rich.console import Console
+
+from fmu_build.locations import PACKAGES, built_fmu, fmu_folder, fmu_path
+from grapple.records.folders import unwritable
+from grapple.spec.plant_names import plant_choices
+from grapple.spec.scenario import FMU_PLANT, Scenario, ScenarioError, load_scenario
+
+DIST = fmu_folder()  # dist/ in a checkout, else the user's cache (fmu_build/locations.py)
+SCENARIOS = PACKAGES / "hil_scenarios"
+EXIT_UNWRITABLE = 4  # the records could not be written (a full disk, a read-only folder)
+UNWRITABLE = (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.ELOOP)
+PLANT_HELP = ", ".join(plant_choices()) + " or fmu:PATH (a plant FMU)"
+console = Console(stderr=True, soft_wrap=True)  # messages stay one line, greppable
+
+def build_fmus(args: list[str]) -> int:
+    """`grapple build ...` is `python -m fmu_build ...` (`python build.py ...` in a checkout)."""
+    return subprocess.call([sys.executable, "-m", "fmu_build", *args], env=os.environ | {"GRAPPLE_BUILD_COMMAND": "grapple build"})
+
+
+def runs_folder() -> Path:
+    """Where run folders go unless --out says otherwise: ./runs of the current folder."""
+    return Path.cwd() / "runs"
+
+
+def refuse_unwritable(out: Path) -> bool:
+    """Say so, in one line, when the outputs at `out` cannot be written: before anything runs."""
+    problem = unwritable(out)
+    if problem:
+        console.print(f"[red]cannot write the outputs:[/] {problem}")
+    return problem is not None
+
+
+def plant_label(plant: str) -> str:
+    """A plant's name for folder names: fmu:/any/path/Name.fmu is fmu-Name."""
+    return f"fmu-{Path(plant[len(FMU_PLANT):]).stem}" if plant.startswith(FMU_PLANT) else plant
+
+
+def ensure_fmu(robot: str, version: int, kind: str = "planner") -> Path:
+    """The FMU a scenario needs (the planner's, or kind="plant" the kinematic plant's): checked in this
+    process against the hash of its sources (no CasADi, no subprocess), and built here, saying so,
+    only when it is missing or its sources changed."""
+    path = built_fmu(robot, version, kind, DIST)
+    if path is not None:
+        return path
+    from controller.robot_model import RobotModelError
+    from fmu_build.builder import BuildError, build_fmu, robot_spec
+
+    target = fmu_path(DIST, robot, version, kind)
+    console.print(f"building {target.name} into {DIST} (first use, or its sources changed: up to a minute or two)")
+    try:
+        return build_fmu(robot_spec(robot), version, DIST, kind=kind, log=lambda *_: None)
+    except (BuildError, RobotModelError, OSError) as exc:
+        raise SystemExit(f"building {target.name} failed: {exc}") from None
+
+
+def resolve_scenario(name: str) -> Path:
+    """A scenario by path, or by name in hil_scenarios/."""
+    path = Path(name)
+    if path.is_file():
+        return path
+    candidate = SCENARIOS / (name if name.endswith(".toml") else f"{name}.toml")
+    return candidate if candidate.is_file() else path
+
+
+def shipped_scenarios() -> str:
+    return ", ".join(sorted(p.stem for p in SCENARIOS.glob("*.toml")))
+
+
+def load_named_scenario(name: str) -> Scenario:
+    """A scenario by path or shipped name; an unknown one lists the shipped scenarios."""
+    path = resolve_scenario(name)
+    if not path.is_file():
+        raise ScenarioError(f"{name}: no such scenario file (shipped scenarios: {shipped_scenarios()})")
+    return load_scenario(path)
+
+
+def report_console() -> Console:
+    """Tables on stdout: the terminal's width, or wide enough when piped to a file."""
+    return Console() if sys.stdout.isatty() else Console(width=160)
+
+
+def folder_arg(text: str) -> Path:
+    """An --out folder: new, or an existing folder (not a file)."""
+    path = Path(text)
+    if path.exists() and not path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text} exists and is not a folder")
+    return path
+
+
+def plant_arg(text: str) -> str:
+    """A plant name, or fmu:PATH with PATH made absolute here (a scenario resolves it from its own folder)."""
+    if text.startswith(FMU_PLANT):
+        return FMU_PLANT + str(Path(text[len(FMU_PLANT):]).expanduser().resolve())
+    if text not in plant_choices():
+        raise argparse.ArgumentTypeError(f"{text!r}: choose one of {', '.join(plant_choices())} or fmu:PATH")
+    return text
+
+
+def fmu_file_arg(text: str) -> Path:
+    path = Path(text).expanduser().resolve()
+    if not path.is_file():
+        raise argparse.ArgumentTypeError(f"{text}: no such FMU file")
+    return path
+
+
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def transport_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("scenario", help="scenario file, or a name in hil_scenarios/")
+    parser.add_argument("--can-key", type=Path, help="the rig key file of the CAN link (default: $GRAPPLE_RIG_KEY, "
+                        "else ~/.config/grapple/rig.key; the emulator or `grapple rig-key` creates it, mode 600; the bridge never does)")
+    parser.add_argument("--can-interface", help="python-can interface (socketcan, virtual, ...); "
+                        "default: the cross-process loopback transport")
+    parser.add_argument("--can-channel", help="python-can channel (vcan0, tcp://127.0.0.1:54701 for the link, ...)")
+    parser.add_argument("--zenoh-config", type=Path, help="Zenoh config file (JSON5); default: loopback peer mode")
+    parser.add_argument("--zenoh-router", help="connect as a client to this Zenoh router (e.g. tcp/127.0.0.1:7447)")
+    parser.add_argument("--out", type=folder_arg, help="run folder (default runs/<scenario>_hil for the bridge, "
+                        "runs/<scenario>_emulator for the emulator)")
+    parser.add_argument("--cpu", type=int, help="pin the process to this CPU (Linux; default: not pinned); keeps the emulator and the "
+                        "bridge from preempting each other on a small machine")

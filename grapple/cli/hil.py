@@ -1,0 +1,154 @@
+"""`grapple rig-key`, `grapple rig-emulator` and `grapple hil`: the rig's key and the two rehearsal processes."""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+from rich.markup import escape
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+from grapple.cli.common import (
+    UNWRITABLE,
+    console,
+    ensure_fmu,
+    load_named_scenario,
+    refuse_unwritable,
+    runs_folder,
+)
+from grapple.records.run_record import FAULTS, PHASES
+from grapple.spec.scenario import ScenarioError
+
+
+def _zenoh_config(args: argparse.Namespace, listen_port: int, peer_port: int, role: str, prefix: str):
+    """--zenoh-config FILE (taken as it is), else --zenoh-router ENDPOINT (client mode), else loopback
+    peer mode; the last two authenticate with credentials derived from the rig key."""
+    from bus_adapters import zenoh_topics as zt
+    from bus_adapters.can_link import default_key_path, load_or_create_key
+
+    if args.zenoh_config is not None:
+        config = zt.load_config(args.zenoh_config, None)
+        if not zt.check_credentials(config, args.zenoh_config):
+            console.print(f"[yellow]warning:[/] {args.zenoh_config} sets no Zenoh authentication: any process that "
+                          "reaches these endpoints can publish on the rig's keys")
+        return config
+    key_path = args.can_key or default_key_path()
+    auth = zt.rig_auth(load_or_create_key(key_path, create=role == zt.RIG_USER), role, key_path.parent)
+    if args.zenoh_router:
+        return zt.router_config(args.zenoh_router, listen_port, auth)
+    return zt.loopback_config(listen_port, (peer_port,), auth=auth, prefix=prefix)
+
+
+def _pin_to_cpu(cpu: int | None) -> None:
+    """Pin this process to one CPU (--cpu), as a rig's control computer would."""
+    if cpu is None:
+        return
+    allowed = sorted(os.sched_getaffinity(0))
+    if cpu not in allowed:
+        raise ValueError(f"--cpu {cpu}: this process may run on CPUs {allowed} only")
+    os.sched_setaffinity(0, {cpu})
+
+
+def _hil_setup(args: argparse.Namespace, own_port: str, peer_port: str, role: str, folder_suffix: str):
+    """The scenario, the CPU pin, the Zenoh config and the run folder of an HIL process: (scenario,
+    config, folder), or the exit code 2 after saying what is wrong with the input."""
+    try:
+        scenario = load_named_scenario(args.scenario)
+    except ScenarioError as exc:
+        console.print(f"[red]scenario rejected:[/] {exc}")
+        return 2
+    try:
+        _pin_to_cpu(args.cpu)
+        config = _zenoh_config(args, scenario.hil[own_port], scenario.hil[peer_port], role, scenario.hil["zenoh_prefix"])
+    except (ValueError, PermissionError) as exc:
+        console.print(f"[red]{exc}[/]")
+        return 2
+    out = args.out or runs_folder() / f"{scenario.name}_{folder_suffix}"
+    return 2 if refuse_unwritable(out) else (scenario, config, out)
+
+
+def cmd_rig_emulator(args: argparse.Namespace) -> int:
+    from bus_adapters.can_link import KeyFileError
+    from bus_adapters.can_transport import emulator_bus_config
+    from grapple.fmi.fmu_plant import PlantFmuError
+    from grapple.hil.rig_emulator import run_emulator
+
+    setup = _hil_setup(args, "zenoh_emulator_port", "zenoh_bridge_port", "grapple-rig", "emulator")
+    if isinstance(setup, int):
+        return setup
+    scenario, zenoh_config, out = setup
+    try:
+        final = run_emulator(scenario, emulator_bus_config(args.can_interface, args.can_channel, args.can_key), zenoh_config, out,
+                             serve_can=args.can_interface is None, log=console.print)
+    except KeyFileError as exc:
+        console.print(f"[red]rig emulator: {escape(str(exc))}[/]")
+        return 2
+    except OSError as exc:  # a CAN channel or port that cannot be opened or served
+        if exc.errno in UNWRITABLE:
+            raise  # the records' folder: main says which file and why
+        console.print(f"[red]rig emulator: {escape(str(exc))}[/]")
+        return 3
+    except PlantFmuError as exc:  # scenario.plant = "fmu:PATH" that breaks the plant contract
+        console.print(f"[red]scenario rejected:[/] scenario.plant: {exc}")
+        return 2
+    return 0 if final["started"] or final["stopped_by_signal"] else 3  # 3: no bridge ever enabled the drives
+
+
+def cmd_rig_key(args: argparse.Namespace) -> int:
+    """Provision the rig key on the rig: create it when missing (mode 600, in a folder of mode 700)."""
+    from bus_adapters.can_link import KeyFileError, default_key_path, load_or_create_key
+
+    path = args.key or default_key_path()
+    existed = path.exists()
+    try:
+        load_or_create_key(path, create=True)
+    except KeyFileError as exc:
+        console.print(f"[red]rig key: {escape(str(exc))}[/]")
+        return 2
+    console.print(f"rig key: {path} ({'exists' if existed else 'created'}, mode 600); copy it to the bridge computer "
+                  "over an authenticated channel (scp), mode 600 there too")
+    return 0
+
+
+def cmd_hil(args: argparse.Namespace) -> int:
+    from bus_adapters.can_link import KeyFileError
+    from bus_adapters.can_protocol import ProfileMismatch
+    from bus_adapters.can_transport import bridge_bus_config
+    from grapple.hil.bridge import run_bridge
+
+    setup = _hil_setup(args, "zenoh_bridge_port", "zenoh_emulator_port", "grapple-bridge", "hil")
+    if isinstance(setup, int):
+        return setup
+    scenario, zenoh_config, out = setup
+    hil = scenario.hil
+    fmu = ensure_fmu(scenario.robot, scenario.fmi_version)
+    # a slow refresh: the bar's thread shares the GIL with a 100 Hz loop
+    with Progress(TextColumn(f"[bold]HIL {scenario.name}[/]"), BarColumn(), TextColumn("{task.fields[status]}"),
+                  TimeElapsedColumn(), console=console, refresh_per_second=2, transient=True,
+                  disable=not console.is_terminal) as bar:
+        task = bar.add_task("hil", total=scenario.duration_s, status="waiting for the rig")
+
+        def progress(t: float, phase: int, stop_reason: str | None) -> None:
+            bar.update(task, completed=t, status=f"t = {t:5.1f} s  {PHASES[phase]}"
+                       + (f"  (stop: {stop_reason})" if stop_reason else ""))
+
+        try:
+            can_config = bridge_bus_config(args.can_interface, args.can_channel, hil["can_remote_port"], args.can_key,
+                                           hil["can_profile"])
+            summary = run_bridge(scenario, fmu, can_config,
+                                 zenoh_config, out, log=console.print, progress=progress)
+        except ConnectionError as exc:  # no rig on the bus: nothing ran, nothing is written
+            console.print(f"[red]HIL bridge: {escape(str(exc))}[/]")
+            return 3
+        except (KeyFileError, ProfileMismatch) as exc:  # the bridge's own set-up: mended by the user, not by waiting
+            console.print(f"[red]HIL bridge: {escape(str(exc))}[/]")
+            return 2
+        except ScenarioError as exc:
+            console.print(f"[red]scenario rejected:[/] {escape(str(exc))}")
+            return 2
+    t = summary["timing"]
+    console.print(f"HIL: captured {summary['captured']}, contact {summary['contact_before_capture']}, "
+                  f"safe stop {summary['safe_stop']} (fault {FAULTS[summary['fault']]}; {summary['stop_reason'] or 'no stop request'}); "
+                  f"latency p50/p99 {t['pose_to_command_latency_p50_ms']}/{t['pose_to_command_latency_p99_ms']} ms, "
+                  f"jitter p99 {t['period_jitter_p99_ms']} ms, deadline misses {t['deadline_misses']}; run folder {out}")
+    return 0 if all(e["ok"] is not False for e in summary["expectations"].values()) else 1

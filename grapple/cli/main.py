@@ -1,0 +1,123 @@
+"""The `grapple` command's parser: each command's module is imported only when that command runs."""
+
+from __future__ import annotations
+
+import argparse
+import faulthandler
+import importlib
+import signal
+import sys
+from pathlib import Path
+
+from fmu_build.locations import CHECKOUT, PACKAGES
+from grapple.cli.common import (
+    EXIT_UNWRITABLE,
+    PLANT_HELP,
+    UNWRITABLE,
+    build_fmus,
+    console,
+    fmu_file_arg,
+    folder_arg,
+    plant_arg,
+    positive_int,
+    transport_options,
+)
+from grapple.records.folders import RunFolderBusy
+from grapple.spec.signals import RunAbandoned
+
+DESCRIPTION = "The `grapple` command: build the FMUs, validate and run scenarios, run the paper's experiments."
+
+
+def main(argv: list[str] | None = None) -> int:
+    faulthandler.register(signal.SIGUSR1)  # `kill -USR1 PID` prints every thread's stack: for a stuck rig day
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["build"]:
+        return build_fmus(argv[1:])
+    parser = argparse.ArgumentParser(prog="grapple", description=DESCRIPTION)
+    sub = parser.add_subparsers(dest="command", required=True)
+    sub.add_parser("build", help="build the planner and plant FMUs (same options as python build.py)")
+    run = sub.add_parser("run", help="run one scenario and write its run folder")
+    run.add_argument("scenario", help="scenario file, or a name in hil_scenarios/")
+    run.add_argument("--plant", type=plant_arg, help="override the scenario's plant: " + PLANT_HELP)
+    run.add_argument("--seed", type=int, help="override the scenario's seed")
+    run.add_argument("--fmi", type=int, choices=(2, 3), help="override the scenario's FMI version")
+    run.add_argument("--out", type=folder_arg, help="run folder (default runs/<scenario>_<plant>_seed<N>)")
+    run.add_argument("--fmu", type=fmu_file_arg, help="the planner FMU to run (default: the scenario robot's, built on first "
+                     "use; with kinematic-fmu the plant FMU is taken from beside it)")
+    run.add_argument("--realtime", action="store_true", help="pace the run to wall-clock time")
+    run.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    run.set_defaults(func="run:cmd_run")
+    paper = sub.add_parser("paper", help="run the paper's experiments 1-4 and the tumbling space target")
+    paper.add_argument("--out", type=folder_arg, help="folder for the run folders (default runs/paper)")
+    paper.add_argument("--plant", type=plant_arg, help="run every scenario on this plant: " + PLANT_HELP)
+    paper.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    paper.set_defaults(func="run:cmd_paper")
+    campaign = sub.add_parser("campaign", help="a sweep file (or one scenario over seeds) on every core or a Dask cluster")
+    campaign.add_argument("scenario", help="sweep file (docs/sweeps.md), or a scenario file or name run over --seeds")
+    campaign.add_argument("--seeds", type=positive_int, default=20, help="for a scenario: how many seeds (default 20)")
+    campaign.add_argument("--first-seed", type=int, default=0, help="for a scenario: the campaign seed (default 0)")
+    campaign.add_argument("--plant", type=plant_arg, help="run every run on this plant: " + PLANT_HELP)
+    campaign.add_argument("--out", type=folder_arg, help="campaign folder (default runs/campaign_<name>)")
+    campaign.add_argument("--workers", type=positive_int, help="worker processes (default: one per CPU)")
+    campaign.add_argument("--dask", action="store_true", help="run on a Dask LocalCluster on 127.0.0.1")
+    campaign.add_argument("--scheduler", help="run on a running Dask cluster, e.g. tcp://127.0.0.1:8786")
+    campaign.add_argument("--dashboard", action="store_true", help="with --dask: serve the Dask dashboard on 127.0.0.1")
+    campaign.add_argument("--resume", action="store_true", help="continue the campaign in --out, skipping runs done")
+    campaign.add_argument("--max-runs", type=positive_int, default=100000, help="refuse bigger sweeps (default 100000)")
+    campaign.add_argument("--yes", action="store_true", help="run a sweep bigger than --max-runs")
+    campaign.add_argument("--run", type=int, help="rerun one run of the campaign alone, with its figures")
+    campaign.add_argument("--no-figures", action="store_true", help="skip rates.png and outcomes.png")
+    campaign.set_defaults(func="campaign:cmd_campaign")
+    envelope = sub.add_parser("envelope", help="run the envelope sweeps (campaigns/envelope_*.toml) and write docs/envelope.md")
+    envelope.add_argument("--campaigns", type=Path, default=PACKAGES / "campaigns",
+                          help="folder of envelope_*.toml sweeps (default: the shipped campaigns/)")
+    envelope.add_argument("--doc", type=Path, default=PACKAGES / "docs" / "envelope.md" if CHECKOUT else Path("envelope.md"),
+                          help="where the table goes (default: docs/envelope.md in a checkout, else ./envelope.md)")
+    envelope.add_argument("--out", type=folder_arg, help="folder for the campaign folders (default runs/envelope)")
+    envelope.add_argument("--workers", type=positive_int, help="worker processes (default: one per CPU)")
+    envelope.add_argument("--resume", action="store_true", help="keep runs already done in --out")
+    envelope.set_defaults(func="campaign:cmd_envelope")
+    ssp = sub.add_parser("ssp", help="export a scenario as an SSP 1.0 package: planner and plant FMUs, connected")
+    ssp.add_argument("scenario", help="scenario file, or a name in hil_scenarios/")
+    ssp.add_argument("--out", type=Path, required=True, help="the .ssp file to write")
+    ssp.add_argument("--plant", type=plant_arg, help="the plant FMU to package (fmu:PATH; default the kinematic plant's)")
+    ssp.add_argument("--fmi", type=int, choices=(2, 3), default=2, help="FMI version of the FMUs (default 2: libcosim)")
+    ssp.set_defaults(func="tools:cmd_ssp")
+    replay_cmd = sub.add_parser("replay", help="replay a run.mcap's planner FMU inputs on a fresh FMU and compare its outputs")
+    replay_cmd.add_argument("record", type=Path, help="a run folder's run.mcap")
+    replay_cmd.add_argument("--fmu", type=Path, help="replay on this FMU (default: the recorded one, found by its sha256 "
+                            "at its recorded path or in the FMU folder)")
+    replay_cmd.set_defaults(func="tools:cmd_replay")
+    export = sub.add_parser("export-can", help="a HIL run.mcap's CAN frames as an ASC or BLF log for CAN tools")
+    export.add_argument("record", type=Path, help="a HIL bridge's run.mcap")
+    export.add_argument("--format", choices=("asc", "blf"), default="asc")
+    export.add_argument("--out", type=Path, help="the log file (default: can.<format> beside the record)")
+    export.set_defaults(func="tools:cmd_export_can")
+    validate = sub.add_parser("validate", help="check scenario files and say what is wrong")
+    validate.add_argument("scenarios", nargs="+")
+    validate.set_defaults(func="tools:cmd_validate")
+    rig_key = sub.add_parser("rig-key", help="provision the rig key (on the rig): create it when missing, mode 600")
+    rig_key.add_argument("--key", type=Path, help="the key file (default: $GRAPPLE_RIG_KEY, else ~/.config/grapple/rig.key)")
+    rig_key.set_defaults(func="hil:cmd_rig_key")
+    emulator = sub.add_parser("rig-emulator", help="serve the rig interface (CAN drives, Zenoh cameras) from a plant")
+    transport_options(emulator)
+    emulator.set_defaults(func="hil:cmd_rig_emulator")
+    hil = sub.add_parser("hil", help="run the planner FMU against the rig interface at wall-clock rate")
+    transport_options(hil)
+    hil.set_defaults(func="hil:cmd_hil")
+    args = parser.parse_args(argv)
+    module, name = args.func.split(":")
+    command = getattr(importlib.import_module(f"grapple.cli.{module}"), name)  # only the command that runs is loaded
+    try:
+        return command(args)
+    except RunFolderBusy as exc:
+        console.print(f"[red]{exc}[/]: choose another --out, or wait for it to finish")
+        return 2
+    except OSError as exc:
+        if exc.errno not in UNWRITABLE:
+            raise
+        console.print(f"[red]cannot write {exc.filename or 'the records'}: {exc.strerror}[/]; nothing half-written was left")
+        return EXIT_UNWRITABLE
+    except (KeyboardInterrupt, RunAbandoned):  # a Ctrl-C outside a run, or a second one (the first keeps the record)
+        console.print("[yellow]interrupted[/]")
+        return 130

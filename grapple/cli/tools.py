@@ -1,0 +1,97 @@
+"""`grapple validate`, `replay`, `export-can` and `ssp`: checking, re-running and exporting."""
+
+from __future__ import annotations
+
+import argparse
+
+from fmu_build.locations import fmu_cache
+from grapple.cli.common import (
+    DIST,
+    console,
+    ensure_fmu,
+    load_named_scenario,
+    refuse_unwritable,
+)
+from grapple.fmi.fmu import check_parameters
+from grapple.spec.scenario import FMU_PLANT, ScenarioError
+from plants.models.catalog import split_ref
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    """Feed a run.mcap's recorded FMU inputs to a fresh instance of its FMU and compare the outputs."""
+    from grapple.records.replay import ReplayError, locate_fmu, read_record, replay
+
+    search = [DIST, *sorted(fmu_cache().glob("*"))]
+    try:
+        recorded = read_record(args.record)
+        fmu, same = locate_fmu(recorded, args.fmu, search)
+        if not same:
+            console.print(f"[yellow]note:[/] {fmu.name} is not the FMU the run was recorded with (another sha256): "
+                          "differences show how the two FMUs differ")
+        steps, divergence = replay(recorded, fmu)
+    except ReplayError as exc:
+        console.print(f"[red]cannot replay:[/] {exc}")
+        return 2
+    if divergence is None:
+        console.print(f"replayed {steps} steps on {fmu}: every output identical to the record")
+        return 0
+    d = divergence
+    console.print(f"[red]diverged[/] at step {d.step} (t = {d.time:.3f} s): {d.variable} recorded {d.recorded!r}, "
+                  f"replayed {d.replayed!r}")
+    return 1
+
+
+def cmd_export_can(args: argparse.Namespace) -> int:
+    from grapple.export.can_export import export_can
+    from grapple.records.replay import ReplayError
+
+    out = args.out or args.record.with_name(f"can.{args.format}")
+    if refuse_unwritable(out):
+        return 2
+    try:
+        count = export_can(args.record, out, args.format)
+    except ReplayError as exc:
+        console.print(f"[red]cannot export:[/] {exc}")
+        return 2
+    console.print(f"{count} CAN frames written to {out} ({args.format.upper()})")
+    return 0
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    code = 0
+    for name in args.scenarios:
+        try:
+            s = load_named_scenario(name)
+            check_parameters(s, ensure_fmu(s.robot, s.fmi_version))  # what `run` would check
+            table = split_ref(s.robot)[0]
+            robot = s.robot_name if table is None else f"{s.robot_name} ({table})"
+            console.print(f"[green]ok[/] {name}: {s.name} ({s.plant} plant, {robot} robot, {s.duration_s:g} s)")
+        except ScenarioError as exc:
+            console.print(f"[red]rejected[/] {exc}")
+            code = 2
+    return code
+
+
+def cmd_ssp(args: argparse.Namespace) -> int:
+    from grapple.export.ssp import SspError, plant_fmu_of, write_ssp
+
+    try:
+        scenario = load_named_scenario(args.scenario).with_overrides(args.plant, None, args.fmi)
+    except ScenarioError as exc:
+        console.print(f"[red]scenario rejected:[/] {exc}")
+        return 2
+    if refuse_unwritable(args.out):
+        return 2
+    version = scenario.fmi_version
+    if not scenario.plant.startswith(FMU_PLANT):
+        if scenario.plant != "kinematic":
+            console.print(f"[yellow]note:[/] the {scenario.plant} plant (pybullet) has no FMU: the package carries the "
+                          f"kinematic plant FMU of the {scenario.robot_name} robot")
+        ensure_fmu(scenario.robot, version, kind="plant")
+    try:
+        out = write_ssp(scenario, ensure_fmu(scenario.robot, version), plant_fmu_of(scenario, DIST, version), args.out)
+    except SspError as exc:
+        console.print(f"[red]cannot export:[/] {exc}")
+        return 2
+    console.print(f"SSP package: {out} (SystemStructure.ssd; resources/: the planner and plant FMUs, planner.ssv, plant.ssv)")
+    return 0
