@@ -137,7 +137,7 @@ def test_resume_runs_only_what_is_missing(reference, fmus, tmp_path):
     ran = []
     result = run_campaign(parse(sweep_raw()), out, {("rig", 3, "planner"): fmus[("rig", 3)]}, workers=2, resume=True,
                           figures=False, on_result=lambda r: ran.append(r["index"]), log=lambda _: None)
-    assert sorted(ran[-2:]) == [2, 5] and len(ran) == 8  # six read back, two run
+    assert sorted(ran[-2:]) == [2, 5] and len(ran) == 8 and result.ran == 2  # six read back, two run
     assert comparable(result.rows) == comparable(reference.rows)
 
 
@@ -340,3 +340,19 @@ def test_a_dask_cluster_whose_workers_lack_grapple_is_refused_naming_them(tmp_pa
         for p in (worker, scheduler):
             p.kill()
             p.wait()
+
+
+@pytest.mark.parametrize("name", ["paper_claim_rig_target_speed", "campaigns/paper_claim_rig_target_speed.toml"])
+def test_shipped_sweeps_are_found_by_name_and_by_the_readmes_path_from_any_folder(tmp_path, name):
+    """From a folder that is not the checkout (as an installed package is used), the shipped sweep is
+    found by its name and by the README's `campaigns/...` path: the campaign gets as far as its size."""
+    proc = subprocess.run([sys.executable, "-m", "grapple.cli", "campaign", name, "--max-runs", "1",
+                           "--out", str(tmp_path / "c")], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    said = proc.stdout + proc.stderr
+    assert proc.returncode == 2 and "--max-runs" in said and "no such scenario or sweep" not in said, said
+
+
+def test_an_unknown_campaign_name_lists_the_shipped_sweeps_too(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "grapple.cli", "campaign", "no_such_sweep"], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "shipped sweeps: " in proc.stderr and "envelope_rig_static" in proc.stderr, proc.stderr

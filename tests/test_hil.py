@@ -358,7 +358,7 @@ def test_an_operator_stop_on_the_bridge_brakes_to_a_safe_stop_and_keeps_the_reco
     run = rehearse(tmp_path, signal_after=("bridge", sig, 3.0))
     _assert_safe_stop(run.summary, run.bridge_dir)
     assert run.summary["stop_reason"] == f"operator stop ({sig.name})" and not run.summary["emulator_lost"]
-    assert run.exit_codes == {"bridge": 1, "emulator": 0}  # the capture expected by the scenario did not happen
+    assert run.exit_codes == {"bridge": 130, "emulator": 0}  # as `grapple run` interrupted: the records are kept
     assert len(_series(run.bridge_dir)["t"]) > 200
 
 

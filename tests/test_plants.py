@@ -10,6 +10,8 @@ import pytest
 from plants import make_plant
 from plants.config import HandEyeCameraModel, PlantConfig, SensorFault
 
+ROOT = Path(__file__).resolve().parents[1]
+
 FAR_TARGET = {"rig": (3.0, 0.0, 0.2), "space": (4.0, 0.0, 0.3)}
 # Momentum tolerances (kg m/s, kg m^2/s). pybullet's semi-implicit integrator drifts first-order in the
 # step: at 5 ms this motion drifts 2.6e-3 (space), 0.13 % of the links' summed |m v| (2.1 kg m/s), and
@@ -193,3 +195,29 @@ def test_the_reach_check_counts_the_base_recoil_and_a_target_drifting_into_reach
     assert capture_possible(config, duration_s=90.0, ee_speed_max=0.05)
     assert not capture_possible(config, duration_s=30.0, ee_speed_max=0.05)
     assert not capture_possible(config, duration_s=90.0, ee_speed_max=0.001)  # the EE could not get there in time
+
+
+def test_a_third_party_plant_registers_by_entry_point_and_every_command_can_name_it(tmp_path):
+    """The plants are a registry (plants.PLANTS, python-can style): an installed package's entry point in
+    `grapple.plants` adds a plant that the scenario schema, the CLI's choices and make_plant all know,
+    with the robot it models."""
+    import subprocess
+    import sys
+
+    (tmp_path / "toy_plant.py").write_text(
+        "from plants.kinematic import KinematicPlant\n\n\nclass ToyPlant(KinematicPlant):\n    models_robot = 'rig'\n")
+    info = tmp_path / "toy_plant-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: toy-plant\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text("[grapple.plants]\ntoy = toy_plant:ToyPlant\n")
+    scenario = tmp_path / "toy.toml"
+    scenario.write_text((ROOT / "hil_scenarios" / "paper_exp3_capture_static.toml").read_text()
+                        .replace('plant = "rig"', 'plant = "toy"'))
+    env = {**__import__("os").environ, "PYTHONPATH": str(tmp_path)}
+    probe = ("from plants import make_plant, plant_robots\nfrom grapple.spec.plant_names import plant_choices\n"
+             "print(type(make_plant('toy')).__name__, plant_robots()['toy'], 'toy' in plant_choices())")
+    said = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, env=env, capture_output=True, text=True, check=True)
+    assert said.stdout.split() == ["ToyPlant", "rig", "True"], said.stderr
+    checked = subprocess.run([sys.executable, "-m", "grapple.cli", "validate", str(scenario)], cwd=ROOT, env=env,
+                             capture_output=True, text=True, timeout=120)
+    assert checked.returncode == 0 and "toy plant" in checked.stderr + checked.stdout, checked.stderr

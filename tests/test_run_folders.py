@@ -46,6 +46,7 @@ def test_a_killed_run_never_leaves_a_folder_that_looks_finished(tmp_path):
     assert done.wait(timeout=300) == 0, done.stderr.read()
     assert RUN_FILES <= {p.name for p in out.iterdir()}
     assert not [p for p in tmp_path.iterdir() if ".partial-" in p.name]  # the killed runs' leftovers are gone
+    assert not (tmp_path / ".run.lock").exists()  # a finished run removes its lock file (a killed one cannot)
 
 
 def test_two_runs_on_one_out_folder_are_refused(tmp_path):

@@ -263,6 +263,7 @@ class CampaignResult:
     files: list[Path]
     wall_time_s: float
     interrupted: bool = False  # Ctrl-C: the runs done by then are in the folder; --resume does the rest
+    ran: int = 0  # runs this invocation ran (a resumed campaign's others were done before)
 
 
 FMU_KEYS = ("scenario.robot", "scenario.fmi_version", "scenario.plant")  # what decides a run's FMUs
@@ -364,7 +365,7 @@ def run_campaign(sweep: Sweep, out: Path, fmus: dict[tuple[str, int, str], Path]
 
         files += campaign_figures(sweep, rows, out)
     files.append(write_campaign_report(sweep, rows, total, out))
-    return CampaignResult(rows, total, files, wall, interrupted)
+    return CampaignResult(rows, total, files, wall, interrupted, ran=len(todo))
 
 
 def worst_runs(rows: list[dict], n: int = 10) -> list[dict]:

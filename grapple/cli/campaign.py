@@ -19,6 +19,7 @@ from grapple.cli.common import (
     resolve_scenario,
     runs_folder,
     shipped_scenarios,
+    shipped_sweeps,
 )
 from grapple.cli.run import expectations_met, interrupted, run_scenario, summary_table
 from grapple.fmi.fmu import check_parameters
@@ -41,7 +42,7 @@ def load_campaign(args: argparse.Namespace):
     else:
         if not path.is_file():
             raise ScenarioError(f"{args.scenario}: no such scenario or sweep file (shipped scenarios: "
-                                f"{shipped_scenarios()})")
+                                f"{shipped_scenarios()}; shipped sweeps: {shipped_sweeps()})")
         sweep = parse_sweep({"sweep": {"name": f"{path.stem}_seeds", "base": str(path.resolve()),
                                        "seed": args.first_seed, "seeds_per_point": args.seeds}}, None, resolve_base)
     if args.plant:  # the plant as a one-value axis: every run on it
@@ -112,7 +113,8 @@ def cmd_campaign(args: argparse.Namespace) -> int:
                       f"{out}; `--resume` with the same --out runs the rest")
         return 130
     console.print(f"campaign folder: {out} ({', '.join(p.name for p in result.files)}); "
-                  f"{total['runs']} runs in {result.wall_time_s:.1f} s on {workers} {executor} worker(s)")
+                  f"{result.ran} runs in {result.wall_time_s:.1f} s on {workers} {executor} worker(s)"
+                  + (f", {total['runs'] - result.ran} done before (resumed)" if total["runs"] > result.ran else ""))
     bad = total["expectation_failures"] + total["failed"]
     if bad:
         console.print(f"[red]{total['expectation_failures']} run(s) did not meet \\[expect], {total['failed']} failed[/]")

@@ -18,6 +18,7 @@ from grapple.spec.scenario import FMU_PLANT, Scenario, ScenarioError, load_scena
 
 DIST = fmu_folder()  # dist/ in a checkout, else the user's cache (fmu_build/locations.py)
 SCENARIOS = PACKAGES / "hil_scenarios"
+SWEEPS = PACKAGES / "campaigns"
 EXIT_UNWRITABLE = 4  # the records could not be written (a full disk, a read-only folder)
 UNWRITABLE = (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.ELOOP)
 PLANT_HELP = ", ".join(plant_choices()) + " or fmu:PATH (a plant FMU)"
@@ -65,16 +66,25 @@ def ensure_fmu(robot: str, version: int, kind: str = "planner") -> Path:
 
 
 def resolve_scenario(name: str) -> Path:
-    """A scenario by path, or by name in hil_scenarios/."""
+    """A scenario or sweep file by path; else by name among the shipped ones (hil_scenarios/, then
+    campaigns/); else a path relative to the package (what the README writes, `campaigns/NAME.toml`,
+    reached from any folder when Grapple is installed)."""
     path = Path(name)
     if path.is_file():
         return path
-    candidate = SCENARIOS / (name if name.endswith(".toml") else f"{name}.toml")
-    return candidate if candidate.is_file() else path
+    file = name if name.endswith(".toml") else f"{name}.toml"
+    for candidate in (SCENARIOS / file, SWEEPS / file, PACKAGES / name):
+        if candidate.is_file():
+            return candidate
+    return path
 
 
 def shipped_scenarios() -> str:
     return ", ".join(sorted(p.stem for p in SCENARIOS.glob("*.toml")))
+
+
+def shipped_sweeps() -> str:
+    return ", ".join(sorted(p.stem for p in SWEEPS.glob("*.toml")))
 
 
 def load_named_scenario(name: str) -> Scenario:

@@ -151,4 +151,7 @@ def cmd_hil(args: argparse.Namespace) -> int:
                   f"safe stop {summary['safe_stop']} (fault {FAULTS[summary['fault']]}; {summary['stop_reason'] or 'no stop request'}); "
                   f"latency p50/p99 {t['pose_to_command_latency_p50_ms']}/{t['pose_to_command_latency_p99_ms']} ms, "
                   f"jitter p99 {t['period_jitter_p99_ms']} ms, deadline misses {t['deadline_misses']}; run folder {out}")
+    if (summary["stop_reason"] or "").startswith("operator stop"):  # as `grapple run`: the records are kept
+        console.print(f"[yellow]interrupted[/] ({summary['stop_reason']}): the record up to the stop is in {out}")
+        return 130
     return 0 if all(e["ok"] is not False for e in summary["expectations"].values()) else 1

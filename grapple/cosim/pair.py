@@ -16,7 +16,7 @@ from grapple.cosim.master import Progress
 from grapple.fmi.fmu_plant import FmuPlant
 from grapple.fmi.pair_loop import PairLoop
 from grapple.fmi.planner_io import COMMAND_OUTPUTS, READING_INPUTS, finished
-from grapple.records.run_record import STEP_COLUMNS, Recorder, RunRecord, capture_gaps, closing_steps, row_columns
+from grapple.records.run_record import STEP_COLUMNS, Recorder, RunRecord, capture_gaps, closing_steps
 from grapple.spec.plant_names import MOMENTUM_OUTPUTS, TRUTH
 from plants.geometry import quat_rotations
 from plants.readings import PLANNER_READINGS
@@ -121,8 +121,7 @@ def _records(recorder: Recorder, plant: FmuPlant, loop: PairLoop, after: np.ndar
 
     pos = {f: at(f"{f}_position") for f in ("ee", "interface", "target", "base", "camera")}
     quat = {f: at(f"{f}_orientation") for f in ("ee", "interface", "target", "base", "camera")}
-    rot = {f: quat_rotations(quat[f]) for f in ("ee", "interface", "camera")}
-    gap = capture_gaps(pos["ee"], rot["ee"], pos["interface"], plant.robot.capture_offset)
+    gap = capture_gaps(pos["ee"], quat_rotations(quat["ee"]), pos["interface"], plant.robot.capture_offset)
     t = np.arange(n_steps) * h
     vision_valid = at("vision_valid")[:, 0]
     captured = captured_all[:n_steps].astype(float)
@@ -139,24 +138,20 @@ def _records(recorder: Recorder, plant: FmuPlant, loop: PairLoop, after: np.ndar
     samples = [(float(t[k]), marker_pos[k].copy(), marker_quat[k].copy()) for k in np.flatnonzero(new)]
 
     r = row_steps
-    estimate = pos["ee"][r] + np.einsum("kij,kj->ki", rot["ee"][r], planner("interface_pos_est")[r])
-    sample = pos["camera"][r] + np.einsum("kij,kj->ki", rot["camera"][r], marker_pos[r])
-    sample[vision_valid[r] < 0.5] = np.nan
     momentum = np.full((len(r), 6), np.nan)
     for i, k in enumerate(r):
         if k % recorder.momentum_every == 0:
             momentum[i] = np.concatenate(plant.momentum_of({c: after[k, slots[(1, name(c))]] for c in MOMENTUM_OUTPUTS}, qd[k]))
-    row_values = {"t": t[r], "phase": step_columns["phase"][r], "fault": step_columns["fault"][r],
+    row_inputs = {"t": t[r], "phase": step_columns["phase"][r], "fault": step_columns["fault"][r],
                   "vision_valid": vision_valid[r], "marker_in_view": at("marker_in_view")[r, 0],
                   "offset_fmu_m": step_columns["offset_fmu"][r], "capture_error_fmu_m": step_columns["capture_error_fmu"][r],
                   "reach_left_fmu_m": planner("reach_left")[r, 0], "in_corridor": planner("in_corridor")[r, 0],
                   "close_gripper": step_columns["close_gripper"][r], "safe_stop": step_columns["safe_stop"][r],
-                  "captured": captured[r], "clearance_m": clearance, "contact_steps": contacts[r]}
-    blocks = [np.column_stack([row_values[c] for c in row_columns(n)[:14]])]
-    blocks += [np.hstack([pos[f][r], quat[f][r]]) for f in ("ee", "interface", "target", "base")]
-    blocks += [at("q_true")[r], qd[r], qd_cmd[r], np.linalg.norm(estimate - pos["interface"][r], axis=1)[:, None],
-               np.linalg.norm(sample - pos["interface"][r], axis=1)[:, None], momentum]
-    recorder.load(step_table, np.hstack(blocks), samples, gap[closing_steps(step_columns["close_gripper"])].tolist())
+                  "captured": captured[r], "clearance_m": clearance, "contact_steps": contacts[r],
+                  **{f"{f}_position": pos[f][r] for f in pos}, **{f"{f}_quat": quat[f][r] for f in quat},
+                  "q": at("q_true")[r], "qd": qd[r], "qd_cmd": qd_cmd[r], "interface_pos_est": planner("interface_pos_est")[r],
+                  "marker_pos_cam": marker_pos[r], "momentum": momentum}
+    recorder.load(step_table, row_inputs, samples, gap[closing_steps(step_columns["close_gripper"])].tolist())
 
     # the plant as the step-by-step loop leaves it: counters as last read, state after the last step
     plant.show(outputs_at(n_steps - 1), qd[-1])

@@ -39,16 +39,29 @@ class RunFolderBusy(RuntimeError):
 @contextlib.contextmanager
 def run_folder_lock(out_dir: Path):
     """Hold the lock of a run folder (a sibling .lock file) for the whole run: a second run on the same
-    --out is refused instead of mixing its files with the first one's."""
+    --out is refused instead of mixing its files with the first one's. The lock file goes when the run
+    ends (removed while still held; a process that locked the removed file sees it is gone and locks
+    the new one), so finished runs leave no empty .NAME.lock behind."""
     out_dir = Path(out_dir)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     path = out_dir.parent / f".{out_dir.name}.lock"
-    with os.fdopen(open_no_follow(path, os.O_RDWR | os.O_CREAT), "r+") as handle:
+    while True:
+        handle = os.fdopen(open_no_follow(path, os.O_RDWR | os.O_CREAT), "r+")
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             handle.seek(0)
-            raise RunFolderBusy(f"{out_dir} is in use by another run (pid {handle.read().strip() or '?'})") from None
+            holder = handle.read().strip() or "?"
+            handle.close()
+            raise RunFolderBusy(f"{out_dir} is in use by another run (pid {holder})") from None
+        try:
+            current = os.stat(path, follow_symlinks=False).st_ino
+        except FileNotFoundError:
+            current = None
+        if current == os.fstat(handle.fileno()).st_ino:
+            break
+        handle.close()  # the run that held it has ended and removed it: lock the file now in its place
+    with handle:
         handle.seek(0)
         handle.truncate()
         handle.write(str(os.getpid()))
@@ -56,6 +69,8 @@ def run_folder_lock(out_dir: Path):
         try:
             yield
         finally:
+            with contextlib.suppress(FileNotFoundError):
+                path.unlink()
             fcntl.flock(handle, fcntl.LOCK_UN)
 
 

@@ -84,15 +84,38 @@ STEP_COLUMNS = ("t", "phase", "fault", "safe_stop", "vision_valid", "captured", 
 JOINTS_AT = len(STEP_COLUMNS)  # the step table's first joint column
 
 
+ROW_SCALARS = ("t", "phase", "fault", "vision_valid", "marker_in_view", "offset_fmu_m", "capture_error_fmu_m",
+               "reach_left_fmu_m", "in_corridor", "close_gripper", "safe_stop", "captured", "clearance_m", "contact_steps")
+# what a loop hands the row builder at each recorded step (record_rows): the scalars above, then
+ROW_INPUTS = (*ROW_SCALARS, *[f"{f}_{part}" for f in (*_FRAMES, "camera") for part in ("position", "quat")],
+              "q", "qd", "qd_cmd", "interface_pos_est", "marker_pos_cam", "momentum")
+
+
 def row_columns(n_joints: int) -> list[str]:
     """The columns of the recorded time series (one row at the record rate), before the derived ones."""
-    names = ["t", "phase", "fault", "vision_valid", "marker_in_view", "offset_fmu_m", "capture_error_fmu_m",
-             "reach_left_fmu_m", "in_corridor", "close_gripper", "safe_stop", "captured", "clearance_m", "contact_steps"]
+    names = list(ROW_SCALARS)
     for frame in _FRAMES:
         names += [f"{frame}_{a}" for a in ("x", "y", "z", "qx", "qy", "qz", "qw")]
     names += [f"q{i + 1}" for i in range(n_joints)] + [f"qd{i + 1}" for i in range(n_joints)]
     names += [f"qd_cmd{i + 1}" for i in range(n_joints)] + ["interface_estimate_error_m", "interface_sample_error_m"]
     return names + ["P_x", "P_y", "P_z", "L_x", "L_y", "L_z"]
+
+
+def record_rows(inputs: dict[str, np.ndarray]) -> np.ndarray:
+    """The time series' rows (row_columns) from what a loop saw at each recorded step (ROW_INPUTS, as
+    arrays over the rows): the one builder both loops feed, the stepped loop row by row (collected) and
+    the compiled pair loop in bulk, so a column is made in one place. The filter's interface estimate
+    (in the EE frame) and the raw camera sample (in the camera frame) are compared with the truth here."""
+    iface = inputs["interface_position"]
+    estimate = inputs["ee_position"] + np.einsum("kij,kj->ki", quat_rotations(inputs["ee_quat"]), inputs["interface_pos_est"])
+    sample = inputs["camera_position"] + np.einsum("kij,kj->ki", quat_rotations(inputs["camera_quat"]),
+                                                   inputs["marker_pos_cam"])
+    sample[inputs["vision_valid"] < 0.5] = np.nan
+    blocks = [np.column_stack([inputs[c] for c in ROW_SCALARS])]
+    blocks += [np.hstack([inputs[f"{f}_position"], inputs[f"{f}_quat"]]) for f in _FRAMES]
+    blocks += [inputs["q"], inputs["qd"], inputs["qd_cmd"], np.linalg.norm(estimate - iface, axis=1)[:, None],
+               np.linalg.norm(sample - iface, axis=1)[:, None], inputs["momentum"]]
+    return np.hstack(blocks).astype(float)
 
 
 def capture_gaps(ee_position: np.ndarray, ee_rotation: np.ndarray, interface_position: np.ndarray,
@@ -176,7 +199,7 @@ class Recorder:
         self._closing = False
         self.samples: list[tuple] = []  # camera samples as the FMU received them
         self._steps: np.ndarray | None = None  # the whole run at once (load), instead of steps and rows
-        self._rows: np.ndarray | None = None
+        self._row_inputs: dict[str, np.ndarray] | None = None
         self._seen_seq = None
         self.k = 0
         self.marker_initially_visible = plant.sensors.marker_visible(plant.truth())
@@ -202,11 +225,12 @@ class Recorder:
             self._row(t, truth, readings, out, int(out["phase"][0]))
         self.k += 1
 
-    def load(self, steps: np.ndarray, rows: np.ndarray, samples: list[tuple], gaps_at_close: list[float]) -> None:
+    def load(self, steps: np.ndarray, row_inputs: dict[str, np.ndarray], samples: list[tuple],
+             gaps_at_close: list[float]) -> None:
         """The whole run at once, for a loop that does not call step(): the step table (step_table's
-        layout), the rows at the record rate (row_columns), the camera samples received and the capture
-        gaps at the close commands (closing_steps)."""
-        self._steps, self._rows, self.samples, self.gaps_at_close = steps, rows, samples, gaps_at_close
+        layout), what record_rows takes at each recorded step (ROW_INPUTS, as arrays), the camera
+        samples received and the capture gaps at the close commands (closing_steps)."""
+        self._steps, self._row_inputs, self.samples, self.gaps_at_close = steps, row_inputs, samples, gaps_at_close
 
     def step_table(self) -> np.ndarray:
         """One row per communication step: STEP_COLUMNS, then q, qd and qd_cmd."""
@@ -216,28 +240,26 @@ class Recorder:
         return self._steps
 
     def _row(self, t: float, truth: Truth, readings: Readings, out: dict, phase: int) -> None:
+        """What record_rows takes at this step, in ROW_INPUTS order."""
         plant = self.plant
         momentum = (math.nan,) * 6
         if self.k % self.momentum_every == 0:
             P, L = plant.momentum()
             momentum = (*P, *L)
-        frames = plant.poses()
-        # the planner's estimate of the interface position (the target-state filter's), and the raw
-        # sample's, against the truth: what the filter buys
-        iface = truth.interface.position
-        estimate = truth.ee.position + truth.ee.rotation @ out["interface_pos_est"]
-        cam = truth.camera
-        sample = cam.position + cam.rotation @ readings.marker_pos_cam if readings.vision_valid else iface + math.nan
-        self.rows.append((t, phase, int(out["fault"][0]), int(readings.vision_valid), int(readings.marker_in_view),
-                          float(out["offset"][0]), float(out["capture_error"][0]), float(out["reach_left"][0]),
-                          int(out["in_corridor"][0]),
-                          int(out["close_gripper"][0]), int(out["safe_stop"][0]), int(plant.captured),
-                          plant.clearance(), plant.contact_count, *frames, *truth.q, *truth.qd, *out["qd_cmd"],
-                          float(np.linalg.norm(estimate - iface)), float(np.linalg.norm(sample - iface)), *momentum))
+        poses = plant.poses()  # the plant's own record of its frames (pybullet's, on the physics plants)
+        frames = [part for i in range(len(_FRAMES)) for part in (poses[7 * i:7 * i + 3], poses[7 * i + 3:7 * i + 7])]
+        self.rows.append((t, phase, out["fault"][0], readings.vision_valid, readings.marker_in_view, out["offset"][0],
+                          out["capture_error"][0], out["reach_left"][0], out["in_corridor"][0], out["close_gripper"][0],
+                          out["safe_stop"][0], plant.captured, plant.clearance(), plant.contact_count, *frames,
+                          truth.camera.position, truth.camera.quat, truth.q, truth.qd, out["qd_cmd"].copy(),
+                          out["interface_pos_est"].copy(), readings.marker_pos_cam.copy(), momentum))
 
     def _series(self) -> dict[str, np.ndarray]:
         names = row_columns(self.n)
-        a = self._rows if self._rows is not None else np.array(self.rows, dtype=float)
+        inputs = self._row_inputs
+        if inputs is None:
+            inputs = {name: np.array([row[i] for row in self.rows], dtype=float) for i, name in enumerate(ROW_INPUTS)}
+        a = record_rows(inputs)
         series = {name: a[:, i] for i, name in enumerate(names)}
         pos = {f: a[:, [names.index(f"{f}_{c}") for c in "xyz"]] for f in _FRAMES}
         rot = {f: quat_rotations(a[:, [names.index(f"{f}_{c}") for c in ("qx", "qy", "qz", "qw")]]) for f in _FRAMES}

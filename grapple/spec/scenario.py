@@ -18,6 +18,7 @@ from typing import Any
 
 from controller.enums import Limiter, Mode
 from grapple.spec.plant_names import CONTRACT, FMU_PLANT, KINEMATIC_FMU, plant_choices
+from plants import plant_names, plant_robots
 from plants.config import SENSOR_FAULT_KINDS, EncoderModel, GlobalCameraModel, GyroModel, HandEyeCameraModel, PlantConfig, SensorFault
 from plants.description import describe
 from plants.models.catalog import SHIPPED, RobotTableError, resolve_robot, robot_name
@@ -27,8 +28,8 @@ MODES = {m.name.lower(): int(m) for m in Mode}  # the scenario's controller.mode
 HIL_FAULT_KINDS = ("can_loss", "can_corrupt", "can_delay", "can_flood", "drive_silent", "pose_dropout", "pose_stale",
                    "emulator_crash")
 LIMITERS = {m.name.lower(): int(m) for m in Limiter}
-PLANT_ROBOTS = {"rig": "rig", "space": "space"}  # plants that model one robot only
-ANY_ROBOT_PLANTS = ("kinematic", KINEMATIC_FMU, "pybullet")  # plants that model the scenario's robot, whichever it is
+PLANT_ROBOTS = plant_robots()  # plants that model one robot only (the plants' registry)
+ANY_ROBOT_PLANTS = (*(n for n in plant_names() if n not in PLANT_ROBOTS), KINEMATIC_FMU)  # the scenario's robot, whichever
 
 
 class ScenarioError(ValueError):
