@@ -28,13 +28,16 @@ class DriveCounters:
     frames_received: int = 0
     frames_sent: int = 0
     unknown_frames: int = 0
+    other_frames: int = 0  # frames of the rig's set that are not for the drives (the bridge's heartbeat)
     watchdog_trips: int = 0
     rejected: RejectCounters = field(default_factory=RejectCounters)
 
     def as_dict(self) -> dict:
         r = self.rejected
+        # frames_received = accepted + the rejected_* counts + unknown_frames + other_frames
         return {"frames_received": self.frames_received, "frames_sent": self.frames_sent,
-                "unknown_frames": self.unknown_frames, "watchdog_trips": self.watchdog_trips,
+                "unknown_frames": self.unknown_frames, "other_frames": self.other_frames,
+                "watchdog_trips": self.watchdog_trips,
                 "accepted": r.accepted, "rejected_bad_crc": r.bad_crc, "rejected_stale_counter": r.stale_counter,
                 "rejected_malformed": r.malformed, "rejected_bad_mac": r.bad_mac, "rejected_no_session": r.no_session,
                 "counter_gaps": r.counter_gaps, "resyncs": r.resyncs}
@@ -83,6 +86,8 @@ class DriveSet:
                 # a dropped frame ends recv(0) early, leaving the commands queued behind a flood)
                 if msg.arbitration_id not in self._known_ids:
                     self.counters.unknown_frames += 1
+                else:
+                    self.counters.other_frames += 1
                 continue
             signals = self.side.accept(msg)
             if signals is None:

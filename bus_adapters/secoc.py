@@ -366,6 +366,7 @@ class SecocDrives:
             setattr(self.counts, name, getattr(self.counts, name) + 1)
             return
         freshness = verdict[0]
+        self.counts.accepted += 1  # an authentic frame, whether or not it moved anything
         if freshness > last:
             self.counts.counter_gaps += freshness - last
             self.counts.resyncs += 1

@@ -240,3 +240,15 @@ def test_an_expectation_a_run_cannot_measure_reads_not_measured_and_does_not_fai
     assert lines[0] == "Expectations: all met (1 not measured by this run)"
     assert "| min_clearance_before_capture_m | 0.01 | None | not measured |" in lines
     assert expectations_table(check_expectations({"captured": True}, {"captured": False}))[0] == "Expectations: NOT MET"
+
+
+def test_a_rejected_value_is_printed_as_it_was_written(tmp_path):
+    """A vector holding nan is shown (it once printed as a blank: the console took "[nan, ...]" for
+    markup)."""
+    bad = tmp_path / "nan.toml"
+    text = SCENARIO.read_text()
+    line = next(x for x in text.splitlines() if x.startswith("position = "))
+    bad.write_text(text.replace(line, "position = [nan, 0.0, 0.1]", 1))
+    proc = _grapple("validate", str(bad))
+    assert proc.wait(timeout=300) == 2
+    assert "must be finite, got [nan, 0.0, 0.1]" in proc.stderr.read().replace("\n", " ")

@@ -297,3 +297,20 @@ def test_a_bridge_of_the_other_profile_on_the_bus_refuses_to_start(bridge_profil
     finally:
         for bus in buses:
             bus.shutdown()
+
+
+def test_the_drives_counters_add_up(rig):
+    """Every frame the drives receive is counted once: accepted (commands, enables, syncs), rejected by
+    reason, a frame of no node's (unknown), or one of the set that is not theirs (the bridge's heartbeat)."""
+    link, drives, attacker = rig
+    link.enable(True)
+    for k in range(30):
+        link.send_commands(np.full(N, 0.01 * k), np.zeros(N), k > 20)  # heartbeats and syncs go with them
+        time.sleep(0.004)
+    attacker.send(can.Message(arbitration_id=0x321, data=b"x", is_extended_id=False))  # no node's identifier
+    attacker.send(CommandSigner().joint_command(1, -0.3))  # no MAC: rejected
+    time.sleep(0.02)
+    _poll(drives)
+    c, r = drives.counters, drives.counters.rejected
+    assert c.other_frames >= 1 and c.unknown_frames == 1 and r.rejected >= 1 and r.accepted > 3 * 30
+    assert c.frames_received == r.accepted + r.rejected + c.unknown_frames + c.other_frames

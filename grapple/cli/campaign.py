@@ -101,10 +101,10 @@ def cmd_campaign(args: argparse.Namespace) -> int:
                                   dashboard=args.dashboard, on_result=on_result, log=console.print,
                                   figures=not args.no_figures)
         except CampaignError as exc:
-            console.print(f"[red]campaign refused:[/] {exc}")
+            console.print(f"[red]campaign refused:[/] {escape(str(exc))}")
             return 2
         except OSError as exc:  # a scheduler that cannot be reached
-            console.print(f"[red]campaign: cannot reach the Dask scheduler {args.scheduler}: {exc}[/]")
+            console.print(f"[red]campaign: cannot reach the Dask scheduler {args.scheduler}: {escape(str(exc))}[/]")
             return 3
     total = result.totals
     report_console().print(campaign_table(sweep, result.rows, total))
@@ -210,7 +210,7 @@ def cmd_envelope(args: argparse.Namespace) -> int:
                 result = run_campaign(sweep, out_root / sweep.name, fmus, workers, resume=args.resume,
                                       on_result=lambda _, task=task: bar.update(task, advance=1), log=console.print)
             except CampaignError as exc:
-                console.print(f"[red]campaign refused:[/] {exc}")
+                console.print(f"[red]campaign refused:[/] {escape(str(exc))}")
                 return 2
         fmu = fmus[(sweep.base.robot, sweep.base.fmi_version, "planner")]
         with Progress(TextColumn(f"[bold]{sweep.name}[/] reach check"), BarColumn(),

@@ -55,13 +55,13 @@ def _hil_setup(args: argparse.Namespace, own_port: str, peer_port: str, role: st
     try:
         scenario = load_named_scenario(args.scenario)
     except ScenarioError as exc:
-        console.print(f"[red]scenario rejected:[/] {exc}")
+        console.print(f"[red]scenario rejected:[/] {escape(str(exc))}")
         return 2
     try:
         _pin_to_cpu(args.cpu)
         config = _zenoh_config(args, scenario.hil[own_port], scenario.hil[peer_port], role, scenario.hil["zenoh_prefix"])
     except (ValueError, PermissionError) as exc:
-        console.print(f"[red]{exc}[/]")
+        console.print(f"[red]{escape(str(exc))}[/]")
         return 2
     out = args.out or runs_folder() / f"{scenario.name}_{folder_suffix}"
     return 2 if refuse_unwritable(out) else (scenario, config, out)
@@ -89,7 +89,7 @@ def cmd_rig_emulator(args: argparse.Namespace) -> int:
         console.print(f"[red]rig emulator: {escape(str(exc))}[/]")
         return 3
     except PlantFmuError as exc:  # scenario.plant = "fmu:PATH" that breaks the plant contract
-        console.print(f"[red]scenario rejected:[/] scenario.plant: {exc}")
+        console.print(f"[red]scenario rejected:[/] scenario.plant: {escape(str(exc))}")
         return 2
     return 0 if final["started"] or final["stopped_by_signal"] else 3  # 3: no bridge ever enabled the drives
 

@@ -9,6 +9,8 @@ import signal
 import sys
 from pathlib import Path
 
+from rich.markup import escape
+
 from fmu_build.locations import CHECKOUT, PACKAGES
 from grapple.cli.common import (
     EXIT_UNWRITABLE,
@@ -111,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return command(args)
     except RunFolderBusy as exc:
-        console.print(f"[red]{exc}[/]: choose another --out, or wait for it to finish")
+        console.print(f"[red]{escape(str(exc))}[/]: choose another --out, or wait for it to finish")
         return 2
     except OSError as exc:
         if exc.errno not in UNWRITABLE:

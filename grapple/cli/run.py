@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
@@ -93,7 +94,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     try:
         scenario = load_named_scenario(args.scenario).with_overrides(args.plant, args.seed, args.fmi)
     except ScenarioError as exc:
-        console.print(f"[red]scenario rejected:[/] {exc}")
+        console.print(f"[red]scenario rejected:[/] {escape(str(exc))}")
         return 2
     out = args.out or runs_folder() / f"{scenario.name}_{plant_label(scenario.plant)}_seed{scenario.seed}"
     if refuse_unwritable(out):
@@ -105,7 +106,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     try:
         record = run_scenario(scenario, out, realtime=args.realtime, figures=not args.no_figures, fmu=args.fmu)
     except ScenarioError as exc:
-        console.print(f"[red]scenario rejected:[/] {exc}")
+        console.print(f"[red]scenario rejected:[/] {escape(str(exc))}")
         return 2
     report_console().print(summary_table([(record, out)]))
     console.print(f"run folder: {out}  (summary.json, timeseries.csv, run.mcap, report.md"

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from rich.markup import escape
+
 from fmu_build.locations import fmu_cache
 from grapple.cli.common import (
     DIST,
@@ -30,7 +32,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
                           "differences show how the two FMUs differ")
         steps, divergence = replay(recorded, fmu)
     except ReplayError as exc:
-        console.print(f"[red]cannot replay:[/] {exc}")
+        console.print(f"[red]cannot replay:[/] {escape(str(exc))}")
         return 2
     if divergence is None:
         console.print(f"replayed {steps} steps on {fmu}: every output identical to the record")
@@ -51,7 +53,7 @@ def cmd_export_can(args: argparse.Namespace) -> int:
     try:
         count = export_can(args.record, out, args.format)
     except ReplayError as exc:
-        console.print(f"[red]cannot export:[/] {exc}")
+        console.print(f"[red]cannot export:[/] {escape(str(exc))}")
         return 2
     console.print(f"{count} CAN frames written to {out} ({args.format.upper()})")
     return 0
@@ -67,7 +69,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
             robot = s.robot_name if table is None else f"{s.robot_name} ({table})"
             console.print(f"[green]ok[/] {name}: {s.name} ({s.plant} plant, {robot} robot, {s.duration_s:g} s)")
         except ScenarioError as exc:
-            console.print(f"[red]rejected[/] {exc}")
+            console.print(f"[red]rejected[/] {escape(str(exc))}")
             code = 2
     return code
 
@@ -78,7 +80,7 @@ def cmd_ssp(args: argparse.Namespace) -> int:
     try:
         scenario = load_named_scenario(args.scenario).with_overrides(args.plant, None, args.fmi)
     except ScenarioError as exc:
-        console.print(f"[red]scenario rejected:[/] {exc}")
+        console.print(f"[red]scenario rejected:[/] {escape(str(exc))}")
         return 2
     if refuse_unwritable(args.out):
         return 2
@@ -91,7 +93,7 @@ def cmd_ssp(args: argparse.Namespace) -> int:
     try:
         out = write_ssp(scenario, ensure_fmu(scenario.robot, version), plant_fmu_of(scenario, DIST, version), args.out)
     except SspError as exc:
-        console.print(f"[red]cannot export:[/] {exc}")
+        console.print(f"[red]cannot export:[/] {escape(str(exc))}")
         return 2
     console.print(f"SSP package: {out} (SystemStructure.ssd; resources/: the planner and plant FMUs, planner.ssv, plant.ssv)")
     return 0
