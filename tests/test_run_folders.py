@@ -252,3 +252,19 @@ def test_a_rejected_value_is_printed_as_it_was_written(tmp_path):
     proc = _grapple("validate", str(bad))
     assert proc.wait(timeout=300) == 2
     assert "must be finite, got [nan, 0.0, 0.1]" in proc.stderr.read().replace("\n", " ")
+
+
+def test_figures_worth_a_second_look_are_said_in_the_report():
+    """A rehearsal whose expectations are met can still have missed deadlines, dropped bunched samples
+    or joints faster than the limits: report.md says so (documented thresholds), and a clean one says
+    nothing."""
+    from grapple.records.report import DEADLINE_MISS_SHARE, warnings_of
+
+    clean = {"timing": {"cycles": 2000, "deadline_misses": 0}, "zenoh": {"poses": 150, "imu": 1500, "rate_dropped": 0},
+             "max_joint_rate_ratio": 0.9, "max_joint_accel_ratio_before_capture": 1.0}
+    assert warnings_of(clean) == []
+    busy = {"timing": {"cycles": 2000, "deadline_misses": 148}, "zenoh": {"poses": 150, "imu": 1500, "rate_dropped": 668},
+            "max_joint_rate_ratio": 0.9, "max_joint_accel_ratio_before_capture": 2.28}
+    said = warnings_of(busy)
+    assert len(said) == 3 and said[0].startswith("148 deadline misses in 2000 cycles") and DEADLINE_MISS_SHARE < 148 / 2000
+    assert "668 Zenoh samples dropped" in said[1] and "max_joint_accel_ratio_before_capture 2.28" in said[2]

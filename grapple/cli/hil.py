@@ -16,6 +16,7 @@ from grapple.cli.common import (
     refuse_unwritable,
     runs_folder,
 )
+from grapple.records.report import warnings_of
 from grapple.records.run_record import FAULTS, PHASES
 from grapple.spec.scenario import ScenarioError
 
@@ -151,6 +152,8 @@ def cmd_hil(args: argparse.Namespace) -> int:
                   f"safe stop {summary['safe_stop']} (fault {FAULTS[summary['fault']]}; {summary['stop_reason'] or 'no stop request'}); "
                   f"latency p50/p99 {t['pose_to_command_latency_p50_ms']}/{t['pose_to_command_latency_p99_ms']} ms, "
                   f"jitter p99 {t['period_jitter_p99_ms']} ms, deadline misses {t['deadline_misses']}; run folder {out}")
+    for warning in warnings_of(summary):
+        console.print(f"[yellow]worth a second look:[/] {escape(warning)}")
     if (summary["stop_reason"] or "").startswith("operator stop"):  # as `grapple run`: the records are kept
         console.print(f"[yellow]interrupted[/] ({summary['stop_reason']}): the record up to the stop is in {out}")
         return 130

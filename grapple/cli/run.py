@@ -21,6 +21,7 @@ from grapple.cli.common import (
 )
 from grapple.cosim.master import CoSimulation
 from grapple.records.folders import run_folder_lock
+from grapple.records.report import warnings_of
 from grapple.records.run_folder import write_run
 from grapple.records.run_record import FAULTS, PHASES, RunRecord
 from grapple.spec.plant_names import KINEMATIC_FMU
@@ -90,6 +91,13 @@ def expectations_met(records) -> bool:
     return all(e["ok"] is not False for r, _ in records for e in r.summary["expectations"].values())
 
 
+def say_warnings(records: list[tuple[RunRecord, Path]]) -> None:
+    """Each run's figures that cross report.md's thresholds, a line each (report.warnings_of)."""
+    for record, _ in records:
+        for warning in warnings_of(record.summary):
+            console.print(f"[yellow]worth a second look:[/] {record.summary['scenario']}: {escape(warning)}")
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     try:
         scenario = load_named_scenario(args.scenario).with_overrides(args.plant, args.seed, args.fmi)
@@ -109,6 +117,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         console.print(f"[red]scenario rejected:[/] {escape(str(exc))}")
         return 2
     report_console().print(summary_table([(record, out)]))
+    say_warnings([(record, out)])
     console.print(f"run folder: {out}  (summary.json, timeseries.csv, run.mcap, report.md"
                   f"{')' if args.no_figures else ', figures *.png)'}")
     if interrupted(record, out):
@@ -135,6 +144,7 @@ def cmd_paper(args: argparse.Namespace) -> int:
         if records[-1][0].summary["stop_reason"]:
             break  # the operator stopped this run: the ones after it do not start
     report_console().print(summary_table(records))
+    say_warnings(records)
     if records and interrupted(*records[-1]):
         return 130
     console.print(f"figures: {out_root}/<scenario>/path_xy.png, attitudes.png, overview.png; reports: report.md")

@@ -36,6 +36,35 @@ def fault_name(code: int) -> str:
     return f"{FAULTS[code]} ({code})" if 0 <= code < len(FAULTS) else f"unknown fault ({code})"
 
 
+# when a run's figures deserve a second look, though its expectations are met (report.md and the console)
+DEADLINE_MISS_SHARE = 0.005  # of a HIL loop's cycles
+RATE_DROPPED_SHARE = 0.01  # of the Zenoh samples a HIL bridge took: samples that came bunched, faster than their rate
+LIMIT_RATIO = 1.2  # joint rate or acceleration (before capture) this far above the planner's limits (the physics plants reach 1.06)
+
+
+def warnings_of(s: dict) -> list[str]:
+    """What in a summary crosses the thresholds above: a HIL loop that missed its deadlines or dropped
+    bunched samples, and joints that moved faster than the planner's limits before the capture."""
+    said = []
+    timing, zenoh = s.get("timing"), s.get("zenoh")
+    if timing and timing.get("cycles"):
+        misses, cycles = timing["deadline_misses"], timing["cycles"]
+        if misses > DEADLINE_MISS_SHARE * cycles:
+            said.append(f"{misses} deadline misses in {cycles} cycles (more than {DEADLINE_MISS_SHARE:.1%}): the loop did "
+                        "not keep its period, so the outcome and the latencies may be the machine's, not the planner's")
+    if zenoh:
+        taken = sum(zenoh.get(k, 0) for k in ("poses", "frames", "imu", "global_poses"))
+        if taken and zenoh.get("rate_dropped", 0) > RATE_DROPPED_SHARE * taken:
+            said.append(f"{zenoh['rate_dropped']} Zenoh samples dropped as faster than their rate (of {taken} taken, more "
+                        f"than {RATE_DROPPED_SHARE:.0%}): samples came bunched (a stalled loop or publisher)")
+    for key, what in (("max_joint_rate_ratio", "joint rate"), ("max_joint_accel_ratio_before_capture", "joint acceleration")):
+        value = s.get(key)
+        if value is not None and value > LIMIT_RATIO:
+            said.append(f"{key} {value:.2f}: the measured {what} went {value:.2f} x the planner's limit before the capture "
+                        f"(above {LIMIT_RATIO}); on a rig, often jitter in the measured rates")
+    return said
+
+
 QUANTITIES = ("time_to_tracking_point_s", "time_to_capture_s", "max_offset_in_entry_m", "min_clearance_before_capture_m",
               "max_joint_rate_ratio", "max_joint_accel_ratio_before_capture", "max_joint_accel_ratio_after_capture",
               "min_joint_limit_margin_rad", "safe_stop", "fault", "aborts", "momentum_drift_linear",
@@ -56,6 +85,8 @@ def write_report(s: dict, out_dir: Path, files: list[str]) -> Path:
     if s.get("stop_reason"):
         lines += [f"**Interrupted** ({s['stop_reason']}) at t = {s['sim_time_s']:.2f} s: this record ends there.", ""]
     lines += expectations_table(s["expectations"])
+    if warnings := warnings_of(s):
+        lines += ["Worth a second look:", "", *(f"- {w}" for w in warnings), ""]
     shown = {k: fault_name(s[k]) if k == "fault" else ", ".join(s[k]) or "none" if k == "aborts" else _fmt(s[k])
              for k in QUANTITIES if s.get(k) is not None or k == "time_to_capture_s"}
     lines += ["| quantity | value |", "|---|---|"] + [f"| {k} | {v} |" for k, v in shown.items()]
