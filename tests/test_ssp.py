@@ -139,3 +139,17 @@ def test_fmpys_own_ssp_loop_runs_the_capture(package, tmp_path):
                           parameter_set=combined)
     closed = np.asarray(result["planner.close_gripper"], dtype=bool)
     assert closed[-1] and 10.0 < result["time"][np.argmax(closed)] < 20.0
+
+
+def test_the_readmes_libcosim_block_runs_as_written(packages, tmp_path):
+    """The README's libcosim example, taken from the README itself, in the extracted package's folder."""
+    pytest.importorskip("libcosimpy")
+    readme = (ROOT / "README.md").read_text()
+    block = readme.split("```python\n# grapple ssp paper_exp4_moving_target", 1)[1].split("```", 1)[0]
+    _, path = packages["paper_exp4_moving_target"]
+    with zipfile.ZipFile(path) as zf:
+        zf.extractall(tmp_path)
+    result = subprocess.run([sys.executable, "-c", "# grapple ssp" + block], cwd=tmp_path, capture_output=True,
+                            text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "captured True, gripper closed True" in result.stdout, result.stdout[-500:]
