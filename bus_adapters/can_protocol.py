@@ -135,6 +135,11 @@ class RejectCounters:
     resyncs: int = 0  # secoc: sync frames that moved a receiver's freshness forward past lost frames
     accepted: int = 0
 
+    def refuse(self, reason: str) -> None:
+        """Count one frame refused for `reason` (a verifier's verdict; "stale" is a stale counter)."""
+        name = "stale_counter" if reason == "stale" else reason
+        setattr(self, name, getattr(self, name) + 1)
+
     @property
     def rejected(self) -> int:
         return self.bad_crc + self.stale_counter + self.malformed + self.bad_mac + self.no_session

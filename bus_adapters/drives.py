@@ -16,7 +16,7 @@ import can
 import numpy as np
 
 from bus_adapters.can_protocol import ENABLE, ESTOP, NMT_OPERATIONAL, PlainDriveSide, RejectCounters, database
-from bus_adapters.dbc import GRIPPER_NODE, JOINT_COMMAND_SIGNALS
+from bus_adapters.dbc import GRIPPER_NODE, JOINT_COMMAND_SIGNALS, state_node
 
 VELOCITY_RANGE = next(s[7] for s in JOINT_COMMAND_SIGNALS if s[0] == "VelocityCmd")  # the DBC's maximum (rad/s)
 
@@ -143,7 +143,7 @@ class DriveSet:
                                            self.estopped, errors)
         frames += side.gripper_state(gripper_closed, self.close_gripper, False, grasped)
         if beat:  # last: each node's whole state freshness, after this tick's states (secoc)
-            frames += [f for f in side.sync_frames() if (f.arbitration_id & 0xF) not in self.silent]
+            frames += [f for f in side.sync_frames() if state_node(f.arbitration_id) not in self.silent]
         for frame in frames:
             self.bus.send(frame)
             self.counters.frames_sent += 1

@@ -133,6 +133,19 @@ class _Codec:
             return "bad_mac"
         return freshness, signals
 
+    def resync(self, msg: can.Message, key: bytes | None, last: int, counts: RejectCounters) -> int | str:
+        """A sync frame's whole freshness, not behind `last`: the lost frames it skips are counted as a gap
+        (and a resync) in `counts`; or why it does not verify, counted there too."""
+        verdict = self.verify(msg, key, last, sync=True)
+        if isinstance(verdict, str):
+            counts.refuse(verdict)
+            return verdict
+        freshness = verdict[0]
+        if freshness > last:
+            counts.counter_gaps += freshness - last
+            counts.resyncs += 1
+        return freshness
+
     def plain(self, frame_id: int, signals: dict) -> can.Message:
         return can.Message(arbitration_id=frame_id, data=self.messages[frame_id].encode(signals, strict=False),
                            is_extended_id=False)
@@ -215,22 +228,18 @@ class SecocBridge:
 
     def _refuse(self, verdict: str) -> None:
         self.last_reject = verdict
-        setattr(self.rejected, verdict, getattr(self.rejected, verdict) + 1)
+        self.rejected.refuse(verdict)
 
     def _resync(self, msg: can.Message, node: int) -> tuple[str, dict] | None:
         ids = state_frame_ids(node)
-        last = max(self.received.get(i, 0) for i in ids)
-        verdict = self.codec.verify(msg, self.state_keys.get(node), last, sync=True)
-        if isinstance(verdict, str):
-            self._refuse("stale_counter" if verdict == "stale" else verdict)
+        freshness = self.codec.resync(msg, self.state_keys.get(node), max(self.received.get(i, 0) for i in ids),
+                                      self.rejected)
+        if isinstance(freshness, str):
+            self.last_reject = freshness
             return None
-        freshness, signals = verdict
-        if freshness > last:
-            self.rejected.counter_gaps += freshness - last
-            self.rejected.resyncs += 1
         for i in ids:
             self.received[i] = max(self.received.get(i, 0), freshness)
-        return self.codec.messages[msg.arbitration_id].name, signals
+        return self.codec.messages[msg.arbitration_id].name, {"Freshness": freshness}
 
     def read(self, msg: can.Message) -> tuple[str, dict] | None:
         """(message name, signals) of a frame from the drives that verifies (heartbeats carry no MAC:
@@ -345,7 +354,7 @@ class SecocDrives:
         received = self.received.setdefault(node, {})
         verdict = self.codec.verify(msg, None if session is None else session.key, received.get(frame_id, 0))
         if isinstance(verdict, str):
-            setattr(self.counts, verdict, getattr(self.counts, verdict) + 1)
+            self.counts.refuse(verdict)
             return None
         freshness, signals = verdict
         self.counts.counter_gaps += freshness - received.get(frame_id, 0) - 1
@@ -359,18 +368,10 @@ class SecocDrives:
         were lost), if it verifies in the node's session."""
         received = self.received.setdefault(node, {})
         frame_id = command_frame_id(node)
-        last = received.get(frame_id, 0)
-        verdict = self.codec.verify(msg, None if session is None else session.key, last, sync=True)
-        if isinstance(verdict, str):
-            name = "stale_counter" if verdict == "stale" else verdict
-            setattr(self.counts, name, getattr(self.counts, name) + 1)
-            return
-        freshness = verdict[0]
-        self.counts.accepted += 1  # an authentic frame, whether or not it moved anything
-        if freshness > last:
-            self.counts.counter_gaps += freshness - last
-            self.counts.resyncs += 1
-            received[frame_id] = freshness
+        freshness = self.codec.resync(msg, None if session is None else session.key, received.get(frame_id, 0), self.counts)
+        if not isinstance(freshness, str):
+            self.counts.accepted += 1  # an authentic frame, whether or not it moved anything
+            received[frame_id] = max(received.get(frame_id, 0), freshness)
 
     def echo(self, joint: int) -> int:
         return self.echoes.get(JOINT_COMMAND_BASE + joint, 0)

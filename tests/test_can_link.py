@@ -277,37 +277,50 @@ def test_a_drip_flood_of_1100_connections_under_1024_descriptors_lets_the_key_ho
         server.wait()
 
 
-def test_accept_failures_are_survived_and_the_key_holder_gets_in_after_them(key, tmp_path):
-    """Out of descriptors at accept (EMFILE, here by a limit lowered below what is open): counted,
-    logged and retried after a back-off, instead of ending the server's accept loop for good."""
-    import resource
-
-    logs: list[str] = []
-    server = CanLinkServer("emfile", 0, key, log=logs.append)
-    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
-    blocked = [socket.socket() for _ in range(3)]  # made now: connecting takes no new descriptor
-    limit = max(int(fd) for fd in os.listdir("/proc/self/fd")) + 1
-    fillers = []
-    while (fd := os.open("/dev/null", os.O_RDONLY)) < limit:  # every free number below the limit taken
-        fillers.append(fd)
+ACCEPT_UNDER_EMFILE = """
+import json, os, resource, socket, sys, time
+from bus_adapters.can_link import CanLinkBus, CanLinkServer, load_or_create_key
+key = load_or_create_key(sys.argv[1])
+logs = []
+server = CanLinkServer("emfile", 0, key, log=logs.append)
+soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+blocked = [socket.socket() for _ in range(3)]  # made now: connecting takes no new descriptor
+limit = max(int(fd) for fd in os.listdir("/proc/self/fd")) + 1
+fillers = []
+while (fd := os.open("/dev/null", os.O_RDONLY)) < limit:  # every free number below the limit taken
+    fillers.append(fd)
+os.close(fd)
+resource.setrlimit(resource.RLIMIT_NOFILE, (limit, hard))
+for s in blocked:
+    s.connect(("127.0.0.1", server.port))
+deadline = time.monotonic() + 5
+while server.counters.accept_errors < 1 and time.monotonic() < deadline:
+    time.sleep(0.02)
+errors = server.counters.accept_errors
+resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
+for fd in fillers:
     os.close(fd)
-    try:
-        resource.setrlimit(resource.RLIMIT_NOFILE, (limit, hard))
-        try:
-            for s in blocked:
-                s.connect(("127.0.0.1", server.port))
-            assert _wait(lambda: server.counters.accept_errors >= 1, 5)
-        finally:
-            resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
-            for fd in fillers:
-                os.close(fd)
-        for s in blocked:
-            s.close()
-        bridge = CanLinkBus(f"tcp://127.0.0.1:{server.port}", key=key)
-        bridge.shutdown()
-        assert server.counters.clients_accepted == 1 and any("accept failed" in line for line in logs)
-    finally:
-        server.close()
+for s in blocked:
+    s.close()
+CanLinkBus(f"tcp://127.0.0.1:{server.port}", key=key).shutdown()
+print(json.dumps({"accept_errors": errors, "clients_accepted": server.counters.clients_accepted,
+                  "logged": any("accept failed" in line for line in logs)}))
+server.close()
+"""
+
+
+def test_accept_failures_are_survived_and_the_key_holder_gets_in_after_them(key, tmp_path):
+    """Out of descriptors at accept (EMFILE, here by a limit lowered below what is open, in a process of
+    its own: no other thread may need a descriptor meanwhile): counted, logged and retried after a
+    back-off, instead of ending the server's accept loop for good."""
+    import json
+
+    result = subprocess.run([sys.executable, "-c", ACCEPT_UNDER_EMFILE, str(tmp_path / "rig.key")], cwd=ROOT,
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr[-2000:]
+    counts = json.loads(result.stdout.strip().splitlines()[-1])
+    assert counts["accept_errors"] >= 1
+    assert counts["clients_accepted"] == 1 and counts["logged"]
 
 
 def test_a_bridge_of_another_can_profile_is_refused_naming_both(key):
@@ -325,7 +338,6 @@ def test_a_bridge_of_another_can_profile_is_refused_naming_both(key):
 def test_key_files_someone_else_could_have_written_are_refused(tmp_path):
     """As ssh does for its keys: a key owned by another user, a key in a folder others can write, and a
     symbolic link in the key's place are refused, naming the file and the fix."""
-    import os
 
     if os.geteuid() != 0:
         pytest.skip("needs root to make a file owned by another user (chown)")

@@ -89,7 +89,6 @@ def partial_folder(out_dir: Path) -> Path:
     caller holds the folder's lock, so no other writer is alive) are removed."""
     for leftover in out_dir.parent.glob(f".{out_dir.name}.partial-*"):
         shutil.rmtree(leftover, ignore_errors=True)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
     return Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.partial-", dir=out_dir.parent))  # new, private, unguessable
 
 

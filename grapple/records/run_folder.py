@@ -146,8 +146,9 @@ class WriterThread:
         if self._thread.is_alive():
             self._queue.put(None)
             self._thread.join()
-        if self.failure is not None:
-            raise self.failure
+        failure, self.failure = self.failure, None  # raised once, also when drain is called again on the way out
+        if failure is not None:
+            raise failure
 
 
 def write_run(record: RunRecord, out_dir: Path, figures: bool = True) -> list[Path]:
