@@ -414,6 +414,9 @@ class PoseInbox:
         self._subs = [self.session.declare_subscriber(f"{k.prefix}/rig/**", self._dispatch)]
         self._status = self.session.declare_publisher(k.status, express=True)
 
+    def describe(self) -> str:
+        return f"Zenoh prefix {self.keys.prefix}"
+
     def publish_status(self, level: int, name: str, values: dict) -> None:
         """The controller's status to the rig (the emulator ends its run on `finished`)."""
         self._status.put(zt.encode_status("controller", level, name, values))

@@ -49,6 +49,7 @@ from pathlib import Path
 import can
 
 from bus_adapters.can_protocol import ProfileMismatch
+from bus_adapters.transports import SetupError
 
 NONCE = 16
 PROOF = 32
@@ -71,7 +72,7 @@ _FILTER = struct.Struct("<II")
 KEY_ENV = "GRAPPLE_RIG_KEY"
 
 
-class KeyFileError(PermissionError):
+class KeyFileError(SetupError, PermissionError):
     """The rig secret's key file (or a credential file) is missing, malformed, or not private to its
     owner: owned by another user, open to others, a symbolic link, or in a folder others can write."""
 

@@ -29,13 +29,14 @@ from bus_adapters.dbc import (
     JOINT_COMMAND_BASE,
     JOINT_STATE_BASE,
 )
+from bus_adapters.transports import SetupError
 
 ENABLE, DISABLE, ESTOP = 1, 0, 2
 NMT_OPERATIONAL = 5
 MAX_COUNTER_STEP = 7  # a counter may skip lost frames, but not by half its range or more
 
 
-class ProfileMismatch(Exception):
+class ProfileMismatch(SetupError):
     """The rig and the bridge speak different CAN profiles (hil.can_profile): refused at start."""
 
 

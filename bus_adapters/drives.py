@@ -10,17 +10,22 @@ heartbeat at 10 Hz.
 
 from __future__ import annotations
 
+import threading
+import time
 from dataclasses import dataclass, field
 
 import can
 import numpy as np
 
-from bus_adapters.can_protocol import ENABLE, ESTOP, NMT_OPERATIONAL, PlainDriveSide, RejectCounters, database
+from bus_adapters.can_link import CanLinkServer
+from bus_adapters.can_protocol import ENABLE, ESTOP, NMT_OPERATIONAL, PlainDriveSide, RejectCounters, database, drive_side
+from bus_adapters.can_transport import BusConfig, open_bus
 from bus_adapters.dbc import GRIPPER_NODE, JOINT_COMMAND_SIGNALS, state_node
 
 VELOCITY_RANGE = next(s[7] for s in JOINT_COMMAND_SIGNALS if s[0] == "VelocityCmd")  # the DBC's maximum (rad/s)
 
 HEARTBEAT_PERIOD_S = 0.1
+FLOOD_ID = 0x321  # an identifier of no node of the rig (the can_flood fault)
 
 
 @dataclass
@@ -147,3 +152,75 @@ class DriveSet:
         for frame in frames:
             self.bus.send(frame)
             self.counters.frames_sent += 1
+
+
+class CanDrives(DriveSet):
+    """The rig's drives as the emulator opens them (bus_adapters/can_joints.py open_rig): with what
+    serves their bus (the loopback link) and the can_flood fault, closed by the rig's stack."""
+
+    def __init__(self, settings, rig):
+        hil, n = rig.hil, rig.n_joints
+        if hil["can_profile"] != "secoc":
+            rig.log("rig emulator: WARNING: CAN profile 'plain' (hil.can_profile): the drives accept any frame with a "
+                    "right CRC")
+        self.server = CanLinkServer(settings.bus.channel, hil["can_remote_port"], settings.key,
+                                    profile=hil["can_profile"], log=rig.log) if settings.serve else None
+        if self.server is not None:
+            rig.stack.callback(self.server.close)
+        bus = open_bus(settings.bus)
+        rig.stack.callback(bus.shutdown)
+        super().__init__(bus, n, rig.qdd_max, hil["drive_timeout_s"], qd_max=rig.qd_max,
+                         side=drive_side(hil["can_profile"], settings.key, n))
+        self.config = settings.bus
+        floods = rig.faults_of("can_flood")
+        self.flood = CanFlood(settings.bus, floods, rig.clock) if floods else None
+        if self.flood is not None:
+            rig.stack.callback(self.flood.close)
+
+    def describe(self) -> str:
+        served = f" (served on 127.0.0.1:{self.server.port})" if self.server else ""
+        return f"CAN {self.config.describe()}{served}"
+
+    def rejected_frames(self) -> int:
+        return self.counters.rejected.rejected
+
+    def extra_counts(self) -> dict:
+        return {"flood_frames": self.flood.sent if self.flood is not None else 0,
+                "link_frames_filtered": self.server.counters.frames_filtered if self.server is not None else 0}
+
+
+class CanFlood:
+    """The `can_flood` fault: another node on the rig's bus sending a foreign identifier at rate_hz
+    within each window (of the run's time: `clock()`), in batches of a millisecond."""
+
+    def __init__(self, can_config: BusConfig, faults: list[dict], clock) -> None:
+        self.bus = open_bus(can_config)
+        self.faults, self.clock = faults, clock
+        self.sent = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="can-flood", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        frame = can.Message(arbitration_id=FLOOD_ID, data=b"flooding", is_extended_id=False, is_rx=True)
+        # the frame goes straight into every other node's receive queue of the virtual channel: its own
+        # send deep-copies each frame per receiver, which at 20k frames/s would load the emulator
+        # itself far more than a real bus loads its nodes (they share the one immutable frame)
+        queues = [q for q in self.bus.channel if q is not self.bus.queue]
+        owed, last = 0.0, time.monotonic()
+        while not self._stop.wait(0.001):
+            now = time.monotonic()
+            t = self.clock()
+            active = next((f for f in self.faults if t is not None and f["start_s"] <= t < f["end_s"]), None)
+            owed = owed + (now - last) * active["rate_hz"] if active else 0.0
+            last = now
+            while owed >= 1.0:
+                for q in queues:
+                    q.put_nowait(frame)
+                self.sent += 1
+                owed -= 1.0
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2)
+        self.bus.shutdown()

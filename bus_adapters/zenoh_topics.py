@@ -276,3 +276,46 @@ def encode_status(name: str, level: int, message: str, values: dict[str, object]
 def decode_status(data: bytes) -> tuple[str, int, str, dict]:
     msg = typestore().deserialize_cdr(data, "diagnostic_msgs/msg/DiagnosticStatus")
     return msg.name, int(msg.level), msg.message, {kv.key: json.loads(kv.value) for kv in msg.values}
+
+
+class RigPublishers:
+    """The rig's cameras, gyro and ground truth as Zenoh publishers, and the bridge's status subscribed
+    (the rig's side of the pose source, bus_adapters/zenoh_poses.py); `stack` undeclares them."""
+
+    def __init__(self, session: zenoh.Session, prefix: str, stack):
+        self.keys = keys = Keys(prefix)
+        # express: each sample goes out at once instead of waiting to be batched (the samples are small, latency counts)
+        self.pubs = {name: session.declare_publisher(getattr(keys, name), express=True)
+                     for name in ("empty_frame", "marker_pose", "marker_twist", "imu", "global_pose", "truth")}
+        for pub in self.pubs.values():
+            stack.callback(pub.undeclare)
+        self.bridge_finished = False
+        status = session.declare_subscriber(keys.status, self._on_status)
+        stack.callback(status.undeclare)
+
+    def _on_status(self, sample) -> None:
+        try:
+            self.bridge_finished = bool(decode_status(sample.payload.to_bytes())[3].get("finished"))
+        except Exception:  # a status payload we cannot read does not end the run
+            pass
+
+    def describe(self) -> str:
+        return f"Zenoh prefix {self.keys.prefix}"
+
+    def marker_pose(self, stamp: float, position: np.ndarray, quat: np.ndarray) -> None:
+        self.pubs["marker_pose"].put(encode_pose(stamp, CAMERA_FRAME, position, quat))
+
+    def marker_twist(self, stamp: float, velocity: np.ndarray, omega: np.ndarray) -> None:
+        self.pubs["marker_twist"].put(encode_twist(stamp, CAMERA_FRAME, velocity, omega))
+
+    def empty_frame(self, stamp: float) -> None:
+        self.pubs["empty_frame"].put(encode_header(stamp, CAMERA_FRAME))
+
+    def imu(self, stamp: float, quat: np.ndarray, omega: np.ndarray) -> None:
+        self.pubs["imu"].put(encode_imu(stamp, quat, omega))
+
+    def global_pose(self, stamp: float, position: np.ndarray, quat: np.ndarray) -> None:
+        self.pubs["global_pose"].put(encode_pose(stamp, BASE_FRAME, position, quat))
+
+    def truth(self, message: str, record: dict) -> None:
+        self.pubs["truth"].put(encode_status("rig_emulator", 0, message, record))

@@ -22,6 +22,7 @@ import sys
 import tempfile
 import uuid
 import zipfile
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from xml.sax.saxutils import escape, quoteattr
@@ -610,7 +611,9 @@ def selected_specs(args: argparse.Namespace) -> list[RobotSpec]:
         raise BuildError(f"--robot {args.robot}: {exc}") from None
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, package_cross_check: Callable[[Path, Path], int] | None = None) -> int:
+    """The build command; `package_cross_check(out, dist)` writes the cross-check package for
+    --cross-check (the master's business: build.py and `grapple build` hand it in, imports point down)."""
     args = parse_args(argv)
     args.out = args.out or fmu_folder()
     versions = [2, 3] if args.fmi == "all" else [int(args.fmi)]
@@ -632,9 +635,11 @@ def main(argv: list[str] | None = None) -> int:
             print("build.py: error: --cross-check covers every shipped robot and both FMI versions: "
                   "drop --urdf, --robot and --fmi", file=sys.stderr)
             return 2
-        # the package runs a capture per robot: the master's business, not the builder's (one-way imports)
-        return subprocess.call([sys.executable, "-m", "grapple.export.cross_check", str(args.cross_check),
-                                "--dist", str(args.out)])
+        if package_cross_check is None:
+            print("build.py: error: --cross-check runs a capture per robot: use python build.py or grapple build",
+                  file=sys.stderr)
+            return 2
+        return package_cross_check(args.cross_check, args.out)
     return 0
 
 

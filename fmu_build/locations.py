@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import importlib.util
 import os
+import sys
 from importlib import metadata
 from pathlib import Path
 
@@ -19,6 +20,14 @@ PACKAGES = Path(__file__).resolve().parents[1]  # the folder holding controller/
 CHECKOUT = (PACKAGES / "pyproject.toml").is_file()  # a source tree, not site-packages
 SOURCE_FOLDERS = ("controller", "plant_fmu", "fmu_src", "fmu_build", "plants/models")
 SOURCE_FILES = ("plants/config.py", "plants/description.py")
+
+
+def shared_folder(name: str) -> Path:
+    """docs/ or the example robots of this installation: in a checkout its own folders, installed
+    the wheel's share/grapple/<name> under the environment's prefix."""
+    if CHECKOUT:
+        return PACKAGES / {"docs": "docs", "examples": "tests/robots"}[name]
+    return Path(sys.prefix) / "share" / "grapple" / name
 
 
 def model_identifier(robot: str, kind: str = "planner") -> str:

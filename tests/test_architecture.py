@@ -60,3 +60,26 @@ def test_the_lower_packages_never_import_grapple():
     wrong = [f"{path.relative_to(ROOT)} imports {module}" for package in LOWER for path in (ROOT / package).rglob("*.py")
              for module in _imports(path) if module.split(".")[0] == "grapple"]
     assert not wrong, "\n".join(wrong)
+
+
+def test_no_module_of_grapple_imports_itself_round_a_circle():
+    """Within a subpackage too, imports point one way (cosim.master -> cosim.pair, campaign.runner ->
+    campaign.tasks <- campaign.dask_cluster): no circle, not even through a late import."""
+    modules = {".".join(p.relative_to(ROOT).with_suffix("").parts): p for p in (ROOT / "grapple").rglob("*.py")
+               if p.name != "__init__.py"}
+    edges = {name: {m for m in _imports(path) if m in modules and m != name} for name, path in modules.items()}
+    circles = []
+
+    def visit(name: str, path: list[str]) -> None:
+        for target in edges[name]:
+            if target in path:
+                circles.append(" -> ".join(path[path.index(target):] + [target]))
+            elif target not in done:
+                visit(target, path + [target])
+        done.add(name)
+
+    done: set[str] = set()
+    for name in sorted(modules):
+        if name not in done:
+            visit(name, [name])
+    assert not circles, "\n".join(sorted(set(circles)))

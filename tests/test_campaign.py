@@ -13,7 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from grapple.campaign.runner import FAULTS_ENV, run_campaign
+from grapple.campaign.runner import run_campaign
+from grapple.campaign.tasks import FAULTS_ENV
 from grapple.cli.campaign import resolve_base
 from grapple.spec.scenario import ScenarioError
 from grapple.spec.sweep import parse_sweep, run_seed
@@ -142,7 +143,7 @@ def test_resume_runs_only_what_is_missing(reference, fmus, tmp_path):
 
 
 def test_a_campaign_folder_is_not_reused_without_resume(reference, fmus):
-    from grapple.campaign.runner import CampaignError
+    from grapple.campaign.tasks import CampaignError
 
     with pytest.raises(CampaignError, match="--resume"):
         run_campaign(parse(sweep_raw()), reference.files[0].parent, {("rig", 3, "planner"): fmus[("rig", 3)]}, workers=1)

@@ -266,8 +266,8 @@ def test_a_drip_flood_of_1100_connections_under_1024_descriptors_lets_the_key_ho
         print(f"bridge in after {waited:.2f} s of a 1100-connection drip flood; server peak {peak}; {latest}")
         assert waited < 5.0
         assert _wait(lambda: latest["clients_accepted"] == 1)
-        time.sleep(1.0)  # the flood goes on a while after
-        assert latest["handshakes_evicted"] + latest["clients_refused"] > 1000
+        # the flood goes on after; on a busy machine the attacker's 1100th connection comes later
+        assert _wait(lambda: latest["handshakes_evicted"] + latest["clients_refused"] > 1000, 30), latest
         assert peak["threads"] <= idle_threads + 2  # the bridge's reader and writer, nothing per connection
         assert peak["fds"] < 1024 - 100 and latest["accept_errors"] == 0
         assert latest["pending"] <= MAX_PENDING

@@ -67,6 +67,19 @@ def test_the_wheel_carries_the_data_the_package_needs(installed):
     assert not any(n.startswith(("tests/", "dist/", "runs/")) for n in names)
 
 
+def test_an_installed_user_finds_the_docs_and_the_example_robot(installed):
+    """`grapple docs` names the installed documentation and example robots (the README sends users
+    to docs/custom_robot.md, docs/foxglove_layout.json and the arm7 robot table), and they are there."""
+    result = _run(installed, "docs")
+    assert result.returncode == 0, result.stderr
+    folders = dict(line.split(": ", 1) for line in result.stdout.splitlines() if not line.startswith(" "))
+    docs, examples = Path(folders["documentation"]), Path(folders["example robots"])
+    assert docs.is_relative_to(installed["python"].parents[1]) and examples.is_relative_to(installed["python"].parents[1])
+    for name in ("custom_robot.md", "foxglove_layout.json", "scenarios.md", "hil.md"):
+        assert (docs / name).is_file(), name
+    assert "[arm7]" in (examples / "arm7.toml").read_text() and (examples / "arm7_capture.toml").is_file()
+
+
 def test_an_installed_grapple_runs_a_capture_from_any_folder(installed):
     """The venv's copy is the one imported (not the checkout's), FMUs land in the cache keyed by the
     sources' hash, the run folder in ./runs of the current folder."""

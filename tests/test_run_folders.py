@@ -205,6 +205,21 @@ def test_validate_names_every_problem_of_the_file_and_checks_what_run_would(tmp_
         assert problem in err
 
 
+def test_validate_names_the_schemas_and_the_fmus_problems_in_one_pass(tmp_path):
+    """An unknown key, a NaN parameter, a parameter the FMU lacks and one outside its range: one run of
+    `grapple validate` names all four (it once took three passes: schema, then values, then the FMU)."""
+    bad = tmp_path / "bad.toml"
+    bad.write_text(SCENARIO.read_text().replace("duration_s = 90.0", "duration_s = 90.0\nseedd = 3")
+                   .replace('limiter = "table1"', 'limiter = "table1"\nparameters = { k_predict = nan, bogus = 1.0, '
+                            'corridor_L = -1.0 }'))
+    proc = _grapple("validate", str(bad))
+    assert proc.wait(timeout=300) == 2
+    err = proc.stderr.read().replace("\n", " ")
+    for problem in ("4 problems", "scenario.seedd: unknown key", "controller.parameters.k_predict: must be finite, got nan",
+                    "bogus: GrapplePlanner_rig_fmi3.fmu has no parameter", "corridor_L: must be within"):
+        assert problem in err, err
+
+
 @pytest.mark.parametrize("command", ["run", "paper", "campaign"])
 def test_outputs_that_cannot_be_written_are_refused_before_anything_runs(tmp_path, command):
     blocker = tmp_path / "a_file"

@@ -8,7 +8,7 @@ from pathlib import Path
 import dask
 from distributed import Client, LocalCluster, WorkerPlugin, as_completed
 
-from grapple.campaign.runner import CampaignError, Task, cache_fmu, run_one
+from grapple.campaign.tasks import CampaignError, Task, cache_fmu, run_one
 
 # What each worker is asked before a campaign starts. Defined from source in a namespace no worker can
 # import, so that it travels by value and runs on a worker without grapple too (standard library only).

@@ -1,9 +1,8 @@
 """Campaigns: the runs of a sweep on every local core or on a Dask cluster, one table of outcomes.
 
-A run is a pure function of (base scenario, design point, seed, FMU): `run_one`. Executors only
-decide where it runs: `LocalPool` (worker processes, one run at a time each; a worker that dies is
-replaced and its run tried again up to `retries` times) or Dask (`LocalCluster` on 127.0.0.1, or a
-running scheduler). The parent writes each finished run's summary under `runs/<index>/`, so
+A run is a pure function of (base scenario, design point, seed, FMU): `tasks.run_one`. Executors
+only decide where it runs: `tasks.LocalPool` (worker processes) or Dask (`dask_cluster.DaskExecutor`:
+`LocalCluster` on 127.0.0.1, or a running scheduler). The parent writes each finished run's summary under `runs/<index>/`, so
 `--resume` can skip it, and at the end the table (Parquet and CSV), `campaign.json` with totals,
 the figures and `report.md`.
 """
@@ -12,177 +11,23 @@ from __future__ import annotations
 
 import hashlib
 import json
-import multiprocessing as mp
-import os
-import signal
-import tempfile
 import time
-import traceback
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
-from multiprocessing.connection import wait
 from pathlib import Path
 
-from grapple.fmi.fmu import file_sha256
+from grapple.campaign.tasks import CampaignError, LocalPool, Task
+from grapple.fmi.fmu import check_parameters, file_sha256, model_description, variables_of
 from grapple.spec.plant_names import KINEMATIC_FMU
+from grapple.spec.scenario import ScenarioError
 from grapple.spec.sweep import VARIANT_KEY, RunSpec, Sweep
 
-# test hook: "raise:3,kill:5" makes run 3 raise and run 5 kill its worker (every time it is tried)
-FAULTS_ENV = "GRAPPLE_CAMPAIGN_FAULTS"
 ROW_SUMMARY_KEYS = ("captured", "contact_before_capture", "hold_without_capture", "safe_stop", "fault", "final_phase",
                     "attempts", "aborts", "time_to_capture_s", "max_offset_in_entry_m", "max_offset_in_entry_fmu_m",
                     "min_clearance_before_capture_m", "contact_steps", "capture_gap_at_close_m",
                     "max_joint_rate_ratio", "max_joint_accel_ratio", "min_joint_limit_margin_rad",
                     "reached_tracking_point", "time_to_tracking_point_s", "momentum_drift_linear",
                     "momentum_drift_angular", "sim_time_s", "wall_time_s", "realtime_factor")
-
-
-@dataclass(frozen=True)
-class Task:
-    """What a worker needs for one run: the scenario as raw TOML (already overridden), the planner FMU
-    and, for a run on kinematic-fmu, the plant FMU (each as its path here and its content's hash)."""
-
-    index: int
-    raw: dict
-    base_path: str
-    fmu_path: str
-    fmu_sha256: str
-    plant_fmu_path: str | None = None
-    plant_fmu_sha256: str | None = None
-
-    def fmu_files(self) -> dict[str, str]:
-        """sha256 -> path of every FMU the run needs."""
-        files = {self.fmu_sha256: self.fmu_path}
-        if self.plant_fmu_path is not None:
-            files[self.plant_fmu_sha256] = self.plant_fmu_path
-        return files
-
-
-def _injected_fault(index: int) -> str | None:
-    for item in filter(None, os.environ.get(FAULTS_ENV, "").split(",")):
-        kind, _, at = item.partition(":")
-        if int(at) == index:
-            return kind
-    return None
-
-
-def _cached_fmu(sha: str) -> Path:
-    return Path(tempfile.gettempdir()) / "grapple-fmu-cache" / f"{sha}.fmu"
-
-
-def cache_fmu(sha: str, content: bytes) -> None:
-    cached = _cached_fmu(sha)
-    if not cached.is_file():
-        cached.parent.mkdir(parents=True, exist_ok=True)
-        partial = cached.with_suffix(f".{os.getpid()}.part")
-        partial.write_bytes(content)
-        partial.replace(cached)
-
-
-def _fmu_file(path: str, sha: str) -> str:
-    """The FMU on this worker: the given path if it is there with that content, else the copy that
-    `FmuShipment` put in the worker's cache."""
-    if os.path.isfile(path) and file_sha256(path) == sha:
-        return path
-    if _cached_fmu(sha).is_file():
-        return str(_cached_fmu(sha))
-    raise FileNotFoundError(f"FMU {path} (sha256 {sha[:12]}) is not on this worker")
-
-
-def run_one(task: Task) -> dict:
-    """Run one campaign run; never raises for a failing run: the error goes into the result."""
-    from grapple.cosim.master import CoSimulation
-    from grapple.spec.scenario import parse_scenario
-
-    fault = _injected_fault(task.index)
-    if fault == "kill":
-        os._exit(17)
-    try:
-        if fault == "raise":
-            raise RuntimeError(f"injected failure in run {task.index}")
-        scenario = parse_scenario(task.raw, Path(task.base_path))
-        plant = None
-        if task.plant_fmu_path is not None:
-            from grapple.fmi.fmu_plant import FmuPlant
-
-            plant = FmuPlant(_fmu_file(task.plant_fmu_path, task.plant_fmu_sha256))
-        with CoSimulation(scenario, Path(_fmu_file(task.fmu_path, task.fmu_sha256)), plant) as cosim:
-            summary = cosim.run().summary
-        return {"index": task.index, "summary": summary, "error": None}
-    except Exception as exc:  # a run that fails is a result of the campaign, not its end
-        return {"index": task.index, "summary": None,
-                "error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc(limit=5)}
-
-
-# ---------------------------------------------------------------- executors
-def _pool_worker(conn) -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the campaign's to handle: it keeps what is done
-    while True:
-        task = conn.recv()
-        if task is None:
-            return
-        conn.send(run_one(task))
-
-
-class LocalPool:
-    """Worker processes, one run each at a time. A worker that dies is replaced; the run it held is
-    tried again, up to `retries` more times, then recorded as failed."""
-
-    def __init__(self, workers: int, retries: int):
-        self.workers, self.retries = max(1, workers), retries
-        self._ctx = mp.get_context("spawn")  # pybullet and fmpy state must not be forked
-
-    def _start(self):
-        parent, child = self._ctx.Pipe()
-        proc = self._ctx.Process(target=_pool_worker, args=(child,), daemon=True)
-        proc.start()
-        child.close()
-        return proc, parent
-
-    def map(self, tasks: Iterable[Task]) -> Iterator[dict]:
-        pending = list(tasks)[::-1]
-        deaths: dict[int, int] = {}
-        idle, busy = [], {}  # busy: conn -> (proc, task)
-        try:
-            for _ in range(min(self.workers, len(pending))):
-                idle.append(self._start())
-            while pending or busy:
-                while idle and pending:
-                    proc, conn = idle.pop()
-                    task = pending.pop()
-                    conn.send(task)
-                    busy[conn] = (proc, task)
-                ready = wait(list(busy) + [p.sentinel for p, _ in busy.values()])
-                for conn in list(busy):
-                    proc, task = busy[conn]
-                    if conn in ready and conn.poll():
-                        try:
-                            result = conn.recv()
-                        except EOFError:
-                            result = None
-                        if result is not None:
-                            del busy[conn]
-                            idle.append((proc, conn))
-                            yield result
-                            continue
-                    if proc.sentinel in ready or not proc.is_alive():
-                        proc.join()
-                        del busy[conn]
-                        conn.close()
-                        deaths[task.index] = deaths.get(task.index, 0) + 1
-                        if deaths[task.index] > self.retries:
-                            yield {"index": task.index, "summary": None,
-                                   "error": f"its worker died {deaths[task.index]} times (exit code {proc.exitcode})"}
-                        else:
-                            pending.append(task)
-                        if pending:
-                            idle.append(self._start())
-        finally:
-            for proc, conn in idle:
-                conn.send(None)
-                proc.join(timeout=5)
-            for proc, _ in busy.values():  # abandoned (an interrupt): nothing to wait for
-                proc.kill()
 
 
 # ---------------------------------------------------------------- rows and totals
@@ -252,10 +97,6 @@ def sweep_fingerprint(sweep: Sweep) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-class CampaignError(RuntimeError):
-    """A campaign that cannot start; the message says why."""
-
-
 @dataclass
 class CampaignResult:
     rows: list[dict]
@@ -284,6 +125,22 @@ def fmus_needed(sweep: Sweep) -> set[tuple[str, int, str]]:
         kinds = ("planner", "plant") if scenario.plant == KINEMATIC_FMU else ("planner",)
         needed |= {(scenario.robot, scenario.fmi_version, kind) for kind in kinds}
     return needed
+
+
+def check_sweep_parameters(sweep: Sweep, fmus: dict[tuple[str, int, str], Path]) -> None:
+    """The sweep's FMU parameter axes and its base scenario's parameters against the planner FMUs it
+    runs, before any run starts: ScenarioError naming an axis the FMU lacks, or every bad base value."""
+    for (_, _, kind), path in fmus.items():
+        if kind != "planner":
+            continue
+        variables = variables_of(model_description(path))
+        names = {name for name, v in variables.items() if v.causality == "parameter"}
+        for axis in sweep.axes:
+            parts = axis.key.split(".")
+            if parts[:2] == ["controller", "parameters"] and parts[2].split("[")[0] not in names:
+                raise ScenarioError(f"{axis.key}: {path.name} has no parameter {parts[2].split('[')[0]!r}")
+    planner = next(path for (_, _, kind), path in fmus.items() if kind == "planner")
+    check_parameters(sweep.base, planner)
 
 
 def run_campaign(sweep: Sweep, out: Path, fmus: dict[tuple[str, int, str], Path], workers: int, executor: str = "local",
@@ -366,6 +223,25 @@ def run_campaign(sweep: Sweep, out: Path, fmus: dict[tuple[str, int, str], Path]
         files += campaign_figures(sweep, rows, out)
     files.append(write_campaign_report(sweep, rows, total, out))
     return CampaignResult(rows, total, files, wall, interrupted, ran=len(todo))
+
+
+def outcome_lines(rows: list[dict], total: dict) -> list[tuple[str, str]]:
+    """The campaign's outcome as (quantity, value) lines: the totals out of the runs, then the spread
+    of time to capture, entry offset and clearance over the runs that have them."""
+    done = [r for r in rows if r["error"] is None]
+
+    def spread(key: str, scale: float, unit: str) -> str:
+        x = [r[key] * scale for r in done if r[key] is not None]
+        return f"{sum(x) / len(x):.2f} {unit} (min {min(x):.2f}, max {max(x):.2f})" if x else "-"
+
+    n = total["runs"]
+    counts = (("captured", "captured"), ("contact before capture", "contacts_before_capture"),
+              ("HOLD without capture", "hold_without_capture"), ("safe stop", "safe_stops"), ("failed (error)", "failed"),
+              ("expectations not met", "expectation_failures"))
+    return [*((label, f"{total[key]} / {n}") for label, key in counts),
+            ("time to capture", spread("time_to_capture_s", 1.0, "s")),
+            ("max offset in the entry", spread("max_offset_in_entry_m", 1000.0, "mm")),
+            ("min clearance before capture", spread("min_clearance_before_capture_m", 1000.0, "mm"))]
 
 
 def worst_runs(rows: list[dict], n: int = 10) -> list[dict]:

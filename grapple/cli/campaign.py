@@ -6,7 +6,6 @@ import argparse
 import os
 from pathlib import Path
 
-import numpy as np
 from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
@@ -22,7 +21,6 @@ from grapple.cli.common import (
     shipped_sweeps,
 )
 from grapple.cli.run import expectations_met, interrupted, run_scenario, summary_table
-from grapple.fmi.fmu import check_parameters
 from grapple.spec.scenario import ScenarioError
 
 
@@ -55,7 +53,8 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     """A sweep (or one scenario over seeds) on every core or a Dask cluster: the campaign folder holds
     campaign.parquet / campaign.csv (one row per run), campaign.json (totals), rates.png,
     outcomes.png and report.md (the worst runs, each with the command that reruns it alone)."""
-    from grapple.campaign.runner import CampaignError, fmus_needed, run_campaign
+    from grapple.campaign.runner import check_sweep_parameters, fmus_needed, run_campaign
+    from grapple.campaign.tasks import CampaignError
 
     try:
         sweep = load_campaign(args)
@@ -73,14 +72,10 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     if refuse_unwritable(out):
         return 2
     fmus = {key: ensure_fmu(*key) for key in fmus_needed(sweep)}
-    unknown = _unknown_parameters(sweep, fmus)
-    if unknown:
-        console.print(f"[red]sweep rejected:[/] {unknown}")
-        return 2
     try:
-        check_parameters(sweep.base, next(path for (_, _, kind), path in fmus.items() if kind == "planner"))
+        check_sweep_parameters(sweep, fmus)
     except ScenarioError as exc:
-        console.print(f"[red]sweep rejected:[/] base scenario {escape(str(exc))}")
+        console.print(f"[red]sweep rejected:[/] {escape(str(exc))}")
         return 2
     workers = args.workers or os.cpu_count() or 1
     executor = "dask" if (args.dask or args.scheduler) else "local"
@@ -121,22 +116,6 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     return 1 if bad else 0
 
 
-def _unknown_parameters(sweep, fmus: dict) -> str | None:
-    """An FMU parameter axis that the FMU does not have, named; None if all exist."""
-    from fmpy import read_model_description
-
-    for (_, _, kind), path in fmus.items():
-        if kind != "planner":
-            continue
-        names = {v.name.split("[")[0] for v in read_model_description(str(path)).modelVariables
-                 if v.causality == "parameter"}
-        for axis in sweep.axes:
-            parts = axis.key.split(".")
-            if parts[:2] == ["controller", "parameters"] and parts[2].split("[")[0] not in names:
-                return f"{axis.key}: {path.name} has no parameter {parts[2].split('[')[0]!r}"
-    return None
-
-
 def _rerun_one(sweep, args: argparse.Namespace) -> int:
     """--run INDEX: one run of the campaign alone, with its full run folder and figures."""
     runs = sweep.runs()
@@ -158,35 +137,21 @@ def _rerun_one(sweep, args: argparse.Namespace) -> int:
 
 
 def campaign_table(sweep, rows: list[dict], total: dict) -> Table:
-    done = [r for r in rows if r["error"] is None]
-    times = np.array([r["time_to_capture_s"] for r in done if r["time_to_capture_s"] is not None])
-    offsets = np.array([r["max_offset_in_entry_m"] for r in done if r["max_offset_in_entry_m"] is not None]) * 1000
-    clear = np.array([r["min_clearance_before_capture_m"] for r in done
-                      if r["min_clearance_before_capture_m"] is not None]) * 1000
-    n = total["runs"]
-    table = Table(title=f"campaign: {sweep.name} ({sweep.base.name}), {n} runs")
+    from grapple.campaign.runner import outcome_lines
+
+    table = Table(title=f"campaign: {sweep.name} ({sweep.base.name}), {total['runs']} runs")
     table.add_column("quantity")
     table.add_column("value", justify="right")
-
-    def spread(x: np.ndarray, unit: str) -> str:
-        return f"{x.mean():.2f} {unit} (min {x.min():.2f}, max {x.max():.2f})" if x.size else "-"
-
-    table.add_row("captured", f"{total['captured']} / {n}")
-    table.add_row("contact before capture", f"{total['contacts_before_capture']} / {n}")
-    table.add_row("HOLD without capture", f"{total['hold_without_capture']} / {n}")
-    table.add_row("safe stop", f"{total['safe_stops']} / {n}")
-    table.add_row("failed (error)", f"{total['failed']} / {n}")
-    table.add_row("expectations not met", f"{total['expectation_failures']} / {n}")
-    table.add_row("time to capture", spread(times, "s"))
-    table.add_row("max offset in the entry", spread(offsets, "mm"))
-    table.add_row("min clearance before capture", spread(clear, "mm"))
+    for quantity, value in outcome_lines(rows, total):
+        table.add_row(quantity, value)
     return table
 
 
 def cmd_envelope(args: argparse.Namespace) -> int:
     """Every campaigns/envelope_*.toml sweep, then docs/envelope.md (the envelope table)."""
     from grapple.campaign.envelope import corridor_width, envelope_markdown, envelope_sweeps, possible_verdicts
-    from grapple.campaign.runner import CampaignError, fmus_needed, run_campaign
+    from grapple.campaign.runner import fmus_needed, run_campaign
+    from grapple.campaign.tasks import CampaignError
 
     try:
         sweeps = envelope_sweeps(args.campaigns, resolve_base)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import errno
 import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -25,8 +24,12 @@ PLANT_HELP = ", ".join(plant_choices()) + " or fmu:PATH (a plant FMU)"
 console = Console(stderr=True, soft_wrap=True)  # messages stay one line, greppable
 
 def build_fmus(args: list[str]) -> int:
-    """`grapple build ...` is `python -m fmu_build ...` (`python build.py ...` in a checkout)."""
-    return subprocess.call([sys.executable, "-m", "fmu_build", *args], env=os.environ | {"GRAPPLE_BUILD_COMMAND": "grapple build"})
+    """`grapple build ...` is `python build.py ...` of a checkout."""
+    from fmu_build.builder import main
+    from grapple.export.cross_check import package_command
+
+    os.environ["GRAPPLE_BUILD_COMMAND"] = "grapple build"  # the builder's messages name the command that ran
+    return main(args, package_command)
 
 
 def runs_folder() -> Path:
@@ -87,12 +90,13 @@ def shipped_sweeps() -> str:
     return ", ".join(sorted(p.stem for p in SWEEPS.glob("*.toml")))
 
 
-def load_named_scenario(name: str) -> Scenario:
-    """A scenario by path or shipped name; an unknown one lists the shipped scenarios."""
+def load_named_scenario(name: str, more_checks=None) -> Scenario:
+    """A scenario by path or shipped name; an unknown one lists the shipped scenarios (`more_checks`
+    as for grapple.spec.scenario.parse_scenario)."""
     path = resolve_scenario(name)
     if not path.is_file():
         raise ScenarioError(f"{name}: no such scenario file (shipped scenarios: {shipped_scenarios()})")
-    return load_scenario(path)
+    return load_scenario(path, more_checks)
 
 
 def report_console() -> Console:
@@ -135,14 +139,16 @@ def positive_int(text: str) -> int:
 
 
 def transport_options(parser: argparse.ArgumentParser) -> None:
+    """An HIL process's options: the scenario, the rig key, every registered transport's own
+    (bus_adapters/transports.py), the run folder and the CPU."""
+    from bus_adapters.transports import all_transports
+
     parser.add_argument("scenario", help="scenario file, or a name in hil_scenarios/")
-    parser.add_argument("--can-key", type=Path, help="the rig key file of the CAN link (default: $GRAPPLE_RIG_KEY, "
-                        "else ~/.config/grapple/rig.key; the emulator or `grapple rig-key` creates it, mode 600; the bridge never does)")
-    parser.add_argument("--can-interface", help="python-can interface (socketcan, virtual, ...); "
-                        "default: the cross-process loopback transport")
-    parser.add_argument("--can-channel", help="python-can channel (vcan0, tcp://127.0.0.1:54701 for the link, ...)")
-    parser.add_argument("--zenoh-config", type=Path, help="Zenoh config file (JSON5); default: loopback peer mode")
-    parser.add_argument("--zenoh-router", help="connect as a client to this Zenoh router (e.g. tcp/127.0.0.1:7447)")
+    parser.add_argument("--can-key", type=Path, help="the rig key file, which signs the CAN frames and derives the Zenoh "
+                        "credentials (default: $GRAPPLE_RIG_KEY, else ~/.config/grapple/rig.key; the emulator or "
+                        "`grapple rig-key` creates it, mode 600; the bridge never does)")
+    for module in all_transports():
+        module.add_options(parser)
     parser.add_argument("--out", type=folder_arg, help="run folder (default runs/<scenario>_hil for the bridge, "
                         "runs/<scenario>_emulator for the emulator)")
     parser.add_argument("--cpu", type=int, help="pin the process to this CPU (Linux; default: not pinned); keeps the emulator and the "

@@ -21,25 +21,6 @@ from grapple.records.run_record import FAULTS, PHASES
 from grapple.spec.scenario import ScenarioError
 
 
-def _zenoh_config(args: argparse.Namespace, listen_port: int, peer_port: int, role: str, prefix: str):
-    """--zenoh-config FILE (taken as it is), else --zenoh-router ENDPOINT (client mode), else loopback
-    peer mode; the last two authenticate with credentials derived from the rig key."""
-    from bus_adapters import zenoh_topics as zt
-    from bus_adapters.can_link import default_key_path, load_or_create_key
-
-    if args.zenoh_config is not None:
-        config = zt.load_config(args.zenoh_config, None)
-        if not zt.check_credentials(config, args.zenoh_config):
-            console.print(f"[yellow]warning:[/] {args.zenoh_config} sets no Zenoh authentication: any process that "
-                          "reaches these endpoints can publish on the rig's keys")
-        return config
-    key_path = args.can_key or default_key_path()
-    auth = zt.rig_auth(load_or_create_key(key_path, create=role == zt.RIG_USER), role, key_path.parent)
-    if args.zenoh_router:
-        return zt.router_config(args.zenoh_router, listen_port, auth)
-    return zt.loopback_config(listen_port, (peer_port,), auth=auth, prefix=prefix)
-
-
 def _pin_to_cpu(cpu: int | None) -> None:
     """Pin this process to one CPU (--cpu), as a rig's control computer would."""
     if cpu is None:
@@ -50,9 +31,12 @@ def _pin_to_cpu(cpu: int | None) -> None:
     os.sched_setaffinity(0, {cpu})
 
 
-def _hil_setup(args: argparse.Namespace, own_port: str, peer_port: str, role: str, folder_suffix: str):
-    """The scenario, the CPU pin, the Zenoh config and the run folder of an HIL process: (scenario,
-    config, folder), or the exit code 2 after saying what is wrong with the input."""
+def _hil_setup(args: argparse.Namespace, role: str, folder_suffix: str):
+    """The scenario, the CPU pin, each transport's settings and the run folder of an HIL process:
+    (scenario, settings, folder), or the exit code 2 after saying what is wrong with the input."""
+    from bus_adapters.transports import SetupError
+    from grapple.hil.rig_interface import configure_transports
+
     try:
         scenario = load_named_scenario(args.scenario)
     except ScenarioError as exc:
@@ -60,28 +44,26 @@ def _hil_setup(args: argparse.Namespace, own_port: str, peer_port: str, role: st
         return 2
     try:
         _pin_to_cpu(args.cpu)
-        config = _zenoh_config(args, scenario.hil[own_port], scenario.hil[peer_port], role, scenario.hil["zenoh_prefix"])
-    except (ValueError, PermissionError) as exc:
+        settings = configure_transports(args, scenario, role, log=lambda text: console.print(f"[yellow]{escape(text)}[/]"))
+    except (ValueError, SetupError) as exc:
         console.print(f"[red]{escape(str(exc))}[/]")
         return 2
     out = args.out or runs_folder() / f"{scenario.name}_{folder_suffix}"
-    return 2 if refuse_unwritable(out) else (scenario, config, out)
+    return 2 if refuse_unwritable(out) else (scenario, settings, out)
 
 
 def cmd_rig_emulator(args: argparse.Namespace) -> int:
-    from bus_adapters.can_link import KeyFileError
-    from bus_adapters.can_transport import emulator_bus_config
+    from bus_adapters.transports import RIG, SetupError
     from grapple.fmi.fmu_plant import PlantFmuError
     from grapple.hil.rig_emulator import run_emulator
 
-    setup = _hil_setup(args, "zenoh_emulator_port", "zenoh_bridge_port", "grapple-rig", "emulator")
+    setup = _hil_setup(args, RIG, "emulator")
     if isinstance(setup, int):
         return setup
-    scenario, zenoh_config, out = setup
+    scenario, settings, out = setup
     try:
-        final = run_emulator(scenario, emulator_bus_config(args.can_interface, args.can_channel, args.can_key), zenoh_config, out,
-                             serve_can=args.can_interface is None, log=console.print)
-    except KeyFileError as exc:
+        final = run_emulator(scenario, settings, out, log=console.print)
+    except SetupError as exc:
         console.print(f"[red]rig emulator: {escape(str(exc))}[/]")
         return 2
     except OSError as exc:  # a CAN channel or port that cannot be opened or served
@@ -112,16 +94,13 @@ def cmd_rig_key(args: argparse.Namespace) -> int:
 
 
 def cmd_hil(args: argparse.Namespace) -> int:
-    from bus_adapters.can_link import KeyFileError
-    from bus_adapters.can_protocol import ProfileMismatch
-    from bus_adapters.can_transport import bridge_bus_config
+    from bus_adapters.transports import BRIDGE, SetupError
     from grapple.hil.bridge import run_bridge
 
-    setup = _hil_setup(args, "zenoh_bridge_port", "zenoh_emulator_port", "grapple-bridge", "hil")
+    setup = _hil_setup(args, BRIDGE, "hil")
     if isinstance(setup, int):
         return setup
-    scenario, zenoh_config, out = setup
-    hil = scenario.hil
+    scenario, settings, out = setup
     fmu = ensure_fmu(scenario.robot, scenario.fmi_version)
     # a slow refresh: the bar's thread shares the GIL with a 100 Hz loop
     with Progress(TextColumn(f"[bold]HIL {scenario.name}[/]"), BarColumn(), TextColumn("{task.fields[status]}"),
@@ -134,14 +113,11 @@ def cmd_hil(args: argparse.Namespace) -> int:
                        + (f"  (stop: {stop_reason})" if stop_reason else ""))
 
         try:
-            can_config = bridge_bus_config(args.can_interface, args.can_channel, hil["can_remote_port"], args.can_key,
-                                           hil["can_profile"])
-            summary = run_bridge(scenario, fmu, can_config,
-                                 zenoh_config, out, log=console.print, progress=progress)
+            summary = run_bridge(scenario, fmu, settings, out, log=console.print, progress=progress)
         except ConnectionError as exc:  # no rig on the bus: nothing ran, nothing is written
             console.print(f"[red]HIL bridge: {escape(str(exc))}[/]")
             return 3
-        except (KeyFileError, ProfileMismatch) as exc:  # the bridge's own set-up: mended by the user, not by waiting
+        except SetupError as exc:  # the bridge's own set-up: mended by the user, not by waiting
             console.print(f"[red]HIL bridge: {escape(str(exc))}[/]")
             return 2
         except ScenarioError as exc:

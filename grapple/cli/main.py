@@ -98,6 +98,8 @@ def main(argv: list[str] | None = None) -> int:
     validate = sub.add_parser("validate", help="check scenario files and say what is wrong")
     validate.add_argument("scenarios", nargs="+")
     validate.set_defaults(func="tools:cmd_validate")
+    docs = sub.add_parser("docs", help="say where the documentation and the example robots are (installed too)")
+    docs.set_defaults(func="tools:cmd_docs")
     rig_key = sub.add_parser("rig-key", help="provision the rig key (on the rig): create it when missing, mode 600")
     rig_key.add_argument("--key", type=Path, help="the key file (default: $GRAPPLE_RIG_KEY, else ~/.config/grapple/rig.key)")
     rig_key.set_defaults(func="hil:cmd_rig_key")

@@ -19,10 +19,8 @@ from grapple.cli.common import (
     report_console,
     runs_folder,
 )
-from grapple.cosim.master import CoSimulation
-from grapple.records.folders import run_folder_lock
+from grapple.cosim.master import run_and_write
 from grapple.records.report import warnings_of
-from grapple.records.run_folder import write_run
 from grapple.records.run_record import FAULTS, PHASES, RunRecord
 from grapple.spec.plant_names import KINEMATIC_FMU
 from grapple.spec.scenario import ANY_ROBOT_PLANTS, FMU_PLANT, Scenario, ScenarioError, fmu_plant_robot, load_scenario
@@ -34,8 +32,8 @@ PAPER_SCENARIOS = ("paper_exp1_direct", "paper_exp2_tracking_point", "paper_exp3
 
 def run_scenario(scenario: Scenario, out_dir: Path, realtime: bool = False, figures: bool = True,
                  show_progress: bool = True, fmu: Path | None = None) -> RunRecord:
-    """Run one scenario with a progress bar and write its run folder (holding its lock throughout);
-    `fmu`: a planner FMU to use instead of building the scenario's own."""
+    """One scenario with a progress bar (cosim.master.run_and_write); `fmu`: a planner FMU to use
+    instead of building the scenario's own."""
     if fmu is None:
         fmu = ensure_fmu(scenario.robot, scenario.fmi_version)
         if scenario.plant == KINEMATIC_FMU:
@@ -44,7 +42,7 @@ def run_scenario(scenario: Scenario, out_dir: Path, realtime: bool = False, figu
         console.print(f"[yellow]{reason}[/]: keeping the record up to here (again to abandon it)")
 
     # the first Ctrl-C ends the run with its record; a second, until the record is written, abandons it
-    with StopOnSignal(announce) as operator, run_folder_lock(out_dir), CoSimulation(scenario, fmu) as cosim, Progress(
+    with StopOnSignal(announce) as operator, Progress(
             TextColumn(f"[bold]{scenario.name}[/] on {scenario.plant}"), BarColumn(), TextColumn("{task.fields[status]}"),
             TimeElapsedColumn(), console=console, disable=not (show_progress and console.is_terminal),
             transient=True) as bar:  # off the terminal a transient bar leaves only blank lines
@@ -53,8 +51,8 @@ def run_scenario(scenario: Scenario, out_dir: Path, realtime: bool = False, figu
         def progress(p) -> None:
             bar.update(task, completed=p.sim_time, status=f"t = {p.sim_time:5.1f} s  {PHASES[p.phase]}")
 
-        record = cosim.run(progress=progress, realtime=realtime or None, stop=lambda: operator.reason)
-        write_run(record, out_dir, figures=figures)
+        record = run_and_write(scenario, fmu, out_dir, progress, stop=lambda: operator.reason, realtime=realtime,
+                               figures=figures)
     if show_progress and not console.is_terminal:  # a log gets a line per run instead of a bar
         console.print(f"{scenario.name} on {plant_label(scenario.plant)}: {record.summary['sim_time_s']:.1f} s simulated "
                       f"in {record.summary['wall_time_s']:.1f} s, run folder {out_dir}")

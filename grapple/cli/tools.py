@@ -1,4 +1,4 @@
-"""`grapple validate`, `replay`, `export-can` and `ssp`: checking, re-running and exporting."""
+"""`grapple validate`, `replay`, `export-can`, `ssp` and `docs`: checking, re-running, exporting, finding the docs."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import argparse
 
 from rich.markup import escape
 
-from fmu_build.locations import fmu_cache
+from fmu_build.locations import fmu_cache, shared_folder
 from grapple.cli.common import (
     DIST,
     console,
@@ -14,7 +14,7 @@ from grapple.cli.common import (
     load_named_scenario,
     refuse_unwritable,
 )
-from grapple.fmi.fmu import check_parameters
+from grapple.fmi.fmu import parameter_problems
 from grapple.spec.scenario import FMU_PLANT, ScenarioError
 from plants.models.catalog import split_ref
 
@@ -63,8 +63,9 @@ def cmd_validate(args: argparse.Namespace) -> int:
     code = 0
     for name in args.scenarios:
         try:
-            s = load_named_scenario(name)
-            check_parameters(s, ensure_fmu(s.robot, s.fmi_version))  # what `run` would check
+            # every problem at once: the schema's, across keys, and the FMU's parameter check that `run` makes
+            s = load_named_scenario(name, lambda s: parameter_problems(ensure_fmu(s.robot, s.fmi_version), s.fmu_parameters(),
+                                                                       s.duration_s))
             table = split_ref(s.robot)[0]
             robot = s.robot_name if table is None else f"{s.robot_name} ({table})"
             console.print(f"[green]ok[/] {name}: {s.name} ({s.plant} plant, {robot} robot, {s.duration_s:g} s)")
@@ -96,4 +97,18 @@ def cmd_ssp(args: argparse.Namespace) -> int:
         console.print(f"[red]cannot export:[/] {escape(str(exc))}")
         return 2
     console.print(f"SSP package: {out} (SystemStructure.ssd; resources/: the planner and plant FMUs, planner.ssv, plant.ssv)")
+    return 0
+
+
+def cmd_docs(args: argparse.Namespace) -> int:
+    """The folders of the documentation and of the example robots, with what is in them."""
+    for name, what in (("docs", "documentation"), ("examples", "example robots")):
+        folder = shared_folder(name)
+        if not folder.is_dir():
+            console.print(f"[red]{what}: {folder} is missing (a broken installation?)[/]")
+            return 1
+        print(f"{what}: {folder}")
+        for path in sorted(folder.iterdir()):
+            if path.suffix in (".md", ".json", ".toml"):
+                print(f"  {path.name}")
     return 0

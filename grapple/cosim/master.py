@@ -11,26 +11,19 @@ from __future__ import annotations
 import gc
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from grapple.fmi.fmu import PlannerFmu, parameter_problems
+from grapple.cosim.pair import run_pair
+from grapple.fmi.fmu import PlannerFmu, check_parameters
 from grapple.fmi.fmu_plant import FmuPlant, PlantFmuError, make_any_plant
 from grapple.fmi.planner_io import PlannerIo
-from grapple.records.run_record import FmuIo, Recorder, RunRecord
-from grapple.spec.scenario import Problems, Scenario, ScenarioError
+from grapple.records.folders import run_folder_lock
+from grapple.records.run_folder import write_run
+from grapple.records.run_record import FmuIo, Progress, Recorder, RunRecord
+from grapple.spec.scenario import Scenario, ScenarioError
 from plants.base import Plant
-
-
-@dataclass
-class Progress:
-    """What a progress callback is told, about every simulated second."""
-
-    sim_time: float
-    duration: float
-    phase: int
 
 
 class CoSimulation:
@@ -40,10 +33,11 @@ class CoSimulation:
         self.scenario = scenario
         self.fmu = PlannerFmu(fmu_file, instance_name=f"planner_{scenario.name}")
         params = scenario.fmu_parameters()
-        problems = Problems(parameter_problems(fmu_file, params, scenario.duration_s))
-        if problems:
+        try:
+            check_parameters(scenario, fmu_file)
+        except ScenarioError:
             self.fmu.close()
-            problems.raise_any()
+            raise
         try:
             self.plant = plant or make_any_plant(scenario.plant, scenario.plant_names, Path(fmu_file).parent,
                                                  scenario.robot, scenario.fmi_version)
@@ -73,9 +67,7 @@ class CoSimulation:
         h = sc.timing["communication_step_s"]
         pace = sc.timing["realtime"] if realtime is None else realtime
         if isinstance(plant, FmuPlant) and not pace and on_step is None:
-            from grapple.cosim.pair import run_pair  # both sides are FMUs: the compiled loop
-
-            return run_pair(self, progress, stop)
+            return run_pair(self, progress, stop)  # both sides are FMUs: the compiled loop
         steps = int(round(sc.duration_s / h))
         recorder = Recorder(sc, plant, self.parameters, h)
         io = self.io
@@ -129,3 +121,13 @@ class CoSimulation:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def run_and_write(scenario: Scenario, fmu_file: Path, out_dir: Path, progress: Callable[[Progress], None] | None = None,
+                  stop: Callable[[], str | None] | None = None, realtime: bool = False, figures: bool = True) -> RunRecord:
+    """One run and its run folder, holding the folder's lock throughout (a second run on the same
+    folder is refused); `stop` and `progress` as for CoSimulation.run."""
+    with run_folder_lock(out_dir), CoSimulation(scenario, fmu_file) as cosim:
+        record = cosim.run(progress=progress, realtime=realtime or None, stop=stop)
+        write_run(record, out_dir, figures=figures)
+    return record

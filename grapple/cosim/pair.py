@@ -12,11 +12,10 @@ from collections.abc import Callable
 
 import numpy as np
 
-from grapple.cosim.master import Progress
 from grapple.fmi.fmu_plant import FmuPlant
 from grapple.fmi.pair_loop import PairLoop
 from grapple.fmi.planner_io import COMMAND_OUTPUTS, READING_INPUTS, finished
-from grapple.records.run_record import STEP_COLUMNS, Recorder, RunRecord, capture_gaps, closing_steps
+from grapple.records.run_record import STEP_COLUMNS, Progress, Recorder, RunRecord, capture_gaps, closing_steps
 from grapple.spec.plant_names import MOMENTUM_OUTPUTS, TRUTH
 from plants.geometry import quat_rotations
 from plants.readings import PLANNER_READINGS

@@ -187,12 +187,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("out", type=Path)
     parser.add_argument("--dist", type=Path, default=fmu_folder(), help="where the built FMUs are")
     args = parser.parse_args(argv)
-    missing = [fmu_path(args.dist, r, v) for r in SCENARIO_OF_ROBOT for v in (2, 3)
-               if not fmu_path(args.dist, r, v).is_file()]
+    return package_command(args.out, args.dist)
+
+
+def package_command(out: Path, dist: Path) -> int:
+    """Write the package of the FMUs in `dist` to `out`, printing its folders (build.py --cross-check)."""
+    missing = [fmu_path(dist, r, v) for r in SCENARIO_OF_ROBOT for v in (2, 3) if not fmu_path(dist, r, v).is_file()]
     if missing:
         print(f"error: build the FMUs first (python build.py): {missing[0]} is missing", file=sys.stderr)
         return 2
-    for folder in write_package(args.out, args.dist):
+    for folder in write_package(out, dist):
         print(folder)
     return 0
 

@@ -21,20 +21,16 @@ from pathlib import Path
 
 import numpy as np
 
-from bus_adapters import zenoh_topics as zt
-from bus_adapters.bridge_io import JointLink, PoseInbox, TransmitFaults
-from bus_adapters.can_link import load_or_create_key
-from bus_adapters.can_protocol import ProfileMismatch, bridge_side
-from bus_adapters.can_transport import BusConfig, open_bus
-from bus_adapters.interfaces import JointBus, PoseSource
 from bus_adapters.traffic import Traffic
-from grapple.fmi.fmu import FmuCallError, PlannerFmu, file_sha256, parameter_problems
+from bus_adapters.transports import JointBus, PoseSource, SetupError, transport
+from grapple.fmi.fmu import FmuCallError, PlannerFmu, check_parameters, file_sha256
 from grapple.fmi.planner_io import SAFE_STOP, PlannerIo, finished
+from grapple.hil.rig_interface import rig_facts
 from grapple.records.folders import run_folder_lock
 from grapple.records.run_folder import RunWriter, WriterThread
 from grapple.records.run_record import PHASES, StepStatistics, check_expectations
 from grapple.records.summary import RunSummary
-from grapple.spec.scenario import MODES, Problems, Scenario
+from grapple.spec.scenario import MODES, Scenario
 from grapple.spec.signals import StopOnSignal
 from plants.description import describe
 from plants.readings import Readings
@@ -44,31 +40,6 @@ OUTPUTS = ("qd_cmd", "qdd_cmd", "phase", "offset", "capture_error", "close_gripp
 EMULATOR_LOST_S = 2.0  # no joint state for this long: the emulator is gone
 RECORD_BLOCK_CYCLES = 10  # run.mcap takes the FMU steps and bus traffic of this many cycles at a time
 WARMUP_CYCLES = 10  # left out of the loop statistics
-
-
-def _transmit_faults(scenario: Scenario) -> list[TransmitFaults]:
-    out = []
-    for f in scenario.hil_faults:
-        window = {"start_s": f["start_s"], "end_s": f["end_s"]}
-        if f["kind"] == "can_loss":
-            out.append(TransmitFaults(loss=f["probability"], **window))
-        elif f["kind"] == "can_corrupt":
-            out.append(TransmitFaults(corrupt=f["probability"], **window))
-        elif f["kind"] == "can_delay":
-            out.append(TransmitFaults(delay_s=f["delay_s"], **window))
-    return out
-
-
-def _connect_can(config: BusConfig, timeout_s: float):
-    """Open the bus, retrying while the emulator's loopback server comes up."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        try:
-            return open_bus(config)
-        except ConnectionError as exc:
-            if time.monotonic() > deadline:
-                raise ConnectionError(f"{exc} (is the rig, or `grapple rig-emulator`, up?)") from exc
-            time.sleep(0.2)
 
 
 @dataclass
@@ -107,48 +78,27 @@ class LoopTiming:
                 "deadline_misses": misses, "missed_syncs": self.missed_syncs}
 
 
-def run_bridge(scenario: Scenario, fmu_file: Path, can: BusConfig, zenoh_config, out_dir: Path, log=print,
-               progress=None) -> dict:
-    """Run the rehearsal from the bridge's side; returns summary.json's content. `progress(t, phase,
+def run_bridge(scenario: Scenario, fmu_file: Path, settings: dict, out_dir: Path, log=print, progress=None) -> dict:
+    """Run the rehearsal from the bridge's side; returns summary.json's content. `settings`: each
+    transport's (grapple.hil.rig_interface.configure_transports for BRIDGE). `progress(t, phase,
     stop_reason)` is called once per second of rehearsal."""
     with HilBridge(scenario, fmu_file, out_dir, log, progress) as bridge:
-        bridge.open(*open_rig_interface(scenario, can, zenoh_config, bridge.stack, log))
+        bridge.open(*open_rig_interface(scenario, settings, bridge.stack, log))
         while bridge.cycle():
             pass
         return bridge.close()
 
 
-def open_rig_interface(scenario: Scenario, can: BusConfig, zenoh_config, stack: contextlib.ExitStack,
+def open_rig_interface(scenario: Scenario, settings: dict, stack: contextlib.ExitStack,
                        log=print) -> tuple[JointBus, PoseSource, Traffic]:
-    """The rig's interface as the bridge uses it: the joints on CAN (JointLink) and the cameras, gyro and
-    ground truth on Zenoh (PoseInbox), both recording their traffic, closed by `stack`. Another
-    transport is another JointBus or PoseSource (bus_adapters/interfaces.py) handed to HilBridge.open."""
-    hil = scenario.hil
+    """The bridge's side of the scenario's transports (hil.joint_bus, hil.pose_source), both recording
+    their traffic, closed by `stack`; the pose source first, so it is listening when the rig starts."""
     robot = describe(scenario.robot)
-    n = len(robot.arm_joints)
-    session = zt.open_session(zenoh_config)
-    stack.callback(session.close)
-    keys = zt.Keys(hil["zenoh_prefix"])
     traffic = Traffic()  # every frame and sample, for run.mcap
-    inbox = PoseInbox(session, keys, max_age_s=hil["stale_pose_s"], rate_limits=_rate_limits(scenario, keys),
-                      max_sample_bytes=hil["max_sample_bytes"], expect_twist=scenario.plant_config.hand_eye.measures_twist, traffic=traffic)
-    stack.callback(inbox.close)
-    profile = hil["can_profile"]
-    key = load_or_create_key(can.key_file, create=False) if profile == "secoc" else None
-    if profile == "plain":
-        log("HIL bridge: WARNING: CAN profile 'plain' (hil.can_profile): command and state frames carry no MAC, "
-            "anyone on the bus can drive the joints or feed the planner")
-    log(f"HIL bridge: CAN {can.describe()}, Zenoh prefix {keys.prefix}; waiting up to "
-        f"{hil['startup_timeout_s']:g} s for the rig (hil.startup_timeout_s)")
-    bus = _connect_can(can, hil["startup_timeout_s"])
-    link = JointLink(bus, n, _transmit_faults(scenario), seed=scenario.seed, side=bridge_side(profile, key, n),
-                     traffic=traffic, qd_max=np.asarray(robot.qd_max))
-    stack.callback(link.close)
-    warm = bridge_side(profile, key, n)  # the codecs' first use is slow: warm them off the loop (throwaway: no gaps)
-    for j in range(1, n + 1):
-        warm.joint_command(j, 0.0)
-    warm.gripper_command(False)
-    return link, inbox, traffic
+    rig = rig_facts(scenario, robot, np.zeros(len(robot.arm_joints)), stack, log=log, traffic=traffic)
+    poses = transport("pose_source", scenario.hil["pose_source"]).open_bridge(settings["pose_source"], rig)
+    joints = transport("joint_bus", scenario.hil["joint_bus"]).open_bridge(settings["joint_bus"], rig)
+    return joints, poses, traffic
 
 
 class HilBridge:
@@ -164,7 +114,7 @@ class HilBridge:
         self.stack.enter_context(run_folder_lock(out_dir))
         self.fmu = PlannerFmu(fmu_file, instance_name=f"hil_{scenario.name}")
         self.stack.callback(self.fmu.close)
-        Problems(parameter_problems(fmu_file, scenario.fmu_parameters(), scenario.duration_s)).raise_any()
+        check_parameters(scenario, fmu_file)
 
     def __enter__(self) -> HilBridge:
         return self
@@ -185,10 +135,10 @@ class HilBridge:
             if link.transport_error is not None:
                 raise ConnectionError(f"the rig's CAN bus failed at the start ({link.transport_error})")
             if link.profile_mismatch is not None:
-                raise ProfileMismatch(link.profile_mismatch)
+                raise SetupError(link.profile_mismatch)
             raise ConnectionError(f"no joint states from the rig within {hil['startup_timeout_s']:g} s "
                                   f"({link.describe()}): is the rig emulator running?")
-        self.log(f"HIL bridge: {self.fmu_file.name} on the rig")
+        self.log(f"HIL bridge: {self.fmu_file.name} on the rig ({link.describe()}; {inbox.describe()})")
         # the run folder, streamed (published once every record is written): the time series a row a
         # cycle, run.mcap a block of cycles at a time with the bus traffic
         self.writer = RunWriter(self.out_dir, ["t", "phase", "fault", "stop_request", "vision_seq", "vision_valid"]
@@ -366,15 +316,7 @@ def braking_outputs(last: dict, h: float, qdd_max: np.ndarray) -> dict:
             "offset": np.array([0.0]), "close_gripper": np.array(last["close_gripper"]), "safe_stop": np.array([1.0])}
 
 
-def _rate_limits(scenario: Scenario, keys: zt.Keys) -> dict[str, float]:
-    """Twice the rate each rig key is published at: anything faster is a flood and is dropped."""
-    camera, glob = scenario.plant_config.hand_eye.rate_hz, scenario.plant_config.global_camera.rate_hz
-    tick = 1.0 / scenario.hil["control_period_s"]
-    return {keys.marker_pose: 2 * camera, keys.marker_twist: 2 * camera, keys.empty_frame: 2 * camera,
-            keys.imu: 2 * tick, keys.global_pose: 2 * glob, keys.truth: 100.0}
-
-
-def _final_truth(inbox: PoseInbox, timeout_s: float) -> dict:
+def _final_truth(inbox: PoseSource, timeout_s: float) -> dict:
     """The emulator's last truth record: wait for its final one, else take the newest."""
     deadline = time.monotonic() + timeout_s
     while True:

@@ -15,19 +15,14 @@ import dataclasses
 import gc
 import json
 import os
-import threading
 import time
 from pathlib import Path
 
-import can
 import numpy as np
 
-from bus_adapters import zenoh_topics as zt
-from bus_adapters.can_link import CanLinkServer, load_or_create_key
-from bus_adapters.can_protocol import drive_side
-from bus_adapters.can_transport import BusConfig, open_bus
-from bus_adapters.drives import DriveSet
+from bus_adapters.transports import RigDrives, RigSensors, transport
 from grapple.fmi.fmu_plant import make_any_plant
+from grapple.hil.rig_interface import rig_facts
 from grapple.records.folders import open_no_follow
 from grapple.spec.scenario import Scenario
 from grapple.spec.signals import StopOnSignal
@@ -46,51 +41,11 @@ def _active(faults: list[dict], t: float) -> bool:
     return any(f["start_s"] <= t < f["end_s"] for f in faults)
 
 
-FLOOD_ID = 0x321  # an identifier of no node of the rig
-
-
-class CanFlood:
-    """The `can_flood` fault: another node on the rig's bus sending a foreign identifier at rate_hz
-    within each window (of the run's time: `clock()`), in batches of a millisecond."""
-
-    def __init__(self, can_config: BusConfig, faults: list[dict], clock) -> None:
-        self.bus = open_bus(can_config)
-        self.faults, self.clock = faults, clock
-        self.sent = 0
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="can-flood", daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        frame = can.Message(arbitration_id=FLOOD_ID, data=b"flooding", is_extended_id=False, is_rx=True)
-        # the frame goes straight into every other node's receive queue of the virtual channel: its own
-        # send deep-copies each frame per receiver, which at 20k frames/s would load the emulator
-        # itself far more than a real bus loads its nodes (they share the one immutable frame)
-        queues = [q for q in self.bus.channel if q is not self.bus.queue]
-        owed, last = 0.0, time.monotonic()
-        while not self._stop.wait(0.001):
-            now = time.monotonic()
-            t = self.clock()
-            active = next((f for f in self.faults if t is not None and f["start_s"] <= t < f["end_s"]), None)
-            owed = owed + (now - last) * active["rate_hz"] if active else 0.0
-            last = now
-            while owed >= 1.0:
-                for q in queues:
-                    q.put_nowait(frame)
-                self.sent += 1
-                owed -= 1.0
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=2)
-        self.bus.shutdown()
-
-
-def run_emulator(scenario: Scenario, can: BusConfig, zenoh_config, out_dir: Path, serve_can: bool,
-                 log=print) -> dict:
-    """Serve the rig interface until the run ends; returns the final truth record."""
+def run_emulator(scenario: Scenario, settings: dict, out_dir: Path, log=print) -> dict:
+    """Serve the rig interface until the run ends; returns the final truth record. `settings`: each
+    transport's, from grapple.hil.transports.configure_transports(..., RIG)."""
     with RigEmulator(scenario, out_dir, log) as emulator:
-        emulator.open(can, zenoh_config, serve_can)
+        emulator.open(settings)
         while emulator.cycle():
             pass
         return emulator.close()
@@ -114,47 +69,21 @@ class RigEmulator:
         gc.enable()
         self.stack.close()
 
-    def open(self, can: BusConfig, zenoh_config, serve_can: bool) -> None:
+    def open(self, settings: dict) -> None:
+        """The plant, then the rig's side of each transport (`settings`: configure_transports' for the rig)."""
         scenario, hil, stack, tick = self.scenario, self.hil, self.stack, self.tick
         step = min(scenario.plant_config.physics_step_s, tick)
         config = dataclasses.replace(scenario.plant_config, physics_step_s=tick / max(1, round(tick / step)))
         self.plant = plant = make_any_plant(scenario.plant, scenario.plant_names)
         stack.callback(plant.close)
         plant.reset(config)
-        secoc = hil["can_profile"] == "secoc"
-        rig_key = load_or_create_key(can.key_file, create=True) if serve_can or secoc else None
-        if not secoc:
-            self.log("rig emulator: WARNING: CAN profile 'plain' (hil.can_profile): the drives accept any frame with a "
-                     "right CRC")
-        self.server = server = CanLinkServer(can.channel, hil["can_remote_port"], rig_key, profile=hil["can_profile"],
-                                             log=self.log) if serve_can else None
-        if server is not None:
-            stack.callback(server.close)
-        bus = open_bus(can)
-        stack.callback(bus.shutdown)
         self.silent_faults = _faults(scenario, "drive_silent")
         qdd_max = np.array(scenario.controller["parameters"].get("qdd_max", _table_qdd_max(plant)))
-        n = len(plant.robot.arm_joints)
-        self.drives = DriveSet(bus, n, qdd_max, hil["drive_timeout_s"], qd_max=plant.robot.qd_max,
-                               side=drive_side(hil["can_profile"], rig_key, n))
-        session = zt.open_session(zenoh_config)
-        stack.callback(session.close)
-        keys = zt.Keys(hil["zenoh_prefix"])
-        # express: each sample goes out at once instead of waiting to be batched (the samples are small, latency counts)
-        self.pubs = {name: session.declare_publisher(getattr(keys, name), express=True)
-                     for name in ("empty_frame", "marker_pose", "marker_twist", "imu", "global_pose", "truth")}
-        for pub in self.pubs.values():
-            stack.callback(pub.undeclare)
-        self.bridge_finished = False
-
-        def on_status(sample) -> None:
-            try:
-                self.bridge_finished = bool(zt.decode_status(sample.payload.to_bytes())[3].get("finished"))
-            except Exception:  # a status payload we cannot read does not end the run
-                pass
-
-        status_sub = session.declare_subscriber(keys.status, on_status)
-        stack.callback(status_sub.undeclare)
+        self.started = None  # when the bridge enabled the drives (the transports' clock starts there)
+        rig = rig_facts(scenario, plant.robot, qdd_max, stack, log=self.log,
+                        clock=lambda: plant.time if self.started is not None else None)
+        self.drives: RigDrives = transport("joint_bus", hil["joint_bus"]).open_rig(settings["joint_bus"], rig)
+        self.sensors: RigSensors = transport("pose_source", hil["pose_source"]).open_rig(settings["pose_source"], rig)
         self.crash = _faults(scenario, "emulator_crash")
         self.dropouts, self.stale = _faults(scenario, "pose_dropout"), _faults(scenario, "pose_stale")
         self.created = not self.out_dir.exists()
@@ -164,17 +93,11 @@ class RigEmulator:
         self.counts = {"ticks": 0, "overruns": 0, "poses_published": 0, "poses_dropped": 0, "poses_stale": 0,
                        "bridge_lost": False, "stopped_by_signal": False}
         self.seen_vision = self.seen_global = 0
-        self.started = None
-        floods = _faults(scenario, "can_flood")
-        self.flood = CanFlood(can, floods, lambda: plant.time if self.started is not None else None) if floods else None
-        if self.flood is not None:
-            stack.callback(self.flood.close)
         self.wall0 = time.monotonic()
         self.next_tick = self.wall0
         self.next_truth = 0.0
-        served = f" (served on 127.0.0.1:{server.port})" if server else ""
-        self.log(f"rig emulator: {scenario.name} on the {scenario.plant} plant; CAN {can.describe()}{served}; "
-                 f"Zenoh prefix {keys.prefix}")
+        self.log(f"rig emulator: {scenario.name} on the {scenario.plant} plant; {self.drives.describe()}; "
+                 f"{self.sensors.describe()}")
         self.capture_time = None
         gc.collect()
         gc.disable()  # no collector pauses in the paced loop; back on in close
@@ -188,14 +111,12 @@ class RigEmulator:
                 "interface": truth.interface.position.round(6).tolist(),
                 "interface_quat": truth.interface.quat.round(9).tolist(), "q": truth.q.round(6).tolist(),
                 "drives": self.drives.counters.as_dict(), "camera": dataclasses.asdict(plant.sensors.counters),
-                "flood_frames": self.flood.sent if self.flood is not None else 0,
-                "link_frames_filtered": self.server.counters.frames_filtered if self.server is not None else 0,
-                **self.counts}
+                **self.drives.extra_counts(), **self.counts}
 
     def cycle(self) -> bool:
         """One tick of the rig; False when the run is over (the bridge finished or went quiet, no bridge
         came, the duration passed, an operator's stop)."""
-        plant, drives, hil, tick, counts, pubs = self.plant, self.drives, self.hil, self.tick, self.counts, self.pubs
+        plant, drives, hil, tick, counts = self.plant, self.drives, self.hil, self.tick, self.counts
         if self.stop.reason is not None:
             return False
         now = time.monotonic()
@@ -225,15 +146,15 @@ class RigEmulator:
         self._publish_samples(readings, t)
         if self.started is not None and counts["ticks"] % STATUS_EVERY_TICKS == 0:
             self.log(f"rig emulator: t = {plant.time:6.1f} s, captured {plant.captured}, contact steps "
-                     f"{plant.contact_count}, rejected frames {drives.counters.rejected.rejected}")
+                     f"{plant.contact_count}, rejected frames {drives.rejected_frames()}")
         if plant.time >= self.next_truth:
             self.next_truth += TRUTH_PERIOD_S
             record = self.truth_record()
             self.truth_file.write(json.dumps(record) + "\n")
             self.truth_file.flush()
-            pubs["truth"].put(zt.encode_status("rig_emulator", 0, "running", record))
+            self.sensors.truth("running", record)
         counts["ticks"] += 1
-        if self.bridge_finished or plant.time >= self.scenario.duration_s + hil["settle_s"]:
+        if self.sensors.bridge_finished or plant.time >= self.scenario.duration_s + hil["settle_s"]:
             return False
         if self.started is not None and now - max(drives.last_seen, self.started) > BRIDGE_LOST_S:
             self.log("rig emulator: the bridge has gone quiet; the drives hold and the run ends")
@@ -251,12 +172,11 @@ class RigEmulator:
     def _publish_samples(self, readings, t: float) -> None:
         """The global camera's and the hand-eye camera's new samples (with the pose faults), then the
         gyro sample that closes the tick."""
-        pubs, counts = self.pubs, self.counts
+        sensors, counts = self.sensors, self.counts
         stamp = time.time()
         if readings.global_seq != self.seen_global:
             self.seen_global = readings.global_seq
-            pubs["global_pose"].put(zt.encode_pose(stamp, zt.BASE_FRAME, readings.global_pos_base,
-                                                   readings.global_quat_base))
+            sensors.global_pose(stamp, readings.global_pos_base, readings.global_quat_base)
         if readings.vision_seq != self.seen_vision:
             self.seen_vision = readings.vision_seq
             if _active(self.dropouts, t):
@@ -268,16 +188,14 @@ class RigEmulator:
                     counts["poses_stale"] += 1
                 if readings.vision_valid:
                     if readings.twist_valid:
-                        pubs["marker_twist"].put(zt.encode_twist(frame_stamp, zt.CAMERA_FRAME, readings.marker_vel_cam,
-                                                                 readings.marker_omega_cam))
-                    pubs["marker_pose"].put(zt.encode_pose(frame_stamp, zt.CAMERA_FRAME, readings.marker_pos_cam,
-                                                           readings.marker_quat_cam))
+                        sensors.marker_twist(frame_stamp, readings.marker_vel_cam, readings.marker_omega_cam)
+                    sensors.marker_pose(frame_stamp, readings.marker_pos_cam, readings.marker_quat_cam)
                 else:
-                    pubs["empty_frame"].put(zt.encode_header(frame_stamp, zt.CAMERA_FRAME))
+                    sensors.empty_frame(frame_stamp)
                 counts["poses_published"] += 1
-        # the gyro sample closes the tick on Zenoh: the bridge's cycle waits for it and for the joint
-        # states, so the camera samples published before it are there when the cycle runs
-        pubs["imu"].put(zt.encode_imu(stamp, readings.base_quat, readings.base_omega))
+        # the gyro sample closes the tick: the bridge's cycle waits for it and for the joint states, so
+        # the camera samples published before it are there when the cycle runs
+        sensors.imu(stamp, readings.base_quat, readings.base_omega)
 
     def close(self) -> dict:
         """The final truth record, in the truth file and to the bridge; a rehearsal that never began
@@ -297,7 +215,7 @@ class RigEmulator:
         final = self.truth_record(final=True)
         self.truth_file.write(json.dumps(final) + "\n")
         for _ in range(3):  # the bridge may be waiting for it; repeat in case one is missed
-            self.pubs["truth"].put(zt.encode_status("rig_emulator", 0, "finished", final))
+            self.sensors.truth("finished", final)
             time.sleep(0.02)
         self.log(f"rig emulator: ended at t = {self.plant.time:.2f} s; captured {self.plant.captured}, "
                  f"contact steps {self.plant.contact_count}")

@@ -32,6 +32,15 @@ WALL_CLOCK_KEYS = ("wall_time_s", "realtime_factor")  # the only summary keys th
 _FRAMES = ("ee", "interface", "target", "base")  # frames whose poses every row keeps (Plant.poses order)
 
 
+@dataclass
+class Progress:
+    """What a run tells its progress callback, about every simulated second."""
+
+    sim_time: float
+    duration: float
+    phase: int
+
+
 class StepStatistics:
     """The summary's joint-motion maxima and phase sequence over a run's communication steps, fed in
     blocks of consecutive steps (a co-simulation's whole step table at once, a HIL bridge's cycles one

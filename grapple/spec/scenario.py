@@ -12,10 +12,12 @@ import difflib
 import math
 import re
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from bus_adapters.transports import transport_names
 from controller.enums import Limiter, Mode
 from grapple.spec.plant_names import CONTRACT, FMU_PLANT, KINEMATIC_FMU, plant_choices
 from plants import plant_names, plant_robots
@@ -147,6 +149,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
                                     "dropped before anything is kept or recorded"),
         "startup_timeout_s": _positive("How long each side waits for the other to appear", 20.0),
         "settle_s": _positive("How long after a capture (or a settled safe stop) the rehearsal ends", 2.0),
+        "joint_bus": Key(("enum", transport_names("joint_bus")), "can",
+                         doc="Transport of the joint states and commands (bus_adapters/transports.py)"),
+        "pose_source": Key(("enum", transport_names("pose_source")), "zenoh",
+                           doc="Transport of the camera, gyro and ground-truth samples (bus_adapters/transports.py)"),
         "zenoh_prefix": Key(str, "grapple", doc="Prefix of every Zenoh key"),
         "can_profile": Key(("enum", ("secoc", "plain")), "secoc",
                            doc="CAN frames: secoc (freshness and MAC under the rig key, the default) or plain "
@@ -421,60 +427,76 @@ def fmu_plant_robot(plant: str) -> str | None:
     return match.group(1) if match and match.group(1) in SHIPPED else None
 
 
-def parse_scenario(raw: dict, path: Path | None = None) -> Scenario:
-    """Validate a parsed TOML document; ScenarioError names the first bad key."""
+def parse_scenario(raw: dict, path: Path | None = None, more_checks: Callable[[Scenario], list[str]] | None = None) -> Scenario:
+    """Validate a parsed TOML document; ScenarioError names every bad key at once: the schema's
+    (types, ranges, unknown keys), then the checks across keys, then `more_checks(scenario)` (such
+    as the FMU's parameter check) when the robot and the plant are known."""
     label = f"{path.name}: " if path else ""
     problems = Problems()
-    s = _sections(raw, problems)
-    problems.raise_any(label)  # the checks below need every key's type right
+    s = _sections(raw, problems)  # a value of the wrong type is noted and its default taken
     try:
-        meta, timing, ctrl, robot, target = s["scenario"], s["timing"], s["controller"], s["robot"], s["target"]
-        meta["plant"] = problems.check(_check_plant, meta["plant"], path, default="kinematic")
-        for contract, fmu_name in meta["plant_names"].items():
-            if contract not in CONTRACT:
-                problems.append(f"scenario.plant_names.{contract}: not a plant-contract name (docs/plant_fmu.md)")
-            elif not isinstance(fmu_name, str) or not fmu_name:
-                problems.append(f"scenario.plant_names.{contract}: must be the FMU's variable name, got {fmu_name!r}")
-        chosen = problems.check(_check_robot, meta["robot"], path, default=False)  # False: a bad robot, noted
-        robot_known = chosen is not False
-        robot_ref = chosen or PLANT_ROBOTS.get(meta["plant"]) or fmu_plant_robot(meta["plant"]) or "rig"
-        if meta["plant"] in PLANT_ROBOTS and PLANT_ROBOTS[meta["plant"]] != robot_ref:
-            problems.append(f"scenario.robot: plant {meta['plant']!r} models the {PLANT_ROBOTS[meta['plant']]!r} "
-                            f"robot, not {robot_name(robot_ref)!r} (plant = \"pybullet\" simulates any robot)")
-        n_joints = len(describe(robot_ref).arm_joints)
-        if robot_known and robot["initial_q"] is not None and len(robot["initial_q"]) != n_joints:
-            problems.append(f"robot.initial_q: the {robot_name(robot_ref)!r} robot has {n_joints} arm joints, "
-                            f"got {len(robot['initial_q'])} angles")
-        timing_ok = problems.check(_check_timing, meta["duration_s"], timing, default=False) is None
-        ratio = timing["communication_step_s"] / timing["physics_step_s"]
-        if timing_ok and (abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1):
-            problems.append(f"timing.physics_step_s: must divide communication_step_s "
-                            f"({timing['communication_step_s']:g} s), got {timing['physics_step_s']:g} s")
-        for name, value in ctrl["parameters"].items():
-            problems.check(_check_parameter_value, f"controller.parameters.{name}", value)
-        problems.check(_check_zenoh_prefix, s["hil"]["zenoh_prefix"])
-        for i, f in enumerate(s["faults"]):
-            if f["end_s"] <= f["start_s"]:
-                problems.append(f"faults[{i}].end_s: must be after start_s ({f['start_s']:g}), got {f['end_s']:g}")
-        eye, glob = s["sensors.hand_eye"], s["sensors.global_camera"]
-        if eye["max_range_m"] <= eye["min_range_m"]:
-            problems.append(f"sensors.hand_eye.max_range_m: must exceed min_range_m ({eye['min_range_m']:g}), "
-                            f"got {eye['max_range_m']:g}")
-        problems.raise_any()
-        config = PlantConfig(
-            robot=robot_ref, base_fixed=robot["base_fixed"], initial_q=robot["initial_q"],
-            base_position=robot["base_position"], base_rpy=tuple(math.radians(a) for a in robot["base_rpy_deg"]),
-            target_position=target["position"], target_rpy=tuple(math.radians(a) for a in target["rpy_deg"]),
-            target_linear_velocity=target["linear_velocity"],
-            target_angular_velocity=tuple(math.radians(a) for a in target["angular_velocity_deg_s"]),
-            hand_eye=HandEyeCameraModel(**eye), global_camera=GlobalCameraModel(**glob),
-            encoders=EncoderModel(**s["sensors.encoders"]), gyro=GyroModel(**s["sensors.gyro"]),
-            faults=tuple(SensorFault(f["kind"], f["start_s"], f["end_s"]) for f in s["faults"]
-                         if f["kind"] in SENSOR_FAULT_KINDS),
-            physics_step_s=timing["physics_step_s"],
-            seed=meta["seed"])
+        scenario = _checked_scenario(s, raw, path, problems)
+    except (TypeError, ValueError, KeyError, AttributeError):
+        if not problems:
+            raise
+        scenario = None  # a noted problem left nothing to build on: the problems say what
     except ScenarioError as exc:
-        raise ScenarioError(f"{label}{exc}") from None
+        problems.append(str(exc))
+        scenario = None
+    chosen_ok = not any(p.startswith(("scenario.robot", "scenario.plant")) for p in problems)
+    if scenario is not None and more_checks is not None and chosen_ok:
+        problems.extend(more_checks(scenario))
+    problems.raise_any(label)
+    return scenario
+
+
+def _checked_scenario(s: dict, raw: dict, path: Path | None, problems: Problems) -> Scenario:
+    """The checks across keys on the schema-checked sections, noted in `problems`; the scenario."""
+    meta, timing, ctrl, robot, target = s["scenario"], s["timing"], s["controller"], s["robot"], s["target"]
+    # the checks of single keys first: they hold whatever else is wrong
+    for name, value in ctrl["parameters"].items():
+        problems.check(_check_parameter_value, f"controller.parameters.{name}", value)
+    problems.check(_check_zenoh_prefix, s["hil"]["zenoh_prefix"])
+    meta["plant"] = problems.check(_check_plant, meta["plant"], path, default="kinematic")
+    for contract, fmu_name in meta["plant_names"].items():
+        if contract not in CONTRACT:
+            problems.append(f"scenario.plant_names.{contract}: not a plant-contract name (docs/plant_fmu.md)")
+        elif not isinstance(fmu_name, str) or not fmu_name:
+            problems.append(f"scenario.plant_names.{contract}: must be the FMU's variable name, got {fmu_name!r}")
+    chosen = problems.check(_check_robot, meta["robot"], path, default=False)  # False: a bad robot, noted
+    robot_known = chosen is not False
+    robot_ref = chosen or PLANT_ROBOTS.get(meta["plant"]) or fmu_plant_robot(meta["plant"]) or "rig"
+    if meta["plant"] in PLANT_ROBOTS and PLANT_ROBOTS[meta["plant"]] != robot_ref:
+        problems.append(f"scenario.robot: plant {meta['plant']!r} models the {PLANT_ROBOTS[meta['plant']]!r} "
+                        f"robot, not {robot_name(robot_ref)!r} (plant = \"pybullet\" simulates any robot)")
+    n_joints = len(describe(robot_ref).arm_joints)
+    if robot_known and robot["initial_q"] is not None and len(robot["initial_q"]) != n_joints:
+        problems.append(f"robot.initial_q: the {robot_name(robot_ref)!r} robot has {n_joints} arm joints, "
+                        f"got {len(robot['initial_q'])} angles")
+    timing_ok = problems.check(_check_timing, meta["duration_s"], timing, default=False) is None
+    ratio = timing["communication_step_s"] / timing["physics_step_s"]
+    if timing_ok and (abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1):
+        problems.append(f"timing.physics_step_s: must divide communication_step_s "
+                        f"({timing['communication_step_s']:g} s), got {timing['physics_step_s']:g} s")
+    for i, f in enumerate(s["faults"]):
+        if f["end_s"] <= f["start_s"]:
+            problems.append(f"faults[{i}].end_s: must be after start_s ({f['start_s']:g}), got {f['end_s']:g}")
+    eye, glob = s["sensors.hand_eye"], s["sensors.global_camera"]
+    if eye["max_range_m"] <= eye["min_range_m"]:
+        problems.append(f"sensors.hand_eye.max_range_m: must exceed min_range_m ({eye['min_range_m']:g}), "
+                        f"got {eye['max_range_m']:g}")
+    config = PlantConfig(
+        robot=robot_ref, base_fixed=robot["base_fixed"], initial_q=robot["initial_q"],
+        base_position=robot["base_position"], base_rpy=tuple(math.radians(a) for a in robot["base_rpy_deg"]),
+        target_position=target["position"], target_rpy=tuple(math.radians(a) for a in target["rpy_deg"]),
+        target_linear_velocity=target["linear_velocity"],
+        target_angular_velocity=tuple(math.radians(a) for a in target["angular_velocity_deg_s"]),
+        hand_eye=HandEyeCameraModel(**eye), global_camera=GlobalCameraModel(**glob),
+        encoders=EncoderModel(**s["sensors.encoders"]), gyro=GyroModel(**s["sensors.gyro"]),
+        faults=tuple(SensorFault(f["kind"], f["start_s"], f["end_s"]) for f in s["faults"]
+                     if f["kind"] in SENSOR_FAULT_KINDS),
+        physics_step_s=timing["physics_step_s"],
+        seed=meta["seed"])
     expect = {k: v for k, v in s["expect"].items() if v is not None}
     hil_faults = tuple(f for f in s["faults"] if f["kind"] in HIL_FAULT_KINDS)
     return Scenario(path, meta["name"], meta["description"], meta["plant"], robot_ref, meta["duration_s"],
@@ -493,10 +515,10 @@ def read_toml(path: Path, what: str = "scenario") -> dict:
         raise ScenarioError(f"{path.name}: not valid TOML: {exc}") from None
 
 
-def load_scenario(path: str | Path) -> Scenario:
-    """Read and validate a scenario file."""
+def load_scenario(path: str | Path, more_checks: Callable[[Scenario], list[str]] | None = None) -> Scenario:
+    """Read and validate a scenario file (`more_checks` as for parse_scenario)."""
     path = Path(path)
-    return parse_scenario(read_toml(path), path)
+    return parse_scenario(read_toml(path), path, more_checks)
 
 
 def schema_markdown() -> str:
