@@ -6,7 +6,9 @@ holds at the tracking point of the moving target for the whole rehearsal, once w
 frames (secoc: a MAC made or checked per frame on both sides) and once with plain ones, so the cost
 of the MACs shows side by side. In the same run, a bare ping-pong across two processes measures
 each transport alone (Zenoh: a pose message; CAN over the authenticated CAN link: a command frame),
-so the bridge's own share shows as a ratio.
+so the bridge's own share shows as a ratio; a second table splits the bridge's cycle into its stages
+(waiting for the joint states and the tick's samples, taking them, the FMU's inputs and step, making
+and signing the frames, sending them, status and records).
 
     python bench/hil_latency.py [--seconds 120]
 """
@@ -150,6 +152,19 @@ def rehearsal(seconds: float, cpus: tuple[int, ...] = (), profile: str = "secoc"
     return json.loads((tmp / "bridge" / "summary.json").read_text())
 
 
+def stage_table(timing: dict) -> Table:
+    """The bridge's cycle, stage by stage (summary.json timing.stages_us): where its time goes."""
+    table = Table(title="the bridge's cycle by stage, p50 / p99 (us); the waits are the rig's clock, not the bridge's work")
+    for col in ("stage", "secoc (default)", "plain"):
+        table.add_column(col, justify="right")
+    for stage in timing["secoc"]["stages_us"]:
+        table.add_row(stage, *(f"{timing[p]['stages_us'][stage]['p50']:.1f} / {timing[p]['stages_us'][stage]['p99']:.1f}"
+                               for p in ("secoc", "plain")))
+    work = {p: sum(v["p50"] for k, v in timing[p]["stages_us"].items() if not k.startswith("wait")) for p in timing}
+    table.add_row("the bridge's own work (sum of the p50s)", f"{work['secoc']:.1f}", f"{work['plain']:.1f}")
+    return table
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=float, default=120.0)
@@ -193,6 +208,7 @@ def main(argv: list[str] | None = None) -> int:
                   *(f"{summaries[p]['can']['frames_sent']} / {summaries[p]['can']['frames_received']}" for p in ("secoc", "plain")),
                   "", "", "", "")
     console.print(table)
+    console.print(stage_table(timing))
     ok = all(timing[p]["pose_to_command_latency_p99_ms"] <= GOAL_P99_MS and timing[p]["deadline_misses"] == 0
              and lost[p] == 0 for p in timing)
     return 0 if ok else 1

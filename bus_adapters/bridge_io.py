@@ -121,6 +121,7 @@ class JointLink:
         self.heard_drives = False  # a heartbeat of this profile came (the drives speak it)
         self._other_heartbeat = _heartbeat_length(OTHER_PROFILE[self.signer.profile])
         self.profile_mismatch: str | None = None
+        self.encoding_s = 0.0  # of the last send_commands: the time spent making and signing its frames
         # only the frames the bridge reads reach it (kernel filters on SocketCAN): floods of other IDs do not
         try:
             bus.set_filters([{"can_id": base, "can_mask": 0x7F8} for base in (JOINT_STATE_BASE, JOINT_RATE_BASE,
@@ -193,13 +194,21 @@ class JointLink:
         """One command frame per joint and one for the gripper; returns the time the last was handed over."""
         now = time.monotonic()
         self.flush_delayed(now)
+        encoding = 0.0  # making and signing the frames, apart from handing them over (the cycle's budget)
         for j in range(self.n):
-            self._send(self.signer.joint_command(j + 1, float(qd_cmd[j]), float(qdd_cmd[j])), now)
+            began = time.perf_counter()
+            frame = self.signer.joint_command(j + 1, float(qd_cmd[j]), float(qdd_cmd[j]))
+            encoding += time.perf_counter() - began
+            self._send(frame, now)
         # the gripper latches its last command: it is sent when it changes and refreshed at 10 Hz,
         # which keeps a frame off most cycles (each costs the loop ~50 us on the loopback transport)
         if close_gripper != self._gripper_sent or now - self._gripper_sent_at >= REFRESH_S:
             self._gripper_sent, self._gripper_sent_at = close_gripper, now
-            self._send(self.signer.gripper_command(close_gripper), now)
+            began = time.perf_counter()
+            frame = self.signer.gripper_command(close_gripper)
+            encoding += time.perf_counter() - began
+            self._send(frame, now)
+        self.encoding_s = encoding
         if now - self.heartbeats.get(BRIDGE_NODE, -1.0) >= REFRESH_S:
             self.heartbeats[BRIDGE_NODE] = now
             self._heartbeat_counter += 1

@@ -90,6 +90,7 @@ class JointBus(Protocol):
     grasped: bool  # the gripper's grasp sensor
     transport_error: str | None  # set once the transport failed
     profile_mismatch: str | None  # set when the rig speaks another profile
+    encoding_s: float  # of the last send_commands: making (and signing) its frames, apart from sending them
 
     def describe(self) -> str: ...
     def enable(self, on: bool = True) -> None: ...

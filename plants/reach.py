@@ -20,6 +20,7 @@ tracking point, then down the entry line.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -178,3 +179,39 @@ def capture_possible(config: PlantConfig, duration_s: float, ee_speed_max: float
         if _reaches(r, goal, starts, rng):
             return True
     return False
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Where the target of a scenario may go for a capture from the robot's initial configuration."""
+
+    reachable: bool  # the capture pose, as placed, is reachable (at t = 0)
+    position: tuple[float, float, float]  # the proposed target position: the given one when it is reachable
+    moved_m: float  # how far toward the base the proposal moves the target (0 when reachable; NaN: none found)
+    room_m: float  # reachable as placed: how much further out, along the same line, it still is
+
+
+def placement_advice(config: PlantConfig, max_move_m: float = 0.5, step_m: float = 0.02) -> Placement:
+    """Whether the target is in reach as placed, and if not the nearest placement that is, moving it
+    horizontally toward the base in `step_m` steps (its attitude kept); if so, how much room there is
+    further out. The same judge as the envelope's "possible" column (capture_reachable)."""
+    target = np.asarray(config.target_position, dtype=float)
+    inward = np.asarray(config.base_position, dtype=float) - target
+    inward[2] = 0.0
+    inward /= max(np.linalg.norm(inward), 1e-9)
+
+    def reachable(d: float) -> bool:
+        return capture_reachable(dataclasses.replace(config, target_position=tuple(target + d * inward)))
+
+    steps = np.arange(step_m, max_move_m + 1e-9, step_m)
+    if reachable(0.0):
+        room = next((d for d in steps if not reachable(-d)), max_move_m + step_m) - step_m
+        return Placement(True, _point(target), 0.0, round(float(room), 3))
+    found = next((d for d in steps if reachable(float(d))), None)
+    if found is None:
+        return Placement(False, _point(target), float("nan"), 0.0)
+    return Placement(False, _point(target + found * inward), round(float(found), 3), 0.0)
+
+
+def _point(p: np.ndarray) -> tuple[float, float, float]:
+    return tuple(round(float(x), 4) for x in p)

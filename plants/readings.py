@@ -37,9 +37,11 @@ PLANNER_READINGS = tuple(f.name for f in fields(Readings) if f.name != "marker_i
 
 @dataclass
 class CameraCounters:
+    # frames_taken = frames_delivered + frames_dropped + frames_stale + frames_in_flight
     frames_taken: int = 0
     frames_delivered: int = 0
     frames_dropped: int = 0  # lost (random dropout or a camera_dropout fault)
     frames_stale: int = 0  # repeated by the driver (stale_samples fault)
+    frames_in_flight: int = 0  # taken, not yet delivered (the camera's latency): at a run's end, the last one or two
     frames_marker_unseen: int = 0  # delivered with the marker out of view or hidden
     frames_non_finite: int = 0

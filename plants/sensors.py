@@ -93,6 +93,7 @@ class SensorSuite:
                 setattr(out, key, value)
             out.vision_seq += 1
             self.counters.frames_delivered += 1
+        self.counters.frames_in_flight = len(self._eye_queue)
         while self._glob_queue and self._glob_queue[0].deliver_at <= t + 1e-9:
             for key, value in self._glob_queue.popleft().values.items():
                 setattr(out, key, value)

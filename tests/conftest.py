@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -12,6 +13,12 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from fmu_build import builder as build  # noqa: E402
+
+# the Ctrl-C tests send SIGINT to the commands they start, as a terminal would: to processes whose
+# SIGINT is not ignored. A suite started with it ignored (`nohup pytest &`) would hand that on to
+# every child, so the suite takes SIGINT back (a background job gets no terminal's Ctrl-C anyway).
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 ROBOTS = ("rig", "space")
 VERSIONS = (2, 3)

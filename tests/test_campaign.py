@@ -175,6 +175,15 @@ def test_expectation_failures_are_counted_and_exit_1(tmp_path):
     assert done.returncode == 1, done.stderr
     assert "8 run(s) did not meet [expect]" in done.stderr
     assert json.loads((tmp_path / "out" / "campaign.json").read_text())["expectation_failures"] == 8
+    # a sweep's own [expect] holds its runs to what it names instead: these 8 do not capture and pass,
+    # and report.md says what they were held to, with the captures per cell
+    held = tmp_path / "held.toml"
+    held.write_text(_toml(raw) + "\n[expect]\ncontact_before_capture = false\n")
+    done = _cli(str(held), "--out", str(tmp_path / "held"), "--no-figures")
+    assert done.returncode == 0, done.stderr
+    report = (tmp_path / "held" / "report.md").read_text()
+    assert "Every run is held to contact_before_capture = false (the sweep's [expect])" in report
+    assert "| pose_only | 0/2 | 0/2 |" in report and "| velocity_feedback | 0/2 | 0/2 |" in report, report
 
 
 def test_bad_campaign_inputs_are_refused_before_anything_is_written(tmp_path):

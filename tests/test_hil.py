@@ -20,6 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from grapple.records.run_record import PHASES
+
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = ROOT / "hil_scenarios" / "paper_exp4_moving_target.toml"
 PROCESS_LIMIT_S = 120  # each process must end by itself well within this
@@ -58,21 +60,22 @@ class Rehearsal:
 
 
 def rehearse(tmp_path: Path, faults: str = "", signal_after: tuple[str, signal.Signals, float] | None = None,
-             source: Path = SCENARIO, pin: bool = False, hil: str = "", during=None) -> Rehearsal:
+             source: Path = SCENARIO, pin: bool = False, hil: str = "", during=None, env: dict | None = None,
+             options: list[str] = ()) -> Rehearsal:
     """Run emulator and bridge as two processes; both must end by themselves.
 
     `signal_after` = (process, signal, seconds): send that process the signal once it has run that long
     (the emulator from its truth file, the bridge from the time series of its unpublished run folder). `pin`: each
-    process on its own CPU (--cpu), when there are two."""
+    process on its own CPU (--cpu), when there are two. `env`, `options`: more environment and options for both."""
     scenario = _scenario(tmp_path, faults, source, hil)
     emu_dir, bridge_dir = tmp_path / "emulator", tmp_path / "bridge"
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env = dict(os.environ, PYTHONUNBUFFERED="1") | (env or {})
     cli = [sys.executable, "-m", "grapple.cli"]
     cpus = sorted(os.sched_getaffinity(0))
     emulator_cpu, bridge_cpu = (["--cpu", str(cpus[0])], ["--cpu", str(cpus[1])]) if pin and len(cpus) > 1 else ([], [])
-    emulator = subprocess.Popen(cli + ["rig-emulator", str(scenario), "--out", str(emu_dir)] + emulator_cpu, cwd=ROOT,
+    emulator = subprocess.Popen(cli + ["rig-emulator", str(scenario), "--out", str(emu_dir), *options] + emulator_cpu, cwd=ROOT,
                                 env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    bridge = subprocess.Popen(cli + ["hil", str(scenario), "--out", str(bridge_dir)] + bridge_cpu, cwd=ROOT, env=env,
+    bridge = subprocess.Popen(cli + ["hil", str(scenario), "--out", str(bridge_dir), *options] + bridge_cpu, cwd=ROOT, env=env,
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         if signal_after is not None:
@@ -145,6 +148,66 @@ def test_a_flood_of_foreign_ids_on_the_rig_bus_never_reaches_the_bridge(tmp_path
     assert t["deadline_misses"] <= t["cycles"] // 100, t
 
 
+PROBE_TRANSPORT = '''"""A pose source from outside Grapple, registered by an entry point: Zenoh's, with the snapshots
+the bridge takes and the sensor samples the rig publishes counted into --probe-log."""
+import json
+
+from bus_adapters import zenoh_poses
+
+
+def add_options(parser):
+    parser.add_argument("--probe-log", help="where the probe writes its counts")
+
+
+def configure(options, hil, role, log=print):
+    return options.probe_log, zenoh_poses.configure(options, hil, role, log)
+
+
+def _counted(obj, names, counts, path, stack):
+    for name in names:
+        def wrapped(*args, _inner=getattr(obj, name), _name=name):
+            counts[_name] = counts.get(_name, 0) + 1
+            return _inner(*args)
+        setattr(obj, name, wrapped)
+    def write():
+        with open(path, "a") as f:
+            f.write(json.dumps(counts) + "\\n")
+
+    stack.callback(write)
+    return obj
+
+
+def open_bridge(settings, rig):
+    path, config = settings
+    return _counted(zenoh_poses.open_bridge(config, rig), ("snapshot",), {"side": "bridge"}, path, rig.stack)
+
+
+def open_rig(settings, rig):
+    path, config = settings
+    return _counted(zenoh_poses.open_rig(config, rig), ("marker_pose", "imu"), {"side": "rig"}, path, rig.stack)
+'''
+
+
+def test_a_transport_from_outside_plugs_in_by_an_entry_point_and_a_scenario_key(tmp_path):
+    """A third party's pose source: one module and an entry point in grapple.pose_sources, chosen by
+    hil.pose_source; its own option appears on both commands, and a rehearsal captures through it
+    with neither loop edited."""
+    site = tmp_path / "site"
+    (site / "probe_transport-1.0.dist-info").mkdir(parents=True)
+    (site / "probe_transport-1.0.dist-info" / "METADATA").write_text("Metadata-Version: 2.1\nName: probe-transport\nVersion: 1.0\n")
+    (site / "probe_transport-1.0.dist-info" / "entry_points.txt").write_text("[grapple.pose_sources]\nprobe = probe_poses\n")
+    (site / "probe_poses.py").write_text(PROBE_TRANSPORT)
+    env = {"PYTHONPATH": str(site)}
+    code, said = _cli(["hil", "--help"], dict(os.environ, **env))
+    assert code == 0 and "--probe-log" in said, said
+    log = tmp_path / "probe.jsonl"
+    run = rehearse(tmp_path, hil='pose_source = "probe"\n', env=env, options=["--probe-log", str(log)])
+    assert run.summary["captured"] and not run.summary["contact_before_capture"], run.summary
+    counts = {c["side"]: c for c in map(json.loads, log.read_text().splitlines())}
+    assert counts["bridge"]["snapshot"] >= run.summary["timing"]["cycles"] > 1000
+    assert counts["rig"]["imu"] > 1000 and counts["rig"]["marker_pose"] > 100
+
+
 def test_rehearsal_captures_the_moving_target_without_contact(tmp_path):
     run = rehearse(tmp_path, pin=True)  # pinned as bench/hil_latency.py runs it
     summary, emu_dir = run.summary, run.emulator_dir
@@ -153,6 +216,11 @@ def test_rehearsal_captures_the_moving_target_without_contact(tmp_path):
     assert summary["emulator_truth_final"]
     t = summary["timing"]
     assert t["cycles"] > 1000 and t["pose_samples"] > 100
+    from grapple.hil.bridge import STAGES
+
+    stages = t["stages_us"]  # the cycle's budget: every stage measured, each within the cycle
+    assert tuple(stages) == STAGES and all(0 <= v["p50"] <= v["p99"] < 2e4 for v in stages.values()), stages  # 1.5 periods at most
+    assert stages["FMU step and outputs"]["p50"] > 0 and stages["make and sign the frames"]["p50"] > 0
     drives = summary["drives"]
     assert drives["rejected_bad_mac"] == drives["rejected_no_session"] == drives["counter_gaps"] == 0
     assert drives["accepted"] > 4000 and "plain" not in run.logs["bridge"]  # the authenticated profile, by default
@@ -163,6 +231,13 @@ def test_rehearsal_captures_the_moving_target_without_contact(tmp_path):
     assert summary["max_joint_accel_ratio"] == max(summary["max_joint_accel_ratio_before_capture"],
                                                    summary["max_joint_accel_ratio_after_capture"])
     assert (run.bridge_dir / "path_xy.png").stat().st_size > 20_000  # with the entry line and capture zone
+    # one clock (wall time since the drives were enabled): the emulator's capture, the HOLD in the
+    # bridge's series and the rehearsal's length agree; the FMU's own time is its column
+    series = _series(run.bridge_dir)
+    hold_at = series["t"][np.argmax(series["phase"] == PHASES.index("HOLD"))]
+    assert summary["time_to_capture_s"] <= summary["sim_time_s"] <= series["t"][-1] + 0.1, summary
+    assert abs(hold_at - summary["time_to_capture_s"]) < 0.5, (hold_at, summary["time_to_capture_s"])
+    assert np.all(np.diff(series["fmu_t"]) == pytest.approx(PERIOD))
     from grapple.records.summary import RunSummary
 
     assert tuple(summary) == RunSummary.keys() and summary["camera"] is None  # the co-simulation's keys, in order
@@ -184,7 +259,7 @@ def _assert_the_step_topics_decode_to_the_time_series(bridge_dir: Path) -> None:
             topics[channel.topic].append((message.log_time, decoded))
     assert len(topics["/joint_states"]) == len(topics["/joint_commands"]) == len(topics["/planner/status"]) == len(series["t"])
     for k, ((stamp, joints), (_, command), (_, status)) in enumerate(zip(*topics.values(), strict=True)):
-        assert stamp == round(series["t"][k] * 1e9)
+        assert stamp == round(series["fmu_t"][k] * 1e9)  # the FMU's steps, on its own time
         # bit for bit: the CSV holds each float's shortest exact repr
         assert list(joints.position) == [series[f"q{i + 1}"][k] for i in range(n)]
         assert list(joints.velocity) == [series[f"qd{i + 1}"][k] for i in range(n)]
@@ -247,13 +322,17 @@ def test_bridge_without_a_rig_says_so_and_writes_nothing(tmp_path):
 
 
 def test_emulator_without_a_bridge_gives_up_with_exit_3_and_writes_nothing(tmp_path):
+    """Nothing written, and the last rehearsal's truth file in the same folder kept as it was."""
     scenario = _scenario(tmp_path, hil="startup_timeout_s = 2.0\n")
-    out = tmp_path / "emulator"
-    result = subprocess.run([sys.executable, "-m", "grapple.cli", "rig-emulator", str(scenario), "--out", str(out)],
-                            cwd=ROOT, capture_output=True, text=True, timeout=60)
-    said = result.stdout + result.stderr
-    assert result.returncode == 3 and "no bridge enabled the drives within 2 s" in said and "Traceback" not in said, said
-    assert not out.exists()
+    for out, last in ((tmp_path / "emulator", None), (tmp_path / "earlier", '{"t": 1.0, "final": true}\n')):
+        if last is not None:
+            out.mkdir()
+            (out / "emulator_truth.jsonl").write_text(last)
+        result = subprocess.run([sys.executable, "-m", "grapple.cli", "rig-emulator", str(scenario), "--out", str(out)],
+                                cwd=ROOT, capture_output=True, text=True, timeout=60)
+        said = result.stdout + result.stderr
+        assert result.returncode == 3 and "no bridge enabled the drives within 2 s" in said and "Traceback" not in said, said
+        assert (out / "emulator_truth.jsonl").read_text() == last if last else not out.exists()
 
 
 def test_emulator_on_a_taken_port_says_which_and_writes_nothing(tmp_path):

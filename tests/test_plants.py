@@ -117,6 +117,9 @@ def test_sensor_faults(kind):
         assert any(np.isnan(r[3]).any() for r in in_window)
         assert plant.sensors.counters.frames_non_finite == 4
     assert rows[-1][2] and np.isfinite(rows[-1][3]).all()  # after the window: back to normal
+    c = plant.sensors.counters  # they add up: a frame taken is delivered, lost, repeated, or still in flight
+    assert c.frames_taken == c.frames_delivered + c.frames_dropped + c.frames_stale + c.frames_in_flight
+    assert c.frames_in_flight <= 1  # the camera's latency holds back at most the frame of the last tick
     plant.close()
 
 

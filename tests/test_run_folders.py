@@ -5,6 +5,7 @@ used to crash runs (each refused with the key named, exit 2, nothing run)."""
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import math
 import os
@@ -283,3 +284,27 @@ def test_figures_worth_a_second_look_are_said_in_the_report():
     said = warnings_of(busy)
     assert len(said) == 3 and said[0].startswith("148 deadline misses in 2000 cycles") and DEADLINE_MISS_SHARE < 148 / 2000
     assert "668 Zenoh samples dropped" in said[1] and "max_joint_accel_ratio_before_capture 2.28" in said[2]
+
+
+def test_reach_says_whether_the_target_is_in_reach_and_proposes_a_placement(tmp_path):
+    """`grapple reach`: the shipped exp. 3 is in reach; moved 30 cm out it is not, and the placement it
+    proposes is (the same judge, plants/reach.py); a run there gives up on reach, and its report.md
+    says what to do about it."""
+    from grapple.spec.scenario import load_scenario
+    from plants.reach import capture_reachable
+
+    done = subprocess.run([sys.executable, "-m", "grapple.cli", "reach", "paper_exp3_capture_static"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and "in reach" in done.stdout, done.stdout + done.stderr
+    far = tmp_path / "far.toml"
+    far.write_text(SCENARIO.read_text().replace("position = [1.47, 0.15, 0.2]", "position = [1.77, 0.15, 0.2]"))
+    done = subprocess.run([sys.executable, "-m", "grapple.cli", "reach", str(far)], cwd=ROOT, capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 1 and "NOT in reach" in done.stdout, done.stdout + done.stderr
+    proposed = json.loads(done.stdout.rsplit("target.position = ", 1)[1])
+    config = load_scenario(far).plant_config
+    assert not capture_reachable(config) and capture_reachable(dataclasses.replace(config, target_position=tuple(proposed)))
+    proc = _grapple("run", str(far), "--plant", "kinematic", "--no-figures", "--out", str(tmp_path / "run"))
+    assert proc.wait(timeout=300) == 1
+    report = (tmp_path / "run" / "report.md").read_text()
+    assert "gave up on reach (OUT_OF_REACH)" in report and "`grapple reach` on the scenario's file" in report, report

@@ -1,6 +1,7 @@
-"""Campaign figures: capture and contact rates over two axes (heat maps, a panel per value of a
-categorical axis such as the mode), and time to capture and largest entry offset over one axis with
-their spread over seeds and the other axes."""
+"""Campaign figures: capture and contact rates over two axes (heat maps; over one axis, bars with
+their counts; a panel per value of a categorical axis such as the mode), and time to capture and
+largest entry offset over one axis with their spread over seeds and the other axes (a run that
+never entered has no entry offset, so it is left out of that panel)."""
 
 from __future__ import annotations
 
@@ -52,6 +53,18 @@ def _label(key: str) -> str:
     return key.replace("controller.parameters.", "").replace("sensors.hand_eye.", "camera ")
 
 
+def _rate_bars(ax, cells: list[list[dict]], key: str, colour: str) -> None:
+    """The rate of `key` in each cell (runs without an error) as a bar, with its count over the runs."""
+    counts = [(sum(bool(r[key]) for r in cell), len(cell)) for cell in cells]
+    rates = [k / n if n else 0.0 for k, n in counts]
+    ax.bar(range(len(cells)), rates, color=colour, alpha=0.8)
+    for i, ((k, n), rate) in enumerate(zip(counts, rates, strict=True)):
+        ax.text(i, rate + 0.03, f"{k}/{n}" if n else "no runs", ha="center", fontsize=7)
+    ax.set_ylim(0, 1.15)
+    ax.set_ylabel("rate")
+    ax.grid(axis="y", alpha=0.3)
+
+
 def rate_maps(sweep: Sweep, rows: list[dict], path: Path) -> Path | None:
     numeric, panel_key = _split(sweep, rows)
     if not numeric:
@@ -66,9 +79,15 @@ def rate_maps(sweep: Sweep, rows: list[dict], path: Path) -> Path | None:
         subset = [r for r in rows if panel_key is None or r[panel_key] == panel]
         for i, (key, title, cmap) in enumerate((("captured", "capture rate", "viridis"),
                                                 ("contact_before_capture", "contact rate", "magma_r"))):
-            grid = np.array([[_rate([r for r in subset if r[x_key] == x and (y_key is None or r[y_key] == y)], key)
-                              for x in xs] for y in ys])
             ax = axes[i][j]
+            ax.set_title(f"{title}" + (f"\n{_label(panel_key)} = {panel}" if panel_key else ""), fontsize=9)
+            if y_key is None:  # one axis: bars with their counts, not a heat map one cell high
+                _rate_bars(ax, [[r for r in subset if r[x_key] == x and r["error"] is None] for x in xs], key,
+                           "tab:green" if key == "captured" else "tab:red")
+                ax.set_xticks(range(len(xs)), _ticks(xs), fontsize=7, rotation=45, ha="right")
+                ax.set_xlabel(_label(x_key))
+                continue
+            grid = np.array([[_rate([r for r in subset if r[x_key] == x and r[y_key] == y], key) for x in xs] for y in ys])
             image = ax.imshow(grid, origin="lower", aspect="auto", vmin=0, vmax=1, cmap=cmap,
                               extent=(-0.5, len(xs) - 0.5, -0.5, len(ys) - 0.5))
             for (yi, xi), value in np.ndenumerate(grid):
@@ -76,11 +95,9 @@ def rate_maps(sweep: Sweep, rows: list[dict], path: Path) -> Path | None:
                     ax.text(xi, yi, f"{value:.2f}", ha="center", va="center", fontsize=7,
                             color="white" if (value < 0.5) == (cmap == "viridis") else "black")
             ax.set_xticks(range(len(xs)), _ticks(xs), fontsize=7, rotation=45, ha="right")
-            ax.set_yticks(range(len(ys)), _ticks(ys) if y_key else [""], fontsize=7)
+            ax.set_yticks(range(len(ys)), _ticks(ys), fontsize=7)
             ax.set_xlabel(_label(x_key))
-            if y_key:
-                ax.set_ylabel(_label(y_key))
-            ax.set_title(f"{title}" + (f"\n{_label(panel_key)} = {panel}" if panel_key else ""), fontsize=9)
+            ax.set_ylabel(_label(y_key))
             fig.colorbar(image, ax=ax, fraction=0.046)
     fig.suptitle(f"campaign {sweep.name}: {len(rows)} runs")
     fig.tight_layout()

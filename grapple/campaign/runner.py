@@ -254,15 +254,37 @@ def worst_runs(rows: list[dict], n: int = 10) -> list[dict]:
     return sorted(bad, key=badness, reverse=True)[:n]
 
 
+def captures_by_cell(sweep: Sweep, rows: list[dict], heading: str = "##") -> list[str]:
+    """Captured runs over the runs of each cell, as a Markdown table: the first axis with more than one
+    value down, the second across (one such axis: one row); nothing for a sampled design or more
+    than two such axes."""
+    varying = [a for a in sweep.axes if len(a.grid()) > 1]
+    if sweep.design != "grid" or not 1 <= len(varying) <= 2:
+        return []
+    down, across = (varying[0], varying[1]) if len(varying) == 2 else (None, varying[0])
+
+    columns = [str(v) for v in across.grid()]  # a variant axis's values are its names
+    lines = [f"{heading} Captured, per cell ({across.key} across" + (f", {down.key} down)" if down else ")"), "",
+             f"| {down.key if down else ''} | " + " | ".join(columns) + " |", "|---|" + "---|" * len(columns)]
+    for value in (down.grid() if down else [None]):
+        cells = []
+        for column in columns:
+            cell = [r for r in rows if str(r[across.key]) == column and (down is None or str(r[down.key]) == str(value))]
+            cells.append(f"{sum(bool(r['captured']) for r in cell)}/{len(cell)}")
+        lines.append(f"| {value if down else 'captured'} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
 def write_campaign_report(sweep: Sweep, rows: list[dict], total: dict, out: Path) -> Path:
     sweep_arg = sweep.path if sweep.path is not None else sweep.name
     lines = [f"# Campaign {sweep.name}", "", sweep.description, "",
              f"Base scenario `{sweep.base.name}` ({sweep.base.plant}), design {sweep.design}, "
-             f"{len(rows)} runs, {sweep.seeds_per_point} seed(s) per point.", "",
+             f"{len(rows)} runs, {sweep.seeds_per_point} seed(s) per point. Every run is held to {sweep.held_to()}.", "",
              "| runs | captured | contacts before capture | HOLD without capture | safe stops | failed | expectations not met |",
              "|---|---|---|---|---|---|---|",
              f"| {total['runs']} | {total['captured']} | {total['contacts_before_capture']} | {total['hold_without_capture']} "
              f"| {total['safe_stops']} | {total['failed']} | {total['expectation_failures']} |", ""]
+    lines += captures_by_cell(sweep, rows)
     worst = worst_runs(rows)
     if worst:
         axes = [a.key for a in sweep.axes]

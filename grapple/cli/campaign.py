@@ -147,36 +147,51 @@ def campaign_table(sweep, rows: list[dict], total: dict) -> Table:
     return table
 
 
-def cmd_envelope(args: argparse.Namespace) -> int:
-    """Every campaigns/envelope_*.toml sweep, then docs/envelope.md (the envelope table)."""
-    from grapple.campaign.envelope import corridor_width, envelope_markdown, envelope_sweeps, possible_verdicts
-    from grapple.campaign.runner import fmus_needed, run_campaign
+def _campaign_with_bar(sweep, out: Path, fmus: dict, workers: int, resume: bool):
+    """One sweep of a doc-writing command, with a progress bar; its CampaignResult, or None once said."""
+    from grapple.campaign.runner import run_campaign
     from grapple.campaign.tasks import CampaignError
 
+    with Progress(TextColumn(f"[bold]{sweep.name}[/]"), BarColumn(), TextColumn("{task.completed}/{task.total} runs"),
+                  TimeElapsedColumn(), TextColumn("left"), TimeRemainingColumn(), console=console) as bar:
+        task = bar.add_task(sweep.name, total=sweep.run_count())
+        try:
+            return run_campaign(sweep, out, fmus, workers, resume=resume,
+                                on_result=lambda _: bar.update(task, advance=1), log=console.print)
+        except CampaignError as exc:
+            console.print(f"[red]campaign refused:[/] {escape(str(exc))}")
+            return None
+
+
+def _doc_sweeps(args: argparse.Namespace, find, pattern: str):
+    """The sweeps of a doc-writing command and its output folder, or the exit code 2 once said."""
     try:
-        sweeps = envelope_sweeps(args.campaigns, resolve_base)
+        sweeps = find(args.campaigns, resolve_base)
     except ScenarioError as exc:
         console.print(f"[red]sweep rejected:[/] {escape(str(exc))}")
         return 2
     if not sweeps:
-        console.print(f"[red]no envelope_*.toml sweeps in {args.campaigns}[/]")
+        console.print(f"[red]no {pattern} sweeps in {args.campaigns}[/]")
         return 2
-    out_root = args.out or runs_folder() / "envelope"
-    if refuse_unwritable(out_root) or refuse_unwritable(args.doc):
-        return 2
+    return 2 if refuse_unwritable(args.out) or refuse_unwritable(args.doc) else sweeps
+
+
+def cmd_envelope(args: argparse.Namespace) -> int:
+    """Every campaigns/envelope_*.toml sweep, then docs/envelope.md (the envelope table)."""
+    from grapple.campaign.envelope import corridor_width, envelope_markdown, envelope_sweeps, possible_verdicts
+    from grapple.campaign.runner import fmus_needed
+
+    args.out = args.out or runs_folder() / "envelope"
+    sweeps = _doc_sweeps(args, envelope_sweeps, "envelope_*.toml")
+    if isinstance(sweeps, int):
+        return sweeps
     workers = args.workers or os.cpu_count() or 1
     results = []
     for sweep in sweeps:
         fmus = {key: ensure_fmu(*key) for key in fmus_needed(sweep)}
-        with Progress(TextColumn(f"[bold]{sweep.name}[/]"), BarColumn(), TextColumn("{task.completed}/{task.total} runs"),
-                      TimeElapsedColumn(), TextColumn("left"), TimeRemainingColumn(), console=console) as bar:
-            task = bar.add_task("envelope", total=sweep.run_count())
-            try:
-                result = run_campaign(sweep, out_root / sweep.name, fmus, workers, resume=args.resume,
-                                      on_result=lambda _, task=task: bar.update(task, advance=1), log=console.print)
-            except CampaignError as exc:
-                console.print(f"[red]campaign refused:[/] {escape(str(exc))}")
-                return 2
+        result = _campaign_with_bar(sweep, args.out / sweep.name, fmus, workers, args.resume)
+        if result is None:
+            return 2
         fmu = fmus[(sweep.base.robot, sweep.base.fmi_version, "planner")]
         with Progress(TextColumn(f"[bold]{sweep.name}[/] reach check"), BarColumn(),
                       TextColumn("{task.completed}/{task.total} questions"), TimeElapsedColumn(), console=console) as bar:
@@ -186,5 +201,28 @@ def cmd_envelope(args: argparse.Namespace) -> int:
         results.append((sweep, result.rows, verdicts, corridor_width(sweep, fmu)))
     args.doc.parent.mkdir(parents=True, exist_ok=True)
     args.doc.write_text(envelope_markdown(results, "grapple envelope"))
-    console.print(f"envelope table: {args.doc}; campaign folders under {out_root}")
+    console.print(f"envelope table: {args.doc}; campaign folders under {args.out}")
+    return 0
+
+
+def cmd_claims(args: argparse.Namespace) -> int:
+    """Every campaigns/paper_claim_*.toml sweep, then docs/paper_claims.md (captures per cell)."""
+    from grapple.campaign.claims import claim_sweeps, claims_markdown
+    from grapple.campaign.runner import fmus_needed
+
+    args.out = args.out or runs_folder() / "claims"
+    sweeps = _doc_sweeps(args, claim_sweeps, "paper_claim_*.toml")
+    if isinstance(sweeps, int):
+        return sweeps
+    workers = args.workers or os.cpu_count() or 1
+    results = []
+    for sweep in sweeps:
+        fmus = {key: ensure_fmu(*key) for key in fmus_needed(sweep)}
+        result = _campaign_with_bar(sweep, args.out / sweep.name, fmus, workers, args.resume)
+        if result is None:
+            return 2
+        results.append((sweep, result.rows))
+    args.doc.parent.mkdir(parents=True, exist_ok=True)
+    args.doc.write_text(claims_markdown(results, "grapple claims"))
+    console.print(f"claim tables: {args.doc}; campaign folders under {args.out}")
     return 0

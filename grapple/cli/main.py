@@ -30,6 +30,19 @@ from grapple.spec.signals import RunAbandoned
 DESCRIPTION = "The `grapple` command: build the FMUs, validate and run scenarios, run the paper's experiments."
 
 
+def _doc_campaign(sub, name: str, pattern: str, doc: str, what: str) -> None:
+    """A command that runs the shipped sweeps matching `pattern` and writes docs/`doc` from their rows."""
+    parser = sub.add_parser(name, help=f"run {what} (campaigns/{pattern}) and write docs/{doc}")
+    parser.add_argument("--campaigns", type=Path, default=PACKAGES / "campaigns",
+                        help=f"folder of {pattern} sweeps (default: the shipped campaigns/)")
+    parser.add_argument("--doc", type=Path, default=PACKAGES / "docs" / doc if CHECKOUT else Path(doc),
+                        help=f"where the tables go (default: docs/{doc} in a checkout, else ./{doc})")
+    parser.add_argument("--out", type=folder_arg, help=f"folder for the campaign folders (default runs/{name})")
+    parser.add_argument("--workers", type=positive_int, help="worker processes (default: one per CPU)")
+    parser.add_argument("--resume", action="store_true", help="keep runs already done in --out")
+    parser.set_defaults(func=f"campaign:cmd_{name}")
+
+
 def main(argv: list[str] | None = None) -> int:
     faulthandler.register(signal.SIGUSR1)  # `kill -USR1 PID` prints every thread's stack: for a stuck rig day
     argv = sys.argv[1:] if argv is None else argv
@@ -70,15 +83,8 @@ def main(argv: list[str] | None = None) -> int:
     campaign.add_argument("--run", type=int, help="rerun one run of the campaign alone, with its figures")
     campaign.add_argument("--no-figures", action="store_true", help="skip rates.png and outcomes.png")
     campaign.set_defaults(func="campaign:cmd_campaign")
-    envelope = sub.add_parser("envelope", help="run the envelope sweeps (campaigns/envelope_*.toml) and write docs/envelope.md")
-    envelope.add_argument("--campaigns", type=Path, default=PACKAGES / "campaigns",
-                          help="folder of envelope_*.toml sweeps (default: the shipped campaigns/)")
-    envelope.add_argument("--doc", type=Path, default=PACKAGES / "docs" / "envelope.md" if CHECKOUT else Path("envelope.md"),
-                          help="where the table goes (default: docs/envelope.md in a checkout, else ./envelope.md)")
-    envelope.add_argument("--out", type=folder_arg, help="folder for the campaign folders (default runs/envelope)")
-    envelope.add_argument("--workers", type=positive_int, help="worker processes (default: one per CPU)")
-    envelope.add_argument("--resume", action="store_true", help="keep runs already done in --out")
-    envelope.set_defaults(func="campaign:cmd_envelope")
+    _doc_campaign(sub, "envelope", "envelope_*.toml", "envelope.md", "the envelope sweeps")
+    _doc_campaign(sub, "claims", "paper_claim_*.toml", "paper_claims.md", "the paper's claim sweeps")
     ssp = sub.add_parser("ssp", help="export a scenario as an SSP 1.0 package: planner and plant FMUs, connected")
     ssp.add_argument("scenario", help="scenario file, or a name in hil_scenarios/")
     ssp.add_argument("--out", type=Path, required=True, help="the .ssp file to write")
@@ -98,6 +104,9 @@ def main(argv: list[str] | None = None) -> int:
     validate = sub.add_parser("validate", help="check scenario files and say what is wrong")
     validate.add_argument("scenarios", nargs="+")
     validate.set_defaults(func="tools:cmd_validate")
+    reach = sub.add_parser("reach", help="say whether a scenario's target is in the arm's reach, and propose a placement")
+    reach.add_argument("scenario", help="scenario file, or a name in hil_scenarios/")
+    reach.set_defaults(func="tools:cmd_reach")
     docs = sub.add_parser("docs", help="say where the documentation and the example robots are (installed too)")
     docs.set_defaults(func="tools:cmd_docs")
     rig_key = sub.add_parser("rig-key", help="provision the rig key (on the rig): create it when missing, mode 600")

@@ -80,7 +80,8 @@ def summary_table(records: list[tuple[RunRecord, Path]]) -> Table:
         table.add_row(s["scenario"], plant_label(s["plant"]), s["mode"], "yes" if s["captured"] else "no",
                       "[red]yes[/]" if s["contact_before_capture"] else "no",
                       "-" if s["time_to_capture_s"] is None else f"{s['time_to_capture_s']:.1f}",
-                      f"{1000 * s['max_offset_in_entry_m']:.1f}", f"yes: {FAULTS[s['fault']]}" if s["safe_stop"] else "no",
+                      "-" if s["max_offset_in_entry_m"] is None else f"{1000 * s['max_offset_in_entry_m']:.1f}",
+                      f"yes: {FAULTS[s['fault']]}" if s["safe_stop"] else "no",
                       ("[green]met[/]" if ok else "[red]NOT MET[/]") if exp else "-", f"{s['realtime_factor']:.0f}")
     return table
 

@@ -1,4 +1,4 @@
-"""`grapple validate`, `replay`, `export-can`, `ssp` and `docs`: checking, re-running, exporting, finding the docs."""
+"""`grapple validate`, `reach`, `replay`, `export-can`, `ssp` and `docs`: checking, re-running, exporting, finding the docs."""
 
 from __future__ import annotations
 
@@ -73,6 +73,34 @@ def cmd_validate(args: argparse.Namespace) -> int:
             console.print(f"[red]rejected[/] {escape(str(exc))}")
             code = 2
     return code
+
+
+def cmd_reach(args: argparse.Namespace) -> int:
+    """Whether a scenario's target is in the arm's reach from its initial configuration (the base
+    recoiling), and if not a placement that is (plants/reach.py placement_advice)."""
+    from plants.reach import placement_advice
+
+    try:
+        s = load_named_scenario(args.scenario)
+    except ScenarioError as exc:
+        console.print(f"[red]rejected[/] {escape(str(exc))}")
+        return 2
+    config = s.plant_config
+    base = "fixed" if config.base_fixed else "floating, recoiling"
+    moving = " (a moving target: judged where it starts)" if any(config.target_linear_velocity) else ""
+    print(f"{s.name}: {s.robot_name} robot, base {base}, target.position = {list(config.target_position)}{moving}")
+    advice = placement_advice(config)
+    if advice.reachable:
+        print(f"in reach: the capture pose can be reached from initial_q; {100 * advice.room_m:.0f} cm of room further out "
+              "along the line from the base")
+        return 0
+    if advice.moved_m != advice.moved_m:  # NaN: nothing found
+        print("NOT in reach, nor anywhere up to 50 cm closer to the base: check robot.initial_q, target.rpy_deg and "
+              "the robot table's joint limits")
+        return 1
+    print(f"NOT in reach from initial_q (a run would abort OUT_OF_REACH). In reach {100 * advice.moved_m:.0f} cm closer "
+          f"to the base: target.position = {list(advice.position)}")
+    return 1
 
 
 def cmd_ssp(args: argparse.Namespace) -> int:

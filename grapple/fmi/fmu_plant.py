@@ -144,8 +144,10 @@ class FmuPlant(Plant):
             value = out[name]
             setattr(r, name, bool(value[0]) if name in FLAGS else int(value[0]) if name.endswith("_seq") else value.copy())
         r.marker_in_view = bool(out["marker_in_view"][0])
+        counters = self.sensors.counters
         for name in COUNTERS:
-            setattr(self.sensors.counters, name, int(out[name][0]))
+            setattr(counters, name, int(out[name][0]))
+        counters.frames_in_flight = counters.frames_taken - counters.frames_delivered - counters.frames_dropped - counters.frames_stale
         return r
 
     def truth(self) -> Truth:

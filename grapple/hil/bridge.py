@@ -40,6 +40,9 @@ OUTPUTS = ("qd_cmd", "qdd_cmd", "phase", "offset", "capture_error", "close_gripp
 EMULATOR_LOST_S = 2.0  # no joint state for this long: the emulator is gone
 RECORD_BLOCK_CYCLES = 10  # run.mcap takes the FMU steps and bus traffic of this many cycles at a time
 WARMUP_CYCLES = 10  # left out of the loop statistics
+# the cycle's budget, stage by stage (summary.json timing.stages_us, bench/hil_latency.py's table)
+STAGES = ("wait for the joint states", "wait for the tick's samples", "take the samples", "fill the FMU inputs",
+          "FMU step and outputs", "make and sign the frames", "send the frames", "status and records")
 
 
 @dataclass
@@ -51,6 +54,15 @@ class LoopTiming:
     waits: list = field(default_factory=list)  # pose arrival to that command (s): the bridge's own share
     transport: list = field(default_factory=list)  # pose stamp to its arrival (s): Zenoh's share
     missed_syncs: int = 0
+    stages: np.ndarray | None = None  # a row per cycle: the seconds of each of STAGES (preallocated)
+
+    def stage_budget(self, cycles: int) -> dict:
+        """Per stage of the cycle, p50 and p99 in microseconds, the first WARMUP_CYCLES left out."""
+        if self.stages is None or cycles <= WARMUP_CYCLES:
+            return {}
+        rows = self.stages[WARMUP_CYCLES:min(cycles, len(self.stages))] * 1e6
+        return {stage: {"p50": round(float(np.percentile(rows[:, i], 50)), 1),
+                        "p99": round(float(np.percentile(rows[:, i], 99)), 1)} for i, stage in enumerate(STAGES)}
 
     def summary(self) -> dict:
         """Loop statistics; the first WARMUP_CYCLES cycles (first sends, first Zenoh routes) are left out."""
@@ -75,7 +87,8 @@ class LoopTiming:
                 "pose_arrival_to_command_p99_ms": ms(np.percentile(self.waits or [np.nan], 99)),
                 "pose_transport_p50_ms": ms(np.percentile(self.transport or [np.nan], 50)),
                 "pose_transport_p99_ms": ms(np.percentile(self.transport or [np.nan], 99)),
-                "deadline_misses": misses, "missed_syncs": self.missed_syncs}
+                "deadline_misses": misses, "missed_syncs": self.missed_syncs,
+                "stages_us": self.stage_budget(len(self.starts))}
 
 
 def run_bridge(scenario: Scenario, fmu_file: Path, settings: dict, out_dir: Path, log=print, progress=None) -> dict:
@@ -141,7 +154,7 @@ class HilBridge:
         self.log(f"HIL bridge: {self.fmu_file.name} on the rig ({link.describe()}; {inbox.describe()})")
         # the run folder, streamed (published once every record is written): the time series a row a
         # cycle, run.mcap a block of cycles at a time with the bus traffic
-        self.writer = RunWriter(self.out_dir, ["t", "phase", "fault", "stop_request", "vision_seq", "vision_valid"]
+        self.writer = RunWriter(self.out_dir, ["t", "fmu_t", "phase", "fault", "stop_request", "vision_seq", "vision_valid"]
                                 + [f"q{i + 1}" for i in range(n)] + [f"qd{i + 1}" for i in range(n)]
                                 + [f"qd_cmd{i + 1}" for i in range(n)] + ["offset_fmu_m", "close_gripper", "compute_ms"])
         self.stack.callback(self.writer.close)
@@ -153,6 +166,9 @@ class HilBridge:
         self.writer.mcap.open_traffic_topics()
         self.writer.mcap.prepare_step_layouts(RECORD_BLOCK_CYCLES)
         self.timing = LoopTiming(self.period, [], [], [])
+        # rows for every cycle the run can have, and some (late cycles) made before the loop starts
+        self.timing.stages = np.zeros((int(scenario.duration_s / self.period * 1.2) + 100, len(STAGES)))
+        self._fmu_stages = (0.0, 0.0)
         self.stop_reason = None
         self.emulator_lost = False
         self.fmu_error = None  # once the FMU fails, the bridge brakes the joints itself
@@ -162,32 +178,39 @@ class HilBridge:
         self.operator = self.stack.enter_context(StopOnSignal(
             lambda reason: self.log(f"HIL bridge: {reason}: braking to a safe stop (send it again to abort)")))
         link.enable(True)
+        # the rehearsal's one clock: wall time since the drives were enabled (the emulator starts its
+        # plant, and counts its capture time, from the same moment); the FMU's time is k * period
+        self.enabled_at = time.monotonic()
         gc.collect()
         gc.disable()  # no collector pauses inside the loop (it makes no reference cycles); back on in close
         self.last_start = time.monotonic()
         self.seen_seq = 0
         self.motion = StepStatistics(self.period, self.qd_max, self.qdd_max, link.velocities())
-        self.t_done = None
+        self.t_done = self.rehearsed_s = None
         self.k = 0
         self.y = self.io.got
 
     def cycle(self) -> bool:
         """One control period; False when the run is over (its duration, the finish rule, a lost rig)."""
         k, period, link, inbox, timing = self.k, self.period, self.link, self.inbox, self.timing
-        if k * period >= self.scenario.duration_s:
-            return False
+        if time.monotonic() - self.enabled_at >= self.scenario.duration_s:
+            return self._ended()
+        began = time.perf_counter()
         synced = link.wait_for_states(self.last_start, self.last_start + 1.5 * period)
+        states_in = time.perf_counter()
         start = time.monotonic()
+        t = start - self.enabled_at
         if not synced:
             timing.missed_syncs += 1
         timing.starts.append(start)
         self.last_start = start
         inbox.wait_for_tick(start - 0.5 * period)
+        samples_in = time.perf_counter()
         vision, vision_seq, imu, global_pose, global_seq, truth = inbox.snapshot()
         reason = link.health(start, *self.health_limits) or self.operator.reason
         if reason and self.stop_reason is None:
             self.stop_reason = reason
-            self.log(f"HIL bridge: safe stop requested at t = {k * period:.2f} s: {reason}")
+            self.log(f"HIL bridge: safe stop requested at t = {t:.2f} s: {reason}")
         r = self.readings
         r.q, r.qd = link.positions(), link.velocities()
         if imu is not None:
@@ -201,8 +224,11 @@ class HilBridge:
             r.global_pos_base, r.global_quat_base, r.global_valid = global_pose[1], global_pose[2], True
         r.global_seq = global_seq
         r.grasp_confirmed = bool(link.grasped)
+        taken = time.perf_counter()
         y = self._step(r, k)
+        stepped = time.perf_counter()
         sent = link.send_commands(y["qd_cmd"], y["qdd_cmd"], bool(y["close_gripper"][0]))
+        handed_over = time.perf_counter()
         if vision is not None and vision_seq != self.seen_seq:
             timing.latencies.append(time.time() - vision.stamp - (time.monotonic() - sent))
             timing.waits.append(sent - vision.received_at)
@@ -211,7 +237,7 @@ class HilBridge:
         phase = int(y["phase"][0])
         self.motion.add(r.qd, y["phase"], y["offset"], y["fault"])
         self.records.submit(self.writer.rows, [(
-            round(k * period, 6), phase, int(y["fault"][0]), int(self.stop_reason is not None), vision_seq,
+            round(t, 6), round(k * period, 6), phase, int(y["fault"][0]), int(self.stop_reason is not None), vision_seq,
             int(r.vision_valid), *r.q, *r.qd, *y["qd_cmd"], float(y["offset"][0]), int(y["close_gripper"][0]),
             round((sent - start) * 1e3, 4))], k % 10 == 0)
         if k % RECORD_BLOCK_CYCLES == RECORD_BLOCK_CYCLES - 1:
@@ -221,23 +247,31 @@ class HilBridge:
             self.stop_reason = f"records cannot be written ({error.strerror})"
             self.log(f"HIL bridge: {self.stop_reason}: braking to a safe stop")
         if self.progress is not None and k % 100 == 0:
-            self.progress(k * period, phase, self.stop_reason)
+            self.progress(t, phase, self.stop_reason)
         if k % 10 == 0:
             inbox.publish_status(2 if phase == SAFE_STOP else 0, PHASES[phase],
-                                 {"t": round(k * period, 3), "phase": phase, "fault": int(y["fault"][0]), "finished": False})
+                                 {"t": round(t, 3), "phase": phase, "fault": int(y["fault"][0]), "finished": False})
+        if k < len(timing.stages):
+            timing.stages[k] = (states_in - began, samples_in - states_in, taken - samples_in, *self._fmu_stages,
+                                link.encoding_s, handed_over - stepped - link.encoding_s, time.perf_counter() - handed_over)
         self.k = k = k + 1
         if link.transport_error or start - link.last_received() > EMULATOR_LOST_S:
             self.emulator_lost = True
             self.stop_reason = self.stop_reason or link.health(start, *self.health_limits) or "emulator lost"
         at_rest = not np.any(y["qd_cmd"])
         if self.t_done is None and finished(phase, bool(truth.get("captured")), at_rest):
-            self.t_done = k * period
-        if (self.t_done is not None and k * period - self.t_done >= self.hil["settle_s"]) or (
+            self.t_done = t
+        if (self.t_done is not None and t - self.t_done >= self.hil["settle_s"]) or (
                 self.emulator_lost and phase == SAFE_STOP and at_rest):
-            return False
+            return self._ended()
         if (delay := start + period - time.monotonic()) > 0 and not synced:
             time.sleep(delay)  # no rig clock this cycle: keep our own period
         return True
+
+    def _ended(self) -> bool:
+        """The run is over: its length on the rehearsal's clock is kept for the summary."""
+        self.rehearsed_s = time.monotonic() - self.enabled_at
+        return False
 
     def _record_block(self) -> None:
         """The FMU steps and bus traffic since the last block, handed to the record thread for run.mcap."""
@@ -251,13 +285,16 @@ class HilBridge:
         """One FMU step on these readings, kept for run.mcap; once the FMU has failed, the bridge's own braking."""
         if self.fmu_error is None:
             try:
+                began = time.perf_counter()
                 self.io.give(readings, stop_request=self.stop_reason is not None)
+                given = time.perf_counter()
                 self.y = self.io.step(k * self.period, self.period)
+                self._fmu_stages = (given - began, time.perf_counter() - given)
                 return self.y
             except FmuCallError as exc:
                 self.fmu_error = str(exc)
                 self.stop_reason = self.stop_reason or f"FMU error: {self.fmu_error}"
-                self.log(f"HIL bridge: the FMU failed at t = {k * self.period:.2f} s ({self.fmu_error}): "
+                self.log(f"HIL bridge: the FMU failed at t = {time.monotonic() - self.enabled_at:.2f} s ({self.fmu_error}): "
                          "the bridge brakes the joints")
                 self.y = braking_outputs(self.io.got, self.period, self.qdd_max)
                 return self.y
@@ -269,7 +306,7 @@ class HilBridge:
         (run folder published whole); returns summary.json's content."""
         gc.enable()
         scenario, fmu, link, inbox = self.scenario, self.fmu, self.link, self.inbox
-        sim_time = self.k * self.period
+        sim_time = self.rehearsed_s if self.rehearsed_s is not None else time.monotonic() - self.enabled_at
         wall = time.monotonic() - self.wall0
         self.timing.transport = list(inbox.transport_delays)
         link.enable(False)  # the last frame, before the emulator is told: it is counted like every other
@@ -283,7 +320,7 @@ class HilBridge:
             limiter=scenario.controller["limiter"], seed=scenario.seed, fmi_version=scenario.fmi_version,
             captured=bool(truth.get("captured", False)),
             contact_before_capture=bool(truth.get("contact_before_capture", False)),
-            time_to_capture_s=truth.get("time_to_capture_s"), max_offset_in_entry_m=motion.max_offset_entry,
+            time_to_capture_s=truth.get("time_to_capture_wall_s"), max_offset_in_entry_m=motion.max_offset_entry,
             max_joint_rate_ratio=motion.rate_ratio, max_joint_accel_ratio=motion.accel_ratio,
             max_joint_accel_ratio_before_capture=motion.accel_before, max_joint_accel_ratio_after_capture=motion.accel_after,
             safe_stop=SAFE_STOP in phases, fault=motion.fault, stop_reason=self.stop_reason,

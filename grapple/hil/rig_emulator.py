@@ -86,10 +86,9 @@ class RigEmulator:
         self.sensors: RigSensors = transport("pose_source", hil["pose_source"]).open_rig(settings["pose_source"], rig)
         self.crash = _faults(scenario, "emulator_crash")
         self.dropouts, self.stale = _faults(scenario, "pose_dropout"), _faults(scenario, "pose_stale")
-        self.created = not self.out_dir.exists()
-        self.out_dir.mkdir(parents=True, exist_ok=True)
-        self.truth_file = stack.enter_context(os.fdopen(open_no_follow(
-            self.out_dir / TRUTH_FILE, os.O_WRONLY | os.O_CREAT | os.O_TRUNC), "w"))
+        self.truth_file = None  # opened when the bridge enables the drives: a rehearsal that never began keeps the last one's
+        if os.path.lexists(self.out_dir / TRUTH_FILE):  # but a link planted in its place is refused now, not then
+            os.close(open_no_follow(self.out_dir / TRUTH_FILE, os.O_RDONLY))
         self.counts = {"ticks": 0, "overruns": 0, "poses_published": 0, "poses_dropped": 0, "poses_stale": 0,
                        "bridge_lost": False, "stopped_by_signal": False}
         self.seen_vision = self.seen_global = 0
@@ -98,16 +97,22 @@ class RigEmulator:
         self.next_truth = 0.0
         self.log(f"rig emulator: {scenario.name} on the {scenario.plant} plant; {self.drives.describe()}; "
                  f"{self.sensors.describe()}")
-        self.capture_time = None
+        self.capture_time = self.capture_wall = None
         gc.collect()
         gc.disable()  # no collector pauses in the paced loop; back on in close
+
+    def _open_truth_file(self) -> None:
+        """emulator_truth.jsonl, replacing the last rehearsal's now that this one has begun."""
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.truth_file = self.stack.enter_context(os.fdopen(open_no_follow(
+            self.out_dir / TRUTH_FILE, os.O_WRONLY | os.O_CREAT | os.O_TRUNC), "w"))
 
     def truth_record(self, final: bool = False) -> dict:
         plant, truth = self.plant, self.plant.truth()
         return {"t": round(plant.time, 6), "final": final, "started": self.started is not None,
                 "captured": plant.captured, "contact_steps": plant.contact_count,
                 "contact_before_capture": plant.contact_count > 0,
-                "time_to_capture_s": self.capture_time, "ee": truth.ee.position.round(6).tolist(),
+                "time_to_capture_s": self.capture_time, "time_to_capture_wall_s": self.capture_wall, "ee": truth.ee.position.round(6).tolist(),
                 "interface": truth.interface.position.round(6).tolist(),
                 "interface_quat": truth.interface.quat.round(9).tolist(), "q": truth.q.round(6).tolist(),
                 "drives": self.drives.counters.as_dict(), "camera": dataclasses.asdict(plant.sensors.counters),
@@ -124,6 +129,7 @@ class RigEmulator:
         if self.started is None:
             if drives.enabled:
                 self.started = now
+                self._open_truth_file()
                 self.log("rig emulator: drives enabled, the plant runs")
             elif now - self.wall0 > hil["startup_timeout_s"]:
                 self.log(f"rig emulator: no bridge enabled the drives within {hil['startup_timeout_s']:g} s; giving up")
@@ -137,7 +143,9 @@ class RigEmulator:
             plant.command(drives.step(now, tick), drives.close_gripper)
             plant.advance(tick)
             if plant.captured and self.capture_time is None:
-                self.capture_time = round(plant.time, 6)
+                self.capture_time = round(plant.time, 6)  # on the plant's clock
+                # and on the rehearsal's, which the bridge keeps too: wall time since the drives were enabled
+                self.capture_wall = round(time.monotonic() - self.started, 6)
         readings = plant.readings()
         truth = plant.truth()
         # the joint states first: CAN through the loopback server is the slower path, so they travel
@@ -147,7 +155,7 @@ class RigEmulator:
         if self.started is not None and counts["ticks"] % STATUS_EVERY_TICKS == 0:
             self.log(f"rig emulator: t = {plant.time:6.1f} s, captured {plant.captured}, contact steps "
                      f"{plant.contact_count}, rejected frames {drives.rejected_frames()}")
-        if plant.time >= self.next_truth:
+        if self.truth_file is not None and plant.time >= self.next_truth:
             self.next_truth += TRUTH_PERIOD_S
             record = self.truth_record()
             self.truth_file.write(json.dumps(record) + "\n")
@@ -202,10 +210,6 @@ class RigEmulator:
         (no bridge came) leaves nothing."""
         gc.enable()
         if self.started is None and self.stop.reason is None:
-            self.truth_file.close()
-            (self.out_dir / TRUTH_FILE).unlink()
-            if self.created:
-                self.out_dir.rmdir()
             return self.truth_record(final=True)
         if self.stop.reason is not None:
             self.counts["stopped_by_signal"] = True
@@ -213,7 +217,8 @@ class RigEmulator:
         time.sleep(0.05)
         self.drives.poll(time.monotonic())  # the bridge's last frames, so the counts are complete
         final = self.truth_record(final=True)
-        self.truth_file.write(json.dumps(final) + "\n")
+        if self.truth_file is not None:
+            self.truth_file.write(json.dumps(final) + "\n")
         for _ in range(3):  # the bridge may be waiting for it; repeat in case one is missed
             self.sensors.truth("finished", final)
             time.sleep(0.02)

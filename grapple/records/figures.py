@@ -19,7 +19,8 @@ from matplotlib.patches import Circle  # noqa: E402
 
 from grapple.records.run_record import PHASES, RunRecord  # noqa: E402
 
-PHASE_COLOURS = ("#bbbbbb", "#1f77b4", "#2ca02c", "#ff7f0e", "#d62728", "#9467bd", "#000000", "#8c564b")
+# by phase: APPROACH blue and HOLD magenta, far apart (a reader told purple from blue badly at 2-point dots)
+PHASE_COLOURS = ("#bbbbbb", "#1f77b4", "#2ca02c", "#ff7f0e", "#d62728", "#e377c2", "#000000", "#8c564b")
 
 
 def _frames(series: dict, name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -177,8 +178,12 @@ def overview_figure(record: RunRecord, path: Path) -> Path:
     axes[2].set_ylabel("m")
     axes[2].set_yscale("log")
     axes[2].legend(fontsize=7)
-    axes[3].plot(t, 1000 * s["interface_sample_error_m"], ".", ms=2, color="0.6", label="camera sample (as received)")
-    axes[3].plot(t, 1000 * s["interface_estimate_error_m"], color="tab:green", label="target-state filter (what the planner uses)")
+    sample_error = 1000 * s["interface_sample_error_m"]
+    # before the first camera sample the filter holds no estimate: its "error" there is the target's distance
+    first = int(np.argmax(np.isfinite(sample_error))) if np.isfinite(sample_error).any() else len(t)
+    estimate_error = np.where(np.arange(len(t)) >= first, 1000 * s["interface_estimate_error_m"], np.nan)
+    axes[3].plot(t, sample_error, ".", ms=2, color="0.6", label="camera sample (as received)")
+    axes[3].plot(t, estimate_error, color="tab:green", label="target-state filter (what the planner uses), from the first sample")
     axes[3].set_ylabel("interface position\nerror (mm)")
     axes[3].set_yscale("log")
     axes[3].legend(fontsize=7)
@@ -250,12 +255,20 @@ def hil_figure(series: dict[str, np.ndarray], summary: dict, path: Path) -> Path
         axes[1].plot(t, series[f"qd_cmd{i + 1}"], label=f"qd_cmd{i + 1}")
     axes[1].set_ylabel("rad/s")
     axes[1].legend(fontsize=7, ncol=n)
-    axes[2].plot(t, series["compute_ms"], lw=0.6)
-    axes[2].axhline(summary["timing"]["period_ms"], color="tab:red", ls="--", lw=0.8, label="period")
+    compute, timing = series["compute_ms"], summary["timing"]
+    axes[2].plot(t, compute, lw=0.6)
+    axes[2].axhline(timing["period_ms"], color="tab:red", ls="--", lw=0.8, label="period")
+    # the scale fits the steady loop: the first cycles (first sends, first routes) would flatten it
+    steady = compute[timing["warmup_cycles_excluded"]:]
+    top = max(1.5 * timing["period_ms"], 1.3 * float(np.percentile(steady if steady.size else compute, 99.9)))
+    off = compute > top
+    if off.any():
+        axes[2].plot(t[off], np.full(off.sum(), 0.96 * top), "v", color="tab:red", ms=4,
+                     label=f"{off.sum()} cycle(s) off the scale, up to {compute.max():.0f} ms")
+    axes[2].set_ylim(0, top)
     axes[2].set_ylabel("tick to commands sent (ms)")
-    axes[2].set_xlabel("t (s)")
+    axes[2].set_xlabel("t (s since the drives were enabled)")
     axes[2].legend(fontsize=7)
-    timing = summary["timing"]
     fig.suptitle(f"HIL {summary['scenario']}: latency p50/p99 {timing['pose_to_command_latency_p50_ms']:.2f}/"
                  f"{timing['pose_to_command_latency_p99_ms']:.2f} ms, jitter p99 {timing['period_jitter_p99_ms']:.2f} ms, "
                  f"stop: {summary['stop_reason'] or 'none'}")

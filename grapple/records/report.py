@@ -85,6 +85,10 @@ def write_report(s: dict, out_dir: Path, files: list[str]) -> Path:
     if s.get("stop_reason"):
         lines += [f"**Interrupted** ({s['stop_reason']}) at t = {s['sim_time_s']:.2f} s: this record ends there.", ""]
     lines += expectations_table(s["expectations"])
+    if "OUT_OF_REACH" in (s.get("aborts") or []) and not s["captured"]:
+        lines += ["The planner gave up on reach (OUT_OF_REACH): it judged the capture point beyond the arm with the base's "
+                  "recoil. `grapple reach` on the scenario's file says whether the target is in reach from robot.initial_q "
+                  "and proposes a placement that is.", ""]
     if warnings := warnings_of(s):
         lines += ["Worth a second look:", "", *(f"- {w}" for w in warnings), ""]
     shown = {k: fault_name(s[k]) if k == "fault" else ", ".join(s[k]) or "none" if k == "aborts" else _fmt(s[k])

@@ -55,7 +55,8 @@ class StepStatistics:
         self._grasping = False
         self.phases: list[int] = []
         self.rate_ratio, self.accel_before, self.accel_after = 0.0, 0.0, None
-        self.max_offset_entry, self.fault = 0.0, 0
+        self.max_offset_entry: float | None = None  # None until the run enters
+        self.fault = 0
 
     def add(self, qd: np.ndarray, phase: np.ndarray, offset: np.ndarray, fault: np.ndarray) -> None:
         """Steps in order: measured joint rates (a row a step), the FMU's phase, offset and fault."""
@@ -79,7 +80,7 @@ class StepStatistics:
         self._qd_prev, self._grasping = qd[-1].copy(), bool(grasping[-1])
         entering = phase == ENTER
         if entering.any():
-            self.max_offset_entry = max(self.max_offset_entry, float(offset[entering].max()))
+            self.max_offset_entry = max(self.max_offset_entry or 0.0, float(offset[entering].max()))
         if not self.fault and fault.any():
             self.fault = int(fault[fault != 0][0])
 
@@ -341,7 +342,7 @@ class Recorder:
             limiter=sc.controller["limiter"], seed=sc.seed, fmi_version=sc.fmi_version,
             captured=bool(plant.captured), contact_before_capture=plant.contact_count > 0,
             time_to_capture_s=st["t_capture"],
-            max_offset_in_entry_m=largest(s["offset_m"], entering) or 0.0,
+            max_offset_in_entry_m=largest(s["offset_m"], entering),
             max_offset_in_entry_fmu_m=st["max_offset_entry_fmu"],
             max_joint_rate_ratio=st["rate_ratio"], max_joint_accel_ratio=st["accel_ratio"],
             max_joint_accel_ratio_before_capture=st["accel_ratio_before"],

@@ -34,7 +34,8 @@ class RunSummary:
     # the outcome
     captured: bool = _key("The target was captured (the grasp held)")
     contact_before_capture: bool = _key("Robot and target touched before the capture")
-    time_to_capture_s: float = _key("When the capture happened (s); null without one")
+    time_to_capture_s: float = _key("When the capture happened (s); null without one. HIL: on the rehearsal's clock "
+                                    "(wall time since the drives were enabled), as sim_time_s and the bridge's time series")
     hold_without_capture: bool = _key("The planner ended in HOLD with nothing grasped", COSIM)
     safe_stop: bool = _key("The planner went to SAFE_STOP")
     fault: int = _key("The planner's first fault code (0: none; the codes below)")
@@ -46,7 +47,7 @@ class RunSummary:
                             "when it did not")
     # the approach
     max_offset_in_entry_m: float = _key("Largest offset of the EE from the entry line during ENTER (m): truth in a "
-                                        "co-simulation, the FMU's estimate on a HIL bridge")
+                                        "co-simulation, the FMU's estimate on a HIL bridge; null when the run never entered")
     max_offset_in_entry_fmu_m: float = _key("The same, as the FMU estimated it (m)", COSIM)
     reached_tracking_point: bool = _key("The EE came within 2 cm of the true tracking point", COSIM)
     time_to_tracking_point_s: float = _key("When it first did (s)", COSIM)
@@ -71,15 +72,17 @@ class RunSummary:
     camera: dict = _key("The hand-eye camera's frame counters: taken, delivered, dropped, stale, unseen, non-finite",
                         COSIM)
     # time
-    sim_time_s: float = _key("Simulated (or, on a HIL bridge, rehearsed) time (s)")
+    sim_time_s: float = _key("Simulated time (s); HIL: the rehearsal's length, wall time from the drives' "
+                                "enable to the bridge's last cycle")
     wall_time_s: float = _key("Wall-clock time of the run (s); differs between identical runs")
     realtime_factor: float = _key("sim_time_s / wall_time_s; differs between identical runs")
     # the rig's interface
     fmu_error: str = _key("An FMU call that failed, and why", HIL)
     emulator_lost: bool = _key("The rig emulator stopped answering", HIL)
     emulator_truth_final: bool = _key("The emulator's final ground truth arrived", HIL)
-    timing: dict = _key("The loop's timing: period, jitter and pose-to-command latency percentiles, deadline misses",
-                        HIL)
+    timing: dict = _key("The loop's timing: period, jitter and pose-to-command latency percentiles, deadline misses, "
+                        "and stages_us: each stage of the cycle (waits, samples, FMU inputs and step, frames made and "
+                        "signed, sent, status and records), p50 and p99 in us", HIL)
     can: dict = _key("CAN frame counters: sent, received, rejected (bad MAC, CRC, stale, ...)", HIL)
     drives: dict = _key("The drives' counters, from the emulator", HIL)
     zenoh: dict = _key("Zenoh sample counters: received, rejected, stale", HIL)

@@ -10,7 +10,7 @@ FMU_PLANT = "fmu:"  # a scenario's plant = "fmu:PATH"
 KINEMATIC_FMU = "kinematic-fmu"  # the kinematic plant as Grapple's own plant FMU, found beside the planner FMU
 FRAMES = ("base", "ee", "camera", "interface", "target")
 FLAGS = ("vision_valid", "twist_valid", "global_valid", "grasp_confirmed")
-COUNTERS = tuple(CameraCounters().__dict__)
+COUNTERS = tuple(n for n in CameraCounters().__dict__ if n != "frames_in_flight")  # a plant FMU's; in flight follows
 INPUTS = ("qd_cmd", "close_gripper")
 MOMENTUM_OUTPUTS = ("q_true", "finger_position", *[f"{f}_{part}" for f in ("base", "target")
                                                    for part in ("position", "orientation", "velocity", "angular_velocity")])

@@ -19,6 +19,11 @@ An axis with `key = "variant"` bundles several keys per value: each value is a t
 and dotted keys, e.g. `{ name = "noise x10", "sensors.hand_eye.position_noise_m" = 0.005 }`; the
 table's column is the name.
 
+Every run is held to the base scenario's `[expect]` (a run that misses it makes the campaign exit 1),
+unless the sweep has an `[expect]` table of its own, which replaces the base's for every run (the
+scenario schema's keys): a campaign meant to show where planning stops capturing holds its cells to
+what must hold everywhere, e.g. `[expect]` `contact_before_capture = false`, and says so in report.md.
+
 How axes combine: a grid crosses every axis (a `range` axis needs `count`); a sampled design
 (`sobol`, `lhs`: scipy.stats.qmc) draws `samples` points over the `range` axes together and crosses
 them with the `values` axes. Each run's seed comes from the campaign seed and the run's index
@@ -115,6 +120,13 @@ class Sweep:
     samples: int
     retries: int
     axes: list[Axis] = field(default_factory=list)
+    expect_from: str = "base"  # whose [expect] every run is held to: the base scenario's, or the sweep's own
+
+    def held_to(self) -> str:
+        """What every run is held to, in words (report.md, the console)."""
+        expect = self.base.expect
+        given = ", ".join(f"{k} = {str(v).lower() if isinstance(v, bool) else v}" for k, v in expect.items()) or "nothing"
+        return f"{given} (the {'sweep' if self.expect_from == 'sweep' else 'base scenario'}'s [expect])"
 
     def run_count(self) -> int:
         """How many runs the design makes (without listing them)."""
@@ -261,9 +273,9 @@ def parse_sweep(raw: dict, path: Path | None, resolve) -> Sweep:
     """Validate a sweep; `resolve(name, relative_to)` finds the base scenario file."""
     label = f"{path.name}: " if path else ""
     try:
-        unknown = set(raw) - {"sweep", "axes"}
+        unknown = set(raw) - {"sweep", "axes", "expect"}
         if unknown:
-            raise ScenarioError(f"[{sorted(unknown)[0]}]: unknown table; a sweep has [sweep] and [[axes]]")
+            raise ScenarioError(f"[{sorted(unknown)[0]}]: unknown table; a sweep has [sweep], [[axes]] and [expect]")
         meta = check_table("sweep", raw.get("sweep", {}), SWEEP_SCHEMA)
         axes_raw = raw.get("axes", [])
         if not isinstance(axes_raw, list):
@@ -280,11 +292,14 @@ def parse_sweep(raw: dict, path: Path | None, resolve) -> Sweep:
         if not base_path.is_file():
             raise ScenarioError(f"sweep.base: no scenario {meta['base']!r}")
         base_raw = read_toml(base_path)  # a base that is not TOML is named by the error
+        if "expect" in raw:  # the sweep's own [expect] holds every run to it, in place of the base's
+            base_raw = {**base_raw, "expect": raw["expect"]}
         base = parse_scenario(base_raw, base_path)
     except ScenarioError as exc:
         raise ScenarioError(f"{label}{exc}") from None
     sweep = Sweep(path, meta["name"], meta["description"], base_path, base_raw, base, meta["seed"],
-                  meta["seeds_per_point"], meta["design"], meta["samples"], meta["retries"], axes)
+                  meta["seeds_per_point"], meta["design"], meta["samples"], meta["retries"], axes,
+                  "sweep" if "expect" in raw else "base")
     for axis in axes:  # every value of every axis must make a valid scenario before anything runs
         for value in axis.grid() if axis.values is not None else (axis.low, axis.high):
             try:
