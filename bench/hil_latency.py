@@ -125,8 +125,9 @@ def bare_transports(n: int = 500, cpus: tuple[int, ...] = ()) -> dict[str, np.nd
     return {"zenoh": np.array(zenoh_rtt) / 2, "can": np.array(can_rtt) / 2}
 
 
-def rehearsal(seconds: float, cpus: tuple[int, ...] = (), profile: str = "secoc") -> dict:
-    """The exp4 rehearsal, holding at the tracking point; `cpus`: pin the emulator to the first, the bridge to the second."""
+def rehearsal(seconds: float, cpus: tuple[int, ...] = (), profile: str = "secoc", realtime: bool = False) -> dict:
+    """The exp4 rehearsal, holding at the tracking point; `cpus`: pin the emulator to the first, the bridge to the second;
+    `realtime`: both at --realtime."""
     tmp = Path(tempfile.mkdtemp(prefix="grapple_hil_bench_"))
     can_port, emu_port, bridge_port = _ports(3)
     text = (ROOT / "hil_scenarios" / "paper_exp4_moving_target.toml").read_text()
@@ -139,6 +140,8 @@ def rehearsal(seconds: float, cpus: tuple[int, ...] = (), profile: str = "secoc"
     scenario.write_text(text)
     cli = [sys.executable, "-m", "grapple.cli"]
     emulator_cpu, bridge_cpu = (["--cpu", str(cpus[0])], ["--cpu", str(cpus[1])]) if len(cpus) >= 2 else ([], [])
+    if realtime:
+        emulator_cpu, bridge_cpu = emulator_cpu + ["--realtime"], bridge_cpu + ["--realtime"]
     emulator = subprocess.Popen(cli + ["rig-emulator", str(scenario), "--out", str(tmp / "emulator")] + emulator_cpu,
                                 cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
@@ -150,6 +153,31 @@ def rehearsal(seconds: float, cpus: tuple[int, ...] = (), profile: str = "secoc"
         if emulator.poll() is None:
             os.kill(emulator.pid, signal.SIGKILL)
     return json.loads((tmp / "bridge" / "summary.json").read_text())
+
+
+def stress_table(seconds: float, cpus: tuple[int, ...]) -> Table:
+    """The secoc rehearsal with every core kept busy by processes at normal priority, without and with
+    --realtime, side by side."""
+    table = Table(title=f"secoc rehearsal of {seconds:.0f} s with two busy processes per core")
+    for col in ("figure", "normal priority", "--realtime", "goal (--realtime)"):
+        table.add_column(col, justify="right")
+    runs = {}
+    for realtime in (False, True):
+        hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2 * len(os.sched_getaffinity(0)))]
+        try:
+            runs[realtime] = rehearsal(seconds, cpus, "secoc", realtime)
+        finally:
+            for hog in hogs:
+                os.kill(hog.pid, signal.SIGKILL)
+                hog.wait()
+    t = {k: v["timing"] for k, v in runs.items()}
+    table.add_row("granted", *(f"{t[k]['realtime']['policy']}" for k in (False, True)), "SCHED_FIFO")
+    table.add_row("deadline misses", *(str(t[k]["deadline_misses"]) for k in (False, True)), "0")
+    table.add_row("safe stop", *(str(runs[k]["stop_reason"] or "no") for k in (False, True)), "no")
+    for name, key in (("pose-to-command latency p99 (ms)", "pose_to_command_latency_p99_ms"),
+                      ("control-period jitter p99 (ms)", "period_jitter_p99_ms")):
+        table.add_row(name, *(f"{t[k][key]:.3f}" for k in (False, True)), "")
+    return table
 
 
 def stage_table(timing: dict) -> Table:
@@ -168,12 +196,17 @@ def stage_table(timing: dict) -> Table:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=float, default=120.0)
+    parser.add_argument("--stress", action="store_true", help="instead: the secoc rehearsal with two busy processes per "
+                        "core, at normal priority and at --realtime")
     parser.add_argument("--no-pin", action="store_true", help="let the OS place the processes (default: the emulator "
                         "and the bridge each on its own CPU, as on a rig's control computer)")
     args = parser.parse_args(argv)
     console = Console(width=140)
     cpus = () if args.no_pin else tuple(sorted(os.sched_getaffinity(0)))[:2]
     placement = f"emulator on CPU {cpus[0]}, bridge on CPU {cpus[1]}" if len(cpus) == 2 else "not pinned"
+    if args.stress:
+        console.print(stress_table(args.seconds, cpus))
+        return 0
     summaries = {}
     for profile in ("secoc", "plain"):
         console.print(f"rehearsal, CAN profile {profile}: {args.seconds:.0f} s at 100 Hz (two processes, {placement}) ...")

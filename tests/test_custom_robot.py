@@ -98,6 +98,19 @@ def test_a_bad_robot_table_names_the_key(tmp_path, old, new, message):
     assert message in str(caught.value)
 
 
+def test_every_problem_of_a_robot_entry_comes_at_once(tmp_path):
+    """A reused name with an unknown key and a bad joint: one error names all three (they once came one
+    at a time, the name first)."""
+    path = _table_with(tmp_path, "[arm7", "[rig")
+    path.write_text(path.read_text().replace("toe_in_deg = 30.0 }", "toe_in_deg = 30.0, zoom = 2 }")
+                    .replace('velocity = 0.4, acceleration = 0.8, effort = 40.0 },\n  { name = "wrist_pitch"',
+                             'velocity = 0.0, acceleration = 0.8, effort = 40.0 },\n  { name = "wrist_pitch"'))
+    with pytest.raises(RobotTableError) as caught:
+        resolve_robot(str(path))
+    for problem in ("rig: a shipped robot has this name", "rig.camera.zoom: unknown key", "rig.joints[4].velocity: must be positive"):
+        assert problem in str(caught.value), caught.value
+
+
 def test_a_scenario_with_a_bad_robot_is_refused_before_anything_runs(tmp_path, fmu_dir):
     _table_with(tmp_path, "mass = 120.0", "mass = -1.0", "arm7.toml")
     scenario = tmp_path / "capture.toml"

@@ -208,6 +208,33 @@ def test_a_transport_from_outside_plugs_in_by_an_entry_point_and_a_scenario_key(
     assert counts["rig"]["imu"] > 1000 and counts["rig"]["marker_pose"] > 100
 
 
+def _hogs(n: int) -> list[subprocess.Popen]:
+    """`n` processes that keep a CPU busy at normal priority (stopped by their PIDs by the caller)."""
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+
+
+def test_a_realtime_rehearsal_keeps_its_deadlines_with_both_cores_busy(tmp_path):
+    """Two busy processes per core, at normal priority: at --realtime (SCHED_FIFO, memory locked, each
+    process on its own CPU) the rehearsal captures with no deadline missed and no safe stop, both
+    processes saying what they were granted."""
+    hogs = _hogs(2 * len(os.sched_getaffinity(0)))
+    try:
+        run = rehearse(tmp_path, pin=True, options=["--realtime"])
+    finally:
+        for hog in hogs:
+            os.kill(hog.pid, signal.SIGKILL)
+            hog.wait()
+    summary = run.summary
+    granted = summary["timing"]["realtime"]
+    if granted["policy"] != "SCHED_FIFO":  # a machine that refuses it says so, and that is all this test can see
+        assert "real-time partly refused" in run.logs["bridge"], run.logs["bridge"]
+        pytest.skip(f"SCHED_FIFO refused here: {granted['refused']}")
+    assert granted == {"policy": "SCHED_FIFO", "priority": 80, "memory_locked": True, "refused": [], "asked": True}
+    assert "real-time: SCHED_FIFO priority 79, memory locked" in run.logs["emulator"]
+    assert summary["captured"] and not summary["safe_stop"], summary["stop_reason"]
+    assert summary["timing"]["deadline_misses"] == 0, summary["timing"]
+
+
 def test_rehearsal_captures_the_moving_target_without_contact(tmp_path):
     run = rehearse(tmp_path, pin=True)  # pinned as bench/hil_latency.py runs it
     summary, emu_dir = run.summary, run.emulator_dir

@@ -2,6 +2,7 @@
 Its own module so that the local pool's worker processes do not import Dask."""
 from __future__ import annotations
 
+import tempfile
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
@@ -83,11 +84,14 @@ class DaskExecutor:
                  log: Callable[[str], None] = print):
         self.retries = retries
         self.cluster = None
+        self.scratch = None
         if scheduler is None:
+            # the workers' scratch space: a private folder of this campaign's, not Dask's shared default
+            self.scratch = tempfile.TemporaryDirectory(prefix="grapple-dask-")
             with dask.config.set({"distributed.scheduler.allowed-failures": retries, **QUIET_CLUSTER}):
                 self.cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1, processes=True,
                                             host="127.0.0.1", dashboard_address="127.0.0.1:0" if dashboard else None,
-                                            silence_logs=40)
+                                            silence_logs=40, local_directory=self.scratch.name)
             self.client = Client(self.cluster)
         else:
             self.client = Client(scheduler, timeout="10s")
@@ -117,3 +121,5 @@ class DaskExecutor:
         self.client.close()
         if self.cluster is not None:
             self.cluster.close()
+        if self.scratch is not None:
+            self.scratch.cleanup()

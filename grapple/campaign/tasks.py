@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from multiprocessing.connection import wait
 from pathlib import Path
 
+from fmu_build.locations import cache_root
 from grapple.fmi.fmu import file_sha256
 
 # test hook: "raise:3,kill:5" makes run 3 raise and run 5 kill its worker (every time it is tried)
@@ -55,16 +56,19 @@ def _injected_fault(index: int) -> str | None:
 
 
 def _cached_fmu(sha: str) -> Path:
-    return Path(tempfile.gettempdir()) / "grapple-fmu-cache" / f"{sha}.fmu"
+    """Where a worker keeps an FMU shipped to it: the user's own cache (not a shared /tmp folder, where
+    another user could plant a file under the name a run would load)."""
+    return cache_root() / "worker-fmus" / f"{sha}.fmu"
 
 
 def cache_fmu(sha: str, content: bytes) -> None:
     cached = _cached_fmu(sha)
-    if not cached.is_file():
+    if not (cached.is_file() and file_sha256(cached) == sha):
         cached.parent.mkdir(parents=True, exist_ok=True)
-        partial = cached.with_suffix(f".{os.getpid()}.part")
-        partial.write_bytes(content)
-        partial.replace(cached)
+        fd, partial = tempfile.mkstemp(dir=cached.parent, suffix=".part")  # private, unguessable
+        with os.fdopen(fd, "wb") as f:
+            f.write(content)
+        os.replace(partial, cached)
 
 
 def _fmu_file(path: str, sha: str) -> str:
@@ -72,7 +76,7 @@ def _fmu_file(path: str, sha: str) -> str:
     `FmuShipment` put in the worker's cache."""
     if os.path.isfile(path) and file_sha256(path) == sha:
         return path
-    if _cached_fmu(sha).is_file():
+    if _cached_fmu(sha).is_file() and file_sha256(_cached_fmu(sha)) == sha:  # loaded only as shipped
         return str(_cached_fmu(sha))
     raise FileNotFoundError(f"FMU {path} (sha256 {sha[:12]}) is not on this worker")
 

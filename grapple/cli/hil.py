@@ -18,6 +18,8 @@ from grapple.cli.common import (
 )
 from grapple.records.report import warnings_of
 from grapple.records.run_record import FAULTS, PHASES
+from grapple.spec.realtime import BRIDGE_PRIORITY, RIG_PRIORITY, enter_realtime
+from grapple.spec.realtime import describe as describe_realtime
 from grapple.spec.scenario import ScenarioError
 
 
@@ -32,9 +34,10 @@ def _pin_to_cpu(cpu: int | None) -> None:
 
 
 def _hil_setup(args: argparse.Namespace, role: str, folder_suffix: str):
-    """The scenario, the CPU pin, each transport's settings and the run folder of an HIL process:
-    (scenario, settings, folder), or the exit code 2 after saying what is wrong with the input."""
-    from bus_adapters.transports import SetupError
+    """The scenario, the CPU pin, each transport's settings, the run folder and the real-time grant of
+    an HIL process: (scenario, settings, folder, realtime), or the exit code 2 after saying what is
+    wrong with the input."""
+    from bus_adapters.transports import BRIDGE, SetupError
     from grapple.hil.rig_interface import configure_transports
 
     try:
@@ -49,7 +52,20 @@ def _hil_setup(args: argparse.Namespace, role: str, folder_suffix: str):
         console.print(f"[red]{escape(str(exc))}[/]")
         return 2
     out = args.out or runs_folder() / f"{scenario.name}_{folder_suffix}"
-    return 2 if refuse_unwritable(out) else (scenario, settings, out)
+    if refuse_unwritable(out):
+        return 2
+    return scenario, settings, out, _realtime(args, BRIDGE_PRIORITY if role == BRIDGE else RIG_PRIORITY)
+
+
+def _realtime(args: argparse.Namespace, priority: int) -> dict:
+    """--realtime (by default on the rig's own bus, SocketCAN): asked for before any transport opens,
+    so their receive threads inherit it; said in one line either way."""
+    wanted = args.realtime if args.realtime is not None else args.can_interface == "socketcan"
+    if not wanted:
+        return {"policy": "SCHED_OTHER", "asked": False}
+    granted = enter_realtime(priority)
+    console.print(("" if not granted["refused"] else "[yellow]") + escape(describe_realtime(granted)))
+    return granted | {"asked": True}
 
 
 def cmd_rig_emulator(args: argparse.Namespace) -> int:
@@ -60,9 +76,9 @@ def cmd_rig_emulator(args: argparse.Namespace) -> int:
     setup = _hil_setup(args, RIG, "emulator")
     if isinstance(setup, int):
         return setup
-    scenario, settings, out = setup
+    scenario, settings, out, realtime = setup
     try:
-        final = run_emulator(scenario, settings, out, log=console.print)
+        final = run_emulator(scenario, settings, out, log=console.print, realtime=realtime)
     except SetupError as exc:
         console.print(f"[red]rig emulator: {escape(str(exc))}[/]")
         return 2
@@ -100,7 +116,7 @@ def cmd_hil(args: argparse.Namespace) -> int:
     setup = _hil_setup(args, BRIDGE, "hil")
     if isinstance(setup, int):
         return setup
-    scenario, settings, out = setup
+    scenario, settings, out, realtime = setup
     fmu = ensure_fmu(scenario.robot, scenario.fmi_version)
     # a slow refresh: the bar's thread shares the GIL with a 100 Hz loop
     with Progress(TextColumn(f"[bold]HIL {scenario.name}[/]"), BarColumn(), TextColumn("{task.fields[status]}"),
@@ -113,7 +129,7 @@ def cmd_hil(args: argparse.Namespace) -> int:
                        + (f"  (stop: {stop_reason})" if stop_reason else ""))
 
         try:
-            summary = run_bridge(scenario, fmu, settings, out, log=console.print, progress=progress)
+            summary = run_bridge(scenario, fmu, settings, out, log=console.print, progress=progress, realtime=realtime)
         except ConnectionError as exc:  # no rig on the bus: nothing ran, nothing is written
             console.print(f"[red]HIL bridge: {escape(str(exc))}[/]")
             return 3

@@ -30,6 +30,7 @@ from grapple.records.folders import run_folder_lock
 from grapple.records.run_folder import RunWriter, WriterThread
 from grapple.records.run_record import PHASES, StepStatistics, check_expectations
 from grapple.records.summary import RunSummary
+from grapple.spec.realtime import normal_priority
 from grapple.spec.scenario import MODES, Scenario
 from grapple.spec.signals import StopOnSignal
 from plants.description import describe
@@ -91,11 +92,13 @@ class LoopTiming:
                 "stages_us": self.stage_budget(len(self.starts))}
 
 
-def run_bridge(scenario: Scenario, fmu_file: Path, settings: dict, out_dir: Path, log=print, progress=None) -> dict:
+def run_bridge(scenario: Scenario, fmu_file: Path, settings: dict, out_dir: Path, log=print, progress=None,
+               realtime: dict | None = None) -> dict:
     """Run the rehearsal from the bridge's side; returns summary.json's content. `settings`: each
     transport's (grapple.hil.rig_interface.configure_transports for BRIDGE). `progress(t, phase,
-    stop_reason)` is called once per second of rehearsal."""
-    with HilBridge(scenario, fmu_file, out_dir, log, progress) as bridge:
+    stop_reason)` is called once per second of rehearsal. `realtime`: what grapple.spec.realtime
+    granted this process, for the summary."""
+    with HilBridge(scenario, fmu_file, out_dir, log, progress, realtime) as bridge:
         bridge.open(*open_rig_interface(scenario, settings, bridge.stack, log))
         while bridge.cycle():
             pass
@@ -119,8 +122,10 @@ class HilBridge:
     period: readings in, one FMU step, commands out; False once the run is over) and `close` (the
     summary and every record). The transports come in through `open` as a JointBus and a PoseSource."""
 
-    def __init__(self, scenario: Scenario, fmu_file: Path, out_dir: Path, log=print, progress=None):
+    def __init__(self, scenario: Scenario, fmu_file: Path, out_dir: Path, log=print, progress=None,
+                 realtime: dict | None = None):
         self.scenario, self.fmu_file, self.out_dir, self.log, self.progress = scenario, fmu_file, out_dir, log, progress
+        self.realtime = realtime or {"policy": "SCHED_OTHER", "asked": False}
         self.hil, self.period = scenario.hil, scenario.hil["control_period_s"]
         # whatever opens is closed in reverse order, also when the start fails (no rig, no bus)
         self.stack = contextlib.ExitStack()
@@ -186,6 +191,9 @@ class HilBridge:
         self.last_start = time.monotonic()
         self.seen_seq = 0
         self.motion = StepStatistics(self.period, self.qd_max, self.qdd_max, link.velocities())
+        # the cycles' joint rates, phases, offsets and faults, folded into the statistics a block at a time
+        # (on one row, StepStatistics.add costs ~0.3 ms: a third of the loop's own work)
+        self.motion_block = (np.empty((RECORD_BLOCK_CYCLES, n)), *(np.empty(RECORD_BLOCK_CYCLES) for _ in range(3)))
         self.t_done = self.rehearsed_s = None
         self.k = 0
         self.y = self.io.got
@@ -235,7 +243,11 @@ class HilBridge:
         self.seen_seq = vision_seq
         timing.compute.append(sent - start)
         phase = int(y["phase"][0])
-        self.motion.add(r.qd, y["phase"], y["offset"], y["fault"])
+        row = k % RECORD_BLOCK_CYCLES
+        for block, value in zip(self.motion_block, (r.qd, y["phase"][0], y["offset"][0], y["fault"][0]), strict=True):
+            block[row] = value
+        if row == RECORD_BLOCK_CYCLES - 1:
+            self._fold_motion(RECORD_BLOCK_CYCLES)
         self.records.submit(self.writer.rows, [(
             round(t, 6), round(k * period, 6), phase, int(y["fault"][0]), int(self.stop_reason is not None), vision_seq,
             int(r.vision_valid), *r.q, *r.qd, *y["qd_cmd"], float(y["offset"][0]), int(y["close_gripper"][0]),
@@ -267,6 +279,9 @@ class HilBridge:
         if (delay := start + period - time.monotonic()) > 0 and not synced:
             time.sleep(delay)  # no rig clock this cycle: keep our own period
         return True
+
+    def _fold_motion(self, rows: int) -> None:
+        self.motion.add(*(block[:rows] for block in self.motion_block))
 
     def _ended(self) -> bool:
         """The run is over: its length on the rehearsal's clock is kept for the summary."""
@@ -305,6 +320,7 @@ class HilBridge:
         """End the run: the drives disabled, the emulator told, the summary and every record written
         (run folder published whole); returns summary.json's content."""
         gc.enable()
+        normal_priority()  # the loop is over: the records and figures compete with nothing
         scenario, fmu, link, inbox = self.scenario, self.fmu, self.link, self.inbox
         sim_time = self.rehearsed_s if self.rehearsed_s is not None else time.monotonic() - self.enabled_at
         wall = time.monotonic() - self.wall0
@@ -314,6 +330,8 @@ class HilBridge:
             inbox.publish_status(0, "finished", {"finished": True})
             time.sleep(0.05)
         truth = _final_truth(inbox, timeout_s=0.0 if self.emulator_lost else 2.0)
+        if self.k % RECORD_BLOCK_CYCLES:
+            self._fold_motion(self.k % RECORD_BLOCK_CYCLES)  # the cycles since the last full block
         motion, phases = self.motion, self.motion.phases
         summary = RunSummary(
             scenario=scenario.name, plant=scenario.plant, robot=scenario.robot_name, mode=scenario.mode,
@@ -336,6 +354,7 @@ class HilBridge:
         self._record_block()  # the last steps, and the final frames
         self.records.drain()
         summary["timing"]["record_writes_dropped"] = self.records.dropped  # a full queue: the loop did not wait
+        summary["timing"]["realtime"] = self.realtime
         self.writer.fmu_metadata(str(fmu.path), file_sha256(fmu.path), self.period, scenario.fmu_parameters())
         geometry = {name: fmu.get([name])[name].tolist() for name in ("capture_point_T", "tracking_point_T")}
         geometry |= {name: float(fmu.get([name])[name][0]) for name in ("corridor_L", "capture_radius")}

@@ -24,6 +24,7 @@ from bus_adapters.transports import RigDrives, RigSensors, transport
 from grapple.fmi.fmu_plant import make_any_plant
 from grapple.hil.rig_interface import rig_facts
 from grapple.records.folders import open_no_follow
+from grapple.spec.realtime import normal_priority
 from grapple.spec.scenario import Scenario
 from grapple.spec.signals import StopOnSignal
 
@@ -41,10 +42,11 @@ def _active(faults: list[dict], t: float) -> bool:
     return any(f["start_s"] <= t < f["end_s"] for f in faults)
 
 
-def run_emulator(scenario: Scenario, settings: dict, out_dir: Path, log=print) -> dict:
+def run_emulator(scenario: Scenario, settings: dict, out_dir: Path, log=print, realtime: dict | None = None) -> dict:
     """Serve the rig interface until the run ends; returns the final truth record. `settings`: each
-    transport's, from grapple.hil.transports.configure_transports(..., RIG)."""
-    with RigEmulator(scenario, out_dir, log) as emulator:
+    transport's, from grapple.hil.rig_interface.configure_transports(..., RIG); `realtime`: what
+    grapple.spec.realtime granted this process, for the truth record."""
+    with RigEmulator(scenario, out_dir, log, realtime) as emulator:
         emulator.open(settings)
         while emulator.cycle():
             pass
@@ -56,8 +58,9 @@ class RigEmulator:
     truth file), `cycle` (one tick of the rig: drive commands in, the plant advanced, joint states and
     samples out; False once the run is over) and `close` (the final truth record, to the bridge too)."""
 
-    def __init__(self, scenario: Scenario, out_dir: Path, log=print):
+    def __init__(self, scenario: Scenario, out_dir: Path, log=print, realtime: dict | None = None):
         self.scenario, self.out_dir, self.log = scenario, out_dir, log
+        self.realtime = realtime or {"policy": "SCHED_OTHER", "asked": False}
         self.hil, self.tick = scenario.hil, scenario.hil["control_period_s"]
         self.stack = contextlib.ExitStack()  # whatever opens is closed in reverse order, also when the start fails
         self.stop = self.stack.enter_context(StopOnSignal())
@@ -116,7 +119,7 @@ class RigEmulator:
                 "interface": truth.interface.position.round(6).tolist(),
                 "interface_quat": truth.interface.quat.round(9).tolist(), "q": truth.q.round(6).tolist(),
                 "drives": self.drives.counters.as_dict(), "camera": dataclasses.asdict(plant.sensors.counters),
-                **self.drives.extra_counts(), **self.counts}
+                **self.drives.extra_counts(), **self.counts, "realtime": self.realtime}
 
     def cycle(self) -> bool:
         """One tick of the rig; False when the run is over (the bridge finished or went quiet, no bridge
@@ -209,6 +212,7 @@ class RigEmulator:
         """The final truth record, in the truth file and to the bridge; a rehearsal that never began
         (no bridge came) leaves nothing."""
         gc.enable()
+        normal_priority()
         if self.started is None and self.stop.reason is None:
             return self.truth_record(final=True)
         if self.stop.reason is not None:

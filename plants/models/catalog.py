@@ -194,11 +194,12 @@ def _table_problems(where: str, schema: dict, table) -> list[str]:
 
 def entry_problems(name: str, entry: dict) -> list[str]:
     """Every problem of a user's robot entry, each naming its key; empty when it describes a robot."""
+    problems = []  # the name's problems with, not instead of, the entry's: one pass names them all
     if not re.fullmatch(IDENTIFIER, name):
-        return [f"{name}: the robot's name must be a C identifier (it names the FMU's C symbols)"]
+        problems.append(f"{name}: the robot's name must be a C identifier (it names the FMU's C symbols)")
     if name in SHIPPED:
-        return [f"{name}: a shipped robot has this name; choose another"]
-    problems = _table_problems(name, _SCHEMA, entry)
+        problems.append(f"{name}: a shipped robot has this name; choose another")
+    problems += _table_problems(name, _SCHEMA, entry)
     joints = entry.get("joints")
     if not isinstance(joints, list) or not joints:
         problems.append(f"{name}.joints: must be a non-empty array of joint tables, got {joints!r}")

@@ -1,0 +1,51 @@
+"""Real-time scheduling for the HIL processes, as a rig's control computer runs its loop: SCHED_FIFO
+at a fixed priority (the loop preempts anything at normal priority on its CPU; threads started after
+it inherit it, so the transports' receive threads do too), memory locked (mlockall: no page fault
+stalls the loop), the CPU of --cpu. Where the machine refuses (no CAP_SYS_NICE, an RLIMIT_RTPRIO of
+0, no CAP_IPC_LOCK and a low RLIMIT_MEMLOCK), it says so once and runs on at normal priority.
+
+Threads that must not compete with the loop (the record writer) leave it with `normal_priority()`.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import os
+
+# below the kernel's own threaded interrupts (50) on a PREEMPT_RT kernel would starve them: above
+# them, as ros2_control's realtime loop documents; the emulator one below the bridge
+BRIDGE_PRIORITY, RIG_PRIORITY = 80, 79
+MCL_CURRENT, MCL_FUTURE = 1, 2
+
+
+def enter_realtime(priority: int) -> dict:
+    """SCHED_FIFO at `priority` for this thread (and the threads it starts) and mlockall; what was
+    granted and what refused, for summary.json (timing.realtime) and one line to the console."""
+    granted: dict = {"policy": "SCHED_OTHER", "priority": 0, "memory_locked": False, "refused": []}
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        granted.update(policy="SCHED_FIFO", priority=priority)
+    except (PermissionError, OSError) as exc:
+        granted["refused"].append(f"SCHED_FIFO {priority} ({exc.strerror or exc}: needs CAP_SYS_NICE or an RLIMIT_RTPRIO "
+                                  f"of at least {priority})")
+    libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+    if libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
+        granted["memory_locked"] = True
+    else:
+        granted["refused"].append(f"mlockall ({os.strerror(ctypes.get_errno())}: needs CAP_IPC_LOCK or a larger "
+                                  "RLIMIT_MEMLOCK)")
+    return granted
+
+
+def normal_priority() -> None:
+    """This thread back at normal priority (a no-op where it never left it)."""
+    if os.sched_getscheduler(0) != os.SCHED_OTHER:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
+def describe(granted: dict) -> str:
+    if granted["policy"] == "SCHED_FIFO" and granted["memory_locked"]:
+        return f"real-time: SCHED_FIFO priority {granted['priority']}, memory locked"
+    done = f"SCHED_FIFO priority {granted['priority']}" if granted["policy"] == "SCHED_FIFO" else "normal priority"
+    return f"real-time partly refused, running at {done}: " + "; ".join(granted["refused"])
