@@ -65,6 +65,12 @@ def test_the_wheel_carries_the_data_the_package_needs(installed):
                    "fmu_src/fmi3_wrapper.c", "bus_adapters/grapple_rig.dbc", "grapple/fmi/pair_loop.c", "fmu_build/builder.py"):
         assert needed in names, needed
     assert not any(n.startswith(("tests/", "dist/", "runs/")) for n in names)
+    # every package of the checkout is in the wheel (grapple.cli was once left out, and this test's
+    # environment, which borrows the running one's site folders, found it in the checkout instead)
+    packages = {str(p.parent.relative_to(ROOT)) for top in ("bus_adapters", "campaigns", "controller", "fmu_build",
+                                                             "fmu_src", "grapple", "hil_scenarios", "plant_fmu", "plants")
+                for p in (ROOT / top).rglob("__init__.py")}
+    assert {p for p in packages if f"{p}/__init__.py" not in names} == set()
 
 
 def test_an_installed_user_finds_the_docs_and_the_example_robot(installed):
@@ -83,11 +89,12 @@ def test_an_installed_user_finds_the_docs_and_the_example_robot(installed):
 def test_an_installed_grapple_runs_a_capture_from_any_folder(installed):
     """The venv's copy is the one imported (not the checkout's), FMUs land in the cache keyed by the
     sources' hash, the run folder in ./runs of the current folder."""
-    where = subprocess.run([str(installed["python"]), "-c", "import grapple, fmu_build.locations as l; "
-                            "print(grapple.__file__); print(l.CHECKOUT); print(l.fmu_folder())"],
+    where = subprocess.run([str(installed["python"]), "-c", "import grapple, grapple.cli.main, fmu_build.locations as l; "
+                            "print(grapple.__file__); print(grapple.cli.main.__file__); print(l.CHECKOUT); print(l.fmu_folder())"],
                            cwd=installed["work"], env=installed["env"], capture_output=True, text=True, check=True)
-    module, checkout, folder = where.stdout.split()
+    module, cli, checkout, folder = where.stdout.split()
     assert Path(module).is_relative_to(installed["python"].parents[1]) and checkout == "False"
+    assert Path(cli).is_relative_to(installed["python"].parents[1]), cli  # the command's own code, the wheel's
     assert Path(folder).parent == installed["cache"] / "fmus" and len(Path(folder).name) == 16
     result = _run(installed, "run", "paper_exp3_capture_static", "--plant", "kinematic-fmu", "--no-figures")
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
