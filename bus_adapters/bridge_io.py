@@ -34,6 +34,9 @@ REFRESH_S = 0.1  # the bridge's heartbeat period, and the longest gap between gr
 GATE_RATE_FACTOR, GATE_RATE_MARGIN = 1.5, 0.1  # -, rad/s
 GATE_SLACK_S, GATE_STEP_RAD = 0.05, 1e-3  # arrival jitter allowed, and the encoders' own step
 OTHER_PROFILE = {"secoc": "plain", "plain": "secoc"}
+# a rig key's samples may come this many at once beyond its rate limit (bunched after a stalled tick of
+# the publisher or of the network): a flood is held to the limit, a late tick is not lost
+RATE_BURST = 5.0
 
 
 def _rate_range(profile: str) -> float:
@@ -309,7 +312,8 @@ class JointLink:
             pass
 
     def describe(self) -> str:
-        return f"CAN {self.bus.channel_info}"
+        info = str(self.bus.channel_info)
+        return info if info.startswith("CAN") else f"CAN {info}"
 
     def last_received(self) -> float:
         """When the newest joint state arrived (monotonic s)."""
@@ -375,7 +379,7 @@ class InboxCounters:
     global_poses: int = 0
     stale_rejected: int = 0  # samples whose stamp was older than the limit on arrival
     future_rejected: int = 0  # samples stamped later than now plus the clock skew allowed
-    rate_dropped: int = 0  # samples that came faster than their key's rate limit (a flood), dropped unread
+    rate_dropped: int = 0  # samples beyond their key's rate limit and burst (a flood), dropped unread
     oversize_dropped: int = 0  # samples larger than max_sample_bytes, dropped before anything was kept
     unread_keys: int = 0  # samples on rig keys the bridge does not read: counted, neither kept nor recorded
     undecodable: int = 0
@@ -406,7 +410,7 @@ class PoseInbox:
         self._lock = threading.Lock()
         self._changed = threading.Condition(self._lock)
         self._parts: dict[float, dict] = {}  # camera frames being assembled, by stamp
-        self._last_taken: dict[str, float] = {}  # per key, when its last sample was let in
+        self._buckets: dict[str, tuple[float, float]] = {}  # per key: samples it may still bring now, and when
         self.imu_arrived = -float("inf")
         self.transport_delays: list[float] = []  # publisher stamp to arrival of each marker pose (s)
         self.vision: VisionSample | None = None
@@ -442,12 +446,15 @@ class PoseInbox:
             self.counters.oversize_dropped += 1
             return
         limit = self.rate_limits.get(key)
-        if limit:  # a flood on a key costs a comparison per sample, not a decode
+        if limit:  # a token bucket per key: a flood costs a comparison per sample, not a decode
             now = time.monotonic()
-            if now - self._last_taken.get(key, -np.inf) < 1.0 / limit:
+            tokens, last = self._buckets.get(key, (RATE_BURST, now))
+            tokens = min(RATE_BURST, tokens + (now - last) * limit)
+            if tokens < 1.0:
+                self._buckets[key] = (tokens, now)
                 self.counters.rate_dropped += 1
                 return
-            self._last_taken[key] = now
+            self._buckets[key] = (tokens - 1.0, now)
         payload = sample.payload.to_bytes()
         if self.traffic is not None:
             self.traffic.sample(key, payload)

@@ -255,7 +255,7 @@ def test_a_single_rejected_frame_is_counted_and_only_a_sustained_rate_stops():
 
 
 def test_a_zenoh_flood_is_dropped_and_counted_not_queued():
-    from bus_adapters.bridge_io import PoseInbox
+    from bus_adapters.bridge_io import RATE_BURST, PoseInbox
 
     a_port, b_port = _free_port(), _free_port()
     rig = zt.open_session(zt.loopback_config(a_port))
@@ -278,8 +278,39 @@ def test_a_zenoh_flood_is_dropped_and_counted_not_queued():
             time.sleep(0.3)
         taken, dropped = inbox.counters.imu, inbox.counters.rate_dropped
         assert 0 < taken + dropped <= 5000 and dropped > 4 * taken  # most of the flood never reached a decoder
-        assert taken <= 200.0 * (time.monotonic() - start) + 1  # never more than the limit lets in
+        assert taken <= 200.0 * (time.monotonic() - start) + RATE_BURST  # never more than the limit and its burst let in
         assert elapsed < 5
+    finally:
+        inbox.close()
+        pub.undeclare()
+        bridge.close()
+        rig.close()
+
+
+def test_samples_bunched_after_a_stall_are_taken_within_the_burst():
+    """A publisher that stalls for three periods and then sends the three late samples at once (what an
+    unpinned emulator on a busy machine does): none is dropped, as the rate limit is a token bucket
+    with a burst; a fourth at once is, if the key's tokens are spent."""
+    from bus_adapters.bridge_io import RATE_BURST, PoseInbox
+
+    a_port, b_port = _free_port(), _free_port()
+    rig = zt.open_session(zt.loopback_config(a_port))
+    bridge = zt.open_session(zt.loopback_config(b_port, (a_port,)))
+    keys = zt.Keys("grapple_bunched")
+    inbox = PoseInbox(bridge, keys, rate_limits={keys.imu: 200.0})  # twice a 100 Hz gyro
+    pub = rig.declare_publisher(keys.imu, express=True)
+    try:
+        time.sleep(0.3)
+        for _ in range(20):  # at its rate, then a stall and the late samples together
+            pub.put(zt.encode_imu(time.time(), [0, 0, 0, 1], [0, 0, 0]))
+            time.sleep(0.01)
+        time.sleep(0.03)
+        for _ in range(int(RATE_BURST)):
+            pub.put(zt.encode_imu(time.time(), [0, 0, 0, 1], [0, 0, 0]))
+        deadline = time.monotonic() + 3
+        while inbox.counters.imu + inbox.counters.rate_dropped < 20 + RATE_BURST and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert inbox.counters.imu == 20 + RATE_BURST and inbox.counters.rate_dropped == 0, inbox.counters
     finally:
         inbox.close()
         pub.undeclare()

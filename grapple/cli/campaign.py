@@ -111,6 +111,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
                   f"{result.ran} runs in {result.wall_time_s:.1f} s on {workers} {executor} worker(s)"
                   + (f", {total['runs'] - result.ran} done before (resumed)" if total["runs"] > result.ran else ""))
     bad = total["expectation_failures"] + total["failed"]
+    console.print(f"every run held to {escape(sweep.held_to())}")
     if bad:
         console.print(f"[red]{total['expectation_failures']} run(s) did not meet \\[expect], {total['failed']} failed[/]")
     return 1 if bad else 0

@@ -55,7 +55,7 @@ def run_scenario(scenario: Scenario, out_dir: Path, realtime: bool = False, figu
                                figures=figures)
     if show_progress and not console.is_terminal:  # a log gets a line per run instead of a bar
         console.print(f"{scenario.name} on {plant_label(scenario.plant)}: {record.summary['sim_time_s']:.1f} s simulated "
-                      f"in {record.summary['wall_time_s']:.1f} s, run folder {out_dir}")
+                      f"in {record.summary['wall_time_s']:.2g} s, run folder {out_dir}")
     return record
 
 

@@ -38,7 +38,7 @@ def fault_name(code: int) -> str:
 
 # when a run's figures deserve a second look, though its expectations are met (report.md and the console)
 DEADLINE_MISS_SHARE = 0.005  # of a HIL loop's cycles
-RATE_DROPPED_SHARE = 0.01  # of the Zenoh samples a HIL bridge took: samples that came bunched, faster than their rate
+RATE_DROPPED_SHARE = 0.01  # of the Zenoh samples a HIL bridge took: samples beyond their rate limit and its burst
 LIMIT_RATIO = 1.2  # joint rate or acceleration (before capture) this far above the planner's limits (the physics plants reach 1.06)
 
 
@@ -56,7 +56,8 @@ def warnings_of(s: dict) -> list[str]:
         taken = sum(zenoh.get(k, 0) for k in ("poses", "frames", "imu", "global_poses"))
         if taken and zenoh.get("rate_dropped", 0) > RATE_DROPPED_SHARE * taken:
             said.append(f"{zenoh['rate_dropped']} Zenoh samples dropped as faster than their rate (of {taken} taken, more "
-                        f"than {RATE_DROPPED_SHARE:.0%}): samples came bunched (a stalled loop or publisher)")
+                        f"than {RATE_DROPPED_SHARE:.0%}): beyond their rate limit and burst (a flood, or a publisher "
+                        "that stalled longer than the burst covers)")
     for key, what in (("max_joint_rate_ratio", "joint rate"), ("max_joint_accel_ratio_before_capture", "joint acceleration")):
         value = s.get(key)
         if value is not None and value > LIMIT_RATIO:
