@@ -34,9 +34,10 @@ REFRESH_S = 0.1  # the bridge's heartbeat period, and the longest gap between gr
 GATE_RATE_FACTOR, GATE_RATE_MARGIN = 1.5, 0.1  # -, rad/s
 GATE_SLACK_S, GATE_STEP_RAD = 0.05, 1e-3  # arrival jitter allowed, and the encoders' own step
 OTHER_PROFILE = {"secoc": "plain", "plain": "secoc"}
-# a rig key's samples may come this many at once beyond its rate limit (bunched after a stalled tick of
-# the publisher or of the network): a flood is held to the limit, a late tick is not lost
-RATE_BURST = 5.0
+# a rig key's samples may come this many at once beyond its rate limit: bunched after a stall of the
+# publisher, of the network, or of this process's own callbacks (which wait for the interpreter while
+# the bridge starts: a third of a second of 100 Hz samples); a flood is still held to the limit
+RATE_BURST = 32.0
 
 
 def _rate_range(profile: str) -> float:

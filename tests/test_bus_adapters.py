@@ -288,9 +288,9 @@ def test_a_zenoh_flood_is_dropped_and_counted_not_queued():
 
 
 def test_samples_bunched_after_a_stall_are_taken_within_the_burst():
-    """A publisher that stalls for three periods and then sends the three late samples at once (what an
-    unpinned emulator on a busy machine does): none is dropped, as the rate limit is a token bucket
-    with a burst; a fourth at once is, if the key's tokens are spent."""
+    """Samples that come bunched (a publisher, or this process's callbacks, stalled: a default rehearsal
+    once lost 1.7 % of its gyro samples so while the bridge started) are taken up to the burst, as the
+    rate limit is a token bucket; a flood is still held to the rate (the test above)."""
     from bus_adapters.bridge_io import RATE_BURST, PoseInbox
 
     a_port, b_port = _free_port(), _free_port()
