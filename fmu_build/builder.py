@@ -336,8 +336,8 @@ def model_description_fmi2(model: FmuModel, token: str, source_files: list[str])
             lines.append(f'    <ScalarVariable name="{name}" valueReference="{vr}" causality="{var.causality}" '
                          f'variability="{_variability(var)}"{initial} description={quoteattr(var.description)}>'
                          f'<{element}{declared} start="{_start_text(var, start)}"{_range(var)}{unit}/></ScalarVariable>')
-            if var.causality == "output":
-                outputs.append(f'      <Unknown index="{index}"/>')
+            if var.causality == "output":  # changed only by doStep: no output depends on a known directly
+                outputs.append(f'      <Unknown index="{index}" dependencies=""/>')
             vr, index = vr + 1, index + 1
     files = "".join(f'<File name="{f}"/>' for f in source_files)
     return "\n".join([
@@ -369,8 +369,8 @@ def model_description_fmi3(model: FmuModel, token: str) -> str:
         lines.append(f'    <{tag} name="{var.name}" valueReference="{k}"{declared} causality="{var.causality}" '
                      f'variability="{_variability(var)}"{initial} description={quoteattr(var.description)} '
                      f'start="{start}"{_range(var)}{unit}>{dim}</{tag}>')
-        if var.causality == "output":
-            outputs.append(f'    <Output valueReference="{k}"/>')
+        if var.causality == "output":  # as in FMI 2: outputs change only at doStep (tests/test_fmu.py keeps it true)
+            outputs.append(f'    <Output valueReference="{k}" dependencies=""/>')
     return "\n".join([
         '<?xml version="1.0" encoding="UTF-8"?>',
         f'<fmiModelDescription fmiVersion="3.0" modelName="{model.identifier}" instantiationToken="{token}" '

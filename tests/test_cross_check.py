@@ -47,6 +47,20 @@ def test_the_layout_passes_fmpys_cross_check_validator(package):
         assert all(p.stat().st_size <= 1e6 for p in folder.glob("*.csv"))
 
 
+def test_the_csv_headers_are_quoted_as_the_rules_say(package):
+    """Appendix B of the cross-check rules: the first line names the columns, each in double quotes
+    (fmpy's validator does not check it); read as CSV, the names are the variables, time first."""
+    import csv
+
+    for folder in package.values():
+        for path in folder.glob("*.csv"):
+            first = path.read_text().splitlines()[0]
+            cells = first.split(",")
+            assert all(len(c) > 2 and c[0] == c[-1] == '"' and '"' not in c[1:-1] for c in cells), (path, first)
+            names = next(csv.reader([first]))
+            assert names[0] == "time" and len(set(names)) == len(names) and all(n and n[0].isalpha() for n in names)
+
+
 def test_the_reference_is_a_capture(package):
     for folder in package.values():
         _, _, ref, _ = _files(folder)
@@ -97,7 +111,7 @@ def _fmi_sim_inputs(inputs_csv: Path, out: Path, discrete: set[str]) -> Path:
     one step late for a co-simulation step from t. Worked around here, not in the FMU: each row
     where a discrete input changes is preceded, 1 ns earlier, by a copy carrying the new values."""
     lines = inputs_csv.read_text().splitlines()
-    header = lines[0].split(",")
+    header = next(csv.reader([lines[0]]))  # the names, unquoted (the rules quote them)
     columns = [i for i, name in enumerate(header) if name in discrete]
     rows = [line.split(",") for line in lines[1:]]
     shifted = [lines[0], lines[1]]

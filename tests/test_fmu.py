@@ -334,3 +334,43 @@ def test_descriptions_validate_against_the_standards_schemas(fmus, robot, versio
             schema = etree.XMLSchema(etree.parse(str(xsd)))
             document = etree.fromstring(zf.read(member))
             assert schema.validate(document), f"{member}: {schema.error_log}"
+
+
+def _inputs_moved(fmu: PlannerFmu) -> dict:
+    """Every input of the FMU at another value than it has, inside its declared range."""
+    moved = {}
+    for name, var in fmu.variables.items():
+        if var.causality != "input":
+            continue
+        now = np.asarray(fmu.get([name])[name], dtype=float)
+        if var.kind == "boolean":
+            new = 1.0 - now
+        else:
+            step = 0.1 if var.kind == "real" else 1.0
+            new = np.where(now + step <= (var.maximum if var.maximum is not None else np.inf), now + step, now - step)
+        moved[name] = new.tolist() if var.size > 1 else float(new[0])
+    return moved
+
+
+@pytest.mark.parametrize(("robot", "version"), CASES)
+@pytest.mark.parametrize("kind", ["planner", "plant"])
+def test_outputs_declare_no_direct_dependence_and_have_none(fmus, plant_fmus, robot, version, kind):
+    """ModelStructure says every output depends on no input directly (dependencies=""): outputs change
+    only at doStep. Tools that read it (OMSimulator) then see no algebraic loop. The claim is checked,
+    so it can never lie: every input set to another value, and no output moves until the next step."""
+    import xml.etree.ElementTree as ET
+
+    path = (fmus if kind == "planner" else plant_fmus)[robot, version]
+    root = ET.fromstring(zipfile.ZipFile(path).read("modelDescription.xml"))
+    declared = root.findall("ModelStructure/Outputs/Unknown" if version == 2 else "ModelStructure/Output")
+    assert declared and all(e.get("dependencies") == "" for e in declared)
+    with PlannerFmu(path, instance_name="dependencies") as fmu:
+        fmu.initialize(0.0, {})
+        outputs = [n for n, v in fmu.variables.items() if v.causality == "output"]
+        before = fmu.get(outputs)
+        moved = _inputs_moved(fmu)
+        assert moved
+        fmu.set(moved)
+        after = fmu.get(outputs)
+        assert all(np.array_equal(before[n], after[n]) for n in outputs), [n for n in outputs if not np.array_equal(before[n], after[n])]
+        assert all(np.allclose(fmu.get([n])[n], v) for n, v in moved.items())  # the inputs did change

@@ -125,7 +125,7 @@ def _number(x: float) -> str:
 
 def write_csv(path: Path, times: np.ndarray, signals: dict[str, np.ndarray], version: int) -> None:
     header, rows = _columns(signals, version)
-    lines = [",".join(["time", *header])]
+    lines = [",".join(f'"{name}"' for name in ["time", *header])]  # the rules' Appendix B: every header cell quoted
     lines += [",".join([_number(t), *row]) for t, row in zip(times, rows, strict=True)]
     path.write_text("\n".join(lines) + "\n")
 
