@@ -670,7 +670,9 @@ def test_huge_zenoh_samples_on_any_rig_key_neither_stall_the_loop_nor_reach_the_
         finally:
             session.close()
 
-    run = rehearse(tmp_path, during=flood, pin=True)
+    # at --realtime, as on a rig: the flooding process (this one, unpinned) competes with the loop for a
+    # CPU otherwise, and a scheduling delay is not what this test is about (it once cost a 13.8 ms cycle)
+    run = rehearse(tmp_path, during=flood, pin=True, options=["--realtime"])
     summary, zen = run.summary, run.summary["zenoh"]
     assert summary["captured"] and not summary["contact_before_capture"], summary["stop_reason"]
     assert zen["unread_keys"] >= 31 and zen["oversize_dropped"] >= 30, zen
