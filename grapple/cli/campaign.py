@@ -164,8 +164,13 @@ def _campaign_with_bar(sweep, out: Path, fmus: dict, workers: int, resume: bool)
             return None
 
 
-def _doc_sweeps(args: argparse.Namespace, find, pattern: str):
-    """The sweeps of a doc-writing command and its output folder, or the exit code 2 once said."""
+def _write_doc(args: argparse.Namespace, name: str, find, pattern: str, entry, markdown, what: str) -> int:
+    """`grapple NAME`, a doc-writing command: the shipped sweeps matching `pattern` (`find`), each run as a campaign
+    with a progress bar, `entry(sweep, fmus, result, workers)` of each handed to `markdown`, written
+    to --doc; 2 once said when a sweep, an output or a campaign is refused."""
+    from grapple.campaign.runner import fmus_needed
+
+    args.out = args.out or runs_folder() / name
     try:
         sweeps = find(args.campaigns, resolve_base)
     except ScenarioError as exc:
@@ -174,18 +179,8 @@ def _doc_sweeps(args: argparse.Namespace, find, pattern: str):
     if not sweeps:
         console.print(f"[red]no {pattern} sweeps in {args.campaigns}[/]")
         return 2
-    return 2 if refuse_unwritable(args.out) or refuse_unwritable(args.doc) else sweeps
-
-
-def cmd_envelope(args: argparse.Namespace) -> int:
-    """Every campaigns/envelope_*.toml sweep, then docs/envelope.md (the envelope table)."""
-    from grapple.campaign.envelope import corridor_width, envelope_markdown, envelope_sweeps, possible_verdicts
-    from grapple.campaign.runner import fmus_needed
-
-    args.out = args.out or runs_folder() / "envelope"
-    sweeps = _doc_sweeps(args, envelope_sweeps, "envelope_*.toml")
-    if isinstance(sweeps, int):
-        return sweeps
+    if refuse_unwritable(args.out) or refuse_unwritable(args.doc):
+        return 2
     workers = args.workers or os.cpu_count() or 1
     results = []
     for sweep in sweeps:
@@ -193,37 +188,32 @@ def cmd_envelope(args: argparse.Namespace) -> int:
         result = _campaign_with_bar(sweep, args.out / sweep.name, fmus, workers, args.resume)
         if result is None:
             return 2
+        results.append(entry(sweep, fmus, result, workers))
+    args.doc.parent.mkdir(parents=True, exist_ok=True)
+    args.doc.write_text(markdown(results, f"grapple {name}"))
+    console.print(f"{what}: {args.doc}; campaign folders under {args.out}")
+    return 0
+
+
+def cmd_envelope(args: argparse.Namespace) -> int:
+    """Every campaigns/envelope_*.toml sweep and the reach check of its cells, then docs/envelope.md."""
+    from grapple.campaign.envelope import corridor_width, envelope_markdown, envelope_sweeps, possible_verdicts
+
+    def entry(sweep, fmus: dict, result, workers: int) -> tuple:
         fmu = fmus[(sweep.base.robot, sweep.base.fmi_version, "planner")]
         with Progress(TextColumn(f"[bold]{sweep.name}[/] reach check"), BarColumn(),
                       TextColumn("{task.completed}/{task.total} questions"), TimeElapsedColumn(), console=console) as bar:
             task = bar.add_task("reach", total=None)
-            verdicts = possible_verdicts(sweep, fmu, workers, on_judged=lambda done, total, task=task: bar.update(
+            verdicts = possible_verdicts(sweep, fmu, workers, on_judged=lambda done, total: bar.update(
                 task, completed=done, total=total))
-        results.append((sweep, result.rows, verdicts, corridor_width(sweep, fmu)))
-    args.doc.parent.mkdir(parents=True, exist_ok=True)
-    args.doc.write_text(envelope_markdown(results, "grapple envelope"))
-    console.print(f"envelope table: {args.doc}; campaign folders under {args.out}")
-    return 0
+        return sweep, result.rows, verdicts, corridor_width(sweep, fmu)
+
+    return _write_doc(args, "envelope", envelope_sweeps, "envelope_*.toml", entry, envelope_markdown, "envelope table")
 
 
 def cmd_claims(args: argparse.Namespace) -> int:
     """Every campaigns/paper_claim_*.toml sweep, then docs/paper_claims.md (captures per cell)."""
     from grapple.campaign.claims import claim_sweeps, claims_markdown
-    from grapple.campaign.runner import fmus_needed
 
-    args.out = args.out or runs_folder() / "claims"
-    sweeps = _doc_sweeps(args, claim_sweeps, "paper_claim_*.toml")
-    if isinstance(sweeps, int):
-        return sweeps
-    workers = args.workers or os.cpu_count() or 1
-    results = []
-    for sweep in sweeps:
-        fmus = {key: ensure_fmu(*key) for key in fmus_needed(sweep)}
-        result = _campaign_with_bar(sweep, args.out / sweep.name, fmus, workers, args.resume)
-        if result is None:
-            return 2
-        results.append((sweep, result.rows))
-    args.doc.parent.mkdir(parents=True, exist_ok=True)
-    args.doc.write_text(claims_markdown(results, "grapple claims"))
-    console.print(f"claim tables: {args.doc}; campaign folders under {args.out}")
-    return 0
+    return _write_doc(args, "claims", claim_sweeps, "paper_claim_*.toml",
+                      lambda sweep, fmus, result, workers: (sweep, result.rows), claims_markdown, "claim tables")

@@ -18,7 +18,7 @@ from grapple.cli.common import (
 )
 from grapple.records.report import warnings_of
 from grapple.records.run_record import FAULTS, PHASES
-from grapple.spec.realtime import BRIDGE_PRIORITY, RIG_PRIORITY, enter_realtime
+from grapple.spec.realtime import BRIDGE_PRIORITY, NOT_ASKED, RIG_PRIORITY, enter_realtime
 from grapple.spec.realtime import describe as describe_realtime
 from grapple.spec.scenario import ScenarioError
 
@@ -62,7 +62,7 @@ def _realtime(args: argparse.Namespace, priority: int) -> dict:
     so their receive threads inherit it; said in one line either way."""
     wanted = args.realtime if args.realtime is not None else args.can_interface == "socketcan"
     if not wanted:
-        return {"policy": "SCHED_OTHER", "asked": False}
+        return NOT_ASKED
     granted = enter_realtime(priority)
     console.print(("" if not granted["refused"] else "[yellow]") + escape(describe_realtime(granted)))
     return granted | {"asked": True}

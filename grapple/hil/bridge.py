@@ -30,7 +30,7 @@ from grapple.records.folders import run_folder_lock
 from grapple.records.run_folder import RunWriter, WriterThread
 from grapple.records.run_record import PHASES, StepStatistics, check_expectations
 from grapple.records.summary import RunSummary
-from grapple.spec.realtime import normal_priority
+from grapple.spec.realtime import NOT_ASKED, normal_priority
 from grapple.spec.scenario import MODES, Scenario
 from grapple.spec.signals import StopOnSignal
 from plants.description import describe
@@ -125,7 +125,7 @@ class HilBridge:
     def __init__(self, scenario: Scenario, fmu_file: Path, out_dir: Path, log=print, progress=None,
                  realtime: dict | None = None):
         self.scenario, self.fmu_file, self.out_dir, self.log, self.progress = scenario, fmu_file, out_dir, log, progress
-        self.realtime = realtime or {"policy": "SCHED_OTHER", "asked": False}
+        self.realtime = realtime or NOT_ASKED
         self.hil, self.period = scenario.hil, scenario.hil["control_period_s"]
         # whatever opens is closed in reverse order, also when the start fails (no rig, no bus)
         self.stack = contextlib.ExitStack()

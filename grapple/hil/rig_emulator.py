@@ -24,7 +24,7 @@ from bus_adapters.transports import RigDrives, RigSensors, transport
 from grapple.fmi.fmu_plant import make_any_plant
 from grapple.hil.rig_interface import rig_facts
 from grapple.records.folders import open_no_follow
-from grapple.spec.realtime import normal_priority
+from grapple.spec.realtime import NOT_ASKED, normal_priority
 from grapple.spec.scenario import Scenario
 from grapple.spec.signals import StopOnSignal
 
@@ -60,7 +60,7 @@ class RigEmulator:
 
     def __init__(self, scenario: Scenario, out_dir: Path, log=print, realtime: dict | None = None):
         self.scenario, self.out_dir, self.log = scenario, out_dir, log
-        self.realtime = realtime or {"policy": "SCHED_OTHER", "asked": False}
+        self.realtime = realtime or NOT_ASKED
         self.hil, self.tick = scenario.hil, scenario.hil["control_period_s"]
         self.stack = contextlib.ExitStack()  # whatever opens is closed in reverse order, also when the start fails
         self.stop = self.stack.enter_context(StopOnSignal())

@@ -17,6 +17,7 @@ import os
 # them, as ros2_control's realtime loop documents; the emulator one below the bridge
 BRIDGE_PRIORITY, RIG_PRIORITY = 80, 79
 MCL_CURRENT, MCL_FUTURE = 1, 2
+NOT_ASKED = {"policy": "SCHED_OTHER", "asked": False}  # what a process run without --realtime reports
 
 
 def enter_realtime(priority: int) -> dict:
