@@ -342,17 +342,19 @@ class JointLink:
         for j, r in enumerate(self.joints, start=1):
             if now - r.received_at > timeout_s:
                 return f"joint {j} drive silent for {now - r.received_at:.3f} s"
-        while self.error_events and now - self.error_events[0][0] > 1.0:
-            self.error_events.popleft()
-        recent = sum(n for _, n in self.error_events)
-        if recent > max_errors_per_s:
-            return f"drives rejected or missed {recent} command frames in the last second"
         for j, r in enumerate(self.joints, start=1):
             if r.estopped:
                 return f"joint {j} e-stopped"
             lag = (r.sent_counter - r.counter_echo) & 0xF  # against what we had sent when this state arrived
             if lag > max_echo_lag:
                 return f"joint {j} drive is {lag} command frames behind"
+        # after the lag: late frames, once a CommandSync has moved a drive past them, are rejected too,
+        # and a loop stalled past both must still name the cause, not its consequence
+        while self.error_events and now - self.error_events[0][0] > 1.0:
+            self.error_events.popleft()
+        recent = sum(n for _, n in self.error_events)
+        if recent > max_errors_per_s:
+            return f"drives rejected or missed {recent} command frames in the last second"
         return None
 
 

@@ -362,6 +362,29 @@ def test_emulator_without_a_bridge_gives_up_with_exit_3_and_writes_nothing(tmp_p
         assert (out / "emulator_truth.jsonl").read_text() == last if last else not out.exists()
 
 
+def test_a_rig_whose_poses_never_arrive_is_never_driven(tmp_path):
+    """The joint states come but the pose publishers are on a network the bridge cannot reach: the
+    bridge never enables the drives (the FMU's clock, and its stale-camera stops, would start with
+    them), says so, and exits 3; the emulator gives up waiting for a bridge."""
+    scenario = _scenario(tmp_path, hil="startup_timeout_s = 2.0\n")
+    elsewhere = tmp_path / "elsewhere.json5"
+    elsewhere.write_text(f'{{mode: "peer", listen: {{endpoints: ["tcp/127.0.0.1:{_free_ports(1)[0]}"]}}, '
+                         '"scouting": {multicast: {enabled: false}, gossip: {enabled: false}}}')
+    emulator = subprocess.Popen([sys.executable, "-m", "grapple.cli", "rig-emulator", str(scenario), "--out",
+                                 str(tmp_path / "emulator"), "--zenoh-config", str(elsewhere)], cwd=ROOT,
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        code, said = _cli(["hil", str(scenario), "--out", str(tmp_path / "bridge")])
+        emulator_said, _ = emulator.communicate(timeout=30)
+    finally:
+        if emulator.poll() is None:
+            os.kill(emulator.pid, signal.SIGKILL)
+            emulator.wait()
+    assert code == 3 and "no gyro sample from the rig within 2 s" in said and "Traceback" not in said, said
+    assert "no bridge enabled the drives" in emulator_said and "drives enabled" not in emulator_said, emulator_said
+    assert not (tmp_path / "bridge").exists()
+
+
 def test_emulator_on_a_taken_port_says_which_and_writes_nothing(tmp_path):
     scenario = _scenario(tmp_path)
     port = int(next(line for line in scenario.read_text().splitlines() if line.startswith("can_remote_port")).split("=")[1])

@@ -156,6 +156,11 @@ class HilBridge:
                 raise SetupError(link.profile_mismatch)
             raise ConnectionError(f"no joint states from the rig within {hil['startup_timeout_s']:g} s "
                                   f"({link.describe()}): is the rig emulator running?")
+        # the drives start the FMU's clock, and its stale-camera stops with it: the pose route must be up
+        # first (a peer link still retrying its connection loses the first seconds of samples)
+        if not inbox.wait_for_tick(-np.inf, timeout_s=hil["startup_timeout_s"]):
+            raise ConnectionError(f"no gyro sample from the rig within {hil['startup_timeout_s']:g} s "
+                                  f"({inbox.describe()}): are the rig's pose publishers running?")
         self.log(f"HIL bridge: {self.fmu_file.name} on the rig ({link.describe()}; {inbox.describe()})")
         # the run folder, streamed (published once every record is written): the time series a row a
         # cycle, run.mcap a block of cycles at a time with the bus traffic
