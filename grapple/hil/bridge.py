@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import gc
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,7 +29,7 @@ from grapple.records.folders import run_folder_lock
 from grapple.records.run_folder import RunWriter, WriterThread
 from grapple.records.run_record import PHASES, StepStatistics, check_expectations
 from grapple.records.summary import RunSummary
-from grapple.spec.realtime import NOT_ASKED, normal_priority
+from grapple.spec.realtime import NOT_ASKED, loop_begins, loop_ends
 from grapple.spec.scenario import MODES, Scenario
 from grapple.spec.signals import StopOnSignal
 from plants.description import describe
@@ -138,7 +137,7 @@ class HilBridge:
         return self
 
     def __exit__(self, *exc) -> None:
-        gc.enable()
+        loop_ends()
         self.stack.close()
 
     def open(self, link: JointBus, inbox: PoseSource, traffic: Traffic) -> None:
@@ -191,8 +190,7 @@ class HilBridge:
         # the rehearsal's one clock: wall time since the drives were enabled (the emulator starts its
         # plant, and counts its capture time, from the same moment); the FMU's time is k * period
         self.enabled_at = time.monotonic()
-        gc.collect()
-        gc.disable()  # no collector pauses inside the loop (it makes no reference cycles); back on in close
+        loop_begins()  # until close
         self.last_start = time.monotonic()
         self.seen_seq = 0
         self.motion = StepStatistics(self.period, self.qd_max, self.qdd_max, link.velocities())
@@ -324,8 +322,7 @@ class HilBridge:
     def close(self) -> dict:
         """End the run: the drives disabled, the emulator told, the summary and every record written
         (run folder published whole); returns summary.json's content."""
-        gc.enable()
-        normal_priority()  # the loop is over: the records and figures compete with nothing
+        loop_ends()  # the records and figures compete with nothing
         scenario, fmu, link, inbox = self.scenario, self.fmu, self.link, self.inbox
         sim_time = self.rehearsed_s if self.rehearsed_s is not None else time.monotonic() - self.enabled_at
         wall = time.monotonic() - self.wall0

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import gc
 import json
 import os
 import time
@@ -24,7 +23,7 @@ from bus_adapters.transports import RigDrives, RigSensors, transport
 from grapple.fmi.fmu_plant import make_any_plant
 from grapple.hil.rig_interface import rig_facts
 from grapple.records.folders import open_no_follow
-from grapple.spec.realtime import NOT_ASKED, normal_priority
+from grapple.spec.realtime import NOT_ASKED, loop_begins, loop_ends
 from grapple.spec.scenario import Scenario
 from grapple.spec.signals import StopOnSignal
 
@@ -69,7 +68,7 @@ class RigEmulator:
         return self
 
     def __exit__(self, *exc) -> None:
-        gc.enable()
+        loop_ends()
         self.stack.close()
 
     def open(self, settings: dict) -> None:
@@ -101,8 +100,7 @@ class RigEmulator:
         self.log(f"rig emulator: {scenario.name} on the {scenario.plant} plant; {self.drives.describe()}; "
                  f"{self.sensors.describe()}")
         self.capture_time = self.capture_wall = None
-        gc.collect()
-        gc.disable()  # no collector pauses in the paced loop; back on in close
+        loop_begins()  # until close
 
     def _open_truth_file(self) -> None:
         """emulator_truth.jsonl, replacing the last rehearsal's now that this one has begun."""
@@ -211,8 +209,7 @@ class RigEmulator:
     def close(self) -> dict:
         """The final truth record, in the truth file and to the bridge; a rehearsal that never began
         (no bridge came) leaves nothing."""
-        gc.enable()
-        normal_priority()
+        loop_ends()
         if self.started is None and self.stop.reason is None:
             return self.truth_record(final=True)
         if self.stop.reason is not None:

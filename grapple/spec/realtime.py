@@ -5,19 +5,26 @@ stalls the loop), the CPU of --cpu. Where the machine refuses (no CAP_SYS_NICE, 
 0, no CAP_IPC_LOCK and a low RLIMIT_MEMLOCK), it says so once and runs on at normal priority.
 
 Threads that must not compete with the loop (the record writer) leave it with `normal_priority()`.
+Inside the loop (`loop_begins` to `loop_ends`, real-time or not) the collector is off and the
+interpreter hands over between threads every 0.1 ms instead of 5: a loop thread woken while the
+writer thread or a transport's callback runs Python waits for the interpreter at most that long.
 """
 
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import gc
 import os
+import sys
 
 # below the kernel's own threaded interrupts (50) on a PREEMPT_RT kernel would starve them: above
 # them, as ros2_control's realtime loop documents; the emulator one below the bridge
 BRIDGE_PRIORITY, RIG_PRIORITY = 80, 79
 MCL_CURRENT, MCL_FUTURE = 1, 2
 NOT_ASKED = {"policy": "SCHED_OTHER", "asked": False}  # what a process run without --realtime reports
+LOOP_SWITCH_INTERVAL_S = 1e-4
+_DEFAULT_SWITCH_INTERVAL_S = sys.getswitchinterval()
 
 
 def enter_realtime(priority: int) -> dict:
@@ -37,6 +44,21 @@ def enter_realtime(priority: int) -> dict:
         granted["refused"].append(f"mlockall ({os.strerror(ctypes.get_errno())}: needs CAP_IPC_LOCK or a larger "
                                   "RLIMIT_MEMLOCK)")
     return granted
+
+
+def loop_begins() -> None:
+    """This process set for its control loop: garbage collected once, then the collector off (the loops
+    make no reference cycles) and the short switch interval."""
+    gc.collect()
+    gc.disable()
+    sys.setswitchinterval(LOOP_SWITCH_INTERVAL_S)
+
+
+def loop_ends() -> None:
+    """The loop is over (or never began): collector, switch interval and this thread's priority as usual."""
+    gc.enable()
+    sys.setswitchinterval(_DEFAULT_SWITCH_INTERVAL_S)
+    normal_priority()
 
 
 def normal_priority() -> None:
