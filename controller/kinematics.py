@@ -170,6 +170,7 @@ class EeJacobians:
 
     J_m: ca.SX  # base held still
     J_star: ca.SX  # generalized Jacobian, zero total momentum
+    base_twist: ca.SX  # 6xn: the base's twist [v_b; omega_b] (base coordinates) per unit arm rate, zero momentum
     ee: Pose  # EE pose in the base frame
     camera: Pose  # camera pose in the base frame
 
@@ -183,6 +184,7 @@ def ee_jacobians(robot: RobotModel, q: ca.SX) -> EeJacobians:
     S = ca.DM(base_selection(robot))
     H_b = S.T @ mom.H_b @ S
     base_rates = -cholesky_solve(H_b, S.T @ mom.H_bm)  # base joint velocity per unit arm rate
-    J_star = J_m + base_jacobian(ee.p) @ S @ base_rates
-    return EeJacobians(rotate_twist(ee.R.T, J_m), rotate_twist(ee.R.T, J_star), ee,
+    base_twist = S @ base_rates
+    J_star = J_m + base_jacobian(ee.p) @ base_twist
+    return EeJacobians(rotate_twist(ee.R.T, J_m), rotate_twist(ee.R.T, J_star), base_twist, ee,
                        kin.frame_pose(robot.camera_frame))

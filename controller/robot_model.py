@@ -74,22 +74,6 @@ class RobotModel:
         reach = sum(float(np.linalg.norm(b - a)) for a, b in zip(points, points[1:], strict=False))
         return base.actInv(points[0]), reach
 
-    def recoil_ratio(self) -> float:
-        """How far a floating base moves back per metre of EE advance (the momentum stays zero): each
-        body beyond the base weighted by how far it moves with the EE when the arm stretches out, the
-        distance of its centre of mass from the first arm joint over the EE's (neutral pose)."""
-        data = self.model.createData()
-        pin.forwardKinematics(self.model, data, pin.neutral(self.model))
-        pin.updateFramePlacements(self.model, data)
-        shoulder = data.oMi[self.arm_joints[0]].translation
-        reach = float(np.linalg.norm(data.oMf[self.model.getFrameId(self.ee_frame)].translation - shoulder))
-        total = sum(inertia.mass for inertia in self.model.inertias[1:])  # joint 1 is the base's; 0 is the universe
-        moved = 0.0
-        for j in range(2, self.model.njoints):
-            com = data.oMi[j].act(self.model.inertias[j].lever)
-            moved += self.model.inertias[j].mass * min(1.0, float(np.linalg.norm(com - shoulder)) / reach)
-        return moved / total
-
     def full_configuration(self, base_q: np.ndarray, q_arm: np.ndarray) -> np.ndarray:
         """pinocchio configuration vector from a base configuration and arm angles."""
         q = pin.neutral(self.model)

@@ -256,12 +256,22 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
     stalled = _over(t - x["t_progress"], p["entry_progress_time"])
     time_to_go = ca.fmax(line.along, 0) / p["v_lin_max"]
     capture_base = p_BE + R_BE @ (capture + estimated_point_velocity(capture) * time_to_go)
-    # a floating base recoils as the EE advances: the rest of the entry takes the capture point farther
-    recoil = ca.if_else(p["base_fixed"] > 0.5, 0, p["reach_recoil_ratio"]) * ca.fmax(line.along, 0)
-    reach_left = p["reach_max"] - norm(capture_base - p["reach_origin"]) - recoil
-    # hysteresis: the estimate moves when the EE starts (the target's estimated velocity, times the time to go)
-    out_of_reach = reach_left < -p["reach_margin"]
-    within_reach = reach_left > p["reach_margin"]
+    # a floating base reacts to the rest of the entry (zero momentum): the arm rates of a unit advance
+    # along the line give the base's twist, taken as constant over the advance still to go; the capture
+    # point, fixed in space, moves against it in base coordinates. Its rotation counts as much as its
+    # recoil: on the rig's planar base it swings the shoulder toward the target by more than the recoil
+    # takes it away
+    to_go = ca.fmax(line.along, 0)
+    advance_rates = pl.damped_least_squares(J, ca.vertcat(ca.SX.zeros(3, 1), line.direction), p["ang_weight"],
+                                            p["dls_damping"])
+    reaction = ca.if_else(p["base_fixed"] > 0.5, ca.SX.zeros(6, 1), jac.base_twist @ advance_rates) * to_go
+    capture_after = rotation_about(reaction[3:], 1).T @ (capture_base - reaction[:3])
+    reach_left = p["reach_max"] - norm(capture_after - p["reach_origin"])
+    # the EE need only come within the close decision's zone of the capture point; hysteresis about
+    # that (the estimate moves when the EE starts: the target's estimated velocity, times the time to go)
+    close_zone = p["capture_margin"] * p["capture_radius"]
+    out_of_reach = reach_left < -close_zone - p["reach_margin"]
+    within_reach = reach_left > p["reach_margin"] - close_zone
     abort_reason = ca.if_else(out_of_reach, AbortReason.OUT_OF_REACH,
                               ca.if_else(sigma_min < p["singularity_min"], AbortReason.SINGULAR,
                                          ca.if_else(line.offset > p["offset_abort_factor"] * p["corridor_L"], AbortReason.OFFSET,
