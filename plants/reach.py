@@ -1,21 +1,27 @@
-"""Is a capture physically possible at all? An inverse-kinematics check, independent of the planner,
-that tells a geometric impossibility from a planner failure in a campaign.
+"""Is a capture physically possible at all? Two judges independent of the planner, in the plants'
+own terms: where the target is, how the robot and its base move, what touches.
+
+The witness (`capture_possible`, the envelope's "possible" column) flies captures on the kinematic
+plant with perfect knowledge: the true poses (no camera), exact kinematics with the base free (its
+momentum stays zero, so it recoils and turns as the arm moves), the plant's own contact and capture
+checks. Each try moves the arm in joint space to a via configuration (none on the first try; then
+sampled about the start: the base's attitude after a motion depends on the path), then by resolved
+rates (damped least squares on the generalized Jacobian, the EE within its speed bound and the
+joints within their rate limits) to the tracking pose, down the entry line, and closes the fingers
+with the handle half-way inside the capture zone. A try fails on any contact before the capture, on
+the zone reached only at a singularity, on a stall, or when the run's duration is over; a capture
+on any try is the witness that a contact-free capture is possible. It shares nothing with the
+planner's reach gate (a sphere about the arm's first joint, with the base's reaction predicted to
+first order) but the robot: "no" means "not by any of these paths".
+
+The inverse-kinematics check (`capture_reachable`, `grapple reach`'s placement advice) is quicker and
+stricter: is the capture pose itself (within 2 mm and 2 deg) reachable along a straight joint path
+from the start, the base reacting on the way, away from a singularity? Damped least squares with the
+generalized Jacobian, from several starts, joint limits respected.
 
 The capture pose is the EE origin at the capture point with the capture attitude (the EE's x axis
 against the interface's), for the target where it is at time t (coasting from the scenario's initial
 pose and velocities).
-
-A fixed base stays where it is. A floating base recoils as the arm moves (its momentum stays zero):
-the check moves the arm along a straight joint-space path from its initial configuration and
-integrates the base's reaction on the way, as the kinematic plant does, so the EE pose it tests is
-one the robot can actually be in. (The base's attitude after a motion depends on the path; a
-planner could steer it with joint cycles, which this one does not, so "no" means "not by a direct
-motion".) Damped least squares with the generalized Jacobian, from several starts, joint limits
-respected; a pose reached only at a singularity does not count.
-
-A moving target is possible if at some time within the run the capture pose is reachable and the
-EE, at its speed bound, could have got there along the approach a contact-free capture takes: to the
-tracking point, then down the entry line.
 """
 
 from __future__ import annotations
@@ -159,28 +165,6 @@ def capture_reachable(config: PlantConfig, t: float = 0.0, starts: int = 8, seed
     return _reaches(_robot(config), capture_pose(config, t), starts, np.random.default_rng(seed))
 
 
-def capture_possible(config: PlantConfig, duration_s: float, ee_speed_max: float, dt: float = 1.0,
-                     starts: int = 8, seed: int = 0) -> bool:
-    """True if at some time t <= duration_s the capture pose is reachable and the EE, from its start at
-    ee_speed_max, could be there by t: via the tracking point and the entry line (a static target:
-    reachable at t = 0)."""
-    r = _robot(config)
-    robot = describe(config.robot)
-    entry = robot.tracking_offset - robot.capture_offset
-    rng = np.random.default_rng(seed)
-    moving = np.any(config.target_linear_velocity) or np.any(config.target_angular_velocity)
-    pin.framesForwardKinematics(r.model, r.data, r.q0)
-    ee0 = r.data.oMf[r.ee].translation + np.array([0.0, 0.0, r.plane_height])
-    for t in np.arange(0.0, duration_s + 1e-9, dt) if moving else [0.0]:
-        goal = capture_pose(config, float(t))
-        tracking = goal.translation - goal.rotation[:, 0] * entry  # the EE's x axis points down the entry line
-        if moving and np.linalg.norm(tracking - ee0) + entry > ee_speed_max * t:
-            continue
-        if _reaches(r, goal, starts, rng):
-            return True
-    return False
-
-
 @dataclass(frozen=True)
 class Placement:
     """Where the target of a scenario may go for a capture from the robot's initial configuration."""
@@ -194,7 +178,8 @@ class Placement:
 def placement_advice(config: PlantConfig, max_move_m: float = 0.5, step_m: float = 0.02) -> Placement:
     """Whether the target is in reach as placed, and if not the nearest placement that is, moving it
     horizontally toward the base in `step_m` steps (its attitude kept); if so, how much room there is
-    further out. The same judge as the envelope's "possible" column (capture_reachable)."""
+    further out. The inverse-kinematics check (capture_reachable): quicker than the envelope's witness,
+    and stricter (the capture pose itself, on a straight joint path)."""
     target = np.asarray(config.target_position, dtype=float)
     inward = np.asarray(config.base_position, dtype=float) - target
     inward[2] = 0.0
@@ -215,3 +200,135 @@ def placement_advice(config: PlantConfig, max_move_m: float = 0.5, step_m: float
 
 def _point(p: np.ndarray) -> tuple[float, float, float]:
     return tuple(round(float(x), 4) for x in p)
+
+
+# ---------------------------------------------------------------- the witness: a capture flown on the kinematic plant
+WITNESS_STEP_S = 0.02
+WITNESS_GAIN = 1.0  # 1/s: the EE's pose error closed by resolved rates (exact kinematics, true poses)
+WITNESS_TURN_RATE = 0.2  # rad/s: the EE's largest turn rate
+WITNESS_SETTLE_M, WITNESS_SETTLE_RAD = 0.003, np.radians(2.0)  # at the tracking pose: the entry may begin
+WITNESS_VIA_SPREAD_RAD = 0.8  # the sampled via configurations: this far from the start, per joint
+WITNESS_STALL_S = 5.0  # a try is given up after this long without getting 1 mm closer to its waypoint
+WITNESS_CLOSE_FRACTION = 0.5  # the fingers close with the handle this deep inside the capture zone
+
+
+@dataclass(frozen=True)
+class Witness:
+    """What the search found: whether some try captured without contact, when, on which try (0: the
+    direct path; k > 0: the k-th sampled via configuration first), and how many tries it took."""
+
+    captured: bool
+    time_s: float | None
+    path: int | None
+    tries: int
+
+
+def capture_possible(config: PlantConfig, duration_s: float, ee_speed_max: float, tries: int = 6,
+                     seed: int = 0) -> bool:
+    """Whether some try of the witness captures without contact within duration_s (capture_witness)."""
+    return capture_witness(config, duration_s, ee_speed_max, tries, seed).captured
+
+
+def capture_witness(config: PlantConfig, duration_s: float, ee_speed_max: float, tries: int = 6,
+                    seed: int = 0) -> Witness:
+    """Fly captures on the kinematic plant with perfect knowledge: the true poses, exact kinematics
+    with the base free (zero momentum), no camera. Each try moves the arm in joint space to a via
+    configuration (none on the first: straight from the start; then sampled about it), then by
+    resolved rates to the tracking pose, down the entry line into the capture zone, and closes the
+    fingers there. A try fails on any contact before the capture, on a stall or when duration_s
+    runs out; the first try that captures is the witness."""
+    from plants.kinematic import KinematicPlant
+
+    robot = describe(config.robot)
+    plant = KinematicPlant()
+    rng = np.random.default_rng(seed)
+    try:
+        for k in range(tries):
+            plant.reset(config)
+            via = None
+            if k:
+                arm_q = _indices(plant.model, robot.arm_joints, "idx_q")
+                start = plant.q[arm_q]
+                low, high = plant.model.lowerPositionLimit[arm_q], plant.model.upperPositionLimit[arm_q]
+                via = np.clip(start + rng.uniform(-WITNESS_VIA_SPREAD_RAD, WITNESS_VIA_SPREAD_RAD, start.size), low, high)
+            time_s = _fly(plant, robot, via, duration_s, ee_speed_max)
+            if time_s is not None:
+                return Witness(True, time_s, k, k + 1)
+        return Witness(False, None, None, tries)
+    finally:
+        plant.close()
+
+
+def _indices(model: pin.Model, joints, kind: str) -> list[int]:
+    return [getattr(model.joints[model.getJointId(n)], kind) for n in joints]
+
+
+def _fly(plant, robot, via: np.ndarray | None, duration_s: float, ee_speed_max: float) -> float | None:
+    """One try; the capture time, or None. A moving target is followed until the duration is over (it
+    may come into reach); before a static one a stall ends the try."""
+    model = plant.model
+    rows, nb = free_momentum_rows(robot.base_joint == "planar"), model.joints[1].nv
+    arm_v = _indices(model, robot.arm_joints, "idx_v")
+    ee = model.getFrameId(robot.ee_link)
+    entry = robot.tracking_offset - robot.capture_offset
+    turn = pin.SE3(pin.exp3(np.array([0.0, 0.0, np.pi])), np.array([robot.capture_offset, 0.0, 0.0]))
+    stage, best, best_at, closing = ("via" if via is not None else "approach"), np.inf, 0.0, False
+    moving = bool(np.any(plant.config.target_linear_velocity) or np.any(plant.config.target_angular_velocity))
+    while plant.time < duration_s:
+        truth = plant.truth()
+        if plant.contact_count > 0:
+            return None
+        if plant.captured:
+            return plant.time
+        if stage == "via":
+            distance = float(np.max(np.abs(via - truth.q)))
+            rates = np.clip(2.0 * (via - truth.q), -robot.qd_max, robot.qd_max)
+            done = distance < 0.01
+        else:
+            goal = pin.SE3(truth.interface.rotation, truth.interface.position) * turn
+            if stage == "approach":
+                goal = pin.SE3(goal.rotation, goal.translation - goal.rotation[:, 0] * entry)
+            error = pin.log6(pin.SE3(truth.ee.rotation, truth.ee.position).actInv(goal)).vector  # [v; w], EE frame
+            distance = float(np.linalg.norm(error[:3]))
+            done = stage == "approach" and distance < WITNESS_SETTLE_M and np.linalg.norm(error[3:]) < WITNESS_SETTLE_RAD
+            # the goal moves with the handle: its velocity, fed forward, in EE coordinates
+            to_ee = truth.ee.rotation.T
+            follow = np.concatenate([to_ee @ truth.interface.point_velocity(goal.translation),
+                                     to_ee @ truth.interface.angular_velocity])
+            rates, sigma = _resolved_rates(plant, robot, ee, rows, nb, arm_v, error, follow, ee_speed_max)
+            if stage == "entry" and not plant.sensors.marker_visible(truth):
+                return None  # the capture is guided by the hand-eye camera: it must see the handle down the line
+            if not closing and stage == "entry" and plant.capture_gap(truth) < WITNESS_CLOSE_FRACTION * robot.capture_radius:
+                if sigma < SINGULAR_MIN_M:
+                    return None  # in the zone only at a singularity: the arm could not follow the handle there
+                closing = True
+        if distance < best - 0.001:
+            best, best_at = distance, plant.time
+        elif plant.time - best_at > WITNESS_STALL_S and not (closing or moving):
+            return None  # stuck (at a joint limit, a singularity, out of reach) before a target that stays so
+        if done:
+            stage, best, best_at = ("approach" if stage == "via" else "entry"), np.inf, plant.time
+        plant.command(rates, closing)
+        plant.advance(WITNESS_STEP_S)
+    return None
+
+
+def _resolved_rates(plant, robot, ee: int, rows: list[int], nb: int, arm_v: list[int], error: np.ndarray,
+                    follow: np.ndarray, ee_speed_max: float) -> tuple[np.ndarray, float]:
+    """Arm rates for the goal's own motion (`follow`) and WITNESS_GAIN of the pose error per second,
+    within the EE's speed bound and turn rate and the joints' rate limits (damped least squares on the
+    generalized Jacobian); and the smallest singular value there."""
+    model, data, q = plant.model, plant.data, plant.q
+    twist = follow + WITNESS_GAIN * error
+    twist[:3] *= min(1.0, ee_speed_max / max(float(np.linalg.norm(twist[:3])), 1e-12))
+    twist[3:] *= min(1.0, WITNESS_TURN_RATE / max(float(np.linalg.norm(twist[3:])), 1e-12))
+    J = pin.computeFrameJacobian(model, data, q, ee, pin.LOCAL)[rows]
+    Jm = J[:, arm_v]
+    if not plant.config.base_fixed:
+        Ag = pin.computeCentroidalMap(model, data, q)[rows]
+        Jm = Jm - J[:, :nb] @ np.linalg.solve(Ag[:, :nb], Ag[:, arm_v])
+    rates = Jm.T @ np.linalg.solve(Jm @ Jm.T + 1e-4 * np.eye(len(rows)), twist[rows])
+    n_pos = len(rows) // 2 if len(rows) == 6 else 2
+    weights = np.where(np.arange(len(rows)) < n_pos, 1.0, ANGULAR_WEIGHT_M)
+    sigma = float(np.linalg.svd(weights[:, None] * Jm, compute_uv=False)[-1])
+    return rates * min(1.0, float(np.min(robot.qd_max / np.maximum(np.abs(rates), 1e-12)))), sigma

@@ -183,11 +183,30 @@ def test_the_reach_check_tells_a_reachable_capture_pose_from_an_unreachable_one(
     assert not capture_reachable(turned)  # facing 30 degrees away: the wrist cannot turn to it
 
 
+def test_the_witness_flies_contact_free_captures_and_finds_none_where_there_is_none():
+    """plants/reach.py's witness: captures on the kinematic plant with true poses and exact kinematics;
+    a placement out of reach, or a handle turned from the arm, has no witness on any of its tries."""
+    import dataclasses
+    import math
+
+    from plants.config import PlantConfig
+    from plants.reach import capture_witness
+
+    nominal = PlantConfig(robot="rig", target_position=(1.47, 0.15, 0.2), target_rpy=(0.0, 0.0, math.pi),
+                          base_position=(0.0, 0.0, 0.0), initial_q=(0.5324, -2.1694, 2.0734))
+    witness = capture_witness(nominal, duration_s=60.0, ee_speed_max=0.05)
+    assert witness.captured and witness.path == 0 and 5.0 < witness.time_s < 30.0, witness
+    for far in (dataclasses.replace(nominal, target_position=(1.67, 0.15, 0.2)),  # 20 cm further out
+                dataclasses.replace(nominal, target_rpy=(0.0, 0.0, math.radians(150.0)))):  # facing 30 deg away
+        none = capture_witness(far, duration_s=60.0, ee_speed_max=0.05, tries=3)
+        assert not none.captured and none.tries == 3 and none.time_s is None, none
+
+
 def test_the_reach_check_counts_the_base_recoil_and_a_target_drifting_into_reach():
     import dataclasses
 
     from grapple.spec.scenario import load_scenario
-    from plants.reach import capture_possible, capture_reachable
+    from plants.reach import capture_possible, capture_reachable, capture_witness
 
     exp4 = Path(__file__).resolve().parents[1] / "hil_scenarios" / "paper_exp4_moving_target.toml"
     config = dataclasses.replace(load_scenario(exp4).plant_config,
@@ -195,8 +214,10 @@ def test_the_reach_check_counts_the_base_recoil_and_a_target_drifting_into_reach
     assert capture_reachable(dataclasses.replace(config, base_fixed=True))
     assert not capture_reachable(config)  # the floating base recoils as the arm reaches out
     assert not capture_reachable(config, t=30.0) and capture_reachable(config, t=60.0)
-    assert capture_possible(config, duration_s=90.0, ee_speed_max=0.05)
-    assert not capture_possible(config, duration_s=30.0, ee_speed_max=0.05)
+    # the witness: the direct path does not capture, a sampled via configuration does (it leaves the base
+    # turned otherwise: the reach depends on the path), long before the capture pose itself is in reach
+    witness = capture_witness(config, duration_s=90.0, ee_speed_max=0.05)
+    assert witness.captured and witness.path > 0 and witness.time_s < 30.0, witness
     assert not capture_possible(config, duration_s=90.0, ee_speed_max=0.001)  # the EE could not get there in time
 
 
