@@ -265,8 +265,11 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
     advance_rates = pl.damped_least_squares(J, ca.vertcat(ca.SX.zeros(3, 1), line.direction), p["ang_weight"],
                                             p["dls_damping"])
     reaction = ca.if_else(p["base_fixed"] > 0.5, ca.SX.zeros(6, 1), jac.base_twist @ advance_rates) * to_go
-    capture_after = rotation_about(reaction[3:], 1).T @ (capture_base - reaction[:3])
-    reach_left = p["reach_max"] - norm(capture_after - p["reach_origin"])
+    # the reach is the wrist's: with the EE held at the capture attitude, the last joint's origin is
+    # fixed to the capture point, and a handle turned from the arm puts it farther out than the point
+    wrist_base = capture_base + R_BE @ p["wrist_in_ee"]
+    wrist_after = rotation_about(reaction[3:], 1).T @ (wrist_base - reaction[:3])
+    reach_left = p["reach_max"] - norm(wrist_after - p["reach_origin"])
     # the EE need only come within the close decision's zone of the capture point; hysteresis about
     # that (the estimate moves when the EE starts: the target's estimated velocity, times the time to go)
     close_zone = p["capture_margin"] * p["capture_radius"]

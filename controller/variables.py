@@ -104,7 +104,7 @@ def variable_table(robot: RobotModel, defaults: PlannerDefaults) -> list[Variabl
         _v("stop_request", "input", 0, "", "Stop safely now (a HIL bridge's transport or drive fault, an operator)", "boolean"),
         _v("grasp_confirmed", "input", 0, "", "The gripper's own signal: the fingers are closed on the handle", "boolean"),
     ]
-    reach_origin, reach = robot.arm_reach()
+    reach_origin, reach, wrist_in_ee = robot.arm_reach()
     params = [
         _v("mode", "parameter", int(Mode.POSE_ONLY), "", "0 pose-only planning (2.1), 1 velocity feedback (2.2), 2 unplanned baseline",
            "integer", Mode),
@@ -143,7 +143,9 @@ def variable_table(robot: RobotModel, defaults: PlannerDefaults) -> list[Variabl
         _v("singularity_min", "parameter", 0.02, "m",
            "ENTER aborts when the smallest singular value of the weighted Jacobian falls below this"),
         _v("reach_origin", "parameter", reach_origin, "m", "Arm's first joint in the base frame (reach check)"),
-        _v("reach_max", "parameter", reach, "m", "Arm's reach from reach_origin: a capture point beyond it holds TRACK and aborts ENTER"),
+        _v("reach_max", "parameter", reach, "m",
+           "Arm's reach from reach_origin to its last joint: a capture whose wrist lies beyond it holds TRACK and aborts ENTER"),
+        _v("wrist_in_ee", "parameter", wrist_in_ee, "m", "The last arm joint's origin in the ee frame (reach check)"),
         _v("reach_margin", "parameter", 0.01, "m",
            "Reach hysteresis about the close zone's edge (capture_margin * capture_radius beyond reach_max): "
            "an entry starts this far inside it, and aborts this far beyond it"),

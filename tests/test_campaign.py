@@ -366,3 +366,26 @@ def test_an_unknown_campaign_name_lists_the_shipped_sweeps_too(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "grapple.cli", "campaign", "no_such_sweep"], cwd=tmp_path,
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "shipped sweeps: " in proc.stderr and "envelope_rig_static" in proc.stderr, proc.stderr
+
+
+def test_a_reach_sweep_maps_each_placement_against_the_witness():
+    """The envelope's reach map: each cell's symbol from what its runs did and the witness's verdict,
+    and the goal figures (refusals where a capture is possible, captures there) counted per cell."""
+    from grapple.campaign.envelope import cell_key, envelope_markdown
+
+    sweep = parse({"sweep": {"name": "reach_test", "base": BASE},
+                   "axes": [{"key": "target.position[1]", "values": [0.1, 0.2]},
+                            {"key": "target.position[0]", "values": [1.4, 1.5]}]})
+    done = {"error": None, "aborts": "[]", "time_to_capture_s": 15.0, "max_offset_in_entry_m": 0.003,
+            "contact_before_capture": False, "hold_without_capture": False, "fault": 0, "final_phase": "HOLD"}
+    outcomes = {(0.1, 1.4): (True, True), (0.2, 1.4): (False, True), (0.1, 1.5): (False, False), (0.2, 1.5): (True, False)}
+    rows, verdicts = [], {}
+    for (y, x), (captured, possible) in outcomes.items():
+        row = done | {"target.position[1]": y, "target.position[0]": x, "captured": captured,
+                      "fault": 0 if captured else 6, "final_phase": "HOLD" if captured else "SAFE_STOP"}
+        rows.append(row)
+        verdicts[cell_key(sweep, row)] = possible
+    table = envelope_markdown([(sweep, rows, verdicts, 0.02)], "test")
+    assert "| 1.5 | . | ! |" in table and "| 1.4 | C | **R** |" in table, table  # distances down, offsets across
+    assert "4 cells, 2 possible; runs captured where possible: 1 of 2 (50.0 %" in table
+    assert "refusals where a capture is possible: 1 cells (goal 0: **missed**)" in table

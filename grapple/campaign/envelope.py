@@ -1,7 +1,8 @@
 """The capture envelope: every `campaigns/envelope_*.toml` sweep as a campaign, and one Markdown table
 per base scenario (variation x plant: whether a capture is physically possible, captured, contacts,
-HOLD without capture, aborts, time to capture, largest entry offset) written to docs/envelope.md.
-`grapple envelope` regenerates it."""
+HOLD without capture, aborts, time to capture, largest entry offset), then a map per
+`campaigns/reach_*.toml` sweep (the target placed over a grid, each cell against the witness of
+plants/reach.py), written to docs/envelope.md. `grapple envelope` regenerates it."""
 
 from __future__ import annotations
 
@@ -19,7 +20,7 @@ from pathlib import Path
 from fmpy import read_model_description
 
 from grapple.records.run_record import FAULTS
-from grapple.spec.sweep import RunSpec, Sweep
+from grapple.spec.sweep import VARIANT_KEY, RunSpec, Sweep
 from plants.reach import capture_possible
 
 GOAL_CAPTURE_RATE = 0.99  # of the runs where a capture is physically possible
@@ -41,16 +42,21 @@ def corridor_width(sweep: Sweep, fmu: Path) -> float:
     return float(sweep.base.fmu_parameters().get("corridor_L", fmu_start_value(fmu, "corridor_L")))
 
 
+def cell_key(sweep: Sweep, values: dict) -> tuple:
+    """A sweep's cell: its value on every axis, as the campaign table holds them (seeds are no axis)."""
+    return tuple(json.dumps(v) if isinstance(v := values[a.key], list | dict) else v for a in sweep.axes)
+
+
 def possible_verdicts(sweep: Sweep, fmu: Path, workers: int = 1,
-                      on_judged: Callable[[int, int], None] | None = None) -> dict[tuple[str, str], bool]:
-    """(variant, plant) -> whether a capture is physically possible (plants/reach.py), judged once per
-    cell: seeds change noise and dropout, not where the target is or how it moves. The distinct
-    questions are answered in `workers` processes (a moving target's can take seconds each);
+                      on_judged: Callable[[int, int], None] | None = None) -> dict[tuple, bool]:
+    """cell_key -> whether a capture is physically possible (plants/reach.py), judged once per cell:
+    seeds change noise and dropout, not where the target is or how it moves. The distinct questions
+    are answered in `workers` processes (a moving target's can take seconds each);
     `on_judged(answered, questions)` is called before the first answer and after each."""
     default_speed = fmu_start_value(fmu, "v_lin_max")
-    first: dict[tuple[str, str], RunSpec] = {}
+    first: dict[tuple, RunSpec] = {}
     for run in sweep.runs():
-        first.setdefault((run.point.get("variant", ""), run.point.get("scenario.plant", sweep.base.plant)), run)
+        first.setdefault(cell_key(sweep, run.point), run)
     questions, asked = {}, {}  # capture_possible's arguments by key; each cell's key
     for cell, run in first.items():
         scenario = sweep.scenario(run)
@@ -145,9 +151,16 @@ def envelope_markdown(results: list[tuple[Sweep, list[dict], dict, float]], comm
              "or at the run's duration. A capture on any of 6 tries says \"yes\". The planner's reach gate",
              "shares none of it: it holds the capture point, predicted to the end of the entry (the target's",
              "estimated motion, the base's reaction to first order), to a sphere about the arm's first joint",
-             "(docs/capture.md, OUT_OF_REACH). A \"yes\" the planner does not capture is a refusal to look at.", ""]
+             "(docs/capture.md, OUT_OF_REACH). A \"yes\" the planner does not capture is a refusal to look at.", "",
+             "The reach maps at the end come from `campaigns/reach_*.toml`: the targets of experiments 3 and 4",
+             "placed over a grid (lateral offset x distance, and yaw), a run per cell on the kinematic-fmu plant,",
+             "each cell against the witness.", ""]
     grand = collections.Counter()
+    reach: list[str] = []
     for sweep, rows, verdicts, corridor in results:
+        if VARIANT_KEY not in {a.key for a in sweep.axes}:
+            reach += _reach_map(sweep, rows, verdicts)
+            continue
         plants = sorted({r["scenario.plant"] for r in rows}, key=lambda p: p != "kinematic")
         lines += [f"## {sweep.base.name}: {sweep.description}", "",
                   "| variation | plant | possible | captured | contacts | HOLD w/o capture | aborts | not captured: ended in "
@@ -155,8 +168,9 @@ def envelope_markdown(results: list[tuple[Sweep, list[dict], dict, float]], comm
         variants = list(dict.fromkeys(r["variant"] for r in sorted(rows, key=lambda r: r["index"])))
         for variant in variants:
             for plant in plants:
-                st = _cell_stats([r for r in rows if r["variant"] == variant and r["scenario.plant"] == plant])
-                possible = verdicts[(variant, plant)]
+                cell = [r for r in rows if r["variant"] == variant and r["scenario.plant"] == plant]
+                st = _cell_stats(cell)
+                possible = verdicts[cell_key(sweep, cell[0])]
                 grand.update({"runs": st["n"], "captured": st["captured"], "contacts": st["contacts"],
                               "hold_without": st["hold_without"], "failed": st["failed"],
                               "possible": st["n"] if possible else 0, "captured_possible": st["captured"] if possible else 0})
@@ -172,15 +186,84 @@ def envelope_markdown(results: list[tuple[Sweep, list[dict], dict, float]], comm
         lines += _offset_line(rows, corridor) + _noise_ratio_lines(sweep, rows)
     rate = grand["captured_possible"] / grand["possible"] if grand["possible"] else 0.0
     verdict = "met" if rate >= GOAL_CAPTURE_RATE else "**missed**"
-    first_section = next(i for i, line in enumerate(lines) if line.startswith("## "))
+    first_section = next((i for i, line in enumerate(lines) if line.startswith("## ")), len(lines))
     lines[first_section:first_section] = [f"In all: {grand['runs']} runs, {grand['captured']} captured, {grand['contacts']} with contact "
                     f"before capture, {grand['hold_without']} in HOLD without a capture, {grand['failed']} failed. "
                     f"Where a capture is possible: {grand['captured_possible']} of {grand['possible']} captured "
                     f"({100 * rate:.1f} %; goal >= {100 * GOAL_CAPTURE_RATE:.0f} %: {verdict}).", ""]
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines + reach) + "\n"
+
+
+REACH_SYMBOLS = {"captured": "C", "some": "c", "refused": "**R**", "impossible": ".", "unforeseen": "!", "contact": "**X**"}
+
+
+def _reach_map(sweep: Sweep, rows: list[dict], verdicts: dict[tuple, bool]) -> list[str]:
+    """A reach sweep's section: per plant, a map over its one or two placement axes of what the runs of
+    each cell did against the witness's verdict, and the sweep's goal figures."""
+    placed = [a.key for a in sweep.axes if a.key != "scenario.plant"]
+    x_key, y_key = placed[0], (placed[1] if len(placed) > 1 else None)
+    xs = sorted({r[x_key] for r in rows})
+    ys = sorted({r[y_key] for r in rows}, reverse=True) if y_key else [None]
+    plants = sorted({r.get("scenario.plant", sweep.base.plant) for r in rows})
+    lines = [f"## Reach: {sweep.base.name}: {sweep.description}", "",
+             f"Each cell: {REACH_SYMBOLS['captured']} every run captured, {REACH_SYMBOLS['some']} some, "
+             f"{REACH_SYMBOLS['refused']} none although the witness captures (a refusal), {REACH_SYMBOLS['impossible']} "
+             f"none and the witness finds no capture either, {REACH_SYMBOLS['unforeseen']} captured where the witness "
+             f"found none, {REACH_SYMBOLS['contact']} a contact before capture. Base scenario: "
+             + ", ".join(f"`{k}` = {_base_value(sweep, k):g}" for k in placed) + ".", ""]
+    counts = collections.Counter()
+    for plant in plants:
+        header = f"| {plant}: {y_key or ''} \\ {x_key} | " + " | ".join(f"{x:.3g}" for x in xs) + " |"
+        lines += [header, "|---|" + "---|" * len(xs)]
+        for y in ys:
+            symbols = []
+            for x in xs:
+                cell = [r for r in rows if r[x_key] == x and (y_key is None or r[y_key] == y)
+                        and r.get("scenario.plant", sweep.base.plant) == plant]
+                symbol = _reach_symbol(cell, verdicts[cell_key(sweep, cell[0])], counts)
+                symbols.append(REACH_SYMBOLS[symbol])
+            lines.append(f"| {'' if y is None else f'{y:.3g}'} | " + " | ".join(symbols) + " |")
+        lines.append("")
+    rate = counts["captured_possible"] / counts["runs_possible"] if counts["runs_possible"] else 0.0
+    lines += [f"- {counts['cells']} cells, {counts['cells_possible']} possible; runs captured where possible: "
+              f"{counts['captured_possible']} of {counts['runs_possible']} ({100 * rate:.1f} %; goal >= "
+              f"{100 * GOAL_CAPTURE_RATE:.0f} %: {'met' if rate >= GOAL_CAPTURE_RATE else '**missed**'})",
+              f"- refusals where a capture is possible: {counts['refused']} cells (goal 0: "
+              f"{'met' if counts['refused'] == 0 else '**missed**'}); contacts before capture: {counts['contacts']} runs; "
+              f"HOLD without a capture: {counts['hold_without']} runs", ""]
+    return lines
+
+
+def _reach_symbol(cell: list[dict], possible: bool, counts: collections.Counter) -> str:
+    st = _cell_stats(cell)
+    counts.update({"cells": 1, "cells_possible": int(possible), "runs_possible": st["n"] if possible else 0,
+                   "captured_possible": st["captured"] if possible else 0, "contacts": st["contacts"],
+                   "hold_without": st["hold_without"]})
+    if st["contacts"]:
+        return "contact"
+    if st["captured"] and not possible:
+        return "unforeseen"
+    if st["captured"]:
+        return "captured" if st["captured"] == st["n"] else "some"
+    if possible:
+        counts["refused"] += 1
+        return "refused"
+    return "impossible"
+
+
+def _base_value(sweep: Sweep, key: str) -> float:
+    """The base scenario's value at a sweep key such as target.position[1]."""
+    path, _, index = key.partition("[")
+    node = sweep.base_raw
+    for part in path.split("."):
+        node = node[part]
+    return float(node[int(index.rstrip("]"))] if index else node)
 
 
 def envelope_sweeps(folder: Path, resolve) -> list[Sweep]:
+    """The envelope's sweeps: envelope_*.toml (variations of a scenario), then reach_*.toml (its target
+    placed over a grid: a map each)."""
     from grapple.spec.sweep import load_sweep
 
-    return [load_sweep(path, resolve) for path in sorted(folder.glob("envelope_*.toml"))]
+    return [load_sweep(path, resolve) for pattern in ("envelope_*.toml", "reach_*.toml")
+            for path in sorted(folder.glob(pattern))]

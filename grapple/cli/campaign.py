@@ -196,7 +196,7 @@ def _write_doc(args: argparse.Namespace, name: str, find, pattern: str, entry, m
 
 
 def cmd_envelope(args: argparse.Namespace) -> int:
-    """Every campaigns/envelope_*.toml sweep and the reach check of its cells, then docs/envelope.md."""
+    """Every campaigns/envelope_*.toml and reach_*.toml sweep and the witness of its cells, then docs/envelope.md."""
     from grapple.campaign.envelope import corridor_width, envelope_markdown, envelope_sweeps, possible_verdicts
 
     def entry(sweep, fmus: dict, result, workers: int) -> tuple:
@@ -208,7 +208,8 @@ def cmd_envelope(args: argparse.Namespace) -> int:
                 task, completed=done, total=total))
         return sweep, result.rows, verdicts, corridor_width(sweep, fmu)
 
-    return _write_doc(args, "envelope", envelope_sweeps, "envelope_*.toml", entry, envelope_markdown, "envelope table")
+    return _write_doc(args, "envelope", envelope_sweeps, "envelope_*.toml or reach_*.toml", entry, envelope_markdown,
+                      "envelope table")
 
 
 def cmd_claims(args: argparse.Namespace) -> int:

@@ -83,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     campaign.add_argument("--run", type=int, help="rerun one run of the campaign alone, with its figures")
     campaign.add_argument("--no-figures", action="store_true", help="skip rates.png and outcomes.png")
     campaign.set_defaults(func="campaign:cmd_campaign")
-    _doc_campaign(sub, "envelope", "envelope_*.toml", "envelope.md", "the envelope sweeps")
+    _doc_campaign(sub, "envelope", "envelope_*.toml and reach_*.toml", "envelope.md", "the envelope and reach sweeps")
     _doc_campaign(sub, "claims", "paper_claim_*.toml", "paper_claims.md", "the paper's claim sweeps")
     ssp = sub.add_parser("ssp", help="export a scenario as an SSP 1.0 package: planner and plant FMUs, connected")
     ssp.add_argument("scenario", help="scenario file, or a name in hil_scenarios/")
