@@ -254,14 +254,14 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
     sigma_min, singular_vector = _smallest_singular_value(J, p["ang_weight"], x["singular_vector"])
     progressed = line.along < x["best_along"] - p["entry_progress_step"]
     stalled = _over(t - x["t_progress"], p["entry_progress_time"])
-    time_to_go = ca.fmax(line.along, 0) / p["v_lin_max"]
+    to_go = ca.fmax(line.along, 0)  # the advance still to go along the entry line
+    time_to_go = to_go / p["v_lin_max"]
     capture_base = p_BE + R_BE @ (capture + estimated_point_velocity(capture) * time_to_go)
     # a floating base reacts to the rest of the entry (zero momentum): the arm rates of a unit advance
     # along the line give the base's twist, taken as constant over the advance still to go; the capture
     # point, fixed in space, moves against it in base coordinates. Its rotation counts as much as its
     # recoil: on the rig's planar base it swings the shoulder toward the target by more than the recoil
     # takes it away
-    to_go = ca.fmax(line.along, 0)
     advance_rates = pl.damped_least_squares(J, ca.vertcat(ca.SX.zeros(3, 1), line.direction), p["ang_weight"],
                                             p["dls_damping"])
     reaction = ca.if_else(p["base_fixed"] > 0.5, ca.SX.zeros(6, 1), jac.base_twist @ advance_rates) * to_go

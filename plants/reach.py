@@ -9,10 +9,11 @@ sampled about the start: the base's attitude after a motion depends on the path)
 rates (damped least squares on the generalized Jacobian, the EE within its speed bound and the
 joints within their rate limits) to the tracking pose, down the entry line, and closes the fingers
 with the handle half-way inside the capture zone. A try fails on any contact before the capture, on
-the zone reached only at a singularity, on a stall, or when the run's duration is over; a capture
-on any try is the witness that a contact-free capture is possible. It shares nothing with the
-planner's reach gate (a sphere about the arm's first joint, with the base's reaction predicted to
-first order) but the robot: "no" means "not by any of these paths".
+the zone reached only at a singularity, on the hand-eye camera losing the handle during the entry,
+on a stall, or when the run's duration is over; a capture on any try is the witness that a
+contact-free capture is possible. It shares nothing with the planner's reach gate (the wrist held to
+a sphere about the arm's first joint, with the base's reaction predicted to first order) but the
+robot: "no" means "not by any of these paths".
 
 The inverse-kinematics check (`capture_reachable`, `grapple reach`'s placement advice) is quicker and
 stricter: is the capture pose itself (within 2 mm and 2 deg) reachable along a straight joint path
@@ -132,6 +133,18 @@ def _jacobian(r: _Robot, q: np.ndarray) -> np.ndarray:
     return J[:, r.arm_v] - J[:, : r.nb] @ np.linalg.solve(Ag[:, : r.nb], Ag[:, r.arm_v])
 
 
+def _smallest_singular_value(r: _Robot, J: np.ndarray) -> float:
+    """Of the Jacobian with its angular rows weighted by ANGULAR_WEIGHT_M (a pose where it is below
+    SINGULAR_MIN_M counts as singular)."""
+    weights = np.where(np.arange(len(r.rows)) < (2 if r.planar else 3), 1.0, ANGULAR_WEIGHT_M)
+    return float(np.linalg.svd(weights[:, None] * J, compute_uv=False)[-1])
+
+
+def _damped_rates(J: np.ndarray, twist: np.ndarray) -> np.ndarray:
+    """Arm rates for a twist of the controlled components, by damped least squares."""
+    return J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(len(J)), twist)
+
+
 def _reaches(r: _Robot, goal: pin.SE3, starts: int, rng: np.random.Generator) -> bool:
     low, high = r.model.lowerPositionLimit[r.arm_q], r.model.upperPositionLimit[r.arm_q]
     goal = pin.SE3(goal.rotation, goal.translation - np.array([0.0, 0.0, r.plane_height]))  # the model's plane is z = 0
@@ -145,8 +158,7 @@ def _reaches(r: _Robot, goal: pin.SE3, starts: int, rng: np.random.Generator) ->
             error = pin.log6(r.data.oMf[r.ee].actInv(goal)).vector[r.rows]
             J = _jacobian(r, q)
             if np.linalg.norm(error[:n_pos]) < POSITION_TOLERANCE_M and np.linalg.norm(error[n_pos:]) < ANGLE_TOLERANCE_RAD:
-                weights = np.where(np.arange(len(r.rows)) < n_pos, 1.0, ANGULAR_WEIGHT_M)
-                if np.linalg.svd(weights[:, None] * J, compute_uv=False)[-1] >= SINGULAR_MIN_M:
+                if _smallest_singular_value(r, J) >= SINGULAR_MIN_M:
                     return True
                 break  # reached, but at a singularity: another start may find another branch
             size = float(np.linalg.norm(error))
@@ -154,7 +166,7 @@ def _reaches(r: _Robot, goal: pin.SE3, starts: int, rng: np.random.Generator) ->
                 best, best_at = size, i
             elif i - best_at >= STALL_ITERATIONS:  # stuck (at a joint limit, or at a local minimum)
                 break
-            step = J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(len(r.rows)), error)
+            step = _damped_rates(J, error)
             arm = np.clip(arm + np.clip(step, -0.3, 0.3), low, high)
     return False
 
@@ -231,12 +243,13 @@ def capture_possible(config: PlantConfig, duration_s: float, ee_speed_max: float
 
 def capture_witness(config: PlantConfig, duration_s: float, ee_speed_max: float, tries: int = 6,
                     seed: int = 0) -> Witness:
-    """Fly captures on the kinematic plant with perfect knowledge: the true poses, exact kinematics
-    with the base free (zero momentum), no camera. Each try moves the arm in joint space to a via
-    configuration (none on the first: straight from the start; then sampled about it), then by
-    resolved rates to the tracking pose, down the entry line into the capture zone, and closes the
-    fingers there. A try fails on any contact before the capture, on a stall or when duration_s
-    runs out; the first try that captures is the witness."""
+    """Fly captures on the kinematic plant with perfect knowledge: the true poses (the camera only has
+    to see the handle), exact kinematics with the base free (zero momentum). Each try moves the arm
+    in joint space to a via configuration (none on the first: straight from the start; then sampled
+    about it), then by resolved rates to the tracking pose, down the entry line into the capture
+    zone, and closes the fingers there. A try fails as the module says (a contact, a singular pose in
+    the zone, the handle out of view, a stall, duration_s over); the first try that captures is the
+    witness."""
     from plants.kinematic import KinematicPlant
 
     robot = describe(config.robot)
@@ -245,13 +258,13 @@ def capture_witness(config: PlantConfig, duration_s: float, ee_speed_max: float,
     try:
         for k in range(tries):
             plant.reset(config)
+            r = _plant_robot(plant, robot)
             via = None
             if k:
-                arm_q = _indices(plant.model, robot.arm_joints, "idx_q")
-                start = plant.q[arm_q]
-                low, high = plant.model.lowerPositionLimit[arm_q], plant.model.upperPositionLimit[arm_q]
+                start = plant.q[r.arm_q]
+                low, high = r.model.lowerPositionLimit[r.arm_q], r.model.upperPositionLimit[r.arm_q]
                 via = np.clip(start + rng.uniform(-WITNESS_VIA_SPREAD_RAD, WITNESS_VIA_SPREAD_RAD, start.size), low, high)
-            time_s = _fly(plant, robot, via, duration_s, ee_speed_max)
+            time_s = _fly(plant, r, robot, via, duration_s, ee_speed_max)
             if time_s is not None:
                 return Witness(True, time_s, k, k + 1)
         return Witness(False, None, None, tries)
@@ -259,17 +272,21 @@ def capture_witness(config: PlantConfig, duration_s: float, ee_speed_max: float,
         plant.close()
 
 
-def _indices(model: pin.Model, joints, kind: str) -> list[int]:
-    return [getattr(model.joints[model.getJointId(n)], kind) for n in joints]
+def _plant_robot(plant, robot) -> _Robot:
+    """The index sets of the kinematic plant's own model (rebuilt at each reset), for _jacobian."""
+    model = plant.model
+
+    def indices(kind: str) -> list[int]:
+        return [getattr(model.joints[model.getJointId(n)], kind) for n in robot.arm_joints]
+
+    return _Robot(model, plant.data, plant.q.copy(), indices("idx_q"), indices("idx_v"), model.joints[1].nv,
+                  free_momentum_rows(robot.base_joint == "planar"), model.getFrameId(robot.ee_link), 0.0,
+                  plant.config.base_fixed)
 
 
-def _fly(plant, robot, via: np.ndarray | None, duration_s: float, ee_speed_max: float) -> float | None:
+def _fly(plant, r: _Robot, robot, via: np.ndarray | None, duration_s: float, ee_speed_max: float) -> float | None:
     """One try; the capture time, or None. A moving target is followed until the duration is over (it
     may come into reach); before a static one a stall ends the try."""
-    model = plant.model
-    rows, nb = free_momentum_rows(robot.base_joint == "planar"), model.joints[1].nv
-    arm_v = _indices(model, robot.arm_joints, "idx_v")
-    ee = model.getFrameId(robot.ee_link)
     entry = robot.tracking_offset - robot.capture_offset
     turn = pin.SE3(pin.exp3(np.array([0.0, 0.0, np.pi])), np.array([robot.capture_offset, 0.0, 0.0]))
     stage, best, best_at, closing = ("via" if via is not None else "approach"), np.inf, 0.0, False
@@ -295,7 +312,7 @@ def _fly(plant, robot, via: np.ndarray | None, duration_s: float, ee_speed_max: 
             to_ee = truth.ee.rotation.T
             follow = np.concatenate([to_ee @ truth.interface.point_velocity(goal.translation),
                                      to_ee @ truth.interface.angular_velocity])
-            rates, sigma = _resolved_rates(plant, robot, ee, rows, nb, arm_v, error, follow, ee_speed_max)
+            rates, sigma = _resolved_rates(r, plant.q, robot.qd_max, error, follow, ee_speed_max)
             if stage == "entry" and not plant.sensors.marker_visible(truth):
                 return None  # the capture is guided by the hand-eye camera: it must see the handle down the line
             if not closing and stage == "entry" and plant.capture_gap(truth) < WITNESS_CLOSE_FRACTION * robot.capture_radius:
@@ -313,22 +330,14 @@ def _fly(plant, robot, via: np.ndarray | None, duration_s: float, ee_speed_max: 
     return None
 
 
-def _resolved_rates(plant, robot, ee: int, rows: list[int], nb: int, arm_v: list[int], error: np.ndarray,
-                    follow: np.ndarray, ee_speed_max: float) -> tuple[np.ndarray, float]:
+def _resolved_rates(r: _Robot, q: np.ndarray, qd_max: np.ndarray, error: np.ndarray, follow: np.ndarray,
+                    ee_speed_max: float) -> tuple[np.ndarray, float]:
     """Arm rates for the goal's own motion (`follow`) and WITNESS_GAIN of the pose error per second,
     within the EE's speed bound and turn rate and the joints' rate limits (damped least squares on the
     generalized Jacobian); and the smallest singular value there."""
-    model, data, q = plant.model, plant.data, plant.q
     twist = follow + WITNESS_GAIN * error
     twist[:3] *= min(1.0, ee_speed_max / max(float(np.linalg.norm(twist[:3])), 1e-12))
     twist[3:] *= min(1.0, WITNESS_TURN_RATE / max(float(np.linalg.norm(twist[3:])), 1e-12))
-    J = pin.computeFrameJacobian(model, data, q, ee, pin.LOCAL)[rows]
-    Jm = J[:, arm_v]
-    if not plant.config.base_fixed:
-        Ag = pin.computeCentroidalMap(model, data, q)[rows]
-        Jm = Jm - J[:, :nb] @ np.linalg.solve(Ag[:, :nb], Ag[:, arm_v])
-    rates = Jm.T @ np.linalg.solve(Jm @ Jm.T + 1e-4 * np.eye(len(rows)), twist[rows])
-    n_pos = len(rows) // 2 if len(rows) == 6 else 2
-    weights = np.where(np.arange(len(rows)) < n_pos, 1.0, ANGULAR_WEIGHT_M)
-    sigma = float(np.linalg.svd(weights[:, None] * Jm, compute_uv=False)[-1])
-    return rates * min(1.0, float(np.min(robot.qd_max / np.maximum(np.abs(rates), 1e-12)))), sigma
+    J = _jacobian(r, q)
+    rates = _damped_rates(J, twist[r.rows])
+    return rates * min(1.0, float(np.min(qd_max / np.maximum(np.abs(rates), 1e-12)))), _smallest_singular_value(r, J)
