@@ -67,6 +67,9 @@ class LinkCounters:
     frames_sent: int = 0
     frames_received: int = 0
     frames_rejected: int = 0  # received frames that do not decode, or that no node of ours sends
+    # state frames from before the first heartbeat, which tells their node's key (secoc): a bridge that
+    # joins a running bus sees up to a heartbeat period of them, as on the rig
+    frames_before_keys: int = 0
     frames_unsent: int = 0  # not sent because the bus had failed
     injected_lost: int = 0
     injected_corrupted: int = 0
@@ -235,6 +238,9 @@ class JointLink:
         fid, now = msg.arbitration_id, time.monotonic()
         decoded = self.signer.read(msg)
         if decoded is None:
+            if self.signer.last_reject == "no_session" and not self.heard_drives:
+                self.counters.frames_before_keys += 1
+                return False
             self.counters.frames_rejected += 1
             if state_node(fid) is not None and self.signer.last_reject in ("bad_mac", "malformed"):
                 self.state_failures.append(now)

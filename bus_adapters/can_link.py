@@ -177,7 +177,7 @@ class _Sealer:
         self.key, self.direction, self.seq = session_key, direction, 0
 
     def tag(self, record: bytes) -> bytes:
-        mac = hmac.new(self.key, self.direction + self.seq.to_bytes(8, "little") + record, hashlib.sha256).digest()[:TAG]
+        mac = hmac.digest(self.key, self.direction + self.seq.to_bytes(8, "little") + record, "sha256")[:TAG]
         self.seq += 1
         return mac
 
@@ -270,15 +270,18 @@ class CanLinkServer:
         self._filters: list[dict] | None = None  # the connected bridge's filters (None: everything)
         self._lock = threading.Lock()
         self._closing = threading.Event()
+        self._write_lock = threading.Lock()
+        self._outbound: _Sealer | None = None  # the connected client's sealer, to it
         self.pending = 0  # connections in their handshake now
         self._wake_r, self._wake_w = socket.socketpair()  # close() wakes the selector
-        self._thread = threading.Thread(target=self._handshakes, name="can-link-accept", daemon=True)
-        self._thread.start()
-
-    def _handshakes(self) -> None:
+        # made here, not in the thread: a server that cannot have its selector fails at once (out of descriptors)
         selector = selectors.DefaultSelector()
         selector.register(self.sock, selectors.EVENT_READ)
         selector.register(self._wake_r, selectors.EVENT_READ)
+        self._thread = threading.Thread(target=self._handshakes, args=(selector,), name="can-link-accept", daemon=True)
+        self._thread.start()
+
+    def _handshakes(self, selector: selectors.BaseSelector) -> None:
         pending: dict[socket.socket, _Pending] = {}  # oldest first
         resume_accept = 0.0
         backoff = ACCEPT_BACKOFF_S
@@ -394,6 +397,8 @@ class CanLinkServer:
                 return
             session = _session_key(self.key, server_nonce, client_nonce)
             inbound, outbound = _Sealer(session, b"to-rig"), _Sealer(session, b"to-bridge")
+            with self._lock:
+                self._outbound = outbound
             writer = threading.Thread(target=self._forward_bus, args=(conn, outbound), name="can-link-out", daemon=True)
             writer.start()
             filters: list[dict] = []
@@ -412,7 +417,7 @@ class CanLinkServer:
                 return
             finally:
                 with self._lock:
-                    self._client = None
+                    self._client = self._outbound = None
                     self._filters = None
 
     def _filter_record(self, msg: can.Message, filters: list[dict]) -> list[dict]:
@@ -430,18 +435,43 @@ class CanLinkServer:
         return filters is None or any((msg.arbitration_id ^ f["can_id"]) & f["can_mask"] == 0 for f in filters)
 
     def _forward_bus(self, conn: socket.socket, outbound: _Sealer) -> None:
+        """The channel's frames to the client, each burst (everything queued once one arrives) in one write."""
         try:
             while not self._closing.is_set() and self._client is conn:
                 msg = self.bus.recv(0.05)
-                if msg is None:
-                    continue
-                if not self._matches(msg):
-                    self.counters.frames_filtered += 1
-                    continue
-                conn.sendall(_pack(msg, outbound))
-                self.counters.frames_out += 1
+                burst = []
+                while msg is not None:
+                    if self._matches(msg):
+                        burst.append(msg)
+                    else:
+                        self.counters.frames_filtered += 1
+                    msg = self.bus.recv(0.0)
+                if burst:
+                    self._write(conn, outbound, burst)
         except OSError:
             pass
+
+    def _write(self, conn: socket.socket, outbound: _Sealer, frames: list[can.Message]) -> None:
+        with self._write_lock:  # the sealer's sequence is the order on the wire
+            conn.sendall(b"".join(_pack(msg, outbound) for msg in frames))
+            self.counters.frames_out += len(frames)
+
+    def send(self, frames: list[can.Message]) -> bool:
+        """Frames of this process's own nodes (the emulated drives) to the client, written now by the
+        caller's thread rather than through the channel and the link's thread: the rig's tick puts its
+        states on the wire at its instant. The client's filters apply; False (nothing sent) when no
+        client is connected, as on a bus nobody listens to."""
+        with self._lock:
+            client, outbound = self._client, self._outbound
+        if client is None or outbound is None:
+            return False
+        wanted = [msg for msg in frames if self._matches(msg)]
+        self.counters.frames_filtered += len(frames) - len(wanted)
+        try:
+            self._write(client, outbound, wanted)
+        except OSError:
+            return False  # the client has gone: its serving thread ends the session
+        return True
 
     def close(self) -> None:
         self._closing.set()

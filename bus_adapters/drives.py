@@ -74,6 +74,7 @@ class DriveSet:
         self.last_seen = -np.inf  # when the last frame of any kind arrived
         self._next_heartbeat = 0.0
         self._heartbeat_counter = 0
+        self._prepared: list[can.Message] = []  # made by prepare, not yet sent
 
     @property
     def enabled(self) -> bool:
@@ -131,7 +132,13 @@ class DriveSet:
         return self.rate.copy()
 
     def publish(self, now: float, q: np.ndarray, qd: np.ndarray, gripper_closed: float, grasped: bool = False) -> None:
-        """State frames of every drive (except silent ones) and the gripper; heartbeats at 10 Hz."""
+        """State frames of every drive (except silent ones) and the gripper, sent now; heartbeats at 10 Hz."""
+        self.prepare(now, q, qd, gripper_closed, grasped)
+        self.send_prepared()
+
+    def prepare(self, now: float, q: np.ndarray, qd: np.ndarray, gripper_closed: float, grasped: bool = False) -> None:
+        """The frames `publish` sends, made (and signed) now and held for `send_prepared`: the rig's tick
+        sends the states of its instant at once, their making is done before it."""
         errors = self.side.counts.rejected + self.side.counts.counter_gaps
         side = self.side
         frames = []
@@ -149,9 +156,14 @@ class DriveSet:
         frames += side.gripper_state(gripper_closed, self.close_gripper, False, grasped)
         if beat:  # last: each node's whole state freshness, after this tick's states (secoc)
             frames += [f for f in side.sync_frames() if state_node(f.arbitration_id) not in self.silent]
+        self._prepared += frames
+
+    def send_prepared(self) -> None:
+        """Send the frames made by `prepare`, in order."""
+        frames, self._prepared = self._prepared, []
         for frame in frames:
             self.bus.send(frame)
-            self.counters.frames_sent += 1
+        self.counters.frames_sent += len(frames)
 
 
 class CanDrives(DriveSet):
@@ -176,6 +188,15 @@ class CanDrives(DriveSet):
         self.flood = CanFlood(settings.bus, floods, rig.clock) if floods else None
         if self.flood is not None:
             rig.stack.callback(self.flood.close)
+
+    def send_prepared(self) -> None:
+        """Send the tick's frames; on a served link straight to the bridge, at once (on the channel they
+        would wait for the link's thread, which the tick's physics keeps from the interpreter)."""
+        if self.server is None:
+            return super().send_prepared()
+        frames, self._prepared = self._prepared, []
+        if self.server.send(frames):
+            self.counters.frames_sent += len(frames)
 
     def describe(self) -> str:
         served = f" (served on 127.0.0.1:{self.server.port})" if self.server else ""

@@ -135,14 +135,18 @@ class RigDrives(Protocol):
     def poll(self, now: float) -> None: ...
     def step(self, now: float, dt: float) -> np.ndarray:
         """The rates the drives run this tick (the plant's servo set points)."""
-    def publish(self, now: float, q: np.ndarray, qd: np.ndarray, gripper_closed: float, grasped: bool = False) -> None: ...
+    def prepare(self, now: float, q: np.ndarray, qd: np.ndarray, gripper_closed: float, grasped: bool = False) -> None:
+        """The drives' state frames (and heartbeats when due) of this instant, made now, sent by send_prepared."""
+    def send_prepared(self) -> None:
+        """Send what prepare made; returns once it is on its way to the bridge."""
     def rejected_frames(self) -> int: ...
     def extra_counts(self) -> dict:
         """The transport's own counters for the truth record (e.g. CAN's flood and link filter)."""
 
 
 class RigSensors(Protocol):
-    """The rig's side of the pose source: the cameras and gyro publish, the bridge's status comes in."""
+    """The rig's side of the pose source: the cameras and gyro publish, the bridge's status comes in.
+    Each sample is made when given and sent at the next `send_prepared`."""
 
     bridge_finished: bool  # the bridge said it has finished
 
@@ -152,4 +156,5 @@ class RigSensors(Protocol):
     def imu(self, stamp: float, quat: np.ndarray, omega: np.ndarray) -> None: ...
     def global_pose(self, stamp: float, position: np.ndarray, quat: np.ndarray) -> None: ...
     def truth(self, message: str, record: dict) -> None: ...
+    def send_prepared(self) -> None: ...
     def describe(self) -> str: ...

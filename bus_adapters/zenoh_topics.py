@@ -280,7 +280,10 @@ def decode_status(data: bytes) -> tuple[str, int, str, dict]:
 
 class RigPublishers:
     """The rig's cameras, gyro and ground truth as Zenoh publishers, and the bridge's status subscribed
-    (the rig's side of the pose source, bus_adapters/zenoh_poses.py); `stack` undeclares them."""
+    (the rig's side of the pose source, bus_adapters/zenoh_poses.py); `stack` undeclares them.
+
+    Each sample is encoded when it is given and put at the next `send_prepared`: the rig's tick sends
+    what its instant measured at once, the encoding done before it."""
 
     def __init__(self, session: zenoh.Session, prefix: str, stack):
         self.keys = keys = Keys(prefix)
@@ -290,6 +293,7 @@ class RigPublishers:
         for pub in self.pubs.values():
             stack.callback(pub.undeclare)
         self.bridge_finished = False
+        self._prepared: list[tuple[zenoh.Publisher, bytes]] = []
         status = session.declare_subscriber(keys.status, self._on_status)
         stack.callback(status.undeclare)
 
@@ -302,20 +306,26 @@ class RigPublishers:
     def describe(self) -> str:
         return f"Zenoh prefix {self.keys.prefix}"
 
+    def send_prepared(self) -> None:
+        """Put every sample given since the last call, in the order given."""
+        prepared, self._prepared = self._prepared, []
+        for publisher, payload in prepared:
+            publisher.put(payload)
+
     def marker_pose(self, stamp: float, position: np.ndarray, quat: np.ndarray) -> None:
-        self.pubs["marker_pose"].put(encode_pose(stamp, CAMERA_FRAME, position, quat))
+        self._prepared.append((self.pubs["marker_pose"], encode_pose(stamp, CAMERA_FRAME, position, quat)))
 
     def marker_twist(self, stamp: float, velocity: np.ndarray, omega: np.ndarray) -> None:
-        self.pubs["marker_twist"].put(encode_twist(stamp, CAMERA_FRAME, velocity, omega))
+        self._prepared.append((self.pubs["marker_twist"], encode_twist(stamp, CAMERA_FRAME, velocity, omega)))
 
     def empty_frame(self, stamp: float) -> None:
-        self.pubs["empty_frame"].put(encode_header(stamp, CAMERA_FRAME))
+        self._prepared.append((self.pubs["empty_frame"], encode_header(stamp, CAMERA_FRAME)))
 
     def imu(self, stamp: float, quat: np.ndarray, omega: np.ndarray) -> None:
-        self.pubs["imu"].put(encode_imu(stamp, quat, omega))
+        self._prepared.append((self.pubs["imu"], encode_imu(stamp, quat, omega)))
 
     def global_pose(self, stamp: float, position: np.ndarray, quat: np.ndarray) -> None:
-        self.pubs["global_pose"].put(encode_pose(stamp, BASE_FRAME, position, quat))
+        self._prepared.append((self.pubs["global_pose"], encode_pose(stamp, BASE_FRAME, position, quat)))
 
     def truth(self, message: str, record: dict) -> None:
-        self.pubs["truth"].put(encode_status("rig_emulator", 0, message, record))
+        self._prepared.append((self.pubs["truth"], encode_status("rig_emulator", 0, message, record)))

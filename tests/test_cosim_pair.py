@@ -165,3 +165,39 @@ def test_skipping_clearance_queries_changes_no_answer(robot):
         np.testing.assert_allclose(online, expected[values_at], rtol=0, atol=1e-12)
     finally:
         plant.close()
+
+
+@pytest.mark.parametrize(("robot", "version"), [("rig", 2), ("rig", 3), ("space", 3)])
+def test_the_compiled_planner_step_gives_what_fmpy_gives(fmus, robot, version):
+    """PlannerIo steps the planner through pair_loop.c (one call per step): over the canned sequence,
+    every output of every step equals that of fmpy's own set, doStep and get on a second instance."""
+    from grapple.fmi.fmu import PlannerFmu
+    from grapple.fmi.planner_io import SAFE_STOP, PlannerIo
+    from plants.readings import Readings
+    from tests.fmu_sequence import H, input_sequence
+
+    compiled, reference = (PlannerFmu(fmus[(robot, version)], name) for name in ("compiled", "reference"))
+    try:
+        sequence = input_sequence(compiled.n_joints, 300)
+        for fmu in (compiled, reference):
+            fmu.initialize()
+        io = PlannerIo(compiled, extra_inputs=("stop_request",))
+        phases = set()
+        for k, inputs in enumerate(sequence):
+            readings = Readings(**{name: np.asarray(value) if isinstance(value, list) else value
+                                   for name, value in inputs.items() if name != "stop_request"})
+            io.give(readings, stop_request=inputs["stop_request"])
+            got = io.step(k * H, H)
+            reference.set(inputs)
+            reference.step(H)
+            expected = reference.get(list(io.output_names))
+            for name in io.output_names:
+                np.testing.assert_array_equal(got[name], expected[name], err_msg=f"{name} at step {k}")
+            phases.add(int(got["phase"][0]))
+        assert len(phases) >= 2 and int(SAFE_STOP) in phases  # the sequence ends in the planner's safe stop
+        times, inputs_log, outputs_log = io.take()
+        assert len(times) == len(sequence) and inputs_log.shape[0] == outputs_log.shape[0] == len(sequence)
+        assert compiled.time == pytest.approx(len(sequence) * H)
+    finally:
+        compiled.close()
+        reference.close()

@@ -1,5 +1,6 @@
-/* The master's inner loop for two co-simulation FMUs (the planner and a plant FMU), compiled by
- * grapple/pair_loop.py on first use. Python sets the FMUs up through fmpy and hands over their
+/* The master's inner loop for two co-simulation FMUs (the planner and a plant FMU), and one FMU's
+ * step on its own (the planner's, in the HIL bridge and the master's stepped runs), compiled by
+ * grapple/fmi/pair_loop.py on first use. Python sets the FMUs up through fmpy and hands over their
  * instances and FMI function pointers; this loop then steps both, moving every connected value
  * through one row of doubles, and logs the row after each step. It decides nothing: when to stop,
  * what to record and what the run means stay in Python, which calls it one chunk of steps at a time.
@@ -147,6 +148,13 @@ long pair_run(PairFmu *a, PairFmu *b, double h, long n_steps, double *row, size_
         if (error->call == CALL_TERMINATED) return k + 1;
     }
     return k;
+}
+
+/* One FMU alone: its inputs from `row`, doStep by h, its outputs into `row`. 0, or the failing call
+ * (CALL_*) with the FMI status in *status. */
+int pair_step(PairFmu *f, double h, double *row, int *status) {
+    *status = 0;
+    return advance(f, h, row, status);
 }
 
 /* The largest group this loop can move (Python checks its groups against it). */

@@ -1,9 +1,11 @@
-"""Two FMUs stepped by compiled code: the master's inner loop when the plant is an FMU too.
+"""FMUs stepped by compiled code: the master's inner loop when the plant is an FMU too (`PairLoop`),
+and one FMU's step on its own (`StepLoop`: the planner's, in the HIL bridge and the stepped master).
 
-Python instantiates and initialises both FMUs through fmpy (grapple.fmi.fmu.PlannerFmu), says which
+Python instantiates and initialises the FMUs through fmpy (grapple.fmi.fmu.PlannerFmu), says which
 output feeds which input, and then calls `PairLoop.run(n)` for a chunk of steps: pair_loop.c moves
 the values and calls doStep, with no Python between the two FMUs, and hands back the row of every
 step. Everything the row means (when the run is finished, contacts, records) stays in Python.
+`StepLoop.step` is one FMU's inputs, doStep and outputs in one call, through the same row of doubles.
 
 The loop is compiled once per source and compiler flags into the user's cache folder.
 """
@@ -79,9 +81,46 @@ def _load() -> ctypes.CDLL:
         lib.pair_run.argtypes = [ctypes.POINTER(_Fmu), ctypes.POINTER(_Fmu), ctypes.c_double, ctypes.c_long,
                                  ctypes.POINTER(ctypes.c_double), ctypes.c_size_t, ctypes.POINTER(ctypes.c_double),
                                  ctypes.POINTER(_Error)]
+        lib.pair_step.restype = ctypes.c_int
+        lib.pair_step.argtypes = [ctypes.POINTER(_Fmu), ctypes.c_double, ctypes.POINTER(ctypes.c_double),
+                                  ctypes.POINTER(ctypes.c_int)]
         lib.pair_max_group_values.restype = ctypes.c_size_t
         _library = lib
     return _library
+
+
+def _groups(fmu: PlannerFmu, members: list[tuple[str, slice]], limit: int, keep: list):
+    """The variables by type, each type one transfer (`keep` holds the ctypes arrays they point into)."""
+    by_kind: dict[str, list[tuple[str, slice]]] = {}
+    for name, slot in members:
+        by_kind.setdefault(fmu.variables[name].kind, []).append((name, slot))
+    groups = (_Group * max(1, len(by_kind)))()
+    for g, (kind, items) in zip(groups, by_kind.items(), strict=False):
+        vrs = [vr for name, _ in items for vr in fmu.variables[name].vrs]
+        index = [i for _, slot in items for i in range(slot.start, slot.stop)]
+        if len(index) > limit:
+            raise ValueError(f"{fmu.path.name}: {len(index)} {kind} values in one transfer, the loop takes {limit}")
+        c_vrs, c_index = (ctypes.c_uint * len(vrs))(*vrs), (ctypes.c_size_t * len(index))(*index)
+        keep += [c_vrs, c_index]
+        g.kind, g.vrs, g.n_vrs, g.n_values, g.row_index = KINDS[kind], c_vrs, len(vrs), len(index), c_index
+    keep.append(groups)
+    return groups, len(by_kind)
+
+
+def _fmu_struct(fmu: PlannerFmu, ins: list[tuple[str, slice]], outs: list[tuple[str, slice]], limit: int,
+                keep: list) -> _Fmu:
+    """The C loop's view of one FMU: its instance, its FMI functions, and where its inputs and outputs sit in the row."""
+    dll, prefix = fmu.slave.dll, f"fmi{fmu.version}"
+    f = _Fmu()
+    f.version, f.instance, f.time = fmu.version, fmu.slave.component, fmu.time
+    f.do_step = ctypes.cast(getattr(dll, f"{prefix}DoStep"), ctypes.c_void_p).value
+    for kind, name in enumerate(FUNCTION_KINDS[fmu.version]):
+        name = name or "Integer"  # FMI 2 has no 64-bit integers: its enumerations are Integer
+        f.get[kind] = ctypes.cast(getattr(dll, f"{prefix}Get{name}"), ctypes.c_void_p).value
+        f.set[kind] = ctypes.cast(getattr(dll, f"{prefix}Set{name}"), ctypes.c_void_p).value
+    f.inputs, f.n_inputs = _groups(fmu, ins, limit, keep)
+    f.outputs, f.n_outputs = _groups(fmu, outs, limit, keep)
+    return f
 
 
 class PairLoop:
@@ -117,38 +156,9 @@ class PairLoop:
                 if slot.stop - slot.start != fmu.variables[name].size:
                     raise ValueError(f"{name} takes {fmu.variables[name].size} values, {source} has {slot.stop - slot.start}")
                 ins.append((name, slot))
-            self._structs.append(self._fmu_struct(fmu, ins, outs, lib.pair_max_group_values()))
+            self._structs.append(_fmu_struct(fmu, ins, outs, lib.pair_max_group_values(), self._keep))
         self._error = _Error()
         self._row_ptr = self.row.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
-
-    def _groups(self, fmu: PlannerFmu, members: list[tuple[str, slice]], limit: int):
-        by_kind: dict[str, list[tuple[str, slice]]] = {}
-        for name, slot in members:
-            by_kind.setdefault(fmu.variables[name].kind, []).append((name, slot))
-        groups = (_Group * max(1, len(by_kind)))()
-        for g, (kind, items) in zip(groups, by_kind.items(), strict=False):
-            vrs = [vr for name, _ in items for vr in fmu.variables[name].vrs]
-            index = [i for _, slot in items for i in range(slot.start, slot.stop)]
-            if len(index) > limit:
-                raise ValueError(f"{fmu.path.name}: {len(index)} {kind} values in one transfer, the loop takes {limit}")
-            c_vrs, c_index = (ctypes.c_uint * len(vrs))(*vrs), (ctypes.c_size_t * len(index))(*index)
-            self._keep += [c_vrs, c_index]
-            g.kind, g.vrs, g.n_vrs, g.n_values, g.row_index = KINDS[kind], c_vrs, len(vrs), len(index), c_index
-        self._keep.append(groups)
-        return groups, len(by_kind)
-
-    def _fmu_struct(self, fmu: PlannerFmu, ins, outs, limit: int) -> _Fmu:
-        dll, prefix = fmu.slave.dll, f"fmi{fmu.version}"
-        f = _Fmu()
-        f.version, f.instance, f.time = fmu.version, fmu.slave.component, fmu.time
-        f.do_step = ctypes.cast(getattr(dll, f"{prefix}DoStep"), ctypes.c_void_p).value
-        for kind, name in enumerate(FUNCTION_KINDS[fmu.version]):
-            name = name or "Integer"  # FMI 2 has no 64-bit integers: its enumerations are Integer
-            f.get[kind] = ctypes.cast(getattr(dll, f"{prefix}Get{name}"), ctypes.c_void_p).value
-            f.set[kind] = ctypes.cast(getattr(dll, f"{prefix}Set{name}"), ctypes.c_void_p).value
-        f.inputs, f.n_inputs = self._groups(fmu, ins, limit)
-        f.outputs, f.n_outputs = self._groups(fmu, outs, limit)
-        return f
 
     def read_outputs(self, side: int) -> None:
         """Fill the row with one FMU's current outputs (before the first step)."""
@@ -171,3 +181,38 @@ class PairLoop:
             fmu = self.fmus[err.fmu]
             raise FmuCallError(f"{fmu.path.name}: {CALLS[err.call]} at t = {fmu.time:.6f} s failed with status {err.status}")
         return log[:done], err.call == TERMINATED
+
+
+class StepLoop:
+    """One initialized FMU stepped by the compiled loop: `row` holds its inputs (in `inputs`' order)
+    and then its outputs (in `outputs`' order); `values[name]` is a variable's view into it. The
+    caller fills the inputs' views, `step(h)` transfers them, steps and reads every output back."""
+
+    def __init__(self, fmu: PlannerFmu, inputs: list[str], outputs: list[str]):
+        lib = _load()
+        self._lib, self.fmu = lib, fmu
+        slots, width = {}, 0
+        for name in [*inputs, *outputs]:
+            size = fmu.variables[name].size
+            slots[name] = slice(width, width + size)
+            width += size
+        self.n_inputs = slots[outputs[0]].start if outputs else width
+        self.row = np.zeros(width)
+        self.values = {name: self.row[slot] for name, slot in slots.items()}
+        for name in outputs:  # before the first step: the outputs as initialized
+            self.values[name][:] = fmu.get([name])[name]
+        self._keep: list = []
+        self._struct = _fmu_struct(fmu, [(n, slots[n]) for n in inputs], [(n, slots[n]) for n in outputs],
+                                   lib.pair_max_group_values(), self._keep)
+        self._status = ctypes.c_int(0)
+        self._args = (ctypes.byref(self._struct), self.row.ctypes.data_as(ctypes.POINTER(ctypes.c_double)),
+                      ctypes.byref(self._status))
+
+    def step(self, h: float) -> None:
+        """Inputs, doStep by h, outputs; a failed FMI call raises FmuCallError (a warning does not)."""
+        struct, row, status = self._args
+        self._struct.time = self.fmu.time
+        call = self._lib.pair_step(struct, h, row, status)
+        self.fmu.time = self._struct.time
+        if call and call != TERMINATED:
+            raise FmuCallError(f"{CALLS[call]} at t = {self.fmu.time:.6f} s failed with status {self._status.value}")

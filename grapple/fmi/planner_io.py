@@ -12,6 +12,7 @@ import numpy as np
 
 from controller.enums import Phase
 from grapple.fmi.fmu import PlannerFmu
+from grapple.fmi.pair_loop import StepLoop
 from plants.readings import Readings
 
 JOINT_AND_GYRO_INPUTS = ("q", "qd", "base_quat", "base_omega")  # new values at every step
@@ -33,60 +34,54 @@ def finished(phase, captured, stopped):
 
 
 class PlannerIo:
-    """An initialized planner FMU's inputs and outputs, a step at a time. `extra_inputs` are inputs
-    that readings do not carry (the HIL bridge's stop_request), given to `give` by name."""
+    """An initialized planner FMU's inputs and outputs, a step at a time, moved and stepped by compiled
+    code (grapple.fmi.pair_loop.StepLoop: one call per step). `extra_inputs` are inputs that readings
+    do not carry (the HIL bridge's stop_request), given to `give` by name."""
 
     def __init__(self, fmu: PlannerFmu, outputs: tuple[str, ...] = COMMAND_OUTPUTS, extra_inputs: tuple[str, ...] = ()):
         self.fmu = fmu
         self.input_names, self.output_names = READING_INPUTS + extra_inputs, outputs
-        self.inputs, self.outputs = fmu.block(list(self.input_names)), fmu.block(list(outputs))
+        self.loop = StepLoop(fmu, list(self.input_names), list(outputs))
         # (name, size) of each, in order: the columns of the rows take() gives (run.mcap's /fmu/steps metadata)
         self.input_variables, self.output_variables = ([(name, fmu.variables[name].size) for name in names]
                                                        for names in (self.input_names, outputs))
-        self.outputs.read()
-        self.given, self.got = self.inputs.values, self.outputs.values
+        values = self.loop.values
+        self.given = {name: values[name] for name in self.input_names}
+        self.got = {name: values[name] for name in outputs}
         self.times: list[float] = []
-        # each step's values as the blocks hold them (one copy a step); put in the names' order by take()
-        self.input_rows: list[np.ndarray] = []
-        self.output_rows: list[np.ndarray] = []
-        self._input_order, self._output_order = self.inputs.order(list(self.input_names)), self.outputs.order(list(outputs))
+        self.rows: list[np.ndarray] = []  # each step's inputs, then its outputs, as the loop's row holds them
         self._sample = None  # the camera, global and grasp samples last given, by their counters
 
     def give(self, readings: Readings, **extra) -> None:
         """Readings to the inputs: joints and gyro every step, the camera's and global samples and the
-        grasp signal when they change (the integer and boolean inputs change with them only)."""
+        grasp signal when they change."""
         values = self.given
         for name in JOINT_AND_GYRO_INPUTS:
             values[name][:] = getattr(readings, name)
         sample = (readings.vision_seq, readings.global_seq, readings.grasp_confirmed)
-        new = sample != self._sample
-        if new:
+        if sample != self._sample:
             self._sample = sample
             for name in HAND_EYE_INPUTS + GLOBAL_INPUTS:
                 values[name][:] = getattr(readings, name)
             values["grasp_confirmed"][0] = readings.grasp_confirmed
         for name, value in extra.items():
             values[name][:] = value
-        self.inputs.write(reals_only=not (new or extra))
 
     def step(self, t: float, h: float) -> dict[str, np.ndarray]:
         """One FMU step from t (FmuCallError if the FMU refuses it); the outputs after it, by name, and
         the step's inputs and outputs kept."""
-        self.fmu.fast_step(h)
-        self.outputs.read()
+        self.loop.step(h)
         self.times.append(t)
-        self.input_rows.append(self.inputs.flat())
-        self.output_rows.append(self.outputs.flat())
+        self.rows.append(self.loop.row.copy())
         return self.got
 
     def take(self) -> tuple[list[float], np.ndarray, np.ndarray]:
         """The steps kept since the last take: their times, and their inputs and outputs (a row each, the
         variables in the order of input_names and output_names)."""
-        n = len(self.times)
-        inputs = np.array(self.input_rows).reshape(n, self._input_order.size)[:, self._input_order]
-        outputs = np.array(self.output_rows).reshape(n, self._output_order.size)[:, self._output_order]
-        taken = self.times, inputs, outputs
-        self.times, self.input_rows, self.output_rows = [], [], []
+        rows = np.array(self.rows).reshape(len(self.times), self.loop.row.size)
+        split = self.loop.n_inputs
+        taken = self.times, rows[:, :split], rows[:, split:]
+        self.times, self.rows = [], []
         return taken
 
     def done(self, captured: bool) -> bool:

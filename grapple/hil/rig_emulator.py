@@ -100,6 +100,7 @@ class RigEmulator:
         self.log(f"rig emulator: {scenario.name} on the {scenario.plant} plant; {self.drives.describe()}; "
                  f"{self.sensors.describe()}")
         self.capture_time = self.capture_wall = None
+        self._prepare(self.wall0)  # what the rig measures at its first tick
         loop_begins()  # until close
 
     def _open_truth_file(self) -> None:
@@ -126,6 +127,10 @@ class RigEmulator:
         if self.stop.reason is not None:
             return False
         now = time.monotonic()
+        # the tick's instant: the samples, then the joint states, all made at the end of the last tick; the
+        # physics runs after, off their path
+        self.sensors.send_prepared()
+        drives.send_prepared()
         drives.poll(now)
         if self.started is None:
             if drives.enabled:
@@ -147,12 +152,8 @@ class RigEmulator:
                 self.capture_time = round(plant.time, 6)  # on the plant's clock
                 # and on the rehearsal's, which the bridge keeps too: wall time since the drives were enabled
                 self.capture_wall = round(time.monotonic() - self.started, 6)
-        readings = plant.readings()
-        truth = plant.truth()
-        # the joint states first: CAN through the loopback server is the slower path, so they travel
-        # while the Zenoh samples are published
-        drives.publish(now, truth.q, truth.qd, truth.gripper_closed, readings.grasp_confirmed)
-        self._publish_samples(readings, t)
+        self.next_tick += tick
+        self._prepare(self.next_tick)
         if self.started is not None and counts["ticks"] % STATUS_EVERY_TICKS == 0:
             self.log(f"rig emulator: t = {plant.time:6.1f} s, captured {plant.captured}, contact steps "
                      f"{plant.contact_count}, rejected frames {drives.rejected_frames()}")
@@ -169,7 +170,6 @@ class RigEmulator:
             self.log("rig emulator: the bridge has gone quiet; the drives hold and the run ends")
             counts["bridge_lost"] = True
             return False
-        self.next_tick += tick
         delay = self.next_tick - time.monotonic()
         if delay > 0:
             time.sleep(delay)
@@ -178,11 +178,16 @@ class RigEmulator:
             self.next_tick = time.monotonic()
         return True
 
-    def _publish_samples(self, readings, t: float) -> None:
+    def _prepare(self, instant: float) -> None:
+        """What the rig measures at the tick starting at `instant` (monotonic s): the plant as it is now."""
+        readings, truth = self.plant.readings(), self.plant.truth()
+        self.drives.prepare(instant, truth.q, truth.qd, truth.gripper_closed, readings.grasp_confirmed)
+        self._prepare_samples(readings, self.plant.time, stamp=time.time() + instant - time.monotonic())
+
+    def _prepare_samples(self, readings, t: float, stamp: float) -> None:
         """The global camera's and the hand-eye camera's new samples (with the pose faults), then the
-        gyro sample that closes the tick."""
+        gyro sample that closes the tick; all stamped with the tick's instant (wall-clock s)."""
         sensors, counts = self.sensors, self.counts
-        stamp = time.time()
         if readings.global_seq != self.seen_global:
             self.seen_global = readings.global_seq
             sensors.global_pose(stamp, readings.global_pos_base, readings.global_quat_base)
@@ -222,6 +227,7 @@ class RigEmulator:
             self.truth_file.write(json.dumps(final) + "\n")
         for _ in range(3):  # the bridge may be waiting for it; repeat in case one is missed
             self.sensors.truth("finished", final)
+            self.sensors.send_prepared()
             time.sleep(0.02)
         self.log(f"rig emulator: ended at t = {self.plant.time:.2f} s; captured {self.plant.captured}, "
                  f"contact steps {self.plant.contact_count}")
