@@ -1,5 +1,5 @@
-"""HIL loop timing: a rehearsal at 100 Hz per CAN profile (secoc, the default, and plain) beside the
-bare loopback transports.
+"""HIL loop timing: a rehearsal at 100 Hz and at 500 Hz per CAN profile (secoc, the default, and plain)
+beside the bare loopback transports.
 
 The rig emulator and the HIL bridge run as two processes (the default loopback transports); the EE
 holds at the tracking point of the moving target for the whole rehearsal, once with authenticated
@@ -39,7 +39,9 @@ from bus_adapters.can_link import CanLinkServer, load_or_create_key  # noqa: E40
 from bus_adapters.can_protocol import CommandSigner  # noqa: E402
 from bus_adapters.can_transport import BusConfig, open_bus  # noqa: E402
 
-GOAL_P99_MS = 2.0
+GOAL_P99_MS = 1.0
+GOAL_JITTER_P99_MS = 0.3
+PERIODS_S = (0.01, 0.002)  # 100 Hz, the rig's; 500 Hz, to show the headroom
 
 
 def _ports(n: int) -> list[int]:
@@ -125,9 +127,10 @@ def bare_transports(n: int = 500, cpus: tuple[int, ...] = ()) -> dict[str, np.nd
     return {"zenoh": np.array(zenoh_rtt) / 2, "can": np.array(can_rtt) / 2}
 
 
-def rehearsal(seconds: float, cpus: tuple[int, ...] = (), profile: str = "secoc", realtime: bool = False) -> dict:
-    """The exp4 rehearsal, holding at the tracking point; `cpus`: pin the emulator to the first, the bridge to the second;
-    `realtime`: both at --realtime."""
+def rehearsal(seconds: float, cpus: tuple[int, ...] = (), profile: str = "secoc", realtime: bool = False,
+              period_s: float = 0.01) -> dict:
+    """The exp4 rehearsal, holding at the tracking point, at a control period of `period_s`; `cpus`: pin
+    the emulator to the first, the bridge to the second; `realtime`: both at --realtime."""
     tmp = Path(tempfile.mkdtemp(prefix="grapple_hil_bench_"))
     can_port, emu_port, bridge_port = _ports(3)
     text = (ROOT / "hil_scenarios" / "paper_exp4_moving_target.toml").read_text()
@@ -135,7 +138,7 @@ def rehearsal(seconds: float, cpus: tuple[int, ...] = (), profile: str = "secoc"
     # holds at the tracking point the whole rehearsal (a settle time longer than the run is refused)
     text = text.replace('limiter = "table1"', f'limiter = "table1"\nparameters = {{ track_settle_time = {float(seconds)} }}')
     text += (f"\n[hil]\ncan_remote_port = {can_port}\nzenoh_emulator_port = {emu_port}\nzenoh_bridge_port = {bridge_port}\n"
-             f'can_profile = "{profile}"\n')
+             f'can_profile = "{profile}"\ncontrol_period_s = {period_s}\n')
     scenario = tmp / "scenario.toml"
     scenario.write_text(text)
     cli = [sys.executable, "-m", "grapple.cli"]
@@ -182,7 +185,8 @@ def stress_table(seconds: float, cpus: tuple[int, ...]) -> Table:
 
 def stage_table(timing: dict) -> Table:
     """The bridge's cycle, stage by stage (summary.json timing.stages_us): where its time goes."""
-    table = Table(title="the bridge's cycle by stage, p50 / p99 (us); the waits are the rig's clock, not the bridge's work")
+    table = Table(title="the bridge's cycle at 100 Hz by stage, p50 / p99 (us); the waits are the rig's clock, not the "
+                  "bridge's work")
     for col in ("stage", "secoc (default)", "plain"):
         table.add_column(col, justify="right")
     for stage in timing["secoc"]["stages_us"]:
@@ -207,43 +211,50 @@ def main(argv: list[str] | None = None) -> int:
     if args.stress:
         console.print(stress_table(args.seconds, cpus))
         return 0
-    summaries = {}
-    for profile in ("secoc", "plain"):
-        console.print(f"rehearsal, CAN profile {profile}: {args.seconds:.0f} s at 100 Hz (two processes, {placement}) ...")
-        summaries[profile] = rehearsal(args.seconds, cpus, profile)
+    runs = {}  # (profile, period) -> summary.json
+    for period in PERIODS_S:
+        for profile in ("secoc", "plain"):
+            console.print(f"rehearsal, CAN profile {profile}: {args.seconds:.0f} s at {1 / period:.0f} Hz (two processes, "
+                          f"{placement}) ...")
+            runs[(profile, period)] = rehearsal(args.seconds, cpus, profile, period_s=period)
     console.print("bare transports: ping-pong across two processes ...")
     bare = bare_transports(cpus=cpus)
     zen_p50, zen_p99 = (float(np.percentile(bare["zenoh"], q)) * 1e3 for q in (50, 99))
     can_p50, can_p99 = (float(np.percentile(bare["can"], q)) * 1e3 for q in (50, 99))
-    timing = {p: s["timing"] for p, s in summaries.items()}
-    lost = {p: sum(s["drives"].get(k, 0) for k in ("counter_gaps", "rejected_bad_crc", "rejected_bad_mac", "rejected_no_session"))
-            for p, s in summaries.items()}
-    t = timing["secoc"]
-    table = Table(title=f"HIL loop, {t['cycles']} cycles of {t['period_ms']:g} ms per profile ({placement})")
-    for col in ("figure", "secoc (default)", "plain", "secoc / plain", "bare transport", "secoc / bare", "goal"):
+    timing = {key: s["timing"] for key, s in runs.items()}
+    lost = {key: sum(s["drives"].get(k, 0) for k in ("counter_gaps", "rejected_bad_crc", "rejected_bad_mac",
+                                                     "rejected_no_session"))
+            for key, s in runs.items()}
+    columns = [(p, h) for h in PERIODS_S for p in ("secoc", "plain")]
+    table = Table(title=f"HIL loop, {args.seconds:.0f} s per profile and period ({placement})")
+    table.add_column("figure", justify="right")
+    for profile, period in columns:
+        table.add_column(f"{profile} {1 / period:.0f} Hz", justify="right")
+    for col in ("bare transport", "secoc 100 Hz / bare", "goal"):
         table.add_column(col, justify="right")
 
     def row(name: str, key: str, bare_value: float | None = None, bare_name: str = "", goal: str = "") -> None:
-        a, b = timing["secoc"][key], timing["plain"][key]
-        table.add_row(name, f"{a:.3f}", f"{b:.3f}", f"{a / b:.2f}" if b else "",
-                      "" if bare_value is None else f"{bare_value:.3f} ({bare_name})",
-                      "" if bare_value is None else f"{a / bare_value:.1f}", goal)
+        values = [timing[c][key] for c in columns]
+        table.add_row(name, *(f"{v:.3f}" for v in values), "" if bare_value is None else f"{bare_value:.3f} ({bare_name})",
+                      "" if bare_value is None else f"{values[0] / bare_value:.1f}", goal)
 
     row("pose-to-command latency, median (ms)", "pose_to_command_latency_p50_ms", zen_p50, "Zenoh one-way")
     row("pose-to-command latency, p99 (ms)", "pose_to_command_latency_p99_ms", zen_p99, "Zenoh one-way", f"<= {GOAL_P99_MS}")
     row("  of it, pose arrival to command (p99, ms)", "pose_arrival_to_command_p99_ms")
-    row("control-period jitter, p99 (ms)", "period_jitter_p99_ms")
-    table.add_row("command frame, one-way (p50 / p99, ms)", "", "", "", f"{can_p50:.3f} / {can_p99:.3f} (CAN link)", "", "")
-    table.add_row("deadline misses", str(timing["secoc"]["deadline_misses"]), str(timing["plain"]["deadline_misses"]),
-                  "", "", "", "0")
-    table.add_row("command frames lost or rejected", str(lost["secoc"]), str(lost["plain"]), "", "", "", "0")
+    row("control-period jitter, p99 (ms)", "period_jitter_p99_ms", goal=f"<= {GOAL_JITTER_P99_MS}")
+    table.add_row("command frame, one-way (p50 / p99, ms)", *("" for _ in columns), f"{can_p50:.3f} / {can_p99:.3f} (CAN link)",
+                  "", "")
+    table.add_row("cycles", *(str(timing[c]["cycles"]) for c in columns), "", "", "")
+    table.add_row("deadline misses", *(str(timing[c]["deadline_misses"]) for c in columns), "", "", "0")
+    table.add_row("command frames lost or rejected", *(str(lost[c]) for c in columns), "", "", "0")
     table.add_row("frames sent / received by the bridge",
-                  *(f"{summaries[p]['can']['frames_sent']} / {summaries[p]['can']['frames_received']}" for p in ("secoc", "plain")),
-                  "", "", "", "")
+                  *(f"{runs[c]['can']['frames_sent']} / {runs[c]['can']['frames_received']}" for c in columns), "", "", "")
+    table.add_row("safe stop", *(str(runs[c]["stop_reason"] or "no") for c in columns), "", "", "no")
     console.print(table)
+    timing = {p: timing[(p, PERIODS_S[0])] for p in ("secoc", "plain")}
     console.print(stage_table(timing))
-    ok = all(timing[p]["pose_to_command_latency_p99_ms"] <= GOAL_P99_MS and timing[p]["deadline_misses"] == 0
-             and lost[p] == 0 for p in timing)
+    ok = all(runs[c]["timing"]["pose_to_command_latency_p99_ms"] <= GOAL_P99_MS and runs[c]["timing"]["deadline_misses"] == 0
+             and lost[c] == 0 for c in columns)
     return 0 if ok else 1
 
 

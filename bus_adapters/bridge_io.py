@@ -67,9 +67,9 @@ class LinkCounters:
     frames_sent: int = 0
     frames_received: int = 0
     frames_rejected: int = 0  # received frames that do not decode, or that no node of ours sends
-    # state frames from before the first heartbeat, which tells their node's key (secoc): a bridge that
-    # joins a running bus sees up to a heartbeat period of them, as on the rig
-    frames_before_keys: int = 0
+    # state frames from before their node's heartbeat and StateSync told the key and the freshness (secoc):
+    # a bridge that joins a running bus sees up to a heartbeat period of them, as on the rig
+    frames_before_sync: int = 0
     frames_unsent: int = 0  # not sent because the bus had failed
     injected_lost: int = 0
     injected_corrupted: int = 0
@@ -111,6 +111,7 @@ class JointLink:
         self.faults = faults or []
         self.rng = np.random.default_rng(seed)
         self._delayed: deque[tuple[float, can.Message]] = deque()
+        self._outbox: list[can.Message] | None = None  # the frames of the send_commands under way
         self._heartbeat_counter = 0
         self.transport_error: str | None = None  # set once the bus fails; nothing is sent after it
         self._gripper_sent: bool | None = None
@@ -159,17 +160,35 @@ class JointLink:
         self._transmit(msg)
 
     def _transmit(self, msg: can.Message) -> None:
-        if self.transport_error is not None:
-            self.counters.frames_unsent += 1
+        if self._outbox is not None:  # within send_commands: the cycle's frames go out together
+            self._outbox.append(msg)
             return
+        self._transmit_all([msg])
+
+    def _transmit_all(self, frames: list[can.Message]) -> None:
+        """Send frames in order: at once to a transport that takes several in one write (the CAN
+        link's send_burst), else one by one."""
+        if not frames:
+            return
+        if self.transport_error is not None:
+            self.counters.frames_unsent += len(frames)
+            return
+        sent = 0
         try:
-            self.bus.send(msg)
-            self.counters.frames_sent += 1
-            if self.traffic is not None:
-                self.traffic.frame(msg, sent=True)
+            if hasattr(self.bus, "send_burst"):
+                self.bus.send_burst(frames)
+                sent = len(frames)
+            else:
+                for msg in frames:
+                    self.bus.send(msg)
+                    sent += 1
         except Exception as exc:  # any backend's failure (each python-can transport raises its own types)
             self.transport_error = f"{type(exc).__name__}: {exc}"
-            self.counters.frames_unsent += 1
+        self.counters.frames_sent += sent
+        self.counters.frames_unsent += len(frames) - sent
+        if self.traffic is not None:
+            for msg in frames[:sent]:
+                self.traffic.frame(msg, sent=True)
 
     def _receive(self, timeout: float) -> can.Message | None:
         if self.transport_error is not None:
@@ -183,6 +202,24 @@ class JointLink:
         if msg is not None and self.traffic is not None:
             self.traffic.frame(msg, sent=False)
         return msg
+
+    def _receive_burst(self, timeout: float) -> list:
+        """Every frame there is now, waiting up to `timeout` for the first: the whole burst at once from
+        a transport that can hand one over (the CAN link's recv_burst), else one python-can frame."""
+        if self.transport_error is not None or not hasattr(self.bus, "recv_burst"):
+            frames = []
+            while (msg := self._receive(timeout if not frames else 0.0)) is not None:
+                frames.append(msg)
+            return frames
+        try:
+            frames = self.bus.recv_burst(timeout)
+        except Exception as exc:  # as in _transmit
+            self.transport_error = f"{type(exc).__name__}: {exc}"
+            return []
+        if self.traffic is not None:
+            for frame in frames:
+                self.traffic.frame(frame, sent=False)
+        return frames
 
     def flush_delayed(self, now: float) -> None:
         while self._delayed and self._delayed[0][0] <= now:
@@ -198,8 +235,18 @@ class JointLink:
             self._send(frame, now)
 
     def send_commands(self, qd_cmd: np.ndarray, qdd_cmd: np.ndarray, close_gripper: bool) -> float:
-        """One command frame per joint and one for the gripper; returns the time the last was handed over."""
+        """One command frame per joint and one for the gripper, in one write where the transport takes
+        one; returns the time the last was handed over."""
         now = time.monotonic()
+        self._outbox = []
+        try:
+            self._make_commands(now, qd_cmd, qdd_cmd, close_gripper)
+        finally:
+            frames, self._outbox = self._outbox, None
+        self._transmit_all(frames)
+        return time.monotonic()
+
+    def _make_commands(self, now: float, qd_cmd: np.ndarray, qdd_cmd: np.ndarray, close_gripper: bool) -> None:
         self.flush_delayed(now)
         encoding = 0.0  # making and signing the frames, apart from handing them over (the cycle's budget)
         for j in range(self.n):
@@ -222,7 +269,6 @@ class JointLink:
             self._transmit(heartbeat(BRIDGE_NODE, NMT_OPERATIONAL, self._heartbeat_counter))
             for frame in self.signer.sync_frames():  # the drives catch up after lost commands (secoc); as the
                 self._transmit(frame)  # heartbeat, outside the rehearsal's command faults
-        return time.monotonic()
 
     def _command_errors(self, j: int, reported: int, now: float) -> None:
         """A drive's count of command frames it rejected or missed (modulo 256): each change is an event."""
@@ -238,8 +284,8 @@ class JointLink:
         fid, now = msg.arbitration_id, time.monotonic()
         decoded = self.signer.read(msg)
         if decoded is None:
-            if self.signer.last_reject == "no_session" and not self.heard_drives:
-                self.counters.frames_before_keys += 1
+            if self.signer.last_reject == "unsynced":
+                self.counters.frames_before_sync += 1
                 return False
             self.counters.frames_rejected += 1
             if state_node(fid) is not None and self.signer.last_reject in ("bad_mac", "malformed"):
@@ -300,14 +346,13 @@ class JointLink:
         while self.transport_error is None and self.profile_mismatch is None:
             if all(j.received_at > since and j.rate_at > since for j in self.joints) and self.signer.ready() \
                     and (self.heard_drives or since > -np.inf):
-                while (msg := self._receive(0.0)) is not None:  # whatever else is queued
+                for msg in self._receive_burst(0.0):  # whatever else is queued
                     self._take(msg)
                 return True
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 return False
-            msg = self._receive(remaining)
-            if msg is not None:
+            for msg in self._receive_burst(remaining):
                 self._take(msg)
         return False
 

@@ -45,6 +45,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import can
 
@@ -189,14 +190,32 @@ def _pack(msg: can.Message, sealer: _Sealer) -> bytes:
     return record + sealer.tag(record)
 
 
-def _unpack(blob: bytes, opener: _Sealer) -> can.Message | None:
+class Frame(NamedTuple):
+    """A received frame as `recv_burst` hands it over: the fields of a python-can Message that a
+    reader of the rig's frames uses, without building one per frame."""
+
+    arbitration_id: int
+    is_extended_id: bool
+    data: bytes
+    timestamp: float
+
+
+def _open(blob: bytes, opener: _Sealer) -> Frame | None:
     """The frame in a record, or None when its MAC does not verify."""
     record, tag = blob[:_FRAME.size], blob[_FRAME.size:]
     if not hmac.compare_digest(opener.tag(record), tag):
         return None
     ident, dlc, data, stamp = _FRAME.unpack(record)
-    return can.Message(arbitration_id=ident & ~_EXTENDED, is_extended_id=bool(ident & _EXTENDED),
-                       data=data[:min(dlc, 8)], timestamp=stamp)
+    return Frame(ident & ~_EXTENDED, bool(ident & _EXTENDED), data[:min(dlc, 8)], stamp)
+
+
+def _unpack(blob: bytes, opener: _Sealer) -> can.Message | None:
+    """The frame in a record as a python-can Message, or None when its MAC does not verify."""
+    frame = _open(blob, opener)
+    if frame is None:
+        return None
+    return can.Message(arbitration_id=frame.arbitration_id, is_extended_id=frame.is_extended_id, data=frame.data,
+                       timestamp=frame.timestamp)
 
 
 def _read_exactly(sock: socket.socket, n: int, deadline: float | None) -> bytes:
@@ -531,8 +550,14 @@ class CanLinkBus(can.BusABC):
         super().__init__(channel=channel, **kwargs)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        record = _pack(msg, self._out)
-        view = memoryview(record)
+        self._write(_pack(msg, self._out), timeout)
+
+    def send_burst(self, msgs: list[can.Message], timeout: float | None = None) -> None:
+        """Several frames in one write, in order: a cycle's commands leave together."""
+        self._write(b"".join(_pack(msg, self._out) for msg in msgs), timeout)
+
+    def _write(self, records: bytes, timeout: float | None) -> None:
+        view = memoryview(records)
         while view:
             try:
                 sent = self.sock.send(view)
@@ -555,11 +580,12 @@ class CanLinkBus(can.BusABC):
         for record in records:
             self.send(record)
 
-    def _recv_internal(self, timeout: float | None):
+    def _fill(self, timeout: float | None) -> bool:
+        """At least one whole record buffered (reading what the socket has); False after `timeout`."""
         while len(self._buffer) < RECORD:
             ready, _, _ = select.select([self.sock], [], [], timeout)
             if not ready:
-                return None, False
+                return False
             try:
                 chunk = self.sock.recv(64 * RECORD)
             except BlockingIOError:
@@ -569,11 +595,45 @@ class CanLinkBus(can.BusABC):
             if not chunk:
                 raise can.CanOperationError("CAN link: the rig closed the connection")
             self._buffer += chunk
+        return True
+
+    def _recv_internal(self, timeout: float | None):
+        if not self._fill(timeout):
+            return None, False
         blob, self._buffer = self._buffer[:RECORD], self._buffer[RECORD:]
         msg = _unpack(blob, self._in)
         if msg is None:
             raise can.CanOperationError("CAN link: a frame from the rig did not verify")
         return msg, False
+
+    def recv_burst(self, timeout: float | None) -> list[Frame]:
+        """Every whole frame the link holds now, waiting up to `timeout` for the first: for a reader
+        that takes a tick's frames at once (the HIL bridge), without a python-can Message per frame.
+        The bus's filters apply as in recv()."""
+        if not self._fill(timeout):
+            return []
+        try:  # and whatever else has arrived meanwhile, without waiting
+            while chunk := self.sock.recv(64 * RECORD):
+                self._buffer += chunk
+        except BlockingIOError:
+            pass
+        except OSError as exc:
+            raise can.CanOperationError(f"CAN link: {exc}") from exc
+        whole = len(self._buffer) - len(self._buffer) % RECORD
+        blobs, self._buffer = self._buffer[:whole], self._buffer[whole:]
+        frames = []
+        for at in range(0, whole, RECORD):
+            frame = _open(blobs[at:at + RECORD], self._in)
+            if frame is None:
+                raise can.CanOperationError("CAN link: a frame from the rig did not verify")
+            if self._wanted(frame.arbitration_id, frame.is_extended_id):
+                frames.append(frame)
+        return frames
+
+    def _wanted(self, arbitration_id: int, extended: bool) -> bool:
+        filters = self._filters  # python-can's (set_filters): None takes every frame
+        return filters is None or any((arbitration_id ^ f["can_id"]) & f["can_mask"] == 0
+                                  and ("extended" not in f or f["extended"] == extended) for f in filters)
 
     def shutdown(self) -> None:
         try:

@@ -134,6 +134,9 @@ class RejectCounters:
     no_session: int = 0  # secoc: a command for a node that no session has enabled
     counter_gaps: int = 0  # frames that never arrived (accepted frames with a skipped counter)
     resyncs: int = 0  # secoc: sync frames that moved a receiver's freshness forward past lost frames
+    # secoc: state frames before their node's heartbeat and StateSync told the key and the freshness (a
+    # receiver that joins a running bus: up to a heartbeat period of them); not in `rejected`
+    unsynced: int = 0
     accepted: int = 0
 
     def refuse(self, reason: str) -> None:

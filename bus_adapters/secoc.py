@@ -266,8 +266,13 @@ class SecocBridge:
             return None
         if STATE_SYNC_BASE < frame_id:
             return self._resync(msg, node)
-        verdict = self.codec.verify(msg, self.state_keys.get(node), self.received.get(frame_id, 0))
+        last = self.received.get(frame_id)
+        verdict = self.codec.verify(msg, self.state_keys.get(node), last or 0)
         if isinstance(verdict, str):
+            if last is None:  # joined a running bus: no key, or no freshness, until the node's heartbeat and sync
+                self.last_reject = "unsynced"
+                self.rejected.unsynced += 1
+                return None
             self._refuse(verdict)
             return None
         freshness, signals = verdict

@@ -146,7 +146,7 @@ class RigDrives(Protocol):
 
 class RigSensors(Protocol):
     """The rig's side of the pose source: the cameras and gyro publish, the bridge's status comes in.
-    Each sample is made when given and sent at the next `send_prepared`."""
+    Each sensor sample is made when given and sent at the next `send_prepared`; the truth goes at once."""
 
     bridge_finished: bool  # the bridge said it has finished
 

@@ -282,8 +282,8 @@ class RigPublishers:
     """The rig's cameras, gyro and ground truth as Zenoh publishers, and the bridge's status subscribed
     (the rig's side of the pose source, bus_adapters/zenoh_poses.py); `stack` undeclares them.
 
-    Each sample is encoded when it is given and put at the next `send_prepared`: the rig's tick sends
-    what its instant measured at once, the encoding done before it."""
+    Each sensor sample is encoded when it is given and put at the next `send_prepared`: the rig's tick
+    sends what its instant measured at once, the encoding done before it."""
 
     def __init__(self, session: zenoh.Session, prefix: str, stack):
         self.keys = keys = Keys(prefix)
@@ -328,4 +328,6 @@ class RigPublishers:
         self._prepared.append((self.pubs["global_pose"], encode_pose(stamp, BASE_FRAME, position, quat)))
 
     def truth(self, message: str, record: dict) -> None:
-        self._prepared.append((self.pubs["truth"], encode_status("rig_emulator", 0, message, record)))
+        """Put at once: the truth is no measurement of a tick's instant, and decoding it would load the
+        bridge in the window where it takes the tick's samples and states."""
+        self.pubs["truth"].put(encode_status("rig_emulator", 0, message, record))

@@ -359,3 +359,31 @@ def test_key_files_someone_else_could_have_written_are_refused(tmp_path):
     with pytest.raises(KeyFileError, match="no rig key; provision it on the rig"):
         load_or_create_key(folder / "absent.key")  # the bridge's side never creates one
     assert not (folder / "absent.key").exists()
+
+
+def test_the_rig_writes_a_tick_at_once_and_the_bridge_takes_it_as_one_burst_through_its_filters(link, key):
+    """The emulator's own frames (CanLinkServer.send, its thread writing them) and the channel's (through
+    the link's thread) reach the bridge in order; recv_burst hands over every whole frame there is,
+    filtered as python-can's recv would; send_burst writes a cycle's commands in one write, in order."""
+    server, rig = link
+    assert not server.send([can.Message(arbitration_id=0x181, data=b"early", is_extended_id=False)])  # nobody listens
+    bridge = CanLinkBus(f"tcp://127.0.0.1:{server.port}", key=key)
+    try:
+        bridge.set_filters([{"can_id": 0x180, "can_mask": 0x7F0}])
+        assert _wait(lambda: server._filters is not None)
+        tick = [can.Message(arbitration_id=0x181 + i % 3, data=bytes([i]) * 4, is_extended_id=False) for i in range(7)]
+        foreign = can.Message(arbitration_id=0x321, data=b"flood", is_extended_id=False)
+        assert server.send([*tick[:4], foreign, *tick[4:]])
+        frames = []
+        assert _wait(lambda: frames.extend(bridge.recv_burst(0.05)) or len(frames) >= 7)
+        assert [(f.arbitration_id, f.data) for f in frames] == [(m.arbitration_id, bytes(m.data)) for m in tick]
+        assert server.counters.frames_filtered == 1 and bridge.recv_burst(0.05) == []
+        rig.send(can.Message(arbitration_id=0x185, data=b"chan", is_extended_id=False))  # through the link's thread
+        assert _wait(lambda: frames.extend(bridge.recv_burst(0.05)) or len(frames) == 8)
+        assert frames[-1].data == b"chan"
+        commands = [CommandSigner().joint_command(j, 0.01 * j) for j in (1, 2, 3)]
+        bridge.send_burst(commands)
+        got = [rig.recv(2.0) for _ in commands]
+        assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(m.arbitration_id, bytes(m.data)) for m in commands]
+    finally:
+        bridge.shutdown()

@@ -314,3 +314,39 @@ def test_the_drives_counters_add_up(rig):
     c, r = drives.counters, drives.counters.rejected
     assert c.other_frames >= 1 and c.unknown_frames == 1 and r.rejected >= 1 and r.accepted > 3 * 30
     assert c.frames_received == r.accepted + r.rejected + c.unknown_frames + c.other_frames
+
+
+def test_a_bridge_that_joins_a_running_bus_counts_the_states_it_cannot_verify_yet_apart(request):
+    """Drives that have run for seconds (their state freshness past what the low bits tell apart): a new
+    bridge cannot verify their states until a heartbeat gives the key and a StateSync the freshness.
+    Those frames are counted as before the sync, not as rejected; every state after the sync verifies."""
+    channel = f"secoc_{request.node.name}"
+    drive_bus = can.Bus(interface="virtual", channel=channel)
+    drives = DriveSet(drive_bus, N, qdd_max=np.full(N, 100.0), watchdog_s=10.0, qd_max=np.full(N, 0.5),
+                      side=drive_side("secoc", KEY, N))
+    q = np.array([0.1, -0.2, 0.3])
+    now = 0.0
+    for _ in range(300):  # 3 s of ticks before anyone listens: freshness 300, beyond 8 bits
+        drives.publish(now, q, np.zeros(N), 0.0)
+        now += 0.01
+    bridge_bus = can.Bus(interface="virtual", channel=channel)
+    link = JointLink(bridge_bus, N, side=bridge_side("secoc", KEY, N), qd_max=np.full(N, 0.5))
+    try:
+        for _ in range(5):  # joins 5 ticks before the next heartbeat (due every 0.1 s from the first)
+            now += 0.01
+            drives.publish(now - 0.1 + 0.05, q, np.zeros(N), 0.0)
+        assert not link.wait_for_states(-np.inf, time.monotonic() + 0.05)
+        assert link.counters.frames_before_sync == 5 * (2 * N + 1) and link.counters.frames_rejected == 0
+        for _ in range(12):  # past the next heartbeat: its StateSyncs end the tick
+            now += 0.01
+            drives.publish(now, q, np.zeros(N), 0.0)
+        assert link.wait_for_states(-np.inf, time.monotonic() + 1.0)
+        assert link.counters.frames_rejected == 0 and link.signer.rejected.rejected == 0
+        before = link.counters.frames_before_sync
+        stamp = time.monotonic()
+        drives.publish(now + 0.01, q + 0.01, np.zeros(N), 0.0)
+        assert link.wait_for_states(stamp, time.monotonic() + 1.0)
+        assert link.positions() == pytest.approx(q + 0.01, abs=5e-5) and link.counters.frames_before_sync == before
+    finally:
+        drive_bus.shutdown()
+        bridge_bus.shutdown()

@@ -127,11 +127,13 @@ class RigEmulator:
         if self.stop.reason is not None:
             return False
         now = time.monotonic()
-        # the tick's instant: the samples, then the joint states, all made at the end of the last tick; the
-        # physics runs after, off their path
+        # the tick's instant: the samples made at the end of the last tick go out; then the drives take the
+        # commands that came and report (their state frames echo the last command accepted, so they are
+        # made now, of the plant as the last tick left it); the physics runs after, off their path
         self.sensors.send_prepared()
-        drives.send_prepared()
         drives.poll(now)
+        drives.prepare(*self.measured)
+        drives.send_prepared()
         if self.started is None:
             if drives.enabled:
                 self.started = now
@@ -179,9 +181,10 @@ class RigEmulator:
         return True
 
     def _prepare(self, instant: float) -> None:
-        """What the rig measures at the tick starting at `instant` (monotonic s): the plant as it is now."""
+        """What the rig measures at the tick starting at `instant` (monotonic s): the plant as it is now
+        (the samples made now, the drives' states kept for that instant)."""
         readings, truth = self.plant.readings(), self.plant.truth()
-        self.drives.prepare(instant, truth.q, truth.qd, truth.gripper_closed, readings.grasp_confirmed)
+        self.measured = (instant, truth.q, truth.qd, truth.gripper_closed, readings.grasp_confirmed)
         self._prepare_samples(readings, self.plant.time, stamp=time.time() + instant - time.monotonic())
 
     def _prepare_samples(self, readings, t: float, stamp: float) -> None:
@@ -227,7 +230,6 @@ class RigEmulator:
             self.truth_file.write(json.dumps(final) + "\n")
         for _ in range(3):  # the bridge may be waiting for it; repeat in case one is missed
             self.sensors.truth("finished", final)
-            self.sensors.send_prepared()
             time.sleep(0.02)
         self.log(f"rig emulator: ended at t = {self.plant.time:.2f} s; captured {self.plant.captured}, "
                  f"contact steps {self.plant.contact_count}")
