@@ -4,6 +4,14 @@
 #include <string.h>
 
 #include "fmi2Functions.h"
+#ifdef FMI2_FUNCTION_PREFIX
+/* the standard's header prefixes the FMI functions for static linking; the copy fmpy ships does not:
+   the functions defined below take the prefix all the same */
+#undef fmi2FullName
+#define GRAPPLE_PASTE(a, b) a##b
+#define GRAPPLE_PASTE_EXPANDED(a, b) GRAPPLE_PASTE(a, b)
+#define fmi2FullName(name) GRAPPLE_PASTE_EXPANDED(FMI2_FUNCTION_PREFIX, name)
+#endif
 #include "fmu_instance.h"
 
 typedef struct {

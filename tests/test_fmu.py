@@ -172,10 +172,91 @@ def test_binary_needs_only_libc_and_libm(fmus, robot, version, tmp_path):
 def test_sources_are_shipped(fmus, robot, version):
     with zipfile.ZipFile(fmus[robot, version]) as zf:
         names = set(zf.namelist())
-    for f in ("fmu_instance.c", f"GrapplePlanner_{robot}_step.c", "grapple_model.h", f"fmi{version}_wrapper.c", "fmu.c",
+    for f in ("fmu_instance.c", f"GrapplePlanner_{robot}_fmi{version}_step.c", "grapple_model.h", f"fmi{version}_wrapper.c", "fmu.c",
               "buildDescription.xml"):
         assert f"sources/{f}" in names
     assert not any(n.endswith(("fmi2Functions.h", "fmi3Functions.h")) for n in names)
+
+
+LINKED_MAIN = r"""
+#include <stdio.h>
+#include <stdlib.h>
+#include "fmi2FunctionTypes.h"
+#include "fmi3FunctionTypes.h"
+%(declarations)s
+static void logger2(fmi2ComponentEnvironment env, fmi2String name, fmi2Status status, fmi2String category,
+                    fmi2String message, ...) { (void)env; (void)name; (void)status; (void)category; (void)message; }
+static void logger3(fmi3InstanceEnvironment env, fmi3Status status, fmi3String category, fmi3String message) {
+    (void)env; (void)status; (void)category; (void)message;
+}
+int main(void) {
+    fmi2CallbackFunctions callbacks = {logger2, calloc, free, NULL, NULL};
+    int failures = 0;
+%(runs)s
+    printf("linked and stepped: %%d failures\n", failures);
+    return failures;
+}
+"""
+
+
+def _fmu_run(prefix: str, version: int, token: str) -> tuple[str, str]:
+    """Declarations and a main() block: instantiate one FMU through its prefixed functions, initialize it,
+    take one step and free it."""
+    names = ("Instantiate", "SetupExperiment", "EnterInitializationMode", "ExitInitializationMode", "DoStep",
+             "FreeInstance") if version == 2 else ("InstantiateCoSimulation", "EnterInitializationMode",
+                                                    "ExitInitializationMode", "DoStep", "FreeInstance")
+    declarations = "\n".join(f"fmi{version}{n}TYPE {prefix}fmi{version}{n};" for n in names)
+    if version == 2:
+        run = f"""    {{ fmi2Component c = {prefix}fmi2Instantiate("{prefix}2", fmi2CoSimulation, "{token}", NULL, &callbacks,
+                                                    fmi2False, fmi2False);
+      if (!c || {prefix}fmi2SetupExperiment(c, fmi2False, 0.0, 0.0, fmi2False, 0.0)
+          || {prefix}fmi2EnterInitializationMode(c) || {prefix}fmi2ExitInitializationMode(c)
+          || {prefix}fmi2DoStep(c, 0.0, 0.01, fmi2True) > fmi2Warning) failures++;
+      if (c) {prefix}fmi2FreeInstance(c); }}"""
+    else:
+        run = f"""    {{ fmi3Boolean event, terminate, early; fmi3Float64 last;
+      fmi3Instance c = {prefix}fmi3InstantiateCoSimulation("{prefix}3", "{token}", NULL, fmi3False, fmi3False, fmi3False,
+                                                           fmi3False, NULL, 0, NULL, logger3, NULL);
+      if (!c || {prefix}fmi3EnterInitializationMode(c, fmi3False, 0.0, 0.0, fmi3False, 0.0)
+          || {prefix}fmi3ExitInitializationMode(c)
+          || {prefix}fmi3DoStep(c, 0.0, 0.01, fmi3True, &event, &terminate, &early, &last) > fmi3Warning) failures++;
+      if (c) {prefix}fmi3FreeInstance(c); }}"""
+    return declarations, run
+
+
+def test_the_sources_of_all_eight_fmus_link_into_one_program_and_run(fmus, plant_fmus, tmp_path):
+    """Both robots' planner and plant, FMI 2 and 3: each FMU's one translation unit compiled with the
+    standard's FMIx_FUNCTION_PREFIX (its model identifier), all eight linked into one executable
+    (a duplicate symbol fails the link), which instantiates, initializes and steps each."""
+    from xml.etree import ElementTree
+
+    objects, declarations, runs = [], [], []
+    for path in [*fmus.values(), *plant_fmus.values()]:
+        folder = tmp_path / path.stem
+        with zipfile.ZipFile(path) as zf:
+            zf.extractall(folder)
+            description = ElementTree.fromstring(zf.read("modelDescription.xml"))
+        version = 2 if description.get("fmiVersion").startswith("2") else 3
+        identifier = description.find("CoSimulation").get("modelIdentifier")
+        token = description.get("guid") if version == 2 else description.get("instantiationToken")
+        prefix = f"{identifier}_"
+        obj = folder / "fmu.o"
+        subprocess.run(["gcc", "-c", "-O1", "-std=c99", f"-I{build.FMI_HEADERS}", f"-I{folder / 'sources'}",
+                        f"-DFMI{version}_FUNCTION_PREFIX={prefix}", str(folder / "sources" / "fmu.c"), "-o", str(obj)],
+                       check=True, capture_output=True, text=True)
+        objects.append(str(obj))
+        declaration, run = _fmu_run(prefix, version, token)
+        declarations.append(declaration)
+        runs.append(run)
+    assert len(objects) == 8
+    main = tmp_path / "main.c"
+    main.write_text(LINKED_MAIN % {"declarations": "\n".join(declarations), "runs": "\n".join(runs)})
+    exe = tmp_path / "all_eight"
+    link = subprocess.run(["gcc", "-std=c99", f"-I{build.FMI_HEADERS}", str(main), *objects, "-lm", "-o", str(exe)],
+                          capture_output=True, text=True)
+    assert link.returncode == 0, link.stderr[-3000:]
+    result = subprocess.run([str(exe)], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0 and "0 failures" in result.stdout, result.stdout + result.stderr
 
 
 LIBCOSIM_SCRIPT = """

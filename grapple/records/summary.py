@@ -83,7 +83,9 @@ class RunSummary:
     timing: dict = _key("The loop's timing: period, jitter and pose-to-command latency percentiles, deadline misses, "
                         "and stages_us: each stage of the cycle (waits, samples, FMU inputs and step, frames made and "
                         "signed, sent, status and records), p50 and p99 in us", HIL)
-    can: dict = _key("CAN frame counters: sent, received, rejected (bad MAC, CRC, stale, ...)", HIL)
+    can: dict = _key("CAN frame counters: sent, received, rejected (bad MAC, CRC, stale, ...), and `frames_before_sync`: "
+                     "state frames the bridge could not verify yet because it joined a running bus (secoc: until each "
+                     "node's next heartbeat and StateSync, at most 0.1 s of them; not rejections)", HIL)
     drives: dict = _key("The drives' counters, from the emulator", HIL)
     zenoh: dict = _key("Zenoh sample counters: received, rejected, stale", HIL)
     emulator: dict = _key("The emulator's counters: ticks, overruns, poses published, dropped, stale", HIL)
