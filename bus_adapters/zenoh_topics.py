@@ -71,7 +71,8 @@ class Keys:
 
 
 RIG_USER, BRIDGE_USER = "grapple-rig", "grapple-bridge"
-RIG_USERS = (RIG_USER, BRIDGE_USER)
+ROS_USER = "grapple-ros"  # a gateway to a ROS 2 graph (zenoh-bridge-ros2dds): it reads, it publishes nothing of ours
+RIG_USERS = (RIG_USER, BRIDGE_USER, ROS_USER)
 
 
 @dataclass(frozen=True)
@@ -84,9 +85,10 @@ class SessionAuth:
 
 
 def rig_auth(key: bytes, role: str, folder: Path) -> SessionAuth:
-    """Credentials derived from the rig key for `role` ("grapple-rig" or "grapple-bridge"), and the
-    dictionary of both, written (mode 600) into `folder` (which must be private: the key's): only
-    holders of the rig key can open a session with the emulator or the bridge."""
+    """Credentials derived from the rig key for `role` ("grapple-rig", "grapple-bridge" or the ROS 2
+    gateway's "grapple-ros"), and the dictionary of all three, written (mode 600) into `folder` (which
+    must be private: the key's): only holders of the rig key can open a session with the emulator or
+    the bridge."""
     if role not in RIG_USERS:
         raise ValueError(f"role must be one of {RIG_USERS}, got {role!r}")
 
@@ -106,17 +108,21 @@ def rig_auth(key: bytes, role: str, folder: Path) -> SessionAuth:
 def role_access(prefix: str = DEFAULT_PREFIX) -> dict:
     """Zenoh access control by authenticated user: a peer that logged in as the bridge may not publish
     the rig's keys (`<prefix>/rig/**`), one that logged in as the rig may not publish the controller's
-    (`<prefix>/controller/**`). A session learns the user only of peers that connect to it (Zenoh's
-    user/password is checked by the side that accepts), so the rules deny by role rather than allow by
-    it; a peer without the dictionary's credentials cannot connect at all."""
+    (`<prefix>/controller/**`), and the ROS 2 gateway neither: it reads the rig's outputs and the
+    controller's status, and a ROS 2 domain behind it can inject no pose, truth or status. A session
+    learns the user only of peers that connect to it (Zenoh's user/password is checked by the side
+    that accepts), so the rules deny by role rather than allow by it; a peer without the dictionary's
+    credentials cannot connect at all."""
     return {"enabled": True, "default_permission": "allow",
             "rules": [{"id": "rig-keys", "messages": ["put", "delete"], "flows": ["ingress"], "permission": "deny",
                        "key_exprs": [f"{prefix}/rig/**"]},
                       {"id": "controller-keys", "messages": ["put", "delete"], "flows": ["ingress"], "permission": "deny",
                        "key_exprs": [f"{prefix}/controller/**"]}],
-            "subjects": [{"id": "rig", "usernames": [RIG_USER]}, {"id": "bridge", "usernames": [BRIDGE_USER]}],
+            "subjects": [{"id": "rig", "usernames": [RIG_USER]}, {"id": "bridge", "usernames": [BRIDGE_USER]},
+                         {"id": "ros", "usernames": [ROS_USER]}],
             "policies": [{"rules": ["controller-keys"], "subjects": ["rig"]},
-                         {"rules": ["rig-keys"], "subjects": ["bridge"]}]}
+                         {"rules": ["rig-keys"], "subjects": ["bridge"]},
+                         {"rules": ["rig-keys", "controller-keys"], "subjects": ["ros"]}]}
 
 
 def loopback_config(listen_port: int, connect_ports: tuple[int, ...] = (), mode: str = "peer",
@@ -146,6 +152,16 @@ def router_config(router: str, listen_port: int, auth: SessionAuth | None = None
     config.insert_json5("connect/endpoints", json.dumps([router]))
     config.insert_json5("listen/endpoints", "[]")
     return config
+
+
+def gateway_config(key: bytes, folder: Path, rig_ports: tuple[int, ...], prefix: str = DEFAULT_PREFIX) -> dict:
+    """A Zenoh configuration (as JSON) for a ROS 2 gateway such as zenoh-bridge-ros2dds: a loopback peer
+    without scouting that connects to the rig's sessions (`rig_ports`) as user grapple-ros, whose
+    access control (`role_access`) lets it read everything under `prefix` and publish none of it."""
+    auth = rig_auth(key, ROS_USER, folder)
+    return {"mode": "peer", "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+            "listen": {"endpoints": []}, "connect": {"endpoints": [f"tcp/127.0.0.1:{p}" for p in rig_ports]},
+            "transport": {"auth": {"usrpwd": {"user": auth.user, "password": auth.password}}}}
 
 
 def check_credentials(config: zenoh.Config, path: Path) -> bool:

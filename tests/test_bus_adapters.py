@@ -10,6 +10,7 @@ import time
 import can
 import numpy as np
 import pytest
+import zenoh
 
 from bus_adapters import zenoh_topics as zt
 from bus_adapters.can_protocol import ENABLE, CommandReceiver, CommandSigner, crc8_j1850, database, decode, gripper_state, heartbeat, joint_state
@@ -227,6 +228,61 @@ def test_only_holders_of_the_rig_key_reach_the_bridge_over_zenoh(tmp_path):
     finally:
         inbox.close()
         for session in (posing, impostor, stranger, bridge, rig):
+            session.close()
+
+
+def test_the_ros_gateway_role_reads_the_rig_and_injects_nothing(tmp_path):
+    """A session opened from the ROS 2 gateway's config (`grapple rig-key --ros-gateway-config`: user
+    grapple-ros, connected to both rig endpoints): it receives the rig's samples and the controller's
+    status, and what it publishes on the rig's keys (a pose, a truth record) and on the controller's
+    reaches neither the bridge nor the rig."""
+
+    from bus_adapters.bridge_io import PoseInbox
+    from bus_adapters.can_link import load_or_create_key
+
+    key = load_or_create_key(tmp_path / "rig.key", create=True)
+    keys = zt.Keys("grapple_ros")
+    rig_port, bridge_port = (_free_port() for _ in range(2))
+    auth = {user: zt.rig_auth(key, user, tmp_path) for user in (zt.RIG_USER, zt.BRIDGE_USER)}
+    rig = zt.open_session(zt.loopback_config(rig_port, auth=auth[zt.RIG_USER], prefix=keys.prefix))
+    bridge = zt.open_session(zt.loopback_config(bridge_port, (rig_port,), auth=auth[zt.BRIDGE_USER], prefix=keys.prefix))
+    config = zt.gateway_config(key, tmp_path, (rig_port, bridge_port), keys.prefix)
+    assert config["transport"]["auth"]["usrpwd"]["user"] == zt.ROS_USER
+    gateway = zt.open_session(zenoh.Config.from_json5(json.dumps(config)))
+    inbox = PoseInbox(bridge, keys, max_age_s=5.0)
+    seen_by_gateway, status_at_rig = [], []
+    subscribers = [gateway.declare_subscriber(f"{keys.prefix}/**", lambda s: seen_by_gateway.append(str(s.key_expr))),
+                   rig.declare_subscriber(keys.status, lambda s: status_at_rig.append(s.payload.to_bytes()))]
+    try:
+        imu = rig.declare_publisher(keys.imu)
+        deadline = time.monotonic() + 5
+        while (keys.imu not in seen_by_gateway or inbox.snapshot()[2] is None) and time.monotonic() < deadline:
+            imu.put(zt.encode_imu(time.time(), [0, 0, 0, 1], [0, 0, 0.1]))
+            time.sleep(0.05)
+        assert keys.imu in seen_by_gateway and inbox.snapshot()[2] is not None  # the routes are up both ways
+        while keys.status not in seen_by_gateway and time.monotonic() < deadline + 5:
+            inbox.publish_status(0, "TRACK", {"phase": 3})
+            time.sleep(0.05)
+        assert keys.status in seen_by_gateway  # the controller's status reaches the gateway
+        forged = {keys.marker_pose: zt.encode_pose(time.time(), zt.CAMERA_FRAME, [0.1, 0.0, 0.5], [0, 0, 0, 1]),
+                  keys.truth: zt.encode_status("rig", 0, "truth", {"captured": True}),
+                  keys.status: zt.encode_status("controller", 0, "finished", {"finished": True})}
+        before = len(status_at_rig)
+        for key_expr, payload in forged.items():
+            pub = gateway.declare_publisher(key_expr)
+            for _ in range(20):
+                pub.put(payload)
+                time.sleep(0.01)
+            pub.undeclare()
+        time.sleep(0.2)
+        vision, _, _, _, _, truth = inbox.snapshot()
+        assert vision is None and truth == {} and inbox.counters.poses == 0
+        assert len(status_at_rig) == before  # nor did the rig hear a forged "finished"
+    finally:
+        for sub in subscribers:
+            sub.undeclare()
+        inbox.close()
+        for session in (gateway, bridge, rig):
             session.close()
 
 

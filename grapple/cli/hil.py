@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+from pathlib import Path
 
 from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
@@ -106,6 +107,29 @@ def cmd_rig_key(args: argparse.Namespace) -> int:
         return 2
     console.print(f"rig key: {path} ({'exists' if existed else 'created'}, mode 600); copy it to the bridge computer "
                   "over an authenticated channel (scp), mode 600 there too")
+    if args.ros_gateway_config is not None:
+        return _write_gateway_config(args.ros_gateway_config, path, args.scenario)
+    return 0
+
+
+def _write_gateway_config(target: Path, key_path: Path, scenario_path: Path | None) -> int:
+    """The Zenoh config of a ROS 2 gateway (user grapple-ros: reads the rig's keys, publishes none),
+    connecting to the rig's two loopback sessions on the scenario's ports (default ones without one)."""
+    import json
+
+    from bus_adapters import zenoh_topics as zt
+    from bus_adapters.can_link import load_or_create_key
+    from grapple.records.folders import open_no_follow
+    from grapple.spec.scenario import SCHEMA, load_scenario
+
+    hil = load_scenario(scenario_path).hil if scenario_path else {k: key.default for k, key in SCHEMA["hil"].items()}
+    config = zt.gateway_config(load_or_create_key(key_path), key_path.parent,
+                               (hil["zenoh_emulator_port"], hil["zenoh_bridge_port"]), hil["zenoh_prefix"])
+    with os.fdopen(open_no_follow(target, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600), "w") as f:
+        json.dump(config, f, indent=2)
+    os.chmod(target, 0o600)  # it holds a password
+    console.print(f"ROS 2 gateway config: {target} (mode 600; Zenoh user {zt.ROS_USER}: reads {hil['zenoh_prefix']}/**, "
+                  "publishes none of it); give it to zenoh-bridge-ros2dds with -c")
     return 0
 
 

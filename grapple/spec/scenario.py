@@ -158,8 +158,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
                            doc="CAN frames: secoc (freshness and MAC under the rig key, the default) or plain "
                                "(CRC and counter only, for drives that cannot verify a MAC: anyone on the bus can forge them)"),
         "can_remote_port": Key(int, 54701, minimum=1, maximum=65535, doc="Loopback port of the cross-process CAN transport"),
-        "zenoh_emulator_port": Key(int, 7447, minimum=1, maximum=65535, doc="Loopback Zenoh port the emulator listens on"),
-        "zenoh_bridge_port": Key(int, 7448, minimum=1, maximum=65535, doc="Loopback Zenoh port the bridge listens on"),
+        # not 7447: Zenoh's and rmw_zenoh's router port, which a ROS 2 machine has taken
+        "zenoh_emulator_port": Key(int, 54702, minimum=1, maximum=65535,
+                                   doc="Loopback Zenoh port the emulator listens on (not 7447: rmw_zenoh's router has it)"),
+        "zenoh_bridge_port": Key(int, 54703, minimum=1, maximum=65535, doc="Loopback Zenoh port the bridge listens on"),
     },
     "faults[]": {
         "kind": Key(("enum", SENSOR_FAULT_KINDS + HIL_FAULT_KINDS), required=True,
