@@ -27,7 +27,7 @@ from grapple.records.folders import partial_folder, publish_folder
 from grapple.records.mcap_record import RunMcap, record_cosimulation
 from grapple.records.report import write_report
 from grapple.records.run_record import RunRecord, dump_json
-from grapple.spec.realtime import normal_priority
+from grapple.spec.realtime import below_the_loop
 
 
 class RunWriter:
@@ -134,7 +134,7 @@ class WriterThread:
             return False
 
     def _work(self) -> None:
-        normal_priority()  # started by a real-time loop: the writes must not compete with it
+        below_the_loop()  # started by a real-time loop: the writes must not compete with it
         while (job := self._queue.get()) is not None:
             write, args = job
             if self.failure is None:

@@ -4,7 +4,9 @@ it inherit it, so the transports' receive threads do too), memory locked (mlocka
 stalls the loop), the CPU of --cpu. Where the machine refuses (no CAP_SYS_NICE, an RLIMIT_RTPRIO of
 0, no CAP_IPC_LOCK and a low RLIMIT_MEMLOCK), it says so once and runs on at normal priority.
 
-Threads that must not compete with the loop (the record writer) leave it with `normal_priority()`.
+Threads that work for the loop (the record writer) step one priority below it (`below_the_loop()`): the
+loop preempts them, and processes at normal priority do not, for a thread preempted while it holds
+the interpreter would keep the loop waiting for it (a priority inversion through the GIL).
 Inside the loop (`loop_begins` to `loop_ends`, real-time or not) the collector is off and the
 interpreter hands over between threads every 0.1 ms instead of 5: a loop thread woken while the
 writer thread or a transport's callback runs Python waits for the interpreter at most that long.
@@ -59,6 +61,14 @@ def loop_ends() -> None:
     gc.enable()
     sys.setswitchinterval(_DEFAULT_SWITCH_INTERVAL_S)
     normal_priority()
+
+
+def below_the_loop() -> None:
+    """This thread (started by a real-time loop, so at its priority) one priority below it; a no-op at
+    normal priority."""
+    if os.sched_getscheduler(0) == os.SCHED_FIFO:
+        priority = os.sched_getparam(0).sched_priority
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(max(priority - 1, 1)))
 
 
 def normal_priority() -> None:
