@@ -232,7 +232,12 @@ def test_cli_says_that_bus_faults_do_not_act_in_a_cosimulation(tmp_path):
 def _interrupted_run(out: Path, signals: int) -> tuple[int, str]:
     proc = subprocess.Popen([sys.executable, "-m", "grapple.cli", "run", "paper_exp3_capture_static", "--realtime",
                              "--out", str(out)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    time.sleep(5)  # well inside the paced run (~18 s of wall clock)
+    # once the run holds its folder's lock (its Ctrl-C handler is in place by then: on a busy machine the
+    # imports alone can outlast a fixed wait), 2 s into the paced run (~18 s of wall clock)
+    deadline = time.monotonic() + 120
+    while not (out.parent / f".{out.name}.lock").exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(2)
     for _ in range(signals):
         proc.send_signal(signal.SIGINT)
         time.sleep(0.05)
