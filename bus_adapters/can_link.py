@@ -626,14 +626,9 @@ class CanLinkBus(can.BusABC):
             frame = _open(blobs[at:at + RECORD], self._in)
             if frame is None:
                 raise can.CanOperationError("CAN link: a frame from the rig did not verify")
-            if self._wanted(frame.arbitration_id, frame.is_extended_id):
+            if self._matches_filters(frame):  # python-can's own check: it reads the fields a Frame has
                 frames.append(frame)
         return frames
-
-    def _wanted(self, arbitration_id: int, extended: bool) -> bool:
-        filters = self._filters  # python-can's (set_filters): None takes every frame
-        return filters is None or any((arbitration_id ^ f["can_id"]) & f["can_mask"] == 0
-                                  and ("extended" not in f or f["extended"] == extended) for f in filters)
 
     def shutdown(self) -> None:
         try:

@@ -74,7 +74,6 @@ class DriveSet:
         self.last_seen = -np.inf  # when the last frame of any kind arrived
         self._next_heartbeat = 0.0
         self._heartbeat_counter = 0
-        self._prepared: list[can.Message] = []  # made by prepare, not yet sent
 
     @property
     def enabled(self) -> bool:
@@ -132,13 +131,7 @@ class DriveSet:
         return self.rate.copy()
 
     def publish(self, now: float, q: np.ndarray, qd: np.ndarray, gripper_closed: float, grasped: bool = False) -> None:
-        """State frames of every drive (except silent ones) and the gripper, sent now; heartbeats at 10 Hz."""
-        self.prepare(now, q, qd, gripper_closed, grasped)
-        self.send_prepared()
-
-    def prepare(self, now: float, q: np.ndarray, qd: np.ndarray, gripper_closed: float, grasped: bool = False) -> None:
-        """The frames `publish` sends, made (and signed) now and held for `send_prepared`: the rig's tick
-        sends the states of its instant at once, their making is done before it."""
+        """State frames of every drive (except silent ones) and the gripper; heartbeats at 10 Hz."""
         errors = self.side.counts.rejected + self.side.counts.counter_gaps
         side = self.side
         frames = []
@@ -156,11 +149,9 @@ class DriveSet:
         frames += side.gripper_state(gripper_closed, self.close_gripper, False, grasped)
         if beat:  # last: each node's whole state freshness, after this tick's states (secoc)
             frames += [f for f in side.sync_frames() if state_node(f.arbitration_id) not in self.silent]
-        self._prepared += frames
+        self._send(frames)
 
-    def send_prepared(self) -> None:
-        """Send the frames made by `prepare`, in order."""
-        frames, self._prepared = self._prepared, []
+    def _send(self, frames: list[can.Message]) -> None:
         for frame in frames:
             self.bus.send(frame)
         self.counters.frames_sent += len(frames)
@@ -189,12 +180,11 @@ class CanDrives(DriveSet):
         if self.flood is not None:
             rig.stack.callback(self.flood.close)
 
-    def send_prepared(self) -> None:
-        """Send the tick's frames; on a served link straight to the bridge, at once (on the channel they
-        would wait for the link's thread, which the tick's physics keeps from the interpreter)."""
+    def _send(self, frames: list[can.Message]) -> None:
+        """On a served link straight to the bridge, at once (on the channel they would wait for the link's
+        thread, which the tick's physics keeps from the interpreter)."""
         if self.server is None:
-            return super().send_prepared()
-        frames, self._prepared = self._prepared, []
+            return super()._send(frames)
         if self.server.send(frames):
             self.counters.frames_sent += len(frames)
 

@@ -135,10 +135,8 @@ class RigDrives(Protocol):
     def poll(self, now: float) -> None: ...
     def step(self, now: float, dt: float) -> np.ndarray:
         """The rates the drives run this tick (the plant's servo set points)."""
-    def prepare(self, now: float, q: np.ndarray, qd: np.ndarray, gripper_closed: float, grasped: bool = False) -> None:
-        """The drives' state frames (and heartbeats when due) of this instant, made now, sent by send_prepared."""
-    def send_prepared(self) -> None:
-        """Send what prepare made; returns once it is on its way to the bridge."""
+    def publish(self, now: float, q: np.ndarray, qd: np.ndarray, gripper_closed: float, grasped: bool = False) -> None:
+        """The drives' state frames (and heartbeats when due) of this instant; returns once they are on their way."""
     def rejected_frames(self) -> int: ...
     def extra_counts(self) -> dict:
         """The transport's own counters for the truth record (e.g. CAN's flood and link filter)."""

@@ -120,9 +120,9 @@ def _write_gateway_config(target: Path, key_path: Path, scenario_path: Path | No
     from bus_adapters import zenoh_topics as zt
     from bus_adapters.can_link import load_or_create_key
     from grapple.records.folders import open_no_follow
-    from grapple.spec.scenario import SCHEMA, load_scenario
+    from grapple.spec.scenario import SCHEMA, check_table, load_scenario
 
-    hil = load_scenario(scenario_path).hil if scenario_path else {k: key.default for k, key in SCHEMA["hil"].items()}
+    hil = load_scenario(scenario_path).hil if scenario_path else check_table("hil", {}, SCHEMA["hil"])
     config = zt.gateway_config(load_or_create_key(key_path), key_path.parent,
                                (hil["zenoh_emulator_port"], hil["zenoh_bridge_port"]), hil["zenoh_prefix"])
     with os.fdopen(open_no_follow(target, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600), "w") as f:

@@ -178,15 +178,13 @@ class VariableBlock:
     """A fixed set of variables moved in one FMI call per type, through preallocated buffers.
 
     `values[name]` is a float array view the caller fills (inputs) or reads (outputs); `write()` and
-    `read()` convert and transfer. This is the hot path of the master and the HIL bridge: fmpy's
-    convenience setters rebuild ctypes arrays on every call.
+    `read()` convert and transfer (the plant FMU's side, replays, the cross-check): fmpy's convenience
+    setters rebuild ctypes arrays on every call.
     """
 
     def __init__(self, fmu: PlannerFmu, names: list[str]):
         self._groups = []
         self.values: dict[str, np.ndarray] = {}
-        self._stagings: list[np.ndarray] = []
-        self._flat_at: dict[str, int] = {}  # each variable's first column in flat()
         kinds = {}
         for name in names:
             if name not in fmu.variables:
@@ -199,12 +197,10 @@ class VariableBlock:
             # reals are read and written in place; integers and booleans go through a float staging array
             as_numpy = np.ctypeslib.as_array(buffer)
             staging = as_numpy if kind == "real" else np.zeros(n_values)
-            offset, flat_start = 0, sum(block.size for block in self._stagings)
+            offset = 0
             for var in members:
                 self.values[var.name] = staging[offset: offset + var.size]
-                self._flat_at[var.name] = flat_start + offset
                 offset += var.size
-            self._stagings.append(staging)
             prefix = f"fmi{fmu.version}"
             fname = _FUNCTION_KINDS[fmu.version][kind]
             setter = getattr(fmu.slave.dll, f"{prefix}Set{fname}")
@@ -214,21 +210,10 @@ class VariableBlock:
                     buffer) + ((ctypes.c_size_t(n_values),) if fmu.version == 3 else ())
             self._groups.append((args, staging, as_numpy, setter, getter, kind))
 
-    def flat(self) -> np.ndarray:
-        """A copy of every value in one row, grouped by type (`order` gives the names' order)."""
-        return np.concatenate(self._stagings)
-
-    def order(self, names: list[str]) -> np.ndarray:
-        """The columns of `flat()` rows that hold these variables, one after the other."""
-        return np.concatenate([np.arange(self._flat_at[n], self._flat_at[n] + self.values[n].size) for n in names])
-
-    def write(self, reals_only: bool = False) -> None:
-        """Transfer the values; `reals_only` skips the integer and boolean groups, for a caller that
-        knows they have not changed since the last write."""
+    def write(self) -> None:
+        """Transfer the values."""
         for args, staging, as_numpy, setter, _, kind in self._groups:
             if kind != "real":
-                if reals_only:
-                    continue
                 as_numpy[:] = np.rint(staging)
             status = setter(*args)
             if status > 1:

@@ -132,8 +132,7 @@ class RigEmulator:
         # made now, of the plant as the last tick left it); the physics runs after, off their path
         self.sensors.send_prepared()
         drives.poll(now)
-        drives.prepare(*self.measured)
-        drives.send_prepared()
+        drives.publish(*self.measured)
         if self.started is None:
             if drives.enabled:
                 self.started = now
