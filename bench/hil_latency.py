@@ -127,10 +127,11 @@ def bare_transports(n: int = 500, cpus: tuple[int, ...] = ()) -> dict[str, np.nd
     return {"zenoh": np.array(zenoh_rtt) / 2, "can": np.array(can_rtt) / 2}
 
 
-def rehearsal(seconds: float, cpus: tuple[int, ...] = (), profile: str = "secoc", realtime: bool = False,
+def rehearsal(seconds: float, cpus: tuple[int, ...] = (), profile: str = "secoc", realtime: bool = True,
               period_s: float = 0.01) -> dict:
     """The exp4 rehearsal, holding at the tracking point, at a control period of `period_s`; `cpus`: pin
-    the emulator to the first, the bridge to the second; `realtime`: both at --realtime."""
+    the emulator to the first, the bridge to the second; `realtime`: both at --realtime (their default),
+    else at --no-realtime."""
     tmp = Path(tempfile.mkdtemp(prefix="grapple_hil_bench_"))
     can_port, emu_port, bridge_port = _ports(3)
     text = (ROOT / "hil_scenarios" / "paper_exp4_moving_target.toml").read_text()
@@ -143,8 +144,8 @@ def rehearsal(seconds: float, cpus: tuple[int, ...] = (), profile: str = "secoc"
     scenario.write_text(text)
     cli = [sys.executable, "-m", "grapple.cli"]
     emulator_cpu, bridge_cpu = (["--cpu", str(cpus[0])], ["--cpu", str(cpus[1])]) if len(cpus) >= 2 else ([], [])
-    if realtime:
-        emulator_cpu, bridge_cpu = emulator_cpu + ["--realtime"], bridge_cpu + ["--realtime"]
+    scheduling = ["--realtime" if realtime else "--no-realtime"]
+    emulator_cpu, bridge_cpu = emulator_cpu + scheduling, bridge_cpu + scheduling
     emulator = subprocess.Popen(cli + ["rig-emulator", str(scenario), "--out", str(tmp / "emulator")] + emulator_cpu,
                                 cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
@@ -226,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
                                                      "rejected_no_session"))
             for key, s in runs.items()}
     columns = [(p, h) for h in PERIODS_S for p in ("secoc", "plain")]
-    table = Table(title=f"HIL loop, {args.seconds:.0f} s per profile and period ({placement})")
+    table = Table(title=f"HIL loop at --realtime (the default), {args.seconds:.0f} s per profile and period ({placement})")
     table.add_column("figure", justify="right")
     for profile, period in columns:
         table.add_column(f"{profile} {1 / period:.0f} Hz", justify="right")

@@ -151,8 +151,8 @@ def transport_options(parser: argparse.ArgumentParser) -> None:
         module.add_options(parser)
     parser.add_argument("--realtime", action=argparse.BooleanOptionalAction,
                         help="the loop at SCHED_FIFO (bridge 80, emulator 79) with its memory locked, as on a rig's control "
-                        "computer; refused parts are said once and the run goes on (default: on with --can-interface "
-                        "socketcan, the rig's bus, else off)")
+                        "computer; refused parts are said once and the run goes on (default: on; --no-realtime for a shared "
+                        "machine where the rehearsal must not outrank anything)")
     parser.add_argument("--out", type=folder_arg, help="run folder (default runs/<scenario>_hil for the bridge, "
                         "runs/<scenario>_emulator for the emulator)")
     parser.add_argument("--cpu", type=int, help="pin the process to this CPU (Linux; default: not pinned); keeps the emulator and the "

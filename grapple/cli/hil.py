@@ -59,13 +59,15 @@ def _hil_setup(args: argparse.Namespace, role: str, folder_suffix: str):
 
 
 def _realtime(args: argparse.Namespace, priority: int) -> dict:
-    """--realtime (by default on the rig's own bus, SocketCAN): asked for before any transport opens,
-    so their receive threads inherit it; said in one line either way."""
-    wanted = args.realtime if args.realtime is not None else args.can_interface == "socketcan"
-    if not wanted:
+    """--realtime (on unless --no-realtime): asked for before any transport opens, so their receive
+    threads inherit it; said in one line either way, with how not to ask when it was refused unasked."""
+    if args.realtime is False:
         return NOT_ASKED
     granted = enter_realtime(priority)
-    console.print(("" if not granted["refused"] else "[yellow]") + escape(describe_realtime(granted)))
+    said = describe_realtime(granted)
+    if granted["refused"] and args.realtime is None:
+        said += " (asked by default; --no-realtime does not ask)"
+    console.print(("" if not granted["refused"] else "[yellow]") + escape(said))
     return granted | {"asked": True}
 
 
