@@ -673,6 +673,8 @@ def test_huge_zenoh_samples_on_any_rig_key_neither_stall_the_loop_nor_reach_the_
     then 1 MB samples on it and on the marker pose for 3 s: each is counted and dropped before its
     payload is copied (hil.max_sample_bytes), none is recorded, and the control loop's compute stays
     under 10 ms while the capture goes on."""
+    import zenoh
+
     from bus_adapters import zenoh_topics as zt
     from bus_adapters.can_link import default_key_path, load_or_create_key
 
@@ -685,10 +687,13 @@ def test_huge_zenoh_samples_on_any_rig_key_neither_stall_the_loop_nor_reach_the_
         try:
             time.sleep(0.5)
             keys = zt.Keys()
-            session.put(f"{keys.prefix}/rig/junk", bytes(10_000_000))
+            # blocking, not Zenoh's default of dropping when the link is congested: on a busy machine the
+            # default lost one of this (normal-priority) process's samples, and each is to be counted
+            block = {"congestion_control": zenoh.CongestionControl.BLOCK}
+            session.put(f"{keys.prefix}/rig/junk", bytes(10_000_000), **block)
             for _ in range(30):
-                session.put(f"{keys.prefix}/rig/junk", bytes(1_000_000))
-                session.put(keys.marker_pose, bytes(1_000_000))
+                session.put(f"{keys.prefix}/rig/junk", bytes(1_000_000), **block)
+                session.put(keys.marker_pose, bytes(1_000_000), **block)
                 time.sleep(0.1)
         finally:
             session.close()
