@@ -63,18 +63,6 @@ class RobotModel:
         cam = data.oMf[self.model.getFrameId(self.camera_frame)]
         return ee.actInv(cam)
 
-    def arm_reach(self) -> tuple[np.ndarray, float, np.ndarray]:
-        """The first arm joint's origin in the base frame; the longest distance from it to the last arm
-        joint's origin (the wrist: the sum of the distances between consecutive joint origins); and
-        the wrist in the ee frame, where it stays whatever the joints do (it rides on the last link)."""
-        data = self.model.createData()
-        pin.framesForwardKinematics(self.model, data, pin.neutral(self.model))
-        base = data.oMi[1]
-        points = [data.oMi[j].translation for j in self.arm_joints]
-        reach = sum(float(np.linalg.norm(b - a)) for a, b in zip(points, points[1:], strict=False))
-        ee = data.oMf[self.model.getFrameId(self.ee_frame)]
-        return base.actInv(points[0]), reach, ee.actInv(points[-1])
-
     def full_configuration(self, base_q: np.ndarray, q_arm: np.ndarray) -> np.ndarray:
         """pinocchio configuration vector from a base configuration and arm angles."""
         q = pin.neutral(self.model)

@@ -34,6 +34,15 @@ from controller.variables import (
     variable_table,
 )
 
+# the reach gate flies the rest of an entry ahead in this many steps, and estimates the smallest
+# singular value where it ends by this many inverse iterations (_reach_left)
+REACH_STEPS, REACH_SIGMA_ITERATIONS = 8, 3
+# an entry's path is kept as its last ENTRY_WAYPOINTS joint configurations, one each ENTRY_WAYPOINT_RAD of
+# joint travel; a retreat backs out through them and passes one once within WAYPOINT_REACHED_RAD of it
+ENTRY_WAYPOINTS, ENTRY_WAYPOINT_RAD, WAYPOINT_REACHED_RAD = 16, 0.04, 0.004
+# ... if the target's estimated speed is below this fraction of v_lin_max
+STILL_TARGET_FRACTION = 0.15
+
 
 class Layout:
     """Named slices of a flat vector (inputs, parameters, outputs or state)."""
@@ -76,6 +85,8 @@ def state_layout(n: int) -> Layout:
         # capture decision and entry supervision
         ("aborts", 1), ("abort_reason", 1), ("inside_count", 1), ("best_along", 1), ("t_progress", 1), ("t_seek", 1),
         ("singular_vector", gram_size(n)),
+        # the path of the entry under way (joint configurations, oldest first), and how many are kept
+        ("entry_path", ENTRY_WAYPOINTS * n), ("entry_path_kept", 1),
         *FILTER_STATE,
     ])
 
@@ -143,6 +154,40 @@ class StepFunction:
     outputs: Layout
     state: Layout
     x0: np.ndarray
+
+
+def _reach_left(robot: RobotModel, jac, q: ca.SX, v: ca.SX, displacement: ca.SX, p: dict[str, ca.SX]) -> ca.SX:
+    """How far the end of the rest of the entry is from the reach gate's edge, reach_sigma_min (m).
+
+    The EE's `displacement` (EE coordinates) is flown ahead, its attitude held, in REACH_STEPS steps
+    of the planner's own damped least squares, each aimed at what is left of it from where the last
+    one ended, with a floating base moving at each step as zero momentum makes it (its recoil, and its
+    rotation, which on the rig's planar base swings the shoulder toward the target by more than the
+    recoil takes it away, and grows as the arm straightens). At the configuration reached, the
+    smallest singular value of the weighted Jacobian (from the warm start `v`) less reach_sigma_min,
+    less what the flight fell short of its goal: an arm at the edge of its reach is singular there,
+    and its least squares stops short of a goal beyond it."""
+    goal_p = jac.ee.p + jac.ee.R @ displacement  # where the EE must end, in the first base frame
+    goal_R = jac.ee.R
+    base_R, base_p = ca.SX.eye(3), ca.SX.zeros(3, 1)  # the base's pose in its first frame
+    for k in range(REACH_STEPS + 1):
+        if k:
+            jac = ee_jacobians(robot, q)
+        J = ca.if_else(p["base_fixed"] > 0.5, jac.J_m, jac.J_star)
+        ee_R, ee_p = base_R @ jac.ee.R, base_p + base_R @ jac.ee.p
+        miss = ee_R.T @ (goal_p - ee_p)  # EE coordinates
+        turn = ee_R.T @ goal_R
+        tilt = 0.5 * ca.vertcat(turn[2, 1] - turn[1, 2], turn[0, 2] - turn[2, 0], turn[1, 0] - turn[0, 1])
+        if k == REACH_STEPS:
+            break
+        dq = pl.damped_least_squares(J, ca.vertcat(tilt, miss) / (REACH_STEPS - k), p["ang_weight"], p["dls_damping"])
+        base = ca.if_else(p["base_fixed"] > 0.5, ca.SX.zeros(6, 1), jac.base_twist @ dq)  # [v; omega], base frame
+        base_p = base_p + base_R @ base[:3]
+        base_R = base_R @ rotation_about(base[3:], 1)
+        q = q + dq
+    for _ in range(REACH_SIGMA_ITERATIONS):
+        sigma, v = _smallest_singular_value(J, p["ang_weight"], v)
+    return sigma - p["reach_sigma_min"] - norm(ca.vertcat(p["ang_weight"] * tilt, miss))
 
 
 def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str = "grapple_step") -> StepFunction:
@@ -254,27 +299,18 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
     sigma_min, singular_vector = _smallest_singular_value(J, p["ang_weight"], x["singular_vector"])
     progressed = line.along < x["best_along"] - p["entry_progress_step"]
     stalled = _over(t - x["t_progress"], p["entry_progress_time"])
-    to_go = ca.fmax(line.along, 0)  # the advance still to go along the entry line
-    time_to_go = to_go / p["v_lin_max"]
-    capture_base = p_BE + R_BE @ (capture + estimated_point_velocity(capture) * time_to_go)
-    # a floating base reacts to the rest of the entry (zero momentum): the arm rates of a unit advance
-    # along the line give the base's twist, taken as constant over the advance still to go; the capture
-    # point, fixed in space, moves against it in base coordinates. Its rotation counts as much as its
-    # recoil: on the rig's planar base it swings the shoulder toward the target by more than the recoil
-    # takes it away
-    advance_rates = pl.damped_least_squares(J, ca.vertcat(ca.SX.zeros(3, 1), line.direction), p["ang_weight"],
-                                            p["dls_damping"])
-    reaction = ca.if_else(p["base_fixed"] > 0.5, ca.SX.zeros(6, 1), jac.base_twist @ advance_rates) * to_go
-    # the reach is the wrist's: with the EE held at the capture attitude, the last joint's origin is
-    # fixed to the capture point, and a handle turned from the arm puts it farther out than the point
-    wrist_base = capture_base + R_BE @ p["wrist_in_ee"]
-    wrist_after = rotation_about(reaction[3:], 1).T @ (wrist_base - reaction[:3])
-    reach_left = p["reach_max"] - norm(wrist_after - p["reach_origin"])
-    # the EE need only come within the close decision's zone of the capture point; hysteresis about
-    # that (the estimate moves when the EE starts: the target's estimated velocity, times the time to go)
-    close_zone = p["capture_margin"] * p["capture_radius"]
-    out_of_reach = reach_left < -close_zone - p["reach_margin"]
-    within_reach = reach_left > p["reach_margin"] - close_zone
+    time_to_go = ca.fmax(line.along, 0) / p["v_lin_max"]  # the advance still to go along the entry line
+    # the rest of the entry, to the capture point where the target will be. The EE need only come
+    # within the close decision's zone of it; an entry starts only if it could go reach_margin further,
+    # and aborts once it could not come within reach_abort_margin short of that: a hysteresis along the
+    # path (the estimated drift of the target jumps as the EE starts, and it counts for the time to go)
+    to_capture = capture + estimated_point_velocity(capture) * time_to_go
+    aim = norm(to_capture) - p["capture_margin"] * p["capture_radius"] + ca.if_else(entering_now, -p["reach_abort_margin"],
+                                                                                   p["reach_margin"])
+    reach_left = _reach_left(robot, jac, u["q"], singular_vector,
+                             to_capture * ca.fmax(aim, 0) / ca.fmax(norm(to_capture), 1e-9), p)
+    out_of_reach = reach_left < 0
+    within_reach = reach_left > 0
     abort_reason = ca.if_else(out_of_reach, AbortReason.OUT_OF_REACH,
                               ca.if_else(sigma_min < p["singularity_min"], AbortReason.SINGULAR,
                                          ca.if_else(line.offset > p["offset_abort_factor"] * p["corridor_L"], AbortReason.OFFSET,
@@ -333,6 +369,29 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
     seek_start = ca.logic_and(phase_changed, ca.logic_or(next_phase == Phase.RETREAT,
                                                          ca.logic_and(next_phase == Phase.APPROACH, phase != Phase.TRACK)))
     t_seek = ca.if_else(ca.logic_or(seek_start, aborting), t, x["t_seek"])
+    # an abort in ENTER or CAPTURE backs out along the entry's own path, in joint space, to where it
+    # began: near the arm's stretch (where OUT_OF_REACH and SINGULAR abort) the Jacobian has lost the
+    # direction back along the line, and least squares on a Cartesian retreat swings the EE sideways
+    # into the handle. Retracing the joint path undoes the base's reaction too (zero momentum)
+    path = ca.reshape(x["entry_path"], n, ENTRY_WAYPOINTS)
+    kept = x["entry_path_kept"]
+    last = sum((ca.if_else(kept == i + 1, 1, 0) * path[:, i] for i in range(ENTRY_WAYPOINTS)), ca.SX.zeros(n, 1))
+    entry_start = ca.logic_and(phase_changed, next_phase == Phase.ENTER)
+    extend = ca.logic_or(entry_start, ca.logic_and(ca.logic_and(entering_now, next_phase == Phase.ENTER),
+                                                   norm(u["q"] - last) > ENTRY_WAYPOINT_RAD))
+    full = ca.logic_and(extend, ca.logic_and(ca.logic_not(entry_start), kept >= ENTRY_WAYPOINTS))
+    slot = ca.if_else(entry_start, 0, ca.fmin(kept, ENTRY_WAYPOINTS - 1))
+    backing_out = ca.logic_and(ca.logic_and(phase == Phase.RETREAT, next_phase == Phase.RETREAT), kept > 0.5)
+    passed = ca.logic_and(backing_out, norm(u["q"] - last) < WAYPOINT_REACHED_RAD)
+    aborted_entry = ca.logic_and(aborting, ca.logic_or(entering_now, phase == Phase.CAPTURE))
+    left_entry = ca.logic_and(phase_changed, ca.logic_not(ca.logic_or(aborted_entry, next_phase == Phase.CAPTURE)))
+    # a full path drops its oldest waypoint: the retreat retraces the last of the entry (where the arm is
+    # nearest its stretch), then goes on as a Cartesian retreat
+    path = ca.horzcat(*(ca.if_else(full, path[:, min(i + 1, ENTRY_WAYPOINTS - 1)], path[:, i])
+                        for i in range(ENTRY_WAYPOINTS)))
+    path = ca.horzcat(*(ca.if_else(ca.logic_and(extend, slot == i), u["q"], path[:, i]) for i in range(ENTRY_WAYPOINTS)))
+    kept = ca.if_else(extend, slot + 1, ca.if_else(passed, kept - 1, ca.if_else(left_entry, 0, kept)))
+    back_to = sum((ca.if_else(kept == i + 1, 1, 0) * path[:, i] for i in range(ENTRY_WAYPOINTS)), ca.SX.zeros(n, 1))
     # progress bookkeeping restarts with each entry
     progress_mark = ca.logic_or(ca.logic_and(phase_changed, next_phase == Phase.ENTER), ca.logic_and(progressed, vision_new))
     best_along = ca.if_else(progress_mark, line.along, x["best_along"])
@@ -419,6 +478,20 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
     tau = clamp(t + h - t_plan, 0, T)
     xi_cmd = ca.if_else(stopping, ca.SX.zeros(6), xi_start + zeta * tau)
     qd_ideal = pl.damped_least_squares(J, xi_cmd, p["ang_weight"], p["dls_damping"])
+    # backing out of an aborted entry once the fingers have opened: toward the path's last waypoint
+    # kept, the EE at v_lin_max, no joint over its rate limit (the direction kept: Table 1 would hold a
+    # joint over it and bend the path) and not past the waypoint within the step
+    to_waypoint = back_to - u["q"]
+    ee_speed = norm((J @ to_waypoint)[3:])
+    joint_room = ca.mmin(p["qd_max"] / ca.fmax(ca.fabs(to_waypoint), 1e-9))
+    qd_back = to_waypoint * ca.fmin(ca.fmin(p["v_lin_max"] / ca.fmax(ee_speed, 1e-9), joint_room), 1 / h)
+    # the path was flown against where the target was: retraced only from a target the filter finds
+    # nearly still (a faster one would sweep into the arm on the way back; the Cartesian retreat
+    # follows it)
+    still = norm(estimated_point_velocity(capture)) < STILL_TARGET_FRACTION * p["v_lin_max"]
+    backing = ca.logic_and(ca.logic_and(ca.logic_and(retreating, kept > 0.5), ca.logic_not(opening)), still)
+    qd_ideal = ca.if_else(backing, qd_back, qd_ideal)
+    xi_cmd = ca.if_else(backing, J @ qd_ideal, xi_cmd)
 
     # --- joint layer: limiter (eqs. 8, 9) or braking
     # the first step starts from the measured rates, brought inside the rate limits: from there on the
@@ -438,7 +511,8 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
         "int_ang": int_ang, "int_lin": int_lin,
         "aborts": aborts_kept, "abort_reason": last_abort_reason,
         "inside_count": ca.if_else(next_phase == Phase.ENTER, inside_count, 0), "best_along": best_along,
-        "t_progress": t_progress, "t_seek": t_seek, "singular_vector": singular_vector, **filter_state,
+        "t_progress": t_progress, "t_seek": t_seek, "singular_vector": singular_vector,
+        "entry_path": ca.reshape(path, n * ENTRY_WAYPOINTS, 1), "entry_path_kept": kept, **filter_state,
     })
     y = lay_y.pack({
         "qd_cmd": qd_cmd, "qdd_cmd": qdd_cmd, "q_cmd": u["q"] + qd_cmd * h,

@@ -70,8 +70,8 @@ PARAMETER_RANGES = {
     "capture_margin": (0.01, 1), "capture_samples": (1, 100), "vision_latency": (0, 10), "capture_speed_max": (0, 10),
     "max_attempts": (1, 100), "seek_timeout": (1e-3, 1e6), "retreat_hold_time": (0, 100),
     "entry_progress_time": (1e-3, 1e6), "entry_progress_step": (0, 10), "offset_abort_factor": (0.01, 1e3),
-    "singularity_min": (0, 10), "reach_max": (1e-3, 100),
-    "reach_margin": (0, 100), "filter_alpha": (1e-3, 1), "filter_twist_weight": (0, 1),
+    "singularity_min": (0, 10), "reach_sigma_min": (0, 10), "reach_margin": (0, 100),
+    "reach_abort_margin": (0, 100), "filter_alpha": (1e-3, 1), "filter_twist_weight": (0, 1),
     "plausible_angle": (1e-6, 1e9), "plausible_angular_rate": (1e-6, 1e9), "plausible_distance": (1e-6, 1e9),
     "plausible_speed": (1e-6, 1e9), "quat_norm_tolerance": (1e-6, 1), "v_lin_max": (1e-6, 10), "w_ang_max": (1e-6, 10),
     "integral_limit_angular": (0, 1e3), "integral_limit_linear": (0, 1e3), "dls_damping": (0, 10), "ang_weight": (1e-6, 10), "qd_max": (1e-6, 100),
@@ -104,7 +104,6 @@ def variable_table(robot: RobotModel, defaults: PlannerDefaults) -> list[Variabl
         _v("stop_request", "input", 0, "", "Stop safely now (a HIL bridge's transport or drive fault, an operator)", "boolean"),
         _v("grasp_confirmed", "input", 0, "", "The gripper's own signal: the fingers are closed on the handle", "boolean"),
     ]
-    reach_origin, reach, wrist_in_ee = robot.arm_reach()
     params = [
         _v("mode", "parameter", int(Mode.POSE_ONLY), "", "0 pose-only planning (2.1), 1 velocity feedback (2.2), 2 unplanned baseline",
            "integer", Mode),
@@ -142,13 +141,14 @@ def variable_table(robot: RobotModel, defaults: PlannerDefaults) -> list[Variabl
         _v("offset_abort_factor", "parameter", 3.0, "1", "ENTER aborts when the offset exceeds this multiple of corridor_L"),
         _v("singularity_min", "parameter", 0.02, "m",
            "ENTER aborts when the smallest singular value of the weighted Jacobian falls below this"),
-        _v("reach_origin", "parameter", reach_origin, "m", "Arm's first joint in the base frame (reach check)"),
-        _v("reach_max", "parameter", reach, "m",
-           "Arm's reach from reach_origin to its last joint: a capture whose wrist lies beyond it holds TRACK and aborts ENTER"),
-        _v("wrist_in_ee", "parameter", wrist_in_ee, "m", "The last arm joint's origin in the ee frame (reach check)"),
-        _v("reach_margin", "parameter", 0.01, "m",
-           "Reach hysteresis about the close zone's edge (capture_margin * capture_radius beyond reach_max): "
-           "an entry starts this far inside it, and aborts this far beyond it"),
+        _v("reach_sigma_min", "parameter", 0.02, "m",
+           "The reach gate: the smallest singular value of the weighted Jacobian (as singularity_min) at which the rest of "
+           "the entry, flown ahead, may end"),
+        _v("reach_margin", "parameter", 0.005, "m",
+           "An entry starts only if the EE could go this much past the close zone's edge (reach_left, in TRACK)"),
+        _v("reach_abort_margin", "parameter", 0.015, "m",
+           "An entry aborts OUT_OF_REACH once the EE could not come within this much short of the close zone's edge "
+           "(reach_left, in ENTER)"),
         _v("target_filter", "parameter", 1, "", "Estimate the target's pose and twist with the filter (0: use each sample as it is)",
            "boolean"),
         _v("filter_alpha", "parameter", 0.2, "1", "Position and attitude gain of the target-state filter (0 < alpha <= 1)"),
@@ -200,7 +200,9 @@ def variable_table(robot: RobotModel, defaults: PlannerDefaults) -> list[Variabl
         _v("capture_error_predicted", "output", 0, "m",
            "Distance of the EE origin from the capture point, the sample predicted forward by its age"),
         _v("reach_left", "output", 0, "m",
-           "How far the capture point (predicted to the end of the entry, recoil added) is inside the arm's reach; < 0: out of it"),
+           "How far the end of the rest of the entry, flown ahead with the base's reaction, is inside the reach: its smallest "
+           "singular value less reach_sigma_min, less what it falls short of the close zone (reach_margin past it in TRACK, "
+           "short of it in ENTER); < 0: out of reach"),
         _v("interface_pos_est", "output", (0, 0, 0), "m", "Capture interface position in the EE frame, as the planner uses it (filtered)"),
         _v("interface_vel_est", "output", (0, 0, 0), "m/s", "Estimated inertial velocity of the interface, EE coordinates"),
     ]

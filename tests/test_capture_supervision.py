@@ -218,7 +218,9 @@ def test_a_missed_grasp_is_retried_and_captures(fmus):
 
 # ---------------------------------------------------------------- entry supervision: each abort reason
 def _far_target(raw):
-    raw["target"]["position"] = [1.55, 0.05, 0.2]  # 10 cm further out: the capture point is out of reach
+    # 13 cm further out: out of reach (plants/reach.py's witness finds no capture there either; at 10 cm it
+    # does, and so does the planner since its reach gate flies the entry ahead)
+    raw["target"]["position"] = [1.60, 0.05, 0.2]
 
 
 @pytest.mark.parametrize(("reason", "every_attempt", "edit"), [
@@ -241,19 +243,40 @@ def test_each_abort_reason_retreats_and_ends_in_its_safe_stop(fmus, reason, ever
 
 
 def test_a_target_drifting_into_reach_is_waited_for_at_the_tracking_point(fmus):
-    """10 cm beyond reach, drifting in at 3.6 mm/s: TRACK holds (each wait of seek_timeout an
-    OUT_OF_REACH abort) until the capture point is inside the reach, then one entry captures.
-    (plants/reach.py, at its 2 mm tolerance and on a straight joint path, finds the capture pose in
-    reach from 50 s on; the planner's entry, to the close zone and on its own path, captures earlier.)"""
-    def far_and_drifting(raw):
-        raw["target"]["position"] = [1.57, 0.15, 0.2]
-        raw["scenario"]["duration_s"] = 90.0
+    """10 cm beyond reach, drifting in at 3.6 mm/s: TRACK holds until the rest of the entry, flown
+    ahead with the target's estimated drift, ends inside the reach; then the entry captures, or, where
+    the arm straightens short of the close zone (the drift is also sideways, and the estimate is
+    first-order), aborts OUT_OF_REACH and a later one captures. (Holding longer than seek_timeout
+    aborts OUT_OF_REACH and waits again.)"""
+    raw = copy.deepcopy(_raw("paper_exp4_moving_target"))
+    raw["scenario"].update(plant="kinematic", robot="rig", duration_s=90.0)
+    raw["target"]["position"] = [1.57, 0.15, 0.2]
+    with CoSimulation(parse_scenario(raw), fmus[("rig", 3)]) as cosim:
+        record = cosim.run()
+    s, t, phase = record.summary, np.asarray(record.series["t"]), np.asarray(record.series["phase"])
+    assert s["captured"] and s["final_phase"] == "HOLD" and not s["contact_before_capture"], s["aborts"]
+    assert set(s["aborts"]) <= {"OUT_OF_REACH"} and len(s["aborts"]) < 3, s["phases"]
+    tracking, entering = t[np.argmax(phase == Phase.TRACK)], t[np.argmax(phase == Phase.ENTER)]
+    assert entering - tracking > 5.0, (tracking, entering)  # held well past track_settle_time (1 s): a wait
 
-    s = _run_kinematic(fmus, "paper_exp4_moving_target", far_and_drifting)
-    assert s["captured"] and s["final_phase"] == "HOLD", s["aborts"]
-    assert s["aborts"] and set(s["aborts"]) == {"OUT_OF_REACH"} and s["phases"].count("ENTER") == 1, s["phases"]
-    assert s["phases"].index("ENTER") > s["phases"].index("RETREAT"), s["phases"]  # the entry only after a wait
-    assert not s["contact_before_capture"]
+
+def test_an_entry_aborted_at_the_arms_stretch_backs_out_along_its_own_path(fmus):
+    """Experiment 4's target 15 cm further out, drifting in: the first entry straightens the arm short
+    of the close zone and aborts OUT_OF_REACH there. The retreat retraces the entry's joint path; the
+    Cartesian retreat it replaces swung the EE sideways into the handle from that pose (the Jacobian
+    has lost the way back along the line at the stretch: 40 contact steps). A later entry captures."""
+    raw = copy.deepcopy(_raw("paper_exp4_moving_target"))
+    raw["scenario"].update(plant="kinematic", robot="rig", duration_s=90.0)
+    raw["target"]["position"] = [1.62, 0.0, 0.2]
+    with CoSimulation(parse_scenario(raw), fmus[("rig", 3)]) as cosim:
+        record = cosim.run()
+    s, series = record.summary, record.series
+    phase, clearance = np.asarray(series["phase"]), np.asarray(series["clearance_m"])
+    after_entry = np.cumsum(phase == Phase.ENTER) > 0
+    assert s["captured"] and not s["contact_before_capture"], (s["aborts"], s["phases"])
+    assert "OUT_OF_REACH" in s["aborts"] and s["phases"].index("RETREAT") > s["phases"].index("ENTER"), s["phases"]
+    retreating = (phase == Phase.RETREAT) & after_entry
+    assert retreating.any() and clearance[retreating].min() > 0.005, clearance[retreating].min()
 
 
 # ---------------------------------------------------------------- bad input and limiter bounds

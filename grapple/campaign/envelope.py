@@ -150,9 +150,10 @@ def envelope_markdown(results: list[tuple[Sweep, list[dict], dict, float]], comm
              "the capture zone; it fails on a contact, on the zone reached only at a singularity, on the handle out of the",
              "hand-eye camera's view during the entry, on a stall,",
              "or at the run's duration. A capture on any of 6 tries says \"yes\". The planner's reach gate",
-             "shares none of it: it holds the arm's wrist, predicted to the end of the entry (the target's",
-             "estimated motion, the base's reaction to first order), to a sphere about the arm's first joint",
-             "(docs/capture.md, OUT_OF_REACH). A \"yes\" the planner does not capture is a refusal to look at.", "",
+             "shares none of it: from the estimated poses, in the FMU, it flies the rest of its own entry ahead",
+             "in 8 steps of its damped least squares, the base's reaction taken at each, and asks that the",
+             "arm end short of its singular stretch (docs/capture.md, OUT_OF_REACH); no contact check, no",
+             "via path. A \"yes\" the planner does not capture is a refusal to look at.", "",
              "The reach maps at the end come from `campaigns/reach_*.toml`: the targets of experiments 3 and 4",
              "placed over a grid (lateral offset x distance, and yaw), a run per cell on the kinematic-fmu plant,",
              "each cell against the witness.", ""]
