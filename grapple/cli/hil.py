@@ -35,10 +35,11 @@ def _pin_to_cpu(cpu: int | None) -> None:
 
 
 def _hil_setup(args: argparse.Namespace, role: str, folder_suffix: str):
-    """The scenario, the CPU pin, each transport's settings, the run folder and the real-time grant of
-    an HIL process: (scenario, settings, folder, realtime), or the exit code 2 after saying what is
-    wrong with the input."""
-    from bus_adapters.transports import BRIDGE, SetupError
+    """The scenario, the CPU pin, each transport's settings and the run folder of an HIL process:
+    (scenario, settings, folder), or the exit code 2 after saying what is wrong with the input. Real
+    time is asked for after it (`_realtime`), once the process has done what must not run at a
+    real-time priority (building an FMU: its compiler would inherit the priority)."""
+    from bus_adapters.transports import SetupError
     from grapple.hil.rig_interface import configure_transports
 
     try:
@@ -55,7 +56,7 @@ def _hil_setup(args: argparse.Namespace, role: str, folder_suffix: str):
     out = args.out or runs_folder() / f"{scenario.name}_{folder_suffix}"
     if refuse_unwritable(out):
         return 2
-    return scenario, settings, out, _realtime(args, BRIDGE_PRIORITY if role == BRIDGE else RIG_PRIORITY)
+    return scenario, settings, out
 
 
 def _realtime(args: argparse.Namespace, priority: int) -> dict:
@@ -79,7 +80,8 @@ def cmd_rig_emulator(args: argparse.Namespace) -> int:
     setup = _hil_setup(args, RIG, "emulator")
     if isinstance(setup, int):
         return setup
-    scenario, settings, out, realtime = setup
+    scenario, settings, out = setup
+    realtime = _realtime(args, RIG_PRIORITY)
     try:
         final = run_emulator(scenario, settings, out, log=console.print, realtime=realtime)
     except SetupError as exc:
@@ -142,8 +144,9 @@ def cmd_hil(args: argparse.Namespace) -> int:
     setup = _hil_setup(args, BRIDGE, "hil")
     if isinstance(setup, int):
         return setup
-    scenario, settings, out, realtime = setup
+    scenario, settings, out = setup
     fmu = ensure_fmu(scenario.robot, scenario.fmi_version)
+    realtime = _realtime(args, BRIDGE_PRIORITY)
     # a slow refresh: the bar's thread shares the GIL with a 100 Hz loop
     with Progress(TextColumn(f"[bold]HIL {scenario.name}[/]"), BarColumn(), TextColumn("{task.fields[status]}"),
                   TimeElapsedColumn(), console=console, refresh_per_second=2, transient=True,
