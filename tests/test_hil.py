@@ -22,7 +22,7 @@ import pytest
 
 from grapple.cli.common import ensure_fmu
 from grapple.records.run_record import PHASES
-from grapple.spec.scenario import load_scenario
+from grapple.spec.scenario import ScenarioError, load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = ROOT / "hil_scenarios" / "paper_exp4_moving_target.toml"
@@ -71,9 +71,11 @@ def rehearse(tmp_path: Path, faults: str = "", signal_after: tuple[str, signal.S
     process on its own CPU (--cpu), when there are two. `env`, `options`: more environment and options for both."""
     scenario = _scenario(tmp_path, faults, source, hil)
     # the planner FMU built first: a bridge building it on first use (the space robot's takes about 20 s)
-    # would let the emulator's start-up time-out run out before the rehearsal starts
-    rehearsed = load_scenario(scenario)
-    ensure_fmu(rehearsed.robot, rehearsed.fmi_version)
+    # would let the emulator's start-up time-out run out before the rehearsal starts. A scenario naming
+    # a transport that only the processes' environment registers is left to the bridge to build for
+    with contextlib.suppress(ScenarioError):
+        rehearsed = load_scenario(scenario)
+        ensure_fmu(rehearsed.robot, rehearsed.fmi_version)
     emu_dir, bridge_dir = tmp_path / "emulator", tmp_path / "bridge"
     env = dict(os.environ, PYTHONUNBUFFERED="1") | (env or {})
     cli = [sys.executable, "-m", "grapple.cli"]
