@@ -26,6 +26,8 @@ from bus_adapters.dbc import (
     STATE_SYNC_BASE,
     state_node,
 )
+from bus_adapters.frame_core import FrameCore, as_frames, as_messages, frames_of, joined
+from bus_adapters.secoc import SecocBridge
 from bus_adapters.traffic import Traffic
 
 REFRESH_S = 0.1  # the bridge's heartbeat period, and the longest gap between gripper commands
@@ -79,19 +81,6 @@ class LinkCounters:
         return dict(vars(self))
 
 
-@dataclass
-class JointReading:
-    position: float = 0.0
-    velocity: float = 0.0
-    received_at: float = -np.inf  # when the position came (and, plain, the rate with it)
-    rate_at: float = -np.inf  # when the rate came (secoc: its own frame, JointRate)
-    enabled: bool = False
-    watchdog: bool = False
-    estopped: bool = False
-    counter_echo: int = 0
-    sent_counter: int = 0  # our command counter for this joint when the state arrived
-
-
 class JointLink:
     """The joint drives and the gripper as the bridge sees them over CAN."""
 
@@ -103,9 +92,6 @@ class JointLink:
         self.bus, self.n = bus, n_joints
         self.traffic = traffic
         self.signer = side if side is not None else CommandSigner()
-        self.joints = [JointReading() for _ in range(n_joints)]
-        self.gripper_closed = 0.0
-        self.grasped = False  # the gripper's grasp sensor
         self.heartbeats: dict[int, float] = {}
         self.counters = LinkCounters()
         self.faults = faults or []
@@ -120,12 +106,20 @@ class JointLink:
         # command frames the drives rejected or missed, as (arrival, how many) of each new report: a single
         # one is counted, only a sustained rate stops the run (see health)
         self.error_events: deque[tuple[float, int]] = deque()
-        self._reported_errors: list[int | None] = [None] * n_joints
         # state frames that failed their MAC or the plausibility gate (arrival times): a burst stops the run
         self.state_failures: deque[float] = deque()
         self.implausible = 0  # verified states the gate refused (a step or a rate no drive can make)
         limit = np.full(n_joints, _rate_range(self.signer.profile)) if qd_max is None else np.asarray(qd_max, float)
         self.gate_rate = GATE_RATE_FACTOR * limit + GATE_RATE_MARGIN
+        # the joints' readings (and, secoc, the state keys and freshness values) live in the frame core's
+        # table, which its compiled taker of the usual state frames and _take both use
+        self.core = core = FrameCore(self.signer.profile, n_joints, self.gate_rate, GATE_SLACK_S, GATE_STEP_RAD)
+        self.position, self.velocity, self.received_at, self.rate_at = (
+            core.position, core.velocity, core.received_at, core.rate_at)
+        if isinstance(self.signer, SecocBridge):
+            core.received.update(self.signer.received)
+            core.state_keys.update(self.signer.state_keys)
+            self.signer.received, self.signer.state_keys = core.received, core.state_keys
         self.heard_drives = False  # a heartbeat of this profile came (the drives speak it)
         self._other_heartbeat = _heartbeat_length(OTHER_PROFILE[self.signer.profile])
         self.profile_mismatch: str | None = None
@@ -161,65 +155,77 @@ class JointLink:
 
     def _transmit(self, msg: can.Message) -> None:
         if self._outbox is not None:  # within send_commands: the cycle's frames go out together
-            self._outbox.append(msg)
+            self._outbox.append(frames_of([msg]))
             return
-        self._transmit_all([msg])
+        self._transmit_all(frames_of([msg]))
 
-    def _transmit_all(self, frames: list[can.Message]) -> None:
-        """Send frames in order: at once to a transport that takes several in one write (the CAN
-        link's send_burst), else one by one."""
-        if not frames:
+    def _transmit_all(self, frames: np.ndarray) -> None:
+        """Send a frame array in order: at once to a transport that takes several in one write (the CAN
+        link's send_frames), else python-can frame by frame."""
+        if not len(frames):
             return
         if self.transport_error is not None:
             self.counters.frames_unsent += len(frames)
             return
         sent = 0
         try:
-            if hasattr(self.bus, "send_burst"):
-                self.bus.send_burst(frames)
+            if hasattr(self.bus, "send_frames"):
+                self.bus.send_frames(frames)
                 sent = len(frames)
             else:
-                for msg in frames:
+                for msg in as_messages(frames):
                     self.bus.send(msg)
                     sent += 1
         except Exception as exc:  # any backend's failure (each python-can transport raises its own types)
             self.transport_error = f"{type(exc).__name__}: {exc}"
         self.counters.frames_sent += sent
         self.counters.frames_unsent += len(frames) - sent
-        if self.traffic is not None:
-            for msg in frames[:sent]:
-                self.traffic.frame(msg, sent=True)
+        if self.traffic is not None and sent:
+            self.traffic.frame_array(frames[:sent], sent=True)
 
     def _receive(self, timeout: float) -> can.Message | None:
         if self.transport_error is not None:
             time.sleep(max(timeout, 0.0))
             return None
         try:
-            msg = self.bus.recv(timeout)
+            return self.bus.recv(timeout)
         except Exception as exc:  # as in _transmit
             self.transport_error = f"{type(exc).__name__}: {exc}"
             return None
-        if msg is not None and self.traffic is not None:
-            self.traffic.frame(msg, sent=False)
-        return msg
 
-    def _receive_burst(self, timeout: float) -> list:
-        """Every frame there is now, waiting up to `timeout` for the first: the whole burst at once from
-        a transport that can hand one over (the CAN link's recv_burst), else one python-can frame."""
-        if self.transport_error is not None or not hasattr(self.bus, "recv_burst"):
-            frames = []
-            while (msg := self._receive(timeout if not frames else 0.0)) is not None:
-                frames.append(msg)
-            return frames
-        try:
-            frames = self.bus.recv_burst(timeout)
-        except Exception as exc:  # as in _transmit
-            self.transport_error = f"{type(exc).__name__}: {exc}"
-            return []
-        if self.traffic is not None:
-            for frame in frames:
-                self.traffic.frame(frame, sent=False)
+    def _receive_burst(self, timeout: float) -> np.ndarray:
+        """Every frame there is now, waiting up to `timeout` for the first, as a frame array: the whole
+        burst at once from a transport that hands one over (the CAN link's recv_frames), else python-can
+        frame by frame."""
+        if self.transport_error is not None or not hasattr(self.bus, "recv_frames"):
+            messages = []
+            while (msg := self._receive(timeout if not messages else 0.0)) is not None:
+                messages.append(msg)
+            frames = frames_of(messages)
+        else:
+            try:
+                frames = self.bus.recv_frames(timeout)
+            except Exception as exc:  # as in _transmit
+                self.transport_error = f"{type(exc).__name__}: {exc}"
+                return frames_of([])
+        if self.traffic is not None and len(frames):
+            self.traffic.frame_array(frames, sent=False)
         return frames
+
+    def _file(self, frames: np.ndarray) -> None:
+        """Take a burst in order: runs of usual state frames by the frame core, any other frame by _take."""
+        n, done, now, core = len(frames), 0, time.monotonic(), self.core
+        while done < n:
+            taken = core.take(frames, done, n, now)
+            self.counters.frames_received += taken
+            done += taken
+            if done < n:
+                self._take(as_frames(frames[done:done + 1])[0], now)
+                done += 1
+        gaps = core.table.counter_gaps
+        if gaps:
+            self.signer.rejected.counter_gaps += gaps
+            core.table.counter_gaps = 0
 
     def flush_delayed(self, now: float) -> None:
         while self._delayed and self._delayed[0][0] <= now:
@@ -233,6 +239,11 @@ class JointLink:
         now = time.monotonic()
         for frame in self.signer.enable_frames(ENABLE if on else DISABLE):
             self._send(frame, now)
+        self._note_counters()
+
+    def _note_counters(self) -> None:
+        """The command counters the drives should echo, for the frame core to file beside their states."""
+        self.core.last_command[:] = [self.signer.last_counter(j + 1) for j in range(self.n)]
 
     def send_commands(self, qd_cmd: np.ndarray, qdd_cmd: np.ndarray, close_gripper: bool) -> float:
         """One command frame per joint and one for the gripper, in one write where the transport takes
@@ -243,17 +254,20 @@ class JointLink:
             self._make_commands(now, qd_cmd, qdd_cmd, close_gripper)
         finally:
             frames, self._outbox = self._outbox, None
-        self._transmit_all(frames)
+        self._note_counters()
+        self._transmit_all(joined(frames) if frames else frames_of([]))
         return time.monotonic()
 
     def _make_commands(self, now: float, qd_cmd: np.ndarray, qdd_cmd: np.ndarray, close_gripper: bool) -> None:
         self.flush_delayed(now)
-        encoding = 0.0  # making and signing the frames, apart from handing them over (the cycle's budget)
-        for j in range(self.n):
-            began = time.perf_counter()
-            frame = self.signer.joint_command(j + 1, float(qd_cmd[j]), float(qdd_cmd[j]))
-            encoding += time.perf_counter() - began
-            self._send(frame, now)
+        began = time.perf_counter()  # making and signing the frames, apart from handing them over (the cycle's budget)
+        commands = self.signer.joint_commands(qd_cmd[:self.n], qdd_cmd[:self.n])
+        encoding = time.perf_counter() - began
+        if self._fault(now) is None:
+            self._outbox.append(commands)
+        else:  # the rehearsal's command faults act frame by frame
+            for frame in as_messages(commands):
+                self._send(frame, now)
         # the gripper latches its last command: it is sent when it changes and refreshed at 10 Hz,
         # which keeps a frame off most cycles (each costs the loop ~50 us on the loopback transport)
         if close_gripper != self._gripper_sent or now - self._gripper_sent_at >= REFRESH_S:
@@ -272,51 +286,60 @@ class JointLink:
 
     def _command_errors(self, j: int, reported: int, now: float) -> None:
         """A drive's count of command frames it rejected or missed (modulo 256): each change is an event."""
-        previous = self._reported_errors[j]
-        if previous is not None and reported != previous:
+        previous = int(self.core.reported_errors[j])  # -1: no report yet
+        if previous >= 0 and reported != previous:
             self.error_events.append((now, (reported - previous) & 0xFF))
-        self._reported_errors[j] = reported
+        self.core.reported_errors[j] = reported
 
-    def _take(self, msg: can.Message) -> bool:
-        """File one received frame (states only if they verify and pass the gate); True if it was a
-        joint state."""
+    @property
+    def gripper_closed(self) -> float:
+        return self.core.table.gripper_closed
+
+    @property
+    def grasped(self) -> bool:
+        """The gripper's grasp sensor."""
+        return bool(self.core.table.grasped)
+
+    def _take(self, msg, now: float) -> None:
+        """File one received frame (states only if they verify and pass the gate), with every rule of
+        the profile: what the frame core leaves."""
         self.counters.frames_received += 1
-        fid, now = msg.arbitration_id, time.monotonic()
+        fid = msg.arbitration_id
         decoded = self.signer.read(msg)
         if decoded is None:
             if self.signer.last_reject == "unsynced":
                 self.counters.frames_before_sync += 1
-                return False
+                return
             self.counters.frames_rejected += 1
             if state_node(fid) is not None and self.signer.last_reject in ("bad_mac", "malformed"):
                 self.state_failures.append(now)
             elif HEARTBEAT_BASE <= fid <= HEARTBEAT_BASE + 0x7F and len(msg.data) == self._other_heartbeat:
                 self.profile_mismatch = (f"the drives speak CAN profile {OTHER_PROFILE[self.signer.profile]!r}, this "
                                          f"bridge {self.signer.profile!r} (hil.can_profile): make them the same")
-            return False
+            return
         _, signals = decoded
         if JOINT_STATE_BASE < fid <= JOINT_STATE_BASE + self.n:
             j = fid - JOINT_STATE_BASE - 1
             if "CommandErrors" in signals:  # plain profile: in every state frame (secoc: in the heartbeat)
                 self._command_errors(j, int(signals["CommandErrors"]), now)
-            r = self.joints[j]
-            velocity = signals.get("Velocity", r.velocity)  # secoc: in its own frame, JointRate
+            c = self.core
+            velocity = signals.get("Velocity", c.velocity[j])  # secoc: in its own frame, JointRate
             if not self._plausible(j, signals["Position"], velocity, now):
-                return False
-            r.position, r.received_at = signals["Position"], now
+                return
+            c.position[j], c.received_at[j] = signals["Position"], now
             if "Velocity" in signals:
-                r.velocity, r.rate_at = velocity, now
-            r.enabled, r.watchdog, r.estopped = (bool(signals[k]) for k in ("Enabled", "WatchdogTripped", "EStopped"))
-            r.counter_echo, r.sent_counter = int(signals["CounterEcho"]), self.signer.last_counter(j + 1)
-            return True
+                c.velocity[j], c.rate_at[j] = velocity, now
+            for flags, name in ((c.enabled, "Enabled"), (c.watchdog, "WatchdogTripped"), (c.estopped, "EStopped")):
+                flags[j] = int(signals[name])
+            c.counter_echo[j], c.sent_counter[j] = int(signals["CounterEcho"]), self.signer.last_counter(j + 1)
+            return
         if JOINT_RATE_BASE < fid <= JOINT_RATE_BASE + self.n:
             j = fid - JOINT_RATE_BASE - 1
-            r = self.joints[j]
-            if self._plausible(j, r.position, signals["Velocity"], now, rate_only=True):
-                r.velocity, r.rate_at = signals["Velocity"], now
+            if self._plausible(j, self.position[j], signals["Velocity"], now, rate_only=True):
+                self.velocity[j], self.rate_at[j] = signals["Velocity"], now
         elif fid == GRIPPER_STATE_ID:
-            self.gripper_closed = float(signals["ClosedFraction"])
-            self.grasped = bool(signals["Grasped"])
+            self.core.table.gripper_closed = float(signals["ClosedFraction"])
+            self.core.table.grasped = int(signals["Grasped"])
         elif HEARTBEAT_BASE <= fid <= HEARTBEAT_BASE + 0x7F:
             node = fid - HEARTBEAT_BASE
             self.heartbeats[node] = now
@@ -325,15 +348,14 @@ class JointLink:
                 self._command_errors(node - 1, int(signals["CommandErrors"]), now)
         elif state_node(fid) is None:
             self.counters.frames_rejected += 1  # a frame the drives do not send
-        return False
 
     def _plausible(self, j: int, position: float, velocity: float, now: float, rate_only: bool = False) -> bool:
         """Whether a verified state is one the drive can have reached: a rate within the gate, and a
         position no farther from the last one than that rate allows since it came (with GATE_SLACK_S
         for arrival jitter); a refused one counts as a failed state frame."""
-        r = self.joints[j]
-        step_ok = rate_only or not np.isfinite(r.received_at) or \
-            abs(position - r.position) <= self.gate_rate[j] * (now - r.received_at + GATE_SLACK_S) + GATE_STEP_RAD
+        received_at = self.received_at[j]
+        step_ok = rate_only or not np.isfinite(received_at) or \
+            abs(position - self.position[j]) <= self.gate_rate[j] * (now - received_at + GATE_SLACK_S) + GATE_STEP_RAD
         if step_ok and abs(velocity) <= self.gate_rate[j] and np.isfinite(position) and np.isfinite(velocity):
             return True
         self.implausible += 1
@@ -344,16 +366,14 @@ class JointLink:
         """Receive until every joint has a state newer than `since` (and, first, every node's
         challenge is known: secoc), or the deadline passes (False)."""
         while self.transport_error is None and self.profile_mismatch is None:
-            if all(j.received_at > since and j.rate_at > since for j in self.joints) and self.signer.ready() \
+            if (self.received_at > since).all() and (self.rate_at > since).all() and self.signer.ready() \
                     and (self.heard_drives or since > -np.inf):
-                for msg in self._receive_burst(0.0):  # whatever else is queued
-                    self._take(msg)
+                self._file(self._receive_burst(0.0))  # whatever else is queued
                 return True
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 return False
-            for msg in self._receive_burst(remaining):
-                self._take(msg)
+            self._file(self._receive_burst(remaining))
         return False
 
     def close(self) -> None:
@@ -369,13 +389,13 @@ class JointLink:
 
     def last_received(self) -> float:
         """When the newest joint state arrived (monotonic s)."""
-        return max(j.received_at for j in self.joints)
+        return float(self.received_at.max())
 
     def positions(self) -> np.ndarray:
-        return np.array([j.position for j in self.joints])
+        return self.position.copy()
 
     def velocities(self) -> np.ndarray:
-        return np.array([j.velocity for j in self.joints])
+        return self.velocity.copy()
 
     def health(self, now: float, timeout_s: float, max_echo_lag: int, max_errors_per_s: int = 3,
                max_state_errors_per_s: int = 3) -> str | None:
@@ -390,15 +410,16 @@ class JointLink:
         if len(self.state_failures) > max_state_errors_per_s:
             return (f"{len(self.state_failures)} state frames failed their MAC or the plausibility gate in the last "
                     "second (forged or corrupted states on the bus)")
-        for j, r in enumerate(self.joints, start=1):
-            if now - r.received_at > timeout_s:
-                return f"joint {j} drive silent for {now - r.received_at:.3f} s"
-        for j, r in enumerate(self.joints, start=1):
-            if r.estopped:
-                return f"joint {j} e-stopped"
-            lag = (r.sent_counter - r.counter_echo) & 0xF  # against what we had sent when this state arrived
+        c = self.core
+        for j in range(self.n):
+            if now - c.received_at[j] > timeout_s:
+                return f"joint {j + 1} drive silent for {now - c.received_at[j]:.3f} s"
+        for j in range(self.n):
+            if c.estopped[j]:
+                return f"joint {j + 1} e-stopped"
+            lag = int(c.sent_counter[j] - c.counter_echo[j]) & 0xF  # against what we had sent when this state arrived
             if lag > max_echo_lag:
-                return f"joint {j} drive is {lag} command frames behind"
+                return f"joint {j + 1} drive is {lag} command frames behind"
         # after the lag: late frames, once a CommandSync has moved a drive past them, are rejected too,
         # and a loop stalled past both must still name the cause, not its consequence
         while self.error_events and now - self.error_events[0][0] > 1.0:

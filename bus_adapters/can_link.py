@@ -45,11 +45,12 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NamedTuple
 
 import can
+import numpy as np
 
 from bus_adapters.can_protocol import ProfileMismatch
+from bus_adapters.frame_core import RECORD_BYTES, TAG_BYTES, Frame, LinkSealer, as_frames, frames_array, frames_of
 from bus_adapters.transports import SetupError
 
 NONCE = 16
@@ -58,9 +59,7 @@ PROFILE = 8  # the CAN profile's name, zero-padded: a mismatch is refused at the
 MAGIC = b"GCL2"
 HELLO = len(MAGIC) + NONCE + PROFILE  # server: magic, nonce, profile
 ANSWER = NONCE + PROFILE + PROOF  # client: nonce, profile, proof
-TAG = 8
-_FRAME = struct.Struct("<IB8sd")
-RECORD = _FRAME.size + TAG
+RECORD = RECORD_BYTES + TAG_BYTES
 HANDSHAKE_TIMEOUT_S = 2.0  # for the whole handshake, however the bytes drip in
 MAX_PENDING = 16  # connections in their handshake at once; a newer one closes the oldest
 ACCEPT_BACKOFF_S, ACCEPT_BACKOFF_MAX_S = 0.05, 1.0
@@ -171,49 +170,17 @@ def _profile_name(field: bytes) -> str:
     return field.rstrip(b"\0").decode("ascii", "replace") or "?"
 
 
-class _Sealer:
-    """MACs for one direction of a session: a sequence number per frame, never sent, never reused."""
-
-    def __init__(self, session_key: bytes, direction: bytes):
-        self.key, self.direction, self.seq = session_key, direction, 0
-
-    def tag(self, record: bytes) -> bytes:
-        mac = hmac.digest(self.key, self.direction + self.seq.to_bytes(8, "little") + record, "sha256")[:TAG]
-        self.seq += 1
-        return mac
+def _pack(msgs: list[can.Message], sealer: LinkSealer) -> bytes:
+    """The sealed records of these frames, in order."""
+    return sealer.seal(frames_of(msgs))
 
 
-def _pack(msg: can.Message, sealer: _Sealer) -> bytes:
-    ident = msg.arbitration_id | (_EXTENDED if msg.is_extended_id else 0)
-    data = bytes(msg.data)[:8]
-    record = _FRAME.pack(ident, len(data), data.ljust(8, b"\0"), float(msg.timestamp or 0.0))
-    return record + sealer.tag(record)
-
-
-class Frame(NamedTuple):
-    """A received frame as `recv_burst` hands it over: the fields of a python-can Message that a
-    reader of the rig's frames uses, without building one per frame."""
-
-    arbitration_id: int
-    is_extended_id: bool
-    data: bytes
-    timestamp: float
-
-
-def _open(blob: bytes, opener: _Sealer) -> Frame | None:
-    """The frame in a record, or None when its MAC does not verify."""
-    record, tag = blob[:_FRAME.size], blob[_FRAME.size:]
-    if not hmac.compare_digest(opener.tag(record), tag):
-        return None
-    ident, dlc, data, stamp = _FRAME.unpack(record)
-    return Frame(ident & ~_EXTENDED, bool(ident & _EXTENDED), data[:min(dlc, 8)], stamp)
-
-
-def _unpack(blob: bytes, opener: _Sealer) -> can.Message | None:
+def _unpack(blob: bytes, opener: LinkSealer) -> can.Message | None:
     """The frame in a record as a python-can Message, or None when its MAC does not verify."""
-    frame = _open(blob, opener)
-    if frame is None:
+    out = frames_array(1)
+    if opener.open(blob, out) != 1:
         return None
+    (frame,) = as_frames(out)
     return can.Message(arbitration_id=frame.arbitration_id, is_extended_id=frame.is_extended_id, data=frame.data,
                        timestamp=frame.timestamp)
 
@@ -290,7 +257,7 @@ class CanLinkServer:
         self._lock = threading.Lock()
         self._closing = threading.Event()
         self._write_lock = threading.Lock()
-        self._outbound: _Sealer | None = None  # the connected client's sealer, to it
+        self._outbound: LinkSealer | None = None  # the connected client's sealer, to it
         self.pending = 0  # connections in their handshake now
         self._wake_r, self._wake_w = socket.socketpair()  # close() wakes the selector
         # made here, not in the thread: a server that cannot have its selector fails at once (out of descriptors)
@@ -415,7 +382,7 @@ class CanLinkServer:
                     self._client = None
                 return
             session = _session_key(self.key, server_nonce, client_nonce)
-            inbound, outbound = _Sealer(session, b"to-rig"), _Sealer(session, b"to-bridge")
+            inbound, outbound = LinkSealer(session, b"to-rig"), LinkSealer(session, b"to-bridge")
             with self._lock:
                 self._outbound = outbound
             writer = threading.Thread(target=self._forward_bus, args=(conn, outbound), name="can-link-out", daemon=True)
@@ -453,7 +420,7 @@ class CanLinkServer:
         filters = self._filters
         return filters is None or any((msg.arbitration_id ^ f["can_id"]) & f["can_mask"] == 0 for f in filters)
 
-    def _forward_bus(self, conn: socket.socket, outbound: _Sealer) -> None:
+    def _forward_bus(self, conn: socket.socket, outbound: LinkSealer) -> None:
         """The channel's frames to the client, each burst (everything queued once one arrives) in one write."""
         try:
             while not self._closing.is_set() and self._client is conn:
@@ -470,9 +437,9 @@ class CanLinkServer:
         except OSError:
             pass
 
-    def _write(self, conn: socket.socket, outbound: _Sealer, frames: list[can.Message]) -> None:
+    def _write(self, conn: socket.socket, outbound: LinkSealer, frames: list[can.Message]) -> None:
         with self._write_lock:  # the sealer's sequence is the order on the wire
-            conn.sendall(b"".join(_pack(msg, outbound) for msg in frames))
+            conn.sendall(_pack(frames, outbound))
             self.counters.frames_out += len(frames)
 
     def send(self, frames: list[can.Message]) -> bool:
@@ -543,18 +510,19 @@ class CanLinkBus(can.BusABC):
             self.sock.close()
             raise ConnectionError(f"the CAN link at {channel} could not prove it holds the rig key")
         session = _session_key(key, server_nonce, client_nonce)
-        self._out, self._in = _Sealer(session, b"to-rig"), _Sealer(session, b"to-bridge")
+        self._out, self._in = LinkSealer(session, b"to-rig"), LinkSealer(session, b"to-bridge")
         self._buffer = b""
+        self._no_frames = frames_array(0)
         self.sock.setblocking(False)
         self.channel_info = f"CAN link {channel}"
         super().__init__(channel=channel, **kwargs)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self._write(_pack(msg, self._out), timeout)
+        self._write(_pack([msg], self._out), timeout)
 
-    def send_burst(self, msgs: list[can.Message], timeout: float | None = None) -> None:
-        """Several frames in one write, in order: a cycle's commands leave together."""
-        self._write(b"".join(_pack(msg, self._out) for msg in msgs), timeout)
+    def send_frames(self, frames: np.ndarray, timeout: float | None = None) -> None:
+        """A frame array (bus_adapters.frame_core) in one write, in order: a cycle's commands leave together."""
+        self._write(self._out.seal(frames), timeout)
 
     def _write(self, records: bytes, timeout: float | None) -> None:
         view = memoryview(records)
@@ -606,12 +574,12 @@ class CanLinkBus(can.BusABC):
             raise can.CanOperationError("CAN link: a frame from the rig did not verify")
         return msg, False
 
-    def recv_burst(self, timeout: float | None) -> list[Frame]:
-        """Every whole frame the link holds now, waiting up to `timeout` for the first: for a reader
-        that takes a tick's frames at once (the HIL bridge), without a python-can Message per frame.
-        The bus's filters apply as in recv()."""
+    def recv_frames(self, timeout: float | None) -> np.ndarray:
+        """Every whole frame the link holds now, waiting up to `timeout` for the first, as a frame array
+        (bus_adapters.frame_core): for the bridge's compiled state taker. The server applies the
+        bus's filters; a record that does not verify fails the link."""
         if not self._fill(timeout):
-            return []
+            return self._no_frames
         try:  # and whatever else has arrived meanwhile, without waiting
             while chunk := self.sock.recv(64 * RECORD):
                 self._buffer += chunk
@@ -619,16 +587,16 @@ class CanLinkBus(can.BusABC):
             pass
         except OSError as exc:
             raise can.CanOperationError(f"CAN link: {exc}") from exc
-        whole = len(self._buffer) - len(self._buffer) % RECORD
-        blobs, self._buffer = self._buffer[:whole], self._buffer[whole:]
-        frames = []
-        for at in range(0, whole, RECORD):
-            frame = _open(blobs[at:at + RECORD], self._in)
-            if frame is None:
-                raise can.CanOperationError("CAN link: a frame from the rig did not verify")
-            if self._matches_filters(frame):  # python-can's own check: it reads the fields a Frame has
-                frames.append(frame)
+        n = len(self._buffer) // RECORD
+        blobs, self._buffer = self._buffer[:n * RECORD], self._buffer[n * RECORD:]
+        frames = frames_array(n)
+        if self._in.open(blobs, frames) != n:
+            raise can.CanOperationError("CAN link: a frame from the rig did not verify")
         return frames
+
+    def recv_burst(self, timeout: float | None) -> list[Frame]:
+        """As recv_frames, as Frames, with python-can's own check of the bus's filters."""
+        return [f for f in as_frames(self.recv_frames(timeout)) if self._matches_filters(f)]
 
     def shutdown(self) -> None:
         try:

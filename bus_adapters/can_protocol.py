@@ -14,13 +14,11 @@ stale). Everything that is rejected is counted, by reason.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from functools import cache
 
 import can
 import cantools
 
 from bus_adapters.dbc import (
-    DBC_PATHS,
     ENABLE_ID,
     GRIPPER_COMMAND_ID,
     GRIPPER_NODE,
@@ -28,7 +26,10 @@ from bus_adapters.dbc import (
     HEARTBEAT_BASE,
     JOINT_COMMAND_BASE,
     JOINT_STATE_BASE,
+    MAX_JOINTS,
+    database,
 )
+from bus_adapters.frame_core import CommandEncoder, as_messages
 from bus_adapters.transports import SetupError
 
 ENABLE, DISABLE, ESTOP = 1, 0, 2
@@ -67,11 +68,6 @@ def frame_crc(arbitration_id: int, payload: bytes) -> int:
     return crc8_j1850(bytes([arbitration_id & 0xFF]) + payload[:-1])
 
 
-@cache
-def database(profile: str = "plain") -> cantools.database.can.Database:
-    return cantools.database.load_file(str(DBC_PATHS[profile]))
-
-
 def _message(frame_id: int, data: bytes) -> can.Message:
     return can.Message(arbitration_id=frame_id, data=data, is_extended_id=False)
 
@@ -86,6 +82,7 @@ class CommandSigner:
         self.last_reject: str | None = None  # why read() refused its last frame
         db = database()
         self._msgs = {m.frame_id: m for m in db.messages}
+        self._encoder = CommandEncoder(self.profile, MAX_JOINTS)
 
     def ready(self) -> bool:
         """Whether enable frames can be made now (the plain profile needs nothing from the drives)."""
@@ -107,16 +104,23 @@ class CommandSigner:
         return []  # no freshness to resynchronise
 
     def _signed(self, frame_id: int, signals: dict) -> can.Message:
-        counter = (self.counters.get(frame_id, 0) + 1) & 0xF
-        self.counters[frame_id] = counter
+        counter = self._next_counter(frame_id)
         msg = self._msgs[frame_id]
         payload = bytearray(msg.encode({**signals, "Counter": counter, "CRC": 0}, scaling=True, strict=False))
         payload[-1] = frame_crc(frame_id, bytes(payload))
         return _message(frame_id, bytes(payload))
 
+    def _next_counter(self, frame_id: int) -> int:
+        counter = (self.counters.get(frame_id, 0) + 1) & 0xF
+        self.counters[frame_id] = counter
+        return counter
+
+    def joint_commands(self, velocity, acceleration, enable: bool = True):
+        """The command frames of joints 1..len(velocity), as a frame array (made by the frame core)."""
+        return self._encoder.frames(range(1, len(velocity) + 1), velocity, acceleration, int(enable), self._next_counter)
+
     def joint_command(self, joint: int, velocity: float, acceleration: float = 0.0, enable: bool = True) -> can.Message:
-        return self._signed(JOINT_COMMAND_BASE + joint, {"VelocityCmd": velocity, "AccelCmd": acceleration,
-                                                         "Enable": int(enable)})
+        return as_messages(self._encoder.frames([joint], velocity, acceleration, int(enable), self._next_counter))[0]
 
     def gripper_command(self, close: bool) -> can.Message:
         return self._signed(GRIPPER_COMMAND_ID, {"Close": int(close)})

@@ -17,7 +17,10 @@ Classic CAN, 11-bit identifiers; one node per joint drive (1..6), a gripper node
 
 from __future__ import annotations
 
+from functools import cache
 from pathlib import Path
+
+import cantools
 
 PROFILES = ("secoc", "plain")
 DBC_PATHS = {"secoc": Path(__file__).resolve().parent / "grapple_rig.dbc",
@@ -36,6 +39,12 @@ STATE_SYNC_BASE = 0x1B0  # + node number (secoc): the node's whole state freshne
 HEARTBEAT_BASE = 0x700  # + node number; the bridge is node 0x70
 BRIDGE_NODE = 0x70
 
+
+
+@cache
+def database(profile: str = "plain") -> cantools.database.can.Database:
+    """A profile's message set, as cantools reads its DBC file."""
+    return cantools.database.load_file(str(DBC_PATHS[profile]))
 
 
 def state_node(frame_id: int) -> int | None:

@@ -39,12 +39,14 @@ from bus_adapters.dbc import (
     JOINT_COMMAND_BASE,
     JOINT_RATE_BASE,
     JOINT_STATE_BASE,
+    MAX_JOINTS,
     SESSION_ENABLE_BASE,
     STATE_SYNC_BASE,
     command_frame_id,
     state_frame_ids,
     state_node,
 )
+from bus_adapters.frame_core import CommandEncoder, as_messages
 
 LABEL = b"grapple-secoc/1 "
 
@@ -173,6 +175,7 @@ class SecocBridge:
         self.nodes = nodes  # the nodes to enable (set by the link: its joints and the gripper)
         self.rejected = RejectCounters()
         self.last_reject: str | None = None  # why read() refused its last frame
+        self._encoder = CommandEncoder(self.profile, MAX_JOINTS)
 
     def ready(self) -> bool:
         """Whether every node's challenge is known (sessions can be opened)."""
@@ -206,9 +209,25 @@ class SecocBridge:
                 del self.sessions[node]
         return frames
 
+    def _next_freshness(self, frame_id: int) -> int:
+        session = self.sessions.get(frame_id - JOINT_COMMAND_BASE)
+        if session is None:  # as in _signed: a frame no drive accepts, counted there
+            return 1
+        session.sent[frame_id] = freshness = session.sent.get(frame_id, 0) + 1
+        return freshness
+
+    def _command_key(self, joint: int) -> bytes:
+        session = self.sessions.get(joint)
+        return bytes(16) if session is None else session.key
+
+    def joint_commands(self, velocity, acceleration, enable: bool = True):
+        """The command frames of joints 1..len(velocity), as a frame array (made and signed by the frame core)."""
+        return self._encoder.frames(range(1, len(velocity) + 1), velocity, acceleration, int(enable),
+                                    self._next_freshness, self._command_key)
+
     def joint_command(self, joint: int, velocity: float, acceleration: float = 0.0, enable: bool = True) -> can.Message:
-        return self._signed(joint, JOINT_COMMAND_BASE + joint, {"VelocityCmd": velocity, "AccelCmd": acceleration,
-                                                                "Enable": int(enable)})
+        return as_messages(self._encoder.frames([joint], velocity, acceleration, int(enable), self._next_freshness,
+                                                self._command_key))[0]
 
     def gripper_command(self, close: bool) -> can.Message:
         return self._signed(GRIPPER_NODE, GRIPPER_COMMAND_ID, {"Close": int(close)})

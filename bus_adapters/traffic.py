@@ -21,6 +21,13 @@ class Traffic:
         """A python-can Message the bridge sent (sent=True) or received."""
         self.frames.append((time.monotonic() - self.t0, msg.arbitration_id, msg.is_extended_id, sent, bytes(msg.data)))
 
+    def frame_array(self, frames, sent: bool) -> None:
+        """A frame array (bus_adapters.frame_core) the bridge sent or received, all at one time."""
+        t, data = time.monotonic() - self.t0, frames["data"].tobytes()
+        for i, (ident, ext, dlc) in enumerate(zip(frames["id"].tolist(), frames["extended"].tolist(),
+                                                 frames["dlc"].tolist(), strict=True)):
+            self.frames.append((t, ident, bool(ext), sent, data[8 * i:8 * i + dlc]))
+
     def sample(self, key: str, payload: bytes) -> None:
         self.samples.append((time.monotonic() - self.t0, key, payload))
 

@@ -327,6 +327,9 @@ class RigPublishers:
         prepared, self._prepared = self._prepared, []
         for publisher, payload in prepared:
             publisher.put(payload)
+        # Zenoh's transmit thread runs at the loop's own priority (SCHED_FIFO does not time-slice equal
+        # priorities): without this, the samples leave only when the loop next blocks, after its physics
+        os.sched_yield()
 
     def marker_pose(self, stamp: float, position: np.ndarray, quat: np.ndarray) -> None:
         self._prepared.append((self.pubs["marker_pose"], encode_pose(stamp, CAMERA_FRAME, position, quat)))

@@ -15,10 +15,11 @@ import can
 import numpy as np
 import pytest
 
-from bus_adapters.can_link import HELLO, RECORD, CanLinkBus, CanLinkServer, KeyFileError, _pack, _Sealer, load_or_create_key
+from bus_adapters.can_link import HELLO, RECORD, CanLinkBus, CanLinkServer, KeyFileError, _pack, load_or_create_key
 from bus_adapters.can_protocol import CommandSigner
 from bus_adapters.can_transport import BusConfig, open_bus
 from bus_adapters.drives import DriveSet
+from bus_adapters.frame_core import frames_of
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -129,9 +130,8 @@ def test_a_forged_or_replayed_frame_closes_the_link_and_reaches_no_drive(link, k
     bridge = CanLinkBus(f"tcp://127.0.0.1:{server.port}", key=key)
     msg = CommandSigner().joint_command(2, 0.1)
     msg.timestamp = 1.0
-    twin = _Sealer(bridge._out.key, b"to-rig")  # the bytes the bridge is about to send, made alongside
-    twin.seq = bridge._out.seq
-    record = _pack(msg, twin)
+    twin = bridge._out.copy()  # the bytes the bridge is about to send, made alongside
+    record = _pack([msg], twin)
     bridge.send(msg)
     assert rig.recv(2.0) is not None
     assert len(record) == RECORD
@@ -364,7 +364,7 @@ def test_key_files_someone_else_could_have_written_are_refused(tmp_path):
 def test_the_rig_writes_a_tick_at_once_and_the_bridge_takes_it_as_one_burst_through_its_filters(link, key):
     """The emulator's own frames (CanLinkServer.send, its thread writing them) and the channel's (through
     the link's thread) reach the bridge in order; recv_burst hands over every whole frame there is,
-    filtered as python-can's recv would; send_burst writes a cycle's commands in one write, in order."""
+    filtered as python-can's recv would; send_frames writes a cycle's commands in one write, in order."""
     server, rig = link
     assert not server.send([can.Message(arbitration_id=0x181, data=b"early", is_extended_id=False)])  # nobody listens
     bridge = CanLinkBus(f"tcp://127.0.0.1:{server.port}", key=key)
@@ -382,7 +382,7 @@ def test_the_rig_writes_a_tick_at_once_and_the_bridge_takes_it_as_one_burst_thro
         assert _wait(lambda: frames.extend(bridge.recv_burst(0.05)) or len(frames) == 8)
         assert frames[-1].data == b"chan"
         commands = [CommandSigner().joint_command(j, 0.01 * j) for j in (1, 2, 3)]
-        bridge.send_burst(commands)
+        bridge.send_frames(frames_of(commands))
         got = [rig.recv(2.0) for _ in commands]
         assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(m.arbitration_id, bytes(m.data)) for m in commands]
     finally:

@@ -15,6 +15,7 @@ from bus_adapters.bridge_io import JointLink
 from bus_adapters.can_protocol import DISABLE, ENABLE, ESTOP, CommandSigner, bridge_side, database, drive_side
 from bus_adapters.dbc import JOINT_COMMAND_BASE, JOINT_STATE_BASE
 from bus_adapters.drives import DriveSet
+from bus_adapters.frame_core import frames_of
 from bus_adapters.secoc import SecocDrives, next_freshness
 
 KEY = bytes(range(32))
@@ -207,9 +208,8 @@ def test_a_random_mac_flood_of_forged_states_never_reaches_the_reading_and_stops
     for start in range(0, len(frames), 3000):
         drives.publish(time.monotonic(), q, np.zeros(N), 0.0)  # a genuine tick, as the drives keep sending
         link.wait_for_states(time.monotonic(), time.monotonic() + 1.0)
-        for frame in frames[start:start + 3000]:
-            link._take(frame)
-            assert link.joints[1].position != pytest.approx(forged)
+        link._file(frames_of(frames[start:start + 3000]))  # the compiled taker first, as in the bridge's loop
+        assert link.position[1] != pytest.approx(forged)  # nothing genuine came since the tick: none got in
     assert link.positions() == pytest.approx(q, abs=1e-4)
     assert link.signer.rejected.bad_mac >= 270_000 and link.implausible == 0  # none verified: the gate had no work
     assert "state frames failed their MAC" in link.health(time.monotonic(), 10.0, 7, 1000)

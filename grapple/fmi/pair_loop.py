@@ -13,16 +13,12 @@ The loop is compiled once per source and compiler flags into the user's cache fo
 from __future__ import annotations
 
 import ctypes
-import hashlib
-import os
-import subprocess
-import tempfile
 from pathlib import Path
 
 import numpy as np
 from fmpy import __file__ as _fmpy_file
 
-from fmu_build.locations import cache_root
+from fmu_build.native import compiled_library
 from grapple.fmi.fmu import FmuCallError, PlannerFmu
 
 SOURCE = Path(__file__).with_name("pair_loop.c")
@@ -51,23 +47,8 @@ class _Error(ctypes.Structure):
 
 
 def library_path() -> Path:
-    """The compiled loop, built when missing (atomically: concurrent first uses do not collide)."""
-    digest = hashlib.sha256(SOURCE.read_bytes() + repr(CFLAGS).encode()
-                            + (FMI_HEADERS / "fmi3FunctionTypes.h").read_bytes()).hexdigest()[:16]
-    target = cache_root() / f"pair_loop-{digest}.so"
-    if not target.exists():
-        target.parent.mkdir(parents=True, exist_ok=True)
-        fd, partial = tempfile.mkstemp(dir=target.parent, suffix=".so")
-        os.close(fd)
-        try:
-            subprocess.run(["gcc", *CFLAGS, "-shared", f"-I{FMI_HEADERS}", str(SOURCE), "-o", partial],
-                           check=True, capture_output=True, text=True)
-            os.replace(partial, target)
-        except subprocess.CalledProcessError as exc:
-            raise RuntimeError(f"cannot compile {SOURCE.name}: {exc.stderr.strip()}") from None
-        finally:
-            Path(partial).unlink(missing_ok=True)
-    return target
+    """The compiled loop, built when missing."""
+    return compiled_library(SOURCE, (*CFLAGS, f"-I{FMI_HEADERS}"), (FMI_HEADERS / "fmi3FunctionTypes.h",))
 
 
 _library: ctypes.CDLL | None = None

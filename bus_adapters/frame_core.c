@@ -1,0 +1,348 @@
+/* The CAN frames' hot path, compiled (bus_adapters/frame_core.py loads it).
+
+   The CAN link's records: each frame's record (identifier, DLC, data, timestamp) and its 64-bit
+   truncated HMAC-SHA256 over a direction label, a per-direction sequence number and the record,
+   sealed and opened here for both ends of the link.
+
+   The bridge's state frames: JointState, JointRate (secoc) and GripperState, verified (secoc: the
+   node's state key and the frame's freshness), decoded from the DBC's layouts (which Python reads
+   from cantools and hands over), passed through the plausibility gate and filed into the joint
+   table, a run of frames per call. The first frame that is anything else, or that is not the usual
+   case (no key or freshness yet, a MAC that does not verify, a gate that refuses it, a drive's new
+   command-error count), ends the run untouched: Python's JointLink._take takes it with every rule of
+   the protocol, reading and writing the same table.
+
+   HMAC-SHA256 (RFC 2104) is built on the SHA-256 of the system's libcrypto, reached through function
+   pointers (no OpenSSL headers are needed to build this), with each key's inner and outer states
+   computed once: 0.13 us a MAC, where libcrypto's one-shot HMAC() takes 3.5 (its look-ups per call). */
+
+#include <math.h>
+#include <stddef.h>
+#include <stdint.h>
+#include <string.h>
+
+typedef int (*sha_init_fn)(void *ctx);
+typedef int (*sha_update_fn)(void *ctx, const void *data, size_t n);
+typedef int (*sha_final_fn)(unsigned char *out, void *ctx);
+
+static sha_init_fn sha_init;
+static sha_update_fn sha_update;
+static sha_final_fn sha_final;
+
+#define SHA_CTX_BYTES 128 /* OpenSSL's SHA256_CTX is 112 bytes */
+#define SHA_BLOCK 64
+
+typedef struct {
+    uint8_t inner[SHA_CTX_BYTES], outer[SHA_CTX_BYTES]; /* after the key's ipad and opad blocks */
+} gc_hmac_key;
+
+#define RECORD_BYTES 21 /* identifier (4), DLC (1), data (8), timestamp (8), little-endian */
+#define TAG_BYTES 8
+#define EXTENDED_FLAG 0x80000000u
+#define MAX_JOINTS 6
+#define NODES 8 /* node numbers 1..7 (the gripper is 7) */
+#define SLOTS 16 /* freshness slots: JointState j -> j, GripperState -> 7, JointRate j -> 8 + j */
+#define LABEL_BYTES 16
+
+typedef struct {
+    uint32_t id;
+    uint8_t extended, dlc, data[8], pad[2];
+    double stamp;
+} gc_frame;
+
+typedef struct {
+    gc_hmac_key key;
+    uint8_t label[LABEL_BYTES];
+    int32_t label_len, pad;
+    uint64_t seq;
+} gc_sealer;
+
+enum { F_POSITION, F_VELOCITY, F_ENABLED, F_WATCHDOG, F_ESTOPPED, F_ECHO, F_ERRORS, F_CLOSED, F_GRASPED,
+       F_FRESH, F_MAC, F_COUNT };
+
+typedef struct {
+    int32_t start, length, is_signed, pad; /* length 0: the message has no such signal */
+    double scale, offset, minimum, maximum;
+} gc_field;
+
+typedef struct {
+    int32_t length, pad;
+    gc_field f[F_COUNT];
+} gc_layout;
+
+enum { C_VELOCITY, C_ACCEL, C_ENABLE, C_COUNTER, C_CRC, C_FRESH, C_MAC, C_COUNT };
+
+typedef struct {
+    int32_t length, pad;
+    gc_field f[C_COUNT];
+} gc_command_layout;
+
+typedef struct {
+    int32_t secoc, n_joints, joint_state_base, joint_rate_base, gripper_state_id, pad0;
+    gc_layout joint_state, joint_rate, gripper_state;
+    uint8_t state_key[NODES][16];
+    gc_hmac_key state_mac_key[NODES];
+    int32_t has_state_key[NODES];
+    uint64_t received[SLOTS];
+    int32_t has_received[SLOTS];
+    double position[MAX_JOINTS], velocity[MAX_JOINTS], received_at[MAX_JOINTS], rate_at[MAX_JOINTS];
+    double gate_rate[MAX_JOINTS];
+    int32_t enabled[MAX_JOINTS], watchdog[MAX_JOINTS], estopped[MAX_JOINTS], counter_echo[MAX_JOINTS];
+    int32_t sent_counter[MAX_JOINTS], last_command[MAX_JOINTS], reported_errors[MAX_JOINTS]; /* -1: none yet */
+    double gate_slack, gate_step, gripper_closed;
+    int32_t grasped, pad1;
+    int64_t counter_gaps, frames_taken;
+} gc_core;
+
+size_t gc_core_size(void) { return sizeof(gc_core); }
+size_t gc_frame_size(void) { return sizeof(gc_frame); }
+size_t gc_sealer_size(void) { return sizeof(gc_sealer); }
+
+void gc_init(void *init, void *update, void *final) {
+    sha_init = (sha_init_fn)init, sha_update = (sha_update_fn)update, sha_final = (sha_final_fn)final;
+}
+
+static void hmac_key(gc_hmac_key *k, const uint8_t *key, size_t n) { /* n <= SHA_BLOCK */
+    uint8_t pad[SHA_BLOCK];
+    memset(pad, 0x36, SHA_BLOCK);
+    for (size_t i = 0; i < n; i++) pad[i] ^= key[i];
+    sha_init(k->inner), sha_update(k->inner, pad, SHA_BLOCK);
+    memset(pad, 0x5c, SHA_BLOCK);
+    for (size_t i = 0; i < n; i++) pad[i] ^= key[i];
+    sha_init(k->outer), sha_update(k->outer, pad, SHA_BLOCK);
+}
+
+static void hmac_sha256(const gc_hmac_key *k, const uint8_t *data, size_t n, uint8_t out[32]) {
+    uint8_t ctx[SHA_CTX_BYTES];
+    memcpy(ctx, k->inner, SHA_CTX_BYTES);
+    sha_update(ctx, data, n), sha_final(out, ctx);
+    memcpy(ctx, k->outer, SHA_CTX_BYTES);
+    sha_update(ctx, out, 32), sha_final(out, ctx);
+}
+
+void gc_sealer_init(gc_sealer *s, const uint8_t *key32) { hmac_key(&s->key, key32, 32); }
+
+void gc_set_state_key(gc_core *c, int node, const uint8_t *key16) {
+    memcpy(c->state_key[node], key16, 16);
+    hmac_key(&c->state_mac_key[node], key16, 16);
+    c->has_state_key[node] = 1;
+}
+
+/* HMAC-SHA256 of data under a key of up to 64 bytes (for tests against Python's hmac) */
+void gc_hmac(const uint8_t *key, size_t key_len, const uint8_t *data, size_t n, uint8_t out[32]) {
+    gc_hmac_key k;
+    hmac_key(&k, key, key_len);
+    hmac_sha256(&k, data, n, out);
+}
+
+static int equal_in_constant_time(const uint8_t *a, const uint8_t *b, size_t n) {
+    uint8_t diff = 0;
+    for (size_t i = 0; i < n; i++) diff |= a[i] ^ b[i];
+    return diff == 0;
+}
+
+static void put_le(uint8_t *out, uint64_t v, int n) {
+    for (int i = 0; i < n; i++) out[i] = (uint8_t)(v >> (8 * i));
+}
+
+static uint64_t get_le(const uint8_t *in, int n) {
+    uint64_t v = 0;
+    for (int i = 0; i < n; i++) v |= (uint64_t)in[i] << (8 * i);
+    return v;
+}
+
+/* the record of a frame, and its tag under the sealer (which moves on by one) */
+static void tag(gc_sealer *s, const uint8_t *record, uint8_t *out) {
+    uint8_t message[LABEL_BYTES + 8 + RECORD_BYTES], mac[32];
+    memcpy(message, s->label, (size_t)s->label_len);
+    put_le(message + s->label_len, s->seq++, 8);
+    memcpy(message + s->label_len + 8, record, RECORD_BYTES);
+    hmac_sha256(&s->key, message, (size_t)s->label_len + 8 + RECORD_BYTES, mac);
+    memcpy(out, mac, TAG_BYTES);
+}
+
+/* n frames into n sealed records of RECORD_BYTES + TAG_BYTES each */
+void gc_link_seal(gc_sealer *s, const gc_frame *frames, long n, uint8_t *out) {
+    for (long i = 0; i < n; i++, out += RECORD_BYTES + TAG_BYTES) {
+        const gc_frame *f = &frames[i];
+        uint8_t dlc = f->dlc > 8 ? 8 : f->dlc;
+        put_le(out, f->id | (f->extended ? EXTENDED_FLAG : 0), 4);
+        out[4] = dlc;
+        memset(out + 5, 0, 8);
+        memcpy(out + 5, f->data, dlc);
+        memcpy(out + 13, &f->stamp, 8); /* x86-64 and aarch64: little-endian doubles */
+        tag(s, out, out + RECORD_BYTES);
+    }
+}
+
+/* n records into frames, in order; returns how many verified (the first that does not ends it) */
+long gc_link_open(gc_sealer *s, const uint8_t *records, long n, gc_frame *out) {
+    for (long i = 0; i < n; i++, records += RECORD_BYTES + TAG_BYTES) {
+        uint8_t expected[TAG_BYTES];
+        tag(s, records, expected);
+        if (!equal_in_constant_time(expected, records + RECORD_BYTES, TAG_BYTES)) {
+            s->seq--; /* as if never tried: the link is closed on a bad record anyway */
+            return i;
+        }
+        uint32_t ident = (uint32_t)get_le(records, 4);
+        gc_frame *f = &out[i];
+        memset(f, 0, sizeof *f);
+        f->id = ident & ~EXTENDED_FLAG;
+        f->extended = (ident & EXTENDED_FLAG) != 0;
+        f->dlc = records[4] > 8 ? 8 : records[4];
+        memcpy(f->data, records + 5, f->dlc);
+        memcpy(&f->stamp, records + 13, 8);
+    }
+    return n;
+}
+
+static uint64_t raw_of(const gc_field *f, uint64_t bits) {
+    uint64_t mask = f->length >= 64 ? ~0ull : ((1ull << f->length) - 1);
+    return (bits >> f->start) & mask;
+}
+
+/* a signal's value as cantools decodes it (little-endian layouts): raw * scale + offset */
+static double value_of(const gc_field *f, uint64_t bits) {
+    uint64_t raw = raw_of(f, bits);
+    int64_t v = (int64_t)raw;
+    if (f->is_signed && f->length < 64 && (raw >> (f->length - 1)) & 1) v = (int64_t)(raw | ~((1ull << f->length) - 1));
+    return (double)v * f->scale + f->offset;
+}
+
+/* the first freshness value after last whose low `bits` bits are `low` (secoc.next_freshness) */
+static uint64_t next_freshness(uint64_t last, uint64_t low, int bits) {
+    uint64_t size = 1ull << bits, candidate = (last & ~(size - 1)) | low;
+    return candidate <= last ? candidate + size : candidate;
+}
+
+/* a secoc state frame's MAC under the node's state key and the freshness rebuilt after last */
+static int verifies(const gc_core *c, const gc_frame *f, const gc_layout *layout, int node, uint64_t last,
+                    uint64_t bits, uint64_t *freshness) {
+    int mac_bytes = layout->f[F_MAC].length / 8, head = f->dlc - mac_bytes;
+    uint8_t message[2 + 8 + 8], mac[32];
+    *freshness = next_freshness(last, raw_of(&layout->f[F_FRESH], bits), layout->f[F_FRESH].length);
+    message[0] = (uint8_t)(f->id >> 8);
+    message[1] = (uint8_t)f->id;
+    for (int i = 0; i < 8; i++) message[2 + i] = (uint8_t)(*freshness >> (56 - 8 * i));
+    memcpy(message + 10, f->data, (size_t)head);
+    hmac_sha256(&c->state_mac_key[node], message, (size_t)(10 + head), mac);
+    return equal_in_constant_time(mac, f->data + head, (size_t)mac_bytes);
+}
+
+/* JointLink._plausible: a rate within the gate, a position step that rate allows since the last state */
+static int plausible(const gc_core *c, int j, double position, double velocity, double now, int rate_only) {
+    int step_ok = rate_only || !isfinite(c->received_at[j]) ||
+                  fabs(position - c->position[j]) <= c->gate_rate[j] * (now - c->received_at[j] + c->gate_slack) + c->gate_step;
+    return step_ok && fabs(velocity) <= c->gate_rate[j] && isfinite(position) && isfinite(velocity);
+}
+
+static int take_one(gc_core *c, const gc_frame *f, double now) {
+    const gc_layout *layout;
+    int j = -1, node, slot;
+    if (f->extended) return 0;
+    if (f->id > (uint32_t)c->joint_state_base && f->id <= (uint32_t)(c->joint_state_base + c->n_joints)) {
+        layout = &c->joint_state, j = (int)f->id - c->joint_state_base - 1, node = slot = j + 1;
+    } else if (c->secoc && f->id > (uint32_t)c->joint_rate_base && f->id <= (uint32_t)(c->joint_rate_base + c->n_joints)) {
+        layout = &c->joint_rate, j = (int)f->id - c->joint_rate_base - 1, node = j + 1, slot = 8 + j + 1;
+    } else if (f->id == (uint32_t)c->gripper_state_id) {
+        layout = &c->gripper_state, node = slot = 7;
+    } else {
+        return 0;
+    }
+    if (f->dlc != layout->length) return 0;
+    uint64_t bits = get_le(f->data, f->dlc), freshness = 0;
+    if (c->secoc && (!c->has_received[slot] || !c->has_state_key[node] ||
+                     !verifies(c, f, layout, node, c->received[slot], bits, &freshness)))
+        return 0;
+    const gc_field *fs = layout->f;
+    if (layout == &c->joint_state) {
+        double position = value_of(&fs[F_POSITION], bits);
+        double velocity = fs[F_VELOCITY].length ? value_of(&fs[F_VELOCITY], bits) : c->velocity[j];
+        int errors = fs[F_ERRORS].length ? (int)raw_of(&fs[F_ERRORS], bits) : -1;
+        if (errors >= 0 && c->reported_errors[j] >= 0 && errors != c->reported_errors[j]) return 0; /* an event */
+        if (!plausible(c, j, position, velocity, now, 0)) return 0;
+        if (errors >= 0) c->reported_errors[j] = errors;
+        c->position[j] = position, c->received_at[j] = now;
+        if (fs[F_VELOCITY].length) c->velocity[j] = velocity, c->rate_at[j] = now;
+        c->enabled[j] = (int)raw_of(&fs[F_ENABLED], bits);
+        c->watchdog[j] = (int)raw_of(&fs[F_WATCHDOG], bits);
+        c->estopped[j] = (int)raw_of(&fs[F_ESTOPPED], bits);
+        c->counter_echo[j] = (int)raw_of(&fs[F_ECHO], bits);
+        c->sent_counter[j] = c->last_command[j];
+    } else if (layout == &c->joint_rate) {
+        double velocity = value_of(&fs[F_VELOCITY], bits);
+        if (!plausible(c, j, c->position[j], velocity, now, 1)) return 0;
+        c->velocity[j] = velocity, c->rate_at[j] = now;
+    } else {
+        c->gripper_closed = value_of(&fs[F_CLOSED], bits);
+        c->grasped = (int)raw_of(&fs[F_GRASPED], bits);
+    }
+    if (c->secoc) {
+        c->counter_gaps += (int64_t)(freshness - c->received[slot] - 1);
+        c->received[slot] = freshness;
+    }
+    c->frames_taken++;
+    return 1;
+}
+
+/* takes frames in order while they are the usual state frames; returns how many it took */
+long gc_take(gc_core *c, const gc_frame *frames, long n, double now) {
+    for (long i = 0; i < n; i++)
+        if (!take_one(c, &frames[i], now)) return i;
+    return n;
+}
+
+/* a value into its signal as cantools encodes it: held within the DBC's range, (v - offset) / scale
+   rounded half to even, in two's complement over the signal's bits */
+static uint64_t encoded(const gc_field *f, double value) {
+    if (!f->length) return 0;
+    double held = value < f->minimum ? f->minimum : value > f->maximum ? f->maximum : value;
+    int64_t raw = (int64_t)nearbyint((held - f->offset) / f->scale);
+    uint64_t mask = f->length >= 64 ? ~0ull : ((1ull << f->length) - 1);
+    return ((uint64_t)raw & mask) << f->start;
+}
+
+static uint8_t crc8_step(uint8_t crc, uint8_t byte) { /* SAE J1850: polynomial 0x1D */
+    crc ^= byte;
+    for (int bit = 0; bit < 8; bit++) crc = (uint8_t)(crc & 0x80 ? (crc << 1) ^ 0x1D : crc << 1);
+    return crc;
+}
+
+static uint8_t crc8_j1850(uint8_t first, const uint8_t *data, int n) { /* initial value and final XOR 0xFF */
+    uint8_t crc = crc8_step(0xFF, first);
+    for (int i = 0; i < n; i++) crc = crc8_step(crc, data[i]);
+    return crc ^ 0xFF;
+}
+
+/* n joint command frames (identifiers, rates, accelerations, enable flags). secoc: signed under each
+   frame's session key (16 bytes each) at its freshness value (`counts`); plain: each frame's 4-bit
+   rolling counter (`counts`) and its CRC-8 over the identifier's low byte and the bytes before it */
+void gc_joint_commands(const gc_command_layout *layout, int secoc, const uint32_t *ids, const double *velocity,
+                       const double *accel, const int32_t *enable, const uint8_t *keys, const uint64_t *counts,
+                       long n, gc_frame *out) {
+    const gc_field *fs = layout->f;
+    for (long i = 0; i < n; i++) {
+        gc_frame *f = &out[i];
+        uint64_t bits = encoded(&fs[C_VELOCITY], velocity[i]) | encoded(&fs[C_ACCEL], accel[i]) |
+                        encoded(&fs[C_ENABLE], enable[i]);
+        uint64_t count = counts[i];
+        if (secoc) bits |= encoded(&fs[C_FRESH], (double)(count & ((1ull << fs[C_FRESH].length) - 1)));
+        else bits |= encoded(&fs[C_COUNTER], (double)(count & 0xF));
+        memset(f, 0, sizeof *f);
+        f->id = ids[i], f->dlc = (uint8_t)layout->length;
+        put_le(f->data, bits, layout->length);
+        if (secoc) {
+            int mac_bytes = fs[C_MAC].length / 8, head = layout->length - mac_bytes;
+            uint8_t message[2 + 8 + 8], mac[32];
+            gc_hmac_key k;
+            message[0] = (uint8_t)(f->id >> 8), message[1] = (uint8_t)f->id;
+            for (int b = 0; b < 8; b++) message[2 + b] = (uint8_t)(count >> (56 - 8 * b));
+            memcpy(message + 10, f->data, (size_t)head);
+            hmac_key(&k, keys + 16 * i, 16);
+            hmac_sha256(&k, message, (size_t)(10 + head), mac);
+            memcpy(f->data + head, mac, (size_t)mac_bytes);
+        } else {
+            f->data[layout->length - 1] = crc8_j1850((uint8_t)f->id, f->data, layout->length - 1);
+        }
+    }
+}

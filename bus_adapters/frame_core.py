@@ -1,0 +1,365 @@
+"""The CAN frames' hot path in compiled code (frame_core.c): the CAN link's record MACs for both ends,
+and the bridge's usual state frames verified, decoded, gated and filed a run at a time.
+
+Python keeps every rule of the protocol (bridge_io.JointLink._take, secoc.SecocBridge.read): the core
+takes only the usual case and stops, untouched, at the first frame that is not, which Python then
+takes. Both read and write one store, the core's table (`FrameCore.table`): the joints' readings, the
+secoc state keys and freshness values, the drives' command-error counts. The message layouts come
+from the DBC through cantools, so the C code knows no bit position of its own.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import struct
+from collections.abc import Iterator, MutableMapping
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from bus_adapters.dbc import (
+    GRIPPER_NODE,
+    GRIPPER_STATE_ID,
+    JOINT_COMMAND_BASE,
+    JOINT_RATE_BASE,
+    JOINT_STATE_BASE,
+    MAX_JOINTS,
+    database,
+)
+from fmu_build.native import compiled_library
+
+SOURCE = Path(__file__).with_name("frame_core.c")
+CFLAGS = ("-O2", "-std=c99", "-fPIC", "-Wall", "-Werror")
+RECORD_BYTES, TAG_BYTES = 21, 8
+LABEL_BYTES = 16
+NODES, SLOTS = 8, 16
+FIELDS = ("Position", "Velocity", "Enabled", "WatchdogTripped", "EStopped", "CounterEcho", "CommandErrors",
+          "ClosedFraction", "Grasped", "Freshness", "MAC")
+COMMAND_FIELDS = ("VelocityCmd", "AccelCmd", "Enable", "Counter", "CRC", "Freshness", "MAC")
+# a frame as the core holds it; numpy's view of the same bytes (frame arrays are numpy arrays)
+FRAME_DTYPE = np.dtype([("id", "<u4"), ("extended", "u1"), ("dlc", "u1"), ("data", "u1", 8), ("pad", "u1", 2),
+                        ("stamp", "<f8")])
+
+
+class _HmacKey(ctypes.Structure):
+    _fields_ = [("inner", ctypes.c_uint8 * 128), ("outer", ctypes.c_uint8 * 128)]
+
+
+class _Field(ctypes.Structure):
+    _fields_ = [("start", ctypes.c_int32), ("length", ctypes.c_int32), ("is_signed", ctypes.c_int32),
+                ("pad", ctypes.c_int32), ("scale", ctypes.c_double), ("offset", ctypes.c_double),
+                ("minimum", ctypes.c_double), ("maximum", ctypes.c_double)]
+
+
+class _Layout(ctypes.Structure):
+    _fields_ = [("length", ctypes.c_int32), ("pad", ctypes.c_int32), ("f", _Field * len(FIELDS))]
+
+
+class _CommandLayout(ctypes.Structure):
+    _fields_ = [("length", ctypes.c_int32), ("pad", ctypes.c_int32), ("f", _Field * len(COMMAND_FIELDS))]
+
+
+_J = ctypes.c_double * MAX_JOINTS
+_I = ctypes.c_int32 * MAX_JOINTS
+
+
+class CoreTable(ctypes.Structure):
+    """frame_core.c's gc_core: the configuration, the secoc receive state and the joint table."""
+
+    _fields_ = [("secoc", ctypes.c_int32), ("n_joints", ctypes.c_int32), ("joint_state_base", ctypes.c_int32),
+                ("joint_rate_base", ctypes.c_int32), ("gripper_state_id", ctypes.c_int32), ("pad0", ctypes.c_int32),
+                ("joint_state", _Layout), ("joint_rate", _Layout), ("gripper_state", _Layout),
+                ("state_key", (ctypes.c_uint8 * 16) * NODES), ("state_mac_key", _HmacKey * NODES),
+                ("has_state_key", ctypes.c_int32 * NODES),
+                ("received", ctypes.c_uint64 * SLOTS), ("has_received", ctypes.c_int32 * SLOTS),
+                ("position", _J), ("velocity", _J), ("received_at", _J), ("rate_at", _J), ("gate_rate", _J),
+                ("enabled", _I), ("watchdog", _I), ("estopped", _I), ("counter_echo", _I), ("sent_counter", _I),
+                ("last_command", _I), ("reported_errors", _I),
+                ("gate_slack", ctypes.c_double), ("gate_step", ctypes.c_double), ("gripper_closed", ctypes.c_double),
+                ("grasped", ctypes.c_int32), ("pad1", ctypes.c_int32),
+                ("counter_gaps", ctypes.c_int64), ("frames_taken", ctypes.c_int64)]
+
+
+class _Sealer(ctypes.Structure):
+    _fields_ = [("key", _HmacKey), ("label", ctypes.c_uint8 * LABEL_BYTES), ("label_len", ctypes.c_int32),
+                ("pad", ctypes.c_int32), ("seq", ctypes.c_uint64)]
+
+
+_library: ctypes.CDLL | None = None
+
+
+def _load() -> ctypes.CDLL:
+    global _library
+    if _library is None:
+        lib = ctypes.CDLL(str(compiled_library(SOURCE, CFLAGS)))
+        for name in ("gc_core_size", "gc_frame_size", "gc_sealer_size"):
+            getattr(lib, name).restype = ctypes.c_size_t
+        sizes = (lib.gc_core_size(), lib.gc_frame_size(), lib.gc_sealer_size())
+        if sizes != (ctypes.sizeof(CoreTable), FRAME_DTYPE.itemsize, ctypes.sizeof(_Sealer)):
+            raise RuntimeError(f"{SOURCE.name} and {Path(__file__).name} disagree on their structures: {sizes}")
+        crypto = ctypes.CDLL(ctypes.util.find_library("crypto") or "libcrypto.so.3")
+        lib.gc_init.argtypes = [ctypes.c_void_p] * 3
+        lib.gc_init(*(ctypes.cast(getattr(crypto, f"SHA256_{step}"), ctypes.c_void_p) for step in ("Init", "Update", "Final")))
+        lib.gc_sealer_init.argtypes = [ctypes.POINTER(_Sealer), ctypes.c_char_p]
+        lib.gc_set_state_key.argtypes = [ctypes.POINTER(CoreTable), ctypes.c_int, ctypes.c_char_p]
+        lib.gc_hmac.argtypes = [ctypes.c_char_p, ctypes.c_size_t, ctypes.c_char_p, ctypes.c_size_t, ctypes.c_char_p]
+        lib.gc_link_seal.argtypes = [ctypes.POINTER(_Sealer), ctypes.c_void_p, ctypes.c_long, ctypes.c_char_p]
+        lib.gc_link_open.restype = ctypes.c_long
+        lib.gc_link_open.argtypes = [ctypes.POINTER(_Sealer), ctypes.c_char_p, ctypes.c_long, ctypes.c_void_p]
+        lib.gc_joint_commands.argtypes = [ctypes.POINTER(_CommandLayout), ctypes.c_int] + [ctypes.c_void_p] * 6 + [
+            ctypes.c_long, ctypes.c_void_p]
+        lib.gc_take.restype = ctypes.c_long
+        lib.gc_take.argtypes = [ctypes.POINTER(CoreTable), ctypes.c_void_p, ctypes.c_long, ctypes.c_double]
+        _library = lib
+    return _library
+
+
+def hmac_sha256(key: bytes, data: bytes) -> bytes:
+    """The core's HMAC-SHA256 (keys of up to 64 bytes), for checking it against Python's."""
+    if len(key) > 64:
+        raise ValueError("the core's keys are at most 64 bytes")
+    out = ctypes.create_string_buffer(32)
+    _load().gc_hmac(key, len(key), data, len(data), out)
+    return out.raw
+
+
+def frames_array(n: int) -> np.ndarray:
+    return np.zeros(n, FRAME_DTYPE)
+
+
+_FRAME = struct.Struct("<IBB8s2xd")  # FRAME_DTYPE's bytes
+
+
+class Frame(NamedTuple):
+    """A received frame as a reader of the rig's frames uses it: the fields of a python-can Message,
+    without building one per frame."""
+
+    arbitration_id: int
+    is_extended_id: bool
+    data: bytes
+    timestamp: float
+
+
+def as_frames(frames: np.ndarray) -> list[Frame]:
+    """A frame array as Frames."""
+    data = frames["data"].tobytes()
+    return [Frame(ident, bool(ext), data[8 * i:8 * i + dlc], stamp) for i, (ident, ext, dlc, stamp) in
+            enumerate(zip(frames["id"].tolist(), frames["extended"].tolist(), frames["dlc"].tolist(),
+                          frames["stamp"].tolist(), strict=True))]
+
+
+def as_messages(frames: np.ndarray) -> list:
+    """A frame array as python-can Messages."""
+    import can
+
+    return [can.Message(arbitration_id=f.arbitration_id, is_extended_id=f.is_extended_id, data=f.data,
+                        timestamp=f.timestamp) for f in as_frames(frames)]
+
+
+def joined(batches: list[np.ndarray]) -> np.ndarray:
+    """Frame arrays one after the other (numpy's concatenate of a structured type is 20 times slower)."""
+    if len(batches) == 1:
+        return batches[0]
+    return np.frombuffer(b"".join(b.tobytes() for b in batches), FRAME_DTYPE)
+
+
+def frames_of(messages) -> np.ndarray:
+    """python-can Messages (or anything with their identifier, extended flag, data and timestamp) as a
+    frame array."""
+    packed = b"".join(_FRAME.pack(m.arbitration_id, bool(m.is_extended_id), min(len(m.data), 8), bytes(m.data[:8]),
+                                  float(m.timestamp or 0.0)) for m in messages)
+    return np.frombuffer(bytearray(packed), FRAME_DTYPE)
+
+
+class LinkSealer:
+    """The MACs of one direction of a CAN link session: a sequence number per record, never sent,
+    never reused."""
+
+    def __init__(self, session_key: bytes, direction: bytes):
+        if len(session_key) != 32 or len(direction) > LABEL_BYTES:
+            raise ValueError("a link session key is 32 bytes, its direction label at most 16")
+        self._lib, self._s = _load(), _Sealer()
+        self._lib.gc_sealer_init(self._s, session_key)
+        ctypes.memmove(self._s.label, direction, len(direction))
+        self._s.label_len = len(direction)
+
+    @property
+    def seq(self) -> int:
+        return self._s.seq
+
+    def copy(self) -> LinkSealer:
+        """A sealer in the same state: what this one makes next, made alongside."""
+        twin = LinkSealer.__new__(LinkSealer)
+        twin._lib, twin._s = self._lib, _Sealer.from_buffer_copy(self._s)
+        return twin
+
+    def seal(self, frames: np.ndarray) -> bytes:
+        """The records of these frames (a FRAME_DTYPE array), in order."""
+        out = ctypes.create_string_buffer(len(frames) * (RECORD_BYTES + TAG_BYTES))
+        self._lib.gc_link_seal(self._s, frames.ctypes.data, len(frames), out)
+        return out.raw
+
+    def open(self, records: bytes, out: np.ndarray) -> int:
+        """Opens whole records into `out` (at least as long); returns how many verified: fewer than
+        there were means the next one did not (forged, replayed, reordered or corrupted)."""
+        n = len(records) // (RECORD_BYTES + TAG_BYTES)
+        return self._lib.gc_link_open(self._s, records, n, out.ctypes.data)
+
+
+def _layout(target: _Layout | _CommandLayout, message, fields: tuple[str, ...] = FIELDS) -> None:
+    target.length = message.length
+    signals = {s.name: s for s in message.signals}
+    for i, name in enumerate(fields):
+        s = signals.get(name)
+        if s is None:
+            continue
+        if s.byte_order != "little_endian":
+            raise ValueError(f"{message.name}.{name}: the frame core reads little-endian signals only")
+        f = target.f[i]
+        f.start, f.length, f.is_signed = s.start, s.length, int(s.is_signed)
+        f.scale, f.offset = float(s.scale), float(s.offset)
+        f.minimum = -np.inf if s.minimum is None else float(s.minimum)
+        f.maximum = np.inf if s.maximum is None else float(s.maximum)
+
+
+class FrameCore:
+    """One bridge's table and the compiled taker of its usual state frames."""
+
+    def __init__(self, profile: str, n_joints: int, gate_rate: np.ndarray, gate_slack_s: float, gate_step: float):
+        self._lib, t = _load(), CoreTable()
+        messages = {m.frame_id: m for m in database(profile).messages}
+        t.secoc, t.n_joints = int(profile == "secoc"), n_joints
+        t.joint_state_base, t.joint_rate_base, t.gripper_state_id = JOINT_STATE_BASE, JOINT_RATE_BASE, GRIPPER_STATE_ID
+        _layout(t.joint_state, messages[JOINT_STATE_BASE + 1])
+        if t.secoc:
+            _layout(t.joint_rate, messages[JOINT_RATE_BASE + 1])
+        _layout(t.gripper_state, messages[GRIPPER_STATE_ID])
+        t.gate_slack, t.gate_step = gate_slack_s, gate_step
+        self.table = t
+        n = n_joints
+
+        def view(name: str) -> np.ndarray:
+            return np.ctypeslib.as_array(getattr(t, name))[:n]
+
+        self.position, self.velocity, self.received_at, self.rate_at = (
+            view(k) for k in ("position", "velocity", "received_at", "rate_at"))
+        self.enabled, self.watchdog, self.estopped, self.counter_echo, self.sent_counter, self.last_command = (
+            view(k) for k in ("enabled", "watchdog", "estopped", "counter_echo", "sent_counter", "last_command"))
+        self.reported_errors = view("reported_errors")
+        self.received_at[:], self.rate_at[:], self.reported_errors[:] = -np.inf, -np.inf, -1
+        view("gate_rate")[:] = gate_rate
+        self.received = FreshnessTable(t)
+        self.state_keys = StateKeys(t, self._lib)
+
+    def take(self, frames: np.ndarray, start: int, n: int, now: float) -> int:
+        """How many of frames[start:n] the core took, in order, from the first."""
+        return self._lib.gc_take(self.table, frames.ctypes.data + start * FRAME_DTYPE.itemsize, n - start, now)
+
+
+class CommandEncoder:
+    """The joint command frames of a profile, made and signed (secoc) or counted and checksummed
+    (plain) by the core; every value is first held within its signal's DBC range."""
+
+    def __init__(self, profile: str, n_joints: int):
+        self._lib, self.layout = _load(), _CommandLayout()
+        _layout(self.layout, next(m for m in database(profile).messages if m.frame_id == JOINT_COMMAND_BASE + 1),
+                COMMAND_FIELDS)
+        self.secoc = int(profile == "secoc")
+        self.velocity, self.accel = np.zeros(MAX_JOINTS), np.zeros(MAX_JOINTS)
+        self.enable, self.counts = np.ones(MAX_JOINTS, np.int32), np.zeros(MAX_JOINTS, np.uint64)
+        self.keys, self.ids = np.zeros((MAX_JOINTS, 16), np.uint8), np.zeros(MAX_JOINTS, np.uint32)
+        self.out = frames_array(MAX_JOINTS)
+        self._keys_set: list[bytes | None] = [None] * MAX_JOINTS  # what each row of `keys` holds
+        # the buffers' addresses, once (numpy's .ctypes costs some microseconds a call)
+        self._pointers = [a.ctypes.data for a in (self.ids, self.velocity, self.accel, self.enable, self.keys,
+                                                  self.counts)]
+        self._out = self.out.ctypes.data
+
+    def frames(self, joints, velocity, acceleration, enable, count, key=None) -> np.ndarray:
+        """The command frames of `joints` (1-based), each at its rate, acceleration and enable flag;
+        `count(frame_id)` gives a frame's freshness value (secoc) or counter (plain) as it is sent,
+        `key(joint)` its session key (secoc)."""
+        n = len(joints)
+        ids, counts, keys_set = self.ids, self.counts, self._keys_set
+        for i, j in enumerate(joints):
+            frame_id = JOINT_COMMAND_BASE + j
+            ids[i], counts[i] = frame_id, count(frame_id)
+            if key is not None and (k := key(j)) is not keys_set[i]:
+                self.keys[i], keys_set[i] = np.frombuffer(k, np.uint8), k
+        self.velocity[:n], self.accel[:n], self.enable[:n] = velocity, acceleration, enable
+        self._lib.gc_joint_commands(self.layout, self.secoc, *self._pointers, n, self._out)
+        return self.out[:n].copy()
+
+
+def _slot(frame_id: int) -> int:
+    """Where a state frame's freshness is kept (frame_core.c's slots)."""
+    if JOINT_STATE_BASE < frame_id <= JOINT_STATE_BASE + MAX_JOINTS:
+        return frame_id - JOINT_STATE_BASE
+    if frame_id == GRIPPER_STATE_ID:
+        return GRIPPER_NODE
+    if JOINT_RATE_BASE < frame_id <= JOINT_RATE_BASE + MAX_JOINTS:
+        return 8 + frame_id - JOINT_RATE_BASE
+    raise KeyError(frame_id)
+
+
+class FreshnessTable(MutableMapping):
+    """secoc: the last freshness accepted per state frame identifier, kept in the core's table."""
+
+    def __init__(self, table: CoreTable):
+        self._t = table
+
+    def _ids(self) -> list[int]:
+        ids = [JOINT_STATE_BASE + j for j in range(1, MAX_JOINTS + 1)] + [GRIPPER_STATE_ID]
+        return ids + [JOINT_RATE_BASE + j for j in range(1, MAX_JOINTS + 1)]
+
+    def __getitem__(self, frame_id: int) -> int:
+        slot = _slot(frame_id)
+        if not self._t.has_received[slot]:
+            raise KeyError(frame_id)
+        return self._t.received[slot]
+
+    def __setitem__(self, frame_id: int, freshness: int) -> None:
+        slot = _slot(frame_id)
+        self._t.received[slot], self._t.has_received[slot] = freshness, 1
+
+    def __delitem__(self, frame_id: int) -> None:
+        slot = _slot(frame_id)
+        if not self._t.has_received[slot]:
+            raise KeyError(frame_id)
+        self._t.has_received[slot] = 0
+
+    def __iter__(self) -> Iterator[int]:
+        return iter([i for i in self._ids() if self._t.has_received[_slot(i)]])
+
+    def __len__(self) -> int:
+        return sum(1 for _ in self)
+
+
+class StateKeys(MutableMapping):
+    """secoc: each node's state key (from its challenge), kept in the core's table."""
+
+    def __init__(self, table: CoreTable, lib: ctypes.CDLL):
+        self._t, self._lib = table, lib
+
+    def __getitem__(self, node: int) -> bytes:
+        if not 1 <= node < NODES or not self._t.has_state_key[node]:
+            raise KeyError(node)
+        return bytes(self._t.state_key[node])
+
+    def __setitem__(self, node: int, key: bytes) -> None:
+        if not 1 <= node < NODES or len(key) != 16:
+            raise KeyError(node)
+        self._lib.gc_set_state_key(self._t, node, key)
+
+    def __delitem__(self, node: int) -> None:
+        if node not in self:
+            raise KeyError(node)
+        self._t.has_state_key[node] = 0
+
+    def __iter__(self) -> Iterator[int]:
+        return iter([n for n in range(1, NODES) if self._t.has_state_key[n]])
+
+    def __len__(self) -> int:
+        return sum(1 for _ in self)

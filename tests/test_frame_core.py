@@ -1,0 +1,138 @@
+"""The compiled frame core against the protocol's rules in Python: the same frames, the same table.
+
+The bridge files each burst through `JointLink._file` (the compiled taker of the usual state frames,
+Python's `_take` for the rest); a second link takes every frame with `_take` alone. Over a stream
+with everything the rig's bus can bring (heartbeats with new challenges, syncs, lost and corrupted
+frames, forged MACs, states the gate must refuse, changed command-error counts, unknown and short
+frames), both end with the same readings, counters and freshness values.
+"""
+
+from __future__ import annotations
+
+import hmac
+import time
+
+import can
+import numpy as np
+import pytest
+
+from bus_adapters.bridge_io import JointLink
+from bus_adapters.can_protocol import NMT_OPERATIONAL, bridge_side, drive_side
+from bus_adapters.dbc import GRIPPER_NODE
+from bus_adapters.frame_core import LinkSealer, as_frames, frames_array, frames_of, hmac_sha256
+
+KEY = bytes(range(32))
+N = 4
+
+
+def test_the_cores_hmac_is_hmac_sha256():
+    rng = np.random.default_rng(3)
+    for n in (0, 1, 31, 55, 56, 64, 65, 200):
+        key, data = rng.bytes(int(rng.integers(1, 65))), rng.bytes(n)
+        assert hmac_sha256(key, data) == hmac.digest(key, data, "sha256")
+
+
+def test_a_link_record_opens_only_in_its_place_in_the_sequence():
+    sealer, opener = LinkSealer(KEY, b"to-bridge"), LinkSealer(KEY, b"to-bridge")
+    msgs = [can.Message(arbitration_id=0x181 + i, data=bytes(range(i, i + 5)), is_extended_id=False, timestamp=i)
+            for i in range(4)]
+    records = sealer.seal(frames_of(msgs))
+    out = frames_array(4)
+    assert opener.open(records[29:], out) == 0  # the second record first: out of place
+    assert opener.open(records, out) == 4
+    assert [f.arbitration_id for f in as_frames(out)] == [0x181, 0x182, 0x183, 0x184]
+    assert [f.data for f in as_frames(out)] == [bytes(m.data) for m in msgs]
+    tampered = bytearray(sealer.seal(frames_of(msgs[:2])))
+    tampered[29 + 6] ^= 0x10
+    assert opener.open(bytes(tampered), out) == 1  # the second does not verify
+
+
+def _stream(profile: str, ticks: int, rng: np.random.Generator) -> list[list[can.Message]]:
+    """The rig's bursts, tick by tick, with the faults a bus can bring mixed in."""
+    side = drive_side(profile, KEY, N)
+    q, errors, bursts = np.zeros(N), 0, []
+    for k in range(ticks):
+        q += rng.normal(0, 0.002, N)
+        qd = rng.normal(0, 0.1, N)
+        if rng.random() < 0.05:
+            errors += int(rng.integers(1, 3))  # the drives count rejected commands
+        frames = []
+        if k % 10 == 0:
+            frames += [side.heartbeat(node, NMT_OPERATIONAL, k, errors) for node in [*range(1, N + 1), GRIPPER_NODE]]
+        for j in range(N):
+            position = q[j] + (0.5 if rng.random() < 0.02 else 0.0)  # a jump no drive can make (a faulty drive)
+            frames += side.joint_state(j + 1, position, qd[j], True, False, False, errors)
+        frames += side.gripper_state(k / ticks, True, False, k > ticks // 2)
+        if k % 10 == 5:
+            frames += side.sync_frames()
+        if k == ticks // 3 and profile == "secoc":
+            side.end_session(2)  # node 2 restarts: a new challenge, a new state key
+        bursts.append(_faults(frames, rng))
+    return bursts
+
+
+def _faults(frames: list[can.Message], rng: np.random.Generator) -> list[can.Message]:
+    out = []
+    for msg in frames:
+        roll = rng.random()
+        if roll < 0.03:
+            continue  # lost
+        data = bytearray(msg.data)
+        if roll < 0.06:
+            data[int(rng.integers(0, len(data)))] ^= 1 << int(rng.integers(0, 8))  # corrupted (or a forged MAC)
+        elif roll < 0.07:
+            data = data[:-1]  # short
+        out.append(can.Message(arbitration_id=msg.arbitration_id, data=bytes(data), is_extended_id=False))
+        if roll > 0.99:
+            out.append(msg)  # replayed
+        if roll > 0.985 and roll <= 0.99:
+            out.append(can.Message(arbitration_id=0x321, data=b"\x00" * 8, is_extended_id=False))  # no node's
+    return out
+
+
+def _table(link: JointLink) -> dict:
+    c = link.core
+    table = {name: getattr(c, name).tolist() for name in ("position", "velocity", "received_at", "rate_at", "enabled",
+                                                         "watchdog", "estopped", "counter_echo", "sent_counter",
+                                                         "reported_errors")}
+    table |= {"gripper": (link.gripper_closed, link.grasped), "counters": link.counters.as_dict(),
+              "implausible": link.implausible, "state_failures": list(link.state_failures),
+              "error_events": list(link.error_events), "heartbeats": dict(link.heartbeats)}
+    if link.signer.profile == "secoc":
+        table |= {"rejected": vars(link.signer.rejected), "received": dict(link.signer.received),
+                  "keys": dict(link.signer.state_keys), "challenges": dict(link.signer.challenges)}
+    return table
+
+
+@pytest.fixture
+def buses(request):
+    buses = [can.Bus(interface="virtual", channel=f"core_{request.node.name}_{i}") for i in range(2)]
+    yield buses
+    for bus in buses:
+        bus.shutdown()
+
+
+@pytest.mark.parametrize("profile", ["secoc", "plain"])
+def test_the_compiled_taker_files_what_the_protocol_rules_file(profile, buses, monkeypatch):
+    compiled, reference = (JointLink(bus, N, side=bridge_side(profile, KEY, N), qd_max=np.full(N, 0.5)) for bus in buses)
+    clock = [100.0]
+    monkeypatch.setattr(time, "monotonic", lambda: clock[0])
+    hot = 0
+    for k, burst in enumerate(_stream(profile, 400, np.random.default_rng(11))):
+        clock[0] += 0.01
+        compiled._file(frames_of(burst))
+        for frame in as_frames(frames_of(burst)):
+            reference._take(frame, clock[0])
+        for link in (compiled, reference):  # commands (sessions, once the challenges are known): the counters echoed
+            if k == 1:
+                link.enable(True)
+            link.send_commands(np.full(N, 0.01 * (k % 7)), np.zeros(N), False)
+        hot += sum(1 for m in burst if 0x180 < m.arbitration_id <= 0x1A0)
+        assert _table(compiled) == _table(reference)
+    taken = compiled.core.table.frames_taken
+    assert taken > 0.8 * hot, (taken, hot)  # the compiled path did the work, not the fallback
+    assert compiled.implausible > 0 and compiled.counters.frames_rejected > 0  # the faults reached the rules
+    if profile == "secoc":
+        assert compiled.signer.rejected.bad_mac > 0 and compiled.signer.rejected.counter_gaps > 0
+    else:
+        assert compiled.error_events
