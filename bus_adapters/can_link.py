@@ -433,25 +433,30 @@ class CanLinkServer:
                         self.counters.frames_filtered += 1
                     msg = self.bus.recv(0.0)
                 if burst:
-                    self._write(conn, outbound, burst)
+                    self._write(conn, outbound, frames_of(burst))
         except OSError:
             pass
 
-    def _write(self, conn: socket.socket, outbound: LinkSealer, frames: list[can.Message]) -> None:
+    def _write(self, conn: socket.socket, outbound: LinkSealer, frames: np.ndarray) -> None:
         with self._write_lock:  # the sealer's sequence is the order on the wire
-            conn.sendall(_pack(frames, outbound))
+            conn.sendall(outbound.seal(frames))
             self.counters.frames_out += len(frames)
 
-    def send(self, frames: list[can.Message]) -> bool:
-        """Frames of this process's own nodes (the emulated drives) to the client, written now by the
-        caller's thread rather than through the channel and the link's thread: the rig's tick puts its
-        states on the wire at its instant. The client's filters apply; False (nothing sent) when no
-        client is connected, as on a bus nobody listens to."""
+    def send(self, frames: np.ndarray) -> bool:
+        """Frames of this process's own nodes (the emulated drives; a frame array) to the client, written
+        now by the caller's thread rather than through the channel and the link's thread: the rig's tick
+        puts its states on the wire at its instant. The client's filters apply; False (nothing sent) when
+        no client is connected, as on a bus nobody listens to."""
         with self._lock:
             client, outbound = self._client, self._outbound
         if client is None or outbound is None:
             return False
-        wanted = [msg for msg in frames if self._matches(msg)]
+        filters = self._filters
+        if filters is None:
+            wanted = frames
+        else:
+            ids = frames["id"]
+            wanted = frames[np.logical_or.reduce([(ids ^ f["can_id"]) & f["can_mask"] == 0 for f in filters])]
         self.counters.frames_filtered += len(frames) - len(wanted)
         try:
             self._write(client, outbound, wanted)

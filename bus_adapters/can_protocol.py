@@ -14,6 +14,7 @@ stale). Everything that is rejected is counted, by reason.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cache
 
 import can
 import cantools
@@ -26,10 +27,9 @@ from bus_adapters.dbc import (
     HEARTBEAT_BASE,
     JOINT_COMMAND_BASE,
     JOINT_STATE_BASE,
-    MAX_JOINTS,
     database,
 )
-from bus_adapters.frame_core import CommandEncoder, as_messages
+from bus_adapters.frame_core import MessageEncoder
 from bus_adapters.transports import SetupError
 
 ENABLE, DISABLE, ESTOP = 1, 0, 2
@@ -80,9 +80,6 @@ class CommandSigner:
     def __init__(self) -> None:
         self.counters: dict[int, int] = {}
         self.last_reject: str | None = None  # why read() refused its last frame
-        db = database()
-        self._msgs = {m.frame_id: m for m in db.messages}
-        self._encoder = CommandEncoder(self.profile, MAX_JOINTS)
 
     def ready(self) -> bool:
         """Whether enable frames can be made now (the plain profile needs nothing from the drives)."""
@@ -104,23 +101,23 @@ class CommandSigner:
         return []  # no freshness to resynchronise
 
     def _signed(self, frame_id: int, signals: dict) -> can.Message:
-        counter = self._next_counter(frame_id)
-        msg = self._msgs[frame_id]
-        payload = bytearray(msg.encode({**signals, "Counter": counter, "CRC": 0}, scaling=True, strict=False))
-        payload[-1] = frame_crc(frame_id, bytes(payload))
-        return _message(frame_id, bytes(payload))
+        return plain_encoder().messages([(frame_id, signals, None, self._next_counter(frame_id))])[0]
 
     def _next_counter(self, frame_id: int) -> int:
         counter = (self.counters.get(frame_id, 0) + 1) & 0xF
         self.counters[frame_id] = counter
         return counter
 
+    def _command_items(self, joints, velocity, acceleration, enable: bool) -> list[tuple]:
+        return [(JOINT_COMMAND_BASE + joint, {"VelocityCmd": velocity[i], "AccelCmd": acceleration[i], "Enable": int(enable)},
+                 None, self._next_counter(JOINT_COMMAND_BASE + joint)) for i, joint in enumerate(joints)]
+
     def joint_commands(self, velocity, acceleration, enable: bool = True):
         """The command frames of joints 1..len(velocity), as a frame array (made by the frame core)."""
-        return self._encoder.frames(range(1, len(velocity) + 1), velocity, acceleration, int(enable), self._next_counter)
+        return plain_encoder().encode(self._command_items(range(1, len(velocity) + 1), velocity, acceleration, enable))
 
     def joint_command(self, joint: int, velocity: float, acceleration: float = 0.0, enable: bool = True) -> can.Message:
-        return as_messages(self._encoder.frames([joint], velocity, acceleration, int(enable), self._next_counter))[0]
+        return plain_encoder().messages(self._command_items([joint], [velocity], [acceleration], enable))[0]
 
     def gripper_command(self, close: bool) -> can.Message:
         return self._signed(GRIPPER_COMMAND_ID, {"Close": int(close)})
@@ -214,18 +211,20 @@ class PlainDriveSide:
     def end_session(self, node: int) -> None:
         pass  # no sessions
 
-    def joint_state(self, joint: int, position: float, velocity: float, enabled: bool, watchdog: bool, estopped: bool,
-                    command_errors: int) -> list[can.Message]:
-        return [joint_state(joint, position, velocity, enabled, watchdog, estopped, self.echo(joint), command_errors)]
+    encoder = property(lambda self: plain_encoder())
 
-    def gripper_state(self, closed_fraction: float, closing: bool, watchdog: bool, grasped: bool) -> list[can.Message]:
-        return [gripper_state(closed_fraction, closing, watchdog, grasped)]
+    def joint_state_items(self, joint: int, position: float, velocity: float, enabled: bool, watchdog: bool,
+                          estopped: bool, command_errors: int) -> list[tuple]:
+        return [_joint_state_item(joint, position, velocity, enabled, watchdog, estopped, self.echo(joint), command_errors)]
 
-    def sync_frames(self) -> list[can.Message]:
+    def gripper_state_items(self, closed_fraction: float, closing: bool, watchdog: bool, grasped: bool) -> list[tuple]:
+        return [_gripper_state_item(closed_fraction, closing, watchdog, grasped)]
+
+    def sync_items(self) -> list[tuple]:
         return []  # no freshness to resynchronise
 
-    def heartbeat(self, node: int, state: int, counter: int, command_errors: int) -> can.Message:
-        return heartbeat(node, state, counter)
+    def heartbeat_items(self, node: int, state: int, counter: int, command_errors: int) -> list[tuple]:
+        return [_heartbeat_item(node, state, counter)]
 
 
 def bridge_side(profile: str, key: bytes | None, n_joints: int):
@@ -246,27 +245,40 @@ def drive_side(profile: str, key: bytes | None, n_joints: int):
     return SecocDrives(key, n_joints)
 
 
+@cache
+def plain_encoder() -> MessageEncoder:
+    """The frame core's encoder of the plain profile's messages."""
+    return MessageEncoder("plain")
+
+
+def _joint_state_item(joint: int, position: float, velocity: float, enabled: bool, watchdog: bool, estopped: bool,
+                      counter_echo: int, command_errors: int) -> tuple:
+    return (JOINT_STATE_BASE + joint, {"Position": position, "Velocity": velocity, "Enabled": int(enabled),
+                                       "WatchdogTripped": int(watchdog), "EStopped": int(estopped),
+                                       "CounterEcho": counter_echo & 0xF, "CommandErrors": command_errors & 0xFF}, None, 0)
+
+
+def _gripper_state_item(closed_fraction: float, closing: bool, watchdog: bool, grasped: bool) -> tuple:
+    return (GRIPPER_STATE_ID, {"ClosedFraction": closed_fraction, "Closing": int(closing),
+                               "WatchdogTripped": int(watchdog), "Grasped": int(grasped)}, None, 0)
+
+
+def _heartbeat_item(node: int, state: int, counter: int) -> tuple:
+    return (HEARTBEAT_BASE + node, {"State": state, "Counter": counter & 0xFF}, None, 0)
+
+
 def joint_state(joint: int, position: float, velocity: float, enabled: bool, watchdog: bool, estopped: bool,
                 counter_echo: int, command_errors: int) -> can.Message:
-    frame_id = JOINT_STATE_BASE + joint
-    msg = database().get_message_by_frame_id(frame_id)
-    data = msg.encode({"Position": position, "Velocity": velocity, "Enabled": int(enabled),
-                       "WatchdogTripped": int(watchdog), "EStopped": int(estopped), "CounterEcho": counter_echo & 0xF,
-                       "CommandErrors": command_errors & 0xFF}, strict=False)
-    return _message(frame_id, data)
+    return plain_encoder().messages([_joint_state_item(joint, position, velocity, enabled, watchdog, estopped,
+                                                       counter_echo, command_errors)])[0]
 
 
 def gripper_state(closed_fraction: float, closing: bool, watchdog: bool, grasped: bool = False) -> can.Message:
-    msg = database().get_message_by_frame_id(GRIPPER_STATE_ID)
-    return _message(GRIPPER_STATE_ID, msg.encode({"ClosedFraction": min(max(closed_fraction, 0.0), 1.0),
-                                                  "Closing": int(closing), "WatchdogTripped": int(watchdog),
-                                                  "Grasped": int(grasped)}))
+    return plain_encoder().messages([_gripper_state_item(closed_fraction, closing, watchdog, grasped)])[0]
 
 
 def heartbeat(node: int, state: int, counter: int) -> can.Message:
-    frame_id = HEARTBEAT_BASE + node
-    msg = database().get_message_by_frame_id(frame_id)
-    return _message(frame_id, msg.encode({"State": state, "Counter": counter & 0xFF}))
+    return plain_encoder().messages([_heartbeat_item(node, state, counter)])[0]
 
 
 def decode(msg: can.Message, profile: str = "plain") -> tuple[str, dict] | None:

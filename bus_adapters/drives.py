@@ -21,6 +21,7 @@ from bus_adapters.can_link import CanLinkServer
 from bus_adapters.can_protocol import ENABLE, ESTOP, NMT_OPERATIONAL, PlainDriveSide, RejectCounters, database, drive_side
 from bus_adapters.can_transport import BusConfig, open_bus
 from bus_adapters.dbc import GRIPPER_NODE, JOINT_COMMAND_SIGNALS, state_node
+from bus_adapters.frame_core import as_messages
 
 VELOCITY_RANGE = next(s[7] for s in JOINT_COMMAND_SIGNALS if s[0] == "VelocityCmd")  # the DBC's maximum (rad/s)
 
@@ -134,25 +135,25 @@ class DriveSet:
         """State frames of every drive (except silent ones) and the gripper; heartbeats at 10 Hz."""
         errors = self.side.counts.rejected + self.side.counts.counter_gaps
         side = self.side
-        frames = []
+        items = []  # the tick's frames, made by the frame core in one call
         beat = now >= self._next_heartbeat
         if beat:  # first: a bridge that has just started learns the challenges (secoc)
             self._next_heartbeat = now + HEARTBEAT_PERIOD_S
             self._heartbeat_counter += 1
-            frames += [side.heartbeat(j + 1, NMT_OPERATIONAL, self._heartbeat_counter, errors) for j in range(self.n)
-                       if j + 1 not in self.silent]
-            frames.append(side.heartbeat(GRIPPER_NODE, NMT_OPERATIONAL, self._heartbeat_counter, errors))
+            for node in [j + 1 for j in range(self.n) if j + 1 not in self.silent] + [GRIPPER_NODE]:
+                items += side.heartbeat_items(node, NMT_OPERATIONAL, self._heartbeat_counter, errors)
         for j in range(self.n):
             if j + 1 not in self.silent:
-                frames += side.joint_state(j + 1, q[j], qd[j], bool(self.joint_enabled[j]), bool(self.tripped[j]),
-                                           self.estopped, errors)
-        frames += side.gripper_state(gripper_closed, self.close_gripper, False, grasped)
+                items += side.joint_state_items(j + 1, q[j], qd[j], bool(self.joint_enabled[j]), bool(self.tripped[j]),
+                                                self.estopped, errors)
+        items += side.gripper_state_items(gripper_closed, self.close_gripper, False, grasped)
         if beat:  # last: each node's whole state freshness, after this tick's states (secoc)
-            frames += [f for f in side.sync_frames() if state_node(f.arbitration_id) not in self.silent]
-        self._send(frames)
+            items += [item for item in side.sync_items() if state_node(item[0]) not in self.silent]
+        self._send(side.encoder.encode(items))
 
-    def _send(self, frames: list[can.Message]) -> None:
-        for frame in frames:
+    def _send(self, frames: np.ndarray) -> None:
+        """A frame array on the bus, in order."""
+        for frame in as_messages(frames):
             self.bus.send(frame)
         self.counters.frames_sent += len(frames)
 
@@ -180,7 +181,7 @@ class CanDrives(DriveSet):
         if self.flood is not None:
             rig.stack.callback(self.flood.close)
 
-    def _send(self, frames: list[can.Message]) -> None:
+    def _send(self, frames: np.ndarray) -> None:
         """On a served link straight to the bridge, at once (on the channel they would wait for the link's
         thread, which the tick's physics keeps from the interpreter)."""
         if self.server is None:

@@ -70,12 +70,14 @@ typedef struct {
     gc_field f[F_COUNT];
 } gc_layout;
 
-enum { C_VELOCITY, C_ACCEL, C_ENABLE, C_COUNTER, C_CRC, C_FRESH, C_MAC, C_COUNT };
+#define MAX_FIELDS 12
 
+/* any message of a profile, for encoding: its fields in the DBC's order, and which of them carry the
+   freshness value and the MAC (secoc) or the rolling counter and the CRC (plain commands); -1: none */
 typedef struct {
-    int32_t length, pad;
-    gc_field f[C_COUNT];
-} gc_command_layout;
+    int32_t length, n_fields, fresh, mac, counter, crc;
+    gc_field f[MAX_FIELDS];
+} gc_message;
 
 typedef struct {
     int32_t secoc, n_joints, joint_state_base, joint_rate_base, gripper_state_id, pad0;
@@ -314,25 +316,33 @@ static uint8_t crc8_j1850(uint8_t first, const uint8_t *data, int n) { /* initia
     return crc ^ 0xFF;
 }
 
-/* n joint command frames (identifiers, rates, accelerations, enable flags). secoc: signed under each
-   frame's session key (16 bytes each) at its freshness value (`counts`); plain: each frame's 4-bit
-   rolling counter (`counts`) and its CRC-8 over the identifier's low byte and the bytes before it */
-void gc_joint_commands(const gc_command_layout *layout, int secoc, const uint32_t *ids, const double *velocity,
-                       const double *accel, const int32_t *enable, const uint8_t *keys, const uint64_t *counts,
-                       long n, gc_frame *out) {
-    const gc_field *fs = layout->f;
+/* n frames: frame i of message table[which[i]], its identifier ids[i], its field k the value
+   values[i * MAX_FIELDS + k]. A signed message's freshness field carries the low bits of counts[i]
+   and its MAC the truncated HMAC-SHA256 under the 16-byte key keys[16 i] over the identifier, the
+   whole freshness value and the bytes before the MAC; a checked one's counter field the low bits of
+   counts[i], and its CRC byte the CRC-8 over the identifier's low byte and the bytes before it */
+void gc_encode(const gc_message *table, const int32_t *which, const uint32_t *ids, const double *values,
+               const uint8_t *keys, const uint64_t *counts, long n, gc_frame *out) {
     for (long i = 0; i < n; i++) {
+        const gc_message *m = &table[which[i]];
+        const double *v = values + i * MAX_FIELDS;
         gc_frame *f = &out[i];
-        uint64_t bits = encoded(&fs[C_VELOCITY], velocity[i]) | encoded(&fs[C_ACCEL], accel[i]) |
-                        encoded(&fs[C_ENABLE], enable[i]);
-        uint64_t count = counts[i];
-        if (secoc) bits |= encoded(&fs[C_FRESH], (double)(count & ((1ull << fs[C_FRESH].length) - 1)));
-        else bits |= encoded(&fs[C_COUNTER], (double)(count & 0xF));
+        uint64_t bits = 0, count = counts[i];
+        for (int k = 0; k < m->n_fields; k++) {
+            const gc_field *field = &m->f[k];
+            if (k == m->mac || k == m->crc) continue;
+            if (k == m->fresh || k == m->counter) {
+                uint64_t mask = field->length >= 64 ? ~0ull : ((1ull << field->length) - 1);
+                bits |= (count & mask) << field->start;
+            } else {
+                bits |= encoded(field, v[k]);
+            }
+        }
         memset(f, 0, sizeof *f);
-        f->id = ids[i], f->dlc = (uint8_t)layout->length;
-        put_le(f->data, bits, layout->length);
-        if (secoc) {
-            int mac_bytes = fs[C_MAC].length / 8, head = layout->length - mac_bytes;
+        f->id = ids[i], f->dlc = (uint8_t)m->length;
+        put_le(f->data, bits, m->length);
+        if (m->mac >= 0) {
+            int mac_bytes = m->f[m->mac].length / 8, head = m->length - mac_bytes;
             uint8_t message[2 + 8 + 8], mac[32];
             gc_hmac_key k;
             message[0] = (uint8_t)(f->id >> 8), message[1] = (uint8_t)f->id;
@@ -341,8 +351,8 @@ void gc_joint_commands(const gc_command_layout *layout, int secoc, const uint32_
             hmac_key(&k, keys + 16 * i, 16);
             hmac_sha256(&k, message, (size_t)(10 + head), mac);
             memcpy(f->data + head, mac, (size_t)mac_bytes);
-        } else {
-            f->data[layout->length - 1] = crc8_j1850((uint8_t)f->id, f->data, layout->length - 1);
+        } else if (m->crc >= 0) {
+            f->data[m->length - 1] = crc8_j1850((uint8_t)f->id, f->data, m->length - 1);
         }
     }
 }

@@ -22,7 +22,6 @@ import numpy as np
 from bus_adapters.dbc import (
     GRIPPER_NODE,
     GRIPPER_STATE_ID,
-    JOINT_COMMAND_BASE,
     JOINT_RATE_BASE,
     JOINT_STATE_BASE,
     MAX_JOINTS,
@@ -37,7 +36,7 @@ LABEL_BYTES = 16
 NODES, SLOTS = 8, 16
 FIELDS = ("Position", "Velocity", "Enabled", "WatchdogTripped", "EStopped", "CounterEcho", "CommandErrors",
           "ClosedFraction", "Grasped", "Freshness", "MAC")
-COMMAND_FIELDS = ("VelocityCmd", "AccelCmd", "Enable", "Counter", "CRC", "Freshness", "MAC")
+MAX_FIELDS = 12  # frame_core.c's, per message
 # a frame as the core holds it; numpy's view of the same bytes (frame arrays are numpy arrays)
 FRAME_DTYPE = np.dtype([("id", "<u4"), ("extended", "u1"), ("dlc", "u1"), ("data", "u1", 8), ("pad", "u1", 2),
                         ("stamp", "<f8")])
@@ -57,8 +56,10 @@ class _Layout(ctypes.Structure):
     _fields_ = [("length", ctypes.c_int32), ("pad", ctypes.c_int32), ("f", _Field * len(FIELDS))]
 
 
-class _CommandLayout(ctypes.Structure):
-    _fields_ = [("length", ctypes.c_int32), ("pad", ctypes.c_int32), ("f", _Field * len(COMMAND_FIELDS))]
+class _Message(ctypes.Structure):
+    _fields_ = [("length", ctypes.c_int32), ("n_fields", ctypes.c_int32), ("fresh", ctypes.c_int32),
+                ("mac", ctypes.c_int32), ("counter", ctypes.c_int32), ("crc", ctypes.c_int32),
+                ("f", _Field * MAX_FIELDS)]
 
 
 _J = ctypes.c_double * MAX_JOINTS
@@ -108,8 +109,7 @@ def _load() -> ctypes.CDLL:
         lib.gc_link_seal.argtypes = [ctypes.POINTER(_Sealer), ctypes.c_void_p, ctypes.c_long, ctypes.c_char_p]
         lib.gc_link_open.restype = ctypes.c_long
         lib.gc_link_open.argtypes = [ctypes.POINTER(_Sealer), ctypes.c_char_p, ctypes.c_long, ctypes.c_void_p]
-        lib.gc_joint_commands.argtypes = [ctypes.POINTER(_CommandLayout), ctypes.c_int] + [ctypes.c_void_p] * 6 + [
-            ctypes.c_long, ctypes.c_void_p]
+        lib.gc_encode.argtypes = [ctypes.c_void_p] + [ctypes.c_void_p] * 5 + [ctypes.c_long, ctypes.c_void_p]
         lib.gc_take.restype = ctypes.c_long
         lib.gc_take.argtypes = [ctypes.POINTER(CoreTable), ctypes.c_void_p, ctypes.c_long, ctypes.c_double]
         _library = lib
@@ -208,16 +208,21 @@ class LinkSealer:
         return self._lib.gc_link_open(self._s, records, n, out.ctypes.data)
 
 
-def _layout(target: _Layout | _CommandLayout, message, fields: tuple[str, ...] = FIELDS) -> None:
+def _layout(target: _Layout, message) -> None:
     target.length = message.length
+    _fill_fields(target.f, message, FIELDS)
+
+
+def _fill_fields(fields, message, names) -> None:
+    """The layout of the message's signals `names`, in that order (a name it lacks: length 0)."""
     signals = {s.name: s for s in message.signals}
-    for i, name in enumerate(fields):
+    for i, name in enumerate(names):
         s = signals.get(name)
         if s is None:
             continue
         if s.byte_order != "little_endian":
             raise ValueError(f"{message.name}.{name}: the frame core reads little-endian signals only")
-        f = target.f[i]
+        f = fields[i]
         f.start, f.length, f.is_signed = s.start, s.length, int(s.is_signed)
         f.scale, f.offset = float(s.scale), float(s.offset)
         f.minimum = -np.inf if s.minimum is None else float(s.minimum)
@@ -258,39 +263,63 @@ class FrameCore:
         return self._lib.gc_take(self.table, frames.ctypes.data + start * FRAME_DTYPE.itemsize, n - start, now)
 
 
-class CommandEncoder:
-    """The joint command frames of a profile, made and signed (secoc) or counted and checksummed
-    (plain) by the core; every value is first held within its signal's DBC range."""
+class MessageEncoder:
+    """Every message of a profile, encoded by the core: each value first held within its signal's DBC
+    range; signed messages (secoc: a Freshness and a MAC) under the key and at the freshness value
+    given, checked ones (plain commands: a Counter and a CRC) at the counter given.
 
-    def __init__(self, profile: str, n_joints: int):
-        self._lib, self.layout = _load(), _CommandLayout()
-        _layout(self.layout, next(m for m in database(profile).messages if m.frame_id == JOINT_COMMAND_BASE + 1),
-                COMMAND_FIELDS)
-        self.secoc = int(profile == "secoc")
-        self.velocity, self.accel = np.zeros(MAX_JOINTS), np.zeros(MAX_JOINTS)
-        self.enable, self.counts = np.ones(MAX_JOINTS, np.int32), np.zeros(MAX_JOINTS, np.uint64)
-        self.keys, self.ids = np.zeros((MAX_JOINTS, 16), np.uint8), np.zeros(MAX_JOINTS, np.uint32)
-        self.out = frames_array(MAX_JOINTS)
-        self._keys_set: list[bytes | None] = [None] * MAX_JOINTS  # what each row of `keys` holds
+    `encode(items)` makes one frame per item, in one call: (frame id, {signal: value}, key or None,
+    freshness or counter). The buffers stay allocated for MAX_BATCH frames a call."""
+
+    MAX_BATCH = 64
+
+    def __init__(self, profile: str):
+        self._lib = _load()
+        messages = sorted(database(profile).messages, key=lambda m: m.frame_id)
+        self.table = (_Message * len(messages))()
+        self.index, self.fields = {}, {}
+        for i, message in enumerate(messages):
+            names = [sig.name for sig in message.signals]
+            if len(names) > MAX_FIELDS:
+                raise ValueError(f"{message.name}: more than {MAX_FIELDS} signals")
+            m = self.table[i]
+            m.length, m.n_fields = message.length, len(names)
+            _fill_fields(m.f, message, names)
+            signed = "MAC" in names
+            m.fresh = names.index("Freshness") if signed else -1
+            m.mac = names.index("MAC") if signed else -1
+            m.counter = names.index("Counter") if "CRC" in names else -1
+            m.crc = names.index("CRC") if "CRC" in names else -1
+            self.index[message.frame_id], self.fields[message.frame_id] = i, names
+        n = self.MAX_BATCH
+        self.which, self.ids = np.zeros(n, np.int32), np.zeros(n, np.uint32)
+        self.values, self.keys, self.counts = np.zeros((n, MAX_FIELDS)), np.zeros((n, 16), np.uint8), np.zeros(n, np.uint64)
+        self.out = frames_array(n)
+        self._keys_set: list[bytes | None] = [None] * n  # what each row of `keys` holds
         # the buffers' addresses, once (numpy's .ctypes costs some microseconds a call)
-        self._pointers = [a.ctypes.data for a in (self.ids, self.velocity, self.accel, self.enable, self.keys,
-                                                  self.counts)]
+        self._pointers = [ctypes.addressof(self.table)] + [a.ctypes.data for a in (self.which, self.ids, self.values,
+                                                                                  self.keys, self.counts)]
         self._out = self.out.ctypes.data
 
-    def frames(self, joints, velocity, acceleration, enable, count, key=None) -> np.ndarray:
-        """The command frames of `joints` (1-based), each at its rate, acceleration and enable flag;
-        `count(frame_id)` gives a frame's freshness value (secoc) or counter (plain) as it is sent,
-        `key(joint)` its session key (secoc)."""
-        n = len(joints)
-        ids, counts, keys_set = self.ids, self.counts, self._keys_set
-        for i, j in enumerate(joints):
-            frame_id = JOINT_COMMAND_BASE + j
-            ids[i], counts[i] = frame_id, count(frame_id)
-            if key is not None and (k := key(j)) is not keys_set[i]:
-                self.keys[i], keys_set[i] = np.frombuffer(k, np.uint8), k
-        self.velocity[:n], self.accel[:n], self.enable[:n] = velocity, acceleration, enable
-        self._lib.gc_joint_commands(self.layout, self.secoc, *self._pointers, n, self._out)
+    def encode(self, items) -> np.ndarray:
+        """The frames of (frame id, {signal: value}, key or None, freshness or counter) items, in order."""
+        n = len(items)
+        if n > self.MAX_BATCH:
+            return joined([self.encode(items[i:i + self.MAX_BATCH]) for i in range(0, n, self.MAX_BATCH)])
+        which, ids, values, counts, keys_set = self.which, self.ids, self.values, self.counts, self._keys_set
+        for i, (frame_id, signals, key, count) in enumerate(items):
+            which[i], ids[i], counts[i] = self.index[frame_id], frame_id, count
+            row = values[i]
+            for k, name in enumerate(self.fields[frame_id]):
+                row[k] = signals.get(name, 0.0)
+            if key is not None and key is not keys_set[i]:
+                self.keys[i], keys_set[i] = np.frombuffer(key, np.uint8), key
+        self._lib.gc_encode(*self._pointers, n, self._out)
         return self.out[:n].copy()
+
+    def messages(self, items) -> list:
+        """As encode, as python-can Messages."""
+        return as_messages(self.encode(items))
 
 
 def _slot(frame_id: int) -> int:

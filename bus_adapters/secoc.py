@@ -39,14 +39,13 @@ from bus_adapters.dbc import (
     JOINT_COMMAND_BASE,
     JOINT_RATE_BASE,
     JOINT_STATE_BASE,
-    MAX_JOINTS,
     SESSION_ENABLE_BASE,
     STATE_SYNC_BASE,
     command_frame_id,
     state_frame_ids,
     state_node,
 )
-from bus_adapters.frame_core import CommandEncoder, as_messages
+from bus_adapters.frame_core import MessageEncoder
 
 LABEL = b"grapple-secoc/1 "
 
@@ -100,17 +99,11 @@ class _Codec:
         self.db = database("secoc")
         self.messages = {m.frame_id: m for m in self.db.messages}
         self.layouts = _layouts()
+        self.encoder = MessageEncoder("secoc")  # the frame core makes every frame
 
     def sign(self, frame_id: int, signals: dict, key: bytes, freshness: int) -> can.Message:
         """The signed frame; every value is first held within its signal's DBC range (what it can carry)."""
-        layout = self.layouts[frame_id]
-        message = self.messages[frame_id]
-        values = {s.name: min(max(signals[s.name], s.minimum), s.maximum) for s in message.signals if s.name in signals}
-        payload = bytearray(message.encode(
-            {**values, "Freshness": freshness & ((1 << layout.fresh_bits) - 1), "MAC": 0}, scaling=True, strict=False))
-        head = bytes(payload[: -layout.mac_bytes])
-        payload[-layout.mac_bytes:] = frame_mac(key, frame_id, freshness, head, layout.mac_bytes)
-        return can.Message(arbitration_id=frame_id, data=bytes(payload), is_extended_id=False)
+        return self.encoder.messages([(frame_id, signals, key, freshness)])[0]
 
     def verify(self, msg: can.Message, key: bytes | None, last: int, sync: bool = False) -> tuple[int, dict] | str:
         """(full freshness, signals) of a frame that verifies under key after freshness `last`; else why
@@ -149,8 +142,7 @@ class _Codec:
         return freshness
 
     def plain(self, frame_id: int, signals: dict) -> can.Message:
-        return can.Message(arbitration_id=frame_id, data=self.messages[frame_id].encode(signals, strict=False),
-                           is_extended_id=False)
+        return self.encoder.messages([(frame_id, signals, None, 0)])[0]
 
 
 @dataclass
@@ -175,7 +167,6 @@ class SecocBridge:
         self.nodes = nodes  # the nodes to enable (set by the link: its joints and the gripper)
         self.rejected = RejectCounters()
         self.last_reject: str | None = None  # why read() refused its last frame
-        self._encoder = CommandEncoder(self.profile, MAX_JOINTS)
 
     def ready(self) -> bool:
         """Whether every node's challenge is known (sessions can be opened)."""
@@ -220,14 +211,20 @@ class SecocBridge:
         session = self.sessions.get(joint)
         return bytes(16) if session is None else session.key
 
+    def _command_items(self, joints, velocity, acceleration, enable: bool) -> list[tuple]:
+        items = []
+        for i, joint in enumerate(joints):
+            frame_id = JOINT_COMMAND_BASE + joint
+            items.append((frame_id, {"VelocityCmd": velocity[i], "AccelCmd": acceleration[i], "Enable": int(enable)},
+                          self._command_key(joint), self._next_freshness(frame_id)))
+        return items
+
     def joint_commands(self, velocity, acceleration, enable: bool = True):
         """The command frames of joints 1..len(velocity), as a frame array (made and signed by the frame core)."""
-        return self._encoder.frames(range(1, len(velocity) + 1), velocity, acceleration, int(enable),
-                                    self._next_freshness, self._command_key)
+        return self.codec.encoder.encode(self._command_items(range(1, len(velocity) + 1), velocity, acceleration, enable))
 
     def joint_command(self, joint: int, velocity: float, acceleration: float = 0.0, enable: bool = True) -> can.Message:
-        return as_messages(self._encoder.frames([joint], velocity, acceleration, int(enable), self._next_freshness,
-                                                self._command_key))[0]
+        return self.codec.encoder.messages(self._command_items([joint], [velocity], [acceleration], enable))[0]
 
     def gripper_command(self, close: bool) -> can.Message:
         return self._signed(GRIPPER_NODE, GRIPPER_COMMAND_ID, {"Close": int(close)})
@@ -400,32 +397,34 @@ class SecocDrives:
     def echo(self, joint: int) -> int:
         return self.echoes.get(JOINT_COMMAND_BASE + joint, 0)
 
+    @property
+    def encoder(self) -> MessageEncoder:
+        return self.codec.encoder
+
     def _next_state_freshness(self, node: int) -> int:
         self._challenge(node)
         self.sent[node] = self.sent.get(node, 0) + 1
         return self.sent[node]
 
-    def joint_state(self, joint: int, position: float, velocity: float, enabled: bool, watchdog: bool, estopped: bool,
-                    command_errors: int) -> list[can.Message]:
-        """The JointState and the JointRate of one tick, under one freshness value."""
+    def joint_state_items(self, joint: int, position: float, velocity: float, enabled: bool, watchdog: bool,
+                          estopped: bool, command_errors: int) -> list[tuple]:
+        """The JointState and the JointRate of one tick, under one freshness value (encoder items)."""
         freshness, key = self._next_state_freshness(joint), self.state_keys[joint]
-        return [self.codec.sign(JOINT_STATE_BASE + joint, {
-                    "Position": position, "Enabled": int(enabled), "WatchdogTripped": int(watchdog),
-                    "EStopped": int(estopped), "CounterEcho": self.echo(joint)}, key, freshness),
-                self.codec.sign(JOINT_RATE_BASE + joint, {"Velocity": velocity}, key, freshness)]
+        return [(JOINT_STATE_BASE + joint, {"Position": position, "Enabled": int(enabled), "WatchdogTripped": int(watchdog),
+                                            "EStopped": int(estopped), "CounterEcho": self.echo(joint)}, key, freshness),
+                (JOINT_RATE_BASE + joint, {"Velocity": velocity}, key, freshness)]
 
-    def gripper_state(self, closed_fraction: float, closing: bool, watchdog: bool, grasped: bool) -> list[can.Message]:
+    def gripper_state_items(self, closed_fraction: float, closing: bool, watchdog: bool, grasped: bool) -> list[tuple]:
         freshness = self._next_state_freshness(GRIPPER_NODE)
-        return [self.codec.sign(GRIPPER_STATE_ID, {
-            "ClosedFraction": closed_fraction, "Closing": int(closing),
-            "WatchdogTripped": int(watchdog), "Grasped": int(grasped)}, self.state_keys[GRIPPER_NODE], freshness)]
+        return [(GRIPPER_STATE_ID, {"ClosedFraction": closed_fraction, "Closing": int(closing),
+                                    "WatchdogTripped": int(watchdog), "Grasped": int(grasped)},
+                 self.state_keys[GRIPPER_NODE], freshness)]
 
-    def sync_frames(self) -> list[can.Message]:
+    def sync_items(self) -> list[tuple]:
         """A StateSync per node that has sent states: the whole freshness of its state frames, signed."""
-        return [self.codec.sign(STATE_SYNC_BASE + node, {}, self.state_keys[node], sent) for node, sent in self.sent.items()]
+        return [(STATE_SYNC_BASE + node, {}, self.state_keys[node], sent) for node, sent in self.sent.items()]
 
-    def heartbeat(self, node: int, state: int, counter: int, command_errors: int) -> can.Message:
-        return self.codec.plain(HEARTBEAT_BASE + node, {"State": state, "Counter": counter & 0xFF,
-                                                        "Challenge": self._challenge(node),
-                                                        "CommandErrors": command_errors & 0xFF})
+    def heartbeat_items(self, node: int, state: int, counter: int, command_errors: int) -> list[tuple]:
+        return [(HEARTBEAT_BASE + node, {"State": state, "Counter": counter & 0xFF, "Challenge": self._challenge(node),
+                                         "CommandErrors": command_errors & 0xFF}, None, 0)]
 

@@ -366,14 +366,14 @@ def test_the_rig_writes_a_tick_at_once_and_the_bridge_takes_it_as_one_burst_thro
     the link's thread) reach the bridge in order; recv_burst hands over every whole frame there is,
     filtered as python-can's recv would; send_frames writes a cycle's commands in one write, in order."""
     server, rig = link
-    assert not server.send([can.Message(arbitration_id=0x181, data=b"early", is_extended_id=False)])  # nobody listens
+    assert not server.send(frames_of([can.Message(arbitration_id=0x181, data=b"early", is_extended_id=False)]))  # nobody listens
     bridge = CanLinkBus(f"tcp://127.0.0.1:{server.port}", key=key)
     try:
         bridge.set_filters([{"can_id": 0x180, "can_mask": 0x7F0}])
         assert _wait(lambda: server._filters is not None)
         tick = [can.Message(arbitration_id=0x181 + i % 3, data=bytes([i]) * 4, is_extended_id=False) for i in range(7)]
         foreign = can.Message(arbitration_id=0x321, data=b"flood", is_extended_id=False)
-        assert server.send([*tick[:4], foreign, *tick[4:]])
+        assert server.send(frames_of([*tick[:4], foreign, *tick[4:]]))
         frames = []
         assert _wait(lambda: frames.extend(bridge.recv_burst(0.05)) or len(frames) >= 7)
         assert [(f.arbitration_id, f.data) for f in frames] == [(m.arbitration_id, bytes(m.data)) for m in tick]

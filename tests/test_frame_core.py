@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 
 from bus_adapters.bridge_io import JointLink
-from bus_adapters.can_protocol import NMT_OPERATIONAL, bridge_side, drive_side
-from bus_adapters.dbc import GRIPPER_NODE
-from bus_adapters.frame_core import LinkSealer, as_frames, frames_array, frames_of, hmac_sha256
+from bus_adapters.can_protocol import NMT_OPERATIONAL, bridge_side, drive_side, frame_crc
+from bus_adapters.dbc import GRIPPER_NODE, database
+from bus_adapters.frame_core import LinkSealer, MessageEncoder, as_frames, frames_array, frames_of, hmac_sha256
 
 KEY = bytes(range(32))
 N = 4
@@ -47,6 +47,37 @@ def test_a_link_record_opens_only_in_its_place_in_the_sequence():
     assert opener.open(bytes(tampered), out) == 1  # the second does not verify
 
 
+@pytest.mark.parametrize("profile", ["secoc", "plain"])
+def test_every_message_is_encoded_as_cantools_encodes_it_and_signed_as_its_profile_says(profile):
+    """The core's encoder against cantools and Python's hmac, for every message of the profile, over
+    values anywhere in (and at the ends of) each signal's range."""
+    encoder, rng = MessageEncoder(profile), np.random.default_rng(5)
+    for message in database(profile).messages:
+        names = {s.name for s in message.signals}
+        made = {"Freshness", "MAC"} if "MAC" in names else {"Counter", "CRC"} if "CRC" in names else set()
+        for _ in range(40):
+            signals = {}
+            for s in message.signals:
+                if s.name in made:
+                    continue
+                value = rng.choice([s.minimum, s.maximum, rng.uniform(s.minimum, s.maximum)])
+                signals[s.name] = float(value) if s.scale != 1 else int(round(value))
+            key, count = rng.bytes(16), int(rng.integers(0, 2**40))
+            got = as_frames(encoder.encode([(message.frame_id, signals, key, count)]))[0].data
+            if "MAC" in names:
+                fresh = next(s for s in message.signals if s.name == "Freshness")
+                mac_bytes = next(s for s in message.signals if s.name == "MAC").length // 8
+                head = message.encode({**signals, "Freshness": count & ((1 << fresh.length) - 1), "MAC": 0})[:-mac_bytes]
+                expected = head + hmac.digest(key, message.frame_id.to_bytes(2, "big") + count.to_bytes(8, "big") + head,
+                                              "sha256")[:mac_bytes]
+            elif "CRC" in names:
+                payload = message.encode({**signals, "Counter": count & 0xF, "CRC": 0})
+                expected = payload[:-1] + bytes([frame_crc(message.frame_id, payload)])
+            else:
+                expected = message.encode(signals)
+            assert got == bytes(expected), (message.name, signals)
+
+
 def _stream(profile: str, ticks: int, rng: np.random.Generator) -> list[list[can.Message]]:
     """The rig's bursts, tick by tick, with the faults a bus can bring mixed in."""
     side = drive_side(profile, KEY, N)
@@ -56,15 +87,17 @@ def _stream(profile: str, ticks: int, rng: np.random.Generator) -> list[list[can
         qd = rng.normal(0, 0.1, N)
         if rng.random() < 0.05:
             errors += int(rng.integers(1, 3))  # the drives count rejected commands
-        frames = []
+        items = []
         if k % 10 == 0:
-            frames += [side.heartbeat(node, NMT_OPERATIONAL, k, errors) for node in [*range(1, N + 1), GRIPPER_NODE]]
+            for node in [*range(1, N + 1), GRIPPER_NODE]:
+                items += side.heartbeat_items(node, NMT_OPERATIONAL, k, errors)
         for j in range(N):
             position = q[j] + (0.5 if rng.random() < 0.02 else 0.0)  # a jump no drive can make (a faulty drive)
-            frames += side.joint_state(j + 1, position, qd[j], True, False, False, errors)
-        frames += side.gripper_state(k / ticks, True, False, k > ticks // 2)
+            items += side.joint_state_items(j + 1, position, qd[j], True, False, False, errors)
+        items += side.gripper_state_items(k / ticks, True, False, k > ticks // 2)
         if k % 10 == 5:
-            frames += side.sync_frames()
+            items += side.sync_items()
+        frames = side.encoder.messages(items)
         if k == ticks // 3 and profile == "secoc":
             side.end_session(2)  # node 2 restarts: a new challenge, a new state key
         bursts.append(_faults(frames, rng))

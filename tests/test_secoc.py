@@ -149,7 +149,7 @@ def test_forged_states_never_reach_the_bridge(rig):
     link, drives, attacker = rig
     impostor = SecocDrives(bytes(32), N)  # drive logic with the wrong key
     before = link.positions().copy()
-    for frame in impostor.joint_state(1, 1.5, 0.0, True, False, False, 0):
+    for frame in impostor.encoder.messages(impostor.joint_state_items(1, 1.5, 0.0, True, False, False, 0)):
         attacker.send(frame)
     attacker.send(can.Message(arbitration_id=JOINT_STATE_BASE + 2, data=bytes(8), is_extended_id=False))
     time.sleep(0.01)
@@ -233,8 +233,8 @@ def test_a_bridge_that_lost_100_ticks_of_states_resynchronises_at_the_next_heart
     link, drives, _ = rig
     for _ in range(100):  # ticks whose frames never reach the bridge: each node's counter moves on by 100
         for j in range(1, N + 1):
-            drives.side.joint_state(j, 0.1, 0.0, False, False, False, 0)
-        drives.side.gripper_state(0.0, False, False, False)
+            drives.side.joint_state_items(j, 0.1, 0.0, False, False, False, 0)  # made, never sent
+        drives.side.gripper_state_items(0.0, False, False, False)
     q = np.array([0.11, -0.21, 0.31])
     drives.publish(0.05, q, np.zeros(N), 0.0)  # before the heartbeat: 100 > 16 lost, nothing verifies
     link.wait_for_states(time.monotonic(), time.monotonic() + 0.05)
