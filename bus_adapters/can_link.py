@@ -68,6 +68,7 @@ _EXTENDED = 1 << 31
 FILTERS_CLEAR = 0x7FFF_FFFF
 FILTER_ADD = 0x7FFF_FFFE
 MAX_FILTERS = 64
+STANDARD_IDS = 0x800
 _FILTER = struct.Struct("<II")
 KEY_ENV = "GRAPPLE_RIG_KEY"
 
@@ -254,6 +255,7 @@ class CanLinkServer:
         self.bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
         self._client: socket.socket | None = None
         self._filters: list[dict] | None = None  # the connected bridge's filters (None: everything)
+        self._standard_passes: np.ndarray | None = None
         self._lock = threading.Lock()
         self._closing = threading.Event()
         self._write_lock = threading.Lock()
@@ -404,7 +406,7 @@ class CanLinkServer:
             finally:
                 with self._lock:
                     self._client = self._outbound = None
-                    self._filters = None
+                    self._filters = self._standard_passes = None
 
     def _filter_record(self, msg: can.Message, filters: list[dict]) -> list[dict]:
         """The client's filter list after one control record (at most MAX_FILTERS: more are ignored)."""
@@ -414,6 +416,10 @@ class CanLinkServer:
             can_id, mask = _FILTER.unpack(bytes(msg.data))
             filters = [*filters, {"can_id": can_id & 0x1FFF_FFFF, "can_mask": mask & 0x1FFF_FFFF}]
         self._filters = filters or None
+        # which standard identifiers pass, looked up a tick at a time by send()
+        ids = np.arange(STANDARD_IDS, dtype=np.uint32)
+        self._standard_passes = None if not filters else np.logical_or.reduce(
+            [(ids ^ f["can_id"]) & f["can_mask"] == 0 for f in filters])
         return filters
 
     def _matches(self, msg: can.Message) -> bool:
@@ -451,12 +457,14 @@ class CanLinkServer:
             client, outbound = self._client, self._outbound
         if client is None or outbound is None:
             return False
-        filters = self._filters
-        if filters is None:
+        passes = self._standard_passes
+        if passes is None:
             wanted = frames
+        elif frames["extended"].any():
+            wanted = frames[[self._matches(f) for f in as_frames(frames)]]
         else:
-            ids = frames["id"]
-            wanted = frames[np.logical_or.reduce([(ids ^ f["can_id"]) & f["can_mask"] == 0 for f in filters])]
+            keep = passes[frames["id"]]
+            wanted = frames if keep.all() else frames[keep]
         self.counters.frames_filtered += len(frames) - len(wanted)
         try:
             self._write(client, outbound, wanted)

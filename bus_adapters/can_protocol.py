@@ -205,6 +205,12 @@ class PlainDriveSide:
     def accept(self, msg: can.Message) -> dict | None:
         return self.receiver.accept(msg)
 
+    def attach(self, core) -> None:
+        """Keep the joints' command counters in the frame core's drive table (frame_core.DriveCore),
+        which takes the usual joint commands."""
+        core.counters.update(self.receiver.last_counter)
+        self.receiver.last_counter = core.counters
+
     def echo(self, joint: int) -> int:
         return self.receiver.last_counter.get(JOINT_COMMAND_BASE + joint, 0)
 

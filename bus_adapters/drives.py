@@ -18,10 +18,19 @@ import can
 import numpy as np
 
 from bus_adapters.can_link import CanLinkServer
-from bus_adapters.can_protocol import ENABLE, ESTOP, NMT_OPERATIONAL, PlainDriveSide, RejectCounters, database, drive_side
+from bus_adapters.can_protocol import (
+    ENABLE,
+    ESTOP,
+    MAX_COUNTER_STEP,
+    NMT_OPERATIONAL,
+    PlainDriveSide,
+    RejectCounters,
+    database,
+    drive_side,
+)
 from bus_adapters.can_transport import BusConfig, open_bus
 from bus_adapters.dbc import GRIPPER_NODE, JOINT_COMMAND_SIGNALS, state_node
-from bus_adapters.frame_core import as_messages
+from bus_adapters.frame_core import DriveCore, as_messages, frames_of
 
 VELOCITY_RANGE = next(s[7] for s in JOINT_COMMAND_SIGNALS if s[0] == "VelocityCmd")  # the DBC's maximum (rad/s)
 
@@ -64,8 +73,12 @@ class DriveSet:
         self.qd_max = np.minimum(limit, VELOCITY_RANGE)
         self.watchdog_s = watchdog_s
         self.counters = DriveCounters(rejected=self.side.counts)
-        self.target = np.zeros(n_joints)  # commanded rates of the last valid frames
-        self.last_valid = np.full(n_joints, -np.inf)
+        # the targets, and the profile's command state, live in the frame core's table: its compiled
+        # taker of the usual joint commands and the profile's rules (_take) share them
+        self.core = DriveCore(self.side.profile, n_joints, self.qd_max, MAX_COUNTER_STEP)
+        self.side.attach(self.core)
+        self.target = self.core.target  # commanded rates of the last valid frames
+        self.last_valid = self.core.last_valid
         self.joint_enabled = np.zeros(n_joints, dtype=bool)
         self.estopped = False
         self.close_gripper = False
@@ -82,31 +95,48 @@ class DriveSet:
         return bool(self.joint_enabled.all())
 
     def poll(self, now: float) -> None:
-        """Take every frame waiting on the bus."""
+        """Take every frame waiting on the bus: runs of usual joint commands by the frame core, any other
+        frame by _take."""
+        messages = []
         while (msg := self.bus.recv(0.0)) is not None:
-            self.counters.frames_received += 1
-            self.last_seen = now
-            command_frame = self.side.node_of(msg.arbitration_id)
-            if command_frame is None:
-                # what a CAN controller's acceptance filter drops (not bus.set_filters: on a virtual bus
-                # a dropped frame ends recv(0) early, leaving the commands queued behind a flood)
-                if msg.arbitration_id not in self._known_ids:
-                    self.counters.unknown_frames += 1
-                else:
-                    self.counters.other_frames += 1
-                continue
-            signals = self.side.accept(msg)
-            if signals is None:
-                continue
-            kind, node = command_frame
-            if kind == "enable":
-                self._enable(node, int(signals["Command"]))
-            elif kind == "gripper":
-                self.close_gripper = bool(signals["Close"])  # the fingers open again when told (a retry)
+            messages.append(msg)
+        if not messages:
+            return
+        self.counters.frames_received += len(messages)
+        self.last_seen = now
+        frames, n, done, core = frames_of(messages), len(messages), 0, self.core
+        while done < n:
+            done += core.take(frames, done, n, now)
+            if done < n:
+                self._take(messages[done], now)
+                done += 1
+        table, counts = core.table, self.side.counts
+        counts.accepted, counts.counter_gaps = counts.accepted + table.accepted, counts.counter_gaps + table.counter_gaps
+        table.accepted = table.counter_gaps = 0
+
+    def _take(self, msg: can.Message, now: float) -> None:
+        """One frame with every rule of the profile: what the frame core leaves."""
+        command_frame = self.side.node_of(msg.arbitration_id)
+        if command_frame is None:
+            # what a CAN controller's acceptance filter drops (not bus.set_filters: on a virtual bus
+            # a dropped frame ends recv(0) early, leaving the commands queued behind a flood)
+            if msg.arbitration_id not in self._known_ids:
+                self.counters.unknown_frames += 1
             else:
-                command = signals["VelocityCmd"] if signals["Enable"] else 0.0
-                self.target[node - 1] = min(max(command, -self.qd_max[node - 1]), self.qd_max[node - 1])
-                self.last_valid[node - 1] = now
+                self.counters.other_frames += 1
+            return
+        signals = self.side.accept(msg)
+        if signals is None:
+            return
+        kind, node = command_frame
+        if kind == "enable":
+            self._enable(node, int(signals["Command"]))
+        elif kind == "gripper":
+            self.close_gripper = bool(signals["Close"])  # the fingers open again when told (a retry)
+        else:
+            command = signals["VelocityCmd"] if signals["Enable"] else 0.0
+            self.target[node - 1] = min(max(command, -self.qd_max[node - 1]), self.qd_max[node - 1])
+            self.last_valid[node - 1] = now
 
     def _enable(self, node: int, command: int) -> None:
         """An enable, disable or e-stop for one node (0: every node, the plain profile's broadcast).

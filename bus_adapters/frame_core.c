@@ -356,3 +356,79 @@ void gc_encode(const gc_message *table, const int32_t *which, const uint32_t *id
         }
     }
 }
+
+/* The drives' side (the rig emulator): the joint command frames they accept, applied to the drives'
+   targets a run at a time, as DriveSet.poll and the profile's accept do for the usual case (secoc: a
+   JointCommand that verifies in its node's session; plain: one whose CRC is right and whose counter
+   advanced by 1 to max_counter_step). Any other frame, or any that does not pass, ends the run
+   untouched, for Python. */
+typedef struct {
+    int32_t secoc, n_joints, joint_command_base, velocity, enable, max_counter_step; /* velocity, enable: fields of `command` */
+    gc_message command;
+    uint8_t session_key[MAX_JOINTS][16];
+    gc_hmac_key session_mac_key[MAX_JOINTS];
+    int32_t has_session[MAX_JOINTS];
+    uint64_t received[MAX_JOINTS]; /* secoc: the last freshness accepted (0: none); plain: the last counter */
+    int32_t has_received[MAX_JOINTS];
+    int32_t echo[MAX_JOINTS], has_echo[MAX_JOINTS];
+    double target[MAX_JOINTS], last_valid[MAX_JOINTS], qd_max[MAX_JOINTS];
+    int64_t accepted, counter_gaps, taken;
+} gc_drives;
+
+size_t gc_drives_size(void) { return sizeof(gc_drives); }
+
+void gc_set_session_key(gc_drives *d, int joint, const uint8_t *key16) { /* key16 NULL: no session */
+    d->has_session[joint] = key16 != NULL;
+    if (key16 != NULL) {
+        memcpy(d->session_key[joint], key16, 16);
+        hmac_key(&d->session_mac_key[joint], key16, 16);
+    }
+}
+
+static int command_taken(gc_drives *d, const gc_frame *f, double now) {
+    const gc_message *m = &d->command;
+    if (f->extended || f->id <= (uint32_t)d->joint_command_base || f->id > (uint32_t)(d->joint_command_base + d->n_joints) ||
+        f->dlc != m->length)
+        return 0;
+    int j = (int)f->id - d->joint_command_base - 1;
+    uint64_t bits = get_le(f->data, f->dlc);
+    if (d->secoc) {
+        if (!d->has_session[j]) return 0;
+        const gc_field *fresh = &m->f[m->fresh];
+        uint64_t last = d->received[j], freshness = next_freshness(last, raw_of(fresh, bits), fresh->length);
+        int mac_bytes = m->f[m->mac].length / 8, head = f->dlc - mac_bytes;
+        uint8_t message[2 + 8 + 8], mac[32];
+        message[0] = (uint8_t)(f->id >> 8), message[1] = (uint8_t)f->id;
+        for (int b = 0; b < 8; b++) message[2 + b] = (uint8_t)(freshness >> (56 - 8 * b));
+        memcpy(message + 10, f->data, (size_t)head);
+        hmac_sha256(&d->session_mac_key[j], message, (size_t)(10 + head), mac);
+        if (!equal_in_constant_time(mac, f->data + head, (size_t)mac_bytes)) return 0;
+        d->counter_gaps += (int64_t)(freshness - last - 1);
+        d->received[j] = freshness, d->has_received[j] = 1;
+        d->echo[j] = (int32_t)(freshness & 0xF), d->has_echo[j] = 1;
+    } else {
+        if (crc8_j1850((uint8_t)f->id, f->data, f->dlc - 1) != f->data[f->dlc - 1]) return 0;
+        uint64_t counter = raw_of(&m->f[m->counter], bits);
+        if (d->has_received[j]) {
+            uint64_t step = (counter - d->received[j]) & 0xF;
+            if (step == 0 || step > (uint64_t)d->max_counter_step) return 0;
+            d->counter_gaps += (int64_t)(step - 1);
+        }
+        d->received[j] = counter, d->has_received[j] = 1;
+    }
+    d->accepted++;
+    double command = raw_of(&m->f[d->enable], bits) ? value_of(&m->f[d->velocity], bits) : 0.0;
+    double limit = d->qd_max[j];
+    command = command < -limit ? -limit : command;
+    d->target[j] = command > limit ? limit : command;
+    d->last_valid[j] = now;
+    d->taken++;
+    return 1;
+}
+
+/* takes frames in order while they are the usual joint commands; returns how many it took */
+long gc_drives_take(gc_drives *d, const gc_frame *frames, long n, double now) {
+    for (long i = 0; i < n; i++)
+        if (!command_taken(d, &frames[i], now)) return i;
+    return n;
+}

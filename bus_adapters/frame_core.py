@@ -22,6 +22,7 @@ import numpy as np
 from bus_adapters.dbc import (
     GRIPPER_NODE,
     GRIPPER_STATE_ID,
+    JOINT_COMMAND_BASE,
     JOINT_RATE_BASE,
     JOINT_STATE_BASE,
     MAX_JOINTS,
@@ -110,6 +111,12 @@ def _load() -> ctypes.CDLL:
         lib.gc_link_open.restype = ctypes.c_long
         lib.gc_link_open.argtypes = [ctypes.POINTER(_Sealer), ctypes.c_char_p, ctypes.c_long, ctypes.c_void_p]
         lib.gc_encode.argtypes = [ctypes.c_void_p] + [ctypes.c_void_p] * 5 + [ctypes.c_long, ctypes.c_void_p]
+        lib.gc_drives_size.restype = ctypes.c_size_t
+        if lib.gc_drives_size() != ctypes.sizeof(_Drives):
+            raise RuntimeError(f"{SOURCE.name} and {Path(__file__).name} disagree on the drives' table")
+        lib.gc_set_session_key.argtypes = [ctypes.POINTER(_Drives), ctypes.c_int, ctypes.c_char_p]
+        lib.gc_drives_take.restype = ctypes.c_long
+        lib.gc_drives_take.argtypes = [ctypes.POINTER(_Drives), ctypes.c_void_p, ctypes.c_long, ctypes.c_double]
         lib.gc_take.restype = ctypes.c_long
         lib.gc_take.argtypes = [ctypes.POINTER(CoreTable), ctypes.c_void_p, ctypes.c_long, ctypes.c_double]
         _library = lib
@@ -255,7 +262,8 @@ class FrameCore:
         self.reported_errors = view("reported_errors")
         self.received_at[:], self.rate_at[:], self.reported_errors[:] = -np.inf, -np.inf, -1
         view("gate_rate")[:] = gate_rate
-        self.received = FreshnessTable(t)
+        self.received = SlotMap({frame_id: _slot(frame_id) for frame_id in _state_frame_ids()},
+                                np.ctypeslib.as_array(t.received), np.ctypeslib.as_array(t.has_received))
         self.state_keys = StateKeys(t, self._lib)
 
     def take(self, frames: np.ndarray, start: int, n: int, now: float) -> int:
@@ -322,6 +330,11 @@ class MessageEncoder:
         return as_messages(self.encode(items))
 
 
+def _state_frame_ids() -> list[int]:
+    return ([JOINT_STATE_BASE + j for j in range(1, MAX_JOINTS + 1)] + [GRIPPER_STATE_ID]
+            + [JOINT_RATE_BASE + j for j in range(1, MAX_JOINTS + 1)])
+
+
 def _slot(frame_id: int) -> int:
     """Where a state frame's freshness is kept (frame_core.c's slots)."""
     if JOINT_STATE_BASE < frame_id <= JOINT_STATE_BASE + MAX_JOINTS:
@@ -333,34 +346,40 @@ def _slot(frame_id: int) -> int:
     raise KeyError(frame_id)
 
 
-class FreshnessTable(MutableMapping):
-    """secoc: the last freshness accepted per state frame identifier, kept in the core's table."""
+class SlotMap(MutableMapping):
+    """A mapping whose keys in `slots` (key -> index) live in the core's arrays (`values`, and
+    `present` saying which hold one), any other key in a dict: Python's rules and the compiled
+    path read and write the same store."""
 
-    def __init__(self, table: CoreTable):
-        self._t = table
+    def __init__(self, slots: dict[int, int], values: np.ndarray, present: np.ndarray):
+        self._slots, self._values, self._present, self._other = slots, values, present, {}
 
-    def _ids(self) -> list[int]:
-        ids = [JOINT_STATE_BASE + j for j in range(1, MAX_JOINTS + 1)] + [GRIPPER_STATE_ID]
-        return ids + [JOINT_RATE_BASE + j for j in range(1, MAX_JOINTS + 1)]
+    def __getitem__(self, key: int) -> int:
+        i = self._slots.get(key)
+        if i is None:
+            return self._other[key]
+        if not self._present[i]:
+            raise KeyError(key)
+        return int(self._values[i])
 
-    def __getitem__(self, frame_id: int) -> int:
-        slot = _slot(frame_id)
-        if not self._t.has_received[slot]:
-            raise KeyError(frame_id)
-        return self._t.received[slot]
+    def __setitem__(self, key: int, value: int) -> None:
+        i = self._slots.get(key)
+        if i is None:
+            self._other[key] = value
+        else:
+            self._values[i], self._present[i] = value, 1
 
-    def __setitem__(self, frame_id: int, freshness: int) -> None:
-        slot = _slot(frame_id)
-        self._t.received[slot], self._t.has_received[slot] = freshness, 1
-
-    def __delitem__(self, frame_id: int) -> None:
-        slot = _slot(frame_id)
-        if not self._t.has_received[slot]:
-            raise KeyError(frame_id)
-        self._t.has_received[slot] = 0
+    def __delitem__(self, key: int) -> None:
+        i = self._slots.get(key)
+        if i is None:
+            del self._other[key]
+        elif not self._present[i]:
+            raise KeyError(key)
+        else:
+            self._values[i], self._present[i] = 0, 0
 
     def __iter__(self) -> Iterator[int]:
-        return iter([i for i in self._ids() if self._t.has_received[_slot(i)]])
+        return iter([k for k, i in self._slots.items() if self._present[i]] + list(self._other))
 
     def __len__(self) -> int:
         return sum(1 for _ in self)
@@ -392,3 +411,50 @@ class StateKeys(MutableMapping):
 
     def __len__(self) -> int:
         return sum(1 for _ in self)
+
+
+class _Drives(ctypes.Structure):
+    """frame_core.c's gc_drives."""
+
+    _fields_ = [("secoc", ctypes.c_int32), ("n_joints", ctypes.c_int32), ("joint_command_base", ctypes.c_int32),
+                ("velocity", ctypes.c_int32), ("enable", ctypes.c_int32), ("max_counter_step", ctypes.c_int32),
+                ("command", _Message), ("session_key", (ctypes.c_uint8 * 16) * MAX_JOINTS),
+                ("session_mac_key", _HmacKey * MAX_JOINTS), ("has_session", _I),
+                ("received", ctypes.c_uint64 * MAX_JOINTS), ("has_received", _I), ("echo", _I), ("has_echo", _I),
+                ("target", _J), ("last_valid", _J), ("qd_max", _J),
+                ("accepted", ctypes.c_int64), ("counter_gaps", ctypes.c_int64), ("taken", ctypes.c_int64)]
+
+
+class DriveCore:
+    """The drives' table and the compiled taker of their usual joint commands (DriveSet.poll): the
+    targets, the times of the last valid commands, and per joint its session key (secoc), the last
+    freshness or counter accepted and the echo; Python's rules read and write the same store."""
+
+    def __init__(self, profile: str, n_joints: int, qd_max: np.ndarray, max_counter_step: int):
+        self._lib, d = _load(), _Drives()
+        encoder = MessageEncoder(profile)
+        frame_id = JOINT_COMMAND_BASE + 1
+        ctypes.memmove(ctypes.byref(d.command), ctypes.byref(encoder.table[encoder.index[frame_id]]),
+                       ctypes.sizeof(_Message))
+        names = encoder.fields[frame_id]
+        d.secoc, d.n_joints, d.joint_command_base = int(profile == "secoc"), n_joints, JOINT_COMMAND_BASE
+        d.velocity, d.enable, d.max_counter_step = names.index("VelocityCmd"), names.index("Enable"), max_counter_step
+        self.table, n = d, n_joints
+        self.target, self.last_valid = (np.ctypeslib.as_array(getattr(d, k))[:n] for k in ("target", "last_valid"))
+        np.ctypeslib.as_array(d.qd_max)[:n] = qd_max
+        self.last_valid[:] = -np.inf
+        slots = {JOINT_COMMAND_BASE + j + 1: j for j in range(n)}
+        received, has_received = np.ctypeslib.as_array(d.received), np.ctypeslib.as_array(d.has_received)
+        # per joint node, its command freshness (secoc) or counter (plain); echoes by command identifier
+        self.received = {j + 1: SlotMap({JOINT_COMMAND_BASE + j + 1: j}, received, has_received) for j in range(n)}
+        self.counters = SlotMap(slots, received, has_received)
+        self.echoes = SlotMap(slots, np.ctypeslib.as_array(d.echo), np.ctypeslib.as_array(d.has_echo))
+
+    def set_session(self, joint: int, key: bytes | None) -> None:
+        """Joint `joint`'s (1-based) session key, or None once it has none."""
+        if 1 <= joint <= self.table.n_joints:
+            self._lib.gc_set_session_key(self.table, joint - 1, key)
+
+    def take(self, frames: np.ndarray, start: int, n: int, now: float) -> int:
+        """How many of frames[start:n] the core took, in order, from the first."""
+        return self._lib.gc_drives_take(self.table, frames.ctypes.data + start * FRAME_DTYPE.itemsize, n - start, now)

@@ -312,6 +312,24 @@ class SecocDrives:
         self.sessions: dict[int, _BridgeSession] = {}
         self.received: dict[int, dict[int, int]] = {}  # node -> command frame id -> last freshness accepted
         self.echoes: dict[int, int] = {}
+        self._core = None  # the frame core's drive table, once attached
+
+    def attach(self, core) -> None:
+        """Keep the joints' command state (sessions' keys, freshness values, echoes) in the frame core's
+        drive table (frame_core.DriveCore), which takes the usual joint commands."""
+        for joint in range(1, self.n + 1):
+            core.received[joint].update(self.received.get(joint, {}))
+            self.received[joint] = core.received[joint]
+        core.echoes.update(self.echoes)
+        self.echoes = core.echoes
+        for node, session in self.sessions.items():
+            core.set_session(node, session.key)
+        self._core = core
+
+    def _session_changed(self, node: int) -> None:
+        if self._core is not None:
+            session = self.sessions.get(node)
+            self._core.set_session(node, None if session is None else session.key)
 
     def _challenge(self, node: int) -> int:
         if node not in self.challenges:
@@ -341,6 +359,7 @@ class SecocDrives:
     def end_session(self, node: int) -> None:
         """The node leaves its session: a new challenge, so nothing of the old session verifies again."""
         self.sessions.pop(node, None)
+        self._session_changed(node)
         self._new_challenge(node)
 
     def accept(self, msg: can.Message) -> dict | None:
@@ -369,7 +388,10 @@ class SecocDrives:
                     self.counts.bad_mac += 1
                     return None
                 self.sessions[node] = opened
-                self.received[node] = {frame_id: 0}
+                self._session_changed(node)
+                received = self.received.setdefault(node, {})
+                received.clear()  # the new session's frames count from 0
+                received[frame_id] = 0
                 self.counts.accepted += 1
                 return verdict[1]
         received = self.received.setdefault(node, {})

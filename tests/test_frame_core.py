@@ -17,9 +17,11 @@ import numpy as np
 import pytest
 
 from bus_adapters.bridge_io import JointLink
-from bus_adapters.can_protocol import NMT_OPERATIONAL, bridge_side, drive_side, frame_crc
+from bus_adapters.can_protocol import DISABLE, ENABLE, NMT_OPERATIONAL, bridge_side, drive_side, frame_crc
 from bus_adapters.dbc import GRIPPER_NODE, database
-from bus_adapters.frame_core import LinkSealer, MessageEncoder, as_frames, frames_array, frames_of, hmac_sha256
+from bus_adapters.drives import DriveSet
+from bus_adapters.frame_core import LinkSealer, MessageEncoder, as_frames, as_messages, frames_array, frames_of, hmac_sha256
+from bus_adapters.secoc import SecocDrives, state_key
 
 KEY = bytes(range(32))
 N = 4
@@ -169,3 +171,77 @@ def test_the_compiled_taker_files_what_the_protocol_rules_file(profile, buses, m
         assert compiled.signer.rejected.bad_mac > 0 and compiled.signer.rejected.counter_gaps > 0
     else:
         assert compiled.error_events
+
+
+def _deterministic_challenges(monkeypatch):
+    """Each node's challenges in a fixed sequence, so two drive sets draw the same ones."""
+    drawn: dict[tuple[int, int], int] = {}
+
+    def new_challenge(self, node: int) -> None:
+        k = drawn[(id(self), node)] = drawn.get((id(self), node), -1) + 1
+        self.challenges[node] = (0x9E3779B1 * (node + 16 * k)) & 0xFFFF_FFFF
+        self.state_keys[node] = state_key(self.rig_key, node, self.challenges[node])
+        self.sent.pop(node, None)
+
+    monkeypatch.setattr(SecocDrives, "_new_challenge", new_challenge)
+
+
+def _commands(profile: str, drives: DriveSet, ticks: int, rng: np.random.Generator):
+    """What a bridge sends, tick by tick (enables, commands, gripper, syncs, a disable and a new
+    session), with lost, corrupted, replayed and foreign frames mixed in; the drives' heartbeats
+    of each tick tell it their challenges."""
+    signer = bridge_side(profile, KEY, N)
+    for k in range(ticks):
+        if profile == "secoc":  # the drives' heartbeats tell the bridge their challenges
+            for node in [*range(1, N + 1), GRIPPER_NODE]:
+                signer.read(drives.side.encoder.messages(drives.side.heartbeat_items(node, NMT_OPERATIONAL, k, 0))[0])
+        frames = []
+        if k in (0, 250):
+            frames += signer.enable_frames(ENABLE)
+        if k == 200:
+            frames += signer.enable_frames(DISABLE)
+        frames += as_messages(signer.joint_commands(rng.uniform(-0.8, 0.8, N), rng.uniform(-5, 5, N), enable=k % 37 != 0))
+        if k % 10 == 3:
+            frames.append(signer.gripper_command(k > ticks // 2))
+            frames += signer.sync_frames()
+        if 120 <= k < 130:  # joint 1's frames lost for ten ticks: more than a plain counter may skip
+            frames = [f for f in frames if f.arbitration_id != 0x101]
+        yield _faults(frames, rng)
+
+
+def _drive_table(drives: DriveSet) -> dict:
+    side = drives.side
+    table = {"target": drives.target.tolist(), "last_valid": drives.last_valid.tolist(),
+             "enabled": drives.joint_enabled.tolist(), "gripper": drives.close_gripper, "estopped": drives.estopped,
+             "counts": vars(side.counts).copy(), "unknown": drives.counters.unknown_frames,
+             "other": drives.counters.other_frames, "echo": [side.echo(j) for j in range(1, N + 1)]}
+    if side.profile == "secoc":
+        table |= {"received": {node: dict(r) for node, r in side.received.items()},
+                  "sessions": {node: (s.nonce, s.key) for node, s in side.sessions.items()}}
+    else:
+        table |= {"counters": dict(side.receiver.last_counter)}
+    return table
+
+
+@pytest.mark.parametrize("profile", ["secoc", "plain"])
+def test_the_compiled_command_taker_applies_what_the_drives_rules_apply(profile, buses, monkeypatch):
+    _deterministic_challenges(monkeypatch)
+    qd_max = np.full(N, 0.5)
+    compiled, reference = (DriveSet(bus, N, qdd_max=np.full(N, 10.0), qd_max=qd_max, side=drive_side(profile, KEY, N))
+                           for bus in buses)
+    sender = can.Bus(interface="virtual", channel=buses[0].channel_info.removeprefix("Virtual bus channel "))
+    try:
+        for k, burst in enumerate(_commands(profile, compiled, 400, np.random.default_rng(13))):
+            now = 10.0 + 0.01 * k
+            for msg in burst:
+                sender.send(msg)
+            compiled.poll(now)
+            for msg in burst:
+                reference._take(msg, now)
+            assert _drive_table(compiled) == _drive_table(reference), k
+    finally:
+        sender.shutdown()
+    taken = compiled.core.table.taken
+    assert taken > 0.6 * 400 * N, taken  # the compiled path did the work, not the fallback
+    counts = compiled.side.counts
+    assert counts.rejected > 0 and counts.counter_gaps > 0  # the faults reached the rules
