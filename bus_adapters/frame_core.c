@@ -217,18 +217,30 @@ static uint64_t next_freshness(uint64_t last, uint64_t low, int bits) {
     return candidate <= last ? candidate + size : candidate;
 }
 
+/* a secoc frame's MAC (the frame carries its first bytes): HMAC-SHA256 under k over the identifier
+   (2 bytes) and the whole freshness value (8 bytes, both big-endian), then the bytes before the MAC */
+static void frame_mac(const gc_hmac_key *k, uint32_t id, uint64_t freshness, const uint8_t *head, int head_bytes,
+                      uint8_t mac[32]) {
+    uint8_t message[2 + 8 + 8];
+    message[0] = (uint8_t)(id >> 8), message[1] = (uint8_t)id;
+    for (int b = 0; b < 8; b++) message[2 + b] = (uint8_t)(freshness >> (56 - 8 * b));
+    memcpy(message + 10, head, (size_t)head_bytes);
+    hmac_sha256(k, message, (size_t)(10 + head_bytes), mac);
+}
+
+/* whether a received frame ends in the MAC of its bytes at this freshness value */
+static int mac_verifies(const gc_hmac_key *k, const gc_frame *f, int mac_bytes, uint64_t freshness) {
+    uint8_t mac[32];
+    int head = f->dlc - mac_bytes;
+    frame_mac(k, f->id, freshness, f->data, head, mac);
+    return equal_in_constant_time(mac, f->data + head, (size_t)mac_bytes);
+}
+
 /* a secoc state frame's MAC under the node's state key and the freshness rebuilt after last */
 static int verifies(const gc_core *c, const gc_frame *f, const gc_layout *layout, int node, uint64_t last,
                     uint64_t bits, uint64_t *freshness) {
-    int mac_bytes = layout->f[F_MAC].length / 8, head = f->dlc - mac_bytes;
-    uint8_t message[2 + 8 + 8], mac[32];
     *freshness = next_freshness(last, raw_of(&layout->f[F_FRESH], bits), layout->f[F_FRESH].length);
-    message[0] = (uint8_t)(f->id >> 8);
-    message[1] = (uint8_t)f->id;
-    for (int i = 0; i < 8; i++) message[2 + i] = (uint8_t)(*freshness >> (56 - 8 * i));
-    memcpy(message + 10, f->data, (size_t)head);
-    hmac_sha256(&c->state_mac_key[node], message, (size_t)(10 + head), mac);
-    return equal_in_constant_time(mac, f->data + head, (size_t)mac_bytes);
+    return mac_verifies(&c->state_mac_key[node], f, layout->f[F_MAC].length / 8, *freshness);
 }
 
 /* JointLink._plausible: a rate within the gate, a position step that rate allows since the last state */
@@ -343,13 +355,10 @@ void gc_encode(const gc_message *table, const int32_t *which, const uint32_t *id
         put_le(f->data, bits, m->length);
         if (m->mac >= 0) {
             int mac_bytes = m->f[m->mac].length / 8, head = m->length - mac_bytes;
-            uint8_t message[2 + 8 + 8], mac[32];
+            uint8_t mac[32];
             gc_hmac_key k;
-            message[0] = (uint8_t)(f->id >> 8), message[1] = (uint8_t)f->id;
-            for (int b = 0; b < 8; b++) message[2 + b] = (uint8_t)(count >> (56 - 8 * b));
-            memcpy(message + 10, f->data, (size_t)head);
             hmac_key(&k, keys + 16 * i, 16);
-            hmac_sha256(&k, message, (size_t)(10 + head), mac);
+            frame_mac(&k, f->id, count, f->data, head, mac);
             memcpy(f->data + head, mac, (size_t)mac_bytes);
         } else if (m->crc >= 0) {
             f->data[m->length - 1] = crc8_j1850((uint8_t)f->id, f->data, m->length - 1);
@@ -396,13 +405,7 @@ static int command_taken(gc_drives *d, const gc_frame *f, double now) {
         if (!d->has_session[j]) return 0;
         const gc_field *fresh = &m->f[m->fresh];
         uint64_t last = d->received[j], freshness = next_freshness(last, raw_of(fresh, bits), fresh->length);
-        int mac_bytes = m->f[m->mac].length / 8, head = f->dlc - mac_bytes;
-        uint8_t message[2 + 8 + 8], mac[32];
-        message[0] = (uint8_t)(f->id >> 8), message[1] = (uint8_t)f->id;
-        for (int b = 0; b < 8; b++) message[2 + b] = (uint8_t)(freshness >> (56 - 8 * b));
-        memcpy(message + 10, f->data, (size_t)head);
-        hmac_sha256(&d->session_mac_key[j], message, (size_t)(10 + head), mac);
-        if (!equal_in_constant_time(mac, f->data + head, (size_t)mac_bytes)) return 0;
+        if (!mac_verifies(&d->session_mac_key[j], f, m->f[m->mac].length / 8, freshness)) return 0;
         d->counter_gaps += (int64_t)(freshness - last - 1);
         d->received[j] = freshness, d->has_received[j] = 1;
         d->echo[j] = (int32_t)(freshness & 0xF), d->has_echo[j] = 1;
