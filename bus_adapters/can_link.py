@@ -50,7 +50,7 @@ import can
 import numpy as np
 
 from bus_adapters.can_protocol import ProfileMismatch
-from bus_adapters.frame_core import RECORD_BYTES, TAG_BYTES, Frame, LinkSealer, as_frames, frames_array, frames_of
+from bus_adapters.frame_core import RECORD, Frame, LinkFilters, LinkSealer, as_frames, frames_array, frames_of
 from bus_adapters.transports import SetupError
 
 NONCE = 16
@@ -59,7 +59,6 @@ PROFILE = 8  # the CAN profile's name, zero-padded: a mismatch is refused at the
 MAGIC = b"GCL2"
 HELLO = len(MAGIC) + NONCE + PROFILE  # server: magic, nonce, profile
 ANSWER = NONCE + PROFILE + PROOF  # client: nonce, profile, proof
-RECORD = RECORD_BYTES + TAG_BYTES
 HANDSHAKE_TIMEOUT_S = 2.0  # for the whole handshake, however the bytes drip in
 MAX_PENDING = 16  # connections in their handshake at once; a newer one closes the oldest
 ACCEPT_BACKOFF_S, ACCEPT_BACKOFF_MAX_S = 0.05, 1.0
@@ -68,7 +67,6 @@ _EXTENDED = 1 << 31
 FILTERS_CLEAR = 0x7FFF_FFFF
 FILTER_ADD = 0x7FFF_FFFE
 MAX_FILTERS = 64
-STANDARD_IDS = 0x800
 _FILTER = struct.Struct("<II")
 KEY_ENV = "GRAPPLE_RIG_KEY"
 
@@ -255,7 +253,7 @@ class CanLinkServer:
         self.bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
         self._client: socket.socket | None = None
         self._filters: list[dict] | None = None  # the connected bridge's filters (None: everything)
-        self._standard_passes: np.ndarray | None = None
+        self._link_filters: LinkFilters | None = None
         self._lock = threading.Lock()
         self._closing = threading.Event()
         self._write_lock = threading.Lock()
@@ -406,7 +404,7 @@ class CanLinkServer:
             finally:
                 with self._lock:
                     self._client = self._outbound = None
-                    self._filters = self._standard_passes = None
+                    self._filters = self._link_filters = None
 
     def _filter_record(self, msg: can.Message, filters: list[dict]) -> list[dict]:
         """The client's filter list after one control record (at most MAX_FILTERS: more are ignored)."""
@@ -415,11 +413,8 @@ class CanLinkServer:
         elif len(filters) < MAX_FILTERS and len(msg.data) == _FILTER.size:
             can_id, mask = _FILTER.unpack(bytes(msg.data))
             filters = [*filters, {"can_id": can_id & 0x1FFF_FFFF, "can_mask": mask & 0x1FFF_FFFF}]
+        self._link_filters = LinkFilters(filters) if filters else None  # as the frame core applies them (send)
         self._filters = filters or None
-        # which standard identifiers pass, looked up a tick at a time by send()
-        ids = np.arange(STANDARD_IDS, dtype=np.uint32)
-        self._standard_passes = None if not filters else np.logical_or.reduce(
-            [(ids ^ f["can_id"]) & f["can_mask"] == 0 for f in filters])
         return filters
 
     def _matches(self, msg: can.Message) -> bool:
@@ -443,10 +438,15 @@ class CanLinkServer:
         except OSError:
             pass
 
-    def _write(self, conn: socket.socket, outbound: LinkSealer, frames: np.ndarray) -> None:
+    def _write(self, conn: socket.socket, outbound: LinkSealer, frames: np.ndarray,
+               filters: LinkFilters | None = None) -> int:
+        """Seal and write frames (those that pass `filters`); returns how many were written."""
         with self._write_lock:  # the sealer's sequence is the order on the wire
-            conn.sendall(outbound.seal(frames))
-            self.counters.frames_out += len(frames)
+            records = outbound.seal(frames, filters)
+            conn.sendall(records)
+            written = len(records) // RECORD
+            self.counters.frames_out += written
+            return written
 
     def send(self, frames: np.ndarray) -> bool:
         """Frames of this process's own nodes (the emulated drives; a frame array) to the client, written
@@ -457,19 +457,11 @@ class CanLinkServer:
             client, outbound = self._client, self._outbound
         if client is None or outbound is None:
             return False
-        passes = self._standard_passes
-        if passes is None:
-            wanted = frames
-        elif frames["extended"].any():
-            wanted = frames[[self._matches(f) for f in as_frames(frames)]]
-        else:
-            keep = passes[frames["id"]]
-            wanted = frames if keep.all() else frames[keep]
-        self.counters.frames_filtered += len(frames) - len(wanted)
         try:
-            self._write(client, outbound, wanted)
+            written = self._write(client, outbound, frames, self._link_filters)
         except OSError:
             return False  # the client has gone: its serving thread ends the session
+        self.counters.frames_filtered += len(frames) - written
         return True
 
     def close(self) -> None:

@@ -163,10 +163,17 @@ static void tag(gc_sealer *s, const uint8_t *record, uint8_t *out) {
     memcpy(out, mac, TAG_BYTES);
 }
 
-/* n frames into n sealed records of RECORD_BYTES + TAG_BYTES each */
-void gc_link_seal(gc_sealer *s, const gc_frame *frames, long n, uint8_t *out) {
-    for (long i = 0; i < n; i++, out += RECORD_BYTES + TAG_BYTES) {
+/* the frames that pass the n_filters (identifier, mask) filters (n_filters < 0: no filters, all pass;
+   a frame passes one when (its identifier ^ the filter's) & the mask is 0), sealed into records of
+   RECORD_BYTES + TAG_BYTES each, in order; returns how many */
+long gc_link_seal(gc_sealer *s, const gc_frame *frames, long n, const uint32_t *filter_ids, const uint32_t *filter_masks,
+                  long n_filters, uint8_t *out) {
+    long written = 0;
+    for (long i = 0; i < n; i++) {
         const gc_frame *f = &frames[i];
+        int passes = n_filters < 0;
+        for (long k = 0; k < n_filters && !passes; k++) passes = ((f->id ^ filter_ids[k]) & filter_masks[k]) == 0;
+        if (!passes) continue;
         uint8_t dlc = f->dlc > 8 ? 8 : f->dlc;
         put_le(out, f->id | (f->extended ? EXTENDED_FLAG : 0), 4);
         out[4] = dlc;
@@ -174,7 +181,9 @@ void gc_link_seal(gc_sealer *s, const gc_frame *frames, long n, uint8_t *out) {
         memcpy(out + 5, f->data, dlc);
         memcpy(out + 13, &f->stamp, 8); /* x86-64 and aarch64: little-endian doubles */
         tag(s, out, out + RECORD_BYTES);
+        out += RECORD_BYTES + TAG_BYTES, written++;
     }
+    return written;
 }
 
 /* n records into frames, in order; returns how many verified (the first that does not ends it) */

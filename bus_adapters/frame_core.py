@@ -33,6 +33,7 @@ from fmu_build.native import compiled_library
 SOURCE = Path(__file__).with_name("frame_core.c")
 CFLAGS = ("-O2", "-std=c99", "-fPIC", "-Wall", "-Werror")
 RECORD_BYTES, TAG_BYTES = 21, 8
+RECORD = RECORD_BYTES + TAG_BYTES
 LABEL_BYTES = 16
 NODES, SLOTS = 8, 16
 FIELDS = ("Position", "Velocity", "Enabled", "WatchdogTripped", "EStopped", "CounterEcho", "CommandErrors",
@@ -107,7 +108,9 @@ def _load() -> ctypes.CDLL:
         lib.gc_sealer_init.argtypes = [ctypes.POINTER(_Sealer), ctypes.c_char_p]
         lib.gc_set_state_key.argtypes = [ctypes.POINTER(CoreTable), ctypes.c_int, ctypes.c_char_p]
         lib.gc_hmac.argtypes = [ctypes.c_char_p, ctypes.c_size_t, ctypes.c_char_p, ctypes.c_size_t, ctypes.c_char_p]
-        lib.gc_link_seal.argtypes = [ctypes.POINTER(_Sealer), ctypes.c_void_p, ctypes.c_long, ctypes.c_char_p]
+        lib.gc_link_seal.restype = ctypes.c_long
+        lib.gc_link_seal.argtypes = [ctypes.POINTER(_Sealer), ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p,
+                                     ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p]
         lib.gc_link_open.restype = ctypes.c_long
         lib.gc_link_open.argtypes = [ctypes.POINTER(_Sealer), ctypes.c_char_p, ctypes.c_long, ctypes.c_void_p]
         lib.gc_encode.argtypes = [ctypes.c_void_p] + [ctypes.c_void_p] * 5 + [ctypes.c_long, ctypes.c_void_p]
@@ -180,6 +183,15 @@ def frames_of(messages) -> np.ndarray:
     return np.frombuffer(bytearray(packed), FRAME_DTYPE)
 
 
+class LinkFilters:
+    """A CAN link client's filters, (identifier, mask) pairs, as the core applies them when it seals."""
+
+    def __init__(self, filters: list[dict]):
+        self.ids = np.array([f["can_id"] for f in filters], np.uint32)
+        self.masks = np.array([f["can_mask"] for f in filters], np.uint32)
+        self.arrays = (self.ids.ctypes.data, self.masks.ctypes.data, len(filters))
+
+
 class LinkSealer:
     """The MACs of one direction of a CAN link session: a sequence number per record, never sent,
     never reused."""
@@ -191,6 +203,7 @@ class LinkSealer:
         self._lib.gc_sealer_init(self._s, session_key)
         ctypes.memmove(self._s.label, direction, len(direction))
         self._s.label_len = len(direction)
+        self._out = ctypes.create_string_buffer(64 * RECORD)
 
     @property
     def seq(self) -> int:
@@ -200,18 +213,23 @@ class LinkSealer:
         """A sealer in the same state: what this one makes next, made alongside."""
         twin = LinkSealer.__new__(LinkSealer)
         twin._lib, twin._s = self._lib, _Sealer.from_buffer_copy(self._s)
+        twin._out = ctypes.create_string_buffer(len(self._out))
         return twin
 
-    def seal(self, frames: np.ndarray) -> bytes:
-        """The records of these frames (a FRAME_DTYPE array), in order."""
-        out = ctypes.create_string_buffer(len(frames) * (RECORD_BYTES + TAG_BYTES))
-        self._lib.gc_link_seal(self._s, frames.ctypes.data, len(frames), out)
-        return out.raw
+    def seal(self, frames: np.ndarray, filters: LinkFilters | None = None) -> bytes:
+        """The records of these frames (a FRAME_DTYPE array), in order; with `filters`, of those that
+        pass them only."""
+        n = len(frames)
+        if len(self._out) < n * RECORD:
+            self._out = ctypes.create_string_buffer(2 * n * RECORD)
+        ids, masks, count = (None, None, -1) if filters is None else filters.arrays
+        written = self._lib.gc_link_seal(self._s, frames.ctypes.data, n, ids, masks, count, self._out)
+        return ctypes.string_at(self._out, written * RECORD)
 
     def open(self, records: bytes, out: np.ndarray) -> int:
         """Opens whole records into `out` (at least as long); returns how many verified: fewer than
         there were means the next one did not (forged, replayed, reordered or corrupted)."""
-        n = len(records) // (RECORD_BYTES + TAG_BYTES)
+        n = len(records) // RECORD
         return self._lib.gc_link_open(self._s, records, n, out.ctypes.data)
 
 
