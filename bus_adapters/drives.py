@@ -88,6 +88,7 @@ class DriveSet:
         self.last_seen = -np.inf  # when the last frame of any kind arrived
         self._next_heartbeat = 0.0
         self._heartbeat_counter = 0
+        self._prepared: np.ndarray | None = None  # the next instant's frames
 
     @property
     def enabled(self) -> bool:
@@ -163,6 +164,11 @@ class DriveSet:
 
     def publish(self, now: float, q: np.ndarray, qd: np.ndarray, gripper_closed: float, grasped: bool = False) -> None:
         """State frames of every drive (except silent ones) and the gripper; heartbeats at 10 Hz."""
+        self.prepare(now, q, qd, gripper_closed, grasped)
+        self.send_prepared()
+
+    def prepare(self, now: float, q: np.ndarray, qd: np.ndarray, gripper_closed: float, grasped: bool = False) -> None:
+        """publish's frames of the instant `now`, made now and sent by send_prepared."""
         errors = self.side.counts.rejected + self.side.counts.counter_gaps
         side = self.side
         items = []  # the tick's frames, made by the frame core in one call
@@ -179,7 +185,13 @@ class DriveSet:
         items += side.gripper_state_items(gripper_closed, self.close_gripper, False, grasped)
         if beat:  # last: each node's whole state freshness, after this tick's states (secoc)
             items += [item for item in side.sync_items() if state_node(item[0]) not in self.silent]
-        self._send(side.encoder.encode(items))
+        self._prepared = side.encoder.encode(items)
+
+    def send_prepared(self) -> None:
+        """The frames the last publish made, on the bus."""
+        if self._prepared is not None:
+            frames, self._prepared = self._prepared, None
+            self._send(frames)
 
     def _send(self, frames: np.ndarray) -> None:
         """A frame array on the bus, in order."""

@@ -137,6 +137,10 @@ class RigDrives(Protocol):
         """The rates the drives run this tick (the plant's servo set points)."""
     def publish(self, now: float, q: np.ndarray, qd: np.ndarray, gripper_closed: float, grasped: bool = False) -> None:
         """The drives' state frames (and heartbeats when due) of this instant; returns once they are on their way."""
+    def prepare(self, now: float, q: np.ndarray, qd: np.ndarray, gripper_closed: float, grasped: bool = False) -> None:
+        """publish's frames of the instant `now`, made now (before it) and sent at the next `send_prepared`."""
+    def send_prepared(self) -> None:
+        """Send what the last `prepare` made; returns once it is on its way."""
     def rejected_frames(self) -> int: ...
     def extra_counts(self) -> dict:
         """The transport's own counters for the truth record (e.g. CAN's flood and link filter)."""

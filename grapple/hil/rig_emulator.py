@@ -31,6 +31,9 @@ TRUTH_PERIOD_S = 0.1
 STATUS_EVERY_TICKS = 1000  # a status line every 10 s at 100 Hz
 BRIDGE_LOST_S = 3.0  # no command frame for this long after the start: the bridge is gone, the run ends
 TRUTH_FILE = "emulator_truth.jsonl"
+# the drives take the commands and make the next instant's states this long before it (s), at most this
+# share of the tick: the bridge's commands of the last period came long before
+PREPARE_LEAD_S, PREPARE_LEAD_SHARE = 0.002, 0.25
 
 
 def _faults(scenario: Scenario, kind: str) -> list[dict]:
@@ -101,6 +104,7 @@ class RigEmulator:
                  f"{self.sensors.describe()}")
         self.capture_time = self.capture_wall = None
         self._prepare(self.wall0)  # what the rig measures at its first tick
+        self._prepare_drives()
         loop_begins()  # until close
 
     def _open_truth_file(self) -> None:
@@ -127,12 +131,11 @@ class RigEmulator:
         if self.stop.reason is not None:
             return False
         now = time.monotonic()
-        # the tick's instant: the samples made at the end of the last tick go out; then the drives take the
-        # commands that came and report (their state frames echo the last command accepted, so they are
-        # made now, of the plant as the last tick left it); the physics runs after, off their path
+        # the tick's instant: what was made before it goes out, the samples and then the drives' state frames
+        # (of the plant as the last tick left it, echoing the last command accepted); the physics runs
+        # after, off their path
         self.sensors.send_prepared()
-        drives.poll(now)
-        drives.publish(*self.measured)
+        drives.send_prepared()
         if self.started is None:
             if drives.enabled:
                 self.started = now
@@ -171,6 +174,9 @@ class RigEmulator:
             self.log("rig emulator: the bridge has gone quiet; the drives hold and the run ends")
             counts["bridge_lost"] = True
             return False
+        if (early := self.next_tick - min(PREPARE_LEAD_S, PREPARE_LEAD_SHARE * tick) - time.monotonic()) > 0:
+            time.sleep(early)
+        self._prepare_drives()
         delay = self.next_tick - time.monotonic()
         if delay > 0:
             time.sleep(delay)
@@ -178,6 +184,12 @@ class RigEmulator:
             counts["overruns"] += 1
             self.next_tick = time.monotonic()
         return True
+
+    def _prepare_drives(self) -> None:
+        """Shortly before the next instant, the drives take the commands that came (the bridge sent them
+        a period ago) and make that instant's state frames, so the instant only sends them."""
+        self.drives.poll(time.monotonic())
+        self.drives.prepare(*self.measured)
 
     def _prepare(self, instant: float) -> None:
         """What the rig measures at the tick starting at `instant` (monotonic s): the plant as it is now
