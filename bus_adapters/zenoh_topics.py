@@ -22,6 +22,7 @@ import hmac
 import json
 import os
 import re
+import struct
 import tempfile
 from dataclasses import dataclass
 from functools import cache
@@ -231,7 +232,34 @@ def encode_header(stamp: float, frame_id: str) -> bytes:
     return bytes(typestore().serialize_cdr(_header(stamp, frame_id), "std_msgs/msg/Header"))
 
 
+# The bridge reads a camera frame and a gyro sample every cycle: their fixed layouts are read straight
+# from the bytes when the payload is little-endian CDR and exactly that layout (rosbags writes them so);
+# anything else goes to rosbags. tests/test_bus_adapters.py holds the two to the same answers.
+_CDR_LE = b"\x00\x01\x00\x00"
+_HEADER = struct.Struct("<iII")  # stamp (sec, nanosec), frame id's length with its NUL
+_DOUBLES = {n: struct.Struct(f"<{n}d") for n in (6, 7, 37)}
+
+
+def _fixed_layout(data: bytes, doubles: int) -> tuple[float, str, tuple] | None:
+    """(stamp, frame id, the doubles after the header) of a little-endian CDR message that is a header
+    and `doubles` doubles, exactly; None for any other payload."""
+    if len(data) < 16 or data[:4] != _CDR_LE:
+        return None
+    sec, nanosec, length = _HEADER.unpack_from(data, 4)
+    end = 16 + length
+    body = 4 + ((end - 4 + 7) & ~7)  # CDR aligns a double to 8 bytes after the encapsulation header
+    if length < 1 or len(data) != (end if doubles == 0 else body + 8 * doubles) or data[end - 1] != 0:
+        return None
+    try:
+        frame_id = data[16:end - 1].decode()
+    except UnicodeDecodeError:
+        return None
+    return sec + nanosec * 1e-9, frame_id, _DOUBLES[doubles].unpack_from(data, body) if doubles else ()
+
+
 def decode_header(data: bytes) -> tuple[float, str]:
+    if (fixed := _fixed_layout(data, 0)) is not None:
+        return fixed[0], fixed[1]
     msg = typestore().deserialize_cdr(data, "std_msgs/msg/Header")
     return _stamp(msg), msg.frame_id
 
@@ -246,6 +274,9 @@ def encode_pose(stamp: float, frame_id: str, position, quat_xyzw) -> bytes:
 
 
 def decode_pose(data: bytes) -> tuple[float, str, np.ndarray, np.ndarray]:
+    if (fixed := _fixed_layout(data, 7)) is not None:  # position, orientation
+        stamp, frame_id, v = fixed
+        return stamp, frame_id, np.array(v[:3]), np.array(v[3:])
     msg = typestore().deserialize_cdr(data, "geometry_msgs/msg/PoseStamped")
     p, q = msg.pose.position, msg.pose.orientation
     return _stamp(msg.header), msg.header.frame_id, np.array([p.x, p.y, p.z]), np.array([q.x, q.y, q.z, q.w])
@@ -259,6 +290,9 @@ def encode_twist(stamp: float, frame_id: str, linear, angular) -> bytes:
 
 
 def decode_twist(data: bytes) -> tuple[float, str, np.ndarray, np.ndarray]:
+    if (fixed := _fixed_layout(data, 6)) is not None:  # linear, angular
+        stamp, frame_id, v = fixed
+        return stamp, frame_id, np.array(v[:3]), np.array(v[3:])
     msg = typestore().deserialize_cdr(data, "geometry_msgs/msg/TwistStamped")
     v, w = msg.twist.linear, msg.twist.angular
     return _stamp(msg.header), msg.header.frame_id, np.array([v.x, v.y, v.z]), np.array([w.x, w.y, w.z])
@@ -276,6 +310,9 @@ def encode_imu(stamp: float, quat_xyzw, omega) -> bytes:
 
 
 def decode_imu(data: bytes) -> tuple[float, np.ndarray, np.ndarray]:
+    if (fixed := _fixed_layout(data, 37)) is not None:  # orientation, its covariance, angular velocity, ...
+        stamp, _, v = fixed
+        return stamp, np.array(v[:4]), np.array(v[13:16])
     msg = typestore().deserialize_cdr(data, "sensor_msgs/msg/Imu")
     q, w = msg.orientation, msg.angular_velocity
     return _stamp(msg.header), np.array([q.x, q.y, q.z, q.w]), np.array([w.x, w.y, w.z])

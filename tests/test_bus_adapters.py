@@ -116,6 +116,47 @@ def test_cdr_payloads_round_trip():
     assert zt.encode_header(stamp, "x")[:2] == b"\x00\x01"
 
 
+def test_the_fixed_layout_reader_gives_what_rosbags_gives_and_leaves_it_the_rest():
+    """The bridge's fast path for the camera and gyro samples against rosbags' deserializer: the same
+    stamp, frame and values for any frame id; a payload that is not exactly the layout goes to rosbags."""
+    rng, store = np.random.default_rng(2), zt.typestore()
+
+    def by_rosbags(data: bytes, kind: str):
+        msg = store.deserialize_cdr(data, kind)
+        return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9, msg.header.frame_id, msg
+
+    for _ in range(200):
+        stamp = float(rng.uniform(0, 2e9))
+        frame = "f" * int(rng.integers(0, 24))
+        a, b = rng.normal(size=3), rng.normal(size=4)
+        pose = zt.encode_pose(stamp, frame, a, b)
+        t, f, m = by_rosbags(pose, "geometry_msgs/msg/PoseStamped")
+        assert zt._fixed_layout(pose, 7) is not None  # the fast path read it
+        got = zt.decode_pose(pose)
+        assert (got[0], got[1]) == (t, f)
+        assert got[2].tolist() == [m.pose.position.x, m.pose.position.y, m.pose.position.z]
+        assert got[3].tolist() == [m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z, m.pose.orientation.w]
+        twist = zt.encode_twist(stamp, frame, a, b[:3])
+        t, f, m = by_rosbags(twist, "geometry_msgs/msg/TwistStamped")
+        got = zt.decode_twist(twist)
+        assert (got[0], got[1]) == (t, f) and zt._fixed_layout(twist, 6) is not None
+        assert got[2].tolist() == [m.twist.linear.x, m.twist.linear.y, m.twist.linear.z]
+        assert got[3].tolist() == [m.twist.angular.x, m.twist.angular.y, m.twist.angular.z]
+        imu = zt.encode_imu(stamp, b, a)
+        t, _, m = by_rosbags(imu, "sensor_msgs/msg/Imu")
+        got = zt.decode_imu(imu)
+        assert got[0] == t and zt._fixed_layout(imu, 37) is not None
+        assert got[1].tolist() == [m.orientation.x, m.orientation.y, m.orientation.z, m.orientation.w]
+        assert got[2].tolist() == [m.angular_velocity.x, m.angular_velocity.y, m.angular_velocity.z]
+        header = zt.encode_header(stamp, frame)
+        h = store.deserialize_cdr(header, "std_msgs/msg/Header")
+        assert zt.decode_header(header) == (h.stamp.sec + h.stamp.nanosec * 1e-9, h.frame_id)
+        assert zt._fixed_layout(header, 0) is not None
+    pose = zt.encode_pose(1.0, "cam", [1, 2, 3], [0, 0, 0, 1])
+    for other in (pose[:-8], pose + bytes(8), b"\x01\x00" + pose[2:], pose[:16]):  # short, long, big-endian, cut
+        assert zt._fixed_layout(other, 7) is None
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
