@@ -92,7 +92,7 @@ class JointLink:
         self.bus, self.n = bus, n_joints
         self.traffic = traffic
         self.signer = side if side is not None else CommandSigner()
-        self.heartbeats: dict[int, float] = {}
+        self._heartbeat_sent_at = -np.inf  # our own
         self.counters = LinkCounters()
         self.faults = faults or []
         self.rng = np.random.default_rng(seed)
@@ -116,11 +116,13 @@ class JointLink:
         self.core = core = FrameCore(self.signer.profile, n_joints, self.gate_rate, GATE_SLACK_S, GATE_STEP_RAD)
         self.position, self.velocity, self.received_at, self.rate_at = (
             core.position, core.velocity, core.received_at, core.rate_at)
+        self.heartbeat_at = core.heartbeat_at  # each node's last heartbeat (-inf: none yet)
         if isinstance(self.signer, SecocBridge):
             core.received.update(self.signer.received)
             core.state_keys.update(self.signer.state_keys)
+            core.challenges.update(self.signer.challenges)
             self.signer.received, self.signer.state_keys = core.received, core.state_keys
-        self.heard_drives = False  # a heartbeat of this profile came (the drives speak it)
+            self.signer.challenges = core.challenges
         self._other_heartbeat = _heartbeat_length(OTHER_PROFILE[self.signer.profile])
         self.profile_mismatch: str | None = None
         self.encoding_s = 0.0  # of the last send_commands: the time spent making and signing its frames
@@ -222,10 +224,11 @@ class JointLink:
             if done < n:
                 self._take(as_frames(frames[done:done + 1])[0], now)
                 done += 1
-        gaps = core.table.counter_gaps
-        if gaps:
-            self.signer.rejected.counter_gaps += gaps
-            core.table.counter_gaps = 0
+        table = core.table
+        if table.counter_gaps or table.resyncs:
+            self.signer.rejected.counter_gaps += table.counter_gaps
+            self.signer.rejected.resyncs += table.resyncs
+            table.counter_gaps = table.resyncs = 0
 
     def flush_delayed(self, now: float) -> None:
         while self._delayed and self._delayed[0][0] <= now:
@@ -277,8 +280,8 @@ class JointLink:
             encoding += time.perf_counter() - began
             self._send(frame, now)
         self.encoding_s = encoding
-        if now - self.heartbeats.get(BRIDGE_NODE, -1.0) >= REFRESH_S:
-            self.heartbeats[BRIDGE_NODE] = now
+        if now - self._heartbeat_sent_at >= REFRESH_S:
+            self._heartbeat_sent_at = now
             self._heartbeat_counter += 1
             self._transmit(heartbeat(BRIDGE_NODE, NMT_OPERATIONAL, self._heartbeat_counter))
             for frame in self.signer.sync_frames():  # the drives catch up after lost commands (secoc); as the
@@ -290,6 +293,11 @@ class JointLink:
         if previous >= 0 and reported != previous:
             self.error_events.append((now, (reported - previous) & 0xFF))
         self.core.reported_errors[j] = reported
+
+    @property
+    def heard_drives(self) -> bool:
+        """A heartbeat of this profile came: the drives speak it."""
+        return bool(self.core.table.heard_drives)
 
     @property
     def gripper_closed(self) -> float:
@@ -342,8 +350,8 @@ class JointLink:
             self.core.table.grasped = int(signals["Grasped"])
         elif HEARTBEAT_BASE <= fid <= HEARTBEAT_BASE + 0x7F:
             node = fid - HEARTBEAT_BASE
-            self.heartbeats[node] = now
-            self.heard_drives = True
+            self.heartbeat_at[node] = now
+            self.core.table.heard_drives = 1
             if "CommandErrors" in signals and 1 <= node <= self.n:
                 self._command_errors(node - 1, int(signals["CommandErrors"]), now)
         elif state_node(fid) is None:

@@ -43,6 +43,8 @@ typedef struct {
 #define NODES 8 /* node numbers 1..7 (the gripper is 7) */
 #define SLOTS 16 /* freshness slots: JointState j -> j, GripperState -> 7, JointRate j -> 8 + j */
 #define LABEL_BYTES 16
+#define GRIPPER_NODE 7
+#define HEARTBEAT_NODES 128 /* node numbers of a heartbeat's identifier: 0..0x7F */
 
 typedef struct {
     uint32_t id;
@@ -58,7 +60,7 @@ typedef struct {
 } gc_sealer;
 
 enum { F_POSITION, F_VELOCITY, F_ENABLED, F_WATCHDOG, F_ESTOPPED, F_ECHO, F_ERRORS, F_CLOSED, F_GRASPED,
-       F_FRESH, F_MAC, F_COUNT };
+       F_FRESH, F_MAC, F_CHALLENGE, F_COUNT };
 
 typedef struct {
     int32_t start, length, is_signed, pad; /* length 0: the message has no such signal */
@@ -94,6 +96,15 @@ typedef struct {
     double gate_slack, gate_step, gripper_closed;
     int32_t grasped, pad1;
     int64_t counter_gaps, frames_taken;
+    /* the drives' heartbeats (their challenge, secoc, and command-error count: the usual case is one
+       that brings neither new) and StateSyncs (secoc) */
+    int32_t heartbeat_base, state_sync_base;
+    gc_layout heartbeat, state_sync;
+    uint32_t challenge[NODES];
+    int32_t has_challenge[NODES];
+    double heartbeat_at[HEARTBEAT_NODES];
+    int32_t heard_drives, pad2;
+    int64_t resyncs;
 } gc_core;
 
 size_t gc_core_size(void) { return sizeof(gc_core); }
@@ -259,10 +270,53 @@ static int plausible(const gc_core *c, int j, double position, double velocity, 
     return step_ok && fabs(velocity) <= c->gate_rate[j] && isfinite(position) && isfinite(velocity);
 }
 
+/* a node's heartbeat that tells nothing new: its time, and that the drives speak this profile */
+static int heartbeat_taken(gc_core *c, const gc_frame *f, int node, double now) {
+    const gc_layout *layout = &c->heartbeat;
+    if (f->extended || f->dlc != layout->length) return 0;
+    uint64_t bits = get_le(f->data, f->dlc);
+    if (c->secoc && (!c->has_challenge[node] || c->challenge[node] != (uint32_t)raw_of(&layout->f[F_CHALLENGE], bits)))
+        return 0; /* a new challenge: a new state key, the node's session gone */
+    if (layout->f[F_ERRORS].length && node <= c->n_joints) {
+        int errors = (int)raw_of(&layout->f[F_ERRORS], bits), j = node - 1;
+        if (c->reported_errors[j] >= 0 && errors != c->reported_errors[j]) return 0; /* an event */
+        c->reported_errors[j] = errors;
+    }
+    c->heartbeat_at[node] = now, c->heard_drives = 1;
+    c->frames_taken++;
+    return 1;
+}
+
+/* a node's StateSync that verifies and is not behind: its state frames' freshness moved to it */
+static int state_sync_taken(gc_core *c, const gc_frame *f, int node) {
+    const gc_layout *layout = &c->state_sync;
+    int slots[2] = {node, node < GRIPPER_NODE ? 8 + node : node};
+    if (f->extended || f->dlc != layout->length || !c->has_state_key[node]) return 0;
+    uint64_t last = 0;
+    for (int i = 0; i < 2; i++)
+        if (c->has_received[slots[i]] && c->received[slots[i]] > last) last = c->received[slots[i]];
+    const gc_field *fresh = &layout->f[F_FRESH];
+    uint64_t mask = fresh->length >= 64 ? ~0ull : ((1ull << fresh->length) - 1);
+    uint64_t freshness = (last & ~mask) | raw_of(fresh, get_le(f->data, f->dlc));
+    if (freshness < last || !mac_verifies(&c->state_mac_key[node], f, layout->f[F_MAC].length / 8, freshness)) return 0;
+    if (freshness > last) c->counter_gaps += (int64_t)(freshness - last), c->resyncs++;
+    for (int i = 0; i < 2; i++) {
+        int s = slots[i];
+        if (!c->has_received[s] || c->received[s] < freshness) c->received[s] = freshness;
+        c->has_received[s] = 1;
+    }
+    c->frames_taken++;
+    return 1;
+}
+
 static int take_one(gc_core *c, const gc_frame *f, double now) {
     const gc_layout *layout;
     int j = -1, node, slot;
     if (f->extended) return 0;
+    if (f->id > (uint32_t)c->heartbeat_base && f->id <= (uint32_t)c->heartbeat_base + GRIPPER_NODE)
+        return heartbeat_taken(c, f, (int)f->id - c->heartbeat_base, now);
+    if (c->secoc && f->id > (uint32_t)c->state_sync_base && f->id <= (uint32_t)c->state_sync_base + GRIPPER_NODE)
+        return state_sync_taken(c, f, (int)f->id - c->state_sync_base);
     if (f->id > (uint32_t)c->joint_state_base && f->id <= (uint32_t)(c->joint_state_base + c->n_joints)) {
         layout = &c->joint_state, j = (int)f->id - c->joint_state_base - 1, node = slot = j + 1;
     } else if (c->secoc && f->id > (uint32_t)c->joint_rate_base && f->id <= (uint32_t)(c->joint_rate_base + c->n_joints)) {

@@ -22,10 +22,12 @@ import numpy as np
 from bus_adapters.dbc import (
     GRIPPER_NODE,
     GRIPPER_STATE_ID,
+    HEARTBEAT_BASE,
     JOINT_COMMAND_BASE,
     JOINT_RATE_BASE,
     JOINT_STATE_BASE,
     MAX_JOINTS,
+    STATE_SYNC_BASE,
     database,
 )
 from fmu_build.native import compiled_library
@@ -37,7 +39,8 @@ RECORD = RECORD_BYTES + TAG_BYTES
 LABEL_BYTES = 16
 NODES, SLOTS = 8, 16
 FIELDS = ("Position", "Velocity", "Enabled", "WatchdogTripped", "EStopped", "CounterEcho", "CommandErrors",
-          "ClosedFraction", "Grasped", "Freshness", "MAC")
+          "ClosedFraction", "Grasped", "Freshness", "MAC", "Challenge")
+HEARTBEAT_NODES = 128
 MAX_FIELDS = 12  # frame_core.c's, per message
 # a frame as the core holds it; numpy's view of the same bytes (frame arrays are numpy arrays)
 FRAME_DTYPE = np.dtype([("id", "<u4"), ("extended", "u1"), ("dlc", "u1"), ("data", "u1", 8), ("pad", "u1", 2),
@@ -82,7 +85,12 @@ class CoreTable(ctypes.Structure):
                 ("last_command", _I), ("reported_errors", _I),
                 ("gate_slack", ctypes.c_double), ("gate_step", ctypes.c_double), ("gripper_closed", ctypes.c_double),
                 ("grasped", ctypes.c_int32), ("pad1", ctypes.c_int32),
-                ("counter_gaps", ctypes.c_int64), ("frames_taken", ctypes.c_int64)]
+                ("counter_gaps", ctypes.c_int64), ("frames_taken", ctypes.c_int64),
+                ("heartbeat_base", ctypes.c_int32), ("state_sync_base", ctypes.c_int32),
+                ("heartbeat", _Layout), ("state_sync", _Layout),
+                ("challenge", ctypes.c_uint32 * NODES), ("has_challenge", ctypes.c_int32 * NODES),
+                ("heartbeat_at", ctypes.c_double * HEARTBEAT_NODES), ("heard_drives", ctypes.c_int32),
+                ("pad2", ctypes.c_int32), ("resyncs", ctypes.c_int64)]
 
 
 class _Sealer(ctypes.Structure):
@@ -266,6 +274,10 @@ class FrameCore:
         if t.secoc:
             _layout(t.joint_rate, messages[JOINT_RATE_BASE + 1])
         _layout(t.gripper_state, messages[GRIPPER_STATE_ID])
+        t.heartbeat_base, t.state_sync_base = HEARTBEAT_BASE, STATE_SYNC_BASE
+        _layout(t.heartbeat, messages[HEARTBEAT_BASE + 1])
+        if t.secoc:
+            _layout(t.state_sync, messages[STATE_SYNC_BASE + 1])
         t.gate_slack, t.gate_step = gate_slack_s, gate_step
         self.table = t
         n = n_joints
@@ -282,6 +294,10 @@ class FrameCore:
         view("gate_rate")[:] = gate_rate
         self.received = SlotMap({frame_id: _slot(frame_id) for frame_id in _state_frame_ids()},
                                 np.ctypeslib.as_array(t.received), np.ctypeslib.as_array(t.has_received))
+        self.challenges = SlotMap({node: node for node in range(1, NODES)}, np.ctypeslib.as_array(t.challenge),
+                                  np.ctypeslib.as_array(t.has_challenge))
+        self.heartbeat_at = np.ctypeslib.as_array(t.heartbeat_at)  # each node's last heartbeat (-inf: none)
+        self.heartbeat_at[:] = -np.inf
         self.state_keys = StateKeys(t, self._lib)
 
     def take(self, frames: np.ndarray, start: int, n: int, now: float) -> int:

@@ -132,7 +132,8 @@ def _table(link: JointLink) -> dict:
                                                          "reported_errors")}
     table |= {"gripper": (link.gripper_closed, link.grasped), "counters": link.counters.as_dict(),
               "implausible": link.implausible, "state_failures": list(link.state_failures),
-              "error_events": list(link.error_events), "heartbeats": dict(link.heartbeats)}
+              "error_events": list(link.error_events), "heartbeats": link.heartbeat_at.tolist(),
+              "heard": link.heard_drives}
     if link.signer.profile == "secoc":
         table |= {"rejected": vars(link.signer.rejected), "received": dict(link.signer.received),
                   "keys": dict(link.signer.state_keys), "challenges": dict(link.signer.challenges)}
