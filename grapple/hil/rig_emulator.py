@@ -23,6 +23,7 @@ from bus_adapters.transports import RigDrives, RigSensors, transport
 from grapple.fmi.fmu_plant import make_any_plant
 from grapple.hil.rig_interface import rig_facts
 from grapple.records.folders import open_no_follow
+from grapple.records.run_folder import WriterThread
 from grapple.spec.realtime import NOT_ASKED, loop_begins, loop_ends
 from grapple.spec.scenario import Scenario
 from grapple.spec.signals import StopOnSignal
@@ -103,6 +104,10 @@ class RigEmulator:
         self.log(f"rig emulator: {scenario.name} on the {scenario.plant} plant; {self.drives.describe()}; "
                  f"{self.sensors.describe()}")
         self.capture_time = self.capture_wall = None
+        # the loop's lines are printed by a thread of their own: a console line costs 0.7 ms (9 the
+        # first), a third of a 500 Hz tick, and once delayed the drives' echoes past the bridge's limit
+        self.printer = WriterThread(capacity=64, name="rig-status")
+        self.stack.callback(self.printer.drain)
         self._prepare(self.wall0)  # what the rig measures at its first tick
         self._prepare_drives()
         loop_begins()  # until close
@@ -140,9 +145,10 @@ class RigEmulator:
             if drives.enabled:
                 self.started = now
                 self._open_truth_file()
-                self.log("rig emulator: drives enabled, the plant runs")
+                self.printer.submit(self.log, "rig emulator: drives enabled, the plant runs")
             elif now - self.wall0 > hil["startup_timeout_s"]:
-                self.log(f"rig emulator: no bridge enabled the drives within {hil['startup_timeout_s']:g} s; giving up")
+                self.printer.submit(self.log, f"rig emulator: no bridge enabled the drives within "
+                                    f"{hil['startup_timeout_s']:g} s; giving up")
                 return False
         t = plant.time
         drives.silent = {f["joint"] for f in self.silent_faults if f["start_s"] <= t < f["end_s"]}
@@ -159,7 +165,7 @@ class RigEmulator:
         self.next_tick += tick
         self._prepare(self.next_tick)
         if self.started is not None and counts["ticks"] % STATUS_EVERY_TICKS == 0:
-            self.log(f"rig emulator: t = {plant.time:6.1f} s, captured {plant.captured}, contact steps "
+            self.printer.submit(self.log, f"rig emulator: t = {plant.time:6.1f} s, captured {plant.captured}, contact steps "
                      f"{plant.contact_count}, rejected frames {drives.rejected_frames()}")
         if self.truth_file is not None and plant.time >= self.next_truth:
             self.next_truth += TRUTH_PERIOD_S
@@ -171,7 +177,7 @@ class RigEmulator:
         if self.sensors.bridge_finished or plant.time >= self.scenario.duration_s + hil["settle_s"]:
             return False
         if self.started is not None and now - max(drives.last_seen, self.started) > BRIDGE_LOST_S:
-            self.log("rig emulator: the bridge has gone quiet; the drives hold and the run ends")
+            self.printer.submit(self.log, "rig emulator: the bridge has gone quiet; the drives hold and the run ends")
             counts["bridge_lost"] = True
             return False
         if (early := self.next_tick - min(PREPARE_LEAD_S, PREPARE_LEAD_SHARE * tick) - time.monotonic()) > 0:
@@ -229,6 +235,7 @@ class RigEmulator:
         """The final truth record, in the truth file and to the bridge; a rehearsal that never began
         (no bridge came) leaves nothing."""
         loop_ends()
+        self.printer.drain()  # the loop's lines, before these
         if self.started is None and self.stop.reason is None:
             return self.truth_record(final=True)
         if self.stop.reason is not None:
