@@ -17,10 +17,6 @@ class Traffic:
     frames: deque[tuple[float, int, bool, bool, bytes]] = field(default_factory=deque)  # t, id, extended, sent, data
     samples: deque[tuple[float, str, bytes]] = field(default_factory=deque)  # t, key, payload
 
-    def frame(self, msg, sent: bool) -> None:
-        """A python-can Message the bridge sent (sent=True) or received."""
-        self.frames.append((time.monotonic() - self.t0, msg.arbitration_id, msg.is_extended_id, sent, bytes(msg.data)))
-
     def frame_array(self, frames, sent: bool) -> None:
         """A frame array (bus_adapters.frame_core) the bridge sent or received, all at one time."""
         t, data = time.monotonic() - self.t0, frames["data"].tobytes()
