@@ -1,11 +1,13 @@
-"""The CAN frames' hot path in compiled code (frame_core.c): the CAN link's record MACs for both ends,
-and the bridge's usual state frames verified, decoded, gated and filed a run at a time.
+"""The CAN frames' hot path in compiled code (frame_core.c): every frame of both profiles made
+(`MessageEncoder`), the CAN link's records sealed and opened at both ends (`LinkSealer`), the bridge's
+usual state frames, heartbeats and syncs verified, decoded, gated and filed a run at a time
+(`FrameCore`), and the drives' usual joint commands verified and applied (`DriveCore`).
 
-Python keeps every rule of the protocol (bridge_io.JointLink._take, secoc.SecocBridge.read): the core
-takes only the usual case and stops, untouched, at the first frame that is not, which Python then
-takes. Both read and write one store, the core's table (`FrameCore.table`): the joints' readings, the
-secoc state keys and freshness values, the drives' command-error counts. The message layouts come
-from the DBC through cantools, so the C code knows no bit position of its own.
+Python keeps every rule of the protocol (bridge_io.JointLink._take, drives.DriveSet._take, the
+profiles' read and accept): a core takes only the usual case and stops, untouched, at the first frame
+that is not, which Python then takes. Both read and write one store, the core's table: the joints'
+readings and targets, the secoc keys, challenges and freshness values, the counters and echoes. The
+message layouts come from the DBC through cantools, so the C code knows no bit position of its own.
 """
 
 from __future__ import annotations
