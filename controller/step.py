@@ -120,6 +120,11 @@ def _plausible(lay_u: Layout, u: ca.SX, p: dict[str, ca.SX]) -> ca.SX:
 TIME_TOLERANCE_S = 1e-9
 
 
+def _newest_waypoint(path: ca.SX, kept: ca.SX, n: int) -> ca.SX:
+    """The entry path's newest kept waypoint (`kept` of its columns are kept; zeros when none is)."""
+    return sum((ca.if_else(kept == i + 1, 1, 0) * path[:, i] for i in range(ENTRY_WAYPOINTS)), ca.SX.zeros(n, 1))
+
+
 def _over(elapsed, limit):
     """elapsed > limit, robust to the host's rounding of time."""
     return elapsed > limit + TIME_TOLERANCE_S
@@ -375,7 +380,7 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
     # into the handle. Retracing the joint path undoes the base's reaction too (zero momentum)
     path = ca.reshape(x["entry_path"], n, ENTRY_WAYPOINTS)
     kept = x["entry_path_kept"]
-    last = sum((ca.if_else(kept == i + 1, 1, 0) * path[:, i] for i in range(ENTRY_WAYPOINTS)), ca.SX.zeros(n, 1))
+    last = _newest_waypoint(path, kept, n)
     entry_start = ca.logic_and(phase_changed, next_phase == Phase.ENTER)
     extend = ca.logic_or(entry_start, ca.logic_and(ca.logic_and(entering_now, next_phase == Phase.ENTER),
                                                    norm(u["q"] - last) > ENTRY_WAYPOINT_RAD))
@@ -391,7 +396,7 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
                         for i in range(ENTRY_WAYPOINTS)))
     path = ca.horzcat(*(ca.if_else(ca.logic_and(extend, slot == i), u["q"], path[:, i]) for i in range(ENTRY_WAYPOINTS)))
     kept = ca.if_else(extend, slot + 1, ca.if_else(passed, kept - 1, ca.if_else(left_entry, 0, kept)))
-    back_to = sum((ca.if_else(kept == i + 1, 1, 0) * path[:, i] for i in range(ENTRY_WAYPOINTS)), ca.SX.zeros(n, 1))
+    back_to = _newest_waypoint(path, kept, n)
     # progress bookkeeping restarts with each entry
     progress_mark = ca.logic_or(ca.logic_and(phase_changed, next_phase == Phase.ENTER), ca.logic_and(progressed, vision_new))
     best_along = ca.if_else(progress_mark, line.along, x["best_along"])
