@@ -149,14 +149,21 @@ def rehearsal(seconds: float, cpus: tuple[int, ...] = (), profile: str = "secoc"
     emulator = subprocess.Popen(cli + ["rig-emulator", str(scenario), "--out", str(tmp / "emulator")] + emulator_cpu,
                                 cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        subprocess.run(cli + ["hil", str(scenario), "--out", str(tmp / "bridge")] + bridge_cpu, cwd=ROOT,
-                       timeout=seconds + 120,
-                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        bridge = subprocess.run(cli + ["hil", str(scenario), "--out", str(tmp / "bridge")] + bridge_cpu, cwd=ROOT,
+                                timeout=seconds + 120, capture_output=True, text=True)
         emulator.wait(timeout=30)
     finally:
         if emulator.poll() is None:
             os.kill(emulator.pid, signal.SIGKILL)
-    return json.loads((tmp / "bridge" / "summary.json").read_text())
+    summary = tmp / "bridge" / "summary.json"
+    if not summary.exists():  # the bridge gave up before its run (no rig within its start-up time, ...)
+        said = [line for line in (bridge.stdout + bridge.stderr).splitlines() if line.strip()]
+        raise RehearsalFailed(f"no run (bridge exit {bridge.returncode}: {said[-1].strip() if said else 'nothing said'})")
+    return json.loads(summary.read_text())
+
+
+class RehearsalFailed(RuntimeError):
+    """The rehearsal never ran: the bridge left no summary."""
 
 
 def stress_table(seconds: float, cpus: tuple[int, ...]) -> Table:
@@ -165,22 +172,27 @@ def stress_table(seconds: float, cpus: tuple[int, ...]) -> Table:
     table = Table(title=f"secoc rehearsal of {seconds:.0f} s with two busy processes per core")
     for col in ("figure", "normal priority", "--realtime", "goal (--realtime)"):
         table.add_column(col, justify="right")
-    runs = {}
+    runs: dict[bool, dict | str] = {}
     for realtime in (False, True):
         hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2 * len(os.sched_getaffinity(0)))]
         try:
             runs[realtime] = rehearsal(seconds, cpus, "secoc", realtime)
+        except RehearsalFailed as exc:
+            runs[realtime] = str(exc)  # said in every row of its column
         finally:
             for hog in hogs:
                 os.kill(hog.pid, signal.SIGKILL)
                 hog.wait()
-    t = {k: v["timing"] for k, v in runs.items()}
-    table.add_row("granted", *(f"{t[k]['realtime']['policy']}" for k in (False, True)), "SCHED_FIFO")
-    table.add_row("deadline misses", *(str(t[k]["deadline_misses"]) for k in (False, True)), "0")
-    table.add_row("safe stop", *(str(runs[k]["stop_reason"] or "no") for k in (False, True)), "no")
+
+    def cells(figure) -> list[str]:
+        return [run if isinstance(run, str) else figure(run) for run in (runs[False], runs[True])]
+
+    table.add_row("granted", *cells(lambda r: r["timing"]["realtime"]["policy"]), "SCHED_FIFO")
+    table.add_row("deadline misses", *cells(lambda r: str(r["timing"]["deadline_misses"])), "0")
+    table.add_row("safe stop", *cells(lambda r: str(r["stop_reason"] or "no")), "no")
     for name, key in (("pose-to-command latency p99 (ms)", "pose_to_command_latency_p99_ms"),
                       ("control-period jitter p99 (ms)", "period_jitter_p99_ms")):
-        table.add_row(name, *(f"{t[k][key]:.3f}" for k in (False, True)), "")
+        table.add_row(name, *cells(lambda r, key=key: f"{r['timing'][key]:.3f}"), "")
     return table
 
 
