@@ -7,7 +7,8 @@ The package holds the planner FMU, a plant FMU and each one's parameter values (
 (the plant's readings to the planner's inputs and the planner's `qd_cmd` and `close_gripper` to the
 plant, name to name, scalar by scalar), parameter bindings to the `.ssv` files (the scenario's
 planner and plant parameters), and a default experiment (duration, and the
-communication step as OSP's fixed-step annotation, which libcosim reads). The plant is the
+communication step as OSP's fixed-step annotation, which libcosim reads, and as OMSimulator's
+annotation on the system, without which OMSimulator does not add it). The plant is the
 kinematic plant FMU of the scenario's robot, or the FMU the scenario or `--plant` names: the
 pybullet plants have no FMU.
 """
@@ -30,7 +31,8 @@ SSD = "SystemStructure.ssd"
 NAMESPACES = ('xmlns:ssd="http://ssp-standard.org/SSP1/SystemStructureDescription" '
               'xmlns:ssc="http://ssp-standard.org/SSP1/SystemStructureCommon" '
               'xmlns:ssv="http://ssp-standard.org/SSP1/SystemStructureParameterValues" '
-              'xmlns:osp="https://opensimulationplatform.com/xsd/OspSystemStructure"')
+              'xmlns:osp="https://opensimulationplatform.com/xsd/OspSystemStructure" '
+              'xmlns:oms="https://raw.githubusercontent.com/OpenModelica/OMSimulator/master/schema/oms.xsd"')
 SSC_TYPES = {"Real": "Real", "Float64": "Real", "Integer": "Integer", "Int32": "Integer", "Int64": "Integer",
              "Enumeration": "Integer", "Boolean": "Boolean"}
 
@@ -120,7 +122,14 @@ def system_structure(scenario: Scenario, planner: Path, plant: Path) -> tuple[st
              "    </ssd:Elements>", "    <ssd:Connections>"]
     lines += [f'      <ssd:Connection startElement="{a}" startConnector={quoteattr(ac)} endElement="{b}" '
               f'endConnector={quoteattr(bc)}/>' for a, ac, b, bc in pairs]
-    lines += ["    </ssd:Connections>", "  </ssd:System>",
+    # OMSimulator takes the system's kind from its own annotation on the system (SSP 1.0 allows any
+    # tool's annotation there; without it OMSimulator adds no system at all): a weakly coupled system,
+    # stepped by its fixed-step master at the communication step, as libcosim steps it from OSP's
+    lines += ["    </ssd:Connections>",
+              '    <ssd:Annotations><ssc:Annotation type="org.openmodelica"><oms:Annotations><oms:SimulationInformation>'
+              f'<oms:FixedStepMaster description="oms-ma" stepSize="{h!r}"/></oms:SimulationInformation>'
+              "</oms:Annotations></ssc:Annotation></ssd:Annotations>",
+              "  </ssd:System>",
               f'  <ssd:DefaultExperiment startTime="0" stopTime="{scenario.duration_s!r}">',
               '    <ssd:Annotations><ssc:Annotation type="com.opensimulationplatform"><osp:Algorithm>'
               f'<osp:FixedStepAlgorithm baseStepSize="{h!r}"/></osp:Algorithm></ssc:Annotation></ssd:Annotations>',
