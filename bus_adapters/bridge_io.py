@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
+from bus_adapters import ros2_graph
 from bus_adapters import zenoh_topics as zt
 from bus_adapters.can_protocol import DISABLE, ENABLE, NMT_OPERATIONAL, CommandSigner, database, heartbeat
 from bus_adapters.dbc import (
@@ -466,6 +467,8 @@ class InboxCounters:
     oversize_dropped: int = 0  # samples larger than max_sample_bytes, dropped before anything was kept
     unread_keys: int = 0  # samples on rig keys the bridge does not read: counted, neither kept nor recorded
     undecodable: int = 0
+    # hil.ros2 = "rmw_zenoh": samples whose attachment is not rmw_zenoh's, or that have none where one is required
+    bad_attachment: int = 0
 
     def as_dict(self) -> dict:
         return dict(vars(self))
@@ -488,6 +491,8 @@ class PoseInbox:
     expect_twist: bool = False  # the camera measures the marker's twist: a pose waits briefly for it
     counters: InboxCounters = field(default_factory=InboxCounters)
     traffic: Traffic | None = None  # where every sample received is recorded, as received
+    require_attachment: bool = False  # rmw_zenoh keys: a sample without an attachment is dropped too
+    step_topics: bool = True  # publish run.mcap's joint and planner topics (publish_steps); hil.ros2 = "off": not
 
     def __post_init__(self) -> None:
         self._lock = threading.Lock()
@@ -507,8 +512,11 @@ class PoseInbox:
         # one subscriber for every rig key: its callback sees the samples in the order they were published
         self._handlers = {k.marker_pose: self._on_pose, k.marker_twist: self._on_twist, k.empty_frame: self._on_empty_frame,
                           k.imu: self._on_imu, k.global_pose: self._on_global, k.truth: self._on_truth}
-        self._subs = [self.session.declare_subscriber(f"{k.prefix}/rig/**", self._dispatch)]
-        self._status = self.session.declare_publisher(k.status, express=True)
+        self._subs = [self.session.declare_subscriber(k.subtree("rig"), self._dispatch)]
+        steps = tuple(zt.STEP_TOPICS.values()) if self.step_topics else ()
+        self._publishers = zt.Publishers(self.session, k, "hil_bridge", ("status", *steps), reads=zt.RIG_TOPICS)
+        self._status = self._publishers.pubs["status"]
+        self._steps = {channel: self._publishers.pubs[topic] for channel, topic in zt.STEP_TOPICS.items() if topic in steps}
 
     def describe(self) -> str:
         return f"Zenoh prefix {self.keys.prefix}"
@@ -517,9 +525,18 @@ class PoseInbox:
         """The controller's status to the rig (the emulator ends its run on `finished`)."""
         self._status.put(zt.encode_status("controller", level, name, values))
 
+    def publish_steps(self, channel: str, rows: list[bytes]) -> None:
+        """Messages of a run.mcap step channel ("joints", "commands", "status"), as recorded, on their
+        topics (zenoh_topics.STEP_TOPICS); the record thread calls it with each block it writes."""
+        publisher = self._steps.get(channel)
+        if publisher is not None:
+            for row in rows:
+                publisher.put(row)
+
     def _dispatch(self, sample) -> None:
         """Zenoh's callback: what is not read, too large or too frequent is counted and dropped before
-        its payload is copied; the rest is recorded as received and handed to its key's handler."""
+        its payload is copied; the rest is recorded as received and handed to its key's handler. On
+        rmw_zenoh keys a sample's attachment, when it has one, must be rmw_zenoh's."""
         key = str(sample.key_expr)
         handler = self._handlers.get(key)
         if handler is None:
@@ -528,6 +545,12 @@ class PoseInbox:
         if len(sample.payload) > self.max_sample_bytes:
             self.counters.oversize_dropped += 1
             return
+        if self.keys.ros_domain is not None:
+            attached = sample.attachment
+            if (attached is None and self.require_attachment) or (
+                    attached is not None and ros2_graph.parse_attachment(attached.to_bytes()) is None):
+                self.counters.bad_attachment += 1
+                return
         limit = self.rate_limits.get(key)
         if limit:  # a token bucket per key: a flood costs a comparison per sample, not a decode
             now = time.monotonic()
@@ -651,4 +674,4 @@ class PoseInbox:
     def close(self) -> None:
         for sub in self._subs:
             sub.undeclare()
-        self._status.undeclare()
+        self._publishers.close()

@@ -119,6 +119,8 @@ class PoseSource(Protocol):
     def snapshot(self) -> tuple:
         """(vision sample, vision_seq, imu, global pose, global_seq, latest ground truth)."""
     def publish_status(self, level: int, name: str, values: dict) -> None: ...
+    # optional: publish_steps(channel, rows), run.mcap's "joints", "commands" and "status" messages as
+    # written, for a transport that carries them to a ROS 2 graph (the Zenoh one, hil.ros2)
     def close(self) -> None: ...
 
 

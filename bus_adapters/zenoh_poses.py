@@ -37,7 +37,8 @@ def configure(options: argparse.Namespace, hil: dict, role: str, log=print):
         own, peer = BRIDGE_PORTS if role == BRIDGE else BRIDGE_PORTS[::-1]
         user = zt.BRIDGE_USER if role == BRIDGE else zt.RIG_USER
         key_path = options.can_key or default_key_path()
-        auth = zt.rig_auth(load_or_create_key(key_path, create=user == zt.RIG_USER), user, key_path.parent)
+        auth = zt.rig_auth(load_or_create_key(key_path, create=user == zt.RIG_USER), user, key_path.parent,
+                           ros_gateway=hil["ros2"] != "off")
         if options.zenoh_router:
             return zt.router_config(options.zenoh_router, hil[own], auth)
         return zt.loopback_config(hil[own], (hil[peer],), auth=auth, prefix=hil["zenoh_prefix"])
@@ -58,10 +59,11 @@ def open_bridge(config, rig: RigFacts):
     from bus_adapters import zenoh_topics as zt
     from bus_adapters.bridge_io import PoseInbox
 
-    keys = zt.Keys(rig.hil["zenoh_prefix"])
+    keys = zt.keys_of(rig.hil)
     inbox = PoseInbox(_session(config, rig), keys, max_age_s=rig.hil["stale_pose_s"], rate_limits=_rate_limits(rig, keys),
                       max_sample_bytes=rig.hil["max_sample_bytes"], expect_twist=rig.camera_measures_twist,
-                      traffic=rig.traffic)
+                      traffic=rig.traffic, require_attachment=rig.hil["ros2_require_attachment"],
+                      step_topics=rig.hil["ros2"] != "off")
     rig.stack.callback(inbox.close)
     return inbox
 
@@ -77,4 +79,4 @@ def open_rig(config, rig: RigFacts):
     """The rig's cameras, gyro and truth publishers (bus_adapters/zenoh_topics.py RigPublishers)."""
     from bus_adapters import zenoh_topics as zt
 
-    return zt.RigPublishers(_session(config, rig), rig.hil["zenoh_prefix"], rig.stack)
+    return zt.RigPublishers(_session(config, rig), zt.keys_of(rig.hil), rig.stack)

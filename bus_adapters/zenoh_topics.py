@@ -32,43 +32,91 @@ import numpy as np
 import zenoh
 from rosbags.typesys import Stores, get_typestore
 
+from bus_adapters import ros2_graph
 from bus_adapters.can_link import check_private_folder, read_private_file
 
 DEFAULT_PREFIX = "grapple"
 CAMERA_FRAME, BASE_FRAME = "hand_eye_camera", "base_link"
 
 
+# each topic of the rig's interface: its path under the prefix and its ROS 2 type
+TOPICS = {"empty_frame": ("rig/hand_eye/empty_frame", "std_msgs/msg/Header"),
+          "marker_pose": ("rig/hand_eye/marker_pose", "geometry_msgs/msg/PoseStamped"),
+          "marker_twist": ("rig/hand_eye/marker_twist", "geometry_msgs/msg/TwistStamped"),
+          "imu": ("rig/base/imu", "sensor_msgs/msg/Imu"),
+          "global_pose": ("rig/global_camera/target_pose", "geometry_msgs/msg/PoseStamped"),
+          "truth": ("rig/emulator/truth", "diagnostic_msgs/msg/DiagnosticStatus"),
+          "status": ("controller/status", "diagnostic_msgs/msg/DiagnosticStatus"),
+          # run.mcap's step topics, as the bridge records them (grapple/records/mcap_record.py)
+          "joint_states": ("joint_states", "sensor_msgs/msg/JointState"),
+          "joint_commands": ("joint_commands", "sensor_msgs/msg/JointState"),
+          "planner_status": ("planner/status", "grapple_msgs/msg/PlannerStatus")}
+RIG_TOPICS = ("empty_frame", "marker_pose", "marker_twist", "imu", "global_pose", "truth")  # the rig publishes them
+STEP_TOPICS = {"joints": "joint_states", "commands": "joint_commands", "status": "planner_status"}  # run.mcap channel -> topic
+
+
 @dataclass(frozen=True)
 class Keys:
+    """The Zenoh key of each topic (TOPICS). With `ros_domain` (hil.ros2 = "rmw_zenoh"), the keys an
+    rmw_zenoh node of that ROS 2 domain uses for the topic /<prefix>/<path> (bus_adapters/ros2_graph.py);
+    else `<prefix>/<path>`, which zenoh-bridge-ros2dds maps to the same ROS 2 topic."""
+
     prefix: str = DEFAULT_PREFIX
+    ros_domain: int | None = None
 
-    @property
-    def empty_frame(self) -> str:
-        return f"{self.prefix}/rig/hand_eye/empty_frame"
+    def ros_topic(self, name: str) -> str:
+        return f"/{self.prefix}/{TOPICS[name][0]}"
 
-    @property
-    def marker_pose(self) -> str:
-        return f"{self.prefix}/rig/hand_eye/marker_pose"
+    def ros_type(self, name: str) -> str:
+        return TOPICS[name][1]
 
-    @property
-    def marker_twist(self) -> str:
-        return f"{self.prefix}/rig/hand_eye/marker_twist"
+    def key(self, name: str) -> str:
+        if self.ros_domain is None:
+            return f"{self.prefix}/{TOPICS[name][0]}"
+        return ros2_graph.data_key(self.ros_domain, self.ros_topic(name), TOPICS[name][1])
 
-    @property
-    def imu(self) -> str:
-        return f"{self.prefix}/rig/base/imu"
+    def subtree(self, part: str) -> str:
+        """Every key under <prefix>/<part> (a rig's, or the controller's)."""
+        return f"{self.prefix}/{part}/**" if self.ros_domain is None else f"{self.ros_domain}/{self.prefix}/{part}/**"
 
-    @property
-    def global_pose(self) -> str:
-        return f"{self.prefix}/rig/global_camera/target_pose"
+    empty_frame = property(lambda self: self.key("empty_frame"))
+    marker_pose = property(lambda self: self.key("marker_pose"))
+    marker_twist = property(lambda self: self.key("marker_twist"))
+    imu = property(lambda self: self.key("imu"))
+    global_pose = property(lambda self: self.key("global_pose"))
+    truth = property(lambda self: self.key("truth"))
+    status = property(lambda self: self.key("status"))
 
-    @property
-    def truth(self) -> str:
-        return f"{self.prefix}/rig/emulator/truth"
 
-    @property
-    def status(self) -> str:
-        return f"{self.prefix}/controller/status"
+def keys_of(hil: dict) -> Keys:
+    """The keys a scenario's [hil] table gives (hil.zenoh_prefix, hil.ros2, hil.ros2_domain)."""
+    return Keys(hil["zenoh_prefix"], hil["ros2_domain"] if hil["ros2"] == "rmw_zenoh" else None)
+
+
+class Publishers:
+    """A side's publishers of its topics, each put as its profile has it: a plain Zenoh put, or with
+    hil.ros2 = "rmw_zenoh" an rmw_zenoh publisher's (its attachment, its liveliness token beside the
+    node's); `close` undeclares them."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, node: str, names, reads=()):
+        """`node`: the ROS 2 node's name (rmw_zenoh); `reads`: the topics this side subscribes to,
+        announced as its subscriptions there."""
+        self.keys = keys
+        self.node = None if keys.ros_domain is None else ros2_graph.Ros2Node(session, keys.ros_domain, node,
+                                                                             f"/{keys.prefix}")
+        if self.node is None:  # express: each sample goes out at once, not batched (they are small, latency counts)
+            self.pubs = {name: session.declare_publisher(keys.key(name), express=True) for name in names}
+        else:
+            self.pubs = {name: self.node.publisher(keys.ros_topic(name), keys.ros_type(name)) for name in names}
+            for name in reads:
+                self.node.subscription_token(keys.ros_topic(name), keys.ros_type(name))
+
+    def close(self) -> None:
+        if self.node is not None:
+            self.node.undeclare()  # its publishers with it
+            return
+        for publisher in self.pubs.values():
+            publisher.undeclare()
 
 
 RIG_USER, BRIDGE_USER = "grapple-rig", "grapple-bridge"
@@ -85,11 +133,12 @@ class SessionAuth:
     dictionary_file: Path  # "user:password" lines of every process allowed on the rig's sessions
 
 
-def rig_auth(key: bytes, role: str, folder: Path) -> SessionAuth:
+def rig_auth(key: bytes, role: str, folder: Path, ros_gateway: bool = True) -> SessionAuth:
     """Credentials derived from the rig key for `role` ("grapple-rig", "grapple-bridge" or the ROS 2
     gateway's "grapple-ros"), and the dictionary of all three, written (mode 600) into `folder` (which
     must be private: the key's): only holders of the rig key can open a session with the emulator or
-    the bridge."""
+    the bridge. Without `ros_gateway` (hil.ros2 = "off") the gateway's user is left out: no ROS 2
+    gateway or rmw_zenoh node can log in."""
     if role not in RIG_USERS:
         raise ValueError(f"role must be one of {RIG_USERS}, got {role!r}")
 
@@ -101,7 +150,7 @@ def rig_auth(key: bytes, role: str, folder: Path) -> SessionAuth:
     dictionary = folder / "zenoh-users"
     fd, temporary = tempfile.mkstemp(dir=folder, prefix=".zenoh-users-")
     with os.fdopen(fd, "w") as f:
-        f.write("".join(f"{user}:{password(user)}\n" for user in RIG_USERS))
+        f.write("".join(f"{user}:{password(user)}\n" for user in RIG_USERS if ros_gateway or user != ROS_USER))
     os.replace(temporary, dictionary)
     return SessionAuth(role, password(role), dictionary)
 
@@ -113,12 +162,19 @@ def role_access(prefix: str = DEFAULT_PREFIX) -> dict:
     controller's status, and a ROS 2 domain behind it can inject no pose, truth or status. A session
     learns the user only of peers that connect to it (Zenoh's user/password is checked by the side
     that accepts), so the rules deny by role rather than allow by it; a peer without the dictionary's
-    credentials cannot connect at all."""
+    credentials cannot connect at all. Each rule holds for the rig's own keys and for the rmw_zenoh
+    keys of any ROS 2 domain (`*/<prefix>/...`, Keys), and the controller's keys include the bridge's
+    joint and planner topics."""
+
+    def both_forms(*paths: str) -> list[str]:
+        return [form for path in paths for form in (f"{prefix}/{path}", f"*/{prefix}/{path}")]
+
+    controller = [TOPICS[name][0] for name in STEP_TOPICS.values()]
     return {"enabled": True, "default_permission": "allow",
             "rules": [{"id": "rig-keys", "messages": ["put", "delete"], "flows": ["ingress"], "permission": "deny",
-                       "key_exprs": [f"{prefix}/rig/**"]},
+                       "key_exprs": both_forms("rig/**")},
                       {"id": "controller-keys", "messages": ["put", "delete"], "flows": ["ingress"], "permission": "deny",
-                       "key_exprs": [f"{prefix}/controller/**"]}],
+                       "key_exprs": both_forms("controller/**", *(f"{path}/**" for path in controller))}],
             "subjects": [{"id": "rig", "usernames": [RIG_USER]}, {"id": "bridge", "usernames": [BRIDGE_USER]},
                          {"id": "ros", "usernames": [ROS_USER]}],
             "policies": [{"rules": ["controller-keys"], "subjects": ["rig"]},
@@ -338,13 +394,11 @@ class RigPublishers:
     Each sensor sample is encoded when it is given and put at the next `send_prepared`: the rig's tick
     sends what its instant measured at once, the encoding done before it."""
 
-    def __init__(self, session: zenoh.Session, prefix: str, stack):
-        self.keys = keys = Keys(prefix)
-        # express: each sample goes out at once instead of waiting to be batched (the samples are small, latency counts)
-        self.pubs = {name: session.declare_publisher(getattr(keys, name), express=True)
-                     for name in ("empty_frame", "marker_pose", "marker_twist", "imu", "global_pose", "truth")}
-        for pub in self.pubs.values():
-            stack.callback(pub.undeclare)
+    def __init__(self, session: zenoh.Session, keys: Keys, stack):
+        self.keys = keys
+        publishers = Publishers(session, keys, "rig_emulator", RIG_TOPICS, reads=("status",))
+        stack.callback(publishers.close)
+        self.pubs = publishers.pubs
         self.bridge_finished = False
         self._prepared: list[tuple[zenoh.Publisher, bytes]] = []
         status = session.declare_subscriber(keys.status, self._on_status)

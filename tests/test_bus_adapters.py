@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import socket
 import time
+from pathlib import Path
 
 import can
 import numpy as np
@@ -272,17 +273,19 @@ def test_only_holders_of_the_rig_key_reach_the_bridge_over_zenoh(tmp_path):
             session.close()
 
 
-def test_the_ros_gateway_role_reads_the_rig_and_injects_nothing(tmp_path):
+@pytest.mark.parametrize("ros_domain", [None, 7], ids=["bridge-keys", "rmw_zenoh-keys"])
+def test_the_ros_gateway_role_reads_the_rig_and_injects_nothing(tmp_path, ros_domain):
     """A session opened from the ROS 2 gateway's config (`grapple rig-key --ros-gateway-config`: user
     grapple-ros, connected to both rig endpoints): it receives the rig's samples and the controller's
     status, and what it publishes on the rig's keys (a pose, a truth record) and on the controller's
-    reaches neither the bridge nor the rig."""
+    reaches neither the bridge nor the rig; on Grapple's own keys (hil.ros2 = "bridge") and on the
+    rmw_zenoh keys of a ROS 2 domain (hil.ros2 = "rmw_zenoh") alike."""
 
     from bus_adapters.bridge_io import PoseInbox
     from bus_adapters.can_link import load_or_create_key
 
     key = load_or_create_key(tmp_path / "rig.key", create=True)
-    keys = zt.Keys("grapple_ros")
+    keys = zt.Keys("grapple_ros", ros_domain)
     rig_port, bridge_port = (_free_port() for _ in range(2))
     auth = {user: zt.rig_auth(key, user, tmp_path) for user in (zt.RIG_USER, zt.BRIDGE_USER)}
     rig = zt.open_session(zt.loopback_config(rig_port, auth=auth[zt.RIG_USER], prefix=keys.prefix))
@@ -292,7 +295,7 @@ def test_the_ros_gateway_role_reads_the_rig_and_injects_nothing(tmp_path):
     gateway = zt.open_session(zenoh.Config.from_json5(json.dumps(config)))
     inbox = PoseInbox(bridge, keys, max_age_s=5.0)
     seen_by_gateway, status_at_rig = [], []
-    subscribers = [gateway.declare_subscriber(f"{keys.prefix}/**", lambda s: seen_by_gateway.append(str(s.key_expr))),
+    subscribers = [gateway.declare_subscriber("**", lambda s: seen_by_gateway.append(str(s.key_expr))),
                    rig.declare_subscriber(keys.status, lambda s: status_at_rig.append(s.payload.to_bytes()))]
     try:
         imu = rig.declare_publisher(keys.imu)
@@ -413,3 +416,41 @@ def test_samples_bunched_after_a_stall_are_taken_within_the_burst():
         pub.undeclare()
         bridge.close()
         rig.close()
+
+
+def test_with_ros2_off_no_gateway_can_log_in(tmp_path):
+    """hil.ros2 = "off": the rig's user dictionary has no ROS 2 gateway, so a session with the gateway's
+    credentials gets nothing, while the bridge's user, from the same key, gets the rig's samples; and
+    `grapple rig-key --ros-gateway-config` refuses to write a gateway config for such a scenario."""
+    from bus_adapters.can_link import load_or_create_key
+    from grapple.cli.main import main
+
+    key = load_or_create_key(tmp_path / "keys" / "rig.key", create=True)
+    keys = zt.Keys("grapple_off")
+    rig_port = _free_port()
+    rig = zt.open_session(zt.loopback_config(rig_port, auth=zt.rig_auth(key, zt.RIG_USER, tmp_path / "keys", ros_gateway=False),
+                                             prefix=keys.prefix))
+    gateway = zt.open_session(zenoh.Config.from_json5(json.dumps(zt.gateway_config(key, tmp_path / "gw", (rig_port,)))))
+    bridge = zt.open_session(zt.loopback_config(_free_port(), (rig_port,), auth=zt.rig_auth(
+        key, zt.BRIDGE_USER, tmp_path / "br", ros_gateway=False), prefix=keys.prefix))
+    seen = {"gateway": 0, "bridge": 0}
+    subs = [session.declare_subscriber(keys.imu, lambda _, who=who: seen.__setitem__(who, seen[who] + 1))
+            for who, session in (("gateway", gateway), ("bridge", bridge))]
+    try:
+        imu = rig.declare_publisher(keys.imu)
+        deadline = time.monotonic() + 5
+        while seen["bridge"] < 10 and time.monotonic() < deadline:
+            imu.put(zt.encode_imu(time.time(), [0, 0, 0, 1], [0, 0, 0.1]))
+            time.sleep(0.02)
+        assert seen["bridge"] >= 10 and seen["gateway"] == 0, seen
+    finally:
+        for sub in subs:
+            sub.undeclare()
+        for session in (gateway, bridge, rig):
+            session.close()
+    scenario = tmp_path / "off.toml"
+    source = Path(__file__).resolve().parents[1] / "hil_scenarios" / "paper_exp3_capture_static.toml"
+    scenario.write_text(source.read_text() + '\n[hil]\nros2 = "off"\n')
+    assert main(["rig-key", "--key", str(tmp_path / "keys" / "rig.key"), "--ros-gateway-config", str(tmp_path / "gw.json"),
+                 "--scenario", str(scenario)]) == 2
+    assert not (tmp_path / "gw.json").exists()

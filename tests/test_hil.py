@@ -714,3 +714,58 @@ def test_huge_zenoh_samples_on_any_rig_key_neither_stall_the_loop_nor_reach_the_
     assert zen["unread_keys"] >= 31 and zen["oversize_dropped"] >= 30, zen
     assert summary["timing"]["compute_max_ms"] < 10.0, summary["timing"]
     assert (run.bridge_dir / "run.mcap").stat().st_size < 5_000_000  # nothing of the flood was recorded
+
+
+def test_a_rehearsal_on_rmw_zenoh_keys_is_a_ros_2_graph_that_carries_the_records_joint_topics(tmp_path):
+    """hil.ros2 = "rmw_zenoh": the rehearsal captures as on Grapple's own keys. A ROS 2 participant
+    written here from rmw_zenoh's design, logged in as the ROS 2 gateway (`grapple rig-key
+    --ros-gateway-config`), finds both nodes and their publishers in the liveliness tokens, and gets
+    the bridge's joint states, joint commands and planner status: every message since it joined,
+    numbered without a gap, each byte for byte run.mcap's message of that number."""
+    import zenoh
+    from mcap.reader import make_reader
+
+    from bus_adapters import zenoh_topics as zt
+    from bus_adapters.can_link import default_key_path, load_or_create_key
+
+    domain = 5
+    keys = zt.Keys("grapple", domain)
+    topics = {"joint_states": "/joint_states", "joint_commands": "/joint_commands", "planner_status": "/planner/status"}
+    got: dict[str, list] = {name: [] for name in topics}
+    held: dict = {}
+
+    def join(scenario: Path) -> None:
+        ports = {line.split("=")[0].strip(): int(line.split("=")[1]) for line in scenario.read_text().splitlines()
+                 if line.startswith("zenoh_")}
+        config = zt.gateway_config(load_or_create_key(default_key_path()), tmp_path / "gateway",
+                                   (ports["zenoh_emulator_port"], ports["zenoh_bridge_port"]))
+        session = held["session"] = zt.open_session(zenoh.Config.from_json5(json.dumps(config)))
+        held["subs"] = [session.declare_subscriber(keys.key(name), lambda s, name=name: got[name].append(
+            (s.attachment.to_bytes(), s.payload.to_bytes()))) for name in topics]
+        time.sleep(1.0)
+        held["tokens"] = [str(r.ok.key_expr) for r in session.liveliness().get(f"@ros2_lv/{domain}/**", timeout=2.0)
+                          if r.ok is not None]
+
+    try:
+        run = rehearse(tmp_path, hil=f'ros2 = "rmw_zenoh"\nros2_domain = {domain}\n', during=join)
+    finally:
+        for sub in held.get("subs", []):
+            sub.undeclare()
+        if "session" in held:
+            held["session"].close()
+    summary = run.summary
+    assert summary["captured"] and not summary["contact_before_capture"], summary["stop_reason"]
+    assert summary["zenoh"]["bad_attachment"] == 0 and summary["zenoh"]["imu"] > 1000
+    fields = [token.split("/") for token in held["tokens"]]
+    assert sorted(f[8] for f in fields if f[5] == "NN") == ["hil_bridge", "rig_emulator"]
+    published = {f[9].replace("%", "/") for f in fields if f[5] == "MP"}
+    assert {keys.ros_topic(name) for name in (*zt.RIG_TOPICS, "status", *topics)} == published
+    with open(run.bridge_dir / "run.mcap", "rb") as f:
+        recorded = collections.defaultdict(list)
+        for _, channel, message in make_reader(f).iter_messages(topics=list(topics.values())):
+            recorded[channel.topic].append(message.data)
+    for name, topic in topics.items():
+        numbers = [int.from_bytes(attachment[:8], "little") for attachment, _ in got[name]]
+        assert numbers == list(range(numbers[0], numbers[0] + len(numbers))), name  # none lost since joining
+        assert len(numbers) > 0.8 * len(recorded[topic]), (name, len(numbers), len(recorded[topic]))
+        assert all(payload == recorded[topic][n - 1] for n, (_, payload) in zip(numbers, got[name], strict=True)), name

@@ -127,13 +127,17 @@ def _write_gateway_config(target: Path, key_path: Path, scenario_path: Path | No
     from grapple.spec.scenario import SCHEMA, check_table, load_scenario
 
     hil = load_scenario(scenario_path).hil if scenario_path else check_table("hil", {}, SCHEMA["hil"])
+    if hil["ros2"] == "off":
+        console.print("[red]ROS 2 gateway config: the scenario has hil.ros2 = \"off\": no gateway may log in[/]")
+        return 2
     config = zt.gateway_config(load_or_create_key(key_path), key_path.parent,
                                (hil["zenoh_emulator_port"], hil["zenoh_bridge_port"]), hil["zenoh_prefix"])
     with os.fdopen(open_no_follow(target, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600), "w") as f:
         json.dump(config, f, indent=2)
     os.chmod(target, 0o600)  # it holds a password
     console.print(f"ROS 2 gateway config: {target} (mode 600; Zenoh user {zt.ROS_USER}: reads {hil['zenoh_prefix']}/**, "
-                  "publishes none of it); give it to zenoh-bridge-ros2dds with -c")
+                  "publishes none of it); give it to zenoh-bridge-ros2dds with -c, or to rmw_zenoh nodes as "
+                  "ZENOH_SESSION_CONFIG_URI (hil.ros2 = \"rmw_zenoh\", docs/ros2.md)")
     return 0
 
 

@@ -112,8 +112,9 @@ def main(argv: list[str] | None = None) -> int:
     rig_key = sub.add_parser("rig-key", help="provision the rig key (on the rig): create it when missing, mode 600")
     rig_key.add_argument("--key", type=Path, help="the key file (default: $GRAPPLE_RIG_KEY, else ~/.config/grapple/rig.key)")
     rig_key.add_argument("--ros-gateway-config", type=Path, metavar="FILE",
-                         help="also write the Zenoh config of a ROS 2 gateway (zenoh-bridge-ros2dds -c FILE): user "
-                         "grapple-ros, which reads the rig's keys and may publish none of them")
+                         help="also write the Zenoh config of a ROS 2 gateway (zenoh-bridge-ros2dds -c FILE, or rmw_zenoh "
+                         "nodes' ZENOH_SESSION_CONFIG_URI): user grapple-ros, which reads the rig's keys and may publish "
+                         "none of them (docs/ros2.md)")
     rig_key.add_argument("--scenario", type=Path, help="with --ros-gateway-config: take the ports and prefix from this scenario")
     rig_key.set_defaults(func="hil:cmd_rig_key")
     emulator = sub.add_parser("rig-emulator", help="serve the rig interface (CAN drives, Zenoh cameras) from a plant")

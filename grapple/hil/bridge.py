@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import functools
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -173,6 +174,10 @@ class HilBridge:
         self.writer.mcap.open_step_topics(list(describe(scenario.robot).arm_joints), self.io.input_variables,
                                           self.io.output_variables, MODES[scenario.mode])
         self.writer.mcap.open_traffic_topics()
+        # the step topics go out live too, as written (a pose source with ROS 2 topics: hil.ros2)
+        if (publish_steps := getattr(inbox, "publish_steps", None)) is not None:
+            self.writer.mcap.mirrors.update({channel: functools.partial(publish_steps, channel)
+                                             for channel in ("joints", "commands", "status")})
         self.writer.mcap.prepare_step_layouts(RECORD_BLOCK_CYCLES)
         self.timing = LoopTiming(self.period, [], [], [])
         # rows for every cycle the run can have, and some (late cycles) made before the loop starts

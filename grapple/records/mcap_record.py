@@ -50,22 +50,9 @@ from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
+from bus_adapters.ros2_messages import PLANNER_STATUS, PLANNER_STATUS_DEFINITION
 from controller.enums import Phase
 
-PLANNER_STATUS = "grapple_msgs/msg/PlannerStatus"
-PLANNER_STATUS_DEFINITION = """\
-std_msgs/Header header
-uint8 phase
-string phase_name
-uint8 mode
-uint8 fault
-float64 offset
-float64 capture_error
-uint8 attempt
-uint8 abort_reason
-bool close_gripper
-bool captured
-"""
 FMU_STEPS = "grapple_msgs/msg/FmuSteps"
 FMU_STEPS_DEFINITION = """\
 std_msgs/Header header
@@ -329,6 +316,8 @@ class RunMcap:
         self.writer = self._checked(foxglove.open_mcap, self._file, context=self._context, writer_options=MCAPWriteOptions(
             compression=MCAPCompression.Zstd, chunk_size=CHUNK_BYTES, profile="ros2", compression_threads=0))
         self.channels: dict[str, foxglove.Channel] = {}  # by key; each numbers its messages from 1
+        # by key: who else gets a channel's messages as written (the HIL bridge's live ROS 2 topics)
+        self.mirrors: dict[str, Callable[[list[bytes]], None]] = {}
         self._closed = False
 
     def channel(self, key: str, topic: str, typename: str, metadata: dict | None = None) -> None:
@@ -348,6 +337,8 @@ class RunMcap:
         log = self.channels[key].base.log  # the compiled channel's own: Channel.log adds a third to each call
         for t, data in zip(ns, rows, strict=True):
             log(data, t, None)
+        if key in self.mirrors:
+            self.mirrors[key](rows)
         if self._file.error is not None:  # a chunk these messages completed could not be written
             raise self._file.error
 

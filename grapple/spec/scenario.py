@@ -154,6 +154,14 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "pose_source": Key(("enum", transport_names("pose_source")), "zenoh",
                            doc="Transport of the camera, gyro and ground-truth samples (bus_adapters/transports.py)"),
         "zenoh_prefix": Key(str, "grapple", doc="Prefix of every Zenoh key"),
+        "ros2": Key(("enum", ("bridge", "rmw_zenoh", "off")), "bridge",
+                    doc="The rig's topics for a ROS 2 graph (docs/ros2.md): bridge (Grapple's keys, for "
+                        "zenoh-bridge-ros2dds), rmw_zenoh (the keys, attachments and liveliness tokens of rmw_zenoh "
+                        "nodes), off (no ROS 2 gateway may log in, and no joint or planner topics)"),
+        "ros2_domain": Key(int, 0, minimum=0, maximum=232, doc="ROS_DOMAIN_ID of the rmw_zenoh keys (hil.ros2 = rmw_zenoh)"),
+        "ros2_require_attachment": Key(bool, False,
+                                       doc="hil.ros2 = rmw_zenoh: drop rig samples without rmw_zenoh's attachment "
+                                           "(by default only a malformed one is dropped: a plain Zenoh publisher may feed the rig)"),
         "can_profile": Key(("enum", ("secoc", "plain")), "secoc",
                            doc="CAN frames: secoc (freshness and MAC under the rig key, the default) or plain "
                                "(CRC and counter only, for drives that cannot verify a MAC: anyone on the bus can forge them)"),
