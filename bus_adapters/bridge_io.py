@@ -513,7 +513,7 @@ class PoseInbox:
         self._handlers = {k.marker_pose: self._on_pose, k.marker_twist: self._on_twist, k.empty_frame: self._on_empty_frame,
                           k.imu: self._on_imu, k.global_pose: self._on_global, k.truth: self._on_truth}
         self._subs = [self.session.declare_subscriber(k.subtree("rig"), self._dispatch)]
-        steps = tuple(zt.STEP_TOPICS.values()) if self.step_topics else ()
+        steps = (*zt.STEP_TOPICS.values(), *zt.LATCHED_TOPICS) if self.step_topics else ()
         self._publishers = zt.Publishers(self.session, k, "hil_bridge", ("status", *steps), reads=zt.RIG_TOPICS)
         self._status = self._publishers.pubs["status"]
         self._steps = {channel: self._publishers.pubs[topic] for channel, topic in zt.STEP_TOPICS.items() if topic in steps}
@@ -524,6 +524,16 @@ class PoseInbox:
     def publish_status(self, level: int, name: str, values: dict) -> None:
         """The controller's status to the rig (the emulator ends its run on `finished`)."""
         self._status.put(zt.encode_status("controller", level, name, values))
+
+    def publish_latched(self, robot_urdf: str, target_urdf: str, camera_in_ee: tuple[str, str, tuple, tuple]) -> None:
+        """The robot's and the target's URDF and the camera's static transform (parent, child,
+        translation, quaternion x y z w), once: late subscribers get them from the publication cache."""
+        if not self.step_topics:
+            return
+        pubs = self._publishers.pubs
+        pubs["robot_description"].put(zt.encode_string(robot_urdf))
+        pubs["target_description"].put(zt.encode_string(target_urdf))
+        pubs["tf_static"].put(zt.encode_static_transform(*camera_in_ee))
 
     def publish_steps(self, channel: str, rows: list[bytes]) -> None:
         """Messages of a run.mcap step channel ("joints", "commands", "status"), as recorded, on their

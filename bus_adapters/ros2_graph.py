@@ -37,6 +37,7 @@ GID_BYTES = 16
 ATTACHMENT = struct.Struct(f"<qqB{GID_BYTES}s")  # sequence number, source stamp (ns), GID length, GID
 PROFILES = ("off", "bridge", "rmw_zenoh")  # hil.ros2: see docs/ros2.md
 DEFAULT_DEPTH = 42  # rmw_zenoh's depth for a QoS that asks for 0; written empty in a token
+LATCHED_HEARTBEAT_S = 1.0  # a transient-local publisher's sporadic heartbeat (sample miss detection)
 
 
 @cache
@@ -87,9 +88,6 @@ class Qos:
         return f"{'2' if self.best_effort else ''}:{'1' if self.transient_local else ''}:,{depth}:,:,:,,"
 
 
-LATCHED_QOS = Qos(transient_local=True, depth=1)  # descriptions and static transforms, for late joiners
-
-
 def gid(liveliness_key: str) -> bytes:
     return xxhash.xxh3_128_intdigest(liveliness_key.encode()).to_bytes(16, "little")
 
@@ -113,6 +111,16 @@ def parse_attachment(data: bytes) -> SampleInfo | None:
     if length != GID_BYTES or sequence < 1:
         return None
     return SampleInfo(sequence, stamp_ns, publisher_gid)
+
+
+def declare_latched(session: zenoh.Session, key: str, depth: int,
+                    reliability: zenoh.Reliability = zenoh.Reliability.RELIABLE):
+    """A transient-local publisher as rmw_zenoh makes one: Zenoh's advanced publisher, its last
+    `depth` samples in a cache that late subscribers query, announced to them (publisher detection),
+    its samples numbered with sporadic heartbeats so a reliable subscriber can ask for what it missed."""
+    return zenoh.ext.declare_advanced_publisher(
+        session, key, cache=zenoh.ext.CacheConfig(max_samples=depth), publisher_detection=True, reliability=reliability,
+        sample_miss_detection=zenoh.ext.MissDetectionConfig(sporadic_heartbeat=LATCHED_HEARTBEAT_S))
 
 
 class Ros2Publisher:
@@ -165,9 +173,7 @@ class Ros2Node:
         key = self.data_key(topic, ros_type)
         reliability = zenoh.Reliability.BEST_EFFORT if qos.best_effort else zenoh.Reliability.RELIABLE
         if qos.transient_local:
-            publisher = zenoh.ext.declare_advanced_publisher(
-                self.session, key, cache=zenoh.ext.CacheConfig(max_samples=qos.depth or DEFAULT_DEPTH),
-                publisher_detection=True, reliability=reliability)
+            publisher = declare_latched(self.session, key, qos.depth or DEFAULT_DEPTH, reliability)
         else:
             publisher = self.session.declare_publisher(key, express=True, reliability=reliability)
         token_key = self._key(next(self._ids), "MP", topic, ros_type, qos)

@@ -119,8 +119,9 @@ class PoseSource(Protocol):
     def snapshot(self) -> tuple:
         """(vision sample, vision_seq, imu, global pose, global_seq, latest ground truth)."""
     def publish_status(self, level: int, name: str, values: dict) -> None: ...
-    # optional: publish_steps(channel, rows), run.mcap's "joints", "commands" and "status" messages as
-    # written, for a transport that carries them to a ROS 2 graph (the Zenoh one, hil.ros2)
+    # optional, for a transport that carries them to a ROS 2 graph (the Zenoh one, hil.ros2):
+    # publish_steps(channel, rows), run.mcap's "joints", "commands" and "status" messages as written, and
+    # publish_latched(robot_urdf, target_urdf, camera_in_ee), the models and the camera's mount, once
     def close(self) -> None: ...
 
 

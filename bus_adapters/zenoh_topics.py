@@ -50,7 +50,13 @@ TOPICS = {"empty_frame": ("rig/hand_eye/empty_frame", "std_msgs/msg/Header"),
           # run.mcap's step topics, as the bridge records them (grapple/records/mcap_record.py)
           "joint_states": ("joint_states", "sensor_msgs/msg/JointState"),
           "joint_commands": ("joint_commands", "sensor_msgs/msg/JointState"),
-          "planner_status": ("planner/status", "grapple_msgs/msg/PlannerStatus")}
+          "planner_status": ("planner/status", "grapple_msgs/msg/PlannerStatus"),
+          # latched, for viewers that join late: the models and the camera's mount (the bridge's, once)
+          "robot_description": ("robot_description", "std_msgs/msg/String"),
+          "target_description": ("target_description", "std_msgs/msg/String"),
+          "tf_static": ("tf_static", "tf2_msgs/msg/TFMessage")}
+LATCHED_TOPICS = ("robot_description", "target_description", "tf_static")
+LATCHED_SAMPLES = 1  # what a latched topic's publication cache keeps for late subscribers
 RIG_TOPICS = ("empty_frame", "marker_pose", "marker_twist", "imu", "global_pose", "truth")  # the rig publishes them
 STEP_TOPICS = {"joints": "joint_states", "commands": "joint_commands", "status": "planner_status"}  # run.mcap channel -> topic
 
@@ -100,14 +106,18 @@ class Publishers:
 
     def __init__(self, session: zenoh.Session, keys: Keys, node: str, names, reads=()):
         """`node`: the ROS 2 node's name (rmw_zenoh); `reads`: the topics this side subscribes to,
-        announced as its subscriptions there."""
+        announced as its subscriptions there. A latched topic (LATCHED_TOPICS) keeps its last sample
+        in a publication cache that late subscribers query (Zenoh's advanced publisher, which both
+        rmw_zenoh's and zenoh-bridge-ros2dds's transient-local readers ask)."""
         self.keys = keys
         self.node = None if keys.ros_domain is None else ros2_graph.Ros2Node(session, keys.ros_domain, node,
                                                                              f"/{keys.prefix}")
         if self.node is None:  # express: each sample goes out at once, not batched (they are small, latency counts)
-            self.pubs = {name: session.declare_publisher(keys.key(name), express=True) for name in names}
+            self.pubs = {name: ros2_graph.declare_latched(session, keys.key(name), LATCHED_SAMPLES) if name in LATCHED_TOPICS
+                         else session.declare_publisher(keys.key(name), express=True) for name in names}
         else:
-            self.pubs = {name: self.node.publisher(keys.ros_topic(name), keys.ros_type(name)) for name in names}
+            self.pubs = {name: self.node.publisher(keys.ros_topic(name), keys.ros_type(name), ros2_graph.Qos(
+                transient_local=True, depth=LATCHED_SAMPLES) if name in LATCHED_TOPICS else ros2_graph.Qos()) for name in names}
             for name in reads:
                 self.node.subscription_token(keys.ros_topic(name), keys.ros_type(name))
 
@@ -372,6 +382,19 @@ def decode_imu(data: bytes) -> tuple[float, np.ndarray, np.ndarray]:
     msg = typestore().deserialize_cdr(data, "sensor_msgs/msg/Imu")
     q, w = msg.orientation, msg.angular_velocity
     return _stamp(msg.header), np.array([q.x, q.y, q.z, q.w]), np.array([w.x, w.y, w.z])
+
+
+def encode_string(text: str) -> bytes:
+    return bytes(typestore().serialize_cdr(_types()["std_msgs/msg/String"](data=text), "std_msgs/msg/String"))
+
+
+def encode_static_transform(parent: str, child: str, translation, quat_xyzw) -> bytes:
+    """A tf2 static transform (child in parent), stamped 0 as static transforms are."""
+    t = _types()
+    transform = t["geometry_msgs/msg/TransformStamped"](
+        header=_header(0.0, parent), child_frame_id=child,
+        transform=t["geometry_msgs/msg/Transform"](translation=_vec(translation), rotation=_quat(quat_xyzw)))
+    return bytes(typestore().serialize_cdr(t["tf2_msgs/msg/TFMessage"](transforms=[transform]), "tf2_msgs/msg/TFMessage"))
 
 
 def encode_status(name: str, level: int, message: str, values: dict[str, object]) -> bytes:

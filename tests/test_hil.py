@@ -723,6 +723,7 @@ def test_a_rehearsal_on_rmw_zenoh_keys_is_a_ros_2_graph_that_carries_the_records
     the bridge's joint states, joint commands and planner status: every message since it joined,
     numbered without a gap, each byte for byte run.mcap's message of that number."""
     import zenoh
+    import zenoh.ext
     from mcap.reader import make_reader
 
     from bus_adapters import zenoh_topics as zt
@@ -732,6 +733,7 @@ def test_a_rehearsal_on_rmw_zenoh_keys_is_a_ros_2_graph_that_carries_the_records
     keys = zt.Keys("grapple", domain)
     topics = {"joint_states": "/joint_states", "joint_commands": "/joint_commands", "planner_status": "/planner/status"}
     got: dict[str, list] = {name: [] for name in topics}
+    latched: list[bytes] = []
     held: dict = {}
 
     def join(scenario: Path) -> None:
@@ -742,6 +744,10 @@ def test_a_rehearsal_on_rmw_zenoh_keys_is_a_ros_2_graph_that_carries_the_records
         session = held["session"] = zt.open_session(zenoh.Config.from_json5(json.dumps(config)))
         held["subs"] = [session.declare_subscriber(keys.key(name), lambda s, name=name: got[name].append(
             (s.attachment.to_bytes(), s.payload.to_bytes()))) for name in topics]
+        # published once at the start, before this participant existed: from the publication cache
+        held["subs"].append(zenoh.ext.declare_advanced_subscriber(
+            session, keys.key("robot_description"), lambda s: latched.append(s.payload.to_bytes()),
+            history=zenoh.ext.HistoryConfig(detect_late_publishers=True)))
         time.sleep(1.0)
         held["tokens"] = [str(r.ok.key_expr) for r in session.liveliness().get(f"@ros2_lv/{domain}/**", timeout=2.0)
                           if r.ok is not None]
@@ -759,7 +765,9 @@ def test_a_rehearsal_on_rmw_zenoh_keys_is_a_ros_2_graph_that_carries_the_records
     fields = [token.split("/") for token in held["tokens"]]
     assert sorted(f[8] for f in fields if f[5] == "NN") == ["hil_bridge", "rig_emulator"]
     published = {f[9].replace("%", "/") for f in fields if f[5] == "MP"}
-    assert {keys.ros_topic(name) for name in (*zt.RIG_TOPICS, "status", *topics)} == published
+    assert {keys.ros_topic(name) for name in (*zt.RIG_TOPICS, "status", *topics, *zt.LATCHED_TOPICS)} == published
+    robot = zt.typestore().deserialize_cdr(latched[0], "std_msgs/msg/String").data
+    assert len(latched) == 1 and robot == (ROOT / "plants" / "models" / "rig_robot.urdf").read_text()
     with open(run.bridge_dir / "run.mcap", "rb") as f:
         recorded = collections.defaultdict(list)
         for _, channel, message in make_reader(f).iter_messages(topics=list(topics.values())):

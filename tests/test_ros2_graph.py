@@ -167,3 +167,47 @@ def test_our_side_takes_an_rmw_zenoh_publishers_samples_and_refuses_a_garbled_at
         inbox.close()
         bridge.close()
         rig.close()
+
+
+@pytest.mark.parametrize("ros_domain", [None, DOMAIN], ids=["bridge-keys", "rmw_zenoh-keys"])
+def test_a_viewer_that_joins_late_still_gets_the_latched_models_and_camera_mount(ros_domain):
+    """The bridge's latched topics (robot and target descriptions, the camera's static transform) are
+    published once, before any viewer exists; a transient-local reader that connects afterwards (a
+    Zenoh advanced subscriber asking for history, as rmw_zenoh's and zenoh-bridge-ros2dds's do) gets
+    each from the publication cache, with its attachment on rmw_zenoh keys."""
+    import zenoh.ext
+
+    from bus_adapters.bridge_io import PoseInbox
+
+    port = _free_port()
+    bridge = zt.open_session(zt.loopback_config(port))
+    keys = zt.Keys("grapple", ros_domain)
+    inbox = PoseInbox(bridge, keys)
+    viewer = None
+    try:
+        inbox.publish_latched("<robot name='arm'/>", "<robot name='target'/>",
+                              ("ee", zt.CAMERA_FRAME, (0.0, 0.085, 0.03), (0.5, -0.5, 0.5, 0.5)))
+        time.sleep(0.3)
+        viewer = zt.open_session(zt.loopback_config(_free_port(), (port,)))
+        got: dict[str, list] = {name: [] for name in zt.LATCHED_TOPICS}
+        subs = [zenoh.ext.declare_advanced_subscriber(
+            viewer, keys.key(name), lambda s, name=name: got[name].append((s.payload.to_bytes(), s.attachment)),
+            history=zenoh.ext.HistoryConfig(detect_late_publishers=True)) for name in zt.LATCHED_TOPICS]
+        deadline = time.monotonic() + 5
+        while not all(got.values()) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        store = zt.typestore()
+        assert [len(got[name]) for name in zt.LATCHED_TOPICS] == [1, 1, 1], got
+        assert store.deserialize_cdr(got["robot_description"][0][0], "std_msgs/msg/String").data == "<robot name='arm'/>"
+        tf = store.deserialize_cdr(got["tf_static"][0][0], "tf2_msgs/msg/TFMessage").transforms[0]
+        assert (tf.header.frame_id, tf.child_frame_id, tf.transform.translation.y) == ("ee", zt.CAMERA_FRAME, 0.085)
+        for [(_, attached)] in got.values():
+            assert (attached is None) == (ros_domain is None)
+            assert attached is None or ros2_graph.parse_attachment(attached.to_bytes()).sequence == 1
+        for sub in subs:
+            sub.undeclare()
+    finally:
+        inbox.close()
+        if viewer is not None:
+            viewer.close()
+        bridge.close()
