@@ -27,7 +27,7 @@ from bus_adapters.dbc import (
     STATE_SYNC_BASE,
     state_node,
 )
-from bus_adapters.frame_core import FrameCore, as_frames, as_messages, frames_of, joined
+from bus_adapters.frame_core import FrameCore, as_frames, as_messages, frames_of, joined, take_in_runs
 from bus_adapters.secoc import SecocBridge
 from bus_adapters.traffic import Traffic
 
@@ -217,14 +217,9 @@ class JointLink:
 
     def _file(self, frames: np.ndarray) -> None:
         """Take a burst in order: runs of usual state frames by the frame core, any other frame by _take."""
-        n, done, now, core = len(frames), 0, time.monotonic(), self.core
-        while done < n:
-            taken = core.take(frames, done, n, now)
-            self.counters.frames_received += taken
-            done += taken
-            if done < n:
-                self._take(as_frames(frames[done:done + 1])[0], now)
-                done += 1
+        now, core = time.monotonic(), self.core
+        self.counters.frames_received += take_in_runs(core, frames, now,
+                                                      lambda i: self._take(as_frames(frames[i:i + 1])[0], now))
         table = core.table
         if table.counter_gaps or table.resyncs:
             self.signer.rejected.counter_gaps += table.counter_gaps

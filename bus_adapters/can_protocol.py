@@ -72,7 +72,24 @@ def _message(frame_id: int, data: bytes) -> can.Message:
     return can.Message(arbitration_id=frame_id, data=data, is_extended_id=False)
 
 
-class CommandSigner:
+class JointCommandFrames:
+    """The joint command frames, as both profiles' bridge sides make them: a frame per joint from the
+    frame core's encoder (`_encoder`), signed or counted as the profile's `_command_signing(joint)`
+    says (the key or None, then the freshness value or counter)."""
+
+    def _command_items(self, joints, velocity, acceleration, enable: bool) -> list[tuple]:
+        return [(JOINT_COMMAND_BASE + joint, {"VelocityCmd": velocity[i], "AccelCmd": acceleration[i], "Enable": int(enable)},
+                 *self._command_signing(joint)) for i, joint in enumerate(joints)]
+
+    def joint_commands(self, velocity, acceleration, enable: bool = True):
+        """The command frames of joints 1..len(velocity), as a frame array (made by the frame core)."""
+        return self._encoder().encode(self._command_items(range(1, len(velocity) + 1), velocity, acceleration, enable))
+
+    def joint_command(self, joint: int, velocity: float, acceleration: float = 0.0, enable: bool = True) -> can.Message:
+        return self._encoder().messages(self._command_items([joint], [velocity], [acceleration], enable))[0]
+
+
+class CommandSigner(JointCommandFrames):
     """The bridge side of the plain profile: command frames with rolling counters and CRCs."""
 
     profile = "plain"
@@ -108,16 +125,11 @@ class CommandSigner:
         self.counters[frame_id] = counter
         return counter
 
-    def _command_items(self, joints, velocity, acceleration, enable: bool) -> list[tuple]:
-        return [(JOINT_COMMAND_BASE + joint, {"VelocityCmd": velocity[i], "AccelCmd": acceleration[i], "Enable": int(enable)},
-                 None, self._next_counter(JOINT_COMMAND_BASE + joint)) for i, joint in enumerate(joints)]
+    def _encoder(self) -> MessageEncoder:
+        return plain_encoder()
 
-    def joint_commands(self, velocity, acceleration, enable: bool = True):
-        """The command frames of joints 1..len(velocity), as a frame array (made by the frame core)."""
-        return plain_encoder().encode(self._command_items(range(1, len(velocity) + 1), velocity, acceleration, enable))
-
-    def joint_command(self, joint: int, velocity: float, acceleration: float = 0.0, enable: bool = True) -> can.Message:
-        return plain_encoder().messages(self._command_items([joint], [velocity], [acceleration], enable))[0]
+    def _command_signing(self, joint: int) -> tuple[None, int]:
+        return None, self._next_counter(JOINT_COMMAND_BASE + joint)
 
     def gripper_command(self, close: bool) -> can.Message:
         return self._signed(GRIPPER_COMMAND_ID, {"Close": int(close)})

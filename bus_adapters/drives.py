@@ -30,7 +30,7 @@ from bus_adapters.can_protocol import (
 )
 from bus_adapters.can_transport import BusConfig, open_bus
 from bus_adapters.dbc import GRIPPER_NODE, JOINT_COMMAND_SIGNALS, state_node
-from bus_adapters.frame_core import DriveCore, as_messages, frames_of
+from bus_adapters.frame_core import DriveCore, as_messages, frames_of, take_in_runs
 
 VELOCITY_RANGE = next(s[7] for s in JOINT_COMMAND_SIGNALS if s[0] == "VelocityCmd")  # the DBC's maximum (rad/s)
 
@@ -105,13 +105,8 @@ class DriveSet:
             return
         self.counters.frames_received += len(messages)
         self.last_seen = now
-        frames, n, done, core = frames_of(messages), len(messages), 0, self.core
-        while done < n:
-            done += core.take(frames, done, n, now)
-            if done < n:
-                self._take(messages[done], now)
-                done += 1
-        table, counts = core.table, self.side.counts
+        take_in_runs(self.core, frames_of(messages), now, lambda i: self._take(messages[i], now))
+        table, counts = self.core.table, self.side.counts
         counts.accepted, counts.counter_gaps = counts.accepted + table.accepted, counts.counter_gaps + table.counter_gaps
         table.accepted = table.counter_gaps = 0
 

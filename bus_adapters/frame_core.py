@@ -307,6 +307,20 @@ class FrameCore:
         return self._lib.gc_take(self.table, frames.ctypes.data + start * FRAME_DTYPE.itemsize, n - start, now)
 
 
+def take_in_runs(core, frames: np.ndarray, now: float, take_other) -> int:
+    """A burst in order: each run of usual frames by the core (FrameCore or DriveCore), each other
+    frame by `take_other(index)` (the profile's rules in Python). Returns how many the core took."""
+    n, done, by_core = len(frames), 0, 0
+    while done < n:
+        taken = core.take(frames, done, n, now)
+        by_core += taken
+        done += taken
+        if done < n:
+            take_other(done)
+            done += 1
+    return by_core
+
+
 class MessageEncoder:
     """Every message of a profile, encoded by the core: each value first held within its signal's DBC
     range; signed messages (secoc: a Freshness and a MAC) under the key and at the freshness value

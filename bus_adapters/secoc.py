@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 import can
 
-from bus_adapters.can_protocol import DISABLE, ENABLE, RejectCounters, database
+from bus_adapters.can_protocol import DISABLE, ENABLE, JointCommandFrames, RejectCounters, database
 from bus_adapters.dbc import (
     COMMAND_SYNC_BASE,
     GRIPPER_COMMAND_ID,
@@ -152,7 +152,7 @@ class _BridgeSession:
     sent: dict[int, int] = field(default_factory=dict)  # frame id -> last freshness sent
 
 
-class SecocBridge:
+class SecocBridge(JointCommandFrames):
     """The bridge's side: opens a session on each node, signs commands, verifies states."""
 
     profile = "secoc"
@@ -211,20 +211,11 @@ class SecocBridge:
         session = self.sessions.get(joint)
         return bytes(16) if session is None else session.key
 
-    def _command_items(self, joints, velocity, acceleration, enable: bool) -> list[tuple]:
-        items = []
-        for i, joint in enumerate(joints):
-            frame_id = JOINT_COMMAND_BASE + joint
-            items.append((frame_id, {"VelocityCmd": velocity[i], "AccelCmd": acceleration[i], "Enable": int(enable)},
-                          self._command_key(joint), self._next_freshness(frame_id)))
-        return items
+    def _encoder(self) -> MessageEncoder:
+        return self.codec.encoder
 
-    def joint_commands(self, velocity, acceleration, enable: bool = True):
-        """The command frames of joints 1..len(velocity), as a frame array (made and signed by the frame core)."""
-        return self.codec.encoder.encode(self._command_items(range(1, len(velocity) + 1), velocity, acceleration, enable))
-
-    def joint_command(self, joint: int, velocity: float, acceleration: float = 0.0, enable: bool = True) -> can.Message:
-        return self.codec.encoder.messages(self._command_items([joint], [velocity], [acceleration], enable))[0]
+    def _command_signing(self, joint: int) -> tuple[bytes, int]:
+        return self._command_key(joint), self._next_freshness(JOINT_COMMAND_BASE + joint)
 
     def gripper_command(self, close: bool) -> can.Message:
         return self._signed(GRIPPER_NODE, GRIPPER_COMMAND_ID, {"Close": int(close)})
