@@ -218,8 +218,9 @@ class JointLink:
     def _file(self, frames: np.ndarray) -> None:
         """Take a burst in order: runs of usual state frames by the frame core, any other frame by _take."""
         now, core = time.monotonic(), self.core
-        self.counters.frames_received += take_in_runs(core, frames, now,
-                                                      lambda i: self._take(as_frames(frames[i:i + 1])[0], now))
+        # the core's count, added after: _take counts the frames it takes itself
+        by_core = take_in_runs(core, frames, now, lambda i: self._take(as_frames(frames[i:i + 1])[0], now))
+        self.counters.frames_received += by_core
         table = core.table
         if table.counter_gaps or table.resyncs:
             self.signer.rejected.counter_gaps += table.counter_gaps
