@@ -10,7 +10,7 @@ so the bridge's own share shows as a ratio; a second table splits the bridge's c
 (waiting for the joint states and the tick's samples, taking them, the FMU's inputs and step, making
 and signing the frames, sending them, status and records).
 
-    python bench/hil_latency.py [--seconds 120]
+    python bench/hil_latency.py [--seconds 120] [--stress | --ros2]
 """
 
 from __future__ import annotations
@@ -128,10 +128,10 @@ def bare_transports(n: int = 500, cpus: tuple[int, ...] = ()) -> dict[str, np.nd
 
 
 def rehearsal(seconds: float, cpus: tuple[int, ...] = (), profile: str = "secoc", realtime: bool = True,
-              period_s: float = 0.01) -> dict:
+              period_s: float = 0.01, ros2: str = "bridge") -> dict:
     """The exp4 rehearsal, holding at the tracking point, at a control period of `period_s`; `cpus`: pin
     the emulator to the first, the bridge to the second; `realtime`: both at --realtime (their default),
-    else at --no-realtime."""
+    else at --no-realtime; `ros2`: hil.ros2 (docs/ros2.md)."""
     tmp = Path(tempfile.mkdtemp(prefix="grapple_hil_bench_"))
     can_port, emu_port, bridge_port = _ports(3)
     text = (ROOT / "hil_scenarios" / "paper_exp4_moving_target.toml").read_text()
@@ -139,7 +139,7 @@ def rehearsal(seconds: float, cpus: tuple[int, ...] = (), profile: str = "secoc"
     # holds at the tracking point the whole rehearsal (a settle time longer than the run is refused)
     text = text.replace('limiter = "table1"', f'limiter = "table1"\nparameters = {{ track_settle_time = {float(seconds)} }}')
     text += (f"\n[hil]\ncan_remote_port = {can_port}\nzenoh_emulator_port = {emu_port}\nzenoh_bridge_port = {bridge_port}\n"
-             f'can_profile = "{profile}"\ncontrol_period_s = {period_s}\n')
+             f'can_profile = "{profile}"\ncontrol_period_s = {period_s}\nros2 = "{ros2}"\n')
     scenario = tmp / "scenario.toml"
     scenario.write_text(text)
     cli = [sys.executable, "-m", "grapple.cli"]
@@ -196,6 +196,29 @@ def stress_table(seconds: float, cpus: tuple[int, ...]) -> Table:
     return table
 
 
+def ros2_table(seconds: float, cpus: tuple[int, ...], rounds: int = 2) -> Table:
+    """The secoc rehearsal at 100 Hz with each hil.ros2 profile, the profiles alternated for `rounds`
+    rounds: what the ROS 2 topics (the bridge's joint and planner topics from its record thread, and
+    rmw_zenoh's attachments) cost the loop."""
+    profiles = ("off", "bridge", "rmw_zenoh")
+    runs: dict[str, list[dict]] = {p: [] for p in profiles}
+    for _ in range(rounds):
+        for ros2 in profiles:
+            runs[ros2].append(rehearsal(seconds, cpus, "secoc", ros2=ros2))
+    table = Table(title=f"secoc rehearsal at 100 Hz by hil.ros2, {seconds:.0f} s a run, {rounds} alternating rounds")
+    table.add_column("figure", justify="right")
+    for ros2 in profiles:
+        table.add_column(ros2, justify="right")
+    for name, key in (("pose-to-command latency p50 (ms)", "pose_to_command_latency_p50_ms"),
+                      ("pose-to-command latency p99 (ms)", "pose_to_command_latency_p99_ms"),
+                      ("control-period jitter p99 (ms)", "period_jitter_p99_ms"),
+                      ("deadline misses", "deadline_misses"), ("record writes dropped", "record_writes_dropped")):
+        table.add_row(name, *(", ".join(f"{r['timing'][key]:.3f}" if isinstance(r["timing"][key], float) else
+                                        str(r["timing"][key]) for r in runs[p]) for p in profiles))
+    table.add_row("safe stops", *(str(sum(bool(r["stop_reason"]) for r in runs[p])) for p in profiles))
+    return table
+
+
 def stage_table(timing: dict) -> Table:
     """The bridge's cycle, stage by stage (summary.json timing.stages_us): where its time goes."""
     table = Table(title="the bridge's cycle at 100 Hz by stage, p50 / p99 (us); the waits are the rig's clock, not the "
@@ -215,6 +238,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=120.0)
     parser.add_argument("--stress", action="store_true", help="instead: the secoc rehearsal with two busy processes per "
                         "core, at normal priority and at --realtime")
+    parser.add_argument("--ros2", action="store_true", help="instead: the secoc rehearsal at 100 Hz with each hil.ros2 "
+                        "profile (off, bridge, rmw_zenoh), side by side")
     parser.add_argument("--no-pin", action="store_true", help="let the OS place the processes (default: the emulator "
                         "and the bridge each on its own CPU, as on a rig's control computer)")
     args = parser.parse_args(argv)
@@ -223,6 +248,9 @@ def main(argv: list[str] | None = None) -> int:
     placement = f"emulator on CPU {cpus[0]}, bridge on CPU {cpus[1]}" if len(cpus) == 2 else "not pinned"
     if args.stress:
         console.print(stress_table(args.seconds, cpus))
+        return 0
+    if args.ros2:
+        console.print(ros2_table(args.seconds, cpus))
         return 0
     runs = {}  # (profile, period) -> summary.json
     for period in PERIODS_S:
