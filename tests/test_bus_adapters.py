@@ -388,9 +388,9 @@ def test_a_zenoh_flood_is_dropped_and_counted_not_queued():
 
 
 def test_samples_bunched_after_a_stall_are_taken_within_the_burst():
-    """Samples that come bunched (a publisher, or this process's callbacks, stalled: a default rehearsal
-    once lost 1.7 % of its gyro samples so while the bridge started) are taken up to the burst, as the
-    rate limit is a token bucket; a flood is still held to the rate (the test above)."""
+    """Samples that come bunched after a stall (a publisher, or this process's callbacks, stalled: a
+    default rehearsal once lost 1.7 % of its gyro samples so while the bridge started) are taken up to
+    the burst, as the rate limit is a token bucket; a flood is still held to the rate (the test above)."""
     from bus_adapters.bridge_io import RATE_BURST, PoseInbox
 
     a_port, b_port = _free_port(), _free_port()
@@ -398,19 +398,26 @@ def test_samples_bunched_after_a_stall_are_taken_within_the_burst():
     bridge = zt.open_session(zt.loopback_config(b_port, (a_port,)))
     keys = zt.Keys("grapple_bunched")
     inbox = PoseInbox(bridge, keys, rate_limits={keys.imu: 200.0})  # twice a 100 Hz gyro
-    pub = rig.declare_publisher(keys.imu, express=True)
+    # blocking, not Zenoh's default of dropping at a congested link: on a busy machine the publisher's
+    # transmit thread falls behind and Zenoh dropped some of the burst before it left, uncounted
+    pub = rig.declare_publisher(keys.imu, express=True, congestion_control=zenoh.CongestionControl.BLOCK)
     try:
-        time.sleep(0.3)
-        for _ in range(20):  # at its rate, then a stall and the late samples together
+        # the route up (a sample taken), then a stall longer than the bucket takes to fill, then the late
+        # samples together; waiting for each step's samples to be taken, not sleeping for it, keeps the
+        # test's own timing out of the count on a busy machine
+        deadline = time.monotonic() + 10
+        while inbox.counters.imu == 0 and time.monotonic() < deadline:
             pub.put(zt.encode_imu(time.time(), [0, 0, 0, 1], [0, 0, 0]))
-            time.sleep(0.01)
-        time.sleep(0.03)
+            time.sleep(0.05)
+        time.sleep(0.2)  # nothing still on its way
+        taken = inbox.counters.imu
+        assert taken >= 1 and inbox.counters.rate_dropped == 0, inbox.counters
+        time.sleep(2 * RATE_BURST / 200.0)  # the stall: the bucket refills to its burst
         for _ in range(int(RATE_BURST)):
             pub.put(zt.encode_imu(time.time(), [0, 0, 0, 1], [0, 0, 0]))
-        deadline = time.monotonic() + 3
-        while inbox.counters.imu + inbox.counters.rate_dropped < 20 + RATE_BURST and time.monotonic() < deadline:
+        while inbox.counters.imu + inbox.counters.rate_dropped < taken + RATE_BURST and time.monotonic() < deadline + 5:
             time.sleep(0.05)
-        assert inbox.counters.imu == 20 + RATE_BURST and inbox.counters.rate_dropped == 0, inbox.counters
+        assert inbox.counters.imu == taken + RATE_BURST and inbox.counters.rate_dropped == 0, inbox.counters
     finally:
         inbox.close()
         pub.undeclare()
