@@ -9,6 +9,7 @@ import multiprocessing as mp
 import os
 import signal
 import tempfile
+import time
 import traceback
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -20,6 +21,10 @@ from grapple.fmi.fmu import file_sha256
 
 # test hook: "raise:3,kill:5" makes run 3 raise and run 5 kill its worker (every time it is tried)
 FAULTS_ENV = "GRAPPLE_CAMPAIGN_FAULTS"
+# a killed run dies this long after it starts, as a run that crashes mid-way does: at its first
+# instruction it took down, with its worker, the result the worker had just made for another run and
+# not yet handed over (Dask then blamed that run too, and gave up on it after its retries)
+KILL_AFTER_S = 0.5
 
 
 class CampaignError(RuntimeError):
@@ -88,6 +93,7 @@ def run_one(task: Task) -> dict:
 
     fault = _injected_fault(task.index)
     if fault == "kill":
+        time.sleep(KILL_AFTER_S)
         os._exit(17)
     try:
         if fault == "raise":
