@@ -551,12 +551,6 @@ class PoseInbox:
         if len(sample.payload) > self.max_sample_bytes:
             self.counters.oversize_dropped += 1
             return
-        if self.keys.ros_domain is not None:
-            attached = sample.attachment
-            if (attached is None and self.require_attachment) or (
-                    attached is not None and ros2_graph.parse_attachment(attached.to_bytes()) is None):
-                self.counters.bad_attachment += 1
-                return
         limit = self.rate_limits.get(key)
         if limit:  # a token bucket per key: a flood costs a comparison per sample, not a decode
             now = time.monotonic()
@@ -567,6 +561,12 @@ class PoseInbox:
                 self.counters.rate_dropped += 1
                 return
             self._buckets[key] = (tokens - 1.0, now)
+        if self.keys.ros_domain is not None:  # after the bucket: a flood is held to the rate before any copy
+            attached = sample.attachment
+            if (attached is None and self.require_attachment) or (
+                    attached is not None and ros2_graph.parse_attachment(attached.to_bytes()) is None):
+                self.counters.bad_attachment += 1
+                return
         payload = sample.payload.to_bytes()
         if self.traffic is not None:
             self.traffic.sample(key, payload)

@@ -164,13 +164,10 @@ class Ros2Node:
             key += f"/{mangle(topic)}/{dds_type(ros_type)}/{type_hash(ros_type)}/{qos.keyexpr()}"
         return key
 
-    def data_key(self, topic: str, ros_type: str) -> str:
-        return data_key(self.domain, topic, ros_type)
-
     def publisher(self, topic: str, ros_type: str, qos: Qos = Qos()) -> Ros2Publisher:
         """A publisher of `topic` (a fully qualified name); a transient-local one keeps its last `depth`
         samples for late subscribers that ask (Zenoh's advanced publisher cache, as rmw_zenoh's)."""
-        key = self.data_key(topic, ros_type)
+        key = data_key(self.domain, topic, ros_type)
         reliability = zenoh.Reliability.BEST_EFFORT if qos.best_effort else zenoh.Reliability.RELIABLE
         if qos.transient_local:
             publisher = declare_latched(self.session, key, qos.depth or DEFAULT_DEPTH, reliability)

@@ -109,7 +109,6 @@ class Publishers:
         announced as its subscriptions there. A latched topic (LATCHED_TOPICS) keeps its last sample
         in a publication cache that late subscribers query (Zenoh's advanced publisher, which both
         rmw_zenoh's and zenoh-bridge-ros2dds's transient-local readers ask)."""
-        self.keys = keys
         self.node = None if keys.ros_domain is None else ros2_graph.Ros2Node(session, keys.ros_domain, node,
                                                                              f"/{keys.prefix}")
         if self.node is None:  # express: each sample goes out at once, not batched (they are small, latency counts)

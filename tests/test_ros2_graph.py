@@ -62,12 +62,14 @@ def _pair():
     return a, b
 
 
-def _tokens(session, domain: int, timeout_s: float = 5.0) -> list[str]:
+def _tokens(session, domain: int, expected: int, timeout_s: float = 5.0) -> list[str]:
+    """The domain's liveliness tokens, asked until `expected` of them are there (or the time is up):
+    the peers' declarations reach the other session one by one."""
     deadline = time.monotonic() + timeout_s
     while True:
         found = [str(reply.ok.key_expr) for reply in session.liveliness().get(f"@ros2_lv/{domain}/**", timeout=1.0)
                  if reply.ok is not None]
-        if found or time.monotonic() > deadline:
+        if len(found) >= expected or time.monotonic() > deadline:
             return found
         time.sleep(0.1)
 
@@ -83,7 +85,7 @@ def test_a_subscriber_written_from_the_design_finds_and_reads_every_rig_topic():
     stack = contextlib.ExitStack()
     try:
         sensors = zt.RigPublishers(rig, zt.Keys("grapple", DOMAIN), stack)
-        tokens = _tokens(ros, DOMAIN)
+        tokens = _tokens(ros, DOMAIN, expected=1 + len(zt.RIG_TOPICS) + 1)  # the node, its publishers, its subscription
         fields = [t.split("/") for t in tokens]
         zid = str(rig.zid())
         nodes = [f for f in fields if f[5] == "NN"]

@@ -171,13 +171,13 @@ class HilBridge:
         # every record write happens on this thread, off the control loop (a full queue drops and counts)
         self.records = WriterThread()
         self.stack.callback(self.records.drain)
-        self.writer.mcap.open_step_topics(list(describe(scenario.robot).arm_joints), self.io.input_variables,
+        robot = describe(scenario.robot)
+        self.writer.mcap.open_step_topics(list(robot.arm_joints), self.io.input_variables,
                                           self.io.output_variables, MODES[scenario.mode])
         self.writer.mcap.open_traffic_topics()
         # the step topics go out live too, as written, and the models with the camera's mount, latched (a
         # pose source with ROS 2 topics: hil.ros2)
         if (publish_latched := getattr(inbox, "publish_latched", None)) is not None:
-            robot = describe(scenario.robot)
             mount = tuple(np.asarray(fmu.get([k])[k], dtype=float) for k in ("cam_pos_ee", "cam_quat_ee"))
             publish_latched(robot.urdf.read_text(), robot.target_urdf.read_text(), (robot.ee_link, robot.camera_link, *mount))
         if (publish_steps := getattr(inbox, "publish_steps", None)) is not None:
