@@ -9,6 +9,7 @@ the generated C has no control flow that depends on data.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import IntEnum
 from functools import reduce
 
 import casadi as ca
@@ -42,6 +43,24 @@ REACH_STEPS, REACH_SIGMA_ITERATIONS = 8, 3
 ENTRY_WAYPOINTS, ENTRY_WAYPOINT_RAD, WAYPOINT_REACHED_RAD = 16, 0.04, 0.004
 # ... if the target's estimated speed is below this fraction of v_lin_max
 STILL_TARGET_FRACTION = 0.15
+# a target is taken as standing, so that an arm out of its reach goes home to try again (a moving one may
+# come into reach: it is waited for), once its estimated speed has stayed below this fraction of v_lin_max
+# for reach_retry_wait
+STANDING_TARGET_FRACTION = 0.03
+# a retreat to the run's first configuration (after OUT_OF_REACH) passes each leg's end within this joint
+# distance; each leg is flown ahead in HOME_STEPS steps first (_way_home_clearance), and a way home is
+# taken only if the EE stays HOME_CLEARANCE_FRACTION of the tracking point's distance from the handle
+# away from it all along (the fingers reach about a third of that distance ahead of the EE)
+HOME_REACHED_RAD, HOME_STEPS, HOME_CLEARANCE_FRACTION = 0.01, 6, 0.6
+
+
+class Homing(IntEnum):
+    """Where a retreat after OUT_OF_REACH is (the `homing` state)."""
+
+    NO = 0
+    TO_TRACKING_POINT = 1  # back to the tracking point, as any retreat
+    SWINGING = 2  # the first joint back to where it began, the others held
+    STRAIGHT = 3  # every joint straight back to where it began
 
 
 class Layout:
@@ -87,6 +106,8 @@ def state_layout(n: int) -> Layout:
         ("singular_vector", gram_size(n)),
         # the path of the entry under way (joint configurations, oldest first), and how many are kept
         ("entry_path", ENTRY_WAYPOINTS * n), ("entry_path_kept", 1),
+        # the arm's configuration at the run's first step, and whether the retreat under way goes back to it
+        ("q_home", n), ("homing", 1), ("t_target_moving", 1),
         *FILTER_STATE,
     ])
 
@@ -193,6 +214,30 @@ def _reach_left(robot: RobotModel, jac, q: ca.SX, v: ca.SX, displacement: ca.SX,
     for _ in range(REACH_SIGMA_ITERATIONS):
         sigma, v = _smallest_singular_value(J, p["ang_weight"], v)
     return sigma - p["reach_sigma_min"] - norm(ca.vertcat(p["ang_weight"] * tilt, miss))
+
+
+def _way_home_clearance(robot: RobotModel, jac, q: ca.SX, legs: list[ca.SX], handle: ca.SX, p: dict[str, ca.SX]) -> ca.SX:
+    """The EE's least distance from the handle on a joint path from q through the configurations `legs`,
+    straight in joint space between them (m). Each leg is flown ahead in HOME_STEPS steps with the
+    floating base's reaction (its rotation swings the whole arm); `handle` in EE coordinates."""
+    handle = jac.ee.p + jac.ee.R @ handle  # in the first base frame
+    base_R, base_p = ca.SX.eye(3), ca.SX.zeros(3, 1)
+    ee, closest = jac.ee.p, norm(handle - jac.ee.p)
+    for end in legs:
+        dq = (end - q) / HOME_STEPS
+        for _ in range(HOME_STEPS):
+            base = ca.if_else(p["base_fixed"] > 0.5, ca.SX.zeros(6, 1), jac.base_twist @ dq)  # [v; omega], base frame
+            base_p = base_p + base_R @ base[:3]
+            base_R = base_R @ rotation_about(base[3:], 1)
+            q = q + dq
+            jac = ee_jacobians(robot, q)
+            # the EE's way between two steps as a straight segment (the handle may pass between them)
+            ee_next = base_p + base_R @ jac.ee.p
+            chord = ee_next - ee
+            along = clamp(ca.dot(handle - ee, chord) / ca.fmax(ca.dot(chord, chord), 1e-12), 0, 1)
+            closest = ca.fmin(closest, norm(handle - ee - along * chord))
+            ee = ee_next
+    return closest
 
 
 def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str = "grapple_step") -> StepFunction:
@@ -310,6 +355,10 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
     # and aborts once it could not come within reach_abort_margin short of that: a hysteresis along the
     # path (the estimated drift of the target jumps as the EE starts, and it counts for the time to go)
     to_capture = capture + estimated_point_velocity(capture) * time_to_go
+    target_speed = norm(estimated_point_velocity(capture))
+    still = target_speed < STILL_TARGET_FRACTION * p["v_lin_max"]
+    t_target_moving = ca.if_else(target_speed < STANDING_TARGET_FRACTION * p["v_lin_max"], x["t_target_moving"], t)
+    standing = _reached(t - t_target_moving, p["reach_retry_wait"])
     aim = norm(to_capture) - p["capture_margin"] * p["capture_radius"] + ca.if_else(entering_now, -p["reach_abort_margin"],
                                                                                    p["reach_margin"])
     reach_left = _reach_left(robot, jac, u["q"], singular_vector,
@@ -323,10 +372,11 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
     grasp_timeout = ca.logic_and(phase == Phase.CAPTURE, _reached(in_phase, p["gripper_close_time"]))
     seeking = ca.logic_or(phase == Phase.APPROACH, phase == Phase.RETREAT)
     seek_timeout = ca.logic_and(seeking, _over(t - x["t_seek"], p["seek_timeout"]))
-    # a capture point out of reach holds the EE at the tracking point (a moving target may come into
-    # reach), for at most seek_timeout per attempt
+    # a capture point out of reach holds the EE at the tracking point: a moving target may come into
+    # reach (for at most seek_timeout per attempt); a standing one will not (reach_retry_wait: the estimate's noise)
     tracking_now = phase == Phase.TRACK
-    reach_wait_over = ca.logic_and(ca.logic_and(tracking_now, ca.logic_not(within_reach)), _over(in_phase, p["seek_timeout"]))
+    reach_wait = ca.if_else(standing, p["reach_retry_wait"], p["seek_timeout"])
+    reach_wait_over = ca.logic_and(ca.logic_and(tracking_now, ca.logic_not(within_reach)), _over(in_phase, reach_wait))
     abort_reason = ca.if_else(grasp_timeout, AbortReason.GRASP_TIMEOUT,
                               ca.if_else(ca.logic_and(vision_new, entering_now), abort_reason,
                                          ca.if_else(seek_timeout, AbortReason.SEEK_TIMEOUT,
@@ -336,6 +386,13 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
     aborts_kept = ca.fmin(aborts, p["max_attempts"])
     last_abort_reason = ca.if_else(aborting, abort_reason, x["abort_reason"])
     exhausted = ca.logic_or(aborts >= p["max_attempts"], baseline)  # the unplanned baseline has one attempt
+    # A retry from where the last one stood changes nothing for a still target out of reach. The base
+    # floats: its attitude after a motion depends on the joints' path (zero angular momentum is not
+    # integrable), and where it ends decides the arm's reach. So that retreat takes the arm back to
+    # the run's first configuration, in joint space; the loop out and back turns the base, and the
+    # next approach starts from there (docs/capture.md)
+    q_home = ca.if_else(x["started"] > 0.5, x["q_home"], u["q"])
+    homing_now = ca.logic_and(phase == Phase.RETREAT, x["homing"] > Homing.NO)
 
     planned_next = ca.if_else(
         searching, ca.if_else(vision_new, Phase.APPROACH, Phase.SEARCH),
@@ -347,13 +404,38 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
                                          ca.if_else(ca.logic_and(_reached(in_phase, p["track_settle_time"]), within_reach),
                                                     Phase.ENTER, Phase.TRACK)),
                               ca.if_else(entering_now, ca.if_else(close_now, Phase.CAPTURE, Phase.ENTER),
-                                         ca.if_else(phase == Phase.RETREAT,
+                                         ca.if_else(ca.logic_and(phase == Phase.RETREAT, ca.logic_not(homing_now)),
                                                     ca.if_else(dist_track < tol, Phase.TRACK, Phase.RETREAT), phase)))))
     next_phase = ca.if_else(sampled, planned_next, phase)
+    # back where the run began: look for the handle again (the camera may have lost it on the way)
+    home_reached = ca.logic_and(x["homing"] == Homing.STRAIGHT, norm(u["q"] - q_home) < HOME_REACHED_RAD)
+    next_phase = ca.if_else(home_reached, Phase.SEARCH, next_phase)
     # HOLD only on the gripper's confirmation; an abort retreats, or stops once the attempts are used up
     next_phase = ca.if_else(ca.logic_and(phase == Phase.CAPTURE, u["grasp_confirmed"] > 0.5), Phase.HOLD, next_phase)
     next_phase = ca.if_else(ca.logic_and(aborting, ca.logic_not(exhausted)), Phase.RETREAT, next_phase)
-    guided = ca.logic_or(ca.logic_and(next_phase >= Phase.APPROACH, next_phase <= Phase.ENTER), next_phase == Phase.RETREAT)
+    refold = ca.logic_and(ca.logic_and(aborting, ca.logic_not(exhausted)),
+                          ca.logic_and(abort_reason == AbortReason.OUT_OF_REACH, standing))
+    # From the tracking point the arm swings back stretched (the first joint home, the others held),
+    # then folds: on the way out it swung while it unfolded, so the stretched swing back turns the base
+    # further, and the loop leaves it turned toward the target, the shoulder with it (an arm mounted off
+    # the base's centre). That way only if the EE keeps its clearance from the handle all along (see
+    # HOME_CLEARANCE_FRACTION); else straight home if that does; else the retreat ends at the tracking
+    # point as any does
+    at_tracking_point = ca.logic_and(ca.logic_and(x["homing"] == Homing.TO_TRACKING_POINT, phase == Phase.RETREAT),
+                                     ca.logic_and(x["entry_path_kept"] < 0.5, dist_track < tol))
+    swung = ca.vertcat(q_home[0], u["q"][1:])
+    standoff = HOME_CLEARANCE_FRACTION * norm(tracking - p_ET)
+    swing_clear = _way_home_clearance(robot, jac, u["q"], [swung, q_home], p_ET, p) > standoff
+    straight_clear = _way_home_clearance(robot, jac, u["q"], [q_home], p_ET, p) > standoff
+    set_out = ca.if_else(swing_clear, Homing.SWINGING, ca.if_else(straight_clear, Homing.STRAIGHT, Homing.NO))
+    swung_back = ca.logic_and(x["homing"] == Homing.SWINGING, ca.fabs(u["q"][0] - q_home[0]) < HOME_REACHED_RAD)
+    homing = ca.if_else(aborting, ca.if_else(refold, Homing.TO_TRACKING_POINT, Homing.NO),
+                        ca.if_else(next_phase == Phase.RETREAT,
+                                   ca.if_else(at_tracking_point, set_out,
+                                              ca.if_else(swung_back, Homing.STRAIGHT, x["homing"])), Homing.NO))
+    # on its way back the camera may lose the handle: the approach from there looks for it again
+    guided = ca.logic_or(ca.logic_and(next_phase >= Phase.APPROACH, next_phase <= Phase.ENTER),
+                         ca.logic_and(next_phase == Phase.RETREAT, homing <= Homing.TO_TRACKING_POINT))
     vision_stale = ca.logic_and(guided, _over(t - t_vision_valid, p["vision_timeout"]))
     seq_stale = _over(t - t_vision_seq, p["vision_timeout"])
     global_stale = ca.logic_and(next_phase == Phase.SEARCH, _over(t - t_global, p["global_timeout"]))
@@ -373,7 +455,9 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
     # the time to reach the tracking point counts from each attempt's start (a relapse from TRACK does not restart it)
     seek_start = ca.logic_and(phase_changed, ca.logic_or(next_phase == Phase.RETREAT,
                                                          ca.logic_and(next_phase == Phase.APPROACH, phase != Phase.TRACK)))
-    t_seek = ca.if_else(ca.logic_or(seek_start, aborting), t, x["t_seek"])
+    # ... and from the start of each leg of a way home (a stretched arm swings slowly at v_lin_max)
+    leg_start = ca.logic_and(homing > Homing.TO_TRACKING_POINT, homing != x["homing"])
+    t_seek = ca.if_else(ca.logic_or(ca.logic_or(seek_start, aborting), leg_start), t, x["t_seek"])
     # an abort in ENTER or CAPTURE backs out along the entry's own path, in joint space, to where it
     # began: near the arm's stretch (where OUT_OF_REACH and SINGULAR abort) the Jacobian has lost the
     # direction back along the line, and least squares on a Cartesian retreat swings the EE sideways
@@ -396,7 +480,10 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
                         for i in range(ENTRY_WAYPOINTS)))
     path = ca.horzcat(*(ca.if_else(ca.logic_and(extend, slot == i), u["q"], path[:, i]) for i in range(ENTRY_WAYPOINTS)))
     kept = ca.if_else(extend, slot + 1, ca.if_else(passed, kept - 1, ca.if_else(left_entry, 0, kept)))
-    back_to = _newest_waypoint(path, kept, n)
+    opening = ca.logic_not(_reached(t - t_phase, p["retreat_hold_time"]))
+    retreating = next_phase == Phase.RETREAT
+    going_home = ca.logic_and(ca.logic_and(retreating, homing > Homing.TO_TRACKING_POINT), ca.logic_not(opening))
+    back_to = ca.if_else(going_home, ca.if_else(homing == Homing.SWINGING, swung, q_home), _newest_waypoint(path, kept, n))
     # progress bookkeeping restarts with each entry
     progress_mark = ca.logic_or(ca.logic_and(phase_changed, next_phase == Phase.ENTER), ca.logic_and(progressed, vision_new))
     best_along = ca.if_else(progress_mark, line.along, x["best_along"])
@@ -442,12 +529,10 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
 
     # an aborted entry: hold against the target while the fingers open, then back straight out to the
     # tracking point (from on the entry line, that is back along it), the camera kept on the marker
-    opening = ca.logic_not(_reached(t - t_phase, p["retreat_hold_time"]))
     xi_retreat = ca.vertcat(p["kp_ang"] * e_theta,
                             ca.if_else(opening, 0, p["kp_lin"] * tracking) + point_velocity(ca.if_else(opening, capture, tracking)))
 
     entering = ca.logic_or(next_phase == Phase.ENTER, next_phase == Phase.CAPTURE)
-    retreating = next_phase == Phase.RETREAT
     predicting = ca.logic_and(entering, use_twist)
     xi_entry = ca.if_else(predicting, xi_predict, xi_enter)
     xi_T = ca.if_else(baseline, xi_baseline, ca.if_else(entering, xi_entry, ca.if_else(retreating, xi_retreat, xi_track)))
@@ -484,7 +569,7 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
     xi_cmd = ca.if_else(stopping, ca.SX.zeros(6), xi_start + zeta * tau)
     qd_ideal = pl.damped_least_squares(J, xi_cmd, p["ang_weight"], p["dls_damping"])
     # backing out of an aborted entry once the fingers have opened: toward the path's last waypoint
-    # kept, the EE at v_lin_max, no joint over its rate limit (the direction kept: Table 1 would hold a
+    # kept (or the first configuration, going home), the EE at v_lin_max, no joint over its rate limit (the direction kept: Table 1 would hold a
     # joint over it and bend the path) and not past the waypoint within the step
     to_waypoint = back_to - u["q"]
     ee_speed = norm((J @ to_waypoint)[3:])
@@ -493,8 +578,8 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
     # the path was flown against where the target was: retraced only from a target the filter finds
     # nearly still (a faster one would sweep into the arm on the way back; the Cartesian retreat
     # follows it)
-    still = norm(estimated_point_velocity(capture)) < STILL_TARGET_FRACTION * p["v_lin_max"]
-    backing = ca.logic_and(ca.logic_and(ca.logic_and(retreating, kept > 0.5), ca.logic_not(opening)), still)
+    backing = ca.logic_or(ca.logic_and(ca.logic_and(ca.logic_and(retreating, kept > 0.5), ca.logic_not(opening)), still),
+                          going_home)
     qd_ideal = ca.if_else(backing, qd_back, qd_ideal)
     xi_cmd = ca.if_else(backing, J @ qd_ideal, xi_cmd)
 
@@ -517,7 +602,8 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
         "aborts": aborts_kept, "abort_reason": last_abort_reason,
         "inside_count": ca.if_else(next_phase == Phase.ENTER, inside_count, 0), "best_along": best_along,
         "t_progress": t_progress, "t_seek": t_seek, "singular_vector": singular_vector,
-        "entry_path": ca.reshape(path, n * ENTRY_WAYPOINTS, 1), "entry_path_kept": kept, **filter_state,
+        "entry_path": ca.reshape(path, n * ENTRY_WAYPOINTS, 1), "entry_path_kept": kept,
+        "q_home": q_home, "homing": homing, "t_target_moving": t_target_moving, **filter_state,
     })
     y = lay_y.pack({
         "qd_cmd": qd_cmd, "qdd_cmd": qdd_cmd, "q_cmd": u["q"] + qd_cmd * h,

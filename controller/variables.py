@@ -71,7 +71,7 @@ PARAMETER_RANGES = {
     "max_attempts": (1, 100), "seek_timeout": (1e-3, 1e6), "retreat_hold_time": (0, 100),
     "entry_progress_time": (1e-3, 1e6), "entry_progress_step": (0, 10), "offset_abort_factor": (0.01, 1e3),
     "singularity_min": (0, 10), "reach_sigma_min": (0, 10), "reach_margin": (0, 100),
-    "reach_abort_margin": (0, 100), "filter_alpha": (1e-3, 1), "filter_twist_weight": (0, 1),
+    "reach_abort_margin": (0, 100), "reach_retry_wait": (0, 1e6), "filter_alpha": (1e-3, 1), "filter_twist_weight": (0, 1),
     "plausible_angle": (1e-6, 1e9), "plausible_angular_rate": (1e-6, 1e9), "plausible_distance": (1e-6, 1e9),
     "plausible_speed": (1e-6, 1e9), "quat_norm_tolerance": (1e-6, 1), "v_lin_max": (1e-6, 10), "w_ang_max": (1e-6, 10),
     "integral_limit_angular": (0, 1e3), "integral_limit_linear": (0, 1e3), "dls_damping": (0, 10), "ang_weight": (1e-6, 10), "qd_max": (1e-6, 100),
@@ -149,6 +149,9 @@ def variable_table(robot: RobotModel, defaults: PlannerDefaults) -> list[Variabl
         _v("reach_abort_margin", "parameter", 0.015, "m",
            "An entry aborts OUT_OF_REACH once the EE could not come within this much short of the close zone's edge "
            "(reach_left, in ENTER)"),
+        _v("reach_retry_wait", "parameter", 5.0, "s",
+           "A still target's capture point out of reach this long at the tracking point aborts the attempt OUT_OF_REACH, "
+           "and the retreat takes the arm back to where the run began (a moving target is given seek_timeout)"),
         _v("target_filter", "parameter", 1, "", "Estimate the target's pose and twist with the filter (0: use each sample as it is)",
            "boolean"),
         _v("filter_alpha", "parameter", 0.2, "1", "Position and attitude gain of the target-state filter (0 < alpha <= 1)"),

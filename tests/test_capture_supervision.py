@@ -11,15 +11,21 @@ from pathlib import Path
 
 import casadi as ca
 import numpy as np
+import pinocchio as pin
 import pytest
 
+from controller.kinematics import ee_jacobians
 from controller.limiter import apply_limiter
+from controller.step import _way_home_clearance
 from controller.target_filter import STATE_FIELDS, target_filter
 from controller.variables import Fault, Phase
 from grapple.cosim.master import CoSimulation
 from grapple.fmi.fmu import PlannerFmu
+from fmu_build.builder import load_spec_robot, robot_spec
 from grapple.spec.scenario import parse_scenario
+from plants.config import PlantConfig
 from plants.geometry import matrix_to_quat, quat_to_matrix
+from plants.reach import _moved_to, _robot
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "hil_scenarios"
 
@@ -277,6 +283,64 @@ def test_an_entry_aborted_at_the_arms_stretch_backs_out_along_its_own_path(fmus)
     assert "OUT_OF_REACH" in s["aborts"] and s["phases"].index("RETREAT") > s["phases"].index("ENTER"), s["phases"]
     retreating = (phase == Phase.RETREAT) & after_entry
     assert retreating.any() and clearance[retreating].min() > 0.005, clearance[retreating].min()
+
+
+def _placed(position, yaw_deg=180.0):
+    def edit(raw):
+        raw["target"].update(position=list(position), rpy_deg=[0.0, 0.0, yaw_deg])
+    return edit
+
+
+@pytest.mark.parametrize(("position", "yaw_deg"), [((1.52, 0.22, 0.2), 180.0), ((1.47, 0.15, 0.2), 165.0)])
+def test_a_standing_target_out_of_reach_is_tried_again_from_home_and_captured(fmus, position, yaw_deg):
+    """Experiment 3's target 7 cm to +y and 5 cm out, or yawed -15 deg: from where the first approach
+    leaves the base (turned by the arm's swing), the capture point is out of reach, and a retry from
+    the tracking point finds it just as far (the planner used to give up there: ATTEMPTS_EXHAUSTED).
+    The retreat goes home instead, the stretched arm swinging back first; the loop turns the base,
+    and a later attempt captures, without contact."""
+    s = _run_kinematic(fmus, "paper_exp3_capture_static", _placed(position, yaw_deg))
+    assert s["captured"] and s["final_phase"] == "HOLD", (s["aborts"], s["phases"])
+    assert not s["contact_before_capture"] and not s["hold_without_capture"]
+    assert s["aborts"][0] == "OUT_OF_REACH" and set(s["aborts"]) == {"OUT_OF_REACH"}
+    first_retreat = s["phases"].index("RETREAT")
+    assert s["phases"][first_retreat + 1] == "SEARCH", s["phases"]  # back home, looking for the handle again
+
+
+def test_the_way_home_is_not_taken_where_the_ee_would_pass_the_handle(fmus):
+    """Yawed -20 deg, the handle faces off the robot's side: every way home from the tracking point
+    would bring the EE within 0.6 of its standoff from the handle, so the retreat ends at the tracking
+    point (as it did before there was a way home), and the attempts run out there without contact."""
+    s = _run_kinematic(fmus, "paper_exp3_capture_static", _placed((1.47, 0.15, 0.2), 160.0))
+    assert not s["captured"] and s["fault"] == Fault.ATTEMPTS_EXHAUSTED and not s["contact_before_capture"]
+    assert s["aborts"] == ["OUT_OF_REACH"] * 3 and "SEARCH" not in s["phases"][1:], s["phases"]
+
+
+def test_the_way_home_is_flown_ahead_with_the_bases_reaction():
+    """_way_home_clearance against pinocchio: the EE's least distance from a point on a joint path
+    (the first joint swung, then every joint straight on) with the floating base reacting, as the
+    kinematic plant integrates it (plants/reach.py's straight joint moves)."""
+    robot = load_spec_robot(robot_spec("rig"))
+    q, home, handle = ca.SX.sym("q", 3), ca.SX.sym("home", 3), ca.SX.sym("handle", 3)
+    swung = ca.vertcat(home[0], q[1:])
+    clearance = _way_home_clearance(robot, ee_jacobians(robot, q), q, [swung, home], handle, {"base_fixed": ca.SX(0)})
+    predicted = ca.Function("clearance", [q, home, handle], [clearance])
+    rng = np.random.default_rng(7)
+    for _ in range(4):
+        start, end = rng.uniform(-1.5, 1.5, 3), rng.uniform(-1.5, 1.5, 3)
+        arm = _robot(PlantConfig(robot="rig", initial_q=tuple(start)))
+        pin.framesForwardKinematics(arm.model, arm.data, arm.q0)
+        ee = arm.data.oMf[arm.ee].copy()  # oMf is updated in place by each forward kinematics
+        path, here = [], start
+        for leg in (np.array([end[0], *start[1:]]), end):
+            for k in range(1, 41):  # far finer than HOME_STEPS: the prediction's sampling is under test too
+                q_k = _moved_to(arm, here + (leg - here) * k / 40)
+                pin.framesForwardKinematics(arm.model, arm.data, q_k)
+                path.append(arm.data.oMf[arm.ee].translation.copy())
+            arm.q0, here = q_k, leg
+        point = path[50] + np.array([0.06, -0.04, 0.0])  # a handle 7 cm off the EE's way, a quarter into the second leg
+        closest = min(np.linalg.norm(point - ee.translation), *(np.linalg.norm(point - p) for p in path))
+        got = float(predicted(start, end, ee.rotation.T @ (point - ee.translation)))
+        assert abs(got - closest) < 0.01, (got, closest)
 
 
 # ---------------------------------------------------------------- bad input and limiter bounds
