@@ -106,7 +106,8 @@ def state_layout(n: int) -> Layout:
         ("singular_vector", gram_size(n)),
         # the path of the entry under way (joint configurations, oldest first), and how many are kept
         ("entry_path", ENTRY_WAYPOINTS * n), ("entry_path_kept", 1),
-        # the arm's configuration at the run's first step, and whether the retreat under way goes back to it
+        # the arm's configuration at the run's first step, how far a retreat on its way back there is
+        # (Homing), and when the target was last seen moving
         ("q_home", n), ("homing", 1), ("t_target_moving", 1),
         *FILTER_STATE,
     ])
@@ -386,7 +387,7 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
     aborts_kept = ca.fmin(aborts, p["max_attempts"])
     last_abort_reason = ca.if_else(aborting, abort_reason, x["abort_reason"])
     exhausted = ca.logic_or(aborts >= p["max_attempts"], baseline)  # the unplanned baseline has one attempt
-    # A retry from where the last one stood changes nothing for a still target out of reach. The base
+    # A retry from where the last one stood changes nothing for a standing target out of reach. The base
     # floats: its attitude after a motion depends on the joints' path (zero angular momentum is not
     # integrable), and where it ends decides the arm's reach. So that retreat takes the arm back to
     # the run's first configuration, in joint space; the loop out and back turns the base, and the
@@ -569,8 +570,8 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
     xi_cmd = ca.if_else(stopping, ca.SX.zeros(6), xi_start + zeta * tau)
     qd_ideal = pl.damped_least_squares(J, xi_cmd, p["ang_weight"], p["dls_damping"])
     # backing out of an aborted entry once the fingers have opened: toward the path's last waypoint
-    # kept (or the first configuration, going home), the EE at v_lin_max, no joint over its rate limit (the direction kept: Table 1 would hold a
-    # joint over it and bend the path) and not past the waypoint within the step
+    # kept (going home: the leg's end), the EE at v_lin_max, no joint over its rate limit (the
+    # direction kept: Table 1 would hold a joint over it and bend the path) and not past it within the step
     to_waypoint = back_to - u["q"]
     ee_speed = norm((J @ to_waypoint)[3:])
     joint_room = ca.mmin(p["qd_max"] / ca.fmax(ca.fabs(to_waypoint), 1e-9))

@@ -8,7 +8,8 @@ checks. Each try moves the arm in joint space to a via configuration (none on th
 sampled about the start: the base's attitude after a motion depends on the path), then by resolved
 rates (damped least squares on the generalized Jacobian, the EE within its speed bound and the
 joints within their rate limits) to the tracking pose, down the entry line, and closes the fingers
-with the handle half-way inside the capture zone. A try fails on any contact before the capture, on
+with the handle half-way inside the capture zone; before a moving target, two more tries take the
+direct path and hold at the tracking pose first (it may drift into reach). A try fails on any contact before the capture, on
 the zone reached only at a singularity, on the hand-eye camera losing the handle during the entry,
 on a stall, or when the run's duration is over; a capture on any try is the witness that a
 contact-free capture is possible. It shares nothing with the planner's reach gate (the wrist held to
@@ -222,12 +223,16 @@ WITNESS_SETTLE_M, WITNESS_SETTLE_RAD = 0.003, np.radians(2.0)  # at the tracking
 WITNESS_VIA_SPREAD_RAD = 0.8  # the sampled via configurations: this far from the start, per joint
 WITNESS_STALL_S = 5.0  # a try is given up after this long without getting 1 mm closer to its waypoint
 WITNESS_CLOSE_FRACTION = 0.5  # the fingers close with the handle this deep inside the capture zone
+# before a moving target, further tries hold at the tracking pose this long before the entry (the
+# target may drift into reach), after the tries without a hold
+WITNESS_HOLDS_S = (15.0, 30.0)
 
 
 @dataclass(frozen=True)
 class Witness:
     """What the search found: whether some try captured without contact, when, on which try (0: the
-    direct path; k > 0: the k-th sampled via configuration first), and how many tries it took."""
+    direct path; 0 < k < tries: the k-th sampled via configuration first; then, before a moving
+    target, the direct path with each hold of WITNESS_HOLDS_S in turn), and how many tries it took."""
 
     captured: bool
     time_s: float | None
@@ -247,27 +252,30 @@ def capture_witness(config: PlantConfig, duration_s: float, ee_speed_max: float,
     to see the handle), exact kinematics with the base free (zero momentum). Each try moves the arm
     in joint space to a via configuration (none on the first: straight from the start; then sampled
     about it), then by resolved rates to the tracking pose, down the entry line into the capture
-    zone, and closes the fingers there. A try fails as the module says (a contact, a singular pose in
-    the zone, the handle out of view, a stall, duration_s over); the first try that captures is the
-    witness."""
+    zone, and closes the fingers there. Before a moving target, further tries take the direct path
+    and hold at the tracking pose first (WITNESS_HOLDS_S: it may drift into reach). A try fails as the
+    module says (a contact, a singular pose in the zone, the handle out of view, a stall, duration_s
+    over); the first try that captures is the witness."""
     from plants.kinematic import KinematicPlant
 
     robot = describe(config.robot)
     plant = KinematicPlant()
     rng = np.random.default_rng(seed)
+    moving = bool(np.any(config.target_linear_velocity) or np.any(config.target_angular_velocity))
+    holds = [0.0] * tries + (list(WITNESS_HOLDS_S) if moving else [])
     try:
-        for k in range(tries):
+        for k, hold_s in enumerate(holds):
             plant.reset(config)
             r = _plant_robot(plant, robot)
             via = None
-            if k:
+            if 0 < k < tries:
                 start = plant.q[r.arm_q]
                 low, high = r.model.lowerPositionLimit[r.arm_q], r.model.upperPositionLimit[r.arm_q]
                 via = np.clip(start + rng.uniform(-WITNESS_VIA_SPREAD_RAD, WITNESS_VIA_SPREAD_RAD, start.size), low, high)
-            time_s = _fly(plant, r, robot, via, duration_s, ee_speed_max)
+            time_s = _fly(plant, r, robot, via, duration_s, ee_speed_max, hold_s)
             if time_s is not None:
                 return Witness(True, time_s, k, k + 1)
-        return Witness(False, None, None, tries)
+        return Witness(False, None, None, len(holds))
     finally:
         plant.close()
 
@@ -284,12 +292,15 @@ def _plant_robot(plant, robot) -> _Robot:
                   plant.config.base_fixed)
 
 
-def _fly(plant, r: _Robot, robot, via: np.ndarray | None, duration_s: float, ee_speed_max: float) -> float | None:
+def _fly(plant, r: _Robot, robot, via: np.ndarray | None, duration_s: float, ee_speed_max: float,
+         hold_s: float = 0.0) -> float | None:
     """One try; the capture time, or None. A moving target is followed until the duration is over (it
-    may come into reach); before a static one a stall ends the try."""
+    may come into reach); before a static one a stall ends the try. At the tracking pose the try holds
+    for hold_s before the entry."""
     entry = robot.tracking_offset - robot.capture_offset
     turn = pin.SE3(pin.exp3(np.array([0.0, 0.0, np.pi])), np.array([robot.capture_offset, 0.0, 0.0]))
     stage, best, best_at, closing = ("via" if via is not None else "approach"), np.inf, 0.0, False
+    entry_at = np.inf
     moving = bool(np.any(plant.config.target_linear_velocity) or np.any(plant.config.target_angular_velocity))
     while plant.time < duration_s:
         truth = plant.truth()
@@ -303,11 +314,14 @@ def _fly(plant, r: _Robot, robot, via: np.ndarray | None, duration_s: float, ee_
             done = distance < 0.01
         else:
             goal = pin.SE3(truth.interface.rotation, truth.interface.position) * turn
+            if stage == "approach" and plant.time >= entry_at:
+                stage, best, best_at = "entry", np.inf, plant.time
             if stage == "approach":
                 goal = pin.SE3(goal.rotation, goal.translation - goal.rotation[:, 0] * entry)
             error = pin.log6(pin.SE3(truth.ee.rotation, truth.ee.position).actInv(goal)).vector  # [v; w], EE frame
             distance = float(np.linalg.norm(error[:3]))
-            done = stage == "approach" and distance < WITNESS_SETTLE_M and np.linalg.norm(error[3:]) < WITNESS_SETTLE_RAD
+            done = (stage == "approach" and entry_at == np.inf and distance < WITNESS_SETTLE_M
+                    and np.linalg.norm(error[3:]) < WITNESS_SETTLE_RAD)
             # the goal moves with the handle: its velocity, fed forward, in EE coordinates
             to_ee = truth.ee.rotation.T
             follow = np.concatenate([to_ee @ truth.interface.point_velocity(goal.translation),
@@ -323,8 +337,10 @@ def _fly(plant, r: _Robot, robot, via: np.ndarray | None, duration_s: float, ee_
             best, best_at = distance, plant.time
         elif plant.time - best_at > WITNESS_STALL_S and not (closing or moving):
             return None  # stuck (at a joint limit, a singularity, out of reach) before a target that stays so
-        if done:
+        if done and (stage == "via" or hold_s == 0):
             stage, best, best_at = ("approach" if stage == "via" else "entry"), np.inf, plant.time
+        elif done:  # settled at the tracking pose: the entry after the hold (the goal keeps following the handle)
+            entry_at = plant.time + hold_s
         plant.command(rates, closing)
         plant.advance(WITNESS_STEP_S)
     return None

@@ -19,9 +19,9 @@ from controller.limiter import apply_limiter
 from controller.step import _way_home_clearance
 from controller.target_filter import STATE_FIELDS, target_filter
 from controller.variables import Fault, Phase
+from fmu_build.builder import load_spec_robot, robot_spec
 from grapple.cosim.master import CoSimulation
 from grapple.fmi.fmu import PlannerFmu
-from fmu_build.builder import load_spec_robot, robot_spec
 from grapple.spec.scenario import parse_scenario
 from plants.config import PlantConfig
 from plants.geometry import matrix_to_quat, quat_to_matrix

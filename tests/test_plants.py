@@ -221,6 +221,24 @@ def test_the_reach_check_counts_the_base_recoil_and_a_target_drifting_into_reach
     assert not capture_possible(config, duration_s=90.0, ee_speed_max=0.001)  # the EE could not get there in time
 
 
+def test_the_witness_holds_at_the_tracking_pose_for_a_target_drifting_into_reach(monkeypatch):
+    """Experiment 4's target 15 cm further out, drifting in at 3.6 mm/s: an entry flown at once reaches
+    the zone only at the arm's stretch (singular), one that waits at the tracking pose for the target
+    captures. Without the hold tries the witness would call it impossible (the planner, which waits
+    there, captured it: a "!" on the reach map)."""
+    import dataclasses
+
+    import plants.reach
+    from grapple.spec.scenario import load_scenario
+
+    exp4 = Path(__file__).resolve().parents[1] / "hil_scenarios" / "paper_exp4_moving_target.toml"
+    config = dataclasses.replace(load_scenario(exp4).plant_config, target_position=(1.62, 0.0, 0.2))
+    witness = plants.reach.capture_witness(config, duration_s=90.0, ee_speed_max=0.05, tries=1)
+    assert witness.captured and witness.path >= 1 and witness.time_s > 30.0, witness  # a hold try, after its hold
+    monkeypatch.setattr(plants.reach, "WITNESS_HOLDS_S", ())
+    assert not plants.reach.capture_possible(config, duration_s=90.0, ee_speed_max=0.05, tries=1)
+
+
 def test_a_third_party_plant_registers_by_entry_point_and_every_command_can_name_it(tmp_path):
     """The plants are a registry (plants.PLANTS, python-can style): an installed package's entry point in
     `grapple.plants` adds a plant that the scenario schema, the CLI's choices and make_plant all know,

@@ -146,17 +146,21 @@ def envelope_markdown(results: list[tuple[Sweep, list[dict], dict, float]], comm
              "base free (zero momentum: it recoils and turns as the arm moves), judged by the plant's own",
              "contact and capture checks. A try moves the arm to a via configuration (none on the first, then",
              "sampled about the start: where the base ends up depends on the path), then by resolved rates to",
-             "the tracking pose and down the entry line, and closes the fingers with the handle half-way into",
+             "the tracking pose and down the entry line (before a moving target, two more tries hold 15 and 30 s",
+             "at the tracking pose first: it may drift into reach), and closes the fingers with the handle half-way into",
              "the capture zone; it fails on a contact, on the zone reached only at a singularity, on the handle out of the",
              "hand-eye camera's view during the entry, on a stall,",
-             "or at the run's duration. A capture on any of 6 tries says \"yes\". The planner's reach gate",
+             "or at the run's duration. A capture on any try says \"yes\". The planner's reach gate",
              "shares none of it: from the estimated poses, in the FMU, it flies the rest of its own entry ahead",
              "in 8 steps of its damped least squares, the base's reaction taken at each, and asks that the",
-             "arm end short of its singular stretch (docs/capture.md, OUT_OF_REACH); no contact check, no",
-             "via path. A \"yes\" the planner does not capture is a refusal to look at.", "",
+             "arm end short of its singular stretch (docs/capture.md, OUT_OF_REACH); no contact check. Its",
+             "retry goes home by one fixed loop (the stretched arm swung back, then folded), not by sampled",
+             "via configurations, and only where its own flight ahead keeps the EE clear of the handle. A",
+             "\"yes\" the planner does not capture is a refusal to look at.", "",
              "The reach maps at the end come from `campaigns/reach_*.toml`: the targets of experiments 3 and 4",
-             "placed over a grid (lateral offset x distance, and yaw), a run per cell on the kinematic-fmu plant,",
-             "each cell against the witness.", ""]
+             "placed over a grid (lateral offset x distance, and yaw) and the space robot's target tumbling",
+             "about x and z at a grid of rates, a run per cell on the kinematic-fmu plant, each cell against",
+             "the witness.", ""]
     grand = collections.Counter()
     reach: list[str] = []
     for sweep, rows, verdicts, corridor in results:
