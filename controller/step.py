@@ -424,7 +424,7 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
     # point as any does
     at_tracking_point = ca.logic_and(ca.logic_and(x["homing"] == Homing.TO_TRACKING_POINT, phase == Phase.RETREAT),
                                      ca.logic_and(x["entry_path_kept"] < 0.5, dist_track < tol))
-    swung = ca.vertcat(q_home[0], u["q"][1:])
+    swung = ca.vertcat(q_home[0], *(u["q"][i] for i in range(1, n)))  # (not u["q"][1:]: of a one-joint arm that is 1x0, which vertcat adds as a row)
     standoff = HOME_CLEARANCE_FRACTION * norm(tracking - p_ET)
     swing_clear = _way_home_clearance(robot, jac, u["q"], [swung, q_home], p_ET, p) > standoff
     straight_clear = _way_home_clearance(robot, jac, u["q"], [q_home], p_ET, p) > standoff
