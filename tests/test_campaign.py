@@ -368,10 +368,16 @@ def test_an_unknown_campaign_name_lists_the_shipped_sweeps_too(tmp_path):
     assert proc.returncode == 2 and "shipped sweeps: " in proc.stderr and "envelope_rig_static" in proc.stderr, proc.stderr
 
 
-def test_a_reach_sweep_maps_each_placement_against_the_witness():
+def test_a_reach_sweep_maps_each_placement_against_the_witness(tmp_path):
     """The envelope's reach map: each cell's symbol from what its runs did and the witness's verdict,
-    and the goal figures (refusals where a capture is possible, captures there) counted per cell."""
-    from grapple.campaign.envelope import cell_key, envelope_markdown
+    and the goal figures (refusals where a capture is possible, captures there) counted per cell; its
+    heat map has a cell of each kind's colour (and none of a contact's)."""
+    import matplotlib.pyplot as plt
+    import numpy as np
+    from matplotlib.colors import to_rgb
+
+    from grapple.campaign.envelope import cell_key, envelope_markdown, write_reach_maps
+    from grapple.campaign.figures import REACH_KINDS
 
     sweep = parse({"sweep": {"name": "reach_test", "base": BASE},
                    "axes": [{"key": "target.position[1]", "values": [0.1, 0.2]},
@@ -385,7 +391,17 @@ def test_a_reach_sweep_maps_each_placement_against_the_witness():
                       "fault": 0 if captured else 6, "final_phase": "HOLD" if captured else "SAFE_STOP"}
         rows.append(row)
         verdicts[cell_key(sweep, row)] = possible
-    table = envelope_markdown([(sweep, rows, verdicts, 0.02)], "test")
+    table = envelope_markdown([(sweep, rows, verdicts, 0.02)], "test", "maps")
     assert "| 1.5 | . | ! |" in table and "| 1.4 | C | **R** |" in table, table  # distances down, offsets across
+    assert "](maps/reach_test.png)" in table
+    [image] = write_reach_maps([(sweep, rows, verdicts, 0.02)], tmp_path / "maps")
+    pixels = plt.imread(image)[..., :3]
+
+    def pixels_of(kind: str) -> int:  # a cell is about 13 000 pixels; the legend and the text add a few hundred
+        return int(np.sum(np.all(np.abs(pixels - to_rgb(REACH_KINDS[kind][0])) < 0.02, axis=-1)))
+
+    kinds = {kind: pixels_of(kind) for kind in ("captured", "refused", "impossible", "unforeseen", "contact")}
+    assert min(kinds["captured"], kinds["refused"], kinds["impossible"], kinds["unforeseen"]) > 8000, kinds
+    assert kinds["contact"] < 4000, kinds  # black: the letters and labels only, no cell
     assert "4 cells, 2 possible; runs captured where possible: 1 of 2 (50.0 %" in table
     assert "refusals where a capture is possible: 1 cells (goal 0: **missed**)" in table

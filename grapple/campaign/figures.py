@@ -1,10 +1,12 @@
 """Campaign figures: capture and contact rates over two axes (heat maps; over one axis, bars with
 their counts; a panel per value of a categorical axis such as the mode), and time to capture and
 largest entry offset over one axis with their spread over seeds and the other axes (a run that
-never entered has no entry offset, so it is left out of that panel)."""
+never entered has no entry offset, so it is left out of that panel); and the envelope's reach maps
+(each cell captured, refused or impossible against the witness) as heat maps."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import matplotlib
@@ -12,6 +14,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.colors import ListedColormap  # noqa: E402
+from matplotlib.patches import Patch  # noqa: E402
 
 from grapple.spec.sweep import Sweep  # noqa: E402
 
@@ -145,3 +149,56 @@ def outcome_lines(sweep: Sweep, rows: list[dict], path: Path) -> Path | None:
 def campaign_figures(sweep: Sweep, rows: list[dict], out: Path) -> list[Path]:
     written = [rate_maps(sweep, rows, out / "rates.png"), outcome_lines(sweep, rows, out / "outcomes.png")]
     return [p for p in written if p is not None]
+
+
+@dataclass(frozen=True)
+class ReachGrid:
+    """A reach sweep's cells: its placement axes (x across, y down; y None for one axis), and per plant a
+    row of cell kinds (REACH_KINDS) per y value."""
+
+    placed: list[str]
+    x_key: str
+    y_key: str | None
+    xs: list
+    ys: list
+    symbols: dict[str, list[list[str]]]
+
+
+# a reach cell's kind: its colour and letter in the heat map, and its legend
+REACH_KINDS = {"captured": ("tab:green", "C", "captured"), "some": ("yellowgreen", "c", "some runs captured"),
+               "refused": ("tab:red", "R", "refused (the witness captures)"),
+               "impossible": ("lightgrey", ".", "impossible (the witness finds no capture)"),
+               "unforeseen": ("royalblue", "!", "captured where the witness found none"),
+               "contact": ("black", "X", "contact before capture")}
+
+
+def reach_heat_map(title: str, grid: ReachGrid, path: Path) -> Path:
+    """The reach map as a heat map, a panel per plant, each cell coloured and lettered by its kind."""
+    kinds = list(REACH_KINDS)
+    cmap = ListedColormap([REACH_KINDS[k][0] for k in kinds])
+    plants = list(grid.symbols)
+    width = max(5.0, 0.45 * len(grid.xs) + 2.5)
+    height = max(1.8, 0.4 * len(grid.ys) + 1.6)
+    fig, axes = plt.subplots(1, len(plants), figsize=(width * len(plants), height + 0.8), squeeze=False)
+    for ax, plant in zip(axes[0], plants, strict=True):
+        cells = np.array([[kinds.index(k) for k in row] for row in grid.symbols[plant]])
+        ax.imshow(cells[::-1], origin="lower", aspect="auto", cmap=cmap, vmin=-0.5, vmax=len(kinds) - 0.5,
+                  extent=(-0.5, len(grid.xs) - 0.5, -0.5, len(grid.ys) - 0.5))
+        for (yi, xi), index in np.ndenumerate(cells[::-1]):
+            ax.text(xi, yi, REACH_KINDS[kinds[index]][1], ha="center", va="center", fontsize=8,
+                    color="white" if kinds[index] in ("contact", "refused", "unforeseen") else "black")
+        ax.set_xticks(range(len(grid.xs)), _ticks(grid.xs), fontsize=7, rotation=45, ha="right")
+        ax.set_xlabel(_label(grid.x_key))
+        if grid.y_key is None:
+            ax.set_yticks([])
+        else:
+            ax.set_yticks(range(len(grid.ys)), _ticks(grid.ys[::-1]), fontsize=7)
+            ax.set_ylabel(_label(grid.y_key))
+        ax.set_title(plant, fontsize=9)
+    fig.legend(handles=[Patch(color=REACH_KINDS[k][0], label=REACH_KINDS[k][2]) for k in kinds], loc="upper center",
+               ncol=3, fontsize=7, frameon=False)
+    fig.suptitle(title, fontsize=9, y=0.02, va="bottom")
+    fig.tight_layout(rect=(0, 0.06, 1, 0.84))
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

@@ -197,7 +197,14 @@ def _write_doc(args: argparse.Namespace, name: str, find, pattern: str, entry, m
 
 def cmd_envelope(args: argparse.Namespace) -> int:
     """Every campaigns/envelope_*.toml and reach_*.toml sweep and the witness of its cells, then docs/envelope.md."""
-    from grapple.campaign.envelope import corridor_width, envelope_markdown, envelope_sweeps, possible_verdicts
+    from grapple.campaign.envelope import (
+        REACH_MAPS,
+        corridor_width,
+        envelope_markdown,
+        envelope_sweeps,
+        possible_verdicts,
+        write_reach_maps,
+    )
 
     def entry(sweep, fmus: dict, result, workers: int) -> tuple:
         fmu = fmus[(sweep.base.robot, sweep.base.fmi_version, "planner")]
@@ -208,8 +215,12 @@ def cmd_envelope(args: argparse.Namespace) -> int:
                 task, completed=done, total=total))
         return sweep, result.rows, verdicts, corridor_width(sweep, fmu)
 
-    return _write_doc(args, "envelope", envelope_sweeps, "envelope_*.toml or reach_*.toml", entry, envelope_markdown,
-                      "envelope table")
+    def markdown(results: list, command: str) -> str:  # the reach maps' heat maps beside the document
+        write_reach_maps(results, args.doc.parent / REACH_MAPS)
+        return envelope_markdown(results, command, REACH_MAPS)
+
+    return _write_doc(args, "envelope", envelope_sweeps, "envelope_*.toml or reach_*.toml", entry, markdown,
+                      "envelope table and reach maps")
 
 
 def cmd_claims(args: argparse.Namespace) -> int:
