@@ -9,9 +9,9 @@ sampled about the start: the base's attitude after a motion depends on the path)
 rates (damped least squares on the generalized Jacobian, the EE within its speed bound and the
 joints within their rate limits) to the tracking pose, down the entry line, and closes the fingers
 with the handle half-way inside the capture zone; before a moving target, two more tries take the
-direct path and hold at the tracking pose first (it may drift into reach). A try fails on any contact before the capture, on
-the zone reached only at a singularity, on the hand-eye camera losing the handle during the entry,
-on a stall, or when the run's duration is over; a capture on any try is the witness that a
+direct path and hold at the tracking pose first (it may drift into reach). A try fails on any
+contact before the capture, on the zone reached only at a singularity, on the hand-eye camera
+losing the handle during the entry, on a stall, or when the run's duration is over; a capture on any try is the witness that a
 contact-free capture is possible. It shares nothing with the planner's reach gate (the wrist held to
 a sphere about the arm's first joint, with the base's reaction predicted to first order) but the
 robot: "no" means "not by any of these paths".
@@ -261,8 +261,7 @@ def capture_witness(config: PlantConfig, duration_s: float, ee_speed_max: float,
     robot = describe(config.robot)
     plant = KinematicPlant()
     rng = np.random.default_rng(seed)
-    moving = bool(np.any(config.target_linear_velocity) or np.any(config.target_angular_velocity))
-    holds = [0.0] * tries + (list(WITNESS_HOLDS_S) if moving else [])
+    holds = [0.0] * tries + (list(WITNESS_HOLDS_S) if _target_moves(config) else [])
     try:
         for k, hold_s in enumerate(holds):
             plant.reset(config)
@@ -278,6 +277,10 @@ def capture_witness(config: PlantConfig, duration_s: float, ee_speed_max: float,
         return Witness(False, None, None, len(holds))
     finally:
         plant.close()
+
+
+def _target_moves(config: PlantConfig) -> bool:
+    return bool(np.any(config.target_linear_velocity) or np.any(config.target_angular_velocity))
 
 
 def _plant_robot(plant, robot) -> _Robot:
@@ -301,7 +304,7 @@ def _fly(plant, r: _Robot, robot, via: np.ndarray | None, duration_s: float, ee_
     turn = pin.SE3(pin.exp3(np.array([0.0, 0.0, np.pi])), np.array([robot.capture_offset, 0.0, 0.0]))
     stage, best, best_at, closing = ("via" if via is not None else "approach"), np.inf, 0.0, False
     entry_at = np.inf
-    moving = bool(np.any(plant.config.target_linear_velocity) or np.any(plant.config.target_angular_velocity))
+    moving = _target_moves(plant.config)
     while plant.time < duration_s:
         truth = plant.truth()
         if plant.contact_count > 0:

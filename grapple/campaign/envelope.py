@@ -134,6 +134,11 @@ def _offset_line(rows: list[dict], corridor: float) -> list[str]:
             f"{1000 * corridor:.0f} mm (goal: below it in every captured run: {verdict})"]
 
 
+def _is_reach_sweep(sweep: Sweep) -> bool:
+    """A reach sweep places the target over a grid (a map); an envelope sweep varies named variants (a table)."""
+    return VARIANT_KEY not in {a.key for a in sweep.axes}
+
+
 def envelope_markdown(results: list[tuple[Sweep, list[dict], dict, float]], command: str,
                       maps: str | None = None) -> str:
     """`results`: per sweep, its rows, its possible_verdicts and its corridor_L; `maps`: the folder,
@@ -168,7 +173,7 @@ def envelope_markdown(results: list[tuple[Sweep, list[dict], dict, float]], comm
     grand = collections.Counter()
     reach: list[str] = []
     for sweep, rows, verdicts, corridor in results:
-        if VARIANT_KEY not in {a.key for a in sweep.axes}:
+        if _is_reach_sweep(sweep):
             reach += _reach_map(sweep, rows, verdicts, None if maps is None else f"{maps}/{sweep.name}.png")
             continue
         plants = sorted({r["scenario.plant"] for r in rows}, key=lambda p: p != "kinematic")
@@ -260,7 +265,7 @@ def write_reach_maps(results: list[tuple[Sweep, list[dict], dict, float]], folde
     folder.mkdir(parents=True, exist_ok=True)
     written = []
     for sweep, rows, verdicts, _ in results:
-        if VARIANT_KEY in {a.key for a in sweep.axes}:
+        if not _is_reach_sweep(sweep):
             continue
         grid, _ = _reach_grid(sweep, rows, verdicts)
         written.append(reach_heat_map(f"{sweep.base.name}: {sweep.description}", grid, folder / f"{sweep.name}.png"))
