@@ -10,12 +10,13 @@ so the bridge's own share shows as a ratio; a second table splits the bridge's c
 (waiting for the joint states and the tick's samples, taking them, the FMU's inputs and step, making
 and signing the frames, sending them, status and records).
 
-    python bench/hil_latency.py [--seconds 120] [--stress | --ros2]
+    python bench/hil_latency.py [--seconds 120] [--stress | --ros2 | --live]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
@@ -23,6 +24,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -87,8 +89,6 @@ def bare_transports(n: int = 500, cpus: tuple[int, ...] = ()) -> dict[str, np.nd
     affinity = os.sched_getaffinity(0)
     if pinned:
         os.sched_setaffinity(0, {cpus[1]})
-    import threading
-
     arrived = threading.Event()
     session.declare_subscriber("grapple_bench/pong", lambda s: arrived.set())
     ping = session.declare_publisher("grapple_bench/ping", express=True)
@@ -128,10 +128,11 @@ def bare_transports(n: int = 500, cpus: tuple[int, ...] = ()) -> dict[str, np.nd
 
 
 def rehearsal(seconds: float, cpus: tuple[int, ...] = (), profile: str = "secoc", realtime: bool = True,
-              period_s: float = 0.01, ros2: str = "bridge") -> dict:
+              period_s: float = 0.01, ros2: str = "bridge", live_view: bool = False) -> dict:
     """The exp4 rehearsal, holding at the tracking point, at a control period of `period_s`; `cpus`: pin
     the emulator to the first, the bridge to the second; `realtime`: both at --realtime (their default),
-    else at --no-realtime; `ros2`: hil.ros2 (docs/ros2.md)."""
+    else at --no-realtime; `ros2`: hil.ros2 (docs/ros2.md); `live_view`: the bridge with --live-view, and a
+    viewer in this process subscribed to every channel (its message count in the summary's live_view)."""
     tmp = Path(tempfile.mkdtemp(prefix="grapple_hil_bench_"))
     can_port, emu_port, bridge_port = _ports(3)
     text = (ROOT / "hil_scenarios" / "paper_exp4_moving_target.toml").read_text()
@@ -148,6 +149,12 @@ def rehearsal(seconds: float, cpus: tuple[int, ...] = (), profile: str = "secoc"
     emulator_cpu, bridge_cpu = emulator_cpu + scheduling, bridge_cpu + scheduling
     emulator = subprocess.Popen(cli + ["rig-emulator", str(scenario), "--out", str(tmp / "emulator")] + emulator_cpu,
                                 cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    viewed: dict = {"messages": 0}
+    if live_view:
+        port = _ports(1)[0]
+        bridge_cpu += ["--live-view", str(port)]
+        viewer = threading.Thread(target=_view, args=(port, seconds + 60, viewed), daemon=True)
+        viewer.start()
     try:
         bridge = subprocess.run(cli + ["hil", str(scenario), "--out", str(tmp / "bridge")] + bridge_cpu, cwd=ROOT,
                                 timeout=seconds + 120, capture_output=True, text=True)
@@ -159,7 +166,42 @@ def rehearsal(seconds: float, cpus: tuple[int, ...] = (), profile: str = "secoc"
     if not summary.exists():  # the bridge gave up before its run (no rig within its start-up time, ...)
         said = [line for line in (bridge.stdout + bridge.stderr).splitlines() if line.strip()]
         raise RehearsalFailed(f"no run (bridge exit {bridge.returncode}: {said[-1].strip() if said else 'nothing said'})")
-    return json.loads(summary.read_text())
+    result = json.loads(summary.read_text())
+    if live_view:
+        viewer.join(10)
+        result["live_view"]["viewer_messages"] = viewed["messages"]
+    return result
+
+
+def _view(port: int, patience_s: float, viewed: dict) -> None:
+    """A Foxglove viewer of the bridge's live view: connects once it listens, subscribes to every
+    channel, counts the messages until the bridge closes it."""
+    import asyncio
+
+    from websockets.asyncio.client import connect
+    from websockets.exceptions import ConnectionClosed
+
+    from bus_adapters.can_link import default_key_path, load_or_create_key
+    from grapple.records.live_view import token_of
+
+    async def view() -> None:
+        deadline = time.monotonic() + patience_s
+        while time.monotonic() < deadline:
+            try:
+                url = f"ws://127.0.0.1:{port}/?token={token_of(load_or_create_key(default_key_path()))}"
+                async with connect(url, subprotocols=["foxglove.sdk.v1"]) as ws:
+                    json.loads(await ws.recv())
+                    channels = json.loads(await ws.recv())["channels"]
+                    await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                        {"id": c["id"], "channelId": c["id"]} for c in channels]}))
+                    with contextlib.suppress(ConnectionClosed):
+                        async for message in ws:
+                            viewed["messages"] += isinstance(message, bytes)
+                    return
+            except OSError:  # not listening yet (or no rig key yet: the emulator makes it)
+                await asyncio.sleep(0.05)
+
+    asyncio.run(view())
 
 
 class RehearsalFailed(RuntimeError):
@@ -219,6 +261,36 @@ def ros2_table(seconds: float, cpus: tuple[int, ...], rounds: int = 2) -> Table:
     return table
 
 
+def live_view_table(seconds: float, cpus: tuple[int, ...], rounds: int = 2) -> Table:
+    """The secoc rehearsal at 100 Hz without and with the live view (a viewer subscribed to every
+    channel), alternated for `rounds` rounds: the view's latency, and what it costs the loop."""
+    runs: dict[bool, list[dict]] = {False: [], True: []}
+    for _ in range(rounds):
+        for live in (False, True):
+            runs[live].append(rehearsal(seconds, cpus, "secoc", live_view=live))
+    table = Table(title=f"secoc rehearsal at 100 Hz without and with --live-view, {seconds:.0f} s a run, {rounds} "
+                  "alternating rounds")
+    for col in ("figure", "without", "with the live view", "goal"):
+        table.add_column(col, justify="right")
+
+    def values(runs_of: list[dict], get) -> str:
+        return ", ".join(str(get(r)) for r in runs_of)
+
+    for name, key in (("pose-to-command latency p99 (ms)", "pose_to_command_latency_p99_ms"),
+                      ("control-period jitter p99 (ms)", "period_jitter_p99_ms"),
+                      ("deadline misses", "deadline_misses"), ("record writes dropped", "record_writes_dropped")):
+        table.add_row(name, values(runs[False], lambda r, key=key: r["timing"][key]),
+                      values(runs[True], lambda r, key=key: r["timing"][key]), "no higher")
+    for name, key, goal in (("live view: cycle start to message sent, p50 (ms)", "latency_p50_ms", ""),
+                            ("live view: cycle start to message sent, p99 (ms)", "latency_p99_ms", "< 5"),
+                            ("live view: messages sent / received by the viewer / dropped", None, "0 dropped")):
+        get = (lambda r, key=key: r["live_view"][key]) if key else (
+            lambda r: f"{r['live_view']['messages_sent']} / {r['live_view']['viewer_messages']} / "
+                      f"{r['live_view']['messages_dropped']}")
+        table.add_row(name, "", values(runs[True], get), goal)
+    return table
+
+
 def stage_table(timing: dict) -> Table:
     """The bridge's cycle, stage by stage (summary.json timing.stages_us): where its time goes."""
     table = Table(title="the bridge's cycle at 100 Hz by stage, p50 / p99 (us); the waits are the rig's clock, not the "
@@ -240,6 +312,8 @@ def main(argv: list[str] | None = None) -> int:
                         "core, at normal priority and at --realtime")
     parser.add_argument("--ros2", action="store_true", help="instead: the secoc rehearsal at 100 Hz with each hil.ros2 "
                         "profile (off, bridge, rmw_zenoh), side by side")
+    parser.add_argument("--live", action="store_true", help="instead: the secoc rehearsal at 100 Hz without and with "
+                        "the bridge's live view and a viewer subscribed to every channel, side by side")
     parser.add_argument("--no-pin", action="store_true", help="let the OS place the processes (default: the emulator "
                         "and the bridge each on its own CPU, as on a rig's control computer)")
     args = parser.parse_args(argv)
@@ -251,6 +325,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.ros2:
         console.print(ros2_table(args.seconds, cpus))
+        return 0
+    if args.live:
+        console.print(live_view_table(args.seconds, cpus))
         return 0
     runs = {}  # (profile, period) -> summary.json
     for period in PERIODS_S:

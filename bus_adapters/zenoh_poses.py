@@ -41,7 +41,8 @@ def configure(options: argparse.Namespace, hil: dict, role: str, log=print):
                            ros_gateway=hil["ros2"] != "off")
         if options.zenoh_router:
             return zt.router_config(options.zenoh_router, hil[own], auth)
-        return zt.loopback_config(hil[own], (hil[peer],), auth=auth, prefix=hil["zenoh_prefix"])
+        return zt.loopback_config(hil[own], (hil[peer],), auth=auth, prefix=hil["zenoh_prefix"],
+                                  gateway_inputs=hil["ros2_gateway_inputs"])
     except ValueError as exc:
         raise SetupError(str(exc)) from exc
 

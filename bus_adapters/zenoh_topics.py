@@ -58,6 +58,8 @@ TOPICS = {"empty_frame": ("rig/hand_eye/empty_frame", "std_msgs/msg/Header"),
 LATCHED_TOPICS = ("robot_description", "target_description", "tf_static")
 LATCHED_SAMPLES = 1  # what a latched topic's publication cache keeps for late subscribers
 RIG_TOPICS = ("empty_frame", "marker_pose", "marker_twist", "imu", "global_pose", "truth")  # the rig publishes them
+GATEWAY_INPUTS = RIG_TOPICS[:-1]  # what hil.ros2_gateway_inputs may let a ROS 2 node publish: the sensors, never the truth
+NOTHING_HEARD = "$^"  # an allow-list entry that no ROS 2 name matches
 STEP_TOPICS = {"joints": "joint_states", "commands": "joint_commands", "status": "planner_status"}  # run.mcap channel -> topic
 
 
@@ -164,11 +166,15 @@ def rig_auth(key: bytes, role: str, folder: Path, ros_gateway: bool = True) -> S
     return SessionAuth(role, password(role), dictionary)
 
 
-def role_access(prefix: str = DEFAULT_PREFIX) -> dict:
+def role_access(prefix: str = DEFAULT_PREFIX, gateway_inputs: tuple[str, ...] = ()) -> dict:
     """Zenoh access control by authenticated user: a peer that logged in as the bridge may not publish
     the rig's keys (`<prefix>/rig/**`), one that logged in as the rig may not publish the controller's
     (`<prefix>/controller/**`), and the ROS 2 gateway neither: it reads the rig's outputs and the
-    controller's status, and a ROS 2 domain behind it can inject no pose, truth or status. A session
+    controller's status, and a ROS 2 domain behind it can inject no pose, truth or status. With
+    `gateway_inputs` (hil.ros2_gateway_inputs: rig sensor topics that a ROS 2 node may publish, such as
+    a vision node's marker pose), the gateway is denied every other rig topic instead of the whole
+    subtree (Zenoh's deny outranks any allow, so the rule lists what stays denied; a key under the rig's
+    prefix that is no rig topic is read by nobody). A session
     learns the user only of peers that connect to it (Zenoh's user/password is checked by the side
     that accepts), so the rules deny by role rather than allow by it; a peer without the dictionary's
     credentials cannot connect at all. Each rule holds for the rig's own keys and for the rmw_zenoh
@@ -179,23 +185,31 @@ def role_access(prefix: str = DEFAULT_PREFIX) -> dict:
         return [form for path in paths for form in (f"{prefix}/{path}", f"*/{prefix}/{path}")]
 
     controller = [TOPICS[name][0] for name in STEP_TOPICS.values()]
+    unknown = set(gateway_inputs) - set(GATEWAY_INPUTS)
+    if unknown:
+        raise ValueError(f"gateway inputs must be rig sensor topics ({', '.join(GATEWAY_INPUTS)}), got {sorted(unknown)}")
+    gateway_denied = both_forms(*(f"{TOPICS[name][0]}/**" for name in RIG_TOPICS if name not in gateway_inputs)) \
+        if gateway_inputs else both_forms("rig/**")
     return {"enabled": True, "default_permission": "allow",
             "rules": [{"id": "rig-keys", "messages": ["put", "delete"], "flows": ["ingress"], "permission": "deny",
                        "key_exprs": both_forms("rig/**")},
+                      {"id": "rig-keys-but-gateway-inputs", "messages": ["put", "delete"], "flows": ["ingress"],
+                       "permission": "deny", "key_exprs": gateway_denied},
                       {"id": "controller-keys", "messages": ["put", "delete"], "flows": ["ingress"], "permission": "deny",
                        "key_exprs": both_forms("controller/**", *(f"{path}/**" for path in controller))}],
             "subjects": [{"id": "rig", "usernames": [RIG_USER]}, {"id": "bridge", "usernames": [BRIDGE_USER]},
                          {"id": "ros", "usernames": [ROS_USER]}],
             "policies": [{"rules": ["controller-keys"], "subjects": ["rig"]},
                          {"rules": ["rig-keys"], "subjects": ["bridge"]},
-                         {"rules": ["rig-keys", "controller-keys"], "subjects": ["ros"]}]}
+                         {"rules": ["rig-keys-but-gateway-inputs", "controller-keys"], "subjects": ["ros"]}]}
 
 
 def loopback_config(listen_port: int, connect_ports: tuple[int, ...] = (), mode: str = "peer",
-                    auth: SessionAuth | None = None, prefix: str = DEFAULT_PREFIX) -> zenoh.Config:
+                    auth: SessionAuth | None = None, prefix: str = DEFAULT_PREFIX,
+                    gateway_inputs: tuple[str, ...] = ()) -> zenoh.Config:
     """Peer mode, multicast and gossip scouting off, explicit loopback listen and connect endpoints;
     with `auth`, user/password authentication of every link and, between peers, access control by
-    role (`role_access`)."""
+    role (`role_access`, with the topics a ROS 2 gateway may publish)."""
     config = zenoh.Config()
     config.insert_json5("mode", json.dumps(mode))
     config.insert_json5("scouting/multicast/enabled", "false")
@@ -206,7 +220,7 @@ def loopback_config(listen_port: int, connect_ports: tuple[int, ...] = (), mode:
         config.insert_json5("transport/auth/usrpwd", json.dumps(
             {"user": auth.user, "password": auth.password, "dictionary_file": str(auth.dictionary_file)}))
         if mode == "peer":
-            config.insert_json5("access_control", json.dumps(role_access(prefix)))
+            config.insert_json5("access_control", json.dumps(role_access(prefix, gateway_inputs)))
     return config
 
 
@@ -220,14 +234,25 @@ def router_config(router: str, listen_port: int, auth: SessionAuth | None = None
     return config
 
 
-def gateway_config(key: bytes, folder: Path, rig_ports: tuple[int, ...], prefix: str = DEFAULT_PREFIX) -> dict:
+def gateway_config(key: bytes, folder: Path, rig_ports: tuple[int, ...], prefix: str = DEFAULT_PREFIX,
+                   inputs: tuple[str, ...] = (), dds_domain: int = 0) -> dict:
     """A Zenoh configuration (as JSON) for a ROS 2 gateway such as zenoh-bridge-ros2dds: a loopback peer
     without scouting that connects to the rig's sessions (`rig_ports`) as user grapple-ros, whose
-    access control (`role_access`) lets it read everything under `prefix` and publish none of it."""
+    access control (`role_access`) lets it read everything under `prefix` and publish only `inputs`
+    of it. Its `plugins.ros2dds` section (zenoh-plugin-ros2dds, on DDS domain `dds_domain`) routes the
+    same way on its own: only ROS 2 subscribers of the rig's and the controller's topics are served,
+    and only ROS 2 publishers of `inputs` are heard."""
     auth = rig_auth(key, ROS_USER, folder)
+    keys = Keys(prefix)
+    outputs = [re.escape(keys.ros_topic(name)) for name in TOPICS]
+    heard = [re.escape(keys.ros_topic(name)) for name in inputs]
     return {"mode": "peer", "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
             "listen": {"endpoints": []}, "connect": {"endpoints": [f"tcp/127.0.0.1:{p}" for p in rig_ports]},
-            "transport": {"auth": {"usrpwd": {"user": auth.user, "password": auth.password}}}}
+            "transport": {"auth": {"usrpwd": {"user": auth.user, "password": auth.password}}},
+            "plugins": {"ros2dds": {"domain": dds_domain, "namespace": "/", "nodename": "grapple_gateway",
+                                    "allow": {"subscribers": outputs, "publishers": heard or [NOTHING_HEARD],
+                                              "service_servers": [NOTHING_HEARD], "service_clients": [NOTHING_HEARD],
+                                              "action_servers": [NOTHING_HEARD], "action_clients": [NOTHING_HEARD]}}}}
 
 
 def check_credentials(config: zenoh.Config, path: Path) -> bool:

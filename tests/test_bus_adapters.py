@@ -273,13 +273,15 @@ def test_only_holders_of_the_rig_key_reach_the_bridge_over_zenoh(tmp_path):
             session.close()
 
 
+@pytest.mark.parametrize("inputs", [(), ("marker_pose",)], ids=["reads-only", "marker-pose-in"])
 @pytest.mark.parametrize("ros_domain", [None, 7], ids=["bridge-keys", "rmw_zenoh-keys"])
-def test_the_ros_gateway_role_reads_the_rig_and_injects_nothing(tmp_path, ros_domain):
+def test_the_ros_gateway_role_reads_the_rig_and_injects_nothing(tmp_path, ros_domain, inputs):
     """A session opened from the ROS 2 gateway's config (`grapple rig-key --ros-gateway-config`: user
     grapple-ros, connected to both rig endpoints): it receives the rig's samples and the controller's
     status, and what it publishes on the rig's keys (a pose, a truth record) and on the controller's
     reaches neither the bridge nor the rig; on Grapple's own keys (hil.ros2 = "bridge") and on the
-    rmw_zenoh keys of a ROS 2 domain (hil.ros2 = "rmw_zenoh") alike."""
+    rmw_zenoh keys of a ROS 2 domain (hil.ros2 = "rmw_zenoh") alike. With the marker pose among
+    hil.ros2_gateway_inputs, the gateway's poses reach the bridge, and still nothing else does."""
 
     from bus_adapters.bridge_io import PoseInbox
     from bus_adapters.can_link import load_or_create_key
@@ -288,9 +290,10 @@ def test_the_ros_gateway_role_reads_the_rig_and_injects_nothing(tmp_path, ros_do
     keys = zt.Keys("grapple_ros", ros_domain)
     rig_port, bridge_port = (_free_port() for _ in range(2))
     auth = {user: zt.rig_auth(key, user, tmp_path) for user in (zt.RIG_USER, zt.BRIDGE_USER)}
-    rig = zt.open_session(zt.loopback_config(rig_port, auth=auth[zt.RIG_USER], prefix=keys.prefix))
-    bridge = zt.open_session(zt.loopback_config(bridge_port, (rig_port,), auth=auth[zt.BRIDGE_USER], prefix=keys.prefix))
-    config = zt.gateway_config(key, tmp_path, (rig_port, bridge_port), keys.prefix)
+    rig = zt.open_session(zt.loopback_config(rig_port, auth=auth[zt.RIG_USER], prefix=keys.prefix, gateway_inputs=inputs))
+    bridge = zt.open_session(zt.loopback_config(bridge_port, (rig_port,), auth=auth[zt.BRIDGE_USER], prefix=keys.prefix,
+                                                gateway_inputs=inputs))
+    config = zt.gateway_config(key, tmp_path, (rig_port, bridge_port), keys.prefix, inputs)
     assert config["transport"]["auth"]["usrpwd"]["user"] == zt.ROS_USER
     gateway = zt.open_session(zenoh.Config.from_json5(json.dumps(config)))
     inbox = PoseInbox(bridge, keys, max_age_s=5.0)
@@ -320,8 +323,11 @@ def test_the_ros_gateway_role_reads_the_rig_and_injects_nothing(tmp_path, ros_do
             pub.undeclare()
         time.sleep(0.2)
         vision, _, _, _, _, truth = inbox.snapshot()
-        assert vision is None and truth == {} and inbox.counters.poses == 0
-        assert len(status_at_rig) == before  # nor did the rig hear a forged "finished"
+        assert truth == {} and len(status_at_rig) == before  # no truth; nor did the rig hear a forged "finished"
+        if inputs:
+            assert vision is not None and inbox.counters.poses == 20  # the one topic a ROS 2 node may publish
+        else:
+            assert vision is None and inbox.counters.poses == 0
     finally:
         for sub in subscribers:
             sub.undeclare()
@@ -461,3 +467,11 @@ def test_with_ros2_off_no_gateway_can_log_in(tmp_path):
     assert main(["rig-key", "--key", str(tmp_path / "keys" / "rig.key"), "--ros-gateway-config", str(tmp_path / "gw.json"),
                  "--scenario", str(scenario)]) == 2
     assert not (tmp_path / "gw.json").exists()
+
+
+def test_gateway_inputs_are_rig_sensor_topics_named_alike_in_the_scenario_schema():
+    from grapple.spec.scenario import ROS_GATEWAY_INPUTS
+
+    assert ROS_GATEWAY_INPUTS == zt.GATEWAY_INPUTS and "truth" not in zt.GATEWAY_INPUTS
+    with pytest.raises(ValueError, match="rig sensor topics"):
+        zt.role_access(gateway_inputs=("truth",))

@@ -63,12 +63,13 @@ class Rehearsal:
 
 def rehearse(tmp_path: Path, faults: str = "", signal_after: tuple[str, signal.Signals, float] | None = None,
              source: Path = SCENARIO, pin: bool = False, hil: str = "", during=None, env: dict | None = None,
-             options: list[str] = ()) -> Rehearsal:
+             options: list[str] = (), bridge_options: list[str] = ()) -> Rehearsal:
     """Run emulator and bridge as two processes; both must end by themselves.
 
     `signal_after` = (process, signal, seconds): send that process the signal once it has run that long
     (the emulator from its truth file, the bridge from the time series of its unpublished run folder). `pin`: each
-    process on its own CPU (--cpu), when there are two. `env`, `options`: more environment and options for both."""
+    process on its own CPU (--cpu), when there are two. `env`, `options`: more environment and options for both;
+    `bridge_options`: the bridge's own."""
     scenario = _scenario(tmp_path, faults, source, hil)
     # the planner FMU built first: a bridge building it on first use (the space robot's takes about 20 s)
     # would let the emulator's start-up time-out run out before the rehearsal starts. A scenario naming
@@ -83,8 +84,8 @@ def rehearse(tmp_path: Path, faults: str = "", signal_after: tuple[str, signal.S
     emulator_cpu, bridge_cpu = (["--cpu", str(cpus[0])], ["--cpu", str(cpus[1])]) if pin and len(cpus) > 1 else ([], [])
     emulator = subprocess.Popen(cli + ["rig-emulator", str(scenario), "--out", str(emu_dir), *options] + emulator_cpu, cwd=ROOT,
                                 env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    bridge = subprocess.Popen(cli + ["hil", str(scenario), "--out", str(bridge_dir), *options] + bridge_cpu, cwd=ROOT, env=env,
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    bridge = subprocess.Popen(cli + ["hil", str(scenario), "--out", str(bridge_dir), *options, *bridge_options] + bridge_cpu,
+                              cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         if signal_after is not None:
             which, sig, seconds = signal_after
@@ -777,3 +778,68 @@ def test_a_rehearsal_on_rmw_zenoh_keys_is_a_ros_2_graph_that_carries_the_records
         assert numbers == list(range(numbers[0], numbers[0] + len(numbers))), name  # none lost since joining
         assert len(numbers) > 0.8 * len(recorded[topic]), (name, len(numbers), len(recorded[topic]))
         assert all(payload == recorded[topic][n - 1] for n, (_, payload) in zip(numbers, got[name], strict=True)), name
+
+
+def test_a_live_view_serves_the_record_as_it_is_written_to_a_viewer_with_the_token(tmp_path):
+    """`grapple hil --live-view`: a Foxglove WebSocket client with the URL's token, joining once the loop
+    runs, is advertised every channel of run.mcap with its schema, and gets each subscribed topic's
+    messages from then on: none lost, each byte for byte run.mcap's message of the same time. A client
+    without the token is refused."""
+    import asyncio
+    import struct
+
+    from mcap.reader import make_reader
+    from websockets.asyncio.client import connect
+    from websockets.exceptions import ConnectionClosed, InvalidStatus
+
+    from bus_adapters.can_link import default_key_path, load_or_create_key
+    from grapple.records.live_view import token_of
+
+    port = _free_ports(1)[0]
+    url = f"ws://127.0.0.1:{port}/?token={token_of(load_or_create_key(default_key_path()))}"
+    seen: dict = {"channels": [], "messages": collections.defaultdict(list), "refused": None}
+
+    async def view() -> None:
+        deadline = time.monotonic() + 20
+        while seen["refused"] is None and time.monotonic() < deadline:  # the server starts just after the records
+            try:
+                async with connect(url.split("?")[0] + "?token=guess", subprotocols=["foxglove.sdk.v1"]):
+                    pass
+            except InvalidStatus as exc:
+                seen["refused"] = exc.response.status_code
+            except OSError:
+                await asyncio.sleep(0.05)
+        async with connect(url, subprotocols=["foxglove.sdk.v1"]) as ws:
+            assert json.loads(await ws.recv())["op"] == "serverInfo"
+            seen["channels"] = json.loads(await ws.recv())["channels"]
+            await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                {"id": 100 + c["id"], "channelId": c["id"]} for c in seen["channels"]]}))
+            by_subscription = {100 + c["id"]: c["topic"] for c in seen["channels"]}
+            with contextlib.suppress(ConnectionClosed):
+                async for message in ws:
+                    if isinstance(message, bytes):
+                        _, sub_id, t = struct.unpack_from("<BIQ", message)
+                        seen["messages"][by_subscription[sub_id]].append((t, message[13:]))
+
+    viewer = threading.Thread(target=lambda: asyncio.run(view()))
+    run = rehearse(tmp_path, bridge_options=["--live-view", str(port)], during=lambda scenario: viewer.start())
+    viewer.join(30)
+    summary = run.summary
+    assert summary["captured"] and not summary["contact_before_capture"], summary["stop_reason"]
+    assert url in "".join(run.logs["bridge"].split())  # the operator is told where to look
+    assert seen["refused"] == 401 and summary["live_view"]["clients_refused"] == 1
+    with open(run.bridge_dir / "run.mcap", "rb") as f:
+        reader = make_reader(f)
+        index = reader.get_summary()
+        schemas = {c.topic: (index.schemas[c.schema_id].name, index.schemas[c.schema_id].data.decode())
+                   for c in index.channels.values()}
+        recorded = collections.defaultdict(list)
+        for _, channel, message in reader.iter_messages(log_time_order=False):
+            recorded[channel.topic].append((message.log_time, message.data))
+    assert {c["topic"]: (c["schemaName"], c["schema"]) for c in seen["channels"]} == schemas
+    for topic in ("/joint_states", "/joint_commands", "/planner/status", "/can/frames"):
+        got, kept = seen["messages"][topic], recorded[topic]
+        first = kept.index(got[0])
+        assert got == kept[first:first + len(got)], topic  # in order, none lost since joining, byte for byte
+        assert len(got) > 0.7 * len(kept), (topic, len(got), len(kept))
+    assert summary["live_view"]["messages_dropped"] == 0 and summary["live_view"]["latency_samples"] > 1000

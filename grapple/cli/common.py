@@ -112,6 +112,17 @@ def folder_arg(text: str) -> Path:
     return path
 
 
+def port_arg(text: str) -> int:
+    """A TCP port, 0 for any free one."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"a port is 0..65535, got {value}")
+    return value
+
+
 def plant_arg(text: str) -> str:
     """A plant name, or fmu:PATH with PATH made absolute here (a scenario resolves it from its own folder)."""
     if text.startswith(FMU_PLANT):

@@ -131,14 +131,23 @@ def _write_gateway_config(target: Path, key_path: Path, scenario_path: Path | No
         console.print("[red]ROS 2 gateway config: the scenario has hil.ros2 = \"off\": no gateway may log in[/]")
         return 2
     config = zt.gateway_config(load_or_create_key(key_path), key_path.parent,
-                               (hil["zenoh_emulator_port"], hil["zenoh_bridge_port"]), hil["zenoh_prefix"])
+                               (hil["zenoh_emulator_port"], hil["zenoh_bridge_port"]), hil["zenoh_prefix"],
+                               hil["ros2_gateway_inputs"], hil["ros2_domain"])
     with os.fdopen(open_no_follow(target, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600), "w") as f:
         json.dump(config, f, indent=2)
     os.chmod(target, 0o600)  # it holds a password
+    inputs = ", ".join(hil["ros2_gateway_inputs"]) or "none of it"
     console.print(f"ROS 2 gateway config: {target} (mode 600; Zenoh user {zt.ROS_USER}: reads {hil['zenoh_prefix']}/**, "
-                  "publishes none of it); give it to zenoh-bridge-ros2dds with -c, or to rmw_zenoh nodes as "
-                  "ZENOH_SESSION_CONFIG_URI (hil.ros2 = \"rmw_zenoh\", docs/ros2.md)")
+                  f"publishes {inputs}; DDS domain {hil['ros2_domain']}); give it to zenoh-bridge-ros2dds with -c, or to "
+                  "rmw_zenoh nodes as ZENOH_SESSION_CONFIG_URI (hil.ros2 = \"rmw_zenoh\", docs/ros2.md)")
     return 0
+
+
+def _live_view_token(args: argparse.Namespace) -> str:
+    from bus_adapters.can_link import default_key_path, load_or_create_key
+    from grapple.records.live_view import token_of
+
+    return token_of(load_or_create_key(args.can_key or default_key_path()))
 
 
 def cmd_hil(args: argparse.Namespace) -> int:
@@ -162,7 +171,9 @@ def cmd_hil(args: argparse.Namespace) -> int:
                        + (f"  (stop: {stop_reason})" if stop_reason else ""))
 
         try:
-            summary = run_bridge(scenario, fmu, settings, out, log=console.print, progress=progress, realtime=realtime)
+            live_view = None if args.live_view is None else (args.live_view_host, args.live_view, _live_view_token(args))
+            summary = run_bridge(scenario, fmu, settings, out, log=console.print, progress=progress, realtime=realtime,
+                                 live_view=live_view)
         except ConnectionError as exc:  # no rig on the bus: nothing ran, nothing is written
             console.print(f"[red]HIL bridge: {escape(str(exc))}[/]")
             return 3

@@ -21,6 +21,7 @@ from grapple.cli.common import (
     fmu_file_arg,
     folder_arg,
     plant_arg,
+    port_arg,
     positive_int,
     transport_options,
 )
@@ -122,6 +123,10 @@ def main(argv: list[str] | None = None) -> int:
     emulator.set_defaults(func="hil:cmd_rig_emulator")
     hil = sub.add_parser("hil", help="run the planner FMU against the rig interface at wall-clock rate")
     transport_options(hil)
+    hil.add_argument("--live-view", type=port_arg, metavar="PORT",
+                     help="serve the record live to Foxglove (WebSocket, on --live-view-host; 0: a free port), its URL "
+                     "with the token it needs said on the console (docs/ros2.md)")
+    hil.add_argument("--live-view-host", default="127.0.0.1", help="the live view's address (default: loopback only)")
     hil.set_defaults(func="hil:cmd_hil")
     args = parser.parse_args(argv)
     module, name = args.func.split(":")

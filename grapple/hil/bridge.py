@@ -93,12 +93,13 @@ class LoopTiming:
 
 
 def run_bridge(scenario: Scenario, fmu_file: Path, settings: dict, out_dir: Path, log=print, progress=None,
-               realtime: dict | None = None) -> dict:
+               realtime: dict | None = None, live_view: tuple[str, int, str] | None = None) -> dict:
     """Run the rehearsal from the bridge's side; returns summary.json's content. `settings`: each
     transport's (grapple.hil.rig_interface.configure_transports for BRIDGE). `progress(t, phase,
     stop_reason)` is called once per second of rehearsal. `realtime`: what grapple.spec.realtime
-    granted this process, for the summary."""
-    with HilBridge(scenario, fmu_file, out_dir, log, progress, realtime) as bridge:
+    granted this process, for the summary. `live_view`: (host, port, token) of a live view of the
+    record (grapple.records.live_view), its URL said with `log`."""
+    with HilBridge(scenario, fmu_file, out_dir, log, progress, realtime, live_view) as bridge:
         bridge.open(*open_rig_interface(scenario, settings, bridge.stack, log))
         while bridge.cycle():
             pass
@@ -123,9 +124,12 @@ class HilBridge:
     summary and every record). The transports come in through `open` as a JointBus and a PoseSource."""
 
     def __init__(self, scenario: Scenario, fmu_file: Path, out_dir: Path, log=print, progress=None,
-                 realtime: dict | None = None):
+                 realtime: dict | None = None, live_view: tuple[str, int, str] | None = None):
         self.scenario, self.fmu_file, self.out_dir, self.log, self.progress = scenario, fmu_file, out_dir, log, progress
         self.realtime = realtime or NOT_ASKED
+        self.live_view = live_view
+        # a live view gets each cycle's records as the cycle ends, rather than a block of cycles later
+        self.block_cycles = 1 if live_view is not None else RECORD_BLOCK_CYCLES
         self.hil, self.period = scenario.hil, scenario.hil["control_period_s"]
         # whatever opens is closed in reverse order, also when the start fails (no rig, no bus)
         self.stack = contextlib.ExitStack()
@@ -183,7 +187,15 @@ class HilBridge:
         if (publish_steps := getattr(inbox, "publish_steps", None)) is not None:
             self.writer.mcap.mirrors.update({channel: functools.partial(publish_steps, channel)
                                              for channel in ("joints", "commands", "status")})
-        self.writer.mcap.prepare_step_layouts(RECORD_BLOCK_CYCLES)
+        self.live = None
+        if self.live_view is not None:
+            from grapple.records.live_view import LiveView
+
+            self.live = LiveView(f"grapple hil {scenario.name}", *self.live_view)
+            self.stack.callback(self.live.close)
+            self.writer.mcap.show_live(self.live)
+            self.log(f"HIL bridge: live view (Foxglove, open connection > Foxglove WebSocket) at {self.live.url}")
+        self.writer.mcap.prepare_step_layouts(self.block_cycles)
         self.timing = LoopTiming(self.period, [], [], [])
         # rows for every cycle the run can have, and some (late cycles) made before the loop starts
         self.timing.stages = np.zeros((int(scenario.duration_s / self.period * 1.2) + 100, len(STAGES)))
@@ -265,8 +277,8 @@ class HilBridge:
             round(t, 6), round(k * period, 6), phase, int(y["fault"][0]), int(self.stop_reason is not None), vision_seq,
             int(r.vision_valid), *r.q, *r.qd, *y["qd_cmd"], float(y["offset"][0]), int(y["close_gripper"][0]),
             round((sent - start) * 1e3, 4))], k % 10 == 0)
-        if k % RECORD_BLOCK_CYCLES == RECORD_BLOCK_CYCLES - 1:
-            self._record_block()
+        if k % self.block_cycles == self.block_cycles - 1:
+            self._record_block(start)
         error = self.writer.error
         if error is not None and self.stop_reason is None:  # a full disk: brake first, say so after
             self.stop_reason = f"records cannot be written ({error.strerror})"
@@ -301,11 +313,14 @@ class HilBridge:
         self.rehearsed_s = time.monotonic() - self.enabled_at
         return False
 
-    def _record_block(self) -> None:
-        """The FMU steps and bus traffic since the last block, handed to the record thread for run.mcap."""
-        self.records.submit(self._write_block, self.io.take(), self.traffic.take())
+    def _record_block(self, cycle_start: float | None = None) -> None:
+        """The FMU steps and bus traffic since the last block, handed to the record thread for run.mcap
+        (`cycle_start`: time.monotonic() at the start of the block's last cycle, for the live view)."""
+        self.records.submit(self._write_block, self.io.take(), self.traffic.take(), cycle_start)
 
-    def _write_block(self, steps: tuple, traffic: tuple) -> None:
+    def _write_block(self, steps: tuple, traffic: tuple, cycle_start: float | None) -> None:
+        if self.live is not None:
+            self.live.block_began = cycle_start
         self.writer.steps(*steps)
         self.writer.traffic(*traffic)
 
@@ -367,6 +382,8 @@ class HilBridge:
         self.records.drain()
         summary["timing"]["record_writes_dropped"] = self.records.dropped  # a full queue: the loop did not wait
         summary["timing"]["realtime"] = self.realtime
+        if self.live is not None:
+            summary["live_view"] = self.live.summary()
         self.writer.fmu_metadata(str(fmu.path), file_sha256(fmu.path), self.period, scenario.fmu_parameters())
         geometry = {name: fmu.get([name])[name].tolist() for name in ("capture_point_T", "tracking_point_T")}
         geometry |= {name: float(fmu.get([name])[name][0]) for name in ("corridor_L", "capture_radius")}

@@ -42,7 +42,7 @@ import logging
 from collections.abc import Callable
 from functools import cache
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import foxglove
 import numpy as np
@@ -52,6 +52,9 @@ from rosbags.typesys.store import Typestore
 
 from bus_adapters.ros2_messages import PLANNER_STATUS, PLANNER_STATUS_DEFINITION
 from controller.enums import Phase
+
+if TYPE_CHECKING:
+    from grapple.records.live_view import LiveView
 
 FMU_STEPS = "grapple_msgs/msg/FmuSteps"
 FMU_STEPS_DEFINITION = """\
@@ -316,14 +319,25 @@ class RunMcap:
         self.writer = self._checked(foxglove.open_mcap, self._file, context=self._context, writer_options=MCAPWriteOptions(
             compression=MCAPCompression.Zstd, chunk_size=CHUNK_BYTES, profile="ros2", compression_threads=0))
         self.channels: dict[str, foxglove.Channel] = {}  # by key; each numbers its messages from 1
+        self.topics: dict[str, tuple[str, str]] = {}  # by key: the topic and its message type
         # by key: who else gets a channel's messages as written (the HIL bridge's live ROS 2 topics)
         self.mirrors: dict[str, Callable[[list[bytes]], None]] = {}
+        self.live: LiveView | None = None  # a live view of the channels, as written (show_live)
         self._closed = False
+
+    def show_live(self, live: LiveView) -> None:
+        """Every channel, those opened so far and those to come, and their messages as written, on `live`."""
+        self.live = live
+        for key, (topic, typename) in self.topics.items():
+            live.advertise(key, topic, typename, _definition(typename).decode())
 
     def channel(self, key: str, topic: str, typename: str, metadata: dict | None = None) -> None:
         schema = foxglove.Schema(name=typename, encoding="ros2msg", data=_definition(typename))
         self.channels[key] = foxglove.Channel(topic, message_encoding="cdr", schema=schema, metadata=metadata or {},
                                               context=self._context)
+        self.topics[key] = (topic, typename)
+        if self.live is not None:
+            self.live.advertise(key, topic, typename, schema.data.decode())
 
     def put(self, key: str, t: float, message, typename: str) -> None:
         self.put_rows(key, np.array([t]), [bytes(self.store.serialize_cdr(message, typename))])
@@ -339,6 +353,8 @@ class RunMcap:
             log(data, t, None)
         if key in self.mirrors:
             self.mirrors[key](rows)
+        if self.live is not None:
+            self.live.log(key, ns, rows)
         if self._file.error is not None:  # a chunk these messages completed could not be written
             raise self._file.error
 

@@ -89,6 +89,8 @@ class RunSummary:
     drives: dict = _key("The drives' counters, from the emulator", HIL)
     zenoh: dict = _key("Zenoh sample counters: received, rejected, stale", HIL)
     emulator: dict = _key("The emulator's counters: ticks, overruns, poses published, dropped, stale", HIL)
+    live_view: dict = _key("With `grapple hil --live-view`: viewers let in and refused, requests refused, messages sent "
+                           "and dropped, and the latency from the cycle that made a message to its send (p50, p99 ms)", HIL)
     # the verdict
     expectations: dict = _key("Each [expect] key: expected, found, ok (true, false, or null: not measured)")
 

@@ -38,9 +38,13 @@ class ScenarioError(ValueError):
     """A scenario that cannot run; the message names the file and the key."""
 
 
+# the rig's sensor topics (bus_adapters/zenoh_topics.py GATEWAY_INPUTS), named here without loading Zenoh
+ROS_GATEWAY_INPUTS = ("empty_frame", "marker_pose", "marker_twist", "imu", "global_pose")
+
+
 @dataclass(frozen=True)
 class Key:
-    kind: type | tuple  # float, int, bool, str, "vec3", ("enum", values)
+    kind: type | tuple  # float, int, bool, str, "vec3", ("enum", values), ("subset", values)
     default: Any = None
     required: bool = False
     minimum: float | None = None
@@ -158,7 +162,11 @@ SCHEMA: dict[str, dict[str, Key]] = {
                     doc="The rig's topics for a ROS 2 graph (docs/ros2.md): bridge (Grapple's keys, for "
                         "zenoh-bridge-ros2dds), rmw_zenoh (the keys, attachments and liveliness tokens of rmw_zenoh "
                         "nodes), off (no ROS 2 gateway may log in, and no joint or planner topics)"),
-        "ros2_domain": Key(int, 0, minimum=0, maximum=232, doc="ROS_DOMAIN_ID of the rmw_zenoh keys (hil.ros2 = rmw_zenoh)"),
+        "ros2_domain": Key(int, 0, minimum=0, maximum=232, doc="ROS_DOMAIN_ID: of the rmw_zenoh keys (hil.ros2 = "
+                                                               "rmw_zenoh), and the DDS domain of the ROS 2 gateway config"),
+        "ros2_gateway_inputs": Key(("subset", ROS_GATEWAY_INPUTS), (),
+                                   doc="Rig sensor topics a ROS 2 node may publish through the gateway (docs/ros2.md), "
+                                       "such as [\"marker_pose\"] for a vision node; default none: the gateway only reads"),
         "ros2_require_attachment": Key(bool, False,
                                        doc="hil.ros2 = rmw_zenoh: drop rig samples without rmw_zenoh's attachment "
                                            "(by default only a malformed one is dropped: a plain Zenoh publisher may feed the rig)"),
@@ -243,6 +251,8 @@ class Scenario:
 
 
 def _type_name(kind) -> str:
+    if isinstance(kind, tuple) and kind[0] == "subset":
+        return "an array of distinct names from " + ", ".join(repr(v) for v in kind[1])
     if kind is VEC3:
         return "array of 3 numbers"
     if kind is VECN:
@@ -254,6 +264,10 @@ def _type_name(kind) -> str:
 
 def _check_value(where: str, key: Key, value: Any) -> Any:
     kind = key.kind
+    if isinstance(kind, tuple) and kind[0] == "subset":
+        if not isinstance(value, list) or any(v not in kind[1] for v in value) or len(set(value)) != len(value):
+            raise ScenarioError(f"{where}: must be {_type_name(kind)}, got {value!r}")
+        return tuple(value)
     if isinstance(kind, tuple):
         # a value of another type never matches (2.0 is not the FMI version 2, true is not 1)
         if value not in kind[1] or isinstance(value, bool) or not any(type(value) is type(v) for v in kind[1]):
@@ -538,7 +552,8 @@ def schema_markdown() -> str:
         title = "[[faults]] (array of tables)" if section == "faults[]" else f"[{section}]"
         lines += [f"## {title}", "", "| key | type | default | meaning |", "|---|---|---|---|"]
         for name, key in keys.items():
-            default = "required" if key.required else ("—" if key.default is None else f"`{key.default}`")
+            shown = list(key.default) if isinstance(key.default, tuple) else key.default  # as TOML writes it
+            default = "required" if key.required else ("—" if key.default is None else f"`{shown}`")
             bounds = []
             if key.minimum is not None:
                 bounds.append(f"{'>' if key.exclusive_minimum else '>='} {key.minimum:g}")
