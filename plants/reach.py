@@ -6,9 +6,11 @@ plant with perfect knowledge: the true poses (no camera), exact kinematics with 
 momentum stays zero, so it recoils and turns as the arm moves), the plant's own contact and capture
 checks. Each try moves the arm in joint space to a via configuration (none on the first try; then
 sampled about the start: the base's attitude after a motion depends on the path), then by resolved
-rates (damped least squares on the generalized Jacobian, the EE within its speed bound and the
-joints within their rate limits) to the tracking pose, down the entry line, and closes the fingers
-with the handle half-way inside the capture zone; before a moving target, two more tries take the
+rates (damped least squares on the generalized Jacobian) to the tracking pose, down the entry line,
+and closes the fingers with the handle half-way inside the capture zone. On every leg the EE keeps
+the planner's speed bound and turn rate, and the joints their rate limits: a capture that only an EE
+faster than the planner's could make (before a tumbling handle turns out of reach) is no witness.
+Before a moving target, two more tries take the
 direct path and hold at the tracking pose first (it may drift into reach). A try fails on any
 contact before the capture, on the zone reached only at a singularity, on the hand-eye camera
 losing the handle during the entry, on a stall, or when the run's duration is over; a capture on any try is the witness that a
@@ -252,7 +254,7 @@ def capture_witness(config: PlantConfig, duration_s: float, ee_speed_max: float,
     to see the handle), exact kinematics with the base free (zero momentum). Each try moves the arm
     in joint space to a via configuration (none on the first: straight from the start; then sampled
     about it), then by resolved rates to the tracking pose, down the entry line into the capture
-    zone, and closes the fingers there. Before a moving target, further tries take the direct path
+    zone, and closes the fingers there, the EE within `ee_speed_max` on every leg. Before a moving target, further tries take the direct path
     and hold at the tracking pose first (WITNESS_HOLDS_S: it may drift into reach). A try fails as the
     module says (a contact, a singular pose in the zone, the handle out of view, a stall, duration_s
     over); the first try that captures is the witness."""
@@ -313,7 +315,8 @@ def _fly(plant, r: _Robot, robot, via: np.ndarray | None, duration_s: float, ee_
             return plant.time
         if stage == "via":
             distance = float(np.max(np.abs(via - truth.q)))
-            rates = np.clip(2.0 * (via - truth.q), -robot.qd_max, robot.qd_max)
+            rates = _within_ee_bounds(r, plant.q, np.clip(2.0 * (via - truth.q), -robot.qd_max, robot.qd_max),
+                                      ee_speed_max)
             done = distance < 0.01
         else:
             goal = pin.SE3(truth.interface.rotation, truth.interface.position) * turn
@@ -347,6 +350,16 @@ def _fly(plant, r: _Robot, robot, via: np.ndarray | None, duration_s: float, ee_
         plant.command(rates, closing)
         plant.advance(WITNESS_STEP_S)
     return None
+
+
+def _within_ee_bounds(r: _Robot, q: np.ndarray, rates: np.ndarray, ee_speed_max: float) -> np.ndarray:
+    """Joint rates scaled down until the EE they move (the base reacting) keeps its speed bound and turn
+    rate, as on the resolved-rate legs: a joint-space leg may not outrun the planner's EE either."""
+    twist = _jacobian(r, q) @ rates
+    linear = [k for k, row in enumerate(r.rows) if row < 3]
+    angular = [k for k, row in enumerate(r.rows) if row >= 3]
+    speed, turn = float(np.linalg.norm(twist[linear])), float(np.linalg.norm(twist[angular]))
+    return rates * min(1.0, ee_speed_max / max(speed, 1e-12), WITNESS_TURN_RATE / max(turn, 1e-12))
 
 
 def _resolved_rates(r: _Robot, q: np.ndarray, qd_max: np.ndarray, error: np.ndarray, follow: np.ndarray,

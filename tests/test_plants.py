@@ -239,6 +239,38 @@ def test_the_witness_holds_at_the_tracking_pose_for_a_target_drifting_into_reach
     assert not plants.reach.capture_possible(config, duration_s=90.0, ee_speed_max=0.05, tries=1)
 
 
+def test_the_witness_keeps_the_ee_within_its_speed_bound_on_every_leg(monkeypatch):
+    """The space robot's tumbling target pitched -30 deg: its handle turns out of the arm's reach after
+    about 20 s. A via configuration flown at the joints' rate limits alone got the EE there first, at
+    six times the EE speed bound (0.3 m/s for 2.6 s), and the witness called the capture possible, which
+    no planner within the bound can make. Every leg keeps the bound now: no capture at 0.05 m/s, one
+    at 0.1 m/s (the planner, too, captures it at that bound)."""
+    import dataclasses
+    import math
+
+    from grapple.spec.scenario import load_scenario
+    from plants.kinematic import KinematicPlant
+    from plants.reach import capture_witness
+
+    space = Path(__file__).resolve().parents[1] / "hil_scenarios" / "space_tumbling_target.toml"
+    config = dataclasses.replace(load_scenario(space).plant_config, target_rpy=(0.0, math.radians(-30.0), math.pi))
+    ee: list[tuple[float, np.ndarray]] = []
+    advance = KinematicPlant.advance
+
+    def recorded(plant, h):
+        ee.append((plant.time, plant.truth().ee.position.copy()))
+        advance(plant, h)
+
+    monkeypatch.setattr(KinematicPlant, "advance", recorded)
+    bounded = capture_witness(config, duration_s=90.0, ee_speed_max=0.05, tries=5)
+    assert not bounded.captured, bounded
+    times, positions = np.array([t for t, _ in ee]), np.array([p for _, p in ee])
+    steps = np.diff(times) > 0  # a try's first step follows the last of the one before
+    speeds = np.linalg.norm(np.diff(positions, axis=0), axis=1)[steps] / np.diff(times)[steps]
+    assert speeds.max() <= 0.05 * 1.02, speeds.max()
+    assert capture_witness(config, duration_s=90.0, ee_speed_max=0.1, tries=1).captured
+
+
 def test_a_third_party_plant_registers_by_entry_point_and_every_command_can_name_it(tmp_path):
     """The plants are a registry (plants.PLANTS, python-can style): an installed package's entry point in
     `grapple.plants` adds a plant that the scenario schema, the CLI's choices and make_plant all know,
