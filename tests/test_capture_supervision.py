@@ -285,6 +285,26 @@ def test_an_entry_aborted_at_the_arms_stretch_backs_out_along_its_own_path(fmus)
     assert retreating.any() and clearance[retreating].min() > 0.005, clearance[retreating].min()
 
 
+def test_a_retreat_backs_out_without_a_limit_cycle_at_a_waypoint(fmus):
+    """The space robot's tumbling target with 3x camera noise and the prediction gain at 1 (10x): entries
+    abort NO_PROGRESS at the handle. The retreat backed toward its next waypoint at full rate, the
+    limiter's braking ran the wrist past the waypoint's window and back, again and again: the EE stayed
+    at the handle for 11 s and the tumbling handle ran into the fingers (contacts in 2 of 3 seeds). Each
+    joint now approaches a waypoint no faster than it can brake to rest there: no contact, and every
+    retreat reaches its tracking point."""
+    raw = copy.deepcopy(_raw("space_tumbling_target"))
+    raw["scenario"].update(plant="kinematic", robot="space", seed=1)
+    _parameters(raw, k_predict=1.0)
+    raw["sensors"]["hand_eye"].update(position_noise_m=0.0015, angle_noise_rad=0.006, velocity_noise_m_s=0.0015,
+                                      omega_noise_rad_s=0.006)
+    with CoSimulation(parse_scenario(raw), fmus[("space", 3)]) as cosim:
+        record = cosim.run()
+    s = record.summary
+    assert not s["contact_before_capture"], s["phases"]
+    retreats = s["phases"].count("RETREAT")
+    assert retreats >= 2 and s["phases"].count("TRACK") >= retreats + 1, s["phases"]  # each retreat ended at the tracking point
+
+
 def _placed(position, yaw_deg=180.0):
     def edit(raw):
         raw["target"].update(position=list(position), rpy_deg=[0.0, 0.0, yaw_deg])

@@ -44,6 +44,7 @@ CLIENT_QUEUE = 4096  # messages waiting for one client (40 s of the step topics 
 MAX_CLIENT_MESSAGE = 64 * 1024  # a subscription request is small; a bigger one closes the connection
 LATENCIES = 1 << 16  # the hand-off's latencies kept for the summary (the newest overwrite the oldest)
 STARTUP_TIMEOUT_S = 5.0
+CLOSE_TIMEOUT_S = 1.0  # a viewer that does not answer the closing handshake holds the bridge's end no longer
 
 
 def token_of(rig_key: bytes) -> str:
@@ -103,7 +104,7 @@ class LiveView:
         self._stop = self._loop.create_future()
         async with serve(self._session, self.host, port, subprotocols=list(SUBPROTOCOLS),
                          process_request=self._admit, max_size=MAX_CLIENT_MESSAGE, compression=None,
-                         server_header=None) as server:
+                         server_header=None, close_timeout=CLOSE_TIMEOUT_S) as server:
             self.port = server.sockets[0].getsockname()[1]
             self._started.set()
             await self._stop
