@@ -574,11 +574,12 @@ def build_step_function(robot: RobotModel, defaults: PlannerDefaults, name: str 
     # direction kept: Table 1 would hold a joint over it and bend the path) and not past it within the step
     to_waypoint = back_to - u["q"]
     ee_speed = norm((J @ to_waypoint)[3:])
-    joint_room = ca.mmin(p["qd_max"] / ca.fmax(ca.fabs(to_waypoint), 1e-9))
-    # no faster than each joint can brake to rest at the waypoint: at a full-speed approach the limiter's
-    # braking runs it past the waypoint's small window, back and forth, and the retreat never leaves
-    stop_room = ca.mmin(ca.sqrt(2 * p["qdd_max"] / ca.fmax(ca.fabs(to_waypoint), 1e-9)))
-    qd_back = to_waypoint * ca.fmin(ca.fmin(ca.fmin(p["v_lin_max"] / ca.fmax(ee_speed, 1e-9), joint_room), stop_room), 1 / h)
+    # each joint's speed toward the waypoint: its rate limit, and no faster than it can brake to rest there
+    # (at full speed the limiter's braking ran it past the waypoint's small window, back and forth, and
+    # the retreat never left)
+    to_go = ca.fmax(ca.fabs(to_waypoint), 1e-9)
+    joint_room = ca.mmin(ca.fmin(p["qd_max"], ca.sqrt(2 * p["qdd_max"] * to_go)) / to_go)
+    qd_back = to_waypoint * ca.fmin(ca.fmin(p["v_lin_max"] / ca.fmax(ee_speed, 1e-9), joint_room), 1 / h)
     # the path was flown against where the target was: retraced only from a target the filter finds
     # nearly still (a faster one would sweep into the arm on the way back; the Cartesian retreat
     # follows it)

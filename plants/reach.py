@@ -10,13 +10,12 @@ rates (damped least squares on the generalized Jacobian) to the tracking pose, d
 and closes the fingers with the handle half-way inside the capture zone. On every leg the EE keeps
 the planner's speed bound and turn rate, and the joints their rate limits: a capture that only an EE
 faster than the planner's could make (before a tumbling handle turns out of reach) is no witness.
-Before a moving target, two more tries take the
-direct path and hold at the tracking pose first (it may drift into reach). A try fails on any
-contact before the capture, on the zone reached only at a singularity, on the hand-eye camera
-losing the handle during the entry, on a stall, or when the run's duration is over; a capture on any try is the witness that a
-contact-free capture is possible. It shares nothing with the planner's reach gate (the wrist held to
-a sphere about the arm's first joint, with the base's reaction predicted to first order) but the
-robot: "no" means "not by any of these paths".
+Before a moving target, two more tries take the direct path and hold at the tracking pose first (it
+may drift into reach). A try fails on any contact before the capture, on the zone reached only at a
+singularity, on the hand-eye camera losing the handle during the entry, on a stall, or when the
+run's duration is over; a capture on any try is the witness that a contact-free capture is possible.
+It shares nothing with the planner's reach gate (which flies the rest of its own entry ahead from the
+estimated poses, without a contact check) but the robot: "no" means "not by any of these paths".
 
 The inverse-kinematics check (`capture_reachable`, `grapple reach`'s placement advice) is quicker and
 stricter: is the capture pose itself (within 2 mm and 2 deg) reachable along a straight joint path
@@ -254,9 +253,9 @@ def capture_witness(config: PlantConfig, duration_s: float, ee_speed_max: float,
     to see the handle), exact kinematics with the base free (zero momentum). Each try moves the arm
     in joint space to a via configuration (none on the first: straight from the start; then sampled
     about it), then by resolved rates to the tracking pose, down the entry line into the capture
-    zone, and closes the fingers there, the EE within `ee_speed_max` on every leg. Before a moving target, further tries take the direct path
-    and hold at the tracking pose first (WITNESS_HOLDS_S: it may drift into reach). A try fails as the
-    module says (a contact, a singular pose in the zone, the handle out of view, a stall, duration_s
+    zone, and closes the fingers there, the EE within `ee_speed_max` on every leg. Before a moving
+    target, further tries take the direct path and hold at the tracking pose first (WITNESS_HOLDS_S: it
+    may drift into reach). A try fails as the module says (a contact, a singular pose in the zone, the handle out of view, a stall, duration_s
     over); the first try that captures is the witness."""
     from plants.kinematic import KinematicPlant
 

@@ -319,7 +319,6 @@ class RunMcap:
         self.writer = self._checked(foxglove.open_mcap, self._file, context=self._context, writer_options=MCAPWriteOptions(
             compression=MCAPCompression.Zstd, chunk_size=CHUNK_BYTES, profile="ros2", compression_threads=0))
         self.channels: dict[str, foxglove.Channel] = {}  # by key; each numbers its messages from 1
-        self.topics: dict[str, tuple[str, str]] = {}  # by key: the topic and its message type
         # by key: who else gets a channel's messages as written (the HIL bridge's live ROS 2 topics)
         self.mirrors: dict[str, Callable[[list[bytes]], None]] = {}
         self.live: LiveView | None = None  # a live view of the channels, as written (show_live)
@@ -328,16 +327,20 @@ class RunMcap:
     def show_live(self, live: LiveView) -> None:
         """Every channel, those opened so far and those to come, and their messages as written, on `live`."""
         self.live = live
-        for key, (topic, typename) in self.topics.items():
-            live.advertise(key, topic, typename, _definition(typename).decode())
+        for key in self.channels:
+            self._advertise(key)
+
+    def _advertise(self, key: str) -> None:
+        channel = self.channels[key]
+        schema = channel.schema()
+        self.live.advertise(key, channel.topic(), schema.name, schema.data.decode())
 
     def channel(self, key: str, topic: str, typename: str, metadata: dict | None = None) -> None:
         schema = foxglove.Schema(name=typename, encoding="ros2msg", data=_definition(typename))
         self.channels[key] = foxglove.Channel(topic, message_encoding="cdr", schema=schema, metadata=metadata or {},
                                               context=self._context)
-        self.topics[key] = (topic, typename)
         if self.live is not None:
-            self.live.advertise(key, topic, typename, schema.data.decode())
+            self._advertise(key)
 
     def put(self, key: str, t: float, message, typename: str) -> None:
         self.put_rows(key, np.array([t]), [bytes(self.store.serialize_cdr(message, typename))])
