@@ -164,7 +164,8 @@ class Ros2Node:
             key += f"/{mangle(topic)}/{dds_type(ros_type)}/{type_hash(ros_type)}/{qos.keyexpr()}"
         return key
 
-    def publisher(self, topic: str, ros_type: str, qos: Qos = Qos()) -> Ros2Publisher:
+    def publisher(self, topic: str, ros_type: str, qos: Qos = Qos(),
+                  congestion_control: zenoh.CongestionControl = zenoh.CongestionControl.DROP) -> Ros2Publisher:
         """A publisher of `topic` (a fully qualified name); a transient-local one keeps its last `depth`
         samples for late subscribers that ask (Zenoh's advanced publisher cache, as rmw_zenoh's)."""
         key = data_key(self.domain, topic, ros_type)
@@ -172,7 +173,8 @@ class Ros2Node:
         if qos.transient_local:
             publisher = declare_latched(self.session, key, qos.depth or DEFAULT_DEPTH, reliability)
         else:
-            publisher = self.session.declare_publisher(key, express=True, reliability=reliability)
+            publisher = self.session.declare_publisher(key, express=True, reliability=reliability,
+                                                       congestion_control=congestion_control)
         token_key = self._key(next(self._ids), "MP", topic, ros_type, qos)
         declared = Ros2Publisher(publisher, self.session.liveliness().declare_token(token_key), token_key)
         self._declared.append(declared)

@@ -113,12 +113,19 @@ class Publishers:
         rmw_zenoh's and zenoh-bridge-ros2dds's transient-local readers ask)."""
         self.node = None if keys.ros_domain is None else ros2_graph.Ros2Node(session, keys.ros_domain, node,
                                                                              f"/{keys.prefix}")
+        # run.mcap's step topics are put from the record thread, off the control loop, a block at a time:
+        # they wait for a slow link rather than drop (the record queue bounds the wait); a rig sample
+        # that cannot go now is stale by the next, so those drop
+        congestion = {name: zenoh.CongestionControl.BLOCK if name in STEP_TOPICS.values() else zenoh.CongestionControl.DROP
+                      for name in names}
         if self.node is None:  # express: each sample goes out at once, not batched (they are small, latency counts)
             self.pubs = {name: ros2_graph.declare_latched(session, keys.key(name), LATCHED_SAMPLES) if name in LATCHED_TOPICS
-                         else session.declare_publisher(keys.key(name), express=True) for name in names}
+                         else session.declare_publisher(keys.key(name), express=True, congestion_control=congestion[name])
+                         for name in names}
         else:
             self.pubs = {name: self.node.publisher(keys.ros_topic(name), keys.ros_type(name), ros2_graph.Qos(
-                transient_local=True, depth=LATCHED_SAMPLES) if name in LATCHED_TOPICS else ros2_graph.Qos()) for name in names}
+                transient_local=True, depth=LATCHED_SAMPLES) if name in LATCHED_TOPICS else ros2_graph.Qos(),
+                congestion[name]) for name in names}
             for name in reads:
                 self.node.subscription_token(keys.ros_topic(name), keys.ros_type(name))
 
