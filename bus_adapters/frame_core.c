@@ -21,6 +21,8 @@
 #include <stdint.h>
 #include <string.h>
 
+#include "can_signals.h" /* fmu_src/: the signal layouts and the CRC, as the FMUs' CAN terminal reads them */
+
 typedef int (*sha_init_fn)(void *ctx);
 typedef int (*sha_update_fn)(void *ctx, const void *data, size_t n);
 typedef int (*sha_final_fn)(unsigned char *out, void *ctx);
@@ -62,10 +64,7 @@ typedef struct {
 enum { F_POSITION, F_VELOCITY, F_ENABLED, F_WATCHDOG, F_ESTOPPED, F_ECHO, F_ERRORS, F_CLOSED, F_GRASPED,
        F_FRESH, F_MAC, F_CHALLENGE, F_COUNT };
 
-typedef struct {
-    int32_t start, length, is_signed, pad; /* length 0: the message has no such signal */
-    double scale, offset, minimum, maximum;
-} gc_field;
+typedef can_signal gc_field;
 
 typedef struct {
     int32_t length, pad;
@@ -154,21 +153,11 @@ static int equal_in_constant_time(const uint8_t *a, const uint8_t *b, size_t n) 
     return diff == 0;
 }
 
-static void put_le(uint8_t *out, uint64_t v, int n) {
-    for (int i = 0; i < n; i++) out[i] = (uint8_t)(v >> (8 * i));
-}
-
-static uint64_t get_le(const uint8_t *in, int n) {
-    uint64_t v = 0;
-    for (int i = 0; i < n; i++) v |= (uint64_t)in[i] << (8 * i);
-    return v;
-}
-
 /* the record of a frame, and its tag under the sealer (which moves on by one) */
 static void tag(gc_sealer *s, const uint8_t *record, uint8_t *out) {
     uint8_t message[LABEL_BYTES + 8 + RECORD_BYTES], mac[32];
     memcpy(message, s->label, (size_t)s->label_len);
-    put_le(message + s->label_len, s->seq++, 8);
+    can_put_le(message + s->label_len, s->seq++, 8);
     memcpy(message + s->label_len + 8, record, RECORD_BYTES);
     hmac_sha256(&s->key, message, (size_t)s->label_len + 8 + RECORD_BYTES, mac);
     memcpy(out, mac, TAG_BYTES);
@@ -186,7 +175,7 @@ long gc_link_seal(gc_sealer *s, const gc_frame *frames, long n, const uint32_t *
         for (long k = 0; k < n_filters && !passes; k++) passes = ((f->id ^ filter_ids[k]) & filter_masks[k]) == 0;
         if (!passes) continue;
         uint8_t dlc = f->dlc > 8 ? 8 : f->dlc;
-        put_le(out, f->id | (f->extended ? EXTENDED_FLAG : 0), 4);
+        can_put_le(out, f->id | (f->extended ? EXTENDED_FLAG : 0), 4);
         out[4] = dlc;
         memset(out + 5, 0, 8);
         memcpy(out + 5, f->data, dlc);
@@ -206,7 +195,7 @@ long gc_link_open(gc_sealer *s, const uint8_t *records, long n, gc_frame *out) {
             s->seq--; /* as if never tried: the link is closed on a bad record anyway */
             return i;
         }
-        uint32_t ident = (uint32_t)get_le(records, 4);
+        uint32_t ident = (uint32_t)can_get_le(records, 4);
         gc_frame *f = &out[i];
         memset(f, 0, sizeof *f);
         f->id = ident & ~EXTENDED_FLAG;
@@ -216,19 +205,6 @@ long gc_link_open(gc_sealer *s, const uint8_t *records, long n, gc_frame *out) {
         memcpy(&f->stamp, records + 13, 8);
     }
     return n;
-}
-
-static uint64_t raw_of(const gc_field *f, uint64_t bits) {
-    uint64_t mask = f->length >= 64 ? ~0ull : ((1ull << f->length) - 1);
-    return (bits >> f->start) & mask;
-}
-
-/* a signal's value as cantools decodes it (little-endian layouts): raw * scale + offset */
-static double value_of(const gc_field *f, uint64_t bits) {
-    uint64_t raw = raw_of(f, bits);
-    int64_t v = (int64_t)raw;
-    if (f->is_signed && f->length < 64 && (raw >> (f->length - 1)) & 1) v = (int64_t)(raw | ~((1ull << f->length) - 1));
-    return (double)v * f->scale + f->offset;
 }
 
 /* the first freshness value after last whose low `bits` bits are `low` (secoc.next_freshness) */
@@ -259,7 +235,7 @@ static int mac_verifies(const gc_hmac_key *k, const gc_frame *f, int mac_bytes, 
 /* a secoc state frame's MAC under the node's state key and the freshness rebuilt after last */
 static int verifies(const gc_core *c, const gc_frame *f, const gc_layout *layout, int node, uint64_t last,
                     uint64_t bits, uint64_t *freshness) {
-    *freshness = next_freshness(last, raw_of(&layout->f[F_FRESH], bits), layout->f[F_FRESH].length);
+    *freshness = next_freshness(last, can_raw(&layout->f[F_FRESH], bits), layout->f[F_FRESH].length);
     return mac_verifies(&c->state_mac_key[node], f, layout->f[F_MAC].length / 8, *freshness);
 }
 
@@ -274,11 +250,11 @@ static int plausible(const gc_core *c, int j, double position, double velocity, 
 static int heartbeat_taken(gc_core *c, const gc_frame *f, int node, double now) {
     const gc_layout *layout = &c->heartbeat;
     if (f->extended || f->dlc != layout->length) return 0;
-    uint64_t bits = get_le(f->data, f->dlc);
-    if (c->secoc && (!c->has_challenge[node] || c->challenge[node] != (uint32_t)raw_of(&layout->f[F_CHALLENGE], bits)))
+    uint64_t bits = can_get_le(f->data, f->dlc);
+    if (c->secoc && (!c->has_challenge[node] || c->challenge[node] != (uint32_t)can_raw(&layout->f[F_CHALLENGE], bits)))
         return 0; /* a new challenge: a new state key, the node's session gone */
     if (layout->f[F_ERRORS].length && node <= c->n_joints) {
-        int errors = (int)raw_of(&layout->f[F_ERRORS], bits), j = node - 1;
+        int errors = (int)can_raw(&layout->f[F_ERRORS], bits), j = node - 1;
         if (c->reported_errors[j] >= 0 && errors != c->reported_errors[j]) return 0; /* an event */
         c->reported_errors[j] = errors;
     }
@@ -297,7 +273,7 @@ static int state_sync_taken(gc_core *c, const gc_frame *f, int node) {
         if (c->has_received[slots[i]] && c->received[slots[i]] > last) last = c->received[slots[i]];
     const gc_field *fresh = &layout->f[F_FRESH];
     uint64_t mask = fresh->length >= 64 ? ~0ull : ((1ull << fresh->length) - 1);
-    uint64_t freshness = (last & ~mask) | raw_of(fresh, get_le(f->data, f->dlc));
+    uint64_t freshness = (last & ~mask) | can_raw(fresh, can_get_le(f->data, f->dlc));
     if (freshness < last || !mac_verifies(&c->state_mac_key[node], f, layout->f[F_MAC].length / 8, freshness)) return 0;
     if (freshness > last) c->counter_gaps += (int64_t)(freshness - last), c->resyncs++;
     for (int i = 0; i < 2; i++) {
@@ -327,32 +303,32 @@ static int take_one(gc_core *c, const gc_frame *f, double now) {
         return 0;
     }
     if (f->dlc != layout->length) return 0;
-    uint64_t bits = get_le(f->data, f->dlc), freshness = 0;
+    uint64_t bits = can_get_le(f->data, f->dlc), freshness = 0;
     if (c->secoc && (!c->has_received[slot] || !c->has_state_key[node] ||
                      !verifies(c, f, layout, node, c->received[slot], bits, &freshness)))
         return 0;
     const gc_field *fs = layout->f;
     if (layout == &c->joint_state) {
-        double position = value_of(&fs[F_POSITION], bits);
-        double velocity = fs[F_VELOCITY].length ? value_of(&fs[F_VELOCITY], bits) : c->velocity[j];
-        int errors = fs[F_ERRORS].length ? (int)raw_of(&fs[F_ERRORS], bits) : -1;
+        double position = can_value(&fs[F_POSITION], bits);
+        double velocity = fs[F_VELOCITY].length ? can_value(&fs[F_VELOCITY], bits) : c->velocity[j];
+        int errors = fs[F_ERRORS].length ? (int)can_raw(&fs[F_ERRORS], bits) : -1;
         if (errors >= 0 && c->reported_errors[j] >= 0 && errors != c->reported_errors[j]) return 0; /* an event */
         if (!plausible(c, j, position, velocity, now, 0)) return 0;
         if (errors >= 0) c->reported_errors[j] = errors;
         c->position[j] = position, c->received_at[j] = now;
         if (fs[F_VELOCITY].length) c->velocity[j] = velocity, c->rate_at[j] = now;
-        c->enabled[j] = (int)raw_of(&fs[F_ENABLED], bits);
-        c->watchdog[j] = (int)raw_of(&fs[F_WATCHDOG], bits);
-        c->estopped[j] = (int)raw_of(&fs[F_ESTOPPED], bits);
-        c->counter_echo[j] = (int)raw_of(&fs[F_ECHO], bits);
+        c->enabled[j] = (int)can_raw(&fs[F_ENABLED], bits);
+        c->watchdog[j] = (int)can_raw(&fs[F_WATCHDOG], bits);
+        c->estopped[j] = (int)can_raw(&fs[F_ESTOPPED], bits);
+        c->counter_echo[j] = (int)can_raw(&fs[F_ECHO], bits);
         c->sent_counter[j] = c->last_command[j];
     } else if (layout == &c->joint_rate) {
-        double velocity = value_of(&fs[F_VELOCITY], bits);
+        double velocity = can_value(&fs[F_VELOCITY], bits);
         if (!plausible(c, j, c->position[j], velocity, now, 1)) return 0;
         c->velocity[j] = velocity, c->rate_at[j] = now;
     } else {
-        c->gripper_closed = value_of(&fs[F_CLOSED], bits);
-        c->grasped = (int)raw_of(&fs[F_GRASPED], bits);
+        c->gripper_closed = can_value(&fs[F_CLOSED], bits);
+        c->grasped = (int)can_raw(&fs[F_GRASPED], bits);
     }
     if (c->secoc) {
         c->counter_gaps += (int64_t)(freshness - c->received[slot] - 1);
@@ -371,26 +347,6 @@ long gc_take(gc_core *c, const gc_frame *frames, long n, double now) {
 
 /* a value into its signal as cantools encodes it: held within the DBC's range, (v - offset) / scale
    rounded half to even, in two's complement over the signal's bits */
-static uint64_t encoded(const gc_field *f, double value) {
-    if (!f->length) return 0;
-    double held = value < f->minimum ? f->minimum : value > f->maximum ? f->maximum : value;
-    int64_t raw = (int64_t)nearbyint((held - f->offset) / f->scale);
-    uint64_t mask = f->length >= 64 ? ~0ull : ((1ull << f->length) - 1);
-    return ((uint64_t)raw & mask) << f->start;
-}
-
-static uint8_t crc8_step(uint8_t crc, uint8_t byte) { /* SAE J1850: polynomial 0x1D */
-    crc ^= byte;
-    for (int bit = 0; bit < 8; bit++) crc = (uint8_t)(crc & 0x80 ? (crc << 1) ^ 0x1D : crc << 1);
-    return crc;
-}
-
-static uint8_t crc8_j1850(uint8_t first, const uint8_t *data, int n) { /* initial value and final XOR 0xFF */
-    uint8_t crc = crc8_step(0xFF, first);
-    for (int i = 0; i < n; i++) crc = crc8_step(crc, data[i]);
-    return crc ^ 0xFF;
-}
-
 /* n frames: frame i of message table[which[i]], its identifier ids[i], its field k the value
    values[i * MAX_FIELDS + k]. A signed message's freshness field carries the low bits of counts[i]
    and its MAC the truncated HMAC-SHA256 under the 16-byte key keys[16 i] over the identifier, the
@@ -410,12 +366,12 @@ void gc_encode(const gc_message *table, const int32_t *which, const uint32_t *id
                 uint64_t mask = field->length >= 64 ? ~0ull : ((1ull << field->length) - 1);
                 bits |= (count & mask) << field->start;
             } else {
-                bits |= encoded(field, v[k]);
+                bits |= can_encoded(field, v[k]);
             }
         }
         memset(f, 0, sizeof *f);
         f->id = ids[i], f->dlc = (uint8_t)m->length;
-        put_le(f->data, bits, m->length);
+        can_put_le(f->data, bits, m->length);
         if (m->mac >= 0) {
             int mac_bytes = m->f[m->mac].length / 8, head = m->length - mac_bytes;
             uint8_t mac[32];
@@ -424,7 +380,7 @@ void gc_encode(const gc_message *table, const int32_t *which, const uint32_t *id
             frame_mac(&k, f->id, count, f->data, head, mac);
             memcpy(f->data + head, mac, (size_t)mac_bytes);
         } else if (m->crc >= 0) {
-            f->data[m->length - 1] = crc8_j1850((uint8_t)f->id, f->data, m->length - 1);
+            f->data[m->length - 1] = can_crc8_j1850((uint8_t)f->id, f->data, m->length - 1);
         }
     }
 }
@@ -463,18 +419,18 @@ static int command_taken(gc_drives *d, const gc_frame *f, double now) {
         f->dlc != m->length)
         return 0;
     int j = (int)f->id - d->joint_command_base - 1;
-    uint64_t bits = get_le(f->data, f->dlc);
+    uint64_t bits = can_get_le(f->data, f->dlc);
     if (d->secoc) {
         if (!d->has_session[j]) return 0;
         const gc_field *fresh = &m->f[m->fresh];
-        uint64_t last = d->received[j], freshness = next_freshness(last, raw_of(fresh, bits), fresh->length);
+        uint64_t last = d->received[j], freshness = next_freshness(last, can_raw(fresh, bits), fresh->length);
         if (!mac_verifies(&d->session_mac_key[j], f, m->f[m->mac].length / 8, freshness)) return 0;
         d->counter_gaps += (int64_t)(freshness - last - 1);
         d->received[j] = freshness, d->has_received[j] = 1;
         d->echo[j] = (int32_t)(freshness & 0xF), d->has_echo[j] = 1;
     } else {
-        if (crc8_j1850((uint8_t)f->id, f->data, f->dlc - 1) != f->data[f->dlc - 1]) return 0;
-        uint64_t counter = raw_of(&m->f[m->counter], bits);
+        if (can_crc8_j1850((uint8_t)f->id, f->data, f->dlc - 1) != f->data[f->dlc - 1]) return 0;
+        uint64_t counter = can_raw(&m->f[m->counter], bits);
         if (d->has_received[j]) {
             uint64_t step = (counter - d->received[j]) & 0xF;
             if (step == 0 || step > (uint64_t)d->max_counter_step) return 0;
@@ -483,7 +439,7 @@ static int command_taken(gc_drives *d, const gc_frame *f, double now) {
         d->received[j] = counter, d->has_received[j] = 1;
     }
     d->accepted++;
-    double command = raw_of(&m->f[d->enable], bits) ? value_of(&m->f[d->velocity], bits) : 0.0;
+    double command = can_raw(&m->f[d->enable], bits) ? can_value(&m->f[d->velocity], bits) : 0.0;
     double limit = d->qd_max[j];
     command = command < -limit ? -limit : command;
     d->target[j] = command > limit ? limit : command;

@@ -35,7 +35,8 @@ from bus_adapters.dbc import (
 from fmu_build.native import compiled_library
 
 SOURCE = Path(__file__).with_name("frame_core.c")
-CFLAGS = ("-O2", "-std=c99", "-fPIC", "-Wall", "-Werror")
+SIGNALS = Path(__file__).resolve().parents[1] / "fmu_src" / "can_signals.h"  # shared with the FMUs' CAN terminal
+CFLAGS = ("-O2", "-std=c99", "-fPIC", "-Wall", "-Werror", f"-I{SIGNALS.parent}")
 RECORD_BYTES, TAG_BYTES = 21, 8
 RECORD = RECORD_BYTES + TAG_BYTES
 LABEL_BYTES = 16
@@ -106,7 +107,7 @@ _library: ctypes.CDLL | None = None
 def _load() -> ctypes.CDLL:
     global _library
     if _library is None:
-        lib = ctypes.CDLL(str(compiled_library(SOURCE, CFLAGS)))
+        lib = ctypes.CDLL(str(compiled_library(SOURCE, CFLAGS, (SIGNALS,))))
         for name in ("gc_core_size", "gc_frame_size", "gc_sealer_size"):
             getattr(lib, name).restype = ctypes.c_size_t
         sizes = (lib.gc_core_size(), lib.gc_frame_size(), lib.gc_sealer_size())

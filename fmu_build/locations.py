@@ -30,15 +30,16 @@ def shared_folder(name: str) -> Path:
     return Path(sys.prefix) / "share" / "grapple" / name
 
 
-def model_identifier(robot: str, kind: str = "planner") -> str:
+def model_identifier(robot: str, kind: str = "planner", bus: str | None = None) -> str:
     """The FMU's model identifier (its C symbols' prefix and its file's stem, less the FMI version);
-    `robot` a name or a robot reference (plants/models/catalog.py)."""
-    return f"Grapple{kind.capitalize()}_{robot_name(robot)}"
+    `robot` a name or a robot reference (plants/models/catalog.py); `bus` the network FMU's bus terminal
+    (FMI-LS-BUS, fmu_build/can_bus.py), None for the double interface."""
+    return f"Grapple{kind.capitalize()}_{robot_name(robot)}" + (f"_{bus}" if bus else "")
 
 
-def fmu_path(folder: Path, robot: str, version: int, kind: str = "planner") -> Path:
-    """An FMU's file: the planner's, or with kind="plant" the kinematic plant's."""
-    return Path(folder) / f"{model_identifier(robot, kind)}_fmi{version}.fmu"
+def fmu_path(folder: Path, robot: str, version: int, kind: str = "planner", bus: str | None = None) -> Path:
+    """An FMU's file: the planner's, or with kind="plant" the kinematic plant's; with a bus, its network FMU."""
+    return Path(folder) / f"{model_identifier(robot, kind, bus)}_fmi{version}.fmu"
 
 
 def fmu_cache() -> Path:
@@ -64,7 +65,7 @@ def fmi_headers() -> Path:
     return Path(importlib.util.find_spec("fmpy").origin).parent / "c-code"
 
 
-def inputs_digest(spec_key: str, urdf: Path, version: int, kind: str, table: Path | None) -> str:
+def inputs_digest(spec_key: str, urdf: Path, version: int, kind: str, table: Path | None, bus: str | None = None) -> str:
     """Hash of everything one FMU is made from: the control law's and the builder's sources, the robot's
     URDF and table, the plant's sources for a plant FMU, the FMI headers and the code generator's and
     FMI tool's versions. Light (no CasADi, no fmpy import), so that a run checks it in-process."""
@@ -73,11 +74,14 @@ def inputs_digest(spec_key: str, urdf: Path, version: int, kind: str, table: Pat
              PACKAGES / "fmu_build" / "builder.py", urdf, *([table] if table else [])]
     if kind == "plant":
         files += [*sorted((PACKAGES / "plant_fmu").glob("*.py")), PACKAGES / "plants" / "config.py"]
+    if bus:
+        files += [PACKAGES / "fmu_build" / "can_bus.py", PACKAGES / "bus_adapters" / "grapple_rig_plain.dbc"]
     for path in files:
         if path.is_file():
             h.update(path.name.encode())
             h.update(path.read_bytes())
-    h.update(repr((spec_key, version, kind, metadata.version("casadi"), metadata.version("fmpy"))).encode())
+    h.update(repr((spec_key, version, kind, metadata.version("casadi"), metadata.version("fmpy"))
+                  + ((bus,) if bus else ())).encode())
     h.update((fmi_headers() / f"fmi{version}Functions.h").read_bytes())
     return h.hexdigest()
 
@@ -87,15 +91,16 @@ def stamp_path(folder: Path, fmu: Path) -> Path:
     return Path(folder) / ".stamps" / f"{fmu.name}.sha256"
 
 
-def built_fmu(robot: str, version: int, kind: str = "planner", folder: Path | None = None) -> Path | None:
+def built_fmu(robot: str, version: int, kind: str = "planner", folder: Path | None = None,
+              bus: str | None = None) -> Path | None:
     """The FMU of a robots-table robot in `folder` (default fmu_folder()) if it was built from the
     sources as they are now; None when it must be built (missing, or its inputs changed)."""
     folder = Path(folder) if folder is not None else fmu_folder()
-    path = fmu_path(folder, robot, version, kind)
+    path = fmu_path(folder, robot, version, kind, bus)
     stamp = stamp_path(folder, path)
     if not (path.is_file() and stamp.is_file()):
         return None
-    digest = inputs_digest(robot, robot_files(robot)[0], version, kind, table_file(robot))
+    digest = inputs_digest(robot, robot_files(robot)[0], version, kind, table_file(robot), bus)
     return path if stamp.read_text() == digest else None
 
 

@@ -5,11 +5,19 @@
 
 #include "fmi3Functions.h"
 #include "fmu_instance.h"
+#ifdef GRAPPLE_BUS_CAN
+#include "can_terminal.h"
+#include "ls_bus_can.h"
+#endif
 
 typedef struct {
     Instance *inst;
     fmi3InstanceEnvironment env;
     fmi3LogMessageCallback log;
+#ifdef GRAPPLE_BUS_CAN
+    int in_event_mode;
+    BusTerminal bus;
+#endif
 } Component;
 
 static void log_fmi3(void *env, const char *instance_name, int status, const char *category, const char *message) {
@@ -49,10 +57,17 @@ fmi3Instance fmi3InstantiateCoSimulation(fmi3String instanceName, fmi3String ins
     (void)requiredIntermediateVariables;
     (void)nRequiredIntermediateVariables;
     (void)intermediateUpdate;
-    if (!instantiationToken || strcmp(instantiationToken, grapple_instantiation_token()) != 0 || eventModeUsed) {
+#ifdef GRAPPLE_BUS_CAN /* the CAN terminal's clocks tick only in event mode */
+    const int event_mode_refused = !eventModeUsed;
+    const char *event_mode_message = "this FMU's CAN bus terminal needs event mode (eventModeUsed = true)";
+#else
+    const int event_mode_refused = eventModeUsed;
+    const char *event_mode_message = "event mode is not supported";
+#endif
+    if (!instantiationToken || strcmp(instantiationToken, grapple_instantiation_token()) != 0 || event_mode_refused) {
         if (logMessage)
             logMessage(instanceEnvironment, fmi3Error, "logStatusError",
-                       eventModeUsed ? "event mode is not supported" : "instantiation token does not match");
+                       event_mode_refused ? event_mode_message : "instantiation token does not match");
         return NULL;
     }
     c = calloc(1, sizeof *c);
@@ -104,8 +119,19 @@ fmi3Status fmi3EnterInitializationMode(fmi3Instance c, fmi3Boolean toleranceDefi
 }
 
 fmi3Status fmi3ExitInitializationMode(fmi3Instance c) {
+    int status;
     CHECK_INSTANCE(c);
-    return (fmi3Status)instance_exit_initialization(INSTANCE(c), "fmi3ExitInitializationMode");
+    status = instance_exit_initialization(INSTANCE(c), "fmi3ExitInitializationMode");
+#ifdef GRAPPLE_BUS_CAN
+    if (status <= STATUS_WARNING) { /* on to event mode, with the terminal's first operations to send */
+        Component *cc = c;
+        bus_reset(&cc->bus);
+        bus_start(&cc->bus, cc->inst, instance_time(cc->inst));
+        cc->bus.tx_clock = cc->bus.tx_size > 0;
+        cc->in_event_mode = 1;
+    }
+#endif
+    return (fmi3Status)status;
 }
 
 fmi3Status fmi3Terminate(fmi3Instance c) {
@@ -115,6 +141,10 @@ fmi3Status fmi3Terminate(fmi3Instance c) {
 
 fmi3Status fmi3Reset(fmi3Instance c) {
     CHECK_INSTANCE(c);
+#ifdef GRAPPLE_BUS_CAN
+    ((Component *)c)->in_event_mode = 0;
+    bus_reset(&((Component *)c)->bus);
+#endif
     return (fmi3Status)instance_reset(INSTANCE(c));
 }
 
@@ -124,8 +154,23 @@ fmi3Status fmi3DoStep(fmi3Instance c, fmi3Float64 currentCommunicationPoint, fmi
     int status;
     (void)noSetFMUStatePriorToCurrentPoint;
     CHECK_INSTANCE(c);
+#ifdef GRAPPLE_BUS_CAN
+    Component *cc = c;
+    if (cc->in_event_mode) {
+        instance_log(cc->inst, STATUS_ERROR, "logStatusError", "fmi3DoStep is not allowed in event mode (fmi3EnterStepMode first)");
+        return fmi3Error;
+    }
+    if (instance_require(cc->inst, ALLOW(MODE_STEP), "fmi3DoStep")) return fmi3Error;
+    bus_before_step(&cc->bus, cc->inst, currentCommunicationPoint);
+#endif
     status = instance_do_step(INSTANCE(c), currentCommunicationPoint, communicationStepSize, "fmi3DoStep");
+#ifdef GRAPPLE_BUS_CAN
+    if (status <= STATUS_WARNING) bus_after_step(&cc->bus, cc->inst, instance_time(cc->inst));
+    cc->bus.tx_clock = cc->bus.tx_size > 0;
+    if (eventHandlingNeeded) *eventHandlingNeeded = cc->bus.tx_clock ? fmi3True : fmi3False; /* frames to send */
+#else
     if (eventHandlingNeeded) *eventHandlingNeeded = fmi3False;
+#endif
     if (terminateSimulation) *terminateSimulation = fmi3False;
     if (earlyReturn) *earlyReturn = fmi3False;
     if (lastSuccessfulTime) *lastSuccessfulTime = instance_time(INSTANCE(c));
@@ -240,6 +285,133 @@ FMI3_NO_VARIABLES(fmi3UInt32, UInt32)
 FMI3_NO_VARIABLES(fmi3UInt64, UInt64)
 FMI3_NO_VARIABLES(fmi3String, String)
 
+#ifdef GRAPPLE_BUS_CAN
+/* The terminal's variables follow the table: Rx_Data, Tx_Data, Rx_Clock, Tx_Clock. */
+#define RX_DATA_VR ((fmi3ValueReference)grapple_variable_count() + 1u)
+#define TX_DATA_VR (RX_DATA_VR + 1u)
+#define RX_CLOCK_VR (RX_DATA_VR + 2u)
+#define TX_CLOCK_VR (RX_DATA_VR + 3u)
+
+static fmi3Status bus_refused(fmi3Instance c, const char *caller, fmi3ValueReference vr, const char *why) {
+    instance_log(INSTANCE(c), STATUS_ERROR, "logStatusError", "%s: value reference %u %s", caller, vr, why);
+    return fmi3Error;
+}
+
+static fmi3Status one_value_each(fmi3Instance c, const char *caller, size_t nValues, size_t nvr) {
+    instance_log(INSTANCE(c), STATUS_ERROR, "logStatusError", "%s: nValues is %zu for %zu binary variables", caller,
+                 nValues, nvr);
+    return fmi3Error;
+}
+
+fmi3Status fmi3GetBinary(fmi3Instance c, const fmi3ValueReference vr[], size_t nvr, size_t sizes[],
+                         fmi3Binary values[], size_t nValues) {
+    size_t i;
+    Component *cc = c;
+    CHECK_INSTANCE(c);
+    if (nValues != nvr) return one_value_each(c, "fmi3GetBinary", nValues, nvr);
+    for (i = 0; i < nvr; i++) {
+        if (vr[i] == TX_DATA_VR) sizes[i] = cc->bus.tx_size, values[i] = cc->bus.tx;
+        else if (vr[i] == RX_DATA_VR) sizes[i] = cc->bus.rx_size, values[i] = cc->bus.rx;
+        else return bus_refused(c, "fmi3GetBinary", vr[i], "is no binary variable");
+    }
+    return fmi3OK;
+}
+
+fmi3Status fmi3SetBinary(fmi3Instance c, const fmi3ValueReference vr[], size_t nvr, const size_t sizes[],
+                         const fmi3Binary values[], size_t nValues) {
+    size_t i;
+    Component *cc = c;
+    CHECK_INSTANCE(c);
+    if (nValues != nvr) return one_value_each(c, "fmi3SetBinary", nValues, nvr);
+    for (i = 0; i < nvr; i++) {
+        if (vr[i] != RX_DATA_VR) return bus_refused(c, "fmi3SetBinary", vr[i], "is no binary input");
+        if (!cc->in_event_mode) return bus_refused(c, "fmi3SetBinary", vr[i], "(Rx_Data, clocked) is set only in event mode");
+        if (sizes[i] > BUS_BUFFER_BYTES) {
+            instance_log(cc->inst, STATUS_ERROR, "logStatusError", "fmi3SetBinary: Rx_Data of %zu bytes is more than %d",
+                         sizes[i], BUS_BUFFER_BYTES);
+            return fmi3Error;
+        }
+        if (sizes[i] && !values[i]) return bus_refused(c, "fmi3SetBinary", vr[i], "given a null value");
+        memcpy(cc->bus.rx, values[i], sizes[i]);
+        cc->bus.rx_size = sizes[i];
+    }
+    return fmi3OK;
+}
+
+fmi3Status fmi3GetClock(fmi3Instance c, const fmi3ValueReference vr[], size_t nvr, fmi3Clock values[]) {
+    size_t i;
+    Component *cc = c;
+    CHECK_INSTANCE(c);
+    for (i = 0; i < nvr; i++) {
+        if (vr[i] == TX_CLOCK_VR) {
+            values[i] = cc->in_event_mode && cc->bus.tx_clock ? fmi3ClockActive : fmi3ClockInactive;
+            cc->bus.tx_clock = 0; /* a triggered output clock ticks once */
+        } else if (vr[i] == RX_CLOCK_VR) {
+            values[i] = cc->bus.rx_clock ? fmi3ClockActive : fmi3ClockInactive;
+        } else {
+            return bus_refused(c, "fmi3GetClock", vr[i], "is no clock");
+        }
+    }
+    return fmi3OK;
+}
+
+fmi3Status fmi3SetClock(fmi3Instance c, const fmi3ValueReference vr[], size_t nvr, const fmi3Clock values[]) {
+    size_t i;
+    Component *cc = c;
+    CHECK_INSTANCE(c);
+    for (i = 0; i < nvr; i++) {
+        if (vr[i] != RX_CLOCK_VR) return bus_refused(c, "fmi3SetClock", vr[i], "is no input clock");
+        if (!cc->in_event_mode) return bus_refused(c, "fmi3SetClock", vr[i], "(Rx_Clock) ticks only in event mode");
+        cc->bus.rx_clock = values[i] ? 1 : 0;
+    }
+    return fmi3OK;
+}
+
+fmi3Status fmi3EnterEventMode(fmi3Instance c) {
+    Component *cc = c;
+    CHECK_INSTANCE(c);
+    if (instance_require(cc->inst, ALLOW(MODE_STEP), "fmi3EnterEventMode")) return fmi3Error;
+    cc->in_event_mode = 1;
+    return fmi3OK;
+}
+
+fmi3Status fmi3UpdateDiscreteStates(fmi3Instance c, fmi3Boolean *discreteStatesNeedUpdate, fmi3Boolean *terminateSimulation,
+                                    fmi3Boolean *nominalsChanged, fmi3Boolean *valuesChanged,
+                                    fmi3Boolean *nextEventTimeDefined, fmi3Float64 *nextEventTime) {
+    Component *cc = c;
+    int received = 0;
+    CHECK_INSTANCE(c);
+    if (!cc->in_event_mode) {
+        instance_log(cc->inst, STATUS_ERROR, "logStatusError", "fmi3UpdateDiscreteStates is allowed in event mode only");
+        return fmi3Error;
+    }
+    if (cc->bus.rx_clock) { /* the Rx_Data of this tick: its frames change the inputs the bus feeds */
+        bus_receive(&cc->bus, cc->inst, instance_time(cc->inst));
+        cc->bus.rx_clock = 0;
+        received = 1;
+    }
+    if (discreteStatesNeedUpdate) *discreteStatesNeedUpdate = fmi3False;
+    if (terminateSimulation) *terminateSimulation = fmi3False;
+    if (nominalsChanged) *nominalsChanged = fmi3False;
+    if (valuesChanged) *valuesChanged = received ? fmi3True : fmi3False;
+    if (nextEventTimeDefined) *nextEventTimeDefined = fmi3False;
+    if (nextEventTime) *nextEventTime = 0.0;
+    return fmi3OK;
+}
+
+fmi3Status fmi3EnterStepMode(fmi3Instance c) {
+    Component *cc = c;
+    CHECK_INSTANCE(c);
+    if (!cc->in_event_mode) {
+        instance_log(cc->inst, STATUS_ERROR, "logStatusError", "fmi3EnterStepMode is allowed in event mode only");
+        return fmi3Error;
+    }
+    cc->in_event_mode = 0;
+    cc->bus.tx_size = 0; /* what this event's Tx_Clock carried has been sent */
+    cc->bus.tx_clock = 0;
+    return fmi3OK;
+}
+#else
 fmi3Status fmi3GetBinary(fmi3Instance c, const fmi3ValueReference vr[], size_t nvr, size_t sizes[],
                          fmi3Binary values[], size_t nValues) {
     (void)vr; (void)nvr; (void)sizes; (void)values; (void)nValues;
@@ -257,6 +429,8 @@ fmi3Status fmi3SetClock(fmi3Instance c, const fmi3ValueReference vr[], size_t nv
     (void)vr; (void)nvr; (void)values; return unsupported(c, "fmi3SetClock");
 }
 fmi3Status fmi3EnterEventMode(fmi3Instance c) { return unsupported(c, "fmi3EnterEventMode"); }
+#endif
+
 fmi3Status fmi3GetNumberOfVariableDependencies(fmi3Instance c, fmi3ValueReference vr, size_t *n) {
     (void)vr; (void)n; return unsupported(c, "fmi3GetNumberOfVariableDependencies");
 }
@@ -322,10 +496,12 @@ fmi3Status fmi3SetShiftFraction(fmi3Instance c, const fmi3ValueReference vr[], s
     (void)vr; (void)nvr; (void)v; (void)r; return unsupported(c, "fmi3SetShiftFraction");
 }
 fmi3Status fmi3EvaluateDiscreteStates(fmi3Instance c) { return unsupported(c, "fmi3EvaluateDiscreteStates"); }
+#ifndef GRAPPLE_BUS_CAN
 fmi3Status fmi3UpdateDiscreteStates(fmi3Instance c, fmi3Boolean *a, fmi3Boolean *b, fmi3Boolean *d, fmi3Boolean *e,
                                     fmi3Boolean *f, fmi3Float64 *g) {
     (void)a; (void)b; (void)d; (void)e; (void)f; (void)g; return unsupported(c, "fmi3UpdateDiscreteStates");
 }
+#endif
 fmi3Status fmi3EnterContinuousTimeMode(fmi3Instance c) { return unsupported(c, "fmi3EnterContinuousTimeMode"); }
 fmi3Status fmi3CompletedIntegratorStep(fmi3Instance c, fmi3Boolean a, fmi3Boolean *b, fmi3Boolean *d) {
     (void)a; (void)b; (void)d; return unsupported(c, "fmi3CompletedIntegratorStep");
@@ -352,7 +528,9 @@ fmi3Status fmi3GetNumberOfEventIndicators(fmi3Instance c, size_t *n) {
 fmi3Status fmi3GetNumberOfContinuousStates(fmi3Instance c, size_t *n) {
     (void)n; return unsupported(c, "fmi3GetNumberOfContinuousStates");
 }
+#ifndef GRAPPLE_BUS_CAN
 fmi3Status fmi3EnterStepMode(fmi3Instance c) { return unsupported(c, "fmi3EnterStepMode"); }
+#endif
 fmi3Status fmi3GetOutputDerivatives(fmi3Instance c, const fmi3ValueReference vr[], size_t nvr, const fmi3Int32 o[],
                                     fmi3Float64 v[], size_t nv) {
     (void)vr; (void)nvr; (void)o; (void)v; (void)nv; return unsupported(c, "fmi3GetOutputDerivatives");

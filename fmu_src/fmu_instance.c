@@ -252,6 +252,8 @@ int instance_terminate(Instance *inst, const char *caller) {
 
 double instance_time(const Instance *inst) { return inst->time; }
 
+double *instance_values(Instance *inst) { return inst->values; }
+
 int instance_do_step(Instance *inst, double current_time, double step_size, const char *caller) {
     int i, non_finite = 0, status = STATUS_OK;
     casadi_real t = current_time, h = step_size;

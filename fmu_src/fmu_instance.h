@@ -57,6 +57,8 @@ GRAPPLE_INTERNAL int instance_exit_initialization(Instance *inst, const char *ca
 GRAPPLE_INTERNAL int instance_terminate(Instance *inst, const char *caller);
 GRAPPLE_INTERNAL int instance_do_step(Instance *inst, double current_time, double step_size, const char *caller);
 GRAPPLE_INTERNAL double instance_time(const Instance *inst);
+/* The variables' storage, for the FMU's CAN terminal (offsets from grapple_model.h). */
+GRAPPLE_INTERNAL double *instance_values(Instance *inst);
 
 /* Look up a variable for reading or writing by its value reference: FMI 3's (k >= 1 is variable k - 1
  * of the table, arrays whole; 0 is time, the wrapper's) or FMI 2's (the scalar index). Checks that the

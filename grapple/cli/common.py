@@ -50,20 +50,20 @@ def plant_label(plant: str) -> str:
     return f"fmu-{Path(plant[len(FMU_PLANT):]).stem}" if plant.startswith(FMU_PLANT) else plant
 
 
-def ensure_fmu(robot: str, version: int, kind: str = "planner") -> Path:
-    """The FMU a scenario needs (the planner's, or kind="plant" the kinematic plant's): checked in this
-    process against the hash of its sources (no CasADi, no subprocess), and built here, saying so,
-    only when it is missing or its sources changed."""
-    path = built_fmu(robot, version, kind, DIST)
+def ensure_fmu(robot: str, version: int, kind: str = "planner", bus: str | None = None) -> Path:
+    """The FMU a scenario needs (the planner's, or kind="plant" the kinematic plant's; with `bus` its
+    network FMU): checked in this process against the hash of its sources (no CasADi, no subprocess),
+    and built here, saying so, only when it is missing or its sources changed."""
+    path = built_fmu(robot, version, kind, DIST, bus)
     if path is not None:
         return path
     from controller.robot_model import RobotModelError
     from fmu_build.builder import BuildError, build_fmu, robot_spec
 
-    target = fmu_path(DIST, robot, version, kind)
+    target = fmu_path(DIST, robot, version, kind, bus)
     console.print(f"building {target.name} into {DIST} (first use, or its sources changed: up to a minute or two)")
     try:
-        return build_fmu(robot_spec(robot), version, DIST, kind=kind, log=lambda *_: None)
+        return build_fmu(robot_spec(robot), version, DIST, kind=kind, log=lambda *_: None, bus=bus)
     except (BuildError, RobotModelError, OSError) as exc:
         raise SystemExit(f"building {target.name} failed: {exc}") from None
 

@@ -35,9 +35,9 @@ def run_scenario(scenario: Scenario, out_dir: Path, realtime: bool = False, figu
     """One scenario with a progress bar (cosim.master.run_and_write); `fmu`: a planner FMU to use
     instead of building the scenario's own."""
     if fmu is None:
-        fmu = ensure_fmu(scenario.robot, scenario.fmi_version)
+        fmu = ensure_fmu(scenario.robot, scenario.fmi_version, bus=scenario.bus_terminal)
         if scenario.plant == KINEMATIC_FMU:
-            ensure_fmu(scenario.robot, scenario.fmi_version, "plant")  # beside the planner's
+            ensure_fmu(scenario.robot, scenario.fmi_version, "plant", scenario.bus_terminal)  # beside the planner's
     def announce(reason: str) -> None:
         console.print(f"[yellow]{reason}[/]: keeping the record up to here (again to abandon it)")
 

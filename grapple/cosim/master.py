@@ -18,7 +18,7 @@ import numpy as np
 from grapple.cosim.pair import run_pair
 from grapple.fmi.fmu import PlannerFmu, check_parameters
 from grapple.fmi.fmu_plant import FmuPlant, PlantFmuError, make_any_plant
-from grapple.fmi.planner_io import PlannerIo
+from grapple.fmi.planner_io import COMMAND_OUTPUTS, READING_INPUTS, PlannerIo
 from grapple.records.folders import run_folder_lock
 from grapple.records.run_folder import write_run
 from grapple.records.run_record import FmuIo, Progress, Recorder, RunRecord
@@ -31,7 +31,8 @@ class CoSimulation:
 
     def __init__(self, scenario: Scenario, fmu_file: Path, plant: Plant | None = None):
         self.scenario = scenario
-        self.fmu = PlannerFmu(fmu_file, instance_name=f"planner_{scenario.name}")
+        self.fmu = PlannerFmu(fmu_file, instance_name=f"planner_{scenario.name}",
+                              event_mode=scenario.bus_terminal is not None)
         params = scenario.fmu_parameters()
         try:
             check_parameters(scenario, fmu_file)
@@ -40,13 +41,16 @@ class CoSimulation:
             raise
         try:
             self.plant = plant or make_any_plant(scenario.plant, scenario.plant_names, Path(fmu_file).parent,
-                                                 scenario.robot, scenario.fmi_version)
+                                                 scenario.robot, scenario.fmi_version, scenario.bus_terminal)
             self.plant.reset(scenario.plant_config)
         except PlantFmuError as exc:
             self.fmu.close()
             raise ScenarioError(f"scenario.plant: {exc}") from None
         self.fmu.initialize(0.0, params)
-        self.io = PlannerIo(self.fmu)
+        # on a bus, the pair loop moves the planner's values (its bus-fed readings are outputs of it then)
+        self.io = PlannerIo(self.fmu) if scenario.bus_terminal is None else None
+        self.input_variables = [(name, self.fmu.variables[name].size) for name in READING_INPUTS]
+        self.output_variables = [(name, self.fmu.variables[name].size) for name in COMMAND_OUTPUTS]
         self.parameters = {n: self.fmu.get([n])[n] for n in ("qd_max", "qdd_max", "capture_point_T",
                                                              "tracking_point_T", "corridor_L", "capture_radius", "q_min", "q_max",
                                                              "cam_pos_ee", "cam_quat_ee")}
@@ -54,8 +58,8 @@ class CoSimulation:
 
     def fmu_io(self, input_rows: list | np.ndarray, output_rows: list | np.ndarray) -> FmuIo:
         """The planner FMU's inputs and outputs of every step, for run.mcap and replays."""
-        return FmuIo.of(self.fmu, self.scenario.timing["communication_step_s"], self.fmu_parameters, self.io.input_variables,
-                        self.io.output_variables, input_rows, output_rows)
+        return FmuIo.of(self.fmu, self.scenario.timing["communication_step_s"], self.fmu_parameters, self.input_variables,
+                        self.output_variables, input_rows, output_rows)
 
     def run(self, progress: Callable[[Progress], None] | None = None, realtime: bool | None = None,
             on_step: Callable[[float, dict], None] | None = None,
@@ -66,6 +70,9 @@ class CoSimulation:
         sc, plant = self.scenario, self.plant
         h = sc.timing["communication_step_s"]
         pace = sc.timing["realtime"] if realtime is None else realtime
+        if sc.bus_terminal is not None and (pace or on_step is not None):
+            raise ScenarioError("scenario.bus: a run on FMI-LS-BUS is stepped by the compiled pair loop only: "
+                                "drop timing.realtime (--realtime)")
         if isinstance(plant, FmuPlant) and not pace and on_step is None:
             return run_pair(self, progress, stop)  # both sides are FMUs: the compiled loop
         steps = int(round(sc.duration_s / h))

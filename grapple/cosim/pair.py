@@ -13,10 +13,12 @@ from collections.abc import Callable
 import numpy as np
 
 from grapple.fmi.fmu_plant import FmuPlant
-from grapple.fmi.pair_loop import PairLoop
+from grapple.fmi.ls_bus import BUS_FAULT_REASONS, NETWORK_PLANNER_READINGS, TERMINAL_COUNTERS
+from grapple.fmi.pair_loop import BusSettings, PairLoop
 from grapple.fmi.planner_io import COMMAND_OUTPUTS, READING_INPUTS, finished
 from grapple.records.run_record import STEP_COLUMNS, Progress, Recorder, RunRecord, capture_gaps, closing_steps
 from grapple.spec.plant_names import MOMENTUM_OUTPUTS, TRUTH
+from grapple.spec.scenario import BUS_FAULT_KINDS
 from plants.geometry import quat_rotations
 from plants.readings import PLANNER_READINGS
 
@@ -34,9 +36,12 @@ def run_pair(cosim, progress: Callable[[Progress], None] | None = None,
     recorder = Recorder(sc, plant, cosim.parameters, h)
     name = plant.fmu_name
     plant_outputs = [name(c) for c in (*PLANNER_READINGS, *TRUTH)]
-    loop = PairLoop((fmu, plant.fmu), (list(COMMAND_OUTPUTS), plant_outputs),
-                    ({r: name(r) for r in READING_INPUTS}, {name("qd_cmd"): "qd_cmd", name("close_gripper"): "close_gripper"}))
-    loop.read_outputs(1)
+    if sc.bus_terminal is None:
+        loop = PairLoop((fmu, plant.fmu), (list(COMMAND_OUTPUTS), plant_outputs),
+                        ({r: name(r) for r in READING_INPUTS}, {name("qd_cmd"): "qd_cmd", name("close_gripper"): "close_gripper"}))
+        loop.read_outputs(1)
+    else:
+        loop = _bus_loop(cosim, plant_outputs)
     first_row = loop.row.copy()
     gc.disable()  # as in the step-by-step loop: no reference cycles are made, and a pass costs a run's worth
     wall0 = time.perf_counter()
@@ -48,11 +53,57 @@ def run_pair(cosim, progress: Callable[[Progress], None] | None = None,
     finally:
         gc.enable()
     record = recorder.finish(plant.time, wall, stop_reason)
-    record.fmu_io = cosim.fmu_io(np.hstack([after[:-1, loop.slots[(1, name(r))]] for r in READING_INPUTS]),
+    fed = NETWORK_PLANNER_READINGS if sc.bus_terminal else ()  # a network planner's readings from the bus: its outputs
+    record.fmu_io = cosim.fmu_io(np.hstack([rows[:, loop.slots[(0, r)]] if r in fed else after[:-1, loop.slots[(1, name(r))]]
+                                            for r in READING_INPUTS]),
                                  np.hstack([rows[:, loop.slots[(0, c)]] for c in COMMAND_OUTPUTS]))
+    if sc.bus_terminal is not None:
+        _bus_records(record, loop, rows)
+    loop.close()
     if progress is not None:
         progress(Progress(plant.time, sc.duration_s, int(record.steps[-1, 1])))
     return record
+
+
+BUS_OUTPUTS = ("bus_fault", *TERMINAL_COUNTERS)
+
+
+def _bus_loop(cosim, plant_outputs: list[str]) -> PairLoop:
+    """Planner and plant as network FMUs on FMI-LS-BUS: the double connections less what the bus carries
+    (joint states and the grasp signal one way, the commands the other), their terminals joined as
+    scenario.bus says, and their first exchange made."""
+    sc, plant = cosim.scenario, cosim.plant
+    name, fed = plant.fmu_name, NETWORK_PLANNER_READINGS
+    every = ("can_delay", "drive_silent")  # as in HIL: these hit every frame in their window
+    faults = tuple((f["kind"], f["joint"], f["start_s"], f["end_s"], 1.0 if f["kind"] in every else f["probability"],
+                    f["delay_s"]) for f in sc.hil_faults if f["kind"] in BUS_FAULT_KINDS)
+    settings = BusSettings(simulated=sc.bus["connection"] == "simulated", seed=sc.seed, faults=faults)
+    loop = PairLoop((cosim.fmu, plant.fmu), ([*COMMAND_OUTPUTS, *fed, *BUS_OUTPUTS],
+                                             [*plant_outputs, name("qd_cmd"), name("close_gripper"),
+                                              *TERMINAL_COUNTERS]),
+                    ({r: name(r) for r in READING_INPUTS if r not in fed}, {}), bus=settings)
+    loop.start_bus()
+    loop.read_outputs(0)
+    loop.read_outputs(1)
+    return loop
+
+
+def _bus_records(record, loop: PairLoop, rows: np.ndarray) -> None:
+    """The bus's share of the record: every frame on it (run.mcap's /can/frames, the planner's as
+    transmitted), and summary.bus: the bus's counters, each FMU's, and why the bus stopped the run."""
+    frames = np.concatenate(loop.frames) if loop.frames else np.zeros(0)
+    record.bus_frames = [(float(f["t"]), int(f["id"]), bool(f["extended"]), f["sender"] == 0, bytes(f["data"][: f["dlc"]]))
+                         for f in frames]
+    last = rows[-1] if len(rows) else loop.row
+    side = {0: "planner", 1: "plant"}
+    fault = int(last[loop.slots[(0, "bus_fault")]][0])
+    record.summary["bus"] = {
+        "connection": record.scenario_raw.get("bus", {}).get("connection", "direct"), "frames_logged": len(frames),
+        **{f"bus_{k}": v for k, v in loop.bus_counters().items()},
+        **{f"{side[s]}_{c}": int(last[loop.slots[(s, c)]][0]) for s in (0, 1) for c in TERMINAL_COUNTERS},
+        "fault": fault, "fault_reason": BUS_FAULT_REASONS.get(fault)}
+    if fault and record.summary.get("stop_reason") is None:  # a transport fault, as HIL's bridge names its safe stops
+        record.summary["stop_reason"] = f"CAN bus: {BUS_FAULT_REASONS.get(fault, f'bus fault {fault}')}"
 
 
 def _steps(loop: PairLoop, sc, h: float, steps: int, settle: float, captured_name: str, progress,
@@ -101,7 +152,7 @@ def _records(recorder: Recorder, plant: FmuPlant, loop: PairLoop, after: np.ndar
         return after[:upto, slots[(1, name(var))]]
 
     def outputs_at(k: int) -> dict[str, np.ndarray]:
-        return {var: after[k, slot] for (side, var), slot in slots.items() if side == 1}
+        return {var: after[k, slot] for (side, var), slot in slots.items() if side == 1 and var in plant.outputs.values}
 
     n = len(plant.robot.arm_joints)
     qd_cmd = planner("qd_cmd")

@@ -49,7 +49,7 @@ def variables_of(md) -> dict[str, FmuVariable]:
 def _variables(md) -> dict[str, FmuVariable]:
     grouped: dict[str, list] = {}
     for v in md.modelVariables:
-        if v.causality == "independent":
+        if v.causality == "independent" or v.type in ("Binary", "Clock"):  # a bus terminal's: grapple.fmi.ls_bus
             continue
         base = v.name.split("[")[0]
         grouped.setdefault(base, []).append(v)
@@ -231,9 +231,12 @@ class VariableBlock:
 class PlannerFmu:
     """One instance of a Grapple planner FMU (FMI 2.0 or 3.0 co-simulation)."""
 
-    def __init__(self, path: str | Path, instance_name: str = "planner", logger=None, logging_on: bool = False):
+    def __init__(self, path: str | Path, instance_name: str = "planner", logger=None, logging_on: bool = False,
+                 event_mode: bool = False):
         """`logger(status, category, message)` receives the FMU's log messages (of the categories that
-        are on: all of them with `logging_on`, else none until `set_debug_logging`)."""
+        are on: all of them with `logging_on`, else none until `set_debug_logging`); `event_mode`: an FMI 3
+        FMU instantiated with eventModeUsed (a network FMU's bus terminal needs it: it is in event mode
+        after initialize() then)."""
         self.path = Path(path)
         self.md = model_description(self.path)
         self.version = 2 if self.md.fmiVersion.startswith("2") else 3
@@ -243,7 +246,9 @@ class PlannerFmu:
         ident = self.md.coSimulation.modelIdentifier
         self.slave = cls(guid=self.md.guid, unzipDirectory=self._unzipdir, modelIdentifier=ident,
                          instanceName=instance_name)
-        kwargs = {"loggingOn": logging_on}
+        if event_mode and self.version == 2:
+            raise ValueError(f"{self.path.name}: event mode is FMI 3's")
+        kwargs = {"loggingOn": logging_on, **({"eventModeUsed": True} if event_mode else {})}
         if logger is not None and self.version == 2:
             callbacks = fmi2CallbackFunctions()
             callbacks.logger = fmi2CallbackLoggerTYPE(

@@ -70,11 +70,14 @@ def plant_parameters(config: PlantConfig, robot_fov_deg: float) -> dict:
 class FmuPlant(Plant):
     name = "fmu"
 
-    def __init__(self, path: str | Path, names: dict[str, str] | None = None) -> None:
-        """`names`: the FMU's name of each contract name it spells otherwise (scenario.plant_names)."""
+    def __init__(self, path: str | Path, names: dict[str, str] | None = None, bus: str | None = None) -> None:
+        """`names`: the FMU's name of each contract name it spells otherwise (scenario.plant_names);
+        `bus`: a network FMU's bus terminal (its commands come as frames: qd_cmd and close_gripper are
+        outputs, what its drives apply; only the compiled pair loop drives it)."""
         super().__init__()
         self.path = Path(path)
         self.names = dict(names or {})
+        self.bus = bus
         self.fmu: PlannerFmu | None = None
         self.scene: Scene | None = None
 
@@ -83,16 +86,16 @@ class FmuPlant(Plant):
         if self.fmu is not None:
             self.fmu.close()
             self.fmu = None
-        problems = contract_problems(model_description(self.path), len(robot.arm_joints), self.names)
+        problems = contract_problems(model_description(self.path), len(robot.arm_joints), self.names, self.bus is not None)
         if problems:
             raise PlantFmuError(f"{self.path.name} is not a plant FMU (docs/plant_fmu.md): " + "; ".join(problems))
-        self.fmu = PlannerFmu(self.path, instance_name=f"plant_{robot.name}")
+        self.fmu = PlannerFmu(self.path, instance_name=f"plant_{robot.name}", event_mode=self.bus is not None)
         known, name = self.fmu.variables, self.fmu_name
         params = {name(k): v for k, v in plant_parameters(config, robot.fov_deg).items() if name(k) in known}
         self.fmu.initialize(0.0, params)
-        self.inputs = self.fmu.block([name(c) for c in INPUTS])
+        self.inputs = self.fmu.block([] if self.bus else [name(c) for c in INPUTS])
         self.outputs = self.fmu.block([name(c) for c in (*PLANNER_READINGS, *TRUTH)])
-        self.cmd = {c: self.inputs.values[name(c)] for c in INPUTS}
+        self.cmd = {c: self.inputs.values[name(c)] for c in INPUTS if name(c) in self.inputs.values}
         self.out = {c: self.outputs.values[name(c)] for c in (*PLANNER_READINGS, *TRUTH)}
         self.outputs.read()
         self._qd_cmd = np.zeros(len(robot.arm_joints))
@@ -220,8 +223,9 @@ class PlantFmuError(ValueError):
     """A plant FMU that does not follow the plant contract; the message lists every problem."""
 
 
-def contract_problems(md, n_joints: int, names: dict[str, str]) -> list[str]:
-    """What keeps an FMU (its model description) from being a plant of an n-joint arm (docs/plant_fmu.md)."""
+def contract_problems(md, n_joints: int, names: dict[str, str], network: bool = False) -> list[str]:
+    """What keeps an FMU (its model description) from being a plant of an n-joint arm (docs/plant_fmu.md);
+    `network`: a network FMU, whose commands come over its bus terminal (its INPUTS are outputs then)."""
     if md.coSimulation is None:
         return ["it is model exchange only: a plant FMU must support co-simulation"]
     variables = variables_of(md)
@@ -233,7 +237,7 @@ def contract_problems(md, n_joints: int, names: dict[str, str]) -> list[str]:
         if var is None:
             missing.append(contract if name == contract else f"{contract} (as {name})")
             continue
-        wanted = "input" if contract in INPUTS else "output"
+        wanted = "input" if contract in INPUTS and not network else "output"
         if var.causality != wanted:
             problems.append(f"{name} is {var.causality}, the contract needs an {wanted}")
         size = n_joints if contract in ("q", "qd", "q_true", "qd_cmd") else _SIZES.get(contract, 1)
@@ -248,16 +252,17 @@ def contract_problems(md, n_joints: int, names: dict[str, str]) -> list[str]:
 
 
 def make_any_plant(name: str, names: dict[str, str] | None = None, fmu_folder: Path | None = None,
-                   robot: str = "rig", version: int = 3) -> Plant:
+                   robot: str = "rig", version: int = 3, bus: str | None = None) -> Plant:
     """The plant a scenario names: one of plants/ (make_plant), fmu:PATH (with its name mapping), or
     kinematic-fmu: Grapple's plant FMU of `robot` in `fmu_folder` (where build.py puts it, beside the
-    planner FMU)."""
+    planner FMU); with `bus`, its network FMU."""
     if name.startswith(FMU_PLANT):
         return FmuPlant(name[len(FMU_PLANT):], names)
     if name == KINEMATIC_FMU:
-        path = fmu_path(Path(fmu_folder or "."), robot, version, "plant")
+        path = fmu_path(Path(fmu_folder or "."), robot, version, "plant", bus)
         if not path.is_file():
+            build = "`grapple build --kind plant" + (f" --bus {bus}" if bus else "") + "`"
             raise PlantFmuError(f"plant {KINEMATIC_FMU!r} runs {path.name}, which is not in {path.parent} "
-                                "(`grapple build --kind plant` builds it)")
-        return FmuPlant(path)
+                                f"({build} builds it)")
+        return FmuPlant(path, bus=bus)
     return make_plant(name)

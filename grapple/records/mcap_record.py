@@ -529,6 +529,9 @@ def record_cosimulation(out: RunMcap, record) -> None:
     out.open_step_topics(record.joint_names, io.inputs, io.outputs, MODES.get(record.summary.get("mode"), 0))
     out.step_block(record.steps[:, 0], io.input_rows, io.output_rows, captured=record.steps[:, 5])
     write_truth_topics(out, record)
+    if record.bus_frames:  # the network FMUs' CAN frames, as a HIL run records the rig's
+        out.open_traffic_topics()
+        out.traffic_block(record.bus_frames, [])
     out.fmu_metadata(io.fmu_file, io.fmu_sha256, io.step_s, io.parameters)
 
 

@@ -185,6 +185,7 @@ class RunRecord:
     scenario_raw: dict = field(default_factory=dict)
     fmu_io: FmuIo | None = None
     robot_files: tuple = ()  # the robot's and the target's URDF (run.mcap's robot descriptions, for viewers)
+    bus_frames: list = field(default_factory=list)  # a run on FMI-LS-BUS: (t, id, extended, sent by the planner, data)
 
 
 class Recorder:

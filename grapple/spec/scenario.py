@@ -27,6 +27,9 @@ from plants.models.catalog import SHIPPED, RobotTableError, resolve_robot, robot
 
 MODES = {m.name.lower(): int(m) for m in Mode}  # the scenario's controller.mode -> the FMU's mode
 # faults that only a HIL rehearsal has (a co-simulation has no transport): they are ignored there
+BUSES = ("none", "fmi-ls-bus")
+BUS_CONNECTIONS = ("direct", "simulated")
+BUS_FAULT_KINDS = ("can_loss", "can_corrupt", "can_delay", "drive_silent")  # what the FMI-LS-BUS simulation injects
 HIL_FAULT_KINDS = ("can_loss", "can_corrupt", "can_delay", "can_flood", "drive_silent", "pose_dropout", "pose_stale",
                    "emulator_crash")
 LIMITERS = {m.name.lower(): int(m) for m in Limiter}
@@ -84,6 +87,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "duration_s": _positive("Longest simulated time", required=True),
         "seed": Key(int, 0, minimum=0, doc="Seed of all sensor noise and dropouts"),
         "fmi_version": Key(("enum", (2, 3)), 3, doc="Which planner FMU to load"),
+        "bus": Key(("enum", BUSES), "none",
+                   doc="How the planner and the plant exchange joint commands and states: none (as FMU variables), "
+                       "or fmi-ls-bus (the rig's CAN frames between network FMUs, FMI-LS-BUS: FMI 3 and the "
+                       "kinematic-fmu plant; docs/fmi_ls_bus.md)"),
     },
     "timing": {
         "communication_step_s": _positive("Master step: FMU doStep size and plant advance", 0.01),
@@ -190,6 +197,13 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "rate_hz": Key(float, 20000.0, minimum=1.0, maximum=100000.0,
                        doc="can_flood: frames per second of a foreign identifier put on the rig's bus"),
     },
+    "bus": {
+        "connection": Key(("enum", BUS_CONNECTIONS), "direct",
+                          doc="scenario.bus = fmi-ls-bus: direct (the layered standard's ideal connection: a frame "
+                              "reaches the other FMU at its next communication point) or simulated (frames take the "
+                              "bus one at a time at its baud rate, the lowest identifier first, and arrive after their "
+                              "last bit; the can_loss, can_corrupt, can_delay and drive_silent faults act there)"),
+    },
     "expect": {
         "captured": Key(bool, None, doc="The run must (true) or must not (false) capture"),
         "contact_before_capture": Key(bool, None, doc="Contact before capture must (true) or must not (false) happen"),
@@ -219,6 +233,12 @@ class Scenario:
     hil: dict = field(default_factory=dict)
     hil_faults: tuple[dict, ...] = ()
     plant_names: dict = field(default_factory=dict)  # a plant FMU's names for contract names (scenario.plant_names)
+    bus: dict = field(default_factory=lambda: {"kind": "none", "connection": "direct"})
+
+    @property
+    def bus_terminal(self) -> str | None:
+        """The network FMUs' bus terminal (build.py --bus) when the scenario runs on FMI-LS-BUS, else None."""
+        return "can" if self.bus["kind"] == "fmi-ls-bus" else None
 
     @property
     def robot_name(self) -> str:
@@ -238,11 +258,11 @@ class Scenario:
         return params
 
     def with_overrides(self, plant: str | None = None, seed: int | None = None,
-                       fmi_version: int | None = None) -> Scenario:
-        """The same scenario with another plant, seed or FMI version (validated again)."""
+                       fmi_version: int | None = None, bus: str | None = None) -> Scenario:
+        """The same scenario with another plant, seed, FMI version or bus (validated again)."""
         raw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in self.raw.items()}
         raw["scenario"] = dict(raw.get("scenario", {}))
-        for key, value in (("plant", plant), ("seed", seed), ("fmi_version", fmi_version)):
+        for key, value in (("plant", plant), ("seed", seed), ("fmi_version", fmi_version), ("bus", bus)):
             if value is not None:
                 raw["scenario"][key] = value
         if plant in ANY_ROBOT_PLANTS and "robot" not in raw["scenario"]:
@@ -523,9 +543,27 @@ def _checked_scenario(s: dict, raw: dict, path: Path | None, problems: Problems)
         seed=meta["seed"])
     expect = {k: v for k, v in s["expect"].items() if v is not None}
     hil_faults = tuple(f for f in s["faults"] if f["kind"] in HIL_FAULT_KINDS)
+    problems.extend(_bus_problems(meta, s["bus"], raw, hil_faults))
     return Scenario(path, meta["name"], meta["description"], meta["plant"], robot_ref, meta["duration_s"],
                     meta["seed"], meta["fmi_version"], timing, ctrl, config, expect, raw, s["hil"], hil_faults,
-                    dict(meta["plant_names"]))
+                    dict(meta["plant_names"]), {"kind": meta["bus"], **s["bus"]})
+
+
+def _bus_problems(meta: dict, bus: dict, raw: dict, hil_faults: tuple[dict, ...]) -> list[str]:
+    """What keeps a scenario's bus keys from making a run."""
+    if meta["bus"] == "none":
+        return ["[bus]: only with scenario.bus = \"fmi-ls-bus\""] if "bus" in raw else []
+    problems = []
+    if meta["plant"] != KINEMATIC_FMU:
+        problems.append(f"scenario.bus: fmi-ls-bus runs Grapple's network FMUs, planner and plant: plant = "
+                        f"\"{KINEMATIC_FMU}\", got {meta['plant']!r}")
+    if meta["fmi_version"] != 3:
+        problems.append("scenario.bus: fmi-ls-bus is an FMI 3 layered standard: fmi_version = 3")
+    for f in hil_faults:
+        if bus["connection"] == "direct" and f["kind"] in BUS_FAULT_KINDS:
+            problems.append(f"faults: {f['kind']} on the bus needs bus.connection = \"simulated\" (the direct "
+                            "connection is ideal)")
+    return problems
 
 
 def read_toml(path: Path, what: str = "scenario") -> dict:
