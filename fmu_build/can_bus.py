@@ -31,6 +31,9 @@ from controller.variables import Variable
 BUSES = ("can",)
 PROFILE = "plain"  # the profile the terminal speaks (the secoc profile needs the rig's key file: not yet)
 LS_BUS_VERSION = "1.0.0-beta.1"
+# the manifest's description, fixed by the layered standard's schema (fmi3LayeredStandardBusManifest.xsd)
+LS_DESCRIPTION = ("Layered Standard for the simulation of bus communication on a signal or network abstraction based "
+                  "level.")
 MIME_TYPE = f'application/org.fmi-standard.fmi-ls-bus.can; version="{LS_BUS_VERSION}"'
 TERMINAL = "Rig"  # the network's name: the terminal's and its variables' prefix
 BAUDRATE = 1_000_000  # the rig's classic CAN bus, bit/s
@@ -213,5 +216,4 @@ def ls_manifest() -> str:
         '<fmiLayeredStandardManifest xmlns:fmi-ls="http://fmi-standard.org/fmi-ls-manifest" '
         'fmi-ls:fmi-ls-name="org.fmi-standard.fmi-ls-bus" '
         f'fmi-ls:fmi-ls-version="{LS_BUS_VERSION}" '
-        'fmi-ls:fmi-ls-description="Layered Standard for the simulation of bus communication: this FMU is a network '
-        'FMU with one CAN bus terminal (network abstraction)" isBusSimulationFMU="false"/>', ""])
+        f'fmi-ls:fmi-ls-description="{LS_DESCRIPTION}" isBusSimulationFMU="false"/>', ""])
