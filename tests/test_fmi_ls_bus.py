@@ -11,6 +11,7 @@ from pathlib import Path
 
 import fmpy
 import fmpy.validation
+from fmpy.fmi1 import FMICallException
 import numpy as np
 import pytest
 from lxml import etree
@@ -168,8 +169,8 @@ def test_an_fmu_without_a_bus_terminal_is_named_as_such(bus_dist):
 
 
 def test_a_network_fmu_needs_event_mode_and_refuses_clocked_values_outside_it(bus_dist):
-    with pytest.raises(Exception):
-        PlannerFmu(bus_dist[("planner", "can")])  # instantiated without eventModeUsed: refused (NULL instance)
+    with pytest.raises(Exception, match="Failed to instantiate"):  # without eventModeUsed: refused (a NULL instance)
+        PlannerFmu(bus_dist[("planner", "can")])
     messages = []
     fmu = PlannerFmu(bus_dist[("planner", "can")], event_mode=True, logging_on=True,
                      logger=lambda status, category, message: messages.append(message))
@@ -177,10 +178,10 @@ def test_a_network_fmu_needs_event_mode_and_refuses_clocked_values_outside_it(bu
         fmu.initialize(0.0)
         terminal = ls_bus.can_terminal(fmu.path)
         fmu.slave.enterStepMode()
-        with pytest.raises(Exception):
+        with pytest.raises(FMICallException):
             fmu.slave.setBinary([terminal.rx_data], [b""])
         assert any("only in event mode" in m for m in messages)
-        with pytest.raises(Exception):
+        with pytest.raises(FMICallException):
             fmu.slave.setClock([terminal.tx_clock], [True])  # an output clock
     finally:
         fmu.close()
