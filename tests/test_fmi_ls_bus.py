@@ -11,9 +11,9 @@ from pathlib import Path
 
 import fmpy
 import fmpy.validation
-from fmpy.fmi1 import FMICallException
 import numpy as np
 import pytest
+from fmpy.fmi1 import FMICallException
 from lxml import etree
 
 from bus_adapters.dbc import database
