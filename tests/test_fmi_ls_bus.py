@@ -339,3 +339,29 @@ def test_bus_keys_that_cannot_make_a_run_are_named():
     with pytest.raises(ScenarioError, match="bus.connection"):
         parse_scenario({**base.raw, "scenario": {**base.raw["scenario"], "bus": "fmi-ls-bus"},
                         "bus": {"connection": "wireless"}}, base.path)
+
+
+def test_the_bus_system_exports_as_an_ssp_with_its_binary_and_clock_connections(bus_dist, tmp_path):
+    import pyssp_standard
+
+    from grapple.export.ssp import SSD, write_ssp
+
+    scenario = _scenario("paper_exp3_capture_static", "direct")
+    path = write_ssp(scenario, bus_dist[("planner", "can")], bus_dist[("plant", "can")], tmp_path / "bus.ssp")
+    with zipfile.ZipFile(path) as zf:
+        ssd = etree.fromstring(zf.read(SSD))
+    schema = etree.XMLSchema(etree.parse(str(Path(pyssp_standard.__file__).parent / "resources" / "ssp2"
+                                             / "SystemStructureDescription.xsd")))
+    assert schema.validate(etree.ElementTree(ssd)), schema.error_log.last_error
+    ns = {"ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription",
+          "ssc": "http://ssp-standard.org/SSP1/SystemStructureCommon"}
+    wired = {(c.get("startElement"), c.get("startConnector"), c.get("endElement"), c.get("endConnector"))
+             for c in ssd.iterfind(".//ssd:Connection", ns)}
+    for a, b in (("planner", "plant"), ("plant", "planner")):
+        assert {(a, "Rig.Tx_Data", b, "Rig.Rx_Data"), (a, "Rig.Tx_Clock", b, "Rig.Rx_Clock")} <= wired
+    assert ("plant", "q", "planner", "q") not in wired  # the joint states go over the bus
+    assert ("plant", "marker_pos_cam", "planner", "marker_pos_cam") in wired  # the poses as values
+    rx = ssd.find(".//ssd:Component[@name='plant']/ssd:Connectors/ssd:Connector[@name='Rig.Rx_Data']/ssc:Binary", ns)
+    assert rx.get("mime-type") == can_bus.MIME_TYPE
+    clock = ssd.find(".//ssd:Component[@name='plant']/ssd:Connectors/ssd:Connector[@name='Rig.Tx_Clock']/ssc:Clock", ns)
+    assert clock.get("intervalVariability") == "triggered"

@@ -288,3 +288,23 @@ def test_the_package_gives_omsimulator_a_fixed_step_master_at_the_communication_
                          "oms:SimulationInformation/oms:FixedStepMaster", ns)
     assert len(master) == 1
     assert float(master[0].get("stepSize")) == scenario.timing["communication_step_s"]
+
+
+def test_an_fmi_3_package_is_ssp_2_with_arrays_whole(fmus, plant_fmus, tmp_path):
+    """FMI 3's array variables are one connector and one parameter each: SSP 2.0, with their Dimension."""
+    scenario = load_scenario(ROOT / "hil_scenarios" / "paper_exp3_capture_static.toml").with_overrides(fmi_version=3)
+    path = write_ssp(scenario, fmus[("rig", 3)], plant_fmus[("rig", 3)], tmp_path / "exp3.ssp")
+    with zipfile.ZipFile(path) as zf:
+        ssd = etree.fromstring(zf.read(SSD))
+        plant = etree.fromstring(zf.read("resources/plant.ssv"))
+    for tree, schema in ((ssd, "ssp2/SystemStructureDescription.xsd"), (plant, "ssp2/SystemStructureParameterValues.xsd")):
+        checker = _schema(schema)
+        assert checker.validate(etree.ElementTree(tree)), checker.error_log.last_error
+    assert ssd.get("version") == "2.0"
+    ns = {"ssv": "http://ssp-standard.org/SSP1/SystemStructureParameterValues",
+          "ssc": "http://ssp-standard.org/SSP1/SystemStructureCommon",
+          "ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription"}
+    target = plant.find(".//ssv:Parameter[@name='initial_target_position']", ns)
+    assert target.find("ssv:Real", ns).get("value") == "1.47 0.15 0.2" and target.find("ssc:Dimension", ns).get("size") == "3"
+    q = ssd.find(".//ssd:Component[@name='planner']/ssd:Connectors/ssd:Connector[@name='marker_pos_cam']", ns)
+    assert q.find("ssc:Dimension", ns).get("size") == "3"

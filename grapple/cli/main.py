@@ -57,6 +57,8 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--plant", type=plant_arg, help="override the scenario's plant: " + PLANT_HELP)
     run.add_argument("--seed", type=int, help="override the scenario's seed")
     run.add_argument("--fmi", type=int, choices=(2, 3), help="override the scenario's FMI version")
+    run.add_argument("--bus", choices=("can",), help="run the planner and the plant as network FMUs on FMI-LS-BUS "
+                     "(scenario.bus = fmi-ls-bus; with --plant kinematic-fmu, FMI 3; docs/fmi_ls_bus.md)")
     run.add_argument("--out", type=folder_arg, help="run folder (default runs/<scenario>_<plant>_seed<N>)")
     run.add_argument("--fmu", type=fmu_file_arg, help="the planner FMU to run (default: the scenario robot's, built on first "
                      "use; with kinematic-fmu the plant FMU is taken from beside it)")
@@ -86,11 +88,13 @@ def main(argv: list[str] | None = None) -> int:
     campaign.set_defaults(func="campaign:cmd_campaign")
     _doc_campaign(sub, "envelope", "envelope_*.toml and reach_*.toml", "envelope.md", "the envelope and reach sweeps")
     _doc_campaign(sub, "claims", "paper_claim_*.toml", "paper_claims.md", "the paper's claim sweeps")
-    ssp = sub.add_parser("ssp", help="export a scenario as an SSP 1.0 package: planner and plant FMUs, connected")
+    ssp = sub.add_parser("ssp", help="export a scenario as an SSP package: planner and plant FMUs, connected")
     ssp.add_argument("scenario", help="scenario file, or a name in hil_scenarios/")
     ssp.add_argument("--out", type=Path, required=True, help="the .ssp file to write")
     ssp.add_argument("--plant", type=plant_arg, help="the plant FMU to package (fmu:PATH; default the kinematic plant's)")
     ssp.add_argument("--fmi", type=int, choices=(2, 3), default=2, help="FMI version of the FMUs (default 2: libcosim)")
+    ssp.add_argument("--bus", choices=("can",), help="the network FMUs on FMI-LS-BUS, their CAN bus terminals connected "
+                     "(FMI 3, an SSP 2.0 package; docs/fmi_ls_bus.md)")
     ssp.set_defaults(func="tools:cmd_ssp")
     replay_cmd = sub.add_parser("replay", help="replay a run.mcap's planner FMU inputs on a fresh FMU and compare its outputs")
     replay_cmd.add_argument("record", type=Path, help="a run folder's run.mcap")

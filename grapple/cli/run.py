@@ -99,7 +99,8 @@ def say_warnings(records: list[tuple[RunRecord, Path]]) -> None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     try:
-        scenario = load_named_scenario(args.scenario).with_overrides(args.plant, args.seed, args.fmi)
+        scenario = load_named_scenario(args.scenario).with_overrides(args.plant, args.seed, args.fmi,
+                                                                     "fmi-ls-bus" if args.bus else None)
     except ScenarioError as exc:
         console.print(f"[red]scenario rejected:[/] {escape(str(exc))}")
         return 2

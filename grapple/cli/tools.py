@@ -15,6 +15,7 @@ from grapple.cli.common import (
     refuse_unwritable,
 )
 from grapple.fmi.fmu import parameter_problems
+from grapple.spec.plant_names import KINEMATIC_FMU
 from grapple.spec.scenario import FMU_PLANT, ScenarioError
 from plants.models.catalog import split_ref
 
@@ -107,7 +108,10 @@ def cmd_ssp(args: argparse.Namespace) -> int:
     from grapple.export.ssp import SspError, plant_fmu_of, write_ssp
 
     try:
-        scenario = load_named_scenario(args.scenario).with_overrides(args.plant, None, args.fmi)
+        if args.bus:  # the network FMUs: Grapple's plant FMU, FMI 3
+            scenario = load_named_scenario(args.scenario).with_overrides(args.plant or KINEMATIC_FMU, None, 3, "fmi-ls-bus")
+        else:
+            scenario = load_named_scenario(args.scenario).with_overrides(args.plant, None, args.fmi)
     except ScenarioError as exc:
         console.print(f"[red]scenario rejected:[/] {escape(str(exc))}")
         return 2
@@ -115,12 +119,13 @@ def cmd_ssp(args: argparse.Namespace) -> int:
         return 2
     version = scenario.fmi_version
     if not scenario.plant.startswith(FMU_PLANT):
-        if scenario.plant != "kinematic":
+        if scenario.plant not in ("kinematic", KINEMATIC_FMU):
             console.print(f"[yellow]note:[/] the {scenario.plant} plant (pybullet) has no FMU: the package carries the "
                           f"kinematic plant FMU of the {scenario.robot_name} robot")
-        ensure_fmu(scenario.robot, version, kind="plant")
+        ensure_fmu(scenario.robot, version, kind="plant", bus=scenario.bus_terminal)
     try:
-        out = write_ssp(scenario, ensure_fmu(scenario.robot, version), plant_fmu_of(scenario, DIST, version), args.out)
+        out = write_ssp(scenario, ensure_fmu(scenario.robot, version, bus=scenario.bus_terminal),
+                        plant_fmu_of(scenario, DIST, version), args.out)
     except SspError as exc:
         console.print(f"[red]cannot export:[/] {escape(str(exc))}")
         return 2

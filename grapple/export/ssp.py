@@ -1,6 +1,6 @@
 """SSP export: a capture as an SSP 1.0 package that another co-simulation tool opens.
 
-    grapple ssp SCENARIO --out system.ssp [--plant fmu:PATH] [--fmi 2|3]
+    grapple ssp SCENARIO --out system.ssp [--plant fmu:PATH] [--fmi 2|3] [--bus can]
 
 The package holds the planner FMU, a plant FMU and each one's parameter values (`planner.ssv`,
 `plant.ssv`) under `resources/`, and `SystemStructure.ssd`: the two components, their connections
@@ -11,6 +11,11 @@ communication step as OSP's fixed-step annotation, which libcosim reads, and as 
 annotation on the system, without which OMSimulator does not add it). The plant is the
 kinematic plant FMU of the scenario's robot, or the FMU the scenario or `--plant` names: the
 pybullet plants have no FMU.
+
+FMUs of FMI 3 make an SSP 2.0 package (arrays whole, with their Dimension). With `--bus can` it holds
+the two network FMUs (FMI-LS-BUS): beside the connections of the same name, each CAN bus terminal's Tx_Data and Tx_Clock connect to the
+other's Rx_Data and Rx_Clock (binary connectors with the layered standard's MIME type, triggered clock
+connectors), the direct connection of docs/fmi_ls_bus.md.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ from fmpy import read_model_description
 
 from grapple.fmi.fmu import fmu_path
 from grapple.fmi.fmu_plant import plant_parameters
+from grapple.fmi.ls_bus import TerminalError, can_terminal
 from grapple.spec.scenario import FMU_PLANT, Scenario
 from plants.description import describe
 
@@ -34,7 +40,7 @@ NAMESPACES = ('xmlns:ssd="http://ssp-standard.org/SSP1/SystemStructureDescriptio
               'xmlns:osp="https://opensimulationplatform.com/xsd/OspSystemStructure" '
               'xmlns:oms="https://raw.githubusercontent.com/OpenModelica/OMSimulator/master/schema/oms.xsd"')
 SSC_TYPES = {"Real": "Real", "Float64": "Real", "Integer": "Integer", "Int32": "Integer", "Int64": "Integer",
-             "Enumeration": "Integer", "Boolean": "Boolean"}
+             "Enumeration": "Integer", "Boolean": "Boolean", "Binary": "Binary", "Clock": "Clock"}
 
 
 class SspError(ValueError):
@@ -42,8 +48,23 @@ class SspError(ValueError):
 
 
 def _scalars(md) -> dict[str, tuple[str, str]]:
-    """Each scalar variable (FMI 2 names, or FMI 3 scalars): name -> (causality, SSC type)."""
+    """Each variable (FMI 2's scalars, FMI 3's variables, arrays whole): name -> (causality, SSC type)."""
     return {v.name: (v.causality, SSC_TYPES[v.type]) for v in md.modelVariables if v.causality != "independent"}
+
+
+def _sizes(md) -> dict[str, int]:
+    """The number of values of each FMI 3 array (an SSP 2.0 connector's or parameter's Dimension)."""
+    return {v.name: int(np.prod([int(d.start) for d in v.dimensions])) for v in md.modelVariables if v.dimensions}
+
+
+def terminal_connections(planner: Path, plant: Path) -> list[tuple[str, str, str, str]]:
+    """Each network FMU's Tx_Data and Tx_Clock to the other's Rx_Data and Rx_Clock."""
+    try:
+        ends = {"planner": can_terminal(planner).variables, "plant": can_terminal(plant).variables}
+    except TerminalError as exc:
+        raise SspError(str(exc)) from None
+    return [(a, ends[a][f"Tx_{m}"], b, ends[b][f"Rx_{m}"]) for a, b in (("planner", "plant"), ("plant", "planner"))
+            for m in ("Data", "Clock")]
 
 
 def connections(planner_md, plant_md) -> list[tuple[str, str, str, str]]:
@@ -56,37 +77,45 @@ def connections(planner_md, plant_md) -> list[tuple[str, str, str, str]]:
     return pairs
 
 
-def _parameter_values(md, values: dict) -> list[tuple[str, str, str]]:
-    """(scalar name, SSV type, value text) of the given parameters, in the FMU's naming."""
-    scalars = _scalars(md)
+def _parameter_values(md, values: dict) -> list[tuple[str, str, str, int]]:
+    """(name, SSV type, value text, values) of the given parameters, in the FMU's naming: FMI 2's scalar
+    by scalar, FMI 3's arrays whole (an SSP 2.0 parameter with its Dimension)."""
+    scalars, sizes = _scalars(md), _sizes(md)
     out = []
     for name, value in values.items():
         flat = np.atleast_1d(np.asarray(value, dtype=float)).ravel()
-        names = [name] if name in scalars else [f"{name}[{i + 1}]" for i in range(flat.size)]
+        whole = name in scalars and sizes.get(name, 1) == flat.size
+        names = [name] if whole else [f"{name}[{i + 1}]" for i in range(flat.size)]
         if not all(n in scalars and scalars[n][0] == "parameter" for n in names):
             continue  # a parameter this FMU does not have (a plant FMU need not have them all)
-        for scalar, x in zip(names, flat, strict=True):
+        for scalar, items in zip(names, [flat] if whole else flat[:, None], strict=True):
             kind = scalars[scalar][1]
-            text = ("true" if x else "false") if kind == "Boolean" else str(int(x)) if kind == "Integer" else repr(float(x))
-            out.append((scalar, kind, text))
+            text = " ".join(("true" if x else "false") if kind == "Boolean" else str(int(x)) if kind == "Integer"
+                            else repr(float(x)) for x in items)
+            out.append((scalar, kind, text, len(items)))
     return out
 
 
-def parameter_values(name: str, parameters: list[tuple[str, str, str]]) -> str:
+def parameter_values(name: str, parameters: list[tuple[str, str, str, int]], version: str = "1.0") -> str:
     """An SSV file: one component's parameter set."""
-    rows = [f'    <ssv:Parameter name={quoteattr(p)}><ssv:{kind} value="{text}"/></ssv:Parameter>' for p, kind, text in parameters]
+    rows = [f'    <ssv:Parameter name={quoteattr(p)}><ssv:{kind} value="{text}"/>'
+            + (f'<ssc:Dimension size="{size}"/>' if size > 1 else "") + "</ssv:Parameter>" for p, kind, text, size in parameters]
     return "\n".join(['<?xml version="1.0" encoding="UTF-8"?>',
-                      f'<ssv:ParameterSet {NAMESPACES} version="1.0" name="{name}">', "  <ssv:Parameters>", *rows,
+                      f'<ssv:ParameterSet {NAMESPACES} version="{version}" name="{name}">', "  <ssv:Parameters>", *rows,
                       "  </ssv:Parameters>", "</ssv:ParameterSet>", ""])
 
 
-def _component(name: str, source: str, md, used: set[str], has_parameters: bool) -> list[str]:
-    scalars = _scalars(md)
+def _component(name: str, source: str, md, used: set[str], has_parameters: bool, mime_type: str | None = None) -> list[str]:
+    scalars, sizes = _scalars(md), _sizes(md)
     lines = [f'      <ssd:Component name="{name}" type="application/x-fmu-sharedlibrary" source="{source}">',
              "        <ssd:Connectors>"]
+    attributes = {"Binary": f" mime-type={quoteattr(mime_type or 'application/octet-stream')}",
+                  "Clock": ' intervalVariability="triggered"'}
     for connector in sorted(used, key=list(scalars).index):
         causality, kind = scalars[connector]
-        lines.append(f'          <ssd:Connector name={quoteattr(connector)} kind="{causality}"><ssc:{kind}/></ssd:Connector>')
+        dimension = f'<ssc:Dimension size="{sizes[connector]}"/>' if sizes.get(connector, 1) > 1 else ""
+        lines.append(f'          <ssd:Connector name={quoteattr(connector)} kind="{causality}">'
+                     f'<ssc:{kind}{attributes.get(kind, "")}/>{dimension}</ssd:Connector>')
     lines.append("        </ssd:Connectors>")
     if has_parameters:
         lines += ["        <ssd:ParameterBindings>",
@@ -99,9 +128,11 @@ def _component(name: str, source: str, md, used: set[str], has_parameters: bool)
 def system_structure(scenario: Scenario, planner: Path, plant: Path) -> tuple[str, dict[str, str]]:
     """SystemStructure.ssd of the scenario with these two FMUs, and the .ssv files it binds (name -> text)."""
     planner_md, plant_md = read_model_description(str(planner)), read_model_description(str(plant))
-    pairs = connections(planner_md, plant_md)
+    bus = scenario.bus_terminal is not None
+    version = "2.0" if planner_md.fmiVersion.startswith("3") else "1.0"  # FMI 3's arrays and clocks are SSP 2.0's
+    pairs = connections(planner_md, plant_md) + (terminal_connections(planner, plant) if bus else [])
     missing = [n for n, (c, _) in _scalars(planner_md).items() if c == "input" and n != "stop_request"
-               and n not in {end for _, _, _, end in pairs}]
+               and n not in {end for _, _, end_element, end in pairs if end_element == "planner"}]
     if missing:
         raise SspError(f"{plant.name} does not provide the planner's inputs {missing} (docs/plant_fmu.md)")
     used = {"planner": set(), "plant": set()}
@@ -114,11 +145,13 @@ def system_structure(scenario: Scenario, planner: Path, plant: Path) -> tuple[st
     values = {"planner": _parameter_values(planner_md, scenario.fmu_parameters()),
               "plant": _parameter_values(plant_md, plant_values)}
     lines = ['<?xml version="1.0" encoding="UTF-8"?>',
-             f'<ssd:SystemStructureDescription {NAMESPACES} version="1.0" name={quoteattr(scenario.name)}>',
+             f'<ssd:SystemStructureDescription {NAMESPACES} version="{version}" name={quoteattr(scenario.name)}>',
              f'  <ssd:System name="capture" description={quoteattr(scenario.description or scenario.name)}>',
              "    <ssd:Elements>",
-             *_component("planner", f"resources/{planner.name}", planner_md, used["planner"], bool(values["planner"])),
-             *_component("plant", f"resources/{plant.name}", plant_md, used["plant"], bool(values["plant"])),
+             *_component("planner", f"resources/{planner.name}", planner_md, used["planner"], bool(values["planner"]),
+                         can_terminal(planner).mime_type if bus else None),
+             *_component("plant", f"resources/{plant.name}", plant_md, used["plant"], bool(values["plant"]),
+                         can_terminal(plant).mime_type if bus else None),
              "    </ssd:Elements>", "    <ssd:Connections>"]
     lines += [f'      <ssd:Connection startElement="{a}" startConnector={quoteattr(ac)} endElement="{b}" '
               f'endConnector={quoteattr(bc)}/>' for a, ac, b, bc in pairs]
@@ -134,13 +167,13 @@ def system_structure(scenario: Scenario, planner: Path, plant: Path) -> tuple[st
               '    <ssd:Annotations><ssc:Annotation type="com.opensimulationplatform"><osp:Algorithm>'
               f'<osp:FixedStepAlgorithm baseStepSize="{h!r}"/></osp:Algorithm></ssc:Annotation></ssd:Annotations>',
               "  </ssd:DefaultExperiment>", "</ssd:SystemStructureDescription>", ""]
-    return "\n".join(lines), {f"resources/{k}.ssv": parameter_values(k, v) for k, v in values.items() if v}
+    return "\n".join(lines), {f"resources/{k}.ssv": parameter_values(k, v, version) for k, v in values.items() if v}
 
 
 def plant_fmu_of(scenario: Scenario, dist: Path, version: int) -> Path:
     if scenario.plant.startswith(FMU_PLANT):
         return Path(scenario.plant[len(FMU_PLANT):])
-    return fmu_path(dist, scenario.robot, version, "plant")
+    return fmu_path(dist, scenario.robot, version, "plant", scenario.bus_terminal)
 
 
 def write_ssp(scenario: Scenario, planner: Path, plant: Path, out: Path) -> Path:

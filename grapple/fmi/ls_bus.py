@@ -139,6 +139,7 @@ class CanTerminal:
     rx_clock: int
     tx_clock: int
     mime_type: str
+    variables: dict[str, str] = field(default_factory=dict)  # member name (Rx_Data, ...) -> the FMU's variable name
 
 
 def can_terminal(fmu: str | Path) -> CanTerminal:
@@ -181,4 +182,4 @@ def can_terminal(fmu: str | Path) -> CanTerminal:
         if clocked is None or clocked.get("name") != members[clock]:
             raise TerminalError(f"{path.name}: {members[data]} is not clocked by {members[clock]}")
     return CanTerminal(terminal.get("name"), vrs["Rx_Data"], vrs["Tx_Data"], vrs["Rx_Clock"], vrs["Tx_Clock"],
-                       variables[members["Rx_Data"]].get("mimeType"))
+                       variables[members["Rx_Data"]].get("mimeType"), {m: members[m] for m in MEMBERS})
