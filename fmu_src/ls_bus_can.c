@@ -149,7 +149,10 @@ int lsb_read(const uint8_t *bytes, size_t size, size_t *pos, lsb_operation *op) 
     case LSB_STATUS: op->status = p[0]; break;
     default: break;
     }
-    if (length != LSB_HEADER_BYTES + (size_t)fixed + data) return format_error(op, at, length);
+    /* a Configuration may also come as long as the C struct with its union (13 bytes, whatever the
+     * parameter): what writers that copy the standard header's struct send, such as fmi-ls-bus 0.3.0 */
+    if (length != LSB_HEADER_BYTES + (size_t)fixed + data && !(op->op == LSB_CONFIGURATION && length == LSB_HEADER_BYTES + 5))
+        return format_error(op, at, length);
     op->data_length = (uint16_t)data;
     op->data = data ? p + fixed : NULL;
     if (!well_formed(op)) return format_error(op, at, length);

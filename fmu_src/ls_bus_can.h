@@ -65,7 +65,8 @@ GRAPPLE_INTERNAL int lsb_write(lsb_buffer *buffer, const lsb_operation *op);
 /* Read the operation at bytes[*pos]. 1: *op holds it and *pos is past it. 0: no more operations.
  * -1: the bytes there are no well-formed operation; *op is the Format Error that answers them (its data
  * the refused operation, or the rest of the buffer when even its length cannot be trusted) and *pos is
- * past them. An OP code this version does not define is read as it is, with its arguments as data. */
+ * past them. An OP code this version does not define is read as it is, with its arguments as data. A
+ * Configuration is also taken at the length of the standard header's C struct (13 bytes). */
 GRAPPLE_INTERNAL int lsb_read(const uint8_t *bytes, size_t size, size_t *pos, lsb_operation *op);
 
 #endif

@@ -20,3 +20,13 @@ def require_program(*names: str, install: str) -> str:
     if os.environ.get("GRAPPLE_REQUIRE_SYSTEM_TESTS") == "1":
         pytest.fail(reason)
     pytest.skip(reason)
+
+
+def require_file(path: Path, install: str) -> Path:
+    """A file a program outside Python makes (a third-party FMU); else skip, or fail under CI, saying `install`."""
+    if path.is_file():
+        return path
+    reason = f"{path} is missing: {install}"
+    if os.environ.get("GRAPPLE_REQUIRE_SYSTEM_TESTS") == "1":
+        pytest.fail(reason)
+    pytest.skip(reason)

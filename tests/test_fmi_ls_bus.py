@@ -5,6 +5,7 @@ and the same safe stops as HIL when frames are lost, corrupted or a drive falls 
 
 from __future__ import annotations
 
+import os
 import struct
 import zipfile
 from pathlib import Path
@@ -24,6 +25,7 @@ from grapple.fmi import ls_bus
 from grapple.fmi.fmu import PlannerFmu
 from grapple.records.replay import read_record, replay
 from grapple.spec.scenario import ScenarioError, load_scenario, parse_scenario
+from tests.system_tools import require_file
 
 ROOT = Path(__file__).resolve().parents[1]
 FMPY_SCHEMAS = Path(fmpy.__file__).parent / "schema" / "fmi3"
@@ -365,3 +367,53 @@ def test_the_bus_system_exports_as_an_ssp_with_its_binary_and_clock_connections(
     assert rx.get("mime-type") == can_bus.MIME_TYPE
     clock = ssd.find(".//ssd:Component[@name='plant']/ssd:Connectors/ssd:Connector[@name='Rig.Tx_Clock']/ssc:Clock", ns)
     assert clock.get("intervalVariability") == "triggered"
+
+
+# ---------------------------------------------------------------- a network FMU someone else wrote
+PEER_FMU = Path(os.environ.get("GRAPPLE_LS_BUS_PEER_FMU",
+                               Path.home() / ".cache" / "grapple" / "ls_bus_peer" / "fmu" / "ls_bus_echo.fmu"))
+PEER_INSTALL = ("cargo install --locked cargo-fmi@0.3.0, then in tests/ls_bus_peer: "
+                "CARGO_TARGET_DIR=~/.cache/grapple/ls_bus_peer cargo fmi --package ls-bus-echo bundle --release "
+                "(.ci/run does both; fmi-sys's bindings need libclang, as for fmi-sim)")
+
+
+def test_a_third_party_network_fmu_and_ours_exchange_frames_both_ways(bus_dist):
+    """The CAN echo node of tests/ls_bus_peer, written with the Rust fmi-ls-bus crate (its own codec of the
+    operations, its own terminal and FMI 3 API through fmi-export), joined to Grapple's planner in the
+    compiled pair loop: each of the planner's frames reaches it and comes back, under its identifier +
+    0x400, byte for byte. What it departs from in the standard is named, not refused."""
+    from grapple.fmi.pair_loop import BusSettings, PairLoop
+
+    peer = ls_bus.can_terminal(require_file(PEER_FMU, PEER_INSTALL))
+    assert peer.name == "CanChannel" and peer.mime_type == can_bus.MIME_TYPE
+    assert any("memberName CanChannel.Rx_Data" in d for d in peer.deviations)
+    assert any("hasEventMode" in d for d in peer.deviations)
+    for simulated in (False, True):
+        planner = PlannerFmu(bus_dist[("planner", "can")], event_mode=True)
+        echo = PlannerFmu(PEER_FMU, instance_name="echo", event_mode=True)
+        try:
+            planner.initialize(0.0, {"mode": 0})
+            echo.initialize(0.0)
+            loop = PairLoop((planner, echo), (["bus_frames_sent", "bus_frames_rejected", "bus_format_errors"],
+                                              ["frames_received", "frames_echoed"]), ({}, {}),
+                            bus=BusSettings(simulated=simulated))
+            loop.start_bus()
+            rows, _ = loop.run(0.01, 200)
+            frames = np.concatenate(loop.frames)
+            counters = loop.bus_counters()
+            loop.close()
+        finally:
+            planner.close()
+            echo.close()
+        last = dict(zip(["sent", "rejected", "format_errors", "echo_received", "echoed"], rows[-1], strict=True))
+        ours, theirs = frames[frames["sender"] == 0], frames[frames["sender"] == 1]
+        assert set(ours["id"].tolist()) == {0x010, 0x101, 0x102, 0x103, 0x120}
+        assert set(theirs["id"].tolist()) == {i + 0x400 for i in ours["id"].tolist()}
+        assert last["echo_received"] == last["echoed"] >= last["sent"] - 14  # all but the frames still in flight
+        # the echoes reached the planner, which knows no such frame (but the last step's, still on their way)
+        assert len(theirs) - 5 <= last["rejected"] <= len(theirs) and len(theirs) > 700
+        assert last["format_errors"] == 0 and counters["format_errors"] == 0
+        for frame_id in (0x101, 0x120):  # the echoes carry the frames' bytes, in the order they were sent
+            sent = [bytes(f["data"][: f["dlc"]]) for f in ours[ours["id"] == frame_id]]
+            echoed = [bytes(f["data"][: f["dlc"]]) for f in theirs[theirs["id"] == frame_id + 0x400]]
+            assert len(echoed) > 190 and echoed == sent[: len(echoed)]

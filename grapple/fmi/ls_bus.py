@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from xml.etree import ElementTree
 
-from fmu_build.can_bus import BUS_FAULTS, COUNTERS, FED_BY_BUS
+from fmu_build.can_bus import BUS_FAULTS, COUNTERS, FED_BY_BUS, MANIFEST_PATH
 from fmu_build.locations import PACKAGES
 from fmu_build.native import compiled_library
 
@@ -140,11 +140,14 @@ class CanTerminal:
     tx_clock: int
     mime_type: str
     variables: dict[str, str] = field(default_factory=dict)  # member name (Rx_Data, ...) -> the FMU's variable name
+    deviations: tuple[str, ...] = ()  # where the FMU departs from the layered standard in ways the master tolerates
 
 
 def can_terminal(fmu: str | Path) -> CanTerminal:
     """The one CAN bus terminal of a network FMU, as terminalsAndIcons.xml lists it, with its members'
-    types, causalities, clocks and MIME type checked against modelDescription.xml."""
+    types, causalities, clocks and MIME type checked against modelDescription.xml. Tolerated, and said
+    in `deviations`: member names that carry the terminal's name (`Channel.Rx_Data` for `Rx_Data`),
+    hasEventMode="false", no layered-standard manifest (what the Rust fmi-export 0.3.0 writes)."""
     path = Path(fmu)
     with zipfile.ZipFile(path) as z:
         names = set(z.namelist())
@@ -153,12 +156,22 @@ def can_terminal(fmu: str | Path) -> CanTerminal:
         if icons not in names:
             raise TerminalError(f"{path.name} has no {icons}: it declares no bus terminal")
         terminals = ElementTree.fromstring(z.read(icons))
+    deviations = [] if MANIFEST_PATH in names else [f"no {MANIFEST_PATH}"]
+    cosim = md.find("CoSimulation")
+    if cosim is not None and cosim.get("hasEventMode") != "true":
+        deviations.append('hasEventMode is not "true" (a network FMU\'s clocks need event mode)')
     found = [t for t in terminals.iter("Terminal") if t.get("terminalKind") == NETWORK_TERMINAL]
     variables = {v.get("name"): v for v in md.find("ModelVariables")}
     by_vr = {v.get("valueReference"): v for v in variables.values()}
     cans = []
     for terminal in found:
-        members = {m.get("memberName"): m.get("variableName") for m in terminal.findall("TerminalMemberVariable")}
+        members = {}
+        for m in terminal.findall("TerminalMemberVariable"):
+            member = m.get("memberName")
+            if member.startswith(f"{terminal.get('name')}.") and member.split(".", 1)[1] in MEMBERS:
+                deviations.append(f"memberName {member} (the standard's is {member.split('.', 1)[1]})")
+                member = member.split(".", 1)[1]
+            members[member] = m.get("variableName")
         rx = variables.get(members.get("Rx_Data", ""))
         if rx is not None and (rx.get("mimeType") or "").startswith(MIME_PREFIX):
             cans.append((terminal, members))
@@ -182,4 +195,4 @@ def can_terminal(fmu: str | Path) -> CanTerminal:
         if clocked is None or clocked.get("name") != members[clock]:
             raise TerminalError(f"{path.name}: {members[data]} is not clocked by {members[clock]}")
     return CanTerminal(terminal.get("name"), vrs["Rx_Data"], vrs["Tx_Data"], vrs["Rx_Clock"], vrs["Tx_Clock"],
-                       variables[members["Rx_Data"]].get("mimeType"), {m: members[m] for m in MEMBERS})
+                       variables[members["Rx_Data"]].get("mimeType"), {m: members[m] for m in MEMBERS}, tuple(deviations))

@@ -188,6 +188,7 @@ typedef struct {
     /* the operations each FMU gets at its next communication point, as LS-BUS bytes */
     uint8_t pending[2][BUS_BUFFER];
     size_t pending_size[2];
+    uint8_t scratch[BUS_BUFFER]; /* a Tx_Data copied out (see bus_collect) */
     InFlight queue[BUS_QUEUE];
     int n_queue;
     long order;
@@ -313,12 +314,13 @@ static void bus_take(PairBus *bus, int sender, const uint8_t *bytes, size_t size
         }
         if (op.op == LSB_CONFIGURATION && op.parameter == LSB_CAN_BAUDRATE && op.value > 0 && bus->simulated)
             bus->bit_time = 1.0 / op.value;
-        if (!bus->simulated) {
+        if (!bus->simulated) { /* a transmit, a wake-up or a peer's Format Error goes across; Configuration
+                                * and Status are a bus simulation's, and there is none */
             if (op.op == LSB_CAN_TRANSMIT) {
                 bus_log(bus, t, sender, &op);
                 bus->delivered++;
             }
-            bus_forward(bus, 1 - sender, &op);
+            if (op.op != LSB_CONFIGURATION && op.op != LSB_STATUS) bus_forward(bus, 1 - sender, &op);
         } else if (op.op == LSB_CAN_TRANSMIT) {
             bus_enqueue(bus, sender, &op, t);
         } else if (op.op == LSB_FORMAT_ERROR) {
@@ -333,8 +335,10 @@ static int bus_collect(PairFmu *f, const BusTerminal *term, PairBus *bus, int si
     int status = ((fmi3GetClockTYPE *)term->get_clock)(f->instance, &term->tx_clock, 1, &tick);
     if (status > fmi3Warning || !tick) return status;
     {
-        size_t size = 0;
-        fmi3Binary value = NULL;
+        /* FMI 3 has the FMU point `value` at its own bytes; an FMU made with fmi-export 0.3.0 copies into
+         * the importer's buffer instead, up to `size`: offering one serves both */
+        size_t size = sizeof bus->scratch;
+        fmi3Binary value = bus->scratch;
         status = ((fmi3GetBinaryTYPE *)term->get_binary)(f->instance, &term->tx_data, 1, &size, &value, 1);
         if (status <= fmi3Warning && size) bus_take(bus, side, value, size, f->time);
     }

@@ -1,3 +1,4 @@
+#![allow(unexpected_cfgs)] // fmi-export's export macro tests a cfg of its own
 //! A CAN echo node as a network FMU: each CAN frame received on its terminal goes out again at the
 //! next communication point, under its identifier + ECHO_OFFSET, with the same data.
 
