@@ -94,6 +94,12 @@ def test_bytes_whose_length_cannot_be_trusted_are_refused_whole():
         assert ls_bus.decode(bad) == [ls_bus.Operation(ls_bus.FORMAT_ERROR, data=bad)]
 
 
+def test_a_configuration_as_long_as_the_standard_headers_struct_is_read():
+    """What writers that copy the header's C struct send (13 bytes, its union padded; fmi-ls-bus 0.3.0)."""
+    padded = struct.pack("<IIBB", 0x40, 13, 4, 1) + bytes(3)
+    assert ls_bus.decode(padded) == [ls_bus.Operation(ls_bus.CONFIGURATION, parameter=4, value=1)]
+
+
 def test_an_operation_of_a_later_version_is_handed_on_as_it_is():
     later = struct.pack("<II", 0x77, 11) + b"abc"
     assert ls_bus.decode(later) == [ls_bus.Operation(0x77, data=b"abc")]

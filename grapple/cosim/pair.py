@@ -58,7 +58,7 @@ def run_pair(cosim, progress: Callable[[Progress], None] | None = None,
                                             for r in READING_INPUTS]),
                                  np.hstack([rows[:, loop.slots[(0, c)]] for c in COMMAND_OUTPUTS]))
     if sc.bus_terminal is not None:
-        _bus_records(record, loop, rows)
+        _bus_records(record, loop, rows, h)
     loop.close()
     if progress is not None:
         progress(Progress(plant.time, sc.duration_s, int(record.steps[-1, 1])))
@@ -88,10 +88,13 @@ def _bus_loop(cosim, plant_outputs: list[str]) -> PairLoop:
     return loop
 
 
-def _bus_records(record, loop: PairLoop, rows: np.ndarray) -> None:
-    """The bus's share of the record: every frame on it (run.mcap's /can/frames, the planner's as
-    transmitted), and summary.bus: the bus's counters, each FMU's, and why the bus stopped the run."""
-    frames = np.concatenate(loop.frames) if loop.frames else np.zeros(0)
+def _bus_records(record, loop: PairLoop, rows: np.ndarray, h: float) -> None:
+    """The bus's share of the record: every frame on it up to the run's last step (run.mcap's
+    /can/frames, the planner's as transmitted), and summary.bus: the frames, the bus's counters (which
+    run to the end of the loop's last chunk, at most CHUNK_S past the record), each FMU's, and why the
+    bus stopped the run."""
+    frames = np.concatenate(loop.frames)
+    frames = frames[frames["t"] <= len(rows) * h + 1e-9]
     record.bus_frames = [(float(f["t"]), int(f["id"]), bool(f["extended"]), f["sender"] == 0, bytes(f["data"][: f["dlc"]]))
                          for f in frames]
     last = rows[-1] if len(rows) else loop.row
@@ -99,7 +102,7 @@ def _bus_records(record, loop: PairLoop, rows: np.ndarray) -> None:
     fault = int(last[loop.slots[(0, "bus_fault")]][0])
     record.summary["bus"] = {
         "connection": record.scenario_raw.get("bus", {}).get("connection", "direct"), "frames_logged": len(frames),
-        **{f"bus_{k}": v for k, v in loop.bus_counters().items()},
+        **{f"bus_{k}": v for k, v in loop.bus_counters().items() if k != "delivered"}, "bus_delivered": len(frames),
         **{f"{side[s]}_{c}": int(last[loop.slots[(s, c)]][0]) for s in (0, 1) for c in TERMINAL_COUNTERS},
         "fault": fault, "fault_reason": BUS_FAULT_REASONS.get(fault)}
     if fault and record.summary.get("stop_reason") is None:  # a transport fault, as HIL's bridge names its safe stops
