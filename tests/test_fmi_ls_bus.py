@@ -23,7 +23,7 @@ from fmu_build import can_bus
 from grapple.cosim.master import CoSimulation, run_and_write
 from grapple.fmi import ls_bus
 from grapple.fmi.fmu import PlannerFmu
-from grapple.records.replay import read_record, replay
+from grapple.records.replay import ReplayError, read_record, replay
 from grapple.spec.scenario import ScenarioError, load_scenario, parse_scenario
 from tests.system_tools import require_file
 
@@ -302,6 +302,8 @@ def test_a_capture_over_the_bus_is_the_double_interfaces_capture(bus_dist, name,
     recorded = read_record(tmp_path / "direct" / "run.mcap")
     steps, divergence = replay(recorded, bus_dist[("planner", None)])
     assert divergence is None and steps == len(direct.steps)
+    with pytest.raises(ReplayError, match="network FMU .* --fmu"):  # the network FMU itself is named as such
+        replay(recorded, bus_dist[("planner", "can")])
 
 
 def test_the_run_records_every_frame_on_the_bus(bus_dist, tmp_path):

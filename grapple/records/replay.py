@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from grapple.fmi.fmu import FmuCallError, PlannerFmu, file_sha256
+from grapple.fmi.fmu import FmuCallError, PlannerFmu, file_sha256, model_description
 from grapple.records.mcap_record import FMU_STEPS_TOPIC, variable_slices
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -119,6 +119,11 @@ def locate_fmu(recorded: Recorded, given: Path | None, search: list[Path]) -> tu
 
 def replay(recorded: Recorded, fmu_file: Path) -> tuple[int, Divergence | None]:
     """Feed the recorded inputs to a fresh instance; (steps replayed, the first divergence or None)."""
+    if any(v.type == "Clock" for v in model_description(fmu_file).modelVariables):
+        double = fmu_file.with_name(fmu_file.name.replace("_can_fmi3", "_fmi3"))
+        raise ReplayError(f"{fmu_file.name} is a network FMU (FMI-LS-BUS): the record holds the inputs its bus "
+                          f"terminal set as the double interface's, which replay on the double-interface planner of "
+                          f"the same robot: --fmu {double}")
     h = float(recorded.fmu["step_s"])
     parameters = json.loads(recorded.fmu["parameters"])
     in_names, out_names = [n for n, _ in recorded.inputs], [n for n, _ in recorded.outputs]
