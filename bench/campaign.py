@@ -65,7 +65,7 @@ def main() -> int:
     subprocess.check_call([sys.executable, str(ROOT / "build.py"), "--robot", "rig", "--fmi", "3"], cwd=ROOT,
                           stdout=subprocess.DEVNULL)
     fmu = fmu_path(ROOT / "dist", "rig", 3)
-    fmus = {("rig", 3, "planner"): fmu, ("rig", 3, "plant"): fmu_path(ROOT / "dist", "rig", 3, "plant")}
+    fmus = {("rig", 3, "planner", None): fmu, ("rig", 3, "plant", None): fmu_path(ROOT / "dist", "rig", 3, "plant")}
     runs = {}
     for plant in ("kinematic", "kinematic-fmu"):
         one = throughput("local", 1, fmus, plant)

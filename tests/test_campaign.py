@@ -94,7 +94,7 @@ def test_seeds_depend_on_campaign_seed_and_index_only():
 def reference(fmus, tmp_path_factory):
     """The sweep on one local worker: the table every other executor must reproduce."""
     out = tmp_path_factory.mktemp("one_worker")
-    return run_campaign(parse(sweep_raw()), out, {("rig", 3, "planner"): fmus[("rig", 3)]}, workers=1, figures=True)
+    return run_campaign(parse(sweep_raw()), out, {("rig", 3, "planner", None): fmus[("rig", 3)]}, workers=1, figures=True)
 
 
 def test_one_worker_campaign_writes_its_folder(reference):
@@ -109,7 +109,7 @@ def test_one_worker_campaign_writes_its_folder(reference):
 
 
 def test_two_workers_and_dask_give_the_same_table(reference, fmus, tmp_path):
-    fmu = {("rig", 3, "planner"): fmus[("rig", 3)]}
+    fmu = {("rig", 3, "planner", None): fmus[("rig", 3)]}
     two = run_campaign(parse(sweep_raw()), tmp_path / "two", fmu, workers=2, figures=False)
     dask = run_campaign(parse(sweep_raw()), tmp_path / "dask", fmu, workers=2, executor="dask", figures=False)
     assert comparable(two.rows) == comparable(reference.rows)
@@ -121,7 +121,7 @@ def test_a_campaign_on_the_compiled_kinematic_plant_ships_its_plant_fmu(referenc
     kinematic plant does (its own noise generator: the same outcomes, not the same numbers)."""
     raw = sweep_raw()
     raw["axes"][0]["values"] = ["kinematic-fmu"]
-    keys = {("rig", 3, "planner"): fmus[("rig", 3)], ("rig", 3, "plant"): plant_fmus[("rig", 3)]}
+    keys = {("rig", 3, "planner", None): fmus[("rig", 3)], ("rig", 3, "plant", None): plant_fmus[("rig", 3)]}
     local = run_campaign(parse(raw), tmp_path / "local", keys, workers=2, figures=False)
     dask = run_campaign(parse(raw), tmp_path / "dask", keys, workers=2, executor="dask", figures=False)
     assert comparable(dask.rows) == comparable(local.rows)
@@ -136,7 +136,7 @@ def test_resume_runs_only_what_is_missing(reference, fmus, tmp_path):
     for index in (2, 5):  # as if the campaign had been interrupted before these finished
         shutil.rmtree(out / "runs" / f"{index:06d}")
     ran = []
-    result = run_campaign(parse(sweep_raw()), out, {("rig", 3, "planner"): fmus[("rig", 3)]}, workers=2, resume=True,
+    result = run_campaign(parse(sweep_raw()), out, {("rig", 3, "planner", None): fmus[("rig", 3)]}, workers=2, resume=True,
                           figures=False, on_result=lambda r: ran.append(r["index"]), log=lambda _: None)
     assert sorted(ran[-2:]) == [2, 5] and len(ran) == 8 and result.ran == 2  # six read back, two run
     assert comparable(result.rows) == comparable(reference.rows)
@@ -146,13 +146,13 @@ def test_a_campaign_folder_is_not_reused_without_resume(reference, fmus):
     from grapple.campaign.tasks import CampaignError
 
     with pytest.raises(CampaignError, match="--resume"):
-        run_campaign(parse(sweep_raw()), reference.files[0].parent, {("rig", 3, "planner"): fmus[("rig", 3)]}, workers=1)
+        run_campaign(parse(sweep_raw()), reference.files[0].parent, {("rig", 3, "planner", None): fmus[("rig", 3)]}, workers=1)
 
 
 @pytest.mark.parametrize("executor", ["local", "dask"])
 def test_a_run_that_raises_and_one_that_kills_its_worker_are_recorded(fmus, tmp_path, monkeypatch, executor):
     monkeypatch.setenv(FAULTS_ENV, "raise:1,kill:3")
-    result = run_campaign(parse(sweep_raw(retries=1)), tmp_path / executor, {("rig", 3, "planner"): fmus[("rig", 3)]},
+    result = run_campaign(parse(sweep_raw(retries=1)), tmp_path / executor, {("rig", 3, "planner", None): fmus[("rig", 3)]},
                           workers=2, executor=executor, figures=False)
     rows = {r["index"]: r for r in result.rows}
     assert len(rows) == 8 and result.totals["failed"] == 2
@@ -243,7 +243,7 @@ def test_the_harshest_corners_of_the_envelope_stay_contact_free(fmus, tmp_path):
                "axes": [{"key": "scenario.plant", "values": ["kinematic", plant]},
                         {"key": "variant", "values": harsh[:2] + (harsh[2:] if plant == "rig" else [])}]}
         sweep = parse(raw)
-        result = run_campaign(sweep, tmp_path / plant, {(robot, 3, "planner"): fmus[(robot, 3)]}, workers=2, figures=False)
+        result = run_campaign(sweep, tmp_path / plant, {(robot, 3, "planner", None): fmus[(robot, 3)]}, workers=2, figures=False)
         told = []
         verdicts = possible_verdicts(sweep, fmus[(robot, 3)], workers=2, on_judged=lambda done, total, told=told: told.append((done, total)))
         assert verdicts == possible_verdicts(sweep, fmus[(robot, 3)])  # the worker processes answer as the master does
@@ -300,15 +300,17 @@ def test_the_fmus_a_sweep_needs_follow_every_axis_that_decides_them():
         {"name": "rig", "scenario.plant": "kinematic"},
         {"name": "rig-fmu", "scenario.plant": "kinematic-fmu", "scenario.fmi_version": 2},
         {"name": "space-fmu", "scenario.robot": "space", "scenario.plant": "kinematic-fmu",
-         "robot.initial_q": [0.0, 0.3, -0.6, 0.0, 0.3, 0.0]}]}]
+         "robot.initial_q": [0.0, 0.3, -0.6, 0.0, 0.3, 0.0]},
+        {"name": "rig-bus", "scenario.plant": "kinematic-fmu", "scenario.bus": "fmi-ls-bus"}]}]
     sweep = parse(raw)
     needed = fmus_needed(sweep)
     for run in sweep.runs():
         scenario = sweep.scenario(run)
-        assert (scenario.robot, scenario.fmi_version, "planner") in needed
+        assert (scenario.robot, scenario.fmi_version, "planner", scenario.bus_terminal) in needed
         if scenario.plant == "kinematic-fmu":
-            assert (scenario.robot, scenario.fmi_version, "plant") in needed
-    assert len({robot for robot, _, _ in needed}) == 2 and len(needed) == 1 + 2 + 2, needed
+            assert (scenario.robot, scenario.fmi_version, "plant", scenario.bus_terminal) in needed
+    assert len({robot for robot, *_ in needed}) == 2 and len(needed) == 1 + 2 + 2 + 2, needed
+    assert {("rig", 3, "planner", "can"), ("rig", 3, "plant", "can")} <= needed  # the network FMUs
 
 
 def test_a_dask_cluster_whose_workers_lack_grapple_is_refused_naming_them(tmp_path):

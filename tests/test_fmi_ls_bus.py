@@ -315,12 +315,20 @@ def test_the_run_records_every_frame_on_the_bus(bus_dist, tmp_path):
     sent = {m.id for _, _, m in messages if m.transmitted}
     received = {m.id for _, _, m in messages if not m.transmitted}
     assert sent == {0x010, 0x101, 0x102, 0x103, 0x120} and received == {0x181, 0x182, 0x183, 0x1A0}
+    import can
+
+    from grapple.export.can_export import export_can
+
+    assert export_can(tmp_path / "run" / "run.mcap", tmp_path / "bus.asc", "asc") == len(messages)  # as a HIL run's
+    logged = list(can.ASCReader(str(tmp_path / "bus.asc")))
+    assert len(logged) == len(messages) and {m.arbitration_id for m in logged} == sent | received
 
 
 @pytest.mark.parametrize("fault, code, rejected_by", [
     ({"kind": "can_loss", "probability": 1.0}, 3, None),  # the drives lag our commands
     ({"kind": "can_corrupt", "probability": 1.0}, 3, "plant"),  # CRC: refused by the drives, which then lag too
     ({"kind": "drive_silent", "joint": 2}, 1, None),
+    ({"kind": "can_delay", "delay_s": 0.2}, 3, None),  # commands 10 frames late: the echo lags
 ])
 def test_lost_or_corrupted_frames_on_the_bus_stop_the_run_as_in_hil(bus_dist, fault, code, rejected_by):
     faults = [{"start_s": 4.0, "end_s": 9.0, **fault}]
@@ -330,7 +338,8 @@ def test_lost_or_corrupted_frames_on_the_bus_stop_the_run_as_in_hil(bus_dist, fa
     assert bus["fault"] == code and can_bus.BUS_FAULTS[code - 1][1] in s["stop_reason"]
     stop = np.flatnonzero(record.steps[:, 1] == 6)  # SAFE_STOP
     assert 4.0 < record.steps[stop[0], 0] < 4.5  # within a few frames of the fault
-    counter = {"can_loss": "bus_lost", "can_corrupt": "bus_corrupted", "drive_silent": "bus_silenced"}[fault["kind"]]
+    counter = {"can_loss": "bus_lost", "can_corrupt": "bus_corrupted", "drive_silent": "bus_silenced",
+               "can_delay": "bus_delayed"}[fault["kind"]]
     assert bus[counter] > 0
     if rejected_by:
         assert bus[f"{rejected_by}_bus_frames_rejected"] > 0
@@ -425,3 +434,23 @@ def test_a_third_party_network_fmu_and_ours_exchange_frames_both_ways(bus_dist):
             sent = [bytes(f["data"][: f["dlc"]]) for f in ours[ours["id"] == frame_id]]
             echoed = [bytes(f["data"][: f["dlc"]]) for f in theirs[theirs["id"] == frame_id + 0x400]]
             assert len(echoed) > 190 and echoed == sent[: len(echoed)]
+
+
+def test_a_campaign_runs_on_the_bus(bus_dist, tmp_path):
+    """A sweep whose runs are on FMI-LS-BUS: its workers open the network FMUs it needs, the connection
+    an axis of the sweep."""
+    from grapple.campaign.runner import fmus_needed, run_campaign
+    from grapple.spec.sweep import VARIANT_KEY, parse_sweep
+
+    raw = {"sweep": {"name": "bus", "base": str(ROOT / "hil_scenarios" / "paper_exp3_capture_static.toml"),
+                     "seeds_per_point": 1},
+           "axes": [{"key": "scenario.duration_s", "values": [25.0]},
+                    {"key": VARIANT_KEY, "values": [{"name": connection, "scenario.plant": "kinematic-fmu",
+                                                     "scenario.bus": "fmi-ls-bus", "bus.connection": connection}
+                                                    for connection in ("direct", "simulated")]}]}
+    sweep = parse_sweep(raw, None, lambda name, _folder: Path(name))
+    needed = fmus_needed(sweep)
+    assert needed == {("rig", 3, "planner", "can"), ("rig", 3, "plant", "can")}
+    result = run_campaign(sweep, tmp_path / "bus", {key: bus_dist[(key[2], key[3])] for key in needed}, workers=1,
+                          figures=False, log=lambda *_: None)
+    assert len(result.rows) == 2 and all(r["captured"] and not r["contact_before_capture"] for r in result.rows)

@@ -107,13 +107,14 @@ class CampaignResult:
     ran: int = 0  # runs this invocation ran (a resumed campaign's others were done before)
 
 
-FMU_KEYS = ("scenario.robot", "scenario.fmi_version", "scenario.plant")  # what decides a run's FMUs
+FMU_KEYS = ("scenario.robot", "scenario.fmi_version", "scenario.plant", "scenario.bus")  # what decides a run's FMUs
 
 
-def fmus_needed(sweep: Sweep) -> set[tuple[str, int, str]]:
-    """(robot, FMI version, kind) of every FMU the sweep's runs need: the planner's, and the plant FMU
-    where a run is on kinematic-fmu. Each distinct setting of the axes that decide them (robot, FMI
-    version, plant, or a variant bundling any of them) is parsed as its runs will be."""
+def fmus_needed(sweep: Sweep) -> set[tuple[str, int, str, str | None]]:
+    """(robot, FMI version, kind, bus terminal) of every FMU the sweep's runs need: the planner's, and the
+    plant FMU where a run is on kinematic-fmu (their network FMUs on FMI-LS-BUS). Each distinct setting
+    of the axes that decide them (robot, FMI version, plant, bus, or a variant bundling any of them) is
+    parsed as its runs will be."""
     deciding = [a.key for a in sweep.axes if a.key in FMU_KEYS
                 or (a.key == VARIANT_KEY and any(k in FMU_KEYS for v in a.values or () for k in v))]
     settings = {}
@@ -123,14 +124,14 @@ def fmus_needed(sweep: Sweep) -> set[tuple[str, int, str]]:
     for point in settings.values():
         scenario = sweep.scenario(RunSpec(0, point, 0, 0)) if point else sweep.base
         kinds = ("planner", "plant") if scenario.plant == KINEMATIC_FMU else ("planner",)
-        needed |= {(scenario.robot, scenario.fmi_version, kind) for kind in kinds}
+        needed |= {(scenario.robot, scenario.fmi_version, kind, scenario.bus_terminal) for kind in kinds}
     return needed
 
 
-def check_sweep_parameters(sweep: Sweep, fmus: dict[tuple[str, int, str], Path]) -> None:
+def check_sweep_parameters(sweep: Sweep, fmus: dict[tuple[str, int, str, str | None], Path]) -> None:
     """The sweep's FMU parameter axes and its base scenario's parameters against the planner FMUs it
     runs, before any run starts: ScenarioError naming an axis the FMU lacks, or every bad base value."""
-    for (_, _, kind), path in fmus.items():
+    for (_, _, kind, _), path in fmus.items():
         if kind != "planner":
             continue
         variables = variables_of(model_description(path))
@@ -139,11 +140,11 @@ def check_sweep_parameters(sweep: Sweep, fmus: dict[tuple[str, int, str], Path])
             parts = axis.key.split(".")
             if parts[:2] == ["controller", "parameters"] and parts[2].split("[")[0] not in names:
                 raise ScenarioError(f"{axis.key}: {path.name} has no parameter {parts[2].split('[')[0]!r}")
-    planner = next(path for (_, _, kind), path in fmus.items() if kind == "planner")
+    planner = next(path for (_, _, kind, _), path in fmus.items() if kind == "planner")
     check_parameters(sweep.base, planner)
 
 
-def run_campaign(sweep: Sweep, out: Path, fmus: dict[tuple[str, int, str], Path], workers: int, executor: str = "local",
+def run_campaign(sweep: Sweep, out: Path, fmus: dict[tuple[str, int, str, str | None], Path], workers: int, executor: str = "local",
                  scheduler: str | None = None, resume: bool = False, dashboard: bool = False,
                  on_result: Callable[[dict], None] | None = None, log: Callable[[str], None] = print,
                  figures: bool = True) -> CampaignResult:
@@ -173,8 +174,9 @@ def run_campaign(sweep: Sweep, out: Path, fmus: dict[tuple[str, int, str], Path]
     tasks = []
     for run in todo:
         scenario = sweep.scenario(run)
-        fmu = fmus[(scenario.robot, scenario.fmi_version, "planner")]
-        plant = fmus[(scenario.robot, scenario.fmi_version, "plant")] if scenario.plant == KINEMATIC_FMU else None
+        key = (scenario.robot, scenario.fmi_version)
+        fmu = fmus[(*key, "planner", scenario.bus_terminal)]
+        plant = fmus[(*key, "plant", scenario.bus_terminal)] if scenario.plant == KINEMATIC_FMU else None
         tasks.append(Task(run.index, scenario.raw, str(sweep.base_path), str(fmu), file_sha256(fmu),
                           None if plant is None else str(plant), None if plant is None else file_sha256(plant)))
     for result in results.values():

@@ -103,7 +103,7 @@ def run_one(task: Task) -> dict:
         if task.plant_fmu_path is not None:
             from grapple.fmi.fmu_plant import FmuPlant
 
-            plant = FmuPlant(_fmu_file(task.plant_fmu_path, task.plant_fmu_sha256))
+            plant = FmuPlant(_fmu_file(task.plant_fmu_path, task.plant_fmu_sha256), bus=scenario.bus_terminal)
         with CoSimulation(scenario, Path(_fmu_file(task.fmu_path, task.fmu_sha256)), plant) as cosim:
             summary = cosim.run().summary
         return {"index": task.index, "summary": summary, "error": None}

@@ -207,7 +207,7 @@ def cmd_envelope(args: argparse.Namespace) -> int:
     )
 
     def entry(sweep, fmus: dict, result, workers: int) -> tuple:
-        fmu = fmus[(sweep.base.robot, sweep.base.fmi_version, "planner")]
+        fmu = fmus[(sweep.base.robot, sweep.base.fmi_version, "planner", sweep.base.bus_terminal)]
         with Progress(TextColumn(f"[bold]{sweep.name}[/] reach check"), BarColumn(),
                       TextColumn("{task.completed}/{task.total} questions"), TimeElapsedColumn(), console=console) as bar:
             task = bar.add_task("reach", total=None)

@@ -102,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
                             "at its recorded path or in the FMU folder)")
     replay_cmd.set_defaults(func="tools:cmd_replay")
     export = sub.add_parser("export-can", help="a HIL run.mcap's CAN frames as an ASC or BLF log for CAN tools")
-    export.add_argument("record", type=Path, help="a HIL bridge's run.mcap")
+    export.add_argument("record", type=Path, help="a HIL bridge's run.mcap, or a run's on FMI-LS-BUS (scenario.bus)")
     export.add_argument("--format", choices=("asc", "blf"), default="asc")
     export.add_argument("--out", type=Path, help="the log file (default: can.<format> beside the record)")
     export.set_defaults(func="tools:cmd_export_can")

@@ -1,5 +1,6 @@
-"""grapple export-can RUN.mcap: a HIL run's CAN traffic (/can/frames of its run.mcap) in python-can's
-log formats, ASC or BLF, for CAN tools (CANalyzer, BUSMASTER, SavvyCAN, python-can's own readers)."""
+"""grapple export-can RUN.mcap: a HIL run's CAN traffic, or a co-simulation's on FMI-LS-BUS (/can/frames of
+its run.mcap), in python-can's log formats, ASC or BLF, for CAN tools (CANalyzer, BUSMASTER, SavvyCAN,
+python-can's own readers)."""
 
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ def export_can(record: Path, out: Path, fmt: str) -> int:
     frames = [can.Message(timestamp=message.log_time / 1e9, arbitration_id=frame.id, is_extended_id=frame.is_extended,
                           is_rx=not frame.transmitted, data=bytes(frame.data), channel=0) for _, message, frame in messages]
     if not frames:
-        raise ReplayError(f"{record}: holds no CAN frames ({CAN_TOPIC}: only HIL bridge records have them)")
+        raise ReplayError(f"{record}: holds no CAN frames ({CAN_TOPIC}: HIL bridge records and runs on FMI-LS-BUS have them)")
     writer = WRITERS[fmt](str(out))
     try:
         for msg in frames:
