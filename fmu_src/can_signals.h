@@ -35,10 +35,11 @@ static double can_value(const can_signal *f, uint64_t bits) {
     return (double)v * f->scale + f->offset;
 }
 
-/* a value's bits in place, held to the signal's range first (as cantools encodes with scaling) */
+/* a value's bits in place, held to the signal's range first (as cantools encodes with scaling); a NaN
+   goes out as the signal's maximum, a value no receiver's plausibility gate takes */
 static uint64_t can_encoded(const can_signal *f, double value) {
     if (!f->length) return 0;
-    double held = value < f->minimum ? f->minimum : value > f->maximum ? f->maximum : value;
+    double held = value < f->minimum ? f->minimum : (value > f->maximum || value != value) ? f->maximum : value;
     int64_t raw = (int64_t)nearbyint((held - f->offset) / f->scale);
     uint64_t mask = f->length >= 64 ? ~0ull : ((1ull << f->length) - 1);
     return ((uint64_t)raw & mask) << f->start;

@@ -64,7 +64,6 @@ static void send_checked(BusTerminal *b, double *values, uint32_t id, int dlc, c
     send_frame(b, values, id, data, dlc);
 }
 
-
 static void note_event(double *ring, int *head, int *n, double now) {
     ring[*head] = now;
     *head = (*head + 1) % BUS_EVENT_RING;
