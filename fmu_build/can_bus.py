@@ -16,6 +16,7 @@ extra/org.fmi-standard.fmi-ls-bus/fmi-ls-manifest.xml.
 from __future__ import annotations
 
 from dataclasses import replace
+from enum import IntEnum
 
 from bus_adapters.dbc import (
     ENABLE_ID,
@@ -59,11 +60,21 @@ SIGNALS = (
 )
 FRAME_BYTES = (("ENABLE", "EnableEStop"), ("COMMAND", "JointCommand1"), ("GRIPPER_COMMAND", "GripperCommand"),
                ("STATE", "JointState1"), ("GRIPPER_STATE", "GripperState"))
-# bus_fault's codes (the planner): the HIL bridge's health rules, in the order it asks them
-BUS_FAULTS = ((1, "a drive silent for bus_drive_timeout"), (2, "a drive e-stopped"),
-              (3, "a drive lags our commands by more than bus_max_echo_lag frames"),
-              (4, "drives rejected or missed more than bus_max_command_errors_per_s commands in a second"),
-              (5, "more than bus_max_state_errors_per_s state frames failed the plausibility gate in a second"))
+class BusFault(IntEnum):
+    """Why the planner's CAN terminal stopped the run (its bus_fault): the HIL bridge's health rules."""
+
+    NONE = 0
+    DRIVE_SILENT = 1
+    DRIVE_ESTOPPED = 2
+    ECHO_LAG = 3
+    COMMAND_ERRORS = 4
+    STATE_ERRORS = 5
+
+
+BUS_FAULTS = ((BusFault.DRIVE_SILENT, "a drive silent for bus_drive_timeout"), (BusFault.DRIVE_ESTOPPED, "a drive e-stopped"),
+              (BusFault.ECHO_LAG, "a drive lags our commands by more than bus_max_echo_lag frames"),
+              (BusFault.COMMAND_ERRORS, "drives rejected or missed more than bus_max_command_errors_per_s commands in a second"),
+              (BusFault.STATE_ERRORS, "more than bus_max_state_errors_per_s state frames failed the plausibility gate in a second"))
 
 
 class BusBuildError(ValueError):
@@ -97,8 +108,8 @@ def _terminal_variables(kind: str) -> list[Variable]:
                  "Command frames the drives may reject or miss within a second before the run stops", "integer", 0, 1000),
             _var("bus_max_state_errors_per_s", "parameter", 3, "",
                  "State frames the plausibility gate may refuse within a second before the run stops", "integer", 0, 1000),
-            _var("bus_fault", "output", 0, "", "Why the bus stopped the run (0: it did not; latched): "
-                 + "; ".join(f"{code} {text}" for code, text in BUS_FAULTS), "integer"),
+            Variable("bus_fault", "output", "integer", (0.0,), "", "Why the bus stopped the run (NONE: it did not; latched): "
+                     + "; ".join(f"{code.name} {text}" for code, text in BUS_FAULTS), enumeration=BusFault),
         ]
     else:
         extra.append(_var("drive_watchdog", "parameter", 0.25, "s",

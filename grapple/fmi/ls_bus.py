@@ -37,7 +37,7 @@ NAMES = {FORMAT_ERROR: "Format Error", CAN_TRANSMIT: "CAN Transmit", CANFD_TRANS
 # it), the counters both terminals keep, and the planner's bus_fault codes with what each means
 NETWORK_PLANNER_READINGS = FED_BY_BUS["planner"]
 TERMINAL_COUNTERS = tuple(name for name, _ in COUNTERS)
-BUS_FAULT_REASONS = dict(BUS_FAULTS)
+BUS_FAULT_REASONS = {int(code): text for code, text in BUS_FAULTS}
 
 
 class _Operation(ctypes.Structure):  # ls_bus_can.h's lsb_operation
