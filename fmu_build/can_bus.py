@@ -19,18 +19,32 @@ from dataclasses import replace
 from enum import IntEnum
 
 from bus_adapters.dbc import (
+    BRIDGE_NODE,
+    COMMAND_SYNC_BASE,
     ENABLE_ID,
     GRIPPER_COMMAND_ID,
+    GRIPPER_NODE,
     GRIPPER_STATE_ID,
+    HEARTBEAT_BASE,
     JOINT_COMMAND_BASE,
+    JOINT_RATE_BASE,
     JOINT_STATE_BASE,
     MAX_JOINTS,
+    SESSION_ENABLE_BASE,
+    STATE_SYNC_BASE,
     database,
 )
 from controller.variables import Variable
 
 BUSES = ("can",)
-PROFILE = "plain"  # the profile the terminal speaks (the secoc profile needs the rig's key file: not yet)
+
+
+class BusProfile(IntEnum):
+    """The DBC profile a network FMU's terminal speaks (its bus_profile; docs/can_bus.md)."""
+
+    PLAIN = 0  # rolling counters and CRC-8
+    SECOC = 1  # freshness and MACs under keys derived from the rig key (bus_key)
+
 LS_BUS_VERSION = "1.0.0-beta.1"
 # the manifest's description, fixed by the layered standard's schema (fmi3LayeredStandardBusManifest.xsd)
 LS_DESCRIPTION = ("Layered Standard for the simulation of bus communication on a signal or network abstraction based "
@@ -60,6 +74,27 @@ SIGNALS = (
 )
 FRAME_BYTES = (("ENABLE", "EnableEStop"), ("COMMAND", "JointCommand1"), ("GRIPPER_COMMAND", "GripperCommand"),
                ("STATE", "JointState1"), ("GRIPPER_STATE", "GripperState"))
+# the secoc profile's (grapple_rig.dbc): every signed frame ends in its MAC, whose bytes SEC_<frame>_MAC_BYTES say
+SECOC_SIGNALS = (
+    ("SE_COMMAND", "SessionEnable1", "Command"), ("SE_FRESH", "SessionEnable1", "Freshness"),
+    ("SE_NONCE", "SessionEnable1", "BridgeNonce"), ("CS_FRESH", "CommandSync1", "Freshness"),
+    ("JC_VELOCITY", "JointCommand1", "VelocityCmd"), ("JC_ACCELERATION", "JointCommand1", "AccelCmd"),
+    ("JC_ENABLE", "JointCommand1", "Enable"), ("JC_FRESH", "JointCommand1", "Freshness"),
+    ("GC_CLOSE", "GripperCommand", "Close"), ("GC_FRESH", "GripperCommand", "Freshness"),
+    ("JS_POSITION", "JointState1", "Position"), ("JS_ENABLED", "JointState1", "Enabled"),
+    ("JS_WATCHDOG", "JointState1", "WatchdogTripped"), ("JS_ESTOPPED", "JointState1", "EStopped"),
+    ("JS_ECHO", "JointState1", "CounterEcho"), ("JS_FRESH", "JointState1", "Freshness"),
+    ("JR_VELOCITY", "JointRate1", "Velocity"), ("JR_FRESH", "JointRate1", "Freshness"),
+    ("GS_CLOSED", "GripperState", "ClosedFraction"), ("GS_CLOSING", "GripperState", "Closing"),
+    ("GS_WATCHDOG", "GripperState", "WatchdogTripped"), ("GS_GRASPED", "GripperState", "Grasped"),
+    ("GS_FRESH", "GripperState", "Freshness"), ("SS_FRESH", "StateSync1", "Freshness"),
+    ("HB_STATE", "HeartbeatDrive1", "State"), ("HB_COUNTER", "HeartbeatDrive1", "Counter"),
+    ("HB_CHALLENGE", "HeartbeatDrive1", "Challenge"), ("HB_ERRORS", "HeartbeatDrive1", "CommandErrors"),
+)
+SECOC_FRAMES = (("SE", "SessionEnable1"), ("CS", "CommandSync1"), ("JC", "JointCommand1"), ("GC", "GripperCommand"),
+                ("JS", "JointState1"), ("JR", "JointRate1"), ("GS", "GripperState"), ("SS", "StateSync1"),
+                ("HB", "HeartbeatDrive1"), ("BHB", "HeartbeatBridge"))
+KEY_BYTES = 32  # the rig key's (bus_adapters/can_link.py)
 class BusFault(IntEnum):
     """Why the planner's CAN terminal stopped the run (its bus_fault): the HIL bridge's health rules."""
 
@@ -97,7 +132,10 @@ def _terminal_variables(kind: str) -> list[Variable]:
     """What the terminal adds after the model's own variables (the step function never sees them)."""
     extra = [Variable(NOTIFICATIONS, "structuralParameter", "boolean", (0.0,), "",
                       "Whether this network FMU waits for Confirm, Bus Error or Arbitration Lost operations after a "
-                      "Transmit (FMI-LS-BUS). It never does: it sends fire-and-forget, either way")]
+                      "Transmit (FMI-LS-BUS). It never does: it sends fire-and-forget, either way"),
+             Variable("bus_profile", "parameter", "integer", (float(BusProfile.PLAIN),), "",
+                      "The DBC profile on the bus: PLAIN (counters and CRC) or SECOC (freshness and MACs under keys "
+                      "derived from bus_key, which it then needs)", enumeration=BusProfile)]
     if kind == "planner":
         extra += [
             _var("bus_drive_timeout", "parameter", 0.25, "s", "A drive whose state is older than this stops the run",
@@ -139,11 +177,11 @@ def _offsets(table: list[Variable]) -> dict[str, int]:
     return offsets
 
 
-def _c_signal(name: str, message: str, signal: str) -> str:
-    sig = database(PROFILE).get_message_by_name(message).get_signal_by_name(signal)
+def _c_signal(name: str, message: str, signal: str, profile: str = "plain", prefix: str = "BUS") -> str:
+    sig = database(profile).get_message_by_name(message).get_signal_by_name(signal)
     lo = sig.minimum if sig.minimum is not None else -1e300
     hi = sig.maximum if sig.maximum is not None else 1e300
-    return (f"static const can_signal BUS_{name} = {{{sig.start}, {sig.length}, {int(sig.is_signed)}, 0, "
+    return (f"static const can_signal {prefix}_{name} = {{{sig.start}, {sig.length}, {int(sig.is_signed)}, 0, "
             f"{float(sig.scale)!r}, {float(sig.offset)!r}, {float(lo)!r}, {float(hi)!r}}};")
 
 
@@ -161,11 +199,18 @@ def bus_defines(kind: str, table: list[Variable]) -> tuple[str, ...]:
                   "MAX_COMMAND_ERRORS": "bus_max_command_errors_per_s",
                   "MAX_STATE_ERRORS": "bus_max_state_errors_per_s"}
     else:
-        names |= {"GRASP": "grasp_confirmed", "GRIPPER_CLOSED": "gripper_closed", "WATCHDOG": "drive_watchdog"}
+        names |= {"GRASP": "grasp_confirmed", "GRIPPER_CLOSED": "gripper_closed", "WATCHDOG": "drive_watchdog",
+                  "SEED": "seed"}
+    names["PROFILE"] = "bus_profile"
     missing = sorted(v for v in names.values() if v not in at)
     if missing:
         raise BusBuildError(f"--bus can: the {kind} FMU has no variable {', '.join(missing)}")
-    db = database(PROFILE)
+    db, secoc = database("plain"), database("secoc")
+
+    def mac_bytes(message: str) -> int:
+        mac = next((s for s in secoc.get_message_by_name(message).signals if s.name == "MAC"), None)
+        return 0 if mac is None else mac.length // 8
+
     lines = ["#define GRAPPLE_BUS_CAN 1", '#include "can_signals.h"', *(["#define GRAPPLE_BUS_BRIDGE 1"] if kind == "planner" else []),
              f"#define BUS_JOINTS {n_joints}", f"#define BUS_BAUDRATE {BAUDRATE}",
              f"#define BUS_ENABLE_ID 0x{ENABLE_ID:X}u", f"#define BUS_JOINT_COMMAND_BASE 0x{JOINT_COMMAND_BASE:X}u",
@@ -173,13 +218,20 @@ def bus_defines(kind: str, table: list[Variable]) -> tuple[str, ...]:
              f"#define BUS_GRIPPER_STATE_ID 0x{GRIPPER_STATE_ID:X}u",
              *[f"#define BUS_{c}_BYTES {db.get_message_by_name(m).length}" for c, m in FRAME_BYTES],
              *[_c_signal(*s) for s in SIGNALS],
-             *[f"#define BUS_{c}_VALUE {at[v]}" for c, v in names.items()]]
+             *[f"#define BUS_{c}_VALUE {at[v]}" for c, v in names.items()],
+             f"#define SEC_SESSION_ENABLE_BASE 0x{SESSION_ENABLE_BASE:X}u", f"#define SEC_COMMAND_SYNC_BASE 0x{COMMAND_SYNC_BASE:X}u",
+             f"#define SEC_JOINT_RATE_BASE 0x{JOINT_RATE_BASE:X}u", f"#define SEC_STATE_SYNC_BASE 0x{STATE_SYNC_BASE:X}u",
+             f"#define SEC_HEARTBEAT_BASE 0x{HEARTBEAT_BASE:X}u", f"#define SEC_GRIPPER_NODE {GRIPPER_NODE}",
+             f"#define SEC_BRIDGE_NODE 0x{BRIDGE_NODE:X}u", f"#define SEC_KEY_BYTES {KEY_BYTES}",
+             *[f"#define SEC_{c}_BYTES {secoc.get_message_by_name(m).length}\n#define SEC_{c}_MAC_BYTES {mac_bytes(m)}"
+               for c, m in SECOC_FRAMES],
+             *[_c_signal(*s, profile="secoc", prefix="SEC") for s in SECOC_SIGNALS]]
     return tuple(lines)
 
 
 def model_variables(first_vr: int) -> list[str]:
     """The terminal's clocks and binaries in modelDescription.xml, value references from first_vr
-    (Rx_Data, Tx_Data, Rx_Clock, Tx_Clock)."""
+    (Rx_Data, Tx_Data, Rx_Clock, Tx_Clock, then the parameter bus_key)."""
     rx_data, tx_data, rx_clock, tx_clock = range(first_vr, first_vr + 4)
     mime = MIME_TYPE.replace('"', "&quot;")
     return [
@@ -193,6 +245,9 @@ def model_variables(first_vr: int) -> list[str]:
         'intervalVariability="triggered" description="Ticks when Rx_Data holds operations"/>',
         f'    <Clock name="{TERMINAL}.Tx_Clock" valueReference="{tx_clock}" causality="output" variability="discrete" '
         'intervalVariability="triggered" description="Ticks at a communication point when Tx_Data holds operations"/>',
+        f'    <Binary name="bus_key" valueReference="{first_vr + 4}" causality="parameter" variability="fixed" '
+        f'maxSize="{KEY_BYTES}" description="The rig key ({KEY_BYTES} bytes) the secoc profile derives its keys from; '
+        'write-only (reading it is refused)"><Start value=""/></Binary>',
     ]
 
 

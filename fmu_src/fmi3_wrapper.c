@@ -17,6 +17,8 @@ typedef struct {
 #ifdef GRAPPLE_BUS_CAN
     int in_event_mode;
     BusTerminal bus;
+    uint8_t key[SEC_KEY_BYTES]; /* bus_key: set before initialization ends, never read back */
+    size_t key_size;
 #endif
 } Component;
 
@@ -126,7 +128,7 @@ fmi3Status fmi3ExitInitializationMode(fmi3Instance c) {
     if (status <= STATUS_WARNING) { /* on to event mode, with the terminal's first operations to send */
         Component *cc = c;
         bus_reset(&cc->bus);
-        bus_start(&cc->bus, cc->inst, instance_time(cc->inst));
+        if (bus_start(&cc->bus, cc->inst, instance_time(cc->inst), cc->key, cc->key_size)) return fmi3Error;
         cc->bus.tx_clock = cc->bus.tx_size > 0;
         cc->in_event_mode = 1;
     }
@@ -291,6 +293,7 @@ FMI3_NO_VARIABLES(fmi3String, String)
 #define TX_DATA_VR (RX_DATA_VR + 1u)
 #define RX_CLOCK_VR (RX_DATA_VR + 2u)
 #define TX_CLOCK_VR (RX_DATA_VR + 3u)
+#define KEY_VR (RX_DATA_VR + 4u)
 
 static fmi3Status bus_refused(fmi3Instance c, const char *caller, fmi3ValueReference vr, const char *why) {
     instance_log(INSTANCE(c), STATUS_ERROR, "logStatusError", "%s: value reference %u %s", caller, vr, why);
@@ -312,6 +315,7 @@ fmi3Status fmi3GetBinary(fmi3Instance c, const fmi3ValueReference vr[], size_t n
     for (i = 0; i < nvr; i++) {
         if (vr[i] == TX_DATA_VR) sizes[i] = cc->bus.tx_size, values[i] = cc->bus.tx;
         else if (vr[i] == RX_DATA_VR) sizes[i] = cc->bus.rx_size, values[i] = cc->bus.rx;
+        else if (vr[i] == KEY_VR) return bus_refused(c, "fmi3GetBinary", vr[i], "(bus_key) is write-only");
         else return bus_refused(c, "fmi3GetBinary", vr[i], "is no binary variable");
     }
     return fmi3OK;
@@ -324,6 +328,15 @@ fmi3Status fmi3SetBinary(fmi3Instance c, const fmi3ValueReference vr[], size_t n
     CHECK_INSTANCE(c);
     if (nValues != nvr) return one_value_each(c, "fmi3SetBinary", nValues, nvr);
     for (i = 0; i < nvr; i++) {
+        if (vr[i] == KEY_VR) {
+            if (instance_require(cc->inst, ALLOW(MODE_INSTANTIATED) | ALLOW(MODE_INITIALIZATION), "fmi3SetBinary"))
+                return fmi3Error;
+            if (sizes[i] > sizeof cc->key || (sizes[i] && !values[i]))
+                return bus_refused(c, "fmi3SetBinary", vr[i], "(bus_key) takes at most the rig key's bytes");
+            memcpy(cc->key, values[i], sizes[i]);
+            cc->key_size = sizes[i];
+            continue;
+        }
         if (vr[i] != RX_DATA_VR) return bus_refused(c, "fmi3SetBinary", vr[i], "is no binary input");
         if (!cc->in_event_mode) return bus_refused(c, "fmi3SetBinary", vr[i], "(Rx_Data, clocked) is set only in event mode");
         if (sizes[i] > BUS_BUFFER_BYTES) {

@@ -257,13 +257,14 @@ def test_a_frame_the_planner_sends_arrives_at_the_plant_with_the_clock_ticks(bus
 
 
 # ---------------------------------------------------------------- runs over the bus
-def _scenario(name: str, connection: str | None = None, faults: list[dict] | None = None, **scenario_keys):
+def _scenario(name: str, connection: str | None = None, faults: list[dict] | None = None, profile: str = "secoc",
+              **scenario_keys):
     base = load_scenario(ROOT / "hil_scenarios" / f"{name}.toml").with_overrides(plant="kinematic-fmu")
     raw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in base.raw.items()}
     raw["scenario"] = {**raw["scenario"], **scenario_keys}
     if connection is not None:
         raw["scenario"]["bus"] = "fmi-ls-bus"
-        raw["bus"] = {"connection": connection}
+        raw["bus"] = {"connection": connection, "profile": profile}
     if faults is not None:
         raw["faults"] = faults
     return parse_scenario(raw, base.path)
@@ -282,11 +283,12 @@ def _phases(record) -> list[int]:
     return [int(phase[0]), *(int(b) for a, b in zip(phase[:-1], phase[1:], strict=False) if a != b)]
 
 
+@pytest.mark.parametrize("profile", ["secoc", "plain"])
 @pytest.mark.parametrize("name", ["paper_exp3_capture_static", "paper_exp4_moving_target"])
-def test_a_capture_over_the_bus_is_the_double_interfaces_capture(bus_dist, name, tmp_path):
+def test_a_capture_over_the_bus_is_the_double_interfaces_capture(bus_dist, name, profile, tmp_path):
     double = _run(_scenario(name), bus_dist)
-    direct = _run(_scenario(name, "direct"), bus_dist, tmp_path / "direct")
-    simulated = _run(_scenario(name, "simulated"), bus_dist)
+    direct = _run(_scenario(name, "direct", profile=profile), bus_dist, tmp_path / "direct")
+    simulated = _run(_scenario(name, "simulated", profile=profile), bus_dist)
     assert double.summary["captured"] and not double.summary["contact_before_capture"]
     # the ideal connection: the same phases, the same time to capture
     assert _phases(direct) == _phases(double)
@@ -314,7 +316,8 @@ def test_the_run_records_every_frame_on_the_bus(bus_dist, tmp_path):
     assert len(messages) == record.summary["bus"]["frames_logged"] == record.summary["bus"]["bus_delivered"] > 1000
     sent = {m.id for _, _, m in messages if m.transmitted}
     received = {m.id for _, _, m in messages if not m.transmitted}
-    assert sent == {0x010, 0x101, 0x102, 0x103, 0x120} and received == {0x181, 0x182, 0x183, 0x1A0}
+    assert sent == {0x021, 0x022, 0x023, 0x027, 0x041, 0x042, 0x043, 0x047, 0x101, 0x102, 0x103, 0x120, 0x770}
+    assert received == {0x181, 0x182, 0x183, 0x191, 0x192, 0x193, 0x1A0, 0x1B1, 0x1B2, 0x1B3, 0x1B7, 0x701, 0x702, 0x703, 0x707}
     import can
 
     from grapple.export.can_export import export_can
@@ -324,15 +327,16 @@ def test_the_run_records_every_frame_on_the_bus(bus_dist, tmp_path):
     assert len(logged) == len(messages) and {m.arbitration_id for m in logged} == sent | received
 
 
+@pytest.mark.parametrize("profile", ["secoc", "plain"])
 @pytest.mark.parametrize("fault, code, rejected_by", [
     ({"kind": "can_loss", "probability": 1.0}, 3, None),  # the drives lag our commands
-    ({"kind": "can_corrupt", "probability": 1.0}, 3, "plant"),  # CRC: refused by the drives, which then lag too
+    ({"kind": "can_corrupt", "probability": 1.0}, 3, "plant"),  # CRC or MAC: refused by the drives, which then lag too
     ({"kind": "drive_silent", "joint": 2}, 1, None),
     ({"kind": "can_delay", "delay_s": 0.2}, 3, None),  # commands 10 frames late: the echo lags
 ])
-def test_lost_or_corrupted_frames_on_the_bus_stop_the_run_as_in_hil(bus_dist, fault, code, rejected_by):
+def test_lost_or_corrupted_frames_on_the_bus_stop_the_run_as_in_hil(bus_dist, fault, code, rejected_by, profile):
     faults = [{"start_s": 4.0, "end_s": 9.0, **fault}]
-    record = _run(_scenario("paper_exp3_capture_static", "simulated", faults), bus_dist)
+    record = _run(_scenario("paper_exp3_capture_static", "simulated", faults, profile), bus_dist)
     s, bus = record.summary, record.summary["bus"]
     assert s["safe_stop"] and not s["captured"] and not s["contact_before_capture"]
     assert bus["fault"] == code and can_bus.BUS_FAULTS[code - 1][1] in s["stop_reason"]
@@ -454,3 +458,91 @@ def test_a_campaign_runs_on_the_bus(bus_dist, tmp_path):
     result = run_campaign(sweep, tmp_path / "bus", {key: bus_dist[(key[2], key[3])] for key in needed}, workers=1,
                           figures=False, log=lambda *_: None)
     assert len(result.rows) == 2 and all(r["captured"] and not r["contact_before_capture"] for r in result.rows)
+
+
+# ---------------------------------------------------------------- the secoc profile: the rig's own frames
+def test_the_network_fmus_secoc_frames_are_the_rigs(bus_dist):
+    """The frames a secoc run puts on the bus verify with the rig's own secoc code (bus_adapters/secoc.py):
+    the states under each node's state key from its heartbeat's challenge, the sessions the planner opens
+    at freshness 0, the commands in them. And the plant's drives take what that code's bridge signs."""
+    import can
+
+    from bus_adapters import secoc
+    from bus_adapters.can_protocol import ENABLE
+    from bus_adapters.dbc import database as dbc
+    from grapple.fmi.ls_bus import network_setup
+
+    scenario = _scenario("paper_exp3_capture_static", "direct", duration_s=3.0)
+    key = network_setup(scenario).key
+    record = _run(scenario, bus_dist)
+    codec, db = secoc._Codec(), dbc("secoc")
+    challenges, sessions, last, verified = {}, {}, {}, {"state": 0, "command": 0, "session": 0}
+    for _, frame_id, _, sent, data in record.bus_frames:
+        msg, name = can.Message(arbitration_id=frame_id, data=data, is_extended_id=False), db.get_message_by_frame_id(frame_id).name
+        if name.startswith("Heartbeat") and not sent:
+            challenges[frame_id - 0x700] = db.decode_message(frame_id, data)["Challenge"]
+        elif name.startswith(("JointState", "JointRate", "GripperState")):
+            node = secoc.state_node(frame_id)
+            verdict = codec.verify(msg, secoc.state_key(key, node, challenges[node]), last.get(frame_id, 0))
+            assert not isinstance(verdict, str), (name, verdict)
+            last[frame_id], verified["state"] = verdict[0], verified["state"] + 1
+        elif name.startswith("SessionEnable"):
+            node = frame_id - 0x20
+            sessions[node] = secoc.session_key(key, node, challenges[node], db.decode_message(frame_id, data)["BridgeNonce"])
+            assert not isinstance(codec.verify(msg, sessions[node], -1), str)  # opened at freshness 0
+            verified["session"] += 1
+        elif name.startswith(("JointCommand", "GripperCommand")):
+            node = 7 if name == "GripperCommand" else frame_id - 0x100
+            verdict = codec.verify(msg, sessions[node], last.get(frame_id, 0))
+            assert not isinstance(verdict, str), (name, verdict)
+            last[frame_id] = verdict[0]
+            verified["command"] += 1
+    assert verified["session"] == 4 and verified["state"] > 1000 and verified["command"] > 500, verified
+    # the other way: the rig's bridge code opens the sessions and commands the plant FMU's drives
+    plant = PlannerFmu(bus_dist[("plant", "can")], event_mode=True)
+    try:
+        network_setup(scenario).apply(plant)
+        plant.initialize(0.0, {"bus_profile": 1})
+        terminal = ls_bus.can_terminal(plant.path)
+        bridge = secoc.SecocBridge(key, nodes=(1, 2, 3, 7))
+        for o in ls_bus.decode(plant.slave.getBinary([terminal.tx_data])[0]):
+            if o.op == ls_bus.CAN_TRANSMIT:
+                bridge.read(can.Message(arbitration_id=o.id, data=o.data, is_extended_id=False))
+        assert bridge.ready()
+        frames = [*bridge.enable_frames(ENABLE), *bridge._encoder().messages(bridge._command_items([1, 2, 3], [0.1, -0.2, 0.3],
+                                                                                                     [0, 0, 0], True))]
+        plant.slave.setBinary([terminal.rx_data], [ls_bus.encode([ls_bus.transmit(m.arbitration_id, bytes(m.data))
+                                                                  for m in frames])])
+        plant.slave.setClock([terminal.rx_clock], [True])
+        plant.slave.updateDiscreteStates()
+        plant.slave.enterStepMode()
+        got = plant.get(["bus_frames_received", "bus_frames_rejected"])
+        assert (got["bus_frames_received"][0], got["bus_frames_rejected"][0]) == (len(frames), 0)
+        plant.slave.doStep(currentCommunicationPoint=0.0, communicationStepSize=0.01)
+        np.testing.assert_allclose(plant.get(["qd_cmd"])["qd_cmd"], [0.1, -0.2, 0.3], atol=2e-5)  # the DBC's 2e-5 rad/s
+    finally:
+        plant.close()
+
+
+def test_the_secoc_profile_needs_the_key_and_never_gives_it_back(bus_dist):
+    messages = []
+    fmu = PlannerFmu(bus_dist[("planner", "can")], event_mode=True, logging_on=True,
+                     logger=lambda status, category, message: messages.append(message))
+    try:
+        with pytest.raises(FMICallException):
+            fmu.initialize(0.0, {"bus_profile": 1})  # no bus_key
+        assert any("bus_key: the secoc profile needs the rig key, 32 bytes (got 0)" in m for m in messages)
+    finally:
+        fmu.slave.freeInstance()
+    fmu = PlannerFmu(bus_dist[("planner", "can")], event_mode=True, logging_on=True,
+                     logger=lambda status, category, message: messages.append(message))
+    try:
+        vr = next(v.valueReference for v in fmu.md.modelVariables if v.name == "bus_key")
+        fmu.slave.setBinary([vr], [bytes(range(32))])
+        with pytest.raises(FMICallException):
+            fmu.slave.getBinary([vr])
+        assert any("(bus_key) is write-only" in m for m in messages)
+        with pytest.raises(FMICallException):
+            fmu.slave.setBinary([vr], [bytes(33)])  # no more than the key's 32 bytes
+    finally:
+        fmu.slave.freeInstance()

@@ -102,8 +102,9 @@ def run_one(task: Task) -> dict:
         plant = None
         if task.plant_fmu_path is not None:
             from grapple.fmi.fmu_plant import FmuPlant
+            from grapple.fmi.ls_bus import network_setup
 
-            plant = FmuPlant(_fmu_file(task.plant_fmu_path, task.plant_fmu_sha256), bus=scenario.bus_terminal)
+            plant = FmuPlant(_fmu_file(task.plant_fmu_path, task.plant_fmu_sha256), network=network_setup(scenario))
         with CoSimulation(scenario, Path(_fmu_file(task.fmu_path, task.fmu_sha256)), plant) as cosim:
             summary = cosim.run().summary
         return {"index": task.index, "summary": summary, "error": None}

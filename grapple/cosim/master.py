@@ -18,6 +18,7 @@ import numpy as np
 from grapple.cosim.pair import run_pair
 from grapple.fmi.fmu import PlannerFmu, check_parameters
 from grapple.fmi.fmu_plant import FmuPlant, PlantFmuError, make_any_plant
+from grapple.fmi.ls_bus import network_setup
 from grapple.fmi.planner_io import COMMAND_OUTPUTS, READING_INPUTS, PlannerIo
 from grapple.records.folders import run_folder_lock
 from grapple.records.run_folder import write_run
@@ -33,6 +34,7 @@ class CoSimulation:
         self.scenario = scenario
         self.fmu = PlannerFmu(fmu_file, instance_name=f"planner_{scenario.name}",
                               event_mode=scenario.bus_terminal is not None)
+        network = network_setup(scenario)
         params = scenario.fmu_parameters()
         try:
             check_parameters(scenario, fmu_file)
@@ -41,12 +43,14 @@ class CoSimulation:
             raise
         try:
             self.plant = plant or make_any_plant(scenario.plant, scenario.plant_names, Path(fmu_file).parent,
-                                                 scenario.robot, scenario.fmi_version, scenario.bus_terminal)
+                                                 scenario.robot, scenario.fmi_version, network)
             self.plant.reset(scenario.plant_config)
         except PlantFmuError as exc:
             self.fmu.close()
             raise ScenarioError(f"scenario.plant: {exc}") from None
-        self.fmu.initialize(0.0, params)
+        if network is not None:
+            network.apply(self.fmu)
+        self.fmu.initialize(0.0, params | (network.parameters if network is not None else {}))
         # on a bus, the pair loop moves the planner's values (its bus-fed readings are outputs of it then)
         self.io = PlannerIo(self.fmu) if scenario.bus_terminal is None else None
         self.input_variables = [(name, self.fmu.variables[name].size) for name in READING_INPUTS]

@@ -15,7 +15,8 @@ pybullet plants have no FMU.
 FMUs of FMI 3 make an SSP 2.0 package (arrays whole, with their Dimension). With `--bus can` it holds
 the two network FMUs (FMI-LS-BUS): beside the connections of the same name, each CAN bus terminal's Tx_Data and Tx_Clock connect to the
 other's Rx_Data and Rx_Clock (binary connectors with the layered standard's MIME type, triggered clock
-connectors), the direct connection of docs/fmi_ls_bus.md.
+connectors), the direct connection of docs/fmi_ls_bus.md; their parameter sets bind `bus_profile` and, for the secoc profile,
+the run's `bus_key` (derived from the scenario's seed, as Grapple's master derives it).
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from fmpy import read_model_description
 
 from grapple.fmi.fmu import fmu_path
 from grapple.fmi.fmu_plant import plant_parameters
-from grapple.fmi.ls_bus import TerminalError, can_terminal
+from grapple.fmi.ls_bus import TerminalError, can_terminal, network_setup
 from grapple.spec.scenario import FMU_PLANT, Scenario
 from plants.description import describe
 
@@ -144,6 +145,12 @@ def system_structure(scenario: Scenario, planner: Path, plant: Path) -> tuple[st
     h = scenario.timing["communication_step_s"]
     values = {"planner": _parameter_values(planner_md, scenario.fmu_parameters()),
               "plant": _parameter_values(plant_md, plant_values)}
+    network = network_setup(scenario)
+    if network is not None:  # both network FMUs: the profile, and the secoc profile's key (SSP 2.0's binary parameter)
+        for component in values.values():
+            component += [(name, "Integer", str(value), 1) for name, value in network.parameters.items()]
+            if network.key is not None:
+                component.append(("bus_key", "Binary", network.key.hex(), 1))
     lines = ['<?xml version="1.0" encoding="UTF-8"?>',
              f'<ssd:SystemStructureDescription {NAMESPACES} version="{version}" name={quoteattr(scenario.name)}>',
              f'  <ssd:System name="capture" description={quoteattr(scenario.description or scenario.name)}>',

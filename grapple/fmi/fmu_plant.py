@@ -18,6 +18,7 @@ import numpy as np
 import pinocchio as pin
 
 from grapple.fmi.fmu import PlannerFmu, fmu_path, model_description, variables_of
+from grapple.fmi.ls_bus import NetworkSetup
 from grapple.spec.plant_names import (
     CONTRACT,
     COUNTERS,
@@ -70,14 +71,16 @@ def plant_parameters(config: PlantConfig, robot_fov_deg: float) -> dict:
 class FmuPlant(Plant):
     name = "fmu"
 
-    def __init__(self, path: str | Path, names: dict[str, str] | None = None, bus: str | None = None) -> None:
+    def __init__(self, path: str | Path, names: dict[str, str] | None = None, network: NetworkSetup | None = None) -> None:
         """`names`: the FMU's name of each contract name it spells otherwise (scenario.plant_names);
-        `bus`: a network FMU's bus terminal (its commands come as frames: qd_cmd and close_gripper are
-        outputs, what its drives apply; only the compiled pair loop drives it)."""
+        `network`: a network FMU's setup (grapple.fmi.ls_bus: its commands come over its bus terminal,
+        and qd_cmd and close_gripper are outputs, what its drives apply; only the compiled pair loop
+        drives it)."""
         super().__init__()
         self.path = Path(path)
         self.names = dict(names or {})
-        self.bus = bus
+        self.network = network
+        self.bus = "can" if network is not None else None
         self.fmu: PlannerFmu | None = None
         self.scene: Scene | None = None
 
@@ -92,6 +95,9 @@ class FmuPlant(Plant):
         self.fmu = PlannerFmu(self.path, instance_name=f"plant_{robot.name}", event_mode=self.bus is not None)
         known, name = self.fmu.variables, self.fmu_name
         params = {name(k): v for k, v in plant_parameters(config, robot.fov_deg).items() if name(k) in known}
+        if self.network is not None:
+            self.network.apply(self.fmu)
+            params |= self.network.parameters
         self.fmu.initialize(0.0, params)
         self.inputs = self.fmu.block([] if self.bus else [name(c) for c in INPUTS])
         self.outputs = self.fmu.block([name(c) for c in (*PLANNER_READINGS, *TRUTH)])
@@ -252,10 +258,11 @@ def contract_problems(md, n_joints: int, names: dict[str, str], network: bool = 
 
 
 def make_any_plant(name: str, names: dict[str, str] | None = None, fmu_folder: Path | None = None,
-                   robot: str = "rig", version: int = 3, bus: str | None = None) -> Plant:
+                   robot: str = "rig", version: int = 3, network: NetworkSetup | None = None) -> Plant:
     """The plant a scenario names: one of plants/ (make_plant), fmu:PATH (with its name mapping), or
     kinematic-fmu: Grapple's plant FMU of `robot` in `fmu_folder` (where build.py puts it, beside the
-    planner FMU); with `bus`, its network FMU."""
+    planner FMU); with `network`, its network FMU."""
+    bus = "can" if network is not None else None
     if name.startswith(FMU_PLANT):
         return FmuPlant(name[len(FMU_PLANT):], names)
     if name == KINEMATIC_FMU:
@@ -264,5 +271,5 @@ def make_any_plant(name: str, names: dict[str, str] | None = None, fmu_folder: P
             build = "`grapple build --kind plant" + (f" --bus {bus}" if bus else "") + "`"
             raise PlantFmuError(f"plant {KINEMATIC_FMU!r} runs {path.name}, which is not in {path.parent} "
                                 f"({build} builds it)")
-        return FmuPlant(path, bus=bus)
+        return FmuPlant(path, network=network)
     return make_plant(name)

@@ -7,12 +7,14 @@ defines it (docs/fmi_ls_bus.md).
 from __future__ import annotations
 
 import ctypes
+import hashlib
+import hmac
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from xml.etree import ElementTree
 
-from fmu_build.can_bus import BUS_FAULTS, COUNTERS, FED_BY_BUS, MANIFEST_PATH
+from fmu_build.can_bus import BUS_FAULTS, COUNTERS, FED_BY_BUS, MANIFEST_PATH, BusProfile
 from fmu_build.locations import PACKAGES
 from fmu_build.native import compiled_library
 
@@ -123,6 +125,33 @@ def decode(data: bytes) -> list[Operation]:
         out.append(Operation(**{k: getattr(c_op, k) for k, _ in _Operation._fields_ if k not in ("data", "data_length")},
                              data=payload))
     return out
+
+
+@dataclass(frozen=True)
+class NetworkSetup:
+    """What Grapple's network FMUs are given before initialization: their parameters (bus_profile) and,
+    for the secoc profile, the key (bus_key)."""
+
+    parameters: dict
+    key: bytes | None = None
+
+    def apply(self, fmu) -> None:
+        """Onto an instantiated network FMU (a grapple.fmi.fmu.PlannerFmu), before its initialize()."""
+        if self.key is not None:
+            vr = next(v.valueReference for v in fmu.md.modelVariables if v.name == "bus_key")
+            fmu.slave.setBinary([vr], [self.key])
+
+
+def network_setup(scenario) -> NetworkSetup | None:
+    """A scenario's network FMUs' setup (scenario.bus); None off the bus. The secoc profile's key is the
+    run's own, derived from its seed: the MACs are real, the secret is no secret (a co-simulation has no
+    one to keep it from), and a run repeats bit for bit."""
+    if scenario.bus_terminal is None:
+        return None
+    if scenario.bus["profile"] == "plain":
+        return NetworkSetup({"bus_profile": int(BusProfile.PLAIN)})
+    key = hmac.new(b"grapple co-simulation bus key", scenario.seed.to_bytes(8, "big"), hashlib.sha256).digest()
+    return NetworkSetup({"bus_profile": int(BusProfile.SECOC)}, key)
 
 
 class TerminalError(ValueError):

@@ -181,7 +181,7 @@ typedef struct {
 typedef struct {
     int simulated;
     double bit_time;            /* s per bit: 1 / the baud rate the FMUs configured (1 Mbit/s until they do) */
-    uint32_t state_base;        /* the second FMU's joint state identifiers: state_base + joint */
+    uint32_t state_base, rate_base; /* the second FMU's joint state and rate identifiers: base + joint */
     BusFault faults[BUS_FAULTS];
     int n_faults;
     uint64_t rng;
@@ -243,7 +243,8 @@ static void bus_enqueue(PairBus *bus, int sender, const lsb_operation *op, doubl
         bus->lost++;
         return;
     }
-    if (sender == 1 && (fault = active_fault(bus, BUS_SILENT, t)) && op->id == bus->state_base + (uint32_t)fault->joint) {
+    if (sender == 1 && (fault = active_fault(bus, BUS_SILENT, t)) &&
+        (op->id == bus->state_base + (uint32_t)fault->joint || op->id == bus->rate_base + (uint32_t)fault->joint)) {
         bus->silenced++;
         return;
     }
@@ -440,10 +441,10 @@ long pair_run(PairFmu *a, PairFmu *b, const BusTerminal *terms, PairBus *bus, do
 }
 
 /* The bus's life, for pair_loop.py (the structure stays opaque to Python). */
-PairBus *bus_new(int simulated, unsigned int state_base, unsigned long long seed) {
+PairBus *bus_new(int simulated, unsigned int state_base, unsigned int rate_base, unsigned long long seed) {
     PairBus *bus = calloc(1, sizeof *bus);
     if (!bus) return NULL;
-    bus->simulated = simulated, bus->state_base = state_base, bus->rng = seed;
+    bus->simulated = simulated, bus->state_base = state_base, bus->rate_base = rate_base, bus->rng = seed;
     bus->bit_time = 1e-6;
     return bus;
 }

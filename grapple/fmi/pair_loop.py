@@ -94,7 +94,7 @@ def _load() -> ctypes.CDLL:
                                   ctypes.POINTER(ctypes.c_int)]
         lib.pair_max_group_values.restype = ctypes.c_size_t
         lib.bus_new.restype = ctypes.c_void_p
-        lib.bus_new.argtypes = [ctypes.c_int, ctypes.c_uint, ctypes.c_ulonglong]
+        lib.bus_new.argtypes = [ctypes.c_int, ctypes.c_uint, ctypes.c_uint, ctypes.c_ulonglong]
         lib.bus_add_fault.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_int, ctypes.c_double, ctypes.c_double,
                                       ctypes.c_double, ctypes.c_double]
         lib.bus_set_log.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long]
@@ -150,10 +150,11 @@ class BusSettings:
     """How a PairLoop joins two network FMUs' CAN bus terminals (FMI-LS-BUS): directly, or through the
     bus simulation, with faults on it: (kind, joint, start_s, end_s, probability, delay_s), kind one of
     BUS_FAULT_KINDS (the first FMU's frames; drive_silent: the second's state frames of one joint,
-    `state_base` + joint)."""
+    `state_base` + joint and `rate_base` + joint)."""
 
     simulated: bool = False
     state_base: int = 0x180  # the rig's JointState identifiers (bus_adapters/dbc.py)
+    rate_base: int = 0x190  # its JointRate identifiers (the secoc profile's)
     seed: int = 0
     faults: tuple[tuple[str, int, float, float, float, float], ...] = ()
 
@@ -200,7 +201,7 @@ class PairLoop:
         self._row_ptr = self.row.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
         if bus is not None:
             self._terminals = (_Terminal * 2)(*(_terminal_struct(f, can_terminal(f.path)) for f in fmus))
-            self._bus = lib.bus_new(int(bus.simulated), bus.state_base, bus.seed)
+            self._bus = lib.bus_new(int(bus.simulated), bus.state_base, bus.rate_base, bus.seed)
             if not self._bus:
                 raise MemoryError("the bus simulation's state")
             for kind, joint, start, end, probability, delay in bus.faults:

@@ -203,6 +203,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
                               "reaches the other FMU at its next communication point) or simulated (frames take the "
                               "bus one at a time at its baud rate, the lowest identifier first, and arrive after their "
                               "last bit; the can_loss, can_corrupt, can_delay and drive_silent faults act there)"),
+        "profile": Key(("enum", ("secoc", "plain")), "secoc",
+                       doc="scenario.bus = fmi-ls-bus: the DBC profile the network FMUs speak, as hil.can_profile: secoc "
+                           "(freshness and MACs under keys derived from a key the run derives from its seed) or plain "
+                           "(CRC and counter)"),
     },
     "expect": {
         "captured": Key(bool, None, doc="The run must (true) or must not (false) capture"),
