@@ -1,7 +1,7 @@
 """FMI-LS-BUS: what the bus costs a run. The same capture with the planner and the plant FMU exchanging
 joint states and commands as FMU variables (the double interface) and as the rig's CAN frames between
-network FMUs (scenario.bus = fmi-ls-bus, the direct connection and the bus simulation), in the compiled
-pair loop, runs alternating; each figure is the median of the repeats. The real-time factor counts the
+network FMUs (scenario.bus = fmi-ls-bus: the direct connection and the bus simulation, each in the plain
+and the secoc profile), in the compiled pair loop, runs alternating; each figure is the median of the repeats. The real-time factor counts the
 loop and the record made from it (contacts included), as summary.json's wall_time_s does.
 
     python bench/ls_bus.py [--repeats 3]
@@ -28,7 +28,7 @@ from grapple.fmi.fmu import fmu_path  # noqa: E402
 from grapple.spec.scenario import load_scenario, parse_scenario  # noqa: E402
 
 SCENARIOS = ("paper_exp3_capture_static", "paper_exp4_moving_target")
-INTERFACES = ("double", "direct", "simulated")
+INTERFACES = ("double", "direct plain", "direct secoc", "simulated plain", "simulated secoc")
 GOAL = 0.5  # the bus run's real-time factor over the double interface's
 
 
@@ -38,7 +38,8 @@ def scenario_on(name: str, interface: str):
         return base
     raw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in base.raw.items()}
     raw["scenario"] = {**raw["scenario"], "bus": "fmi-ls-bus"}
-    raw["bus"] = {"connection": interface}
+    connection, profile = interface.split()
+    raw["bus"] = {"connection": connection, "profile": profile}
     return parse_scenario(raw, base.path)
 
 

@@ -455,3 +455,24 @@ def test_outputs_declare_no_direct_dependence_and_have_none(fmus, plant_fmus, ro
         after = fmu.get(outputs)
         assert all(np.array_equal(before[n], after[n]) for n in outputs), [n for n in outputs if not np.array_equal(before[n], after[n])]
         assert all(np.allclose(fmu.get([n])[n], v) for n, v in moved.items())  # the inputs did change
+
+
+def test_the_unpacked_fmu_cache_keeps_what_another_process_may_still_be_running(tmp_path):
+    """Beyond the UNPACKED_KEPT most recently used unpacked FMUs, only those unused for an hour go: a
+    long campaign in another process keeps the FMU it runs (its every instance marks the folder used)."""
+    import os
+    import time
+
+    from grapple.fmi import fmu as fmu_module
+
+    now = time.time()
+    folders = []
+    for i in range(fmu_module.UNPACKED_KEPT + 6):
+        folder = tmp_path / f"{i:016x}"
+        folder.mkdir()
+        age = 7200.0 if i < 3 else 60.0 + i  # three unused for two hours, the rest used within minutes
+        os.utime(folder, (now - age, now - age))
+        folders.append(folder)
+    fmu_module._prune(tmp_path)
+    assert [f.is_dir() for f in folders[:3]] == [False, False, False]
+    assert all(f.is_dir() for f in folders[3:])  # beyond the kept number, but used within the hour

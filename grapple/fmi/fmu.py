@@ -9,6 +9,7 @@ import functools
 import os
 import shutil
 import tempfile
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -151,17 +152,31 @@ def _extracted(path: Path, md) -> tuple[str, bool]:
         except OSError:
             shutil.rmtree(partial, ignore_errors=True)
         _prune(folder.parent)
+    else:
+        try:  # its use: another process's pruning passes over it
+            os.utime(folder)
+        except OSError:
+            pass
     return str(folder), False
 
 
-UNPACKED_KEPT = 64  # the cache keeps this many unpacked FMUs, the most recently unpacked
+UNPACKED_KEPT = 64  # the cache keeps this many unpacked FMUs, the most recently used,
+UNUSED_FOR_S = 3600.0  # and any other still in use within the hour (another process may be running it)
 
 
 def _prune(unpacked: Path) -> None:
-    folders = sorted((p for p in unpacked.iterdir() if p.is_dir() and not p.name.startswith(".")),
-                     key=lambda p: p.stat().st_mtime, reverse=True)
+    def last_use(p: Path) -> float:
+        try:
+            return p.stat().st_mtime
+        except OSError:  # pruned by another process meanwhile
+            return 0.0
+
+    folders = sorted((p for p in unpacked.iterdir() if p.is_dir() and not p.name.startswith(".")), key=last_use,
+                     reverse=True)
+    now = time.time()
     for old in folders[UNPACKED_KEPT:]:
-        shutil.rmtree(old, ignore_errors=True)
+        if now - last_use(old) > UNUSED_FOR_S:
+            shutil.rmtree(old, ignore_errors=True)
 
 
 class FmuCallError(RuntimeError):
