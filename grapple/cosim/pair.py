@@ -58,7 +58,7 @@ def run_pair(cosim, progress: Callable[[Progress], None] | None = None,
                                             for r in READING_INPUTS]),
                                  np.hstack([rows[:, loop.slots[(0, c)]] for c in COMMAND_OUTPUTS]))
     if sc.bus_terminal is not None:
-        _bus_records(record, loop, rows, h)
+        _bus_records(record, loop, rows, h, sc.bus)
     loop.close()
     if progress is not None:
         progress(Progress(plant.time, sc.duration_s, int(record.steps[-1, 1])))
@@ -88,7 +88,7 @@ def _bus_loop(cosim, plant_outputs: list[str]) -> PairLoop:
     return loop
 
 
-def _bus_records(record, loop: PairLoop, rows: np.ndarray, h: float) -> None:
+def _bus_records(record, loop: PairLoop, rows: np.ndarray, h: float, bus: dict) -> None:
     """The bus's share of the record: every frame on it up to the run's last step (run.mcap's
     /can/frames, the planner's as transmitted), and summary.bus: the frames, the bus's counters (which
     run to the end of the loop's last chunk, at most CHUNK_S past the record), each FMU's, and why the
@@ -101,7 +101,7 @@ def _bus_records(record, loop: PairLoop, rows: np.ndarray, h: float) -> None:
     side = {0: "planner", 1: "plant"}
     fault = int(last[loop.slots[(0, "bus_fault")]][0])
     record.summary["bus"] = {
-        "connection": record.scenario_raw.get("bus", {}).get("connection", "direct"), "frames_logged": len(frames),
+        "connection": bus["connection"], "profile": bus["profile"], "frames_logged": len(frames),
         **{f"bus_{k}": v for k, v in loop.bus_counters().items() if k != "delivered"}, "bus_delivered": len(frames),
         **{f"{side[s]}_{c}": int(last[loop.slots[(s, c)]][0]) for s in (0, 1) for c in TERMINAL_COUNTERS},
         "fault": fault, "fault_reason": BUS_FAULT_REASONS.get(fault)}
@@ -159,7 +159,10 @@ def _records(recorder: Recorder, plant: FmuPlant, loop: PairLoop, after: np.ndar
 
     n = len(plant.robot.arm_joints)
     qd_cmd = planner("qd_cmd")
-    qd = np.vstack([np.zeros((1, n)), qd_cmd[:-1]])  # the kinematic plant's joint rates: last step's command
+    # the kinematic plant's joint rates: last step's command as it applied it (a network FMU's drives: as
+    # the bus carried it, or held)
+    applied = rows[:, slots[(1, name("qd_cmd"))]] if (1, name("qd_cmd")) in slots else qd_cmd
+    qd = np.vstack([np.zeros((1, n)), applied[:-1]])
     captured_all = at("captured", n_steps + 1)[:, 0] > 0.5
     fingers = np.repeat(at("finger_position", n_steps + 1), len(plant.robot.finger_joints), axis=1)
     states = np.hstack([at("base_position", n_steps + 1), at("base_orientation", n_steps + 1),

@@ -91,7 +91,7 @@ class RunSummary:
     emulator: dict = _key("The emulator's counters: ticks, overruns, poses published, dropped, stale", HIL)
     live_view: dict = _key("With `grapple hil --live-view`: viewers let in and refused, requests refused, messages sent "
                            "and dropped, and the latency from the cycle that made a message to its send (p50, p99 ms)", HIL)
-    bus: dict = _key("A run on FMI-LS-BUS (scenario.bus): the connection, the bus's frame counters (delivered, lost, "
+    bus: dict = _key("A run on FMI-LS-BUS (scenario.bus): the connection and profile, the bus's frame counters (delivered, lost, "
                      "corrupted, delayed, silenced by the faults; overflow: frames the log or a buffer had no room for), "
                      "each network FMU's (sent, received, rejected, format errors), and `fault`, `fault_reason`: why the "
                      "bus stopped the run (the planner's bus_fault; 0 and null when it did not)", COSIM)
