@@ -1,16 +1,17 @@
 """The CAN bus terminal of a network FMU (FMI-LS-BUS 1.0.0-beta.1, `build.py --bus can`, FMI 3 only).
 
-An FMU built with it exchanges the rig's DBC frames (the plain profile) as LS-BUS operations in two
-clocked binary variables, as the layered standard's network abstraction defines them:
+An FMU built with it exchanges the rig's DBC frames (either profile, its bus_profile: plain, or secoc
+with the rig key bus_key) as LS-BUS operations in two clocked binary variables, as the layered
+standard's network abstraction defines them:
 - the planner FMU is the bridge's side: joint and gripper commands out; the drives' states in, which
   set its q, qd and grasp_confirmed (outputs of this FMU: what it read from the bus), with the HIL
   bridge's health rules raising stop_request;
 - the plant FMU is the drives' side: commands in (its qd_cmd and close_gripper become outputs: what
   the drives apply), the drives' states out.
 This module turns a model (builder.FmuModel) into its bus variant: the variable table, the C defines
-of the terminal (fmu_src/can_terminal.c: where its variables live, the DBC's layouts from cantools),
-the terminal's variables in modelDescription.xml, icons/terminalsAndIcons.xml and
-extra/org.fmi-standard.fmi-ls-bus/fmi-ls-manifest.xml.
+of the terminal (fmu_src/can_terminal.c: where its variables live, both DBC files' layouts from
+cantools), the terminal's variables in modelDescription.xml, terminalsAndIcons/terminalsAndIcons.xml
+and extra/org.fmi-standard.fmi-ls-bus/fmi-ls-manifest.xml.
 """
 
 from __future__ import annotations
