@@ -334,7 +334,11 @@ def main(argv: list[str] | None = None) -> int:
         for profile in ("secoc", "plain"):
             console.print(f"rehearsal, CAN profile {profile}: {args.seconds:.0f} s at {1 / period:.0f} Hz (two processes, "
                           f"{placement}) ...")
-            runs[(profile, period)] = rehearsal(args.seconds, cpus, profile, period_s=period)
+            try:
+                runs[(profile, period)] = rehearsal(args.seconds, cpus, profile, period_s=period)
+            except RehearsalFailed as exc:  # e.g. no rig key here: said in a line, not a traceback
+                console.print(f"[red]the {profile} rehearsal at {1 / period:.0f} Hz did not run:[/] {exc}")
+                return 2
     console.print("bare transports: ping-pong across two processes ...")
     bare = bare_transports(cpus=cpus)
     zen_p50, zen_p99 = (float(np.percentile(bare["zenoh"], q)) * 1e3 for q in (50, 99))
