@@ -36,6 +36,13 @@ class Variable:
         return len(self.start)
 
 
+def ranged_variable(name: str, causality: str, start, unit: str, description: str, kind: str = "real",
+                    lo: float | None = None, hi: float | None = None) -> Variable:
+    """A variable whose every scalar, where lo and hi are given, must lie within [lo, hi] (the plant FMU's
+    table and the bus terminal's)."""
+    return Variable(name, causality, kind, tuple(float(s) for s in np.atleast_1d(start)), unit, description, lo, hi)
+
+
 def _v(name, causality, start, unit="", description="", kind="real", enumeration=None) -> Variable:
     start = tuple(float(s) for s in np.atleast_1d(start))
     return Variable(name, causality, kind, start, unit, description, enumeration=enumeration)

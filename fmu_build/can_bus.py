@@ -35,7 +35,7 @@ from bus_adapters.dbc import (
     STATE_SYNC_BASE,
     database,
 )
-from controller.variables import Variable
+from controller.variables import Variable, ranged_variable
 
 BUSES = ("can",)
 
@@ -117,11 +117,6 @@ class BusBuildError(ValueError):
     """A model that cannot have the CAN terminal; the message says why."""
 
 
-def _var(name: str, causality: str, start, unit: str, description: str, kind: str = "real",
-         lo: float | None = None, hi: float | None = None) -> Variable:
-    return Variable(name, causality, kind, (float(start),), unit, description, lo, hi)
-
-
 COUNTERS = (("bus_frames_sent", "CAN frames this FMU put into Tx_Data"),
             ("bus_frames_received", "CAN frames from Rx_Data taken"),
             ("bus_frames_rejected", "CAN frames from Rx_Data refused: a wrong CRC, a counter that did not move on, "
@@ -139,21 +134,21 @@ def _terminal_variables(kind: str) -> list[Variable]:
                       "derived from bus_key, which it then needs)", enumeration=BusProfile)]
     if kind == "planner":
         extra += [
-            _var("bus_drive_timeout", "parameter", 0.25, "s", "A drive whose state is older than this stops the run",
-                 lo=1e-3, hi=60),
-            _var("bus_max_echo_lag", "parameter", 3, "", "Command frames a drive may lag behind before the run stops",
-                 "integer", 1, 7),
-            _var("bus_max_command_errors_per_s", "parameter", 3, "",
-                 "Command frames the drives may reject or miss within a second before the run stops", "integer", 0, 1000),
-            _var("bus_max_state_errors_per_s", "parameter", 3, "",
-                 "State frames the plausibility gate may refuse within a second before the run stops", "integer", 0, 1000),
+            ranged_variable("bus_drive_timeout", "parameter", 0.25, "s", "A drive whose state is older than this stops the run",
+                            lo=1e-3, hi=60),
+            ranged_variable("bus_max_echo_lag", "parameter", 3, "", "Command frames a drive may lag behind before the run stops",
+                            "integer", 1, 7),
+            ranged_variable("bus_max_command_errors_per_s", "parameter", 3, "",
+                            "Command frames the drives may reject or miss within a second before the run stops", "integer", 0, 1000),
+            ranged_variable("bus_max_state_errors_per_s", "parameter", 3, "",
+                            "State frames the plausibility gate may refuse within a second before the run stops", "integer", 0, 1000),
             Variable("bus_fault", "output", "integer", (0.0,), "", "Why the bus stopped the run (NONE: it did not; latched): "
                      + "; ".join(f"{code.name} {text}" for code, text in BUS_FAULTS), enumeration=BusFault),
         ]
     else:
-        extra.append(_var("drive_watchdog", "parameter", 0.25, "s",
-                          "A drive without a valid command for this long holds its joint", lo=1e-3, hi=60))
-    extra += [_var(name, "output", 0, "", text, "integer") for name, text in COUNTERS]
+        extra.append(ranged_variable("drive_watchdog", "parameter", 0.25, "s",
+                                     "A drive without a valid command for this long holds its joint", lo=1e-3, hi=60))
+    extra += [ranged_variable(name, "output", 0, "", text, "integer") for name, text in COUNTERS]
     return extra
 
 

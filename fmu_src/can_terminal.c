@@ -275,13 +275,19 @@ static int state_verifies(BusTerminal *b, const lsb_operation *op, int node, int
     return 1;
 }
 
+/* the freshness slots of a node's state frames: a joint's JointState and JointRate, the gripper's one
+ * (for the gripper both entries are its one slot) */
+static void state_slots(int node, int slots[2]) {
+    slots[0] = node, slots[1] = node == SEC_GRIPPER_NODE ? node : 8 + node;
+}
+
 static void heard(BusTerminal *b, int node, uint64_t bits, double now) {
     uint32_t challenge = (uint32_t)can_raw(&SEC_HB_CHALLENGE, bits);
     if (!b->has_challenge[node] || challenge != b->challenge[node]) { /* restarted, or it ended our session */
-        int slot;
+        int slots[2];
         set_challenge(b, node, challenge);
-        for (slot = 0; slot < BUS_SLOTS; slot++)
-            if (slot == node || (node != SEC_GRIPPER_NODE && slot == 8 + node)) b->has_received_state[slot] = 0;
+        state_slots(node, slots);
+        b->has_received_state[slots[0]] = b->has_received_state[slots[1]] = 0;
         b->has_session[node] = 0;
     }
     errors_reported(b, node, (int)can_raw(&SEC_HB_ERRORS, bits), now);
@@ -326,9 +332,10 @@ static int take_secoc(BusTerminal *b, double *values, const lsb_operation *op, d
     }
     if (id > SEC_STATE_SYNC_BASE && id <= SEC_STATE_SYNC_BASE + SEC_GRIPPER_NODE && n == SEC_SS_BYTES) {
         /* the node's whole state freshness: its slots move forward to it (the frames between were lost) */
-        int node = (int)(id - SEC_STATE_SYNC_BASE), slots[2] = {node, node == SEC_GRIPPER_NODE ? node : 8 + node}, k;
+        int node = (int)(id - SEC_STATE_SYNC_BASE), slots[2], k;
         uint64_t last = 0, f;
         if (!b->has_challenge[node]) return 0;
+        state_slots(node, slots);
         for (k = 0; k < 2; k++) last = b->received_state[slots[k]] > last ? b->received_state[slots[k]] : last;
         if (!verifies(&b->state_key[node], op, SEC_SS_MAC_BYTES, &SEC_SS_FRESH, last, 1, &f)) return -1;
         for (k = 0; k < 2; k++)

@@ -26,7 +26,7 @@ from controller.kinematics import arm_kinematics, base_jacobian, base_selection,
 from controller.robot_model import RobotModel
 from controller.step import Layout
 from controller.symbolic import cholesky_solve, rotation_about, skew
-from controller.variables import Variable
+from controller.variables import Variable, ranged_variable
 from plants.config import SENSOR_FAULT_KINDS, EncoderModel, GlobalCameraModel, GyroModel, HandEyeCameraModel
 from plants.description import FINGER_SPEED, RobotDescription
 from plants.readings import PLANNER_READINGS
@@ -44,10 +44,6 @@ EYE_SLOT = Layout([("deliver_at", 1), ("pending", 1), ("has_pos", 1), ("has_rest
 GLOBAL_SLOT = Layout([("deliver_at", 1), ("pending", 1), ("pos", 3), ("quat", 4)])
 
 
-def _var(name: str, causality: str, start, unit: str, description: str, kind: str = "real",
-         lo: float | None = None, hi: float | None = None) -> Variable:
-    return Variable(name, causality, kind, tuple(float(s) for s in np.atleast_1d(start)), unit, description, lo, hi)
-
 
 def variable_table(robot: RobotDescription, planner_inputs: list[Variable]) -> list[Variable]:
     """Inputs, parameters and outputs of the plant FMU (its contract: docs/plant_fmu.md). The readings
@@ -55,66 +51,66 @@ def variable_table(robot: RobotDescription, planner_inputs: list[Variable]) -> l
     n = len(robot.arm_joints)
     eye, glob, enc, gyro = HandEyeCameraModel(), GlobalCameraModel(), EncoderModel(), GyroModel()
     table = [
-        _var("qd_cmd", "input", np.zeros(n), "rad/s", "Joint rate set points (the planner's qd_cmd)"),
-        _var("close_gripper", "input", 0, "", "Close the gripper (the planner's close_gripper)", "boolean"),
-        _var("initial_q", "parameter", robot.initial_q, "rad", "Arm angles at t = 0", lo=-100, hi=100),
-        _var("initial_base_position", "parameter", (0, 0, 0), "m", "Base position at t = 0 (world)", lo=-1e3, hi=1e3),
-        _var("initial_base_rpy", "parameter", (0, 0, 0), "rad", "Base roll, pitch, yaw at t = 0 (a planar base: yaw only)",
-             lo=-10, hi=10),
-        _var("base_fixed", "parameter", 0, "", "The base is held still (no momentum conservation)", "boolean"),
-        _var("initial_target_position", "parameter", (1.3, 0, 0), "m", "Target body origin at t = 0", lo=-1e3, hi=1e3),
-        _var("initial_target_rpy", "parameter", (0, 0, math.pi), "rad", "Target roll, pitch, yaw at t = 0", lo=-10, hi=10),
-        _var("initial_target_linear_velocity", "parameter", (0, 0, 0), "m/s", "Target velocity (coasting)", lo=-10, hi=10),
-        _var("initial_target_angular_velocity", "parameter", (0, 0, 0), "rad/s", "Target angular velocity (world axes)",
-             lo=-10, hi=10),
-        _var("camera_rate", "parameter", eye.rate_hz, "1/s", "Hand-eye camera frame rate", lo=0.1, hi=1000),
-        _var("camera_latency", "parameter", eye.latency_s, "s", "Hand-eye frame delivery latency", lo=0, hi=10),
-        _var("camera_position_noise", "parameter", eye.position_noise_m, "m", "Marker position noise, 1 sigma per axis",
-             lo=0, hi=10),
-        _var("camera_angle_noise", "parameter", eye.angle_noise_rad, "rad", "Marker attitude noise, 1 sigma per axis",
-             lo=0, hi=10),
-        _var("camera_velocity_noise", "parameter", eye.velocity_noise_m_s, "m/s", "Marker velocity noise", lo=0, hi=10),
-        _var("camera_omega_noise", "parameter", eye.omega_noise_rad_s, "rad/s", "Marker angular rate noise", lo=0, hi=10),
-        _var("camera_dropout", "parameter", eye.dropout, "1", "Probability that a hand-eye frame is lost", lo=0, hi=1),
-        _var("camera_fov", "parameter", math.radians(robot.fov_deg), "rad", "Full field of view of the hand-eye camera",
-             lo=1e-3, hi=math.pi),
-        _var("camera_min_range", "parameter", eye.min_range_m, "m", "Closest the marker is seen", lo=0, hi=100),
-        _var("camera_max_range", "parameter", eye.max_range_m, "m", "Farthest the marker is seen", lo=0, hi=100),
-        _var("camera_measures_twist", "parameter", 0, "", "The camera also measures the marker's twist (paper 2.2)",
-             "boolean"),
-        _var("global_rate", "parameter", glob.rate_hz, "1/s", "Global camera frame rate", lo=0.1, hi=1000),
-        _var("global_latency", "parameter", glob.latency_s, "s", "Global camera latency", lo=0, hi=10),
-        _var("global_position_noise", "parameter", glob.position_noise_m, "m", "Global camera position noise", lo=0, hi=10),
-        _var("global_angle_noise", "parameter", glob.angle_noise_rad, "rad", "Global camera attitude noise", lo=0, hi=10),
-        _var("global_dropout", "parameter", glob.dropout, "1", "Probability that a global frame is lost", lo=0, hi=1),
-        _var("encoder_rate", "parameter", enc.rate_hz, "1/s", "Encoder sample rate", lo=0.1, hi=1e5),
-        _var("encoder_resolution", "parameter", enc.resolution_rad, "rad", "Encoder quantisation step (0: ideal)",
-             lo=0, hi=1),
-        _var("encoder_rate_noise", "parameter", enc.rate_noise_rad_s, "rad/s", "Joint rate noise", lo=0, hi=10),
-        _var("gyro_rate", "parameter", gyro.rate_hz, "1/s", "Gyro sample rate", lo=0.1, hi=1e5),
-        _var("gyro_rate_noise", "parameter", gyro.rate_noise_rad_s, "rad/s", "Gyro noise", lo=0, hi=10),
-        *[_var(f"fault_{kind}", "parameter", (0, 0), "s", f"Window [start, end) of a {kind} sensor fault", lo=0, hi=1e9)
+        ranged_variable("qd_cmd", "input", np.zeros(n), "rad/s", "Joint rate set points (the planner's qd_cmd)"),
+        ranged_variable("close_gripper", "input", 0, "", "Close the gripper (the planner's close_gripper)", "boolean"),
+        ranged_variable("initial_q", "parameter", robot.initial_q, "rad", "Arm angles at t = 0", lo=-100, hi=100),
+        ranged_variable("initial_base_position", "parameter", (0, 0, 0), "m", "Base position at t = 0 (world)", lo=-1e3, hi=1e3),
+        ranged_variable("initial_base_rpy", "parameter", (0, 0, 0), "rad", "Base roll, pitch, yaw at t = 0 (a planar base: yaw only)",
+                        lo=-10, hi=10),
+        ranged_variable("base_fixed", "parameter", 0, "", "The base is held still (no momentum conservation)", "boolean"),
+        ranged_variable("initial_target_position", "parameter", (1.3, 0, 0), "m", "Target body origin at t = 0", lo=-1e3, hi=1e3),
+        ranged_variable("initial_target_rpy", "parameter", (0, 0, math.pi), "rad", "Target roll, pitch, yaw at t = 0", lo=-10, hi=10),
+        ranged_variable("initial_target_linear_velocity", "parameter", (0, 0, 0), "m/s", "Target velocity (coasting)", lo=-10, hi=10),
+        ranged_variable("initial_target_angular_velocity", "parameter", (0, 0, 0), "rad/s", "Target angular velocity (world axes)",
+                        lo=-10, hi=10),
+        ranged_variable("camera_rate", "parameter", eye.rate_hz, "1/s", "Hand-eye camera frame rate", lo=0.1, hi=1000),
+        ranged_variable("camera_latency", "parameter", eye.latency_s, "s", "Hand-eye frame delivery latency", lo=0, hi=10),
+        ranged_variable("camera_position_noise", "parameter", eye.position_noise_m, "m", "Marker position noise, 1 sigma per axis",
+                        lo=0, hi=10),
+        ranged_variable("camera_angle_noise", "parameter", eye.angle_noise_rad, "rad", "Marker attitude noise, 1 sigma per axis",
+                        lo=0, hi=10),
+        ranged_variable("camera_velocity_noise", "parameter", eye.velocity_noise_m_s, "m/s", "Marker velocity noise", lo=0, hi=10),
+        ranged_variable("camera_omega_noise", "parameter", eye.omega_noise_rad_s, "rad/s", "Marker angular rate noise", lo=0, hi=10),
+        ranged_variable("camera_dropout", "parameter", eye.dropout, "1", "Probability that a hand-eye frame is lost", lo=0, hi=1),
+        ranged_variable("camera_fov", "parameter", math.radians(robot.fov_deg), "rad", "Full field of view of the hand-eye camera",
+                        lo=1e-3, hi=math.pi),
+        ranged_variable("camera_min_range", "parameter", eye.min_range_m, "m", "Closest the marker is seen", lo=0, hi=100),
+        ranged_variable("camera_max_range", "parameter", eye.max_range_m, "m", "Farthest the marker is seen", lo=0, hi=100),
+        ranged_variable("camera_measures_twist", "parameter", 0, "", "The camera also measures the marker's twist (paper 2.2)",
+                        "boolean"),
+        ranged_variable("global_rate", "parameter", glob.rate_hz, "1/s", "Global camera frame rate", lo=0.1, hi=1000),
+        ranged_variable("global_latency", "parameter", glob.latency_s, "s", "Global camera latency", lo=0, hi=10),
+        ranged_variable("global_position_noise", "parameter", glob.position_noise_m, "m", "Global camera position noise", lo=0, hi=10),
+        ranged_variable("global_angle_noise", "parameter", glob.angle_noise_rad, "rad", "Global camera attitude noise", lo=0, hi=10),
+        ranged_variable("global_dropout", "parameter", glob.dropout, "1", "Probability that a global frame is lost", lo=0, hi=1),
+        ranged_variable("encoder_rate", "parameter", enc.rate_hz, "1/s", "Encoder sample rate", lo=0.1, hi=1e5),
+        ranged_variable("encoder_resolution", "parameter", enc.resolution_rad, "rad", "Encoder quantisation step (0: ideal)",
+                        lo=0, hi=1),
+        ranged_variable("encoder_rate_noise", "parameter", enc.rate_noise_rad_s, "rad/s", "Joint rate noise", lo=0, hi=10),
+        ranged_variable("gyro_rate", "parameter", gyro.rate_hz, "1/s", "Gyro sample rate", lo=0.1, hi=1e5),
+        ranged_variable("gyro_rate_noise", "parameter", gyro.rate_noise_rad_s, "rad/s", "Gyro noise", lo=0, hi=10),
+        *[ranged_variable(f"fault_{kind}", "parameter", (0, 0), "s", f"Window [start, end) of a {kind} sensor fault", lo=0, hi=1e9)
           for kind in SENSOR_FAULT_KINDS],
-        _var("capture_offset", "parameter", robot.capture_offset, "m", "Capture point: this far along the EE x axis",
-             lo=0, hi=10),
-        _var("capture_radius", "parameter", robot.capture_radius, "m", "Radius of the capture zone", lo=1e-6, hi=1),
-        _var("seed", "parameter", 0, "", "Seed of the noise and dropout generator", "integer", lo=0, hi=2**31 - 1),
+        ranged_variable("capture_offset", "parameter", robot.capture_offset, "m", "Capture point: this far along the EE x axis",
+                        lo=0, hi=10),
+        ranged_variable("capture_radius", "parameter", robot.capture_radius, "m", "Radius of the capture zone", lo=1e-6, hi=1),
+        ranged_variable("seed", "parameter", 0, "", "Seed of the noise and dropout generator", "integer", lo=0, hi=2**31 - 1),
     ]
     readings = {v.name: replace(v, causality="output") for v in planner_inputs if v.name in PLANNER_READINGS}
     readings["q"] = replace(readings["q"], start=tuple(float(a) for a in robot.initial_q))
     table += [readings[name] for name in PLANNER_READINGS]
-    table.append(_var("q_true", "output", robot.initial_q, "rad", "True arm angles"))
+    table.append(ranged_variable("q_true", "output", robot.initial_q, "rad", "True arm angles"))
     for frame in FRAMES:
-        table += [_var(f"{frame}_position", "output", (0, 0, 0), "m", f"True {frame} position (world)"),
-                  _var(f"{frame}_orientation", "output", (0, 0, 0, 1), "1", f"True {frame} attitude (xyzw, world)"),
-                  _var(f"{frame}_velocity", "output", (0, 0, 0), "m/s", f"True {frame} velocity (world)"),
-                  _var(f"{frame}_angular_velocity", "output", (0, 0, 0), "rad/s", f"True {frame} angular velocity")]
+        table += [ranged_variable(f"{frame}_position", "output", (0, 0, 0), "m", f"True {frame} position (world)"),
+                  ranged_variable(f"{frame}_orientation", "output", (0, 0, 0, 1), "1", f"True {frame} attitude (xyzw, world)"),
+                  ranged_variable(f"{frame}_velocity", "output", (0, 0, 0), "m/s", f"True {frame} velocity (world)"),
+                  ranged_variable(f"{frame}_angular_velocity", "output", (0, 0, 0), "rad/s", f"True {frame} angular velocity")]
     table += [
-        _var("finger_position", "output", 0, "m", "Finger travel from open"),
-        _var("gripper_closed", "output", 0, "1", "Finger travel as a fraction of the full travel"),
-        _var("captured", "output", 0, "", "The handle is held", "boolean"),
-        _var("marker_in_view", "output", 0, "", "Truth of the last delivered hand-eye frame: marker in view", "boolean"),
-        *[_var(name, "output", 0, "", f"Hand-eye camera counter: {name.removeprefix('frames_')}", "integer")
+        ranged_variable("finger_position", "output", 0, "m", "Finger travel from open"),
+        ranged_variable("gripper_closed", "output", 0, "1", "Finger travel as a fraction of the full travel"),
+        ranged_variable("captured", "output", 0, "", "The handle is held", "boolean"),
+        ranged_variable("marker_in_view", "output", 0, "", "Truth of the last delivered hand-eye frame: marker in view", "boolean"),
+        *[ranged_variable(name, "output", 0, "", f"Hand-eye camera counter: {name.removeprefix('frames_')}", "integer")
           for name in COUNTERS],
     ]
     return table

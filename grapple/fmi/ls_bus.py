@@ -55,6 +55,8 @@ class _Buffer(ctypes.Structure):
     _fields_ = [("bytes", ctypes.POINTER(ctypes.c_uint8)), ("capacity", ctypes.c_size_t), ("used", ctypes.c_size_t)]
 
 
+_SCALARS = tuple(name for name, _ in _Operation._fields_ if name not in ("data", "data_length"))  # Operation's but data
+
 _library: ctypes.CDLL | None = None
 
 
@@ -108,8 +110,7 @@ def encode(operations: list[Operation]) -> bytes:
     buffer = _Buffer(store, size, 0)
     for o in operations:
         data = (ctypes.c_uint8 * max(1, len(o.data))).from_buffer_copy(o.data.ljust(1, b"\0"))
-        c_op = _Operation(**{k: getattr(o, k) for k, _ in _Operation._fields_ if k not in ("data", "data_length")},
-                          data_length=len(o.data), data=data)
+        c_op = _Operation(**{k: getattr(o, k) for k in _SCALARS}, data_length=len(o.data), data=data)
         if len(o.data) > 0xFFFF or lib.lsb_write(ctypes.byref(buffer), ctypes.byref(c_op)) != 0:
             raise ValueError(f"{o.name}: not a well-formed FMI-LS-BUS CAN operation: {o}")
     return bytes(store[: buffer.used])
@@ -122,8 +123,7 @@ def decode(data: bytes) -> list[Operation]:
     out, pos, c_op = [], ctypes.c_size_t(0), _Operation()
     while lib.lsb_read(data, len(data), ctypes.byref(pos), ctypes.byref(c_op)) != 0:
         payload = ctypes.string_at(c_op.data, c_op.data_length) if c_op.data_length else b""
-        out.append(Operation(**{k: getattr(c_op, k) for k, _ in _Operation._fields_ if k not in ("data", "data_length")},
-                             data=payload))
+        out.append(Operation(**{k: getattr(c_op, k) for k in _SCALARS}, data=payload))
     return out
 
 

@@ -99,38 +99,21 @@ static int get_group(const PairFmu *f, const PairGroup *g, double *row) {
     return status;
 }
 
-static int do_step(PairFmu *f, double h, int *terminated) {
+/* doStep by h; *terminated: the FMU asked to stop; *event: it needs an event (FMI 3) */
+static int do_step(PairFmu *f, double h, int *terminated, int *event) {
     int status;
-    *terminated = 0;
+    *terminated = *event = 0;
     if (f->version == 2) {
         status = ((fmi2DoStepTYPE *)f->do_step)(f->instance, f->time, h, fmi2True);
     } else {
-        fmi3Boolean event = fmi3False, terminate = fmi3False, early = fmi3False;
+        fmi3Boolean needed = fmi3False, terminate = fmi3False, early = fmi3False;
         fmi3Float64 last = f->time;
-        status = ((fmi3DoStepTYPE *)f->do_step)(f->instance, f->time, h, fmi3True, &event, &terminate, &early, &last);
+        status = ((fmi3DoStepTYPE *)f->do_step)(f->instance, f->time, h, fmi3True, &needed, &terminate, &early, &last);
         *terminated = terminate || early;
+        *event = needed;
     }
     if (status <= fmi2Warning) f->time += h;
     return status;
-}
-
-/* One FMU's share of a step: inputs, doStep, outputs. 0, or the failing call. */
-static int advance(PairFmu *f, double h, double *row, int *status) {
-    size_t i;
-    int terminated;
-    for (i = 0; i < f->n_inputs; i++)
-        if ((*status = set_group(f, &f->inputs[i], row)) > fmi2Warning) return CALL_SET;
-    if ((*status = do_step(f, h, &terminated)) > fmi2Warning) return CALL_DO_STEP;
-    for (i = 0; i < f->n_outputs; i++)
-        if ((*status = get_group(f, &f->outputs[i], row)) > fmi2Warning) return CALL_GET;
-    return terminated ? CALL_TERMINATED : 0;
-}
-
-/* One FMU alone: its inputs from `row`, doStep by h, its outputs into `row`. 0, or the failing call
- * (CALL_*) with the FMI status in *status. */
-int pair_step(PairFmu *f, double h, double *row, int *status) {
-    *status = 0;
-    return advance(f, h, row, status);
 }
 
 /* The largest group this loop can move (Python checks its groups against it). */
@@ -277,8 +260,8 @@ static void bus_run_until(PairBus *bus, double t) {
     for (;;) {
         int i, best = -1;
         double start, end, earliest = 1e300;
+        if (bus->n_queue == 0) return;
         for (i = 0; i < bus->n_queue; i++) earliest = bus->queue[i].ready < earliest ? bus->queue[i].ready : earliest;
-        if (best == -1 && bus->n_queue == 0) return;
         start = bus->bus_free > earliest ? bus->bus_free : earliest;
         for (i = 0; i < bus->n_queue; i++) { /* arbitration: the lowest identifier among those waiting at `start` */
             const InFlight *q = &bus->queue[i];
@@ -386,25 +369,29 @@ int bus_start(PairFmu *a, PairFmu *b, const BusTerminal *terms, PairBus *bus, in
     return 0;
 }
 
-/* One FMU's share of a step on the bus: inputs, doStep, its frames to the bus (in the event it asked
- * for), outputs. 0, or the failing call. */
-static int bus_advance(PairFmu *f, const BusTerminal *term, PairBus *bus, int side, double h, double *row, int *status) {
+/* One FMU's share of a step: inputs, doStep, outputs; on a bus (`term` and `bus` not NULL), its frames to
+ * the bus in the event it asked for. 0, or the failing call. */
+static int advance(PairFmu *f, double h, double *row, int *status, const BusTerminal *term, PairBus *bus, int side) {
     size_t i;
-    fmi3Boolean event = fmi3False, terminate = fmi3False, early = fmi3False;
-    fmi3Float64 last = f->time;
+    int terminated, event;
     for (i = 0; i < f->n_inputs; i++)
-        if ((*status = set_group(f, &f->inputs[i], row)) > fmi3Warning) return CALL_SET;
-    *status = ((fmi3DoStepTYPE *)f->do_step)(f->instance, f->time, h, fmi3True, &event, &terminate, &early, &last);
-    if (*status > fmi3Warning) return CALL_DO_STEP;
-    f->time += h;
-    if (event) {
+        if ((*status = set_group(f, &f->inputs[i], row)) > fmi2Warning) return CALL_SET;
+    if ((*status = do_step(f, h, &terminated, &event)) > fmi2Warning) return CALL_DO_STEP;
+    if (event && bus) {
         if ((*status = ((fmi3EnterEventModeTYPE *)term->enter_event_mode)(f->instance)) > fmi3Warning) return CALL_EVENT;
         if ((*status = bus_collect(f, term, bus, side)) > fmi3Warning) return CALL_EVENT;
         if ((*status = update_and_step_mode(f, term)) > fmi3Warning) return CALL_EVENT;
     }
     for (i = 0; i < f->n_outputs; i++)
-        if ((*status = get_group(f, &f->outputs[i], row)) > fmi3Warning) return CALL_GET;
-    return terminate ? CALL_TERMINATED : 0;
+        if ((*status = get_group(f, &f->outputs[i], row)) > fmi2Warning) return CALL_GET;
+    return terminated ? CALL_TERMINATED : 0;
+}
+
+/* One FMU alone: its inputs from `row`, doStep by h, its outputs into `row`. 0, or the failing call
+ * (CALL_*) with the FMI status in *status. */
+int pair_step(PairFmu *f, double h, double *row, int *status) {
+    *status = 0;
+    return advance(f, h, row, status, NULL, NULL, 0);
 }
 
 /* Steps A then B `n_steps` times by h, appending the row after each step to `log` (n_steps rows of
@@ -422,7 +409,7 @@ long pair_run(PairFmu *a, PairFmu *b, const BusTerminal *terms, PairBus *bus, do
         int which;
         for (which = 0; which < 2; which++) {
             PairFmu *f = fmus[which], *next = fmus[1 - which];
-            call = bus ? bus_advance(f, &terms[which], bus, which, h, row, &status) : advance(f, h, row, &status);
+            call = advance(f, h, row, &status, bus ? &terms[which] : NULL, bus, which);
             if (call != 0) {
                 error->fmu = which, error->call = call, error->status = status, error->step = k;
                 if (call != CALL_TERMINATED) return k;
