@@ -42,6 +42,10 @@ QUIET_CLUSTER = {
     # the time, and handing pages back costs about 5 % of each run
     "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
 }
+# One run at a time on a one-thread worker. Dask's default (1.1) hands each worker a second run to hold,
+# and when a run kills its worker the run held beside it is counted as a suspect too: an innocent run
+# then fails as KilledWorker once its worker has died `allowed-failures` times under other runs.
+ONE_RUN_PER_WORKER = {"distributed.scheduler.worker-saturation": 1.0}
 
 
 class FmuShipment(WorkerPlugin):
@@ -88,7 +92,8 @@ class DaskExecutor:
         if scheduler is None:
             # the workers' scratch space: a private folder of this campaign's, not Dask's shared default
             self.scratch = tempfile.TemporaryDirectory(prefix="grapple-dask-")
-            with dask.config.set({"distributed.scheduler.allowed-failures": retries, **QUIET_CLUSTER}):
+            with dask.config.set({"distributed.scheduler.allowed-failures": retries, **QUIET_CLUSTER,
+                                  **ONE_RUN_PER_WORKER}):
                 self.cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1, processes=True,
                                             host="127.0.0.1", dashboard_address="127.0.0.1:0" if dashboard else None,
                                             silence_logs=40, local_directory=self.scratch.name)
