@@ -10,7 +10,7 @@ so the bridge's own share shows as a ratio; a second table splits the bridge's c
 (waiting for the joint states and the tick's samples, taking them, the FMU's inputs and step, making
 and signing the frames, sending them, status and records).
 
-    python bench/hil_latency.py [--seconds 120] [--stress | --ros2 | --live]
+    python bench/hil_latency.py [--seconds 120] [--stress | --ros2 | --live | --tick-lead]
 """
 
 from __future__ import annotations
@@ -128,11 +128,12 @@ def bare_transports(n: int = 500, cpus: tuple[int, ...] = ()) -> dict[str, np.nd
 
 
 def rehearsal(seconds: float, cpus: tuple[int, ...] = (), profile: str = "secoc", realtime: bool = True,
-              period_s: float = 0.01, ros2: str = "bridge", live_view: bool = False) -> dict:
+              period_s: float = 0.01, ros2: str = "bridge", live_view: bool = False, tick_lead_s: float | None = None) -> dict:
     """The exp4 rehearsal, holding at the tracking point, at a control period of `period_s`; `cpus`: pin
     the emulator to the first, the bridge to the second; `realtime`: both at --realtime (their default),
     else at --no-realtime; `ros2`: hil.ros2 (docs/ros2.md); `live_view`: the bridge with --live-view, and a
-    viewer in this process subscribed to every channel (its message count in the summary's live_view)."""
+    viewer in this process subscribed to every channel (its message count in the summary's live_view);
+    `tick_lead_s`: hil.tick_lead_s (None: the scenario's default)."""
     tmp = Path(tempfile.mkdtemp(prefix="grapple_hil_bench_"))
     can_port, emu_port, bridge_port = _ports(3)
     text = (ROOT / "hil_scenarios" / "paper_exp4_moving_target.toml").read_text()
@@ -141,6 +142,8 @@ def rehearsal(seconds: float, cpus: tuple[int, ...] = (), profile: str = "secoc"
     text = text.replace('limiter = "table1"', f'limiter = "table1"\nparameters = {{ track_settle_time = {float(seconds)} }}')
     text += (f"\n[hil]\ncan_remote_port = {can_port}\nzenoh_emulator_port = {emu_port}\nzenoh_bridge_port = {bridge_port}\n"
              f'can_profile = "{profile}"\ncontrol_period_s = {period_s}\nros2 = "{ros2}"\n')
+    if tick_lead_s is not None:
+        text += f"tick_lead_s = {tick_lead_s}\n"
     scenario = tmp / "scenario.toml"
     scenario.write_text(text)
     cli = [sys.executable, "-m", "grapple.cli"]
@@ -291,6 +294,40 @@ def live_view_table(seconds: float, cpus: tuple[int, ...], rounds: int = 2) -> T
     return table
 
 
+def tick_lead_table(seconds: float, cpus: tuple[int, ...], rounds: int = 3) -> Table:
+    """The secoc rehearsal at 100 Hz and 500 Hz with hil.tick_lead_s = 0 (both processes sleep to the
+    tick) and at its default (the emulator spins to its instant, the bridge warms the FMU with a shadow
+    step and polls the bus), alternated for `rounds` rounds; per round the ratio default / 0."""
+    from grapple.spec.scenario import SCHEMA
+
+    lead = SCHEMA["hil"]["tick_lead_s"].default
+    runs: dict[tuple[float, float], list[dict]] = {}
+    for period in PERIODS_S:
+        for _ in range(rounds):
+            for tick_lead in (0.0, lead):
+                runs.setdefault((period, tick_lead), []).append(rehearsal(seconds, cpus, "secoc", period_s=period,
+                                                                          tick_lead_s=tick_lead))
+    table = Table(title=f"secoc rehearsal with hil.tick_lead_s = 0 and {lead * 1e3:g} ms, {seconds:.0f} s a run, {rounds} "
+                  "alternating rounds (each round's value; the ratio per round)")
+    for col in ("figure", "period", "tick_lead_s = 0", f"tick_lead_s = {lead:g}", "ratio", "goal"):
+        table.add_column(col, justify="right")
+    figures = (("pose-to-command latency p50 (ms)", lambda r: r["timing"]["pose_to_command_latency_p50_ms"], ""),
+               ("pose-to-command latency p99 (ms)", lambda r: r["timing"]["pose_to_command_latency_p99_ms"], "<= 1.0"),
+               ("pose arrival to command p99 (ms)", lambda r: r["timing"]["pose_arrival_to_command_p99_ms"], ""),
+               ("control-period jitter p99 (ms)", lambda r: r["timing"]["period_jitter_p99_ms"], "<= 0.3"),
+               ("FMU step p50 (us)", lambda r: r["timing"]["stages_us"]["FMU step and outputs"]["p50"], ""),
+               ("deadline misses", lambda r: r["timing"]["deadline_misses"], "0"))
+    for period in PERIODS_S:
+        for name, get, goal in figures:
+            without, with_lead = ([get(r) for r in runs[(period, tick_lead)]] for tick_lead in (0.0, lead))
+            ratios = [f"{b / a:.2f}" if a else "-" for a, b in zip(without, with_lead, strict=True)]
+            table.add_row(name, f"{1 / period:.0f} Hz", ", ".join(f"{v:g}" for v in without),
+                          ", ".join(f"{v:g}" for v in with_lead), ", ".join(ratios), goal)
+        table.add_row("safe stops", f"{1 / period:.0f} Hz",
+                      *(str(sum(bool(r["stop_reason"]) for r in runs[(period, t)])) for t in (0.0, lead)), "", "0")
+    return table
+
+
 def stage_table(timing: dict) -> Table:
     """The bridge's cycle, stage by stage (summary.json timing.stages_us): where its time goes."""
     table = Table(title="the bridge's cycle at 100 Hz by stage, p50 / p99 (us); the waits are the rig's clock, not the "
@@ -314,6 +351,8 @@ def main(argv: list[str] | None = None) -> int:
                         "profile (off, bridge, rmw_zenoh), side by side")
     parser.add_argument("--live", action="store_true", help="instead: the secoc rehearsal at 100 Hz without and with "
                         "the bridge's live view and a viewer subscribed to every channel, side by side")
+    parser.add_argument("--tick-lead", action="store_true", help="instead: the secoc rehearsal at 100 and 500 Hz with "
+                        "hil.tick_lead_s = 0 and at its default, side by side")
     parser.add_argument("--no-pin", action="store_true", help="let the OS place the processes (default: the emulator "
                         "and the bridge each on its own CPU, as on a rig's control computer)")
     args = parser.parse_args(argv)
@@ -328,6 +367,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.live:
         console.print(live_view_table(args.seconds, cpus))
+        return 0
+    if args.tick_lead:
+        console.print(tick_lead_table(args.seconds, cpus))
         return 0
     runs = {}  # (profile, period) -> summary.json
     for period in PERIODS_S:

@@ -7,6 +7,7 @@ delayed command frames), counted so a run's summary can show that what was injec
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from collections import deque
@@ -367,9 +368,10 @@ class JointLink:
         self.state_failures.append(now)
         return False
 
-    def wait_for_states(self, since: float, deadline: float) -> bool:
+    def wait_for_states(self, since: float, deadline: float, poll: bool = False) -> bool:
         """Receive until every joint has a state newer than `since` (and, first, every node's
-        challenge is known: secoc), or the deadline passes (False)."""
+        challenge is known: secoc), or the deadline passes (False). `poll`: without sleeping on the
+        bus, yielding the CPU between looks (the transports' threads at this loop's priority run)."""
         while self.transport_error is None and self.profile_mismatch is None:
             if (self.received_at > since).all() and (self.rate_at > since).all() and self.signer.ready() \
                     and (self.heard_drives or since > -np.inf):
@@ -378,7 +380,12 @@ class JointLink:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 return False
-            self._file(self._receive_burst(remaining))
+            if not poll:
+                self._file(self._receive_burst(remaining))
+            elif len(frames := self._receive_burst(0.0)):
+                self._file(frames)
+            else:
+                os.sched_yield()
         return False
 
     def close(self) -> None:

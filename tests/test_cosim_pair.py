@@ -167,25 +167,33 @@ def test_skipping_clearance_queries_changes_no_answer(robot):
         plant.close()
 
 
-@pytest.mark.parametrize(("robot", "version"), [("rig", 2), ("rig", 3), ("space", 3)])
-def test_the_compiled_planner_step_gives_what_fmpy_gives(fmus, robot, version):
+@pytest.mark.parametrize(("robot", "version", "shadow"), [("rig", 2, False), ("rig", 3, False), ("space", 3, False),
+                                                       ("rig", 3, True), ("space", 3, True)])
+def test_the_compiled_planner_step_gives_what_fmpy_gives(fmus, robot, version, shadow):
     """PlannerIo steps the planner through pair_loop.c (one call per step): over the canned sequence,
-    every output of every step equals that of fmpy's own set, doStep and get on a second instance."""
+    every output of every step equals that of fmpy's own set, doStep and get on a second instance;
+    also with the HIL bridge's ShadowStep (a third instance) stepped before each step, on the inputs
+    last given, as the bridge warms the FMU before the rig's tick."""
     from grapple.fmi.fmu import PlannerFmu
-    from grapple.fmi.planner_io import SAFE_STOP, PlannerIo
+    from grapple.fmi.planner_io import SAFE_STOP, PlannerIo, ShadowStep
     from plants.readings import Readings
     from tests.fmu_sequence import H, input_sequence
 
     compiled, reference = (PlannerFmu(fmus[(robot, version)], name) for name in ("compiled", "reference"))
+    warmer = None
     try:
         sequence = input_sequence(compiled.n_joints, 300)
         for fmu in (compiled, reference):
             fmu.initialize()
         io = PlannerIo(compiled, extra_inputs=("stop_request",))
+        if shadow:
+            warmer = ShadowStep(io, {}, "shadow")
         phases = set()
         for k, inputs in enumerate(sequence):
             readings = Readings(**{name: np.asarray(value) if isinstance(value, list) else value
                                    for name, value in inputs.items() if name != "stop_request"})
+            if warmer is not None:
+                warmer.step(H)
             io.give(readings, stop_request=inputs["stop_request"])
             got = io.step(k * H, H)
             reference.set(inputs)
@@ -198,6 +206,12 @@ def test_the_compiled_planner_step_gives_what_fmpy_gives(fmus, robot, version):
         times, inputs_log, outputs_log = io.take()
         assert len(times) == len(sequence) and inputs_log.shape[0] == outputs_log.shape[0] == len(sequence)
         assert compiled.time == pytest.approx(len(sequence) * H)
+        if warmer is not None:  # it stepped each time, on the inputs the real instance was last given
+            warmer.step(H)
+            assert warmer.failed is None and warmer.fmu.time == pytest.approx((len(sequence) + 1) * H)
+            np.testing.assert_array_equal(warmer.loop.row[:warmer.loop.n_inputs], io.loop.row[:io.loop.n_inputs])
     finally:
         compiled.close()
         reference.close()
+        if warmer is not None:
+            warmer.close()

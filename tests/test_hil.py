@@ -135,8 +135,10 @@ def _assert_safe_stop(summary: dict, bridge_dir: Path) -> None:
 
 
 def test_the_plain_profile_still_drives_a_rig_and_says_it_is_unauthenticated(tmp_path):
-    run = rehearse(tmp_path, hil='can_profile = "plain"\n')
+    # with both processes sleeping to each tick (hil.tick_lead_s = 0): no shadow FMU, no polling
+    run = rehearse(tmp_path, hil='can_profile = "plain"\ntick_lead_s = 0.0\n')
     assert run.summary["captured"] and not run.summary["contact_before_capture"], run.summary
+    assert run.summary["timing"]["stages_us"]["warm the FMU (shadow step)"]["p99"] == 0
     assert run.summary["drives"]["rejected_bad_crc"] == 0 and run.summary["drives"]["accepted"] > 4000
     assert "WARNING: CAN profile 'plain'" in run.logs["bridge"] and "WARNING: CAN profile 'plain'" in run.logs["emulator"]
 
@@ -257,6 +259,7 @@ def test_rehearsal_captures_the_moving_target_without_contact(tmp_path):
     stages = t["stages_us"]  # the cycle's budget: every stage measured, each within the cycle
     assert tuple(stages) == STAGES and all(0 <= v["p50"] <= v["p99"] < 2e4 for v in stages.values()), stages  # 1.5 periods at most
     assert stages["FMU step and outputs"]["p50"] > 0 and stages["make and sign the frames"]["p50"] > 0
+    assert stages["warm the FMU (shadow step)"]["p99"] > 0  # hil.tick_lead_s's shadow step, before the rig's ticks
     drives = summary["drives"]
     assert drives["rejected_bad_mac"] == drives["rejected_no_session"] == drives["counter_gaps"] == 0
     assert drives["accepted"] > 4000 and "plain" not in run.logs["bridge"]  # the authenticated profile, by default

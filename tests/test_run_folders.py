@@ -146,6 +146,8 @@ def _raw() -> dict:
     ("hil", "zenoh_prefix", "", "hil.zenoh_prefix"),
     ("hil", "zenoh_prefix", "a//b", "hil.zenoh_prefix"),
     ("hil", "zenoh_prefix", "grapple/*", "hil.zenoh_prefix"),
+    ("hil", "tick_lead_s", 0.004, "hil.tick_lead_s: must be at most a quarter of hil.control_period_s"),
+    ("hil", "tick_lead_s", -1e-4, "hil.tick_lead_s: must be >= 0"),
     ("scenario", "fmi_version", 2.0, "scenario.fmi_version: must be one of 2, 3"),
 ])
 def test_validator_holes_are_refused_with_the_key(section, key, value, message):

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from controller.enums import Phase
-from grapple.fmi.fmu import PlannerFmu
+from grapple.fmi.fmu import FmuCallError, PlannerFmu
 from grapple.fmi.pair_loop import StepLoop
 from plants.readings import Readings
 
@@ -91,3 +91,30 @@ class PlannerIo:
         if phase not in _FINISHING:  # most steps: the rule's numpy costs as much as the FMU's step
             return False
         return bool(finished(int(phase), captured, not np.any(got["qd_cmd"])))
+
+
+class ShadowStep:
+    """A second instance of the planner FMU, stepped on the real one's latest inputs just before the
+    real step and its outputs thrown away. Between two cycles of a 100 Hz loop this machine's caches
+    lose the FMU's code: its step takes 125 us cold against 6 us in a tight loop, and 20 us right
+    after the shadow's (bench/fmu_warm.py). The two instances share the FMU's binary, so the shadow's
+    step leaves the real one's code in the caches; the real instance, its inputs and outputs are
+    untouched. A shadow step that fails ends the warming, never the run."""
+
+    def __init__(self, io: PlannerIo, parameters: dict, instance_name: str):
+        self.fmu = PlannerFmu(io.fmu.path, instance_name=instance_name)
+        self.fmu.initialize(0.0, parameters)
+        self.loop = StepLoop(self.fmu, list(io.input_names), list(io.output_names))
+        self.inputs = io.loop.row[:io.loop.n_inputs]  # the real instance's, as last given
+        self.failed: str | None = None
+
+    def step(self, h: float) -> None:
+        if self.failed is None:
+            self.loop.row[:self.loop.n_inputs] = self.inputs
+            try:
+                self.loop.step(h)
+            except FmuCallError as exc:
+                self.failed = str(exc)
+
+    def close(self) -> None:
+        self.fmu.close()

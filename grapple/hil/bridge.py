@@ -24,7 +24,7 @@ import numpy as np
 from bus_adapters.traffic import Traffic
 from bus_adapters.transports import JointBus, PoseSource, SetupError, transport
 from grapple.fmi.fmu import FmuCallError, PlannerFmu, check_parameters, file_sha256
-from grapple.fmi.planner_io import SAFE_STOP, PlannerIo, finished
+from grapple.fmi.planner_io import SAFE_STOP, PlannerIo, ShadowStep, finished
 from grapple.hil.rig_interface import rig_facts
 from grapple.records.folders import run_folder_lock
 from grapple.records.run_folder import RunWriter, WriterThread
@@ -42,7 +42,7 @@ EMULATOR_LOST_S = 2.0  # no joint state for this long: the emulator is gone
 RECORD_BLOCK_CYCLES = 10  # run.mcap takes the FMU steps and bus traffic of this many cycles at a time
 WARMUP_CYCLES = 10  # left out of the loop statistics
 # the cycle's budget, stage by stage (summary.json timing.stages_us, bench/hil_latency.py's table)
-STAGES = ("wait for the joint states", "wait for the tick's samples", "take the samples", "fill the FMU inputs",
+STAGES = ("wait for the joint states", "warm the FMU (shadow step)", "wait for the tick's samples", "take the samples", "fill the FMU inputs",
           "FMU step and outputs", "make and sign the frames", "send the frames", "status and records")
 
 
@@ -151,6 +151,10 @@ class HilBridge:
         self.link, self.inbox, self.traffic = link, inbox, traffic
         fmu.initialize(0.0, scenario.fmu_parameters())
         self.io = PlannerIo(fmu, OUTPUTS, ("stop_request",))
+        self.shadow = None
+        if hil["tick_lead_s"]:  # stepped each cycle hil.tick_lead_s before the rig's tick, which then finds the FMU warm
+            self.shadow = ShadowStep(self.io, scenario.fmu_parameters(), f"hil_{scenario.name}_shadow")
+            self.stack.callback(self.shadow.close)
         self.readings = Readings(q=np.zeros(n), qd=np.zeros(n))  # the rig's, as its transports last told them
         self.qd_max, self.qdd_max = (np.asarray(fmu.get([k])[k]) for k in ("qd_max", "qdd_max"))
         if not link.wait_for_states(-np.inf, time.monotonic() + hil["startup_timeout_s"]):
@@ -229,7 +233,16 @@ class HilBridge:
         if time.monotonic() - self.enabled_at >= self.scenario.duration_s:
             return self._ended()
         began = time.perf_counter()
-        synced = link.wait_for_states(self.last_start, self.last_start + 1.5 * period)
+        # asleep on the bus until hil.tick_lead_s before the rig's next tick (as the last one's states came),
+        # then the shadow FMU step and polling: neither a cold FMU nor a wake-up's latency is on the tick's path
+        warm_s = 0.0
+        lead = self.hil["tick_lead_s"]
+        synced = link.wait_for_states(self.last_start, self.last_start + (period - lead if lead else 1.5 * period))
+        if not synced and lead:  # the usual case: the states were not early
+            warming = time.perf_counter()
+            self.shadow.step(period)
+            warm_s = time.perf_counter() - warming
+            synced = link.wait_for_states(self.last_start, self.last_start + 1.5 * period, poll=True)
         states_in = time.perf_counter()
         start = time.monotonic()
         t = start - self.enabled_at
@@ -289,7 +302,7 @@ class HilBridge:
             inbox.publish_status(2 if phase == SAFE_STOP else 0, PHASES[phase],
                                  {"t": round(t, 3), "phase": phase, "fault": int(y["fault"][0]), "finished": False})
         if k < len(timing.stages):
-            timing.stages[k] = (states_in - began, samples_in - states_in, taken - samples_in, *self._fmu_stages,
+            timing.stages[k] = (states_in - began - warm_s, warm_s, samples_in - states_in, taken - samples_in, *self._fmu_stages,
                                 link.encoding_s, handed_over - stepped - link.encoding_s, time.perf_counter() - handed_over)
         self.k = k = k + 1
         if link.transport_error or start - link.last_received() > EMULATOR_LOST_S:

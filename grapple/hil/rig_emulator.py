@@ -24,7 +24,7 @@ from grapple.fmi.fmu_plant import make_any_plant
 from grapple.hil.rig_interface import rig_facts
 from grapple.records.folders import open_no_follow
 from grapple.records.run_folder import WriterThread
-from grapple.spec.realtime import NOT_ASKED, loop_begins, loop_ends
+from grapple.spec.realtime import NOT_ASKED, loop_begins, loop_ends, wait_until
 from grapple.spec.scenario import Scenario
 from grapple.spec.signals import StopOnSignal
 
@@ -185,7 +185,7 @@ class RigEmulator:
         self._prepare_drives()
         delay = self.next_tick - time.monotonic()
         if delay > 0:
-            time.sleep(delay)
+            wait_until(self.next_tick, hil["tick_lead_s"])  # the instant itself: what goes out at it is stamped with it
         elif delay < -tick:
             counts["overruns"] += 1
             self.next_tick = time.monotonic()

@@ -147,6 +147,11 @@ SCHEMA: dict[str, dict[str, Key]] = {
     },
     "hil": {
         "control_period_s": _positive("Period of the HIL loop (bridge and emulator tick)", 0.01),
+        "tick_lead_s": Key(float, 0.0005, minimum=0.0, maximum=0.005,
+                           doc="How long before each tick both processes stop sleeping (at most a quarter of "
+                               "control_period_s): the emulator spins to the tick's instant, the bridge steps a "
+                               "shadow instance of the FMU (its code back in the CPU's caches) and then polls the "
+                               "bus. 0: both sleep to the tick (less CPU, a wake-up's latency and a cold FMU more)"),
         "drive_timeout_s": _positive("Drive watchdog, and the bridge's limit on a silent drive", 0.25),
         "max_echo_lag": Key(int, 3, minimum=1, maximum=7, doc="Command frames a drive may lag behind before the bridge stops"),
         "max_command_errors_per_s": Key(int, 3, minimum=0, maximum=1000,
@@ -437,6 +442,12 @@ def _check_timing(duration: float, timing: dict) -> None:
 _ZENOH_CHUNK = re.compile(r"^[A-Za-z0-9_\-.]+$")
 
 
+def _check_tick_lead(hil: dict) -> None:
+    if hil["tick_lead_s"] > hil["control_period_s"] / 4:
+        raise ScenarioError(f"hil.tick_lead_s: must be at most a quarter of hil.control_period_s "
+                            f"({hil['control_period_s'] / 4:g} s), got {hil['tick_lead_s']:g} s")
+
+
 def _check_zenoh_prefix(prefix: str) -> None:
     """A Zenoh key prefix: non-empty chunks separated by '/', no wildcards or special characters."""
     chunks = prefix.split("/")
@@ -505,6 +516,7 @@ def _checked_scenario(s: dict, raw: dict, path: Path | None, problems: Problems)
     for name, value in ctrl["parameters"].items():
         problems.check(_check_parameter_value, f"controller.parameters.{name}", value)
     problems.check(_check_zenoh_prefix, s["hil"]["zenoh_prefix"])
+    problems.check(_check_tick_lead, s["hil"])
     meta["plant"] = problems.check(_check_plant, meta["plant"], path, default="kinematic")
     for contract, fmu_name in meta["plant_names"].items():
         if contract not in CONTRACT:
