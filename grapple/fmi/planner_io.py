@@ -96,8 +96,8 @@ class PlannerIo:
 class ShadowStep:
     """A second instance of the planner FMU, stepped on the real one's latest inputs just before the
     real step and its outputs thrown away. Between two cycles of a 100 Hz loop this machine's caches
-    lose the FMU's code: its step takes 125 us cold against 6 us in a tight loop, and 20 us right
-    after the shadow's (bench/fmu_warm.py). The two instances share the FMU's binary, so the shadow's
+    lose the FMU's code: the rig's step takes about 100 us cold against 6 us in a tight loop, and 16 us
+    right after the shadow's (bench/fmu_warm.py). The two instances share the FMU's binary, so the shadow's
     step leaves the real one's code in the caches; the real instance, its inputs and outputs are
     untouched. A shadow step that fails ends the warming, never the run."""
 
