@@ -6,9 +6,13 @@ holds at the tracking point of the moving target for the whole rehearsal, once w
 frames (secoc: a MAC made or checked per frame on both sides) and once with plain ones, so the cost
 of the MACs shows side by side. In the same run, a bare ping-pong across two processes measures
 each transport alone (Zenoh: a pose message; CAN over the authenticated CAN link: a command frame),
-so the bridge's own share shows as a ratio; a second table splits the bridge's cycle into its stages
-(waiting for the joint states and the tick's samples, taking them, the FMU's inputs and step, making
-and signing the frames, sending them, status and records).
+so the bridge's own share shows as a ratio. The ping-pong is warm (a round trip every 5 ms, no
+authentication), so the same run also measures Zenoh as the rehearsal uses it: a camera sample put
+once per control period on the rig's authenticated sessions, stamp to callback, with neither the
+emulator's nor the bridge's work; the latency's ratio to that is a second row. A second table
+splits the bridge's cycle into its stages (waiting for the joint states and the tick's samples,
+taking them, the FMU's inputs and step, making and signing the frames, sending them, status and
+records).
 
     python bench/hil_latency.py [--seconds 120] [--stress | --ros2 | --live | --tick-lead]
 """
@@ -21,6 +25,7 @@ import json
 import os
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import tempfile
@@ -73,6 +78,70 @@ while time.monotonic() < deadline:
 bus.shutdown()
 session.close()
 """
+
+
+# the rig's camera topic, as the emulator publishes it: a sample per period on the rig's authenticated
+# sessions (the rig's and the bridge's users, with their access control), each stamped with the instant
+# it is put at, at SCHED_FIFO where granted, the publisher spinning to each instant as the emulator does
+CADENCE = """
+import os, struct, sys, time
+sys.path.insert(0, {root!r})
+from pathlib import Path
+from bus_adapters import zenoh_topics as zt
+from bus_adapters.can_link import load_or_create_key
+from grapple.spec.realtime import RIG_PRIORITY, enter_realtime, wait_until
+enter_realtime(RIG_PRIORITY)
+auth = zt.rig_auth(load_or_create_key(), zt.RIG_USER, Path({folder!r}))
+session = zt.open_session(zt.loopback_config({rig_port}, ({bridge_port},), auth=auth))
+keys = zt.Keys(zt.DEFAULT_PREFIX)
+pub = session.declare_publisher(keys.marker_pose, express=True)
+payload = zt.encode_pose(time.time(), zt.CAMERA_FRAME, [0.1, 0.2, 0.3], [0, 0, 0, 1])
+time.sleep(2.0)  # the bridge's session connects
+instant = time.monotonic()
+for _ in range({n}):
+    instant += {period}
+    wait_until(instant, 5e-4)
+    pub.put(struct.pack("<d", time.time()) + payload)
+    os.sched_yield()  # as the emulator: Zenoh's transmit thread at the loop's priority
+time.sleep(0.5)
+session.close()
+"""
+
+
+def zenoh_at_cadence(n: int = 1000, period_s: float = 0.01, cpus: tuple[int, ...] = ()) -> np.ndarray:
+    """One-way latencies (s) of a camera sample put once per period, stamp to the subscriber's callback,
+    on the rig's authenticated sessions across two processes (pinned and at --realtime like the
+    rehearsal's): the transport as the rehearsal uses it, without the emulator or the bridge."""
+    from bus_adapters.can_link import load_or_create_key
+    from grapple.spec.realtime import BRIDGE_PRIORITY, normal_priority
+
+    rig_port, bridge_port = _ports(2)
+    pinned = len(cpus) >= 2
+    with tempfile.TemporaryDirectory(prefix="grapple_bench_zenoh_") as folder:
+        auth = zt.rig_auth(load_or_create_key(), zt.BRIDGE_USER, Path(folder))
+        affinity = os.sched_getaffinity(0)
+        if pinned:
+            os.sched_setaffinity(0, {cpus[1]})
+        with contextlib.suppress(PermissionError, OSError):  # as the bridge's loop, where granted (no mlockall here)
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(BRIDGE_PRIORITY))
+        session = zt.open_session(zt.loopback_config(bridge_port, (rig_port,), auth=auth))
+        delays: list[float] = []
+        sub = session.declare_subscriber(zt.Keys(zt.DEFAULT_PREFIX).marker_pose,
+                                         lambda s: delays.append(time.time() - struct.unpack_from("<d", s.payload.to_bytes())[0]))
+        child = subprocess.Popen([sys.executable, "-c", CADENCE.format(root=str(ROOT), folder=folder, rig_port=rig_port,
+                                                                       bridge_port=bridge_port, n=n, period=period_s)],
+                                 preexec_fn=(lambda: os.sched_setaffinity(0, {cpus[0]})) if pinned else None)
+        try:
+            child.wait(timeout=n * period_s + 30)
+        finally:
+            if child.poll() is None:
+                os.kill(child.pid, signal.SIGKILL)
+                child.wait()
+            sub.undeclare()
+            session.close()
+            normal_priority()
+            os.sched_setaffinity(0, affinity)
+    return np.array(delays[10:])  # the first after the route's set-up left out
 
 
 def bare_transports(n: int = 500, cpus: tuple[int, ...] = ()) -> dict[str, np.ndarray]:
@@ -381,8 +450,10 @@ def main(argv: list[str] | None = None) -> int:
             except RehearsalFailed as exc:  # e.g. no rig key here: said in a line, not a traceback
                 console.print(f"[red]the {profile} rehearsal at {1 / period:.0f} Hz did not run:[/] {exc}")
                 return 2
-    console.print("bare transports: ping-pong across two processes ...")
+    console.print("bare transports: ping-pong across two processes, and a camera sample per period on the rig's sessions ...")
     bare = bare_transports(cpus=cpus)
+    cadence = zenoh_at_cadence(cpus=cpus)
+    cad_p50, cad_p99 = (float(np.percentile(cadence, q)) * 1e3 for q in (50, 99))
     zen_p50, zen_p99 = (float(np.percentile(bare["zenoh"], q)) * 1e3 for q in (50, 99))
     can_p50, can_p99 = (float(np.percentile(bare["can"], q)) * 1e3 for q in (50, 99))
     timing = {key: s["timing"] for key, s in runs.items()}
@@ -404,6 +475,11 @@ def main(argv: list[str] | None = None) -> int:
 
     row("pose-to-command latency, median (ms)", "pose_to_command_latency_p50_ms", zen_p50, "Zenoh one-way")
     row("pose-to-command latency, p99 (ms)", "pose_to_command_latency_p99_ms", zen_p99, "Zenoh one-way", f"<= {GOAL_P99_MS}")
+    # the same transport as the rehearsal uses it (its cadence, its authenticated sessions), without either process's work
+    row("  the same against Zenoh at the rig's cadence (p50)", "pose_to_command_latency_p50_ms", cad_p50,
+        "camera sample every 10 ms, rig sessions")
+    row("  the same against Zenoh at the rig's cadence (p99)", "pose_to_command_latency_p99_ms", cad_p99,
+        "camera sample every 10 ms, rig sessions")
     row("  of it, pose arrival to command (p99, ms)", "pose_arrival_to_command_p99_ms")
     row("control-period jitter, p99 (ms)", "period_jitter_p99_ms", goal=f"<= {GOAL_JITTER_P99_MS}")
     table.add_row("command frame, one-way (p50 / p99, ms)", *("" for _ in columns), f"{can_p50:.3f} / {can_p99:.3f} (CAN link)",
