@@ -306,6 +306,8 @@ def _assert_the_step_topics_decode_to_the_time_series(bridge_dir: Path) -> None:
         assert (status.phase, status.fault, status.close_gripper, status.offset) == (
             series["phase"][k], series["fault"][k], bool(series["close_gripper"][k]), series["offset_fmu_m"][k])
     assert max(s.attempt for _, s in topics["/planner/status"]) >= 1  # the FMU's own count, no longer left at zero
+    with open(bridge_dir / "run.mcap", "rb") as f:  # lz4 chunks: zstd's compression held the loop (grapple/records/mcap_record.py)
+        assert {c.compression for c in make_reader(f).get_summary().chunk_indexes} == {"lz4"}
 
 
 def _assert_the_bus_traffic_is_recorded_and_exports(bridge_dir: Path, summary: dict) -> None:

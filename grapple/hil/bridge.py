@@ -174,7 +174,8 @@ class HilBridge:
         # cycle, run.mcap a block of cycles at a time with the bus traffic
         self.writer = RunWriter(self.out_dir, ["t", "fmu_t", "phase", "fault", "stop_request", "vision_seq", "vision_valid"]
                                 + [f"q{i + 1}" for i in range(n)] + [f"qd{i + 1}" for i in range(n)]
-                                + [f"qd_cmd{i + 1}" for i in range(n)] + ["offset_fmu_m", "close_gripper", "compute_ms"])
+                                + [f"qd_cmd{i + 1}" for i in range(n)] + ["offset_fmu_m", "close_gripper", "compute_ms"],
+                                compression="lz4")  # the record thread shares the interpreter with the loop
         self.stack.callback(self.writer.close)
         # every record write happens on this thread, off the control loop (a full queue drops and counts)
         self.records = WriterThread()

@@ -86,6 +86,10 @@ STATUS_LEAVES = STAMP | {"fault": ("<u1", 1), "offset": ("<f8", 1), "capture_err
 # /planner/status leaves the FMU's outputs of the same name give (`captured` is the ground truth's)
 STATUS_OUTPUTS = ("phase", "fault", "offset", "capture_error", "close_gripper", "attempt", "abort_reason")
 CHUNK_BYTES = 64 * 1024
+# zstd for the smallest files; lz4 where a real-time loop shares the interpreter with the writer (the HIL
+# bridge): the SDK compresses a chunk inside log() without letting go of the interpreter, and zstd's
+# 0.3-0.5 ms there held a 500 Hz loop past its tick (jitter p99 0.95 ms against 0.16 ms with lz4)
+COMPRESSIONS = {"zstd": MCAPCompression.Zstd, "lz4": MCAPCompression.Lz4}
 # /tf: (the Recorder's pose columns, the child frame). The urdf/ frames carry the robot and target models of
 # /robot_description and /target_description (a viewer's URDF layer with frame prefix urdf/), apart from the
 # truth frames, which the models would otherwise give a second parent.
@@ -310,14 +314,16 @@ class RunMcap:
     """An open run.mcap: channels by key, ROS 2 messages serialised with the typestore, and the run's
     metadata (scenario, summary, the FMU) written at the end. Used as a context manager."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, compression: str = "zstd"):
+        """`compression`: of the chunks, "zstd" or "lz4" (COMPRESSIONS)."""
         self.path, self.store = Path(path), typestore()
         self._context = foxglove.Context()  # the file's own: no other file's channels log into it
         self._file = _McapFile(self.path)
-        # small chunks: a write cut short (a killed HIL process) loses only the chunk it was in; one
-        # compression thread, as a campaign's workers already use every core
+        # small chunks: a write cut short (a killed HIL process) loses only the chunk it was in; no
+        # compression thread, as a campaign's workers already use every core: each chunk is compressed
+        # in the log() call that fills it
         self.writer = self._checked(foxglove.open_mcap, self._file, context=self._context, writer_options=MCAPWriteOptions(
-            compression=MCAPCompression.Zstd, chunk_size=CHUNK_BYTES, profile="ros2", compression_threads=0))
+            compression=COMPRESSIONS[compression], chunk_size=CHUNK_BYTES, profile="ros2", compression_threads=0))
         self.channels: dict[str, foxglove.Channel] = {}  # by key; each numbers its messages from 1
         # by key: who else gets a channel's messages as written (the HIL bridge's live ROS 2 topics)
         self.mirrors: dict[str, Callable[[list[bytes]], None]] = {}

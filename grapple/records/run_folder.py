@@ -34,7 +34,8 @@ class RunWriter:
     """A run folder being written: timeseries.csv with `columns`, run.mcap (`mcap`, whose topics the
     caller opens), then summary.json, the figures and report.md at `finish`, which publishes it."""
 
-    def __init__(self, out_dir: Path, columns: Sequence[str]):
+    def __init__(self, out_dir: Path, columns: Sequence[str], compression: str = "zstd"):
+        """`compression`: run.mcap's chunks' (grapple.records.mcap_record.COMPRESSIONS)."""
         self.out_dir = Path(out_dir)
         self.out_dir.parent.mkdir(parents=True, exist_ok=True)
         self.folder = partial_folder(self.out_dir)
@@ -44,7 +45,7 @@ class RunWriter:
             self._series = open(self.folder / "timeseries.csv", "w", newline="")
             self._csv = csv.writer(self._series)
             self._csv.writerow(columns)
-            self.mcap = RunMcap(self.folder / "run.mcap")
+            self.mcap = RunMcap(self.folder / "run.mcap", compression)
         except BaseException:
             self.discard()
             raise
