@@ -470,7 +470,7 @@ def test_the_network_fmus_secoc_frames_are_the_rigs(bus_dist):
     from bus_adapters import secoc
     from bus_adapters.can_protocol import ENABLE
     from bus_adapters.dbc import database as dbc
-    from grapple.fmi.ls_bus import network_setup
+    from grapple.fmi.ls_bus import initialize_fmu, network_setup
 
     scenario = _scenario("paper_exp3_capture_static", "direct", duration_s=3.0)
     key = network_setup(scenario).key
@@ -501,8 +501,7 @@ def test_the_network_fmus_secoc_frames_are_the_rigs(bus_dist):
     # the other way: the rig's bridge code opens the sessions and commands the plant FMU's drives
     plant = PlannerFmu(bus_dist[("plant", "can")], event_mode=True)
     try:
-        network_setup(scenario).apply(plant)
-        plant.initialize(0.0, {"bus_profile": 1})
+        initialize_fmu(plant, {}, network_setup(scenario))  # the secoc profile, with the run's key
         terminal = ls_bus.can_terminal(plant.path)
         bridge = secoc.SecocBridge(key, nodes=(1, 2, 3, 7))
         for o in ls_bus.decode(plant.slave.getBinary([terminal.tx_data])[0]):

@@ -18,7 +18,7 @@ import numpy as np
 from grapple.cosim.pair import run_pair
 from grapple.fmi.fmu import PlannerFmu, check_parameters
 from grapple.fmi.fmu_plant import FmuPlant, PlantFmuError, make_any_plant
-from grapple.fmi.ls_bus import network_setup
+from grapple.fmi.ls_bus import initialize_fmu, network_setup
 from grapple.fmi.planner_io import COMMAND_OUTPUTS, READING_INPUTS, PlannerIo
 from grapple.records.folders import run_folder_lock
 from grapple.records.run_folder import write_run
@@ -48,9 +48,7 @@ class CoSimulation:
         except PlantFmuError as exc:
             self.fmu.close()
             raise ScenarioError(f"scenario.plant: {exc}") from None
-        if network is not None:
-            network.apply(self.fmu)
-        self.fmu.initialize(0.0, params | (network.parameters if network is not None else {}))
+        initialize_fmu(self.fmu, params, network)
         # on a bus, the pair loop moves the planner's values (its bus-fed readings are outputs of it then)
         self.io = PlannerIo(self.fmu) if scenario.bus_terminal is None else None
         self.input_variables = [(name, self.fmu.variables[name].size) for name in READING_INPUTS]

@@ -18,7 +18,7 @@ import numpy as np
 import pinocchio as pin
 
 from grapple.fmi.fmu import PlannerFmu, fmu_path, model_description, variables_of
-from grapple.fmi.ls_bus import NetworkSetup
+from grapple.fmi.ls_bus import NetworkSetup, initialize_fmu
 from grapple.spec.plant_names import (
     CONTRACT,
     COUNTERS,
@@ -80,26 +80,22 @@ class FmuPlant(Plant):
         self.path = Path(path)
         self.names = dict(names or {})
         self.network = network
-        self.bus = "can" if network is not None else None
         self.fmu: PlannerFmu | None = None
         self.scene: Scene | None = None
 
     def _reset_physics(self) -> None:
-        robot, config = self.robot, self.config
+        robot, config, network = self.robot, self.config, self.network
         if self.fmu is not None:
             self.fmu.close()
             self.fmu = None
-        problems = contract_problems(model_description(self.path), len(robot.arm_joints), self.names, self.bus is not None)
+        problems = contract_problems(model_description(self.path), len(robot.arm_joints), self.names, network is not None)
         if problems:
             raise PlantFmuError(f"{self.path.name} is not a plant FMU (docs/plant_fmu.md): " + "; ".join(problems))
-        self.fmu = PlannerFmu(self.path, instance_name=f"plant_{robot.name}", event_mode=self.bus is not None)
+        self.fmu = PlannerFmu(self.path, instance_name=f"plant_{robot.name}", event_mode=network is not None)
         known, name = self.fmu.variables, self.fmu_name
         params = {name(k): v for k, v in plant_parameters(config, robot.fov_deg).items() if name(k) in known}
-        if self.network is not None:
-            self.network.apply(self.fmu)
-            params |= self.network.parameters
-        self.fmu.initialize(0.0, params)
-        self.inputs = self.fmu.block([] if self.bus else [name(c) for c in INPUTS])
+        initialize_fmu(self.fmu, params, network)
+        self.inputs = self.fmu.block([] if network is not None else [name(c) for c in INPUTS])
         self.outputs = self.fmu.block([name(c) for c in (*PLANNER_READINGS, *TRUTH)])
         self.cmd = {c: self.inputs.values[name(c)] for c in INPUTS if name(c) in self.inputs.values}
         self.out = {c: self.outputs.values[name(c)] for c in (*PLANNER_READINGS, *TRUTH)}

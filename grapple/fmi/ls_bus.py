@@ -135,11 +135,16 @@ class NetworkSetup:
     parameters: dict
     key: bytes | None = None
 
-    def apply(self, fmu) -> None:
-        """Onto an instantiated network FMU (a grapple.fmi.fmu.PlannerFmu), before its initialize()."""
-        if self.key is not None:
+
+def initialize_fmu(fmu, parameters: dict, network: NetworkSetup | None) -> None:
+    """Initialize an instantiated FMU (a grapple.fmi.fmu.PlannerFmu) at t = 0 with `parameters`; a network
+    FMU (`network` given) gets its key first and its setup's parameters beside these."""
+    if network is not None:
+        if network.key is not None:
             vr = next(v.valueReference for v in fmu.md.modelVariables if v.name == "bus_key")
-            fmu.slave.setBinary([vr], [self.key])
+            fmu.slave.setBinary([vr], [network.key])
+        parameters = parameters | network.parameters
+    fmu.initialize(0.0, parameters)
 
 
 def network_setup(scenario) -> NetworkSetup | None:
