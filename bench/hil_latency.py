@@ -83,6 +83,7 @@ session.close()
 # the rig's camera topic, as the emulator publishes it: a sample per period on the rig's authenticated
 # sessions (the rig's and the bridge's users, with their access control), each stamped with the instant
 # it is put at, at SCHED_FIFO where granted, the publisher spinning to each instant as the emulator does
+# (hil.tick_lead_s's default)
 CADENCE = """
 import os, struct, sys, time
 sys.path.insert(0, {root!r})
@@ -100,7 +101,7 @@ time.sleep(2.0)  # the bridge's session connects
 instant = time.monotonic()
 for _ in range({n}):
     instant += {period}
-    wait_until(instant, 5e-4)
+    wait_until(instant, {lead})
     pub.put(struct.pack("<d", time.time()) + payload)
     os.sched_yield()  # as the emulator: Zenoh's transmit thread at the loop's priority
 time.sleep(0.5)
@@ -114,6 +115,7 @@ def zenoh_at_cadence(n: int = 1000, period_s: float = 0.01, cpus: tuple[int, ...
     rehearsal's): the transport as the rehearsal uses it, without the emulator or the bridge."""
     from bus_adapters.can_link import load_or_create_key
     from grapple.spec.realtime import BRIDGE_PRIORITY, normal_priority
+    from grapple.spec.scenario import SCHEMA
 
     rig_port, bridge_port = _ports(2)
     pinned = len(cpus) >= 2
@@ -129,7 +131,8 @@ def zenoh_at_cadence(n: int = 1000, period_s: float = 0.01, cpus: tuple[int, ...
         sub = session.declare_subscriber(zt.Keys(zt.DEFAULT_PREFIX).marker_pose,
                                          lambda s: delays.append(time.time() - struct.unpack_from("<d", s.payload.to_bytes())[0]))
         child = subprocess.Popen([sys.executable, "-c", CADENCE.format(root=str(ROOT), folder=folder, rig_port=rig_port,
-                                                                       bridge_port=bridge_port, n=n, period=period_s)],
+                                                                       bridge_port=bridge_port, n=n, period=period_s,
+                                                                       lead=SCHEMA["hil"]["tick_lead_s"].default)],
                                  preexec_fn=(lambda: os.sched_setaffinity(0, {cpus[0]})) if pinned else None)
         try:
             child.wait(timeout=n * period_s + 30)
@@ -476,10 +479,11 @@ def main(argv: list[str] | None = None) -> int:
     row("pose-to-command latency, median (ms)", "pose_to_command_latency_p50_ms", zen_p50, "Zenoh one-way")
     row("pose-to-command latency, p99 (ms)", "pose_to_command_latency_p99_ms", zen_p99, "Zenoh one-way", f"<= {GOAL_P99_MS}")
     # the same transport as the rehearsal uses it (its cadence, its authenticated sessions), without either process's work
-    row("  the same against Zenoh at the rig's cadence (p50)", "pose_to_command_latency_p50_ms", cad_p50,
-        "camera sample every 10 ms, rig sessions")
-    row("  the same against Zenoh at the rig's cadence (p99)", "pose_to_command_latency_p99_ms", cad_p99,
-        "camera sample every 10 ms, rig sessions")
+    secoc = timing[columns[0]]
+    table.add_row("  the same against Zenoh at the rig's cadence (p50 / p99)", *("" for _ in columns),
+                  f"{cad_p50:.3f} / {cad_p99:.3f} (camera sample every 10 ms, rig sessions)",
+                  f"{secoc['pose_to_command_latency_p50_ms'] / cad_p50:.1f} / {secoc['pose_to_command_latency_p99_ms'] / cad_p99:.1f}",
+                  "")
     row("  of it, pose arrival to command (p99, ms)", "pose_arrival_to_command_p99_ms")
     row("control-period jitter, p99 (ms)", "period_jitter_p99_ms", goal=f"<= {GOAL_JITTER_P99_MS}")
     table.add_row("command frame, one-way (p50 / p99, ms)", *("" for _ in columns), f"{can_p50:.3f} / {can_p99:.3f} (CAN link)",
