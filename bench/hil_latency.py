@@ -14,7 +14,7 @@ splits the bridge's cycle into its stages (waiting for the joint states and the 
 taking them, the FMU's inputs and step, making and signing the frames, sending them, status and
 records).
 
-    python bench/hil_latency.py [--seconds 120] [--stress | --ros2 | --live | --tick-lead]
+    python bench/hil_latency.py [--seconds 120] [--stress | --ros2 | --live | --tick-lead | --idle-states]
 """
 
 from __future__ import annotations
@@ -200,12 +200,14 @@ def bare_transports(n: int = 500, cpus: tuple[int, ...] = ()) -> dict[str, np.nd
 
 
 def rehearsal(seconds: float, cpus: tuple[int, ...] = (), profile: str = "secoc", realtime: bool = True,
-              period_s: float = 0.01, ros2: str = "bridge", live_view: bool = False, tick_lead_s: float | None = None) -> dict:
+              period_s: float = 0.01, ros2: str = "bridge", live_view: bool = False, tick_lead_s: float | None = None,
+              allow_idle_states: bool = False) -> dict:
     """The exp4 rehearsal, holding at the tracking point, at a control period of `period_s`; `cpus`: pin
     the emulator to the first, the bridge to the second; `realtime`: both at --realtime (their default),
     else at --no-realtime; `ros2`: hil.ros2 (docs/ros2.md); `live_view`: the bridge with --live-view, and a
     viewer in this process subscribed to every channel (its message count in the summary's live_view);
-    `tick_lead_s`: hil.tick_lead_s (None: the scenario's default)."""
+    `tick_lead_s`: hil.tick_lead_s (None: the scenario's default); `allow_idle_states`: both processes
+    with --allow-idle-states."""
     tmp = Path(tempfile.mkdtemp(prefix="grapple_hil_bench_"))
     can_port, emu_port, bridge_port = _ports(3)
     text = (ROOT / "hil_scenarios" / "paper_exp4_moving_target.toml").read_text()
@@ -221,6 +223,7 @@ def rehearsal(seconds: float, cpus: tuple[int, ...] = (), profile: str = "secoc"
     cli = [sys.executable, "-m", "grapple.cli"]
     emulator_cpu, bridge_cpu = (["--cpu", str(cpus[0])], ["--cpu", str(cpus[1])]) if len(cpus) >= 2 else ([], [])
     scheduling = ["--realtime" if realtime else "--no-realtime"]
+    scheduling += ["--allow-idle-states"] if allow_idle_states else []
     emulator_cpu, bridge_cpu = emulator_cpu + scheduling, bridge_cpu + scheduling
     emulator = subprocess.Popen(cli + ["rig-emulator", str(scenario), "--out", str(tmp / "emulator")] + emulator_cpu,
                                 cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -367,21 +370,36 @@ def live_view_table(seconds: float, cpus: tuple[int, ...], rounds: int = 2) -> T
 
 
 def tick_lead_table(seconds: float, cpus: tuple[int, ...], rounds: int = 3) -> Table:
-    """The secoc rehearsal at 100 Hz and 500 Hz with hil.tick_lead_s = 0 (both processes sleep to the
-    tick) and at its default (the emulator spins to its instant, the bridge warms the FMU with a shadow
-    step and polls the bus), alternated for `rounds` rounds; per round the ratio default / 0."""
+    """The secoc rehearsal with hil.tick_lead_s = 0 (both processes sleep to the tick) and at its
+    default (the emulator spins to its instant, the bridge warms the FMU with a shadow step and polls
+    the bus), side by side."""
     from grapple.spec.scenario import SCHEMA
 
     lead = SCHEMA["hil"]["tick_lead_s"].default
-    runs: dict[tuple[float, float], list[dict]] = {}
+    return side_by_side_table(seconds, cpus, f"hil.tick_lead_s = 0 and {lead * 1e3:g} ms",
+                              {"tick_lead_s = 0": {"tick_lead_s": 0.0}, f"tick_lead_s = {lead:g}": {"tick_lead_s": lead}},
+                              rounds)
+
+
+def idle_states_table(seconds: float, cpus: tuple[int, ...], rounds: int = 3) -> Table:
+    """The secoc rehearsal at --realtime with --allow-idle-states (the CPUs idle as usual) and without
+    it (the default: both processes hold the CPUs out of their idle states), side by side."""
+    return side_by_side_table(seconds, cpus, "the CPUs' idle states allowed and held off (--realtime's default)",
+                              {"--allow-idle-states": {"allow_idle_states": True}, "held off": {}}, rounds)
+
+
+def side_by_side_table(seconds: float, cpus: tuple[int, ...], what: str, variants: dict[str, dict], rounds: int) -> Table:
+    """The secoc rehearsal at 100 Hz and 500 Hz in each of two `variants` (a label and the rehearsal's
+    keyword arguments), alternated for `rounds` rounds; per round the ratio second / first."""
+    (first, first_kw), (second, second_kw) = variants.items()
+    runs: dict[tuple[float, str], list[dict]] = {}
     for period in PERIODS_S:
         for _ in range(rounds):
-            for tick_lead in (0.0, lead):
-                runs.setdefault((period, tick_lead), []).append(rehearsal(seconds, cpus, "secoc", period_s=period,
-                                                                          tick_lead_s=tick_lead))
-    table = Table(title=f"secoc rehearsal with hil.tick_lead_s = 0 and {lead * 1e3:g} ms, {seconds:.0f} s a run, {rounds} "
-                  "alternating rounds (each round's value; the ratio per round)")
-    for col in ("figure", "period", "tick_lead_s = 0", f"tick_lead_s = {lead:g}", "ratio", "goal"):
+            for label, kwargs in ((first, first_kw), (second, second_kw)):
+                runs.setdefault((period, label), []).append(rehearsal(seconds, cpus, "secoc", period_s=period, **kwargs))
+    table = Table(title=f"secoc rehearsal with {what}, {seconds:.0f} s a run, {rounds} alternating rounds (each round's "
+                  "value; the ratio per round)")
+    for col in ("figure", "period", first, second, "ratio", "goal"):
         table.add_column(col, justify="right")
     figures = (("pose-to-command latency p50 (ms)", lambda r: r["timing"]["pose_to_command_latency_p50_ms"], ""),
                ("pose-to-command latency p99 (ms)", lambda r: r["timing"]["pose_to_command_latency_p99_ms"], "<= 1.0"),
@@ -391,12 +409,12 @@ def tick_lead_table(seconds: float, cpus: tuple[int, ...], rounds: int = 3) -> T
                ("deadline misses", lambda r: r["timing"]["deadline_misses"], "0"))
     for period in PERIODS_S:
         for name, get, goal in figures:
-            without, with_lead = ([get(r) for r in runs[(period, tick_lead)]] for tick_lead in (0.0, lead))
-            ratios = [f"{b / a:.2f}" if a else "-" for a, b in zip(without, with_lead, strict=True)]
-            table.add_row(name, f"{1 / period:.0f} Hz", ", ".join(f"{v:g}" for v in without),
-                          ", ".join(f"{v:g}" for v in with_lead), ", ".join(ratios), goal)
+            before, after = ([get(r) for r in runs[(period, label)]] for label in (first, second))
+            ratios = [f"{b / a:.2f}" if a else "-" for a, b in zip(before, after, strict=True)]
+            table.add_row(name, f"{1 / period:.0f} Hz", ", ".join(f"{v:g}" for v in before),
+                          ", ".join(f"{v:g}" for v in after), ", ".join(ratios), goal)
         table.add_row("safe stops", f"{1 / period:.0f} Hz",
-                      *(str(sum(bool(r["stop_reason"]) for r in runs[(period, t)])) for t in (0.0, lead)), "", "0")
+                      *(str(sum(bool(r["stop_reason"]) for r in runs[(period, label)])) for label in (first, second)), "", "0")
     return table
 
 
@@ -425,6 +443,8 @@ def main(argv: list[str] | None = None) -> int:
                         "the bridge's live view and a viewer subscribed to every channel, side by side")
     parser.add_argument("--tick-lead", action="store_true", help="instead: the secoc rehearsal at 100 and 500 Hz with "
                         "hil.tick_lead_s = 0 and at its default, side by side")
+    parser.add_argument("--idle-states", action="store_true", help="instead: the secoc rehearsal at 100 and 500 Hz "
+                        "with --allow-idle-states and without it (the CPUs held out of their idle states), side by side")
     parser.add_argument("--no-pin", action="store_true", help="let the OS place the processes (default: the emulator "
                         "and the bridge each on its own CPU, as on a rig's control computer)")
     args = parser.parse_args(argv)
@@ -442,6 +462,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.tick_lead:
         console.print(tick_lead_table(args.seconds, cpus))
+        return 0
+    if args.idle_states:
+        console.print(idle_states_table(args.seconds, cpus))
         return 0
     runs = {}  # (profile, period) -> summary.json
     for period in PERIODS_S:

@@ -240,10 +240,40 @@ def test_a_realtime_rehearsal_keeps_its_deadlines_with_both_cores_busy(tmp_path)
     if granted["policy"] != "SCHED_FIFO":  # a machine that refuses it says so, and that is all this test can see
         assert "real-time partly refused" in run.logs["bridge"], run.logs["bridge"]
         pytest.skip(f"SCHED_FIFO refused here: {granted['refused']}")
-    assert granted == {"policy": "SCHED_FIFO", "priority": 80, "memory_locked": True, "refused": [], "asked": True}
-    assert "real-time: SCHED_FIFO priority 79, memory locked" in run.logs["emulator"]
+    from grapple.spec.realtime import CPU_LATENCY_DEVICE
+
+    if os.access(CPU_LATENCY_DEVICE, os.W_OK):  # both processes hold the CPUs out of their idle states
+        assert granted == {"policy": "SCHED_FIFO", "priority": 80, "memory_locked": True, "cpus_held_awake": True,
+                           "refused": [], "asked": True}
+        assert "real-time: SCHED_FIFO priority 79, memory locked, CPUs held out of idle states" in run.logs["emulator"]
+    else:  # refused, said, and the run goes on at SCHED_FIFO
+        assert not granted["cpus_held_awake"] and granted["refused"][0].startswith(CPU_LATENCY_DEVICE), granted
+        assert "real-time partly refused, running at SCHED_FIFO priority 79" in run.logs["emulator"]
     assert summary["captured"] and not summary["safe_stop"], summary["stop_reason"]
     assert summary["timing"]["deadline_misses"] == 0, summary["timing"]
+
+
+def test_the_cpu_latency_hold_writes_zero_once_and_a_missing_device_is_an_oserror(tmp_path, monkeypatch):
+    """--realtime's hold on the CPUs' idle states: 0 us written to the PM QoS device, the file kept
+    open (the kernel drops the limit when it closes), a second ask a no-op; no device, an OSError
+    (enter_realtime says it among what was refused)."""
+    from grapple.spec import realtime
+
+    device = tmp_path / "cpu_dma_latency"
+    device.write_bytes(b"")
+    monkeypatch.setattr(realtime, "CPU_LATENCY_DEVICE", str(device))
+    monkeypatch.setattr(realtime, "_cpu_latency_hold", [])
+    realtime.hold_cpu_latency(0)
+    realtime.hold_cpu_latency(0)
+    assert device.read_bytes() == (0).to_bytes(4, "little") and len(realtime._cpu_latency_hold) == 1
+    os.close(realtime._cpu_latency_hold.pop())
+    monkeypatch.setattr(realtime, "CPU_LATENCY_DEVICE", str(tmp_path / "absent"))
+    with pytest.raises(FileNotFoundError):
+        realtime.hold_cpu_latency(0)
+    assert realtime._cpu_latency_hold == []
+    refused = {"policy": "SCHED_FIFO", "priority": 80, "memory_locked": True, "cpus_held_awake": False,
+               "refused": [f"{tmp_path / 'absent'} (No such file or directory: ...)"]}
+    assert realtime.describe(refused).startswith("real-time partly refused, running at SCHED_FIFO priority 80: ")
 
 
 def test_rehearsal_captures_the_moving_target_without_contact(tmp_path):

@@ -163,7 +163,11 @@ def transport_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--realtime", action=argparse.BooleanOptionalAction,
                         help="the loop at SCHED_FIFO (bridge 80, emulator 79) with its memory locked, as on a rig's control "
                         "computer; refused parts are said once and the run goes on (default: on; --no-realtime for a shared "
-                        "machine where the rehearsal must not outrank anything)")
+                        "machine where the rehearsal must not outrank anything); it also holds every CPU out of its idle "
+                        "states while the process runs (/dev/cpu_dma_latency at 0 us)")
+    parser.add_argument("--allow-idle-states", action="store_true",
+                        help="with --realtime: let the CPUs idle as usual (saves power on a laptop; a CPU woken from idle "
+                        "starts the loop's tick later)")
     parser.add_argument("--out", type=folder_arg, help="run folder (default runs/<scenario>_hil for the bridge, "
                         "runs/<scenario>_emulator for the emulator)")
     parser.add_argument("--cpu", type=int, help="pin the process to this CPU (Linux; default: not pinned); keeps the emulator and the "

@@ -64,7 +64,7 @@ def _realtime(args: argparse.Namespace, priority: int) -> dict:
     threads inherit it; said in one line either way, with how not to ask when it was refused unasked."""
     if args.realtime is False:
         return NOT_ASKED
-    granted = enter_realtime(priority)
+    granted = enter_realtime(priority, hold_cpus_awake=not args.allow_idle_states)
     said = describe_realtime(granted)
     if granted["refused"] and args.realtime is None:
         said += " (asked by default; --no-realtime does not ask)"

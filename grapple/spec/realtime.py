@@ -1,8 +1,12 @@
 """Real-time scheduling for the HIL processes, as a rig's control computer runs its loop: SCHED_FIFO
 at a fixed priority (the loop preempts anything at normal priority on its CPU; threads started after
 it inherit it, so the transports' receive threads do too), memory locked (mlockall: no page fault
-stalls the loop), the CPU of --cpu. Where the machine refuses (no CAP_SYS_NICE, an RLIMIT_RTPRIO of
-0, no CAP_IPC_LOCK and a low RLIMIT_MEMLOCK), it says so once and runs on at normal priority.
+stalls the loop), the CPU of --cpu, and the CPUs kept out of their idle states while the process runs
+(/dev/cpu_dma_latency held at 0 us, as cyclictest does: a CPU woken from an idle state, or a virtual
+CPU its host descheduled while it idled, starts the loop's tick late and with cold caches; it costs
+power, on every CPU, which is why --allow-idle-states leaves them be). Where the machine refuses (no
+CAP_SYS_NICE, an RLIMIT_RTPRIO of 0, no CAP_IPC_LOCK and a low RLIMIT_MEMLOCK, no write access to
+/dev/cpu_dma_latency), it says so once and runs on at normal priority.
 
 Threads that work for the loop (the record writer) step one priority below it (`below_the_loop()`): the
 loop preempts them, and processes at normal priority do not, for a thread preempted while it holds
@@ -18,6 +22,7 @@ import ctypes
 import ctypes.util
 import gc
 import os
+import struct
 import sys
 import time
 
@@ -26,14 +31,25 @@ import time
 BRIDGE_PRIORITY, RIG_PRIORITY = 80, 79
 MCL_CURRENT, MCL_FUTURE = 1, 2
 NOT_ASKED = {"policy": "SCHED_OTHER", "asked": False}  # what a process run without --realtime reports
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"  # the kernel's PM QoS limit on CPU wake-up latency (us)
+_cpu_latency_hold: list[int] = []  # the open file that holds the limit: the kernel drops it when it closes
 LOOP_SWITCH_INTERVAL_S = 1e-4
 _DEFAULT_SWITCH_INTERVAL_S = sys.getswitchinterval()
 
 
-def enter_realtime(priority: int) -> dict:
-    """SCHED_FIFO at `priority` for this thread (and the threads it starts) and mlockall; what was
+def enter_realtime(priority: int, hold_cpus_awake: bool = True) -> dict:
+    """SCHED_FIFO at `priority` for this thread (and the threads it starts), mlockall and, with
+    `hold_cpus_awake`, the CPUs' wake-up latency held at 0 for the life of the process; what was
     granted and what refused, for summary.json (timing.realtime) and one line to the console."""
-    granted: dict = {"policy": "SCHED_OTHER", "priority": 0, "memory_locked": False, "refused": []}
+    granted: dict = {"policy": "SCHED_OTHER", "priority": 0, "memory_locked": False, "cpus_held_awake": False,
+                     "refused": []}
+    if hold_cpus_awake:
+        try:
+            hold_cpu_latency(0)
+            granted["cpus_held_awake"] = True
+        except OSError as exc:
+            granted["refused"].append(f"{CPU_LATENCY_DEVICE} ({exc.strerror or exc}: needs write access to it; "
+                                      "--allow-idle-states does not ask)")
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
         granted.update(policy="SCHED_FIFO", priority=priority)
@@ -47,6 +63,20 @@ def enter_realtime(priority: int) -> dict:
         granted["refused"].append(f"mlockall ({os.strerror(ctypes.get_errno())}: needs CAP_IPC_LOCK or a larger "
                                   "RLIMIT_MEMLOCK)")
     return granted
+
+
+def hold_cpu_latency(microseconds: int) -> None:
+    """Hold every CPU's wake-up latency at most `microseconds` until this process ends (OSError where
+    the device is missing or not writable). At 0 the kernel's idle loop polls rather than halts."""
+    if _cpu_latency_hold:
+        return
+    fd = os.open(CPU_LATENCY_DEVICE, os.O_WRONLY | os.O_CLOEXEC)
+    try:
+        os.write(fd, struct.pack("<i", microseconds))
+    except OSError:
+        os.close(fd)
+        raise
+    _cpu_latency_hold.append(fd)
 
 
 def loop_begins() -> None:
@@ -79,8 +109,9 @@ def normal_priority() -> None:
 
 
 def describe(granted: dict) -> str:
-    if granted["policy"] == "SCHED_FIFO" and granted["memory_locked"]:
-        return f"real-time: SCHED_FIFO priority {granted['priority']}, memory locked"
+    if not granted["refused"]:
+        awake = ", CPUs held out of idle states" if granted["cpus_held_awake"] else ""
+        return f"real-time: SCHED_FIFO priority {granted['priority']}, memory locked{awake}"
     done = f"SCHED_FIFO priority {granted['priority']}" if granted["policy"] == "SCHED_FIFO" else "normal priority"
     return f"real-time partly refused, running at {done}: " + "; ".join(granted["refused"])
 
