@@ -289,7 +289,8 @@ def test_rehearsal_captures_the_moving_target_without_contact(tmp_path):
     stages = t["stages_us"]  # the cycle's budget: every stage measured, each within the cycle
     assert tuple(stages) == STAGES and all(0 <= v["p50"] <= v["p99"] < 2e4 for v in stages.values()), stages  # 1.5 periods at most
     assert stages["FMU step and outputs"]["p50"] > 0 and stages["make and sign the frames"]["p50"] > 0
-    assert stages["warm the FMU (shadow step)"]["p99"] > 0  # hil.tick_lead_s's shadow step, before the rig's ticks
+    # hil.tick_lead_s's shadow step, before the rig's ticks: in most cycles, late arrivals of the states or not
+    assert stages["warm the FMU (shadow step)"]["p50"] > 0, stages
     drives = summary["drives"]
     assert drives["rejected_bad_mac"] == drives["rejected_no_session"] == drives["counter_gaps"] == 0
     assert drives["accepted"] > 4000 and "plain" not in run.logs["bridge"]  # the authenticated profile, by default

@@ -41,6 +41,9 @@ OUTPUTS = ("qd_cmd", "qdd_cmd", "phase", "offset", "capture_error", "close_gripp
 EMULATOR_LOST_S = 2.0  # no joint state for this long: the emulator is gone
 RECORD_BLOCK_CYCLES = 10  # run.mcap takes the FMU steps and bus traffic of this many cycles at a time
 WARMUP_CYCLES = 10  # left out of the loop statistics
+# how fast the bridge's expectation of the rig's tick follows arrivals later than it (a route that got
+# longer, the two clocks' drift: 200 ppm at 100 Hz); earlier ones it takes at once
+TICK_CREEP_S = 2e-6
 # the cycle's budget, stage by stage (summary.json timing.stages_us, bench/hil_latency.py's table)
 STAGES = ("wait for the joint states", "warm the FMU (shadow step)", "wait for the tick's samples", "take the samples", "fill the FMU inputs",
           "FMU step and outputs", "make and sign the frames", "send the frames", "status and records")
@@ -219,6 +222,7 @@ class HilBridge:
         self.enabled_at = time.monotonic()
         loop_begins()  # until close
         self.last_start = time.monotonic()
+        self.states_due: float | None = None  # monotonic s (_expect_next_tick)
         self.seen_seq = 0
         self.motion = StepStatistics(self.period, self.qd_max, self.qdd_max, link.velocities())
         # the cycles' joint rates, phases, offsets and faults, folded into the statistics a block at a time
@@ -234,11 +238,12 @@ class HilBridge:
         if time.monotonic() - self.enabled_at >= self.scenario.duration_s:
             return self._ended()
         began = time.perf_counter()
-        # asleep on the bus until hil.tick_lead_s before the rig's next tick (as the last one's states came),
+        # asleep on the bus until hil.tick_lead_s before the rig's next tick (when its states are due),
         # then the shadow FMU step and polling: neither a cold FMU nor a wake-up's latency is on the tick's path
         warm_s = 0.0
         lead = self.hil["tick_lead_s"]
-        synced = link.wait_for_states(self.last_start, self.last_start + (period - lead if lead else 1.5 * period))
+        due = self.states_due if self.states_due is not None else self.last_start + period
+        synced = link.wait_for_states(self.last_start, due - lead if lead else self.last_start + 1.5 * period)
         if not synced and lead:  # the usual case: the states were not early
             warming = time.perf_counter()
             self.shadow.step(period)
@@ -247,8 +252,11 @@ class HilBridge:
         states_in = time.perf_counter()
         start = time.monotonic()
         t = start - self.enabled_at
-        if not synced:
+        if synced:
+            self._expect_next_tick(start)
+        else:
             timing.missed_syncs += 1
+            self.states_due = None  # learnt again from the next states that come
         timing.starts.append(start)
         self.last_start = start
         inbox.wait_for_tick(start - 0.5 * period)
@@ -318,6 +326,19 @@ class HilBridge:
         if (delay := start + period - time.monotonic()) > 0 and not synced:
             time.sleep(delay)  # no rig clock this cycle: keep our own period
         return True
+
+    def _expect_next_tick(self, arrived: float) -> None:
+        """When the rig's next states are due: a period after the earliest arrival of the recent ticks'
+        states. Anchored on the last arrival alone, one late arrival (a slow route that tick) made the
+        bridge sleep past the lead of the next, which came on time, and skip its shadow step."""
+        period = self.period
+        if self.states_due is None:
+            self.states_due = arrived + period
+            return
+        due = self.states_due
+        due += round((arrived - due) / period) * period  # ticks the bridge did not see, or a rig that re-phased
+        due = arrived if arrived < due else due + min(arrived - due, TICK_CREEP_S)
+        self.states_due = due + period
 
     def _fold_motion(self, rows: int) -> None:
         self.motion.add(*(block[:rows] for block in self.motion_block))
