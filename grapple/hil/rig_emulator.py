@@ -136,11 +136,11 @@ class RigEmulator:
         if self.stop.reason is not None:
             return False
         now = time.monotonic()
-        # the tick's instant: what was made before it goes out, the samples and then the drives' state frames
-        # (of the plant as the last tick left it, echoing the last command accepted); the physics runs
-        # after, off their path
-        self.sensors.send_prepared()
+        # the tick's instant: what was made before it goes out, the drives' state frames (of the plant as
+        # the last tick left it, echoing the last command accepted) and then the samples, the longer route:
+        # the bridge takes the states while the samples are on their way; the physics runs after, off their path
         drives.send_prepared()
+        self.sensors.send_prepared()
         if self.started is None:
             if drives.enabled:
                 self.started = now
