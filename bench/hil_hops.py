@@ -40,7 +40,7 @@ TRACE_S = 3.0  # of each rehearsal, in its middle
 _CALL = re.compile(r"^\s*(?P<at>[\d.]+) \(\s*(?P<took>[\d.]+) ms\): (?P<comm>[^/]+)/(?P<tid>\d+) "
                    r"(?P<call>sendto|recvfrom)\(fd: (?P<fd>\d+).*\)\s+= (?P<bytes>\d+)$")
 HOPS = ("rig's Zenoh send to the bridge's Zenoh read", "rig's CAN send to the bridge's CAN read",
-        "bridge's CAN read to its command send", "rig's Zenoh send to the bridge's command send")
+        "bridge's CAN read to its command send", "rig's first send of the tick to the bridge's command send")
 
 
 @dataclass(frozen=True)
@@ -69,8 +69,9 @@ def parse_trace(text: str) -> list[Call]:
 
 def hops(calls: list[Call], emulator_pid: int, bridge_pid: int, tids: dict[int, int], period_ms: float) -> dict[str, np.ndarray]:
     """Per tick, each of HOPS (ms). A tick is the emulator loop's sendto (its drives' state frames, on
-    the CAN link); its Zenoh samples are the emulator's Zenoh transmit sends within a period before
-    it; the bridge's reads and its command send are the first after them. `tids`: thread id -> pid."""
+    the CAN link); its Zenoh samples are the emulator's Zenoh transmit sends within half a period of
+    it (before or after it: the rig's order); the bridge's reads and its command send are the first after
+    them. `tids`: thread id -> pid."""
 
     def of(pid: int, main: bool, call: str, prefix: str = "") -> list[Call]:
         return [c for c in calls if tids.get(c.tid) == pid and c.call == call and (c.tid == pid) == main
@@ -92,10 +93,11 @@ def hops(calls: list[Call], emulator_pid: int, bridge_pid: int, tids: dict[int, 
         if tick.start - last_tick < period_ms / 2:  # a second write of the same tick's frames
             continue
         last_tick = tick.start
-        zenoh = [c for c in rig_zenoh if tick.start - period_ms / 2 < c.start <= tick.start]
+        zenoh = [c for c in rig_zenoh if abs(c.start - tick.start) < period_ms / 2]  # before or after, as the rig orders them
         if not zenoh:
             continue
         sent = zenoh[0].start
+        first = min(sent, tick.start)
         zenoh_in = first_after(bridge_zenoh, sent, period_ms / 2)
         can_in = first_after(bridge_can, tick.start, period_ms / 2)
         if zenoh_in is None or can_in is None:
@@ -105,7 +107,7 @@ def hops(calls: list[Call], emulator_pid: int, bridge_pid: int, tids: dict[int, 
         command = first_after(bridge_sends, can_in.end, min(period_ms, (later[0] if later else np.inf) - can_in.end))
         if command is None:
             continue
-        rows.append((zenoh_in.end - sent, can_in.end - tick.start, command.start - can_in.end, command.start - sent))
+        rows.append((zenoh_in.end - sent, can_in.end - tick.start, command.start - can_in.end, command.start - first))
     table = np.array(rows).reshape(-1, len(HOPS))
     return {hop: table[:, i] for i, hop in enumerate(HOPS)}
 
