@@ -54,7 +54,7 @@ class LoopTiming:
     period: float
     starts: list
     compute: list  # cycle start to last command frame handed over (s)
-    latencies: list  # pose stamp to the command that used it (s)
+    latencies: list  # pose stamp to the command that used it (s), from cycle WARMUP_CYCLES on
     waits: list = field(default_factory=list)  # pose arrival to that command (s): the bridge's own share
     transport: list = field(default_factory=list)  # pose stamp to its arrival (s): Zenoh's share
     missed_syncs: int = 0
@@ -223,6 +223,7 @@ class HilBridge:
         loop_begins()  # until close
         self.last_start = time.monotonic()
         self.states_due: float | None = None  # monotonic s (_expect_next_tick)
+        self.transport_from = 0  # the first of inbox.transport_delays in the statistics
         self.seen_seq = 0
         self.motion = StepStatistics(self.period, self.qd_max, self.qdd_max, link.velocities())
         # the cycles' joint rates, phases, offsets and faults, folded into the statistics a block at a time
@@ -284,9 +285,11 @@ class HilBridge:
         stepped = time.perf_counter()
         sent = link.send_commands(y["qd_cmd"], y["qdd_cmd"], bool(y["close_gripper"][0]))
         handed_over = time.perf_counter()
-        if vision is not None and vision_seq != self.seen_seq:
+        if vision is not None and vision_seq != self.seen_seq and k >= WARMUP_CYCLES:
             timing.latencies.append(time.time() - vision.stamp - (time.monotonic() - sent))
             timing.waits.append(sent - vision.received_at)
+        if k == WARMUP_CYCLES:  # the poses' transport delays from here on, as the latencies (the routes' set-up left out)
+            self.transport_from = len(inbox.transport_delays)
         self.seen_seq = vision_seq
         timing.compute.append(sent - start)
         phase = int(y["phase"][0])
@@ -386,7 +389,7 @@ class HilBridge:
         scenario, fmu, link, inbox = self.scenario, self.fmu, self.link, self.inbox
         sim_time = self.rehearsed_s if self.rehearsed_s is not None else time.monotonic() - self.enabled_at
         wall = time.monotonic() - self.wall0
-        self.timing.transport = list(inbox.transport_delays)
+        self.timing.transport = list(inbox.transport_delays[self.transport_from:])
         link.enable(False)  # the last frame, before the emulator is told: it is counted like every other
         for _ in range(3):
             inbox.publish_status(0, "finished", {"finished": True})
