@@ -17,6 +17,7 @@ kernel.perf_event_paranoid <= -1).
 from __future__ import annotations
 
 import argparse
+import bisect
 import os
 import re
 import shutil
@@ -85,7 +86,9 @@ def hops(calls: list[Call], emulator_pid: int, bridge_pid: int, tids: dict[int, 
     bridge_sends = of(bridge_pid, True, "sendto")
 
     def first_after(series: list[Call], t: float, within: float) -> Call | None:
-        return next((c for c in series if t <= c.start < t + within), None)
+        """The first call of `series` (in the order they began) starting in [t, t + within)."""
+        i = bisect.bisect_left(series, t, key=lambda c: c.start)
+        return series[i] if i < len(series) and series[i].start < t + within else None
 
     rows = []
     last_tick = -np.inf
@@ -103,8 +106,8 @@ def hops(calls: list[Call], emulator_pid: int, bridge_pid: int, tids: dict[int, 
         if zenoh_in is None or can_in is None:
             continue
         # the command answers this tick only if it leaves before the next tick's states are read
-        later = [c.start for c in bridge_can if c.start > can_in.end + 0.05]
-        command = first_after(bridge_sends, can_in.end, min(period_ms, (later[0] if later else np.inf) - can_in.end))
+        next_read = first_after(bridge_can, can_in.end + 0.05, np.inf)
+        command = first_after(bridge_sends, can_in.end, min(period_ms, (next_read.start if next_read else np.inf) - can_in.end))
         if command is None:
             continue
         rows.append((zenoh_in.end - sent, can_in.end - tick.start, command.start - can_in.end, command.start - first))
