@@ -72,7 +72,7 @@ def hold_cpu_latency(microseconds: int) -> None:
         return
     fd = os.open(CPU_LATENCY_DEVICE, os.O_WRONLY | os.O_CLOEXEC)
     try:
-        os.write(fd, struct.pack("<i", microseconds))
+        os.write(fd, struct.pack("=i", microseconds))  # the kernel reads a native s32
     except OSError:
         os.close(fd)
         raise
