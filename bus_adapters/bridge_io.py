@@ -100,6 +100,7 @@ class JointLink:
         self.rng = np.random.default_rng(seed)
         self._delayed: deque[tuple[float, can.Message]] = deque()
         self._outbox: list[can.Message] | None = None  # the frames of the send_commands under way
+        self.handed_over_at = time.monotonic()  # when the last frames went to the transport
         self._heartbeat_counter = 0
         self.transport_error: str | None = None  # set once the bus fails; nothing is sent after it
         self._gripper_sent: bool | None = None
@@ -165,11 +166,11 @@ class JointLink:
 
     def _transmit_all(self, frames: np.ndarray) -> None:
         """Send a frame array in order: at once to a transport that takes several in one write (the CAN
-        link's send_frames), else python-can frame by frame."""
-        if not len(frames):
-            return
-        if self.transport_error is not None:
+        link's send_frames), else python-can frame by frame; `handed_over_at` says when they were
+        handed over (monotonic s)."""
+        if not len(frames) or self.transport_error is not None:
             self.counters.frames_unsent += len(frames)
+            self.handed_over_at = time.monotonic()
             return
         sent = 0
         try:
@@ -182,6 +183,7 @@ class JointLink:
                     sent += 1
         except Exception as exc:  # any backend's failure (each python-can transport raises its own types)
             self.transport_error = f"{type(exc).__name__}: {exc}"
+        self.handed_over_at = time.monotonic()  # before the record's copy: the frames are the transport's now
         self.counters.frames_sent += sent
         self.counters.frames_unsent += len(frames) - sent
         if self.traffic is not None and sent:
@@ -255,9 +257,9 @@ class JointLink:
             self._make_commands(now, qd_cmd, qdd_cmd, close_gripper)
         finally:
             frames, self._outbox = self._outbox, None
-        self._note_counters()
         self._transmit_all(joined(frames) if frames else frames_of([]))
-        return time.monotonic()
+        self._note_counters()  # for the states that echo them, filed after this
+        return self.handed_over_at
 
     def _make_commands(self, now: float, qd_cmd: np.ndarray, qdd_cmd: np.ndarray, close_gripper: bool) -> None:
         self.flush_delayed(now)

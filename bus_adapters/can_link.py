@@ -526,8 +526,15 @@ class CanLinkBus(can.BusABC):
         self._write(_pack([msg], self._out), timeout)
 
     def send_frames(self, frames: np.ndarray, timeout: float | None = None) -> None:
-        """A frame array (bus_adapters.frame_core) in one write, in order: a cycle's commands leave together."""
-        self._write(self._out.seal(frames), timeout)
+        """A frame array (bus_adapters.frame_core) in one write, in order: a cycle's commands leave
+        together, sealed and written by the frame core in one call (the rest, if the socket took only
+        part, as `send` writes)."""
+        try:
+            taken, records = self._out.send(frames, self.sock.fileno())
+        except OSError as exc:
+            raise can.CanOperationError(f"CAN link: {exc}") from exc
+        if records:
+            self._write(records[taken:], timeout)
 
     def _write(self, records: bytes, timeout: float | None) -> None:
         view = memoryview(records)

@@ -29,7 +29,7 @@ from bus_adapters.dbc import (
     JOINT_STATE_BASE,
     database,
 )
-from bus_adapters.frame_core import MessageEncoder
+from bus_adapters.frame_core import CommandCore, MessageEncoder
 from bus_adapters.transports import SetupError
 
 ENABLE, DISABLE, ESTOP = 1, 0, 2
@@ -82,8 +82,9 @@ class JointCommandFrames:
                  *self._command_signing(joint)) for i, joint in enumerate(joints)]
 
     def joint_commands(self, velocity, acceleration, enable: bool = True):
-        """The command frames of joints 1..len(velocity), as a frame array (made by the frame core)."""
-        return self._encoder().encode(self._command_items(range(1, len(velocity) + 1), velocity, acceleration, enable))
+        """The command frames of joints 1..len(velocity), as a frame array, made by the frame core in one
+        call (`commands`, a CommandCore: the same frames as joint_command's, from the same counters)."""
+        return self.commands.make(velocity, acceleration, enable)
 
     def joint_command(self, joint: int, velocity: float, acceleration: float = 0.0, enable: bool = True) -> can.Message:
         return self._encoder().messages(self._command_items([joint], [velocity], [acceleration], enable))[0]
@@ -95,7 +96,8 @@ class CommandSigner(JointCommandFrames):
     profile = "plain"
 
     def __init__(self) -> None:
-        self.counters: dict[int, int] = {}
+        self.commands = CommandCore(self.profile)
+        self.counters = self.commands.sent  # frame id -> last counter sent (the joints' in the core)
         self.last_reject: str | None = None  # why read() refused its last frame
 
     def ready(self) -> bool:

@@ -16,10 +16,15 @@
    pointers (no OpenSSL headers are needed to build this), with each key's inner and outer states
    computed once: 0.13 us a MAC, where libcrypto's one-shot HMAC() takes 3.5 (its look-ups per call). */
 
+#define _POSIX_C_SOURCE 200809L /* send() and its flags under -std=c99 */
+
+#include <errno.h>
 #include <math.h>
 #include <stddef.h>
 #include <stdint.h>
 #include <string.h>
+#include <sys/socket.h>
+#include <sys/types.h>
 
 #include "can_signals.h" /* fmu_src/: the signal layouts and the CRC, as the FMUs' CAN terminal reads them */
 
@@ -184,6 +189,16 @@ long gc_link_seal(gc_sealer *s, const gc_frame *frames, long n, const uint32_t *
         out += RECORD_BYTES + TAG_BYTES, written++;
     }
     return written;
+}
+
+/* the frames sealed into out (as gc_link_seal, unfiltered) and written to the socket fd in one
+   non-blocking send; returns the bytes it took (fewer than n records' worth: the caller writes the
+   rest from out), or -errno */
+long gc_link_send(gc_sealer *s, const gc_frame *frames, long n, int fd, uint8_t *out) {
+    size_t bytes = (size_t)gc_link_seal(s, frames, n, NULL, NULL, -1, out) * (RECORD_BYTES + TAG_BYTES);
+    ssize_t sent = send(fd, out, bytes, MSG_DONTWAIT | MSG_NOSIGNAL);
+    if (sent < 0) return errno == EAGAIN || errno == EWOULDBLOCK ? 0 : -errno;
+    return (long)sent;
 }
 
 /* n records into frames, in order; returns how many verified (the first that does not ends it) */
@@ -352,37 +367,93 @@ long gc_take(gc_core *c, const gc_frame *frames, long n, double now) {
    and its MAC the truncated HMAC-SHA256 under the 16-byte key keys[16 i] over the identifier, the
    whole freshness value and the bytes before the MAC; a checked one's counter field the low bits of
    counts[i], and its CRC byte the CRC-8 over the identifier's low byte and the bytes before it */
+/* one frame of message m under identifier id from its field values v (see gc_encode); key: the
+   secoc MAC's (NULL for a checked or plain message) */
+static void encode_one(const gc_message *m, uint32_t id, const double *v, const gc_hmac_key *key, uint64_t count,
+                       gc_frame *f) {
+    uint64_t bits = 0;
+    for (int k = 0; k < m->n_fields; k++) {
+        const gc_field *field = &m->f[k];
+        if (k == m->mac || k == m->crc) continue;
+        if (k == m->fresh || k == m->counter) {
+            uint64_t mask = field->length >= 64 ? ~0ull : ((1ull << field->length) - 1);
+            bits |= (count & mask) << field->start;
+        } else {
+            bits |= can_encoded(field, v[k]);
+        }
+    }
+    memset(f, 0, sizeof *f);
+    f->id = id, f->dlc = (uint8_t)m->length;
+    can_put_le(f->data, bits, m->length);
+    if (m->mac >= 0) {
+        int mac_bytes = m->f[m->mac].length / 8, head = m->length - mac_bytes;
+        uint8_t mac[32];
+        frame_mac(key, f->id, count, f->data, head, mac);
+        memcpy(f->data + head, mac, (size_t)mac_bytes);
+    } else if (m->crc >= 0) {
+        f->data[m->length - 1] = can_crc8_j1850((uint8_t)f->id, f->data, m->length - 1);
+    }
+}
+
+/* n frames: frame i of message table[which[i]], its identifier ids[i], its field k the value
+   values[i * MAX_FIELDS + k]. A signed message's freshness field carries the low bits of counts[i]
+   and its MAC the truncated HMAC-SHA256 under the 16-byte key keys[16 i] over the identifier, the
+   whole freshness value and the bytes before the MAC; a checked one's counter field the low bits of
+   counts[i], and its CRC byte the CRC-8 over the identifier's low byte and the bytes before it */
 void gc_encode(const gc_message *table, const int32_t *which, const uint32_t *ids, const double *values,
                const uint8_t *keys, const uint64_t *counts, long n, gc_frame *out) {
     for (long i = 0; i < n; i++) {
         const gc_message *m = &table[which[i]];
-        const double *v = values + i * MAX_FIELDS;
-        gc_frame *f = &out[i];
-        uint64_t bits = 0, count = counts[i];
-        for (int k = 0; k < m->n_fields; k++) {
-            const gc_field *field = &m->f[k];
-            if (k == m->mac || k == m->crc) continue;
-            if (k == m->fresh || k == m->counter) {
-                uint64_t mask = field->length >= 64 ? ~0ull : ((1ull << field->length) - 1);
-                bits |= (count & mask) << field->start;
-            } else {
-                bits |= can_encoded(field, v[k]);
-            }
-        }
-        memset(f, 0, sizeof *f);
-        f->id = ids[i], f->dlc = (uint8_t)m->length;
-        can_put_le(f->data, bits, m->length);
-        if (m->mac >= 0) {
-            int mac_bytes = m->f[m->mac].length / 8, head = m->length - mac_bytes;
-            uint8_t mac[32];
-            gc_hmac_key k;
-            hmac_key(&k, keys + 16 * i, 16);
-            frame_mac(&k, f->id, count, f->data, head, mac);
-            memcpy(f->data + head, mac, (size_t)mac_bytes);
-        } else if (m->crc >= 0) {
-            f->data[m->length - 1] = can_crc8_j1850((uint8_t)f->id, f->data, m->length - 1);
-        }
+        gc_hmac_key k;
+        if (m->mac >= 0) hmac_key(&k, keys + 16 * i, 16);
+        encode_one(m, ids[i], values + i * MAX_FIELDS, &k, counts[i], &out[i]);
     }
+}
+
+/* The bridge's side of the joint commands (bridge_io.JointLink's usual cycle): a JointCommand per
+   joint from the joint rates and accelerations, at the joint's next counter or freshness, in one
+   call, as the profiles' joint_commands make them through gc_encode. The counters and freshness
+   values live here (Python's rules for single frames and syncs read and write them too). */
+typedef struct {
+    int32_t secoc, joint_command_base, velocity, acceleration, enable, pad; /* velocity ..: fields of `command` */
+    gc_message command;
+    gc_hmac_key session_mac_key[MAX_JOINTS], no_session_key; /* no session: a zero key, as the profile signs then */
+    int32_t has_session[MAX_JOINTS];
+    uint64_t sent[MAX_JOINTS]; /* secoc: the last freshness sent in the joint's session; plain: the last counter */
+    int32_t has_sent[MAX_JOINTS];
+} gc_commands;
+
+size_t gc_commands_size(void) { return sizeof(gc_commands); }
+
+void gc_set_command_key(gc_commands *c, int joint, const uint8_t *key16) { /* key16 NULL: no session */
+    c->has_session[joint] = key16 != NULL;
+    if (key16 != NULL) hmac_key(&c->session_mac_key[joint], key16, 16);
+}
+
+void gc_commands_init(gc_commands *c) {
+    static const uint8_t zeros[16];
+    hmac_key(&c->no_session_key, zeros, 16);
+}
+
+/* joints 1..n's command frames (Enable = enable) into out; returns n. secoc: a joint in session at
+   its next freshness under its session key, one without at freshness 1 under the zero key (a frame
+   no drive accepts; its freshness is not kept); plain: at its next 4-bit counter */
+long gc_joint_commands(gc_commands *c, long n, const double *rate, const double *accel, int enable, gc_frame *out) {
+    for (long j = 0; j < n; j++) {
+        double v[MAX_FIELDS] = {0};
+        v[c->velocity] = rate[j], v[c->acceleration] = accel[j], v[c->enable] = enable;
+        uint64_t last = c->has_sent[j] ? c->sent[j] : 0, count;
+        const gc_hmac_key *key = NULL;
+        if (c->secoc) {
+            key = c->has_session[j] ? &c->session_mac_key[j] : &c->no_session_key;
+            count = c->has_session[j] ? last + 1 : 1;
+        } else {
+            count = (last + 1) & 0xF;
+        }
+        if (!c->secoc || c->has_session[j]) c->sent[j] = count, c->has_sent[j] = 1;
+        encode_one(&c->command, (uint32_t)(c->joint_command_base + j + 1), v, key, count, &out[j]);
+    }
+    return n;
 }
 
 /* The drives' side (the rig emulator): the joint command frames they accept, applied to the drives'

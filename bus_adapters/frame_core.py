@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import os
 import struct
 from collections.abc import Iterator, MutableMapping
 from pathlib import Path
@@ -125,6 +126,16 @@ def _load() -> ctypes.CDLL:
         lib.gc_link_open.restype = ctypes.c_long
         lib.gc_link_open.argtypes = [ctypes.POINTER(_Sealer), ctypes.c_char_p, ctypes.c_long, ctypes.c_void_p]
         lib.gc_encode.argtypes = [ctypes.c_void_p] + [ctypes.c_void_p] * 5 + [ctypes.c_long, ctypes.c_void_p]
+        lib.gc_commands_size.restype = ctypes.c_size_t
+        if lib.gc_commands_size() != ctypes.sizeof(_Commands):
+            raise RuntimeError(f"{SOURCE.name} and {Path(__file__).name} disagree on the commands' table")
+        lib.gc_set_command_key.argtypes = [ctypes.POINTER(_Commands), ctypes.c_int, ctypes.c_char_p]
+        lib.gc_commands_init.argtypes = [ctypes.POINTER(_Commands)]
+        lib.gc_joint_commands.restype = ctypes.c_long
+        lib.gc_joint_commands.argtypes = [ctypes.POINTER(_Commands), ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p,
+                                          ctypes.c_int, ctypes.c_void_p]
+        lib.gc_link_send.restype = ctypes.c_long
+        lib.gc_link_send.argtypes = [ctypes.POINTER(_Sealer), ctypes.c_void_p, ctypes.c_long, ctypes.c_int, ctypes.c_void_p]
         lib.gc_drives_size.restype = ctypes.c_size_t
         if lib.gc_drives_size() != ctypes.sizeof(_Drives):
             raise RuntimeError(f"{SOURCE.name} and {Path(__file__).name} disagree on the drives' table")
@@ -236,6 +247,18 @@ class LinkSealer:
         ids, masks, count = (None, None, -1) if filters is None else filters.arrays
         written = self._lib.gc_link_seal(self._s, frames.ctypes.data, n, ids, masks, count, self._out)
         return ctypes.string_at(self._out, written * RECORD)
+
+    def send(self, frames: np.ndarray, fd: int) -> tuple[int, bytes]:
+        """Seals the frames (unfiltered) and writes their records to the non-blocking socket `fd` in one
+        call: (bytes the socket took, the records); the caller writes what it did not take. OSError
+        when the socket fails."""
+        n = len(frames)
+        if len(self._out) < n * RECORD:
+            self._out = ctypes.create_string_buffer(2 * n * RECORD)
+        taken = self._lib.gc_link_send(self._s, frames.ctypes.data, n, fd, self._out)
+        if taken < 0:
+            raise OSError(-taken, os.strerror(-taken))
+        return taken, self._out.raw[:n * RECORD] if taken < n * RECORD else b""
 
     def open(self, records: bytes, out: np.ndarray) -> int:
         """Opens whole records into `out` (at least as long); returns how many verified: fewer than
@@ -462,6 +485,63 @@ class StateKeys(MutableMapping):
 
     def __len__(self) -> int:
         return sum(1 for _ in self)
+
+
+class _Commands(ctypes.Structure):
+    """frame_core.c's gc_commands."""
+
+    _fields_ = [("secoc", ctypes.c_int32), ("joint_command_base", ctypes.c_int32), ("velocity", ctypes.c_int32),
+                ("acceleration", ctypes.c_int32), ("enable", ctypes.c_int32), ("pad", ctypes.c_int32),
+                ("command", _Message), ("session_mac_key", _HmacKey * MAX_JOINTS), ("no_session_key", _HmacKey),
+                ("has_session", _I), ("sent", ctypes.c_uint64 * MAX_JOINTS), ("has_sent", _I)]
+
+
+class CommandCore:
+    """The bridge's joint commands, made by the core a cycle at a time: per joint its last counter
+    (plain) or freshness in its session (secoc) and its session key. `sent` is that store as a
+    mapping by frame identifier (other identifiers in a dict), for the profile's own rules."""
+
+    def __init__(self, profile: str):
+        self._lib, c = _load(), _Commands()
+        encoder = MessageEncoder(profile)
+        frame_id = JOINT_COMMAND_BASE + 1  # every joint's JointCommand has the same layout
+        ctypes.memmove(ctypes.byref(c.command), ctypes.byref(encoder.table[encoder.index[frame_id]]), ctypes.sizeof(_Message))
+        names = encoder.fields[frame_id]
+        c.secoc, c.joint_command_base = int(profile == "secoc"), JOINT_COMMAND_BASE
+        c.velocity, c.acceleration, c.enable = (names.index(k) for k in ("VelocityCmd", "AccelCmd", "Enable"))
+        self._lib.gc_commands_init(c)
+        self.table = c
+        self._store = (np.ctypeslib.as_array(c.sent), np.ctypeslib.as_array(c.has_sent))
+        self.sent = SlotMap({JOINT_COMMAND_BASE + j + 1: j for j in range(MAX_JOINTS)}, *self._store)
+        self.rate, self.accel = np.zeros(MAX_JOINTS), np.zeros(MAX_JOINTS)
+        self.out = frames_array(MAX_JOINTS)
+        self._pointers = (self.rate.ctypes.data, self.accel.ctypes.data)
+        self._out = self.out.ctypes.data
+
+    def set_session(self, joint: int, key: bytes | None) -> None:
+        """Joint `joint`'s (1-based) session key, or None once it has none (secoc)."""
+        if 1 <= joint <= MAX_JOINTS:
+            self._lib.gc_set_command_key(self.table, joint - 1, key)
+
+    def open_session(self, node: int, key: bytes) -> MutableMapping[int, int]:
+        """A new session on a node (secoc): its last freshness sent by frame identifier, from none; a
+        joint's commands' kept here."""
+        if not 1 <= node <= MAX_JOINTS:
+            return {}
+        frame_id = JOINT_COMMAND_BASE + node
+        self.sent.pop(frame_id, None)
+        self.set_session(node, key)
+        return SlotMap({frame_id: node - 1}, *self._store)
+
+    def make(self, rate: np.ndarray, accel: np.ndarray, enable: bool = True) -> np.ndarray:
+        """The command frames of joints 1..len(rate), each joint's counter or freshness advanced: the
+        core's buffer, valid until the next call (a structured array's copy costs more than the call)."""
+        n = len(rate)
+        if n > MAX_JOINTS:
+            raise ValueError(f"at most {MAX_JOINTS} joints")
+        self.rate[:n], self.accel[:n] = rate, accel
+        self._lib.gc_joint_commands(self.table, n, *self._pointers, int(enable), self._out)
+        return self.out[:n]
 
 
 class _Drives(ctypes.Structure):

@@ -25,6 +25,7 @@ from __future__ import annotations
 import hashlib
 import hmac
 import os
+from collections.abc import MutableMapping
 from dataclasses import dataclass, field
 
 import can
@@ -45,7 +46,7 @@ from bus_adapters.dbc import (
     state_frame_ids,
     state_node,
 )
-from bus_adapters.frame_core import MessageEncoder
+from bus_adapters.frame_core import CommandCore, MessageEncoder
 
 LABEL = b"grapple-secoc/1 "
 
@@ -149,7 +150,7 @@ class _Codec:
 class _BridgeSession:
     nonce: int
     key: bytes
-    sent: dict[int, int] = field(default_factory=dict)  # frame id -> last freshness sent
+    sent: MutableMapping[int, int] = field(default_factory=dict)  # frame id -> last freshness sent
 
 
 class SecocBridge(JointCommandFrames):
@@ -163,7 +164,8 @@ class SecocBridge(JointCommandFrames):
         self.challenges: dict[int, int] = {}  # node -> its current challenge (from its heartbeat)
         self.state_keys: dict[int, bytes] = {}
         self.received: dict[int, int] = {}  # state frame id -> last freshness accepted
-        self.sessions: dict[int, _BridgeSession] = {}
+        self.sessions: dict[int, _BridgeSession] = {}  # opened and ended through _open_session and _end_session
+        self.commands = CommandCore(self.profile)  # the joints' command freshness and session keys, for the frame core
         self.nodes = nodes  # the nodes to enable (set by the link: its joints and the gripper)
         self.rejected = RejectCounters()
         self.last_reject: str | None = None  # why read() refused its last frame
@@ -191,14 +193,23 @@ class SecocBridge(JointCommandFrames):
                 if command == DISABLE or node not in self.challenges:
                     continue  # nothing to disable; a node we have not heard from cannot be opened
                 nonce = int.from_bytes(os.urandom(3), "big")
-                session = _BridgeSession(nonce, session_key(self.rig_key, node, self.challenges[node], nonce))
-                self.sessions[node] = session
+                session = self._open_session(node, nonce, session_key(self.rig_key, node, self.challenges[node], nonce))
                 frames.append(self.codec.sign(frame_id, {"Command": command, "BridgeNonce": nonce}, session.key, 0))
             else:
                 frames.append(self._signed(node, frame_id, {"Command": command, "BridgeNonce": session.nonce}))
             if command != ENABLE:
-                del self.sessions[node]
+                self._end_session(node)
         return frames
+
+    def _open_session(self, node: int, nonce: int, key: bytes) -> _BridgeSession:
+        """A new session on a node: its commands' freshness from 0 (a joint's kept by the frame core)."""
+        session = _BridgeSession(nonce, key, self.commands.open_session(node, key))
+        self.sessions[node] = session
+        return session
+
+    def _end_session(self, node: int) -> None:
+        if self.sessions.pop(node, None) is not None:
+            self.commands.set_session(node, None)
 
     def _next_freshness(self, frame_id: int) -> int:
         session = self.sessions.get(frame_id - JOINT_COMMAND_BASE)
@@ -265,7 +276,7 @@ class SecocBridge(JointCommandFrames):
                 self.state_keys[node] = state_key(self.rig_key, node, challenge)
                 for i in state_frame_ids(node):
                     self.received.pop(i, None)
-                self.sessions.pop(node, None)  # the node has left our session (restarted, or ended it)
+                self._end_session(node)  # the node has left our session (restarted, or ended it)
             return message.name, signals
         node = state_node(frame_id)
         if node is None:

@@ -16,6 +16,7 @@ import can
 import numpy as np
 import pytest
 
+from bus_adapters import secoc
 from bus_adapters.bridge_io import JointLink
 from bus_adapters.can_protocol import DISABLE, ENABLE, NMT_OPERATIONAL, bridge_side, drive_side, frame_crc
 from bus_adapters.dbc import GRIPPER_NODE, database
@@ -246,3 +247,51 @@ def test_the_compiled_command_taker_applies_what_the_drives_rules_apply(profile,
     assert taken > 0.6 * 400 * N, taken  # the compiled path did the work, not the fallback
     counts = compiled.side.counts
     assert counts.rejected > 0 and counts.counter_gaps > 0  # the faults reached the rules
+
+
+class _DictStore:
+    """A bridge side's command store as dicts, the core not involved (CommandCore's interface)."""
+
+    def open_session(self, node: int, key: bytes) -> dict:
+        return {}
+
+    def set_session(self, joint: int, key: bytes | None) -> None:
+        pass
+
+
+@pytest.mark.parametrize("profile", ["secoc", "plain"])
+def test_the_cores_joint_commands_are_the_frames_the_profile_makes_one_at_a_time(profile, monkeypatch):
+    """A cycle's command frames from the core (joint_commands, in one call) against the same frames
+    made one at a time by the profile's rules (joint_command), on a twin bridge side, through
+    sessions opened, ended by a disable, ended by a drive's new challenge and opened again: the same
+    bytes, the same counters to echo, the same syncs."""
+    monkeypatch.setattr(secoc.os, "urandom", lambda n: bytes(range(1, n + 1)))  # both sides draw the same nonces
+    _deterministic_challenges(monkeypatch)
+    drives = drive_side(profile, KEY, N)
+    core, rules = bridge_side(profile, KEY, N), bridge_side(profile, KEY, N)
+    rules.commands = _DictStore()  # the twin keeps every counter and freshness in Python dicts
+    if profile == "plain":
+        rules.counters = {}
+    rng = np.random.default_rng(17)
+    for k in range(120):
+        if profile == "secoc":
+            if k == 60:
+                drives._new_challenge(2)  # joint 2's drive restarted: its session is gone until the next enable
+            for node in [*range(1, N + 1), GRIPPER_NODE]:
+                heartbeat = drives.encoder.messages(drives.heartbeat_items(node, NMT_OPERATIONAL, k, 0))[0]
+                core.read(heartbeat), rules.read(heartbeat)
+        if k in (0, 40, 80):
+            assert [m.data for m in core.enable_frames(ENABLE)] == [m.data for m in rules.enable_frames(ENABLE)]
+        if k == 30:
+            assert [m.data for m in core.enable_frames(DISABLE)] == [m.data for m in rules.enable_frames(DISABLE)]
+        # rates and accelerations beyond the DBC's ranges and a NaN too: held as the encoder holds them
+        rate, accel = rng.uniform(-3, 3, N), rng.uniform(-50, 50, N)
+        rate[k % N] = np.nan if k % 11 == 0 else rate[k % N]
+        enable = k % 13 != 0
+        made = as_frames(core.joint_commands(rate, accel, enable=enable))
+        one_at_a_time = [rules.joint_command(j + 1, rate[j], accel[j], enable=enable) for j in range(N)]
+        assert [(f.arbitration_id, f.data) for f in made] == [(m.arbitration_id, bytes(m.data)) for m in one_at_a_time], k
+        assert [core.last_counter(j) for j in range(1, N + 1)] == [rules.last_counter(j) for j in range(1, N + 1)]
+        assert [m.data for m in core.sync_frames()] == [m.data for m in rules.sync_frames()]
+    if profile == "secoc":  # the run went through each kind of session change
+        assert sorted(core.sessions) == [*range(1, N + 1), GRIPPER_NODE]
