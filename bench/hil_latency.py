@@ -149,7 +149,17 @@ def zenoh_at_cadence(n: int = 1000, period_s: float = 0.01, cpus: tuple[int, ...
 
 def bare_transports(n: int = 500, cpus: tuple[int, ...] = ()) -> dict[str, np.ndarray]:
     """One-way latencies (half the round trip) of each transport alone, across two processes (pinned
-    like the rehearsal's when `cpus` has two entries: the echo on the first, this side on the second)."""
+    like the rehearsal's when `cpus` has two entries: the echo on the first, this side on the second),
+    with the CPUs held out of their idle states as the rehearsals hold them (where this process may)."""
+    from grapple.spec.realtime import cpu_latency_held
+
+    with contextlib.ExitStack() as stack:
+        with contextlib.suppress(OSError):  # not allowed here: neither are the rehearsals'
+            stack.enter_context(cpu_latency_held(0))
+        return _ping_pong(n, cpus)
+
+
+def _ping_pong(n: int, cpus: tuple[int, ...]) -> dict[str, np.ndarray]:
     main_port, echo_port, can_port = _ports(3)
     server = CanLinkServer("grapple_bench", can_port, load_or_create_key(create=True))
     local = open_bus(BusConfig("virtual", "grapple_bench"))

@@ -18,6 +18,7 @@ writer thread or a transport's callback runs Python waits for the interpreter at
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import gc
@@ -25,6 +26,7 @@ import os
 import struct
 import sys
 import time
+from collections.abc import Iterator
 
 # below the kernel's own threaded interrupts (50) on a PREEMPT_RT kernel would starve them: above
 # them, as ros2_control's realtime loop documents; the emulator one below the bridge
@@ -65,18 +67,33 @@ def enter_realtime(priority: int, hold_cpus_awake: bool = True) -> dict:
     return granted
 
 
-def hold_cpu_latency(microseconds: int) -> None:
-    """Hold every CPU's wake-up latency at most `microseconds` until this process ends (OSError where
-    the device is missing or not writable). At 0 the kernel's idle loop polls rather than halts."""
-    if _cpu_latency_hold:
-        return
+def _latency_request(microseconds: int) -> int:
+    """An open request to the kernel for CPU wake-up latency at most `microseconds`, held while the
+    file is open (OSError where the device is missing or not writable)."""
     fd = os.open(CPU_LATENCY_DEVICE, os.O_WRONLY | os.O_CLOEXEC)
     try:
         os.write(fd, struct.pack("=i", microseconds))  # the kernel reads a native s32
     except OSError:
         os.close(fd)
         raise
-    _cpu_latency_hold.append(fd)
+    return fd
+
+
+def hold_cpu_latency(microseconds: int) -> None:
+    """Hold every CPU's wake-up latency at most `microseconds` until this process ends (OSError where
+    the device is missing or not writable). At 0 the kernel's idle loop polls rather than halts."""
+    if not _cpu_latency_hold:
+        _cpu_latency_hold.append(_latency_request(microseconds))
+
+
+@contextlib.contextmanager
+def cpu_latency_held(microseconds: int) -> Iterator[None]:
+    """As hold_cpu_latency, for the block only (a benchmark's measurement beside a rehearsal's)."""
+    fd = _latency_request(microseconds)
+    try:
+        yield
+    finally:
+        os.close(fd)
 
 
 def loop_begins() -> None:
