@@ -28,7 +28,7 @@ from bus_adapters.dbc import (
     STATE_SYNC_BASE,
     state_node,
 )
-from bus_adapters.frame_core import FrameCore, as_frames, as_messages, frames_of, joined, take_in_runs
+from bus_adapters.frame_core import RECORD, CommandCore, FrameCore, as_frames, as_messages, frames_of, joined, take_in_runs
 from bus_adapters.secoc import SecocBridge
 from bus_adapters.traffic import Traffic
 
@@ -184,6 +184,10 @@ class JointLink:
         except Exception as exc:  # any backend's failure (each python-can transport raises its own types)
             self.transport_error = f"{type(exc).__name__}: {exc}"
         self.handed_over_at = time.monotonic()  # before the record's copy: the frames are the transport's now
+        self._count_sent(frames, sent)
+
+    def _count_sent(self, frames: np.ndarray, sent: int) -> None:
+        """The first `sent` of these frames went out, the rest did not: counted, and recorded."""
         self.counters.frames_sent += sent
         self.counters.frames_unsent += len(frames) - sent
         if self.traffic is not None and sent:
@@ -250,23 +254,50 @@ class JointLink:
 
     def send_commands(self, qd_cmd: np.ndarray, qdd_cmd: np.ndarray, close_gripper: bool) -> float:
         """One command frame per joint and one for the gripper, in one write where the transport takes
-        one; returns the time the last was handed over."""
+        one; returns the time the joint commands were handed over."""
+        began = time.perf_counter()  # making and signing the frames, apart from handing them over (the cycle's budget)
+        commands = self.signer.joint_commands(qd_cmd[:self.n], qdd_cmd[:self.n])
+        return self.send_made(commands, close_gripper, time.perf_counter() - began)
+
+    @property
+    def commands(self) -> CommandCore:
+        """The frame core that makes the joint commands (for compiled code that makes them itself)."""
+        return self.signer.commands
+
+    def direct_send(self) -> tuple[int, int, int, int] | None:
+        """How compiled code writes frames to this link's transport itself (CanLinkBus.direct_send), or
+        None where it cannot (python-can transports)."""
+        direct = getattr(self.bus, "direct_send", None)
+        return direct() if direct is not None else None
+
+    def sends_directly(self, now: float) -> bool:
+        """Whether this cycle's joint commands may go out through direct_send: no failed transport, no
+        command fault acting, no delayed frame waiting to go first."""
+        return self.transport_error is None and not self._delayed and self._fault(now) is None
+
+    def send_made(self, commands: np.ndarray, close_gripper: bool, encoding_s: float, written: int | None = None,
+                  handed_over: float = 0.0) -> float:
+        """The joint commands made (by send_commands, or by compiled code from the frame core), on the
+        bus with the gripper's command and the heartbeat when due, in one write; `written`: compiled
+        code already wrote that many bytes of their records through direct_send, at `handed_over`, and
+        the rest follows. Returns when the joint commands were handed over (monotonic s)."""
         now = time.monotonic()
         self._outbox = []
         try:
-            self._make_commands(now, qd_cmd, qdd_cmd, close_gripper)
+            self._make_commands(now, commands, close_gripper, encoding_s, written, handed_over)
         finally:
             frames, self._outbox = self._outbox, None
+        commands_at = self.handed_over_at
         self._transmit_all(joined(frames) if frames else frames_of([]))
         self._note_counters()  # for the states that echo them, filed after this
-        return self.handed_over_at
+        return commands_at if written is not None else self.handed_over_at
 
-    def _make_commands(self, now: float, qd_cmd: np.ndarray, qdd_cmd: np.ndarray, close_gripper: bool) -> None:
+    def _make_commands(self, now: float, commands: np.ndarray, close_gripper: bool, encoding: float,
+                       written: int | None, handed_over: float) -> None:
         self.flush_delayed(now)
-        began = time.perf_counter()  # making and signing the frames, apart from handing them over (the cycle's budget)
-        commands = self.signer.joint_commands(qd_cmd[:self.n], qdd_cmd[:self.n])
-        encoding = time.perf_counter() - began
-        if self._fault(now) is None:
+        if written is not None:
+            self._finish_direct(commands, written, handed_over)
+        elif self._fault(now) is None:
             self._outbox.append(commands)
         else:  # the rehearsal's command faults act frame by frame
             for frame in as_messages(commands):
@@ -286,6 +317,17 @@ class JointLink:
             self._transmit(heartbeat(BRIDGE_NODE, NMT_OPERATIONAL, self._heartbeat_counter))
             for frame in self.signer.sync_frames():  # the drives catch up after lost commands (secoc); as the
                 self._transmit(frame)  # heartbeat, outside the rehearsal's command faults
+
+    def _finish_direct(self, commands: np.ndarray, written: int, handed_over: float) -> None:
+        """The joint commands compiled code wrote `written` bytes of: the rest written, all counted."""
+        try:
+            self.bus.finish_direct(len(commands), written)
+            sent = len(commands)
+        except Exception as exc:  # as _transmit_all: the transport's own error types
+            self.transport_error = f"{type(exc).__name__}: {exc}"
+            sent = 0
+        self.handed_over_at = max(handed_over, time.monotonic() if written < len(commands) * RECORD else 0.0)
+        self._count_sent(commands, sent)
 
     def _command_errors(self, j: int, reported: int, now: float) -> None:
         """A drive's count of command frames it rejected or missed (modulo 256): each change is an event."""

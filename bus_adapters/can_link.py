@@ -536,6 +536,19 @@ class CanLinkBus(can.BusABC):
         if records:
             self._write(records[taken:], timeout)
 
+    def direct_send(self) -> tuple[int, int, int, int]:
+        """For compiled code that writes a cycle's frames itself (grapple/hil/cycle.c): gc_link_send,
+        this end's sealer and records' buffer (LinkSealer.entry) and the socket; `finish_direct` then."""
+        return (*self._out.entry(), self.sock.fileno())
+
+    def finish_direct(self, n: int, taken: int, timeout: float | None = None) -> None:
+        """After the compiled write of n frames that returned `taken`: the rest of their records, as
+        `send` writes; CanOperationError if the socket failed (taken < 0: -errno)."""
+        if taken < 0:
+            raise can.CanOperationError(f"CAN link: {os.strerror(-taken)}")
+        if taken < n * RECORD:
+            self._write(self._out.records(n)[taken:], timeout)
+
     def _write(self, records: bytes, timeout: float | None) -> None:
         view = memoryview(records)
         while view:

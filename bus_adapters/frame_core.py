@@ -258,7 +258,16 @@ class LinkSealer:
         taken = self._lib.gc_link_send(self._s, frames.ctypes.data, n, fd, self._out)
         if taken < 0:
             raise OSError(-taken, os.strerror(-taken))
-        return taken, self._out.raw[:n * RECORD] if taken < n * RECORD else b""
+        return taken, self.records(n) if taken < n * RECORD else b""
+
+    def entry(self) -> tuple[int, int, int]:
+        """For compiled code that seals and writes frames itself: the addresses of gc_link_send, of this
+        sealer and of its records' buffer (room for 64 frames), which `records` then reads."""
+        return ctypes.cast(self._lib.gc_link_send, ctypes.c_void_p).value, ctypes.addressof(self._s), ctypes.addressof(self._out)
+
+    def records(self, n: int) -> bytes:
+        """The records of the last n frames sealed by the compiled send."""
+        return self._out.raw[:n * RECORD]
 
     def open(self, records: bytes, out: np.ndarray) -> int:
         """Opens whole records into `out` (at least as long); returns how many verified: fewer than
@@ -532,6 +541,11 @@ class CommandCore:
         self.sent.pop(frame_id, None)
         self.set_session(node, key)
         return SlotMap({frame_id: node - 1}, *self._store)
+
+    def entry(self) -> tuple[int, int, int]:
+        """For compiled code that makes the commands itself: the addresses of gc_joint_commands, of this
+        core's table and of the buffer it fills (`out`)."""
+        return ctypes.cast(self._lib.gc_joint_commands, ctypes.c_void_p).value, ctypes.addressof(self.table), self._out
 
     def make(self, rate: np.ndarray, accel: np.ndarray, enable: bool = True) -> np.ndarray:
         """The command frames of joints 1..len(rate), each joint's counter or freshness advanced: the

@@ -63,7 +63,7 @@ def test_the_wheel_carries_the_data_the_package_needs(installed):
     for needed in ("hil_scenarios/paper_exp3_capture_static.toml", "campaigns/paper_claim_rig_target_speed.toml",
                    "plants/models/robots.toml", "plants/models/rig_robot.urdf", "fmu_src/fmu_instance.c",
                    "fmu_src/fmi3_wrapper.c", "bus_adapters/grapple_rig.dbc", "bus_adapters/frame_core.c",
-                   "grapple/fmi/pair_loop.c", "fmu_build/builder.py"):
+                   "grapple/fmi/pair_loop.c", "grapple/hil/cycle.c", "fmu_build/builder.py"):
         assert needed in names, needed
     assert not any(n.startswith(("tests/", "dist/", "runs/")) for n in names)
     # every package of the checkout is in the wheel (grapple.cli was once left out, and this test's

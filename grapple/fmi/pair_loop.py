@@ -291,9 +291,20 @@ class StepLoop:
 
     def step(self, h: float) -> None:
         """Inputs, doStep by h, outputs; a failed FMI call raises FmuCallError (a warning does not)."""
-        struct, row, status = self._args
+        self.before_step()
+        self.after_step(self._lib.pair_step(*self._args[:1], h, *self._args[1:]))
+
+    def entry(self) -> tuple[int, int, int, int]:
+        """For compiled code that steps the FMU itself: the addresses of pair_step and of its FMU, row
+        and status arguments; call before_step first and after_step with what pair_step returned."""
+        return (ctypes.cast(self._lib.pair_step, ctypes.c_void_p).value, ctypes.addressof(self._struct),
+                self.row.ctypes.data, ctypes.addressof(self._status))
+
+    def before_step(self) -> None:
         self._struct.time = self.fmu.time
-        call = self._lib.pair_step(struct, h, row, status)
+
+    def after_step(self, call: int) -> None:
+        """The FMU's time after a pair_step that returned `call`; FmuCallError if it failed."""
         self.fmu.time = self._struct.time
         if call and call != TERMINATED:
             raise FmuCallError(f"{CALLS[call]} at t = {self.fmu.time:.6f} s failed with status {self._status.value}")

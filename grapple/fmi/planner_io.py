@@ -71,6 +71,11 @@ class PlannerIo:
         """One FMU step from t (FmuCallError if the FMU refuses it); the outputs after it, by name, and
         the step's inputs and outputs kept."""
         self.loop.step(h)
+        return self.keep(t)
+
+    def keep(self, t: float) -> dict[str, np.ndarray]:
+        """The step from t just made (by `step`, or by compiled code through the loop's entry) kept for
+        the records; the outputs after it, by name."""
         self.times.append(t)
         self.rows.append(self.loop.row.copy())
         return self.got

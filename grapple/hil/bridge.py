@@ -21,10 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
+from bus_adapters.frame_core import CommandCore
 from bus_adapters.traffic import Traffic
 from bus_adapters.transports import JointBus, PoseSource, SetupError, transport
 from grapple.fmi.fmu import FmuCallError, PlannerFmu, check_parameters, file_sha256
 from grapple.fmi.planner_io import SAFE_STOP, PlannerIo, ShadowStep, finished
+from grapple.hil.cycle import CompiledCycle
 from grapple.hil.rig_interface import rig_facts
 from grapple.records.folders import run_folder_lock
 from grapple.records.run_folder import RunWriter, WriterThread
@@ -158,6 +160,8 @@ class HilBridge:
         if hil["tick_lead_s"]:  # stepped each cycle hil.tick_lead_s before the rig's tick, which then finds the FMU warm
             self.shadow = ShadowStep(self.io, scenario.fmu_parameters(), f"hil_{scenario.name}_shadow")
             self.stack.callback(self.shadow.close)
+        # from the FMU's step to the commands on the wire in one compiled call, where the link can make them
+        self.compiled = CompiledCycle(self.io, link, link.n) if isinstance(getattr(link, "commands", None), CommandCore) else None
         self.readings = Readings(q=np.zeros(n), qd=np.zeros(n))  # the rig's, as its transports last told them
         self.qd_max, self.qdd_max = (np.asarray(fmu.get([k])[k]) for k in ("qd_max", "qdd_max"))
         if not link.wait_for_states(-np.inf, time.monotonic() + hil["startup_timeout_s"]):
@@ -281,9 +285,7 @@ class HilBridge:
         r.global_seq = global_seq
         r.grasp_confirmed = bool(link.grasped)
         taken = time.perf_counter()
-        y = self._step(r, k)
-        stepped = time.perf_counter()
-        sent = link.send_commands(y["qd_cmd"], y["qdd_cmd"], bool(y["close_gripper"][0]))
+        y, stepped, sent = self._step_and_send(r, k)
         handed_over = time.perf_counter()
         if vision is not None and vision_seq != self.seen_seq and k >= WARMUP_CYCLES:
             timing.latencies.append(time.time() - vision.stamp - (time.monotonic() - sent))
@@ -362,25 +364,35 @@ class HilBridge:
         self.writer.steps(*steps)
         self.writer.traffic(*traffic)
 
-    def _step(self, readings: Readings, k: int) -> dict:
-        """One FMU step on these readings, kept for run.mcap; once the FMU has failed, the bridge's own braking."""
+    def _step_and_send(self, readings: Readings, k: int) -> tuple[dict, float, float]:
+        """One FMU step on these readings, kept for run.mcap, and its commands sent: by the compiled
+        cycle from the step to the hand-over where the link has one; once the FMU has failed, the
+        bridge's own braking. Returns the outputs, when the step ended and when the joint commands
+        were handed over (monotonic s)."""
+        link = self.link
         if self.fmu_error is None:
             try:
                 began = time.perf_counter()
                 self.io.give(readings, stop_request=self.stop_reason is not None)
                 given = time.perf_counter()
+                if self.compiled is not None:
+                    self.y, done = self.compiled.run(k * self.period, self.period, given)
+                    self._fmu_stages = (given - began, done.stepped - given)
+                    sent = link.send_made(done.frames, bool(self.y["close_gripper"][0]), done.made - done.stepped,
+                                          done.written, done.handed_over)
+                    return self.y, done.stepped, sent
                 self.y = self.io.step(k * self.period, self.period)
                 self._fmu_stages = (given - began, time.perf_counter() - given)
-                return self.y
             except FmuCallError as exc:
                 self.fmu_error = str(exc)
                 self.stop_reason = self.stop_reason or f"FMU error: {self.fmu_error}"
                 self.log(f"HIL bridge: the FMU failed at t = {time.monotonic() - self.enabled_at:.2f} s ({self.fmu_error}): "
                          "the bridge brakes the joints")
                 self.y = braking_outputs(self.io.got, self.period, self.qdd_max)
-                return self.y
-        self.y = braking_outputs(self.y, self.period, self.qdd_max)
-        return self.y
+        else:
+            self.y = braking_outputs(self.y, self.period, self.qdd_max)
+        stepped, y = time.perf_counter(), self.y
+        return y, stepped, link.send_commands(y["qd_cmd"], y["qdd_cmd"], bool(y["close_gripper"][0]))
 
     def close(self) -> dict:
         """End the run: the drives disabled, the emulator told, the summary and every record written
