@@ -42,7 +42,7 @@ from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
 from bus_adapters import zenoh_topics as zt  # noqa: E402
-from bus_adapters.can_link import CanLinkServer, load_or_create_key  # noqa: E402
+from bus_adapters.can_link import KEY_ENV, CanLinkServer, load_or_create_key  # noqa: E402
 from bus_adapters.can_protocol import CommandSigner  # noqa: E402
 from bus_adapters.can_transport import BusConfig, open_bus  # noqa: E402
 
@@ -459,6 +459,10 @@ def main(argv: list[str] | None = None) -> int:
                         "and the bridge each on its own CPU, as on a rig's control computer)")
     args = parser.parse_args(argv)
     console = Console(width=140)
+    if not os.environ.get(KEY_ENV):  # a key of the bench's own, so a machine with none provisioned runs too
+        folder = Path(tempfile.mkdtemp(prefix="grapple_bench_key_"))
+        load_or_create_key(folder / "rig.key", create=True)
+        os.environ[KEY_ENV] = str(folder / "rig.key")
     cpus = () if args.no_pin else tuple(sorted(os.sched_getaffinity(0)))[:2]
     placement = f"emulator on CPU {cpus[0]}, bridge on CPU {cpus[1]}" if len(cpus) == 2 else "not pinned"
     if args.stress:

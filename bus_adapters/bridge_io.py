@@ -467,15 +467,14 @@ class JointLink:
             return (f"{len(self.state_failures)} state frames failed their MAC or the plausibility gate in the last "
                     "second (forged or corrupted states on the bus)")
         c = self.core
-        for j in range(self.n):
-            if now - c.received_at[j] > timeout_s:
+        # the lag: against what we had sent when the drive's last state arrived
+        if (drive := c.unhealthy_drive(now, timeout_s, max_echo_lag)) is not None:
+            fault, j = drive
+            if fault == "silent":
                 return f"joint {j + 1} drive silent for {now - c.received_at[j]:.3f} s"
-        for j in range(self.n):
-            if c.estopped[j]:
+            if fault == "e-stopped":
                 return f"joint {j + 1} e-stopped"
-            lag = int(c.sent_counter[j] - c.counter_echo[j]) & 0xF  # against what we had sent when this state arrived
-            if lag > max_echo_lag:
-                return f"joint {j + 1} drive is {lag} command frames behind"
+            return f"joint {j + 1} drive is {int(c.sent_counter[j] - c.counter_echo[j]) & 0xF} command frames behind"
         # after the lag: late frames, once a CommandSync has moved a drive past them, are rejected too,
         # and a loop stalled past both must still name the cause, not its consequence
         while self.error_events and now - self.error_events[0][0] > 1.0:

@@ -360,6 +360,22 @@ long gc_take(gc_core *c, const gc_frame *frames, long n, double now) {
     return n;
 }
 
+/* the first drive that must stop the bridge, by the checks' order: one silent for longer than
+   timeout (any joint before the rest), else one e-stopped or whose accepted commands lag ours by
+   more than max_lag (4-bit counters). Returns GC_HEALTHY, or the check (GC_SILENT, GC_ESTOPPED,
+   GC_LAGGING) times 256 plus the joint's index; the caller words the reason. */
+enum { GC_HEALTHY = 0, GC_SILENT = 1, GC_ESTOPPED = 2, GC_LAGGING = 3 };
+
+long gc_drives_unhealthy(const gc_core *c, double now, double timeout, int max_lag) {
+    for (int j = 0; j < c->n_joints; j++)
+        if (now - c->received_at[j] > timeout) return GC_SILENT * 256 + j;
+    for (int j = 0; j < c->n_joints; j++) {
+        if (c->estopped[j]) return GC_ESTOPPED * 256 + j;
+        if (((c->sent_counter[j] - c->counter_echo[j]) & 0xF) > max_lag) return GC_LAGGING * 256 + j;
+    }
+    return GC_HEALTHY;
+}
+
 /* a value into its signal as cantools encodes it: held within the DBC's range, (v - offset) / scale
    rounded half to even, in two's complement over the signal's bits */
 /* n frames: frame i of message table[which[i]], its identifier ids[i], its field k the value

@@ -144,6 +144,8 @@ def _load() -> ctypes.CDLL:
         lib.gc_drives_take.argtypes = [ctypes.POINTER(_Drives), ctypes.c_void_p, ctypes.c_long, ctypes.c_double]
         lib.gc_take.restype = ctypes.c_long
         lib.gc_take.argtypes = [ctypes.POINTER(CoreTable), ctypes.c_void_p, ctypes.c_long, ctypes.c_double]
+        lib.gc_drives_unhealthy.restype = ctypes.c_long
+        lib.gc_drives_unhealthy.argtypes = [ctypes.POINTER(CoreTable), ctypes.c_double, ctypes.c_double, ctypes.c_int]
         _library = lib
     return _library
 
@@ -338,6 +340,17 @@ class FrameCore:
     def take(self, frames: np.ndarray, start: int, n: int, now: float) -> int:
         """How many of frames[start:n] the core took, in order, from the first."""
         return self._lib.gc_take(self.table, frames.ctypes.data + start * FRAME_DTYPE.itemsize, n - start, now)
+
+
+    def unhealthy_drive(self, now: float, timeout_s: float, max_echo_lag: int) -> tuple[str, int] | None:
+        """The first drive that must stop the bridge and why ("silent", "e-stopped" or "lagging"), or
+        None: a drive silent for timeout_s (any joint before the rest), else one e-stopped or whose
+        accepted commands lag ours by more than max_echo_lag."""
+        found = self._lib.gc_drives_unhealthy(self.table, now, timeout_s, max_echo_lag)
+        return None if found == 0 else (DRIVE_FAULTS[found >> 8], found & 0xFF)
+
+
+DRIVE_FAULTS = {1: "silent", 2: "e-stopped", 3: "lagging"}  # frame_core.c's GC_SILENT, GC_ESTOPPED, GC_LAGGING
 
 
 def take_in_runs(core, frames: np.ndarray, now: float, take_other) -> int:

@@ -295,3 +295,36 @@ def test_the_cores_joint_commands_are_the_frames_the_profile_makes_one_at_a_time
         assert [m.data for m in core.sync_frames()] == [m.data for m in rules.sync_frames()]
     if profile == "secoc":  # the run went through each kind of session change
         assert sorted(core.sessions) == [*range(1, N + 1), GRIPPER_NODE]
+
+
+def _first_unhealthy_drive(received_at, estopped, sent_counter, counter_echo, now, timeout_s, max_echo_lag):
+    """The drive checks' rule, one joint at a time: any silent drive first, then by joint an e-stop or
+    a lag of the 4-bit echoed counter."""
+    for j, at in enumerate(received_at):
+        if now - at > timeout_s:
+            return "silent", j
+    for j in range(len(received_at)):
+        if estopped[j]:
+            return "e-stopped", j
+        if (int(sent_counter[j]) - int(counter_echo[j])) & 0xF > max_echo_lag:
+            return "lagging", j
+    return None
+
+
+def test_the_cores_drive_check_names_the_drive_the_rules_name():
+    from bus_adapters.frame_core import FrameCore
+
+    core = FrameCore("secoc", 6, np.full(6, 3.0), 0.05, 0.01)
+    rng = np.random.default_rng(11)
+    found = set()
+    for _ in range(2000):
+        core.received_at[:] = 100.0 - rng.choice([0.0, 0.01, 0.2, np.inf], size=6, p=[0.6, 0.25, 0.1, 0.05])
+        core.estopped[:] = rng.random(6) < 0.05
+        core.sent_counter[:] = rng.integers(0, 16, 6)
+        core.counter_echo[:] = np.where(rng.random(6) < 0.8, core.sent_counter, rng.integers(0, 16, 6))
+        lag = int(rng.integers(0, 15))
+        expected = _first_unhealthy_drive(core.received_at, core.estopped, core.sent_counter, core.counter_echo,
+                                          100.0, 0.1, lag)
+        assert core.unhealthy_drive(100.0, 0.1, lag) == expected
+        found.add(expected and expected[0])
+    assert found == {None, "silent", "e-stopped", "lagging"}  # every outcome was drawn
