@@ -12,7 +12,9 @@ once per control period on the rig's authenticated sessions, stamp to callback, 
 emulator's nor the bridge's work; the latency's ratio to that is a second row. A second table
 splits the bridge's cycle into its stages (waiting for the joint states and the tick's samples,
 taking them, the FMU's inputs and step, making and signing the frames, sending them, status and
-records).
+records), and a third the rig emulator's tick (how late it began its sends, its CAN send, its Zenoh
+puts): the rig's own share of the latency, before either transport. The bridge's share alone, pose
+arrival to command, has its ratio to the Zenoh one-way too.
 
     python bench/hil_latency.py [--seconds 120] [--stress | --ros2 | --live | --tick-lead | --idle-states]
 """
@@ -442,6 +444,21 @@ def stage_table(timing: dict) -> Table:
     return table
 
 
+def emulator_table(runs: dict) -> Table:
+    """The rig emulator's tick, stage by stage (summary.json emulator.tick_stages_us): the rig's own
+    share of the latency, from the tick's instant to its samples on their way."""
+    table = Table(title="the rig emulator's tick by stage, p50 / p99 (us), from its instant: the rig's share of the latency")
+    columns = [key for key in runs if runs[key]["emulator"].get("tick_stages_us")]
+    for col in ("stage", *(f"{profile} {1 / period:.0f} Hz" for profile, period in columns)):
+        table.add_column(col, justify="right")
+    if not columns:
+        return table
+    for stage in runs[columns[0]]["emulator"]["tick_stages_us"]:
+        table.add_row(stage, *(f"{runs[key]['emulator']['tick_stages_us'][stage]['p50']:.1f} / "
+                               f"{runs[key]['emulator']['tick_stages_us'][stage]['p99']:.1f}" for key in columns))
+    return table
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=float, default=120.0)
@@ -521,7 +538,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{cad_p50:.3f} / {cad_p99:.3f} (camera sample every 10 ms, rig sessions)",
                   f"{secoc['pose_to_command_latency_p50_ms'] / cad_p50:.1f} / {secoc['pose_to_command_latency_p99_ms'] / cad_p99:.1f}",
                   "")
-    row("  of it, pose arrival to command (p99, ms)", "pose_arrival_to_command_p99_ms")
+    row("  of it, pose arrival to command (p99, ms)", "pose_arrival_to_command_p99_ms", zen_p99, "Zenoh one-way")
     row("control-period jitter, p99 (ms)", "period_jitter_p99_ms", goal=f"<= {GOAL_JITTER_P99_MS}")
     table.add_row("command frame, one-way (p50 / p99, ms)", *("" for _ in columns), f"{can_p50:.3f} / {can_p99:.3f} (CAN link)",
                   "", "")
@@ -534,6 +551,7 @@ def main(argv: list[str] | None = None) -> int:
     console.print(table)
     timing = {p: timing[(p, PERIODS_S[0])] for p in ("secoc", "plain")}
     console.print(stage_table(timing))
+    console.print(emulator_table(runs))
     ok = all(runs[c]["timing"]["pose_to_command_latency_p99_ms"] <= GOAL_P99_MS and runs[c]["timing"]["deadline_misses"] == 0
              and lost[c] == 0 for c in columns)
     return 0 if ok else 1

@@ -32,7 +32,7 @@ from grapple.records.folders import run_folder_lock
 from grapple.records.run_folder import RunWriter, WriterThread
 from grapple.records.run_record import PHASES, StepStatistics, check_expectations
 from grapple.records.summary import RunSummary
-from grapple.spec.realtime import NOT_ASKED, loop_begins, loop_ends
+from grapple.spec.realtime import NOT_ASKED, loop_begins, loop_ends, stage_budget
 from grapple.spec.scenario import MODES, Scenario
 from grapple.spec.signals import StopOnSignal
 from plants.description import describe
@@ -64,11 +64,7 @@ class LoopTiming:
 
     def stage_budget(self, cycles: int) -> dict:
         """Per stage of the cycle, p50 and p99 in microseconds, the first WARMUP_CYCLES left out."""
-        if self.stages is None or cycles <= WARMUP_CYCLES:
-            return {}
-        rows = self.stages[WARMUP_CYCLES:min(cycles, len(self.stages))] * 1e6
-        return {stage: {"p50": round(float(np.percentile(rows[:, i], 50)), 1),
-                        "p99": round(float(np.percentile(rows[:, i], 99)), 1)} for i, stage in enumerate(STAGES)}
+        return {} if self.stages is None else stage_budget(self.stages[:cycles], STAGES, WARMUP_CYCLES)
 
     def summary(self) -> dict:
         """Loop statistics; the first WARMUP_CYCLES cycles (first sends, first Zenoh routes) are left out."""
@@ -425,7 +421,8 @@ class HilBridge:
             emulator_lost=self.emulator_lost, emulator_truth_final=bool(truth.get("final", False)),
             timing=self.timing.summary(), can=link.counters.as_dict(), drives=truth.get("drives", {}),
             zenoh=inbox.counters.as_dict(),
-            emulator={k: truth.get(k) for k in ("ticks", "overruns", "poses_published", "poses_dropped", "poses_stale")},
+            emulator={k: truth.get(k) for k in ("ticks", "overruns", "poses_published", "poses_dropped", "poses_stale",
+                                                "tick_stages_us")},
         ).to_dict()
         summary["expectations"] = check_expectations(scenario.expect, summary)
         self._record_block()  # the last steps, and the final frames

@@ -24,7 +24,7 @@ from grapple.fmi.fmu_plant import make_any_plant
 from grapple.hil.rig_interface import rig_facts
 from grapple.records.folders import open_no_follow
 from grapple.records.run_folder import WriterThread
-from grapple.spec.realtime import NOT_ASKED, loop_begins, loop_ends, wait_until
+from grapple.spec.realtime import NOT_ASKED, loop_begins, loop_ends, stage_budget, wait_until
 from grapple.spec.scenario import Scenario
 from grapple.spec.signals import StopOnSignal
 
@@ -43,6 +43,13 @@ def _faults(scenario: Scenario, kind: str) -> list[dict]:
 
 def _active(faults: list[dict], t: float) -> bool:
     return any(f["start_s"] <= t < f["end_s"] for f in faults)
+
+
+# the tick's instant, stage by stage (the final truth record's tick_stages_us, bench/hil_latency.py's
+# table): how late the tick began its sends, then each transport's send, as the rig's own share of
+# the bridge's pose-to-command latency
+TICK_STAGES = ("late at the instant", "send the joint states", "put the samples and yield")
+WARMUP_TICKS = 10  # left out of the tick statistics, as the bridge leaves out its first cycles
 
 
 def run_emulator(scenario: Scenario, settings: dict, out_dir: Path, log=print, realtime: dict | None = None) -> dict:
@@ -97,6 +104,9 @@ class RigEmulator:
             os.close(open_no_follow(self.out_dir / TRUTH_FILE, os.O_RDONLY))
         self.counts = {"ticks": 0, "overruns": 0, "poses_published": 0, "poses_dropped": 0, "poses_stale": 0,
                        "bridge_lost": False, "stopped_by_signal": False}
+        self.started_tick = 0
+        # a row per tick from the drives' enabling on: the seconds of each of TICK_STAGES (preallocated)
+        self.tick_stages = np.zeros((int((scenario.duration_s + hil["settle_s"]) / tick * 1.2) + 100, len(TICK_STAGES)))
         self.seen_vision = self.seen_global = 0
         self.wall0 = time.monotonic()
         self.next_tick = self.wall0
@@ -127,7 +137,12 @@ class RigEmulator:
                 "interface": truth.interface.position.round(6).tolist(),
                 "interface_quat": truth.interface.quat.round(9).tolist(), "q": truth.q.round(6).tolist(),
                 "drives": self.drives.counters.as_dict(), "camera": dataclasses.asdict(plant.sensors.counters),
-                **self.drives.extra_counts(), **self.counts, "realtime": self.realtime}
+                **self.drives.extra_counts(), **self.counts, "realtime": self.realtime,
+                **({"tick_stages_us": self._tick_budget()} if final else {})}
+
+    def _tick_budget(self) -> dict:
+        ticks = self.counts["ticks"] - self.started_tick if self.started is not None else 0
+        return stage_budget(self.tick_stages[:max(ticks, 0)], TICK_STAGES, WARMUP_TICKS)
 
     def cycle(self) -> bool:
         """One tick of the rig; False when the run is over (the bridge finished or went quiet, no bridge
@@ -140,10 +155,13 @@ class RigEmulator:
         # the last tick left it, echoing the last command accepted) and then the samples, the longer route:
         # the bridge takes the states while the samples are on their way; the physics runs after, off their path
         drives.send_prepared()
+        states_sent = time.monotonic()
         self.sensors.send_prepared()
+        if self.started is not None and (k := counts["ticks"] - self.started_tick) < len(self.tick_stages):
+            self.tick_stages[k] = (now - self.next_tick, states_sent - now, time.monotonic() - states_sent)
         if self.started is None:
             if drives.enabled:
-                self.started = now
+                self.started, self.started_tick = now, counts["ticks"] + 1  # this tick's sends were before it
                 self._open_truth_file()
                 self.printer.submit(self.log, "rig emulator: drives enabled, the plant runs")
             elif now - self.wall0 > hil["startup_timeout_s"]:

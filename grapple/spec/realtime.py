@@ -96,6 +96,19 @@ def cpu_latency_held(microseconds: int) -> Iterator[None]:
         os.close(fd)
 
 
+def stage_budget(rows, names: tuple[str, ...], skip: int) -> dict:
+    """A loop's time by stage (`rows`: seconds, a row per cycle, a column per name, the first `skip`
+    rows left out, as the loops' statistics leave out their first cycles): p50 and p99 in
+    microseconds, by name; {} when no cycle is left."""
+    import numpy as np
+
+    rows = np.asarray(rows)[skip:] * 1e6
+    if not len(rows):
+        return {}
+    return {name: {"p50": round(float(np.percentile(rows[:, i], 50)), 1),
+                   "p99": round(float(np.percentile(rows[:, i], 99)), 1)} for i, name in enumerate(names)}
+
+
 def loop_begins() -> None:
     """This process set for its control loop: garbage collected once, then the collector off (the loops
     make no reference cycles) and the short switch interval."""
