@@ -14,7 +14,9 @@ splits the bridge's cycle into its stages (waiting for the joint states and the 
 taking them, the FMU's inputs and step, making and signing the frames, sending them, status and
 records), and a third the rig emulator's tick (how late it began its sends, its CAN send, its Zenoh
 puts): the rig's own share of the latency, before either transport. The bridge's share alone, pose
-arrival to command, has its ratio to the Zenoh one-way too.
+arrival to command, has its ratio to the Zenoh one-way too. Last, a loop with no work on each CPU at
+once (as cyclictest measures a machine) shows the stalls any loop there gets, against the deadline
+misses.
 
     python bench/hil_latency.py [--seconds 120] [--stress | --ros2 | --live | --tick-lead | --idle-states]
 """
@@ -209,6 +211,50 @@ def _ping_pong(n: int, cpus: tuple[int, ...]) -> dict[str, np.ndarray]:
         local.shutdown()
         server.close()
     return {"zenoh": np.array(zenoh_rtt) / 2, "can": np.array(can_rtt) / 2}
+
+
+BARE_LOOP = """
+import os, sys, time
+sys.path.insert(0, {root!r})
+from grapple.spec.realtime import BRIDGE_PRIORITY, enter_realtime, loop_begins, wait_until
+enter_realtime(BRIDGE_PRIORITY)
+loop_begins()
+period, n = {period!r}, {ticks!r}
+late = [0.0] * n
+instant = time.monotonic() + period
+for i in range(n):
+    wait_until(instant, {lead!r})
+    late[i] = time.monotonic() - instant
+    instant += period
+print(sorted(late)[int(0.99 * n)], max(late), sum(x > period for x in late), n)
+"""
+
+
+def bare_loops(period_s: float, seconds: float, cpus: tuple[int, ...]) -> list[tuple[float, float, int, int]]:
+    """A loop with no work and no transport on each CPU at once (cyclictest's measurement): SCHED_FIFO
+    at the bridge's priority, the CPUs held out of idle states, each tick awaited as the emulator
+    awaits its instant (asleep, then spinning the last hil.tick_lead_s). Per CPU: the lateness's p99
+    and largest (s), the ticks late by more than a period and the ticks; what the machine gives any loop."""
+    script = BARE_LOOP.format(root=str(ROOT), period=period_s, ticks=int(seconds / period_s), lead=5e-4)
+    children = [subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True,
+                                 preexec_fn=lambda cpu=cpu: os.sched_setaffinity(0, {cpu})) for cpu in cpus or (None,)]
+    results = []
+    for child in children:
+        out, _ = child.communicate(timeout=seconds + 60)
+        p99, worst, late, ticks = out.split()
+        results.append((float(p99), float(worst), int(late), int(ticks)))
+    return results
+
+
+def bare_loop_table(seconds: float, cpus: tuple[int, ...]) -> Table:
+    table = Table(title=f"a bare loop on each CPU at once ({seconds:.0f} s, SCHED_FIFO, no work, no transport): what the "
+                  "machine gives any loop; the rehearsals' deadline misses against it")
+    for col in ("period", *(f"CPU {cpu}: ticks late by over a period; lateness p99 / worst (ms)" for cpu in cpus or ("any",))):
+        table.add_column(col, justify="right")
+    for period in PERIODS_S:
+        table.add_row(f"{period * 1e3:g} ms", *(f"{late} of {ticks}; {p99 * 1e3:.3f} / {worst * 1e3:.2f}"
+                                                 for p99, worst, late, ticks in bare_loops(period, seconds, cpus)))
+    return table
 
 
 def rehearsal(seconds: float, cpus: tuple[int, ...] = (), profile: str = "secoc", realtime: bool = True,
@@ -543,7 +589,11 @@ def main(argv: list[str] | None = None) -> int:
     table.add_row("command frame, one-way (p50 / p99, ms)", *("" for _ in columns), f"{can_p50:.3f} / {can_p99:.3f} (CAN link)",
                   "", "")
     table.add_row("cycles", *(str(timing[c]["cycles"]) for c in columns), "", "", "")
-    table.add_row("deadline misses", *(str(timing[c]["deadline_misses"]) for c in columns), "", "", "0")
+    table.add_row("deadline misses (cycles over a period / gaps of two)",
+                  *(f"{timing[c]['deadline_misses']} ({timing[c]['cycles_over_period']} / {timing[c]['gaps_over_two_periods']})"
+                    for c in columns), "", "", "0")
+    table.add_row("  the rig emulator's late ticks (a tick or more)", *(str(runs[c]["emulator"]["overruns"]) for c in columns),
+                  "", "", "")
     table.add_row("command frames lost or rejected", *(str(lost[c]) for c in columns), "", "", "0")
     table.add_row("frames sent / received by the bridge",
                   *(f"{runs[c]['can']['frames_sent']} / {runs[c]['can']['frames_received']}" for c in columns), "", "", "")
@@ -552,6 +602,7 @@ def main(argv: list[str] | None = None) -> int:
     timing = {p: timing[(p, PERIODS_S[0])] for p in ("secoc", "plain")}
     console.print(stage_table(timing))
     console.print(emulator_table(runs))
+    console.print(bare_loop_table(min(args.seconds, 60.0), cpus))
     ok = all(runs[c]["timing"]["pose_to_command_latency_p99_ms"] <= GOAL_P99_MS and runs[c]["timing"]["deadline_misses"] == 0
              and lost[c] == 0 for c in columns)
     return 0 if ok else 1

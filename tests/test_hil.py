@@ -284,6 +284,7 @@ def test_rehearsal_captures_the_moving_target_without_contact(tmp_path):
     assert summary["emulator_truth_final"]
     t = summary["timing"]
     assert t["cycles"] > 1000 and t["pose_samples"] > 100
+    assert t["deadline_misses"] == t["cycles_over_period"] + t["gaps_over_two_periods"]
     from grapple.hil.bridge import STAGES
 
     stages = t["stages_us"]  # the cycle's budget: every stage measured, each within the cycle

@@ -73,7 +73,7 @@ class LoopTiming:
         jitter = np.abs(intervals - self.period)
         compute = np.array(self.compute[WARMUP_CYCLES:]) if len(self.compute) > WARMUP_CYCLES else np.zeros(1)
         lat = np.array(self.latencies) if self.latencies else np.full(1, np.nan)
-        misses = int(np.sum(compute > self.period) + np.sum(intervals > 2 * self.period))
+        overruns, skipped = int(np.sum(compute > self.period)), int(np.sum(intervals > 2 * self.period))
 
         def ms(x) -> float:
             return round(float(x) * 1e3, 4)
@@ -89,7 +89,10 @@ class LoopTiming:
                 "pose_arrival_to_command_p99_ms": ms(np.percentile(self.waits or [np.nan], 99)),
                 "pose_transport_p50_ms": ms(np.percentile(self.transport or [np.nan], 50)),
                 "pose_transport_p99_ms": ms(np.percentile(self.transport or [np.nan], 99)),
-                "deadline_misses": misses, "missed_syncs": self.missed_syncs,
+                # a miss is the bridge's own (its cycle longer than a period) or the tick's (two periods
+                # or more between cycles: the rig's states late, or the loop kept from its CPU)
+                "deadline_misses": overruns + skipped, "cycles_over_period": overruns, "gaps_over_two_periods": skipped,
+                "missed_syncs": self.missed_syncs,
                 "stages_us": self.stage_budget(len(self.starts))}
 
 
