@@ -237,7 +237,8 @@ def bare_loops(period_s: float, seconds: float, cpus: tuple[int, ...]) -> list[t
     and largest (s), the ticks late by more than a period and the ticks; what the machine gives any loop."""
     script = BARE_LOOP.format(root=str(ROOT), period=period_s, ticks=int(seconds / period_s), lead=5e-4)
     children = [subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True,
-                                 preexec_fn=lambda cpu=cpu: os.sched_setaffinity(0, {cpu})) for cpu in cpus or (None,)]
+                                 preexec_fn=None if cpu is None else lambda cpu=cpu: os.sched_setaffinity(0, {cpu}))
+                for cpu in cpus or (None,)]  # --no-pin: one loop, placed by the OS
     results = []
     for child in children:
         out, _ = child.communicate(timeout=seconds + 60)

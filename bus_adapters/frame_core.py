@@ -341,7 +341,6 @@ class FrameCore:
         """How many of frames[start:n] the core took, in order, from the first."""
         return self._lib.gc_take(self.table, frames.ctypes.data + start * FRAME_DTYPE.itemsize, n - start, now)
 
-
     def unhealthy_drive(self, now: float, timeout_s: float, max_echo_lag: int) -> tuple[str, int] | None:
         """The first drive that must stop the bridge and why ("silent", "e-stopped" or "lagging"), or
         None: a drive silent for timeout_s (any joint before the rest), else one e-stopped or whose
