@@ -78,6 +78,7 @@ class LinkCounters:
     injected_lost: int = 0
     injected_corrupted: int = 0
     injected_delayed: int = 0
+    queued_behind_delayed: int = 0  # other frames the bridge sent while delayed ones waited: kept behind them
 
     def as_dict(self) -> dict:
         return dict(vars(self))
@@ -159,6 +160,15 @@ class JointLink:
         self._transmit(msg)
 
     def _transmit(self, msg: can.Message) -> None:
+        """A frame out now, unless delayed frames wait: then it queues behind them, as in one transmit
+        queue (a CommandSync that overtook the commands it covers would make the drives refuse them)."""
+        if self._delayed:
+            self._delayed.append((self._delayed[-1][0], msg))
+            self.counters.queued_behind_delayed += 1
+            return
+        self._wire(msg)
+
+    def _wire(self, msg: can.Message) -> None:
         if self._outbox is not None:  # within send_commands: the cycle's frames go out together
             self._outbox.append(frames_of([msg]))
             return
@@ -236,7 +246,7 @@ class JointLink:
 
     def flush_delayed(self, now: float) -> None:
         while self._delayed and self._delayed[0][0] <= now:
-            self._transmit(self._delayed.popleft()[1])
+            self._wire(self._delayed.popleft()[1])
 
     def enable(self, on: bool = True) -> None:
         """Enable (or disable) every drive; enabling starts the run, so state failures before it (a
@@ -297,7 +307,7 @@ class JointLink:
         self.flush_delayed(now)
         if written is not None:
             self._finish_direct(commands, written, handed_over)
-        elif self._fault(now) is None:
+        elif self._fault(now) is None and not self._delayed:
             self._outbox.append(commands)
         else:  # the rehearsal's command faults act frame by frame
             for frame in as_messages(commands):
@@ -475,8 +485,8 @@ class JointLink:
             if fault == "e-stopped":
                 return f"joint {j + 1} e-stopped"
             return f"joint {j + 1} drive is {int(c.sent_counter[j] - c.counter_echo[j]) & 0xF} command frames behind"
-        # after the lag: late frames, once a CommandSync has moved a drive past them, are rejected too,
-        # and a loop stalled past both must still name the cause, not its consequence
+        # after the lag: frames lost or late long enough for a CommandSync to move a drive past them are
+        # refused too, and a loop stalled past both must still name the cause, not its consequence
         while self.error_events and now - self.error_events[0][0] > 1.0:
             self.error_events.popleft()
         recent = sum(n for _, n in self.error_events)

@@ -488,6 +488,9 @@ def test_each_fault_ends_in_a_safe_stop_and_is_counted(tmp_path, kind):
         assert can["injected_corrupted"] > 0 and drives["rejected_bad_mac"] == can["injected_corrupted"]
     elif kind == "can_delay":
         assert can["injected_delayed"] > 0 and "behind" in summary["stop_reason"]
+        # late but in order (the heartbeats and CommandSyncs queue behind the delayed frames): none refused
+        assert can["queued_behind_delayed"] > 0 and drives["counter_gaps"] == 0
+        assert not any(n for name, n in drives.items() if name.startswith("rejected_")), drives
     elif kind == "drive_silent":
         assert "joint 2 drive silent" in summary["stop_reason"]
     elif kind == "pose_dropout":

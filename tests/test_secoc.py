@@ -11,7 +11,7 @@ import can
 import numpy as np
 import pytest
 
-from bus_adapters.bridge_io import JointLink
+from bus_adapters.bridge_io import JointLink, TransmitFaults
 from bus_adapters.can_protocol import DISABLE, ENABLE, ESTOP, CommandSigner, bridge_side, database, drive_side
 from bus_adapters.dbc import JOINT_COMMAND_BASE, JOINT_STATE_BASE
 from bus_adapters.drives import DriveSet
@@ -263,6 +263,31 @@ def test_drives_that_lost_1000_commands_resynchronise_at_the_bridges_next_sync(r
     assert drives.target[0] == pytest.approx(0.2, abs=2e-5)
     counts = drives.counters.rejected
     assert counts.resyncs == 1 and counts.counter_gaps >= 1000 and counts.bad_mac == 1
+
+
+def test_delayed_commands_keep_their_order_with_the_heartbeat_and_sync_behind_them(rig):
+    """The can_delay fault holds the bridge's frames as a slow transmit queue would: the CommandSync
+    sent meanwhile goes out after the commands it covers, so the drives take every one late, and
+    the frames sent after the window still wait their turn."""
+    link, drives, _ = rig
+    link.enable(True)
+    _poll(drives)
+    link.faults = [TransmitFaults(delay_s=0.03, start_s=0.0, end_s=time.monotonic() - link.t0 + 0.025)]
+    sent, commanded = 0, []
+    deadline = time.monotonic() + 0.3
+    while time.monotonic() < deadline:  # 10 ms cycles through the window, and past the last delayed frame
+        commanded.append(0.01 * (len(commanded) + 1))
+        link.send_commands(np.full(N, commanded[-1]), np.zeros(N), False)
+        _poll(drives)
+        sent += 1
+        time.sleep(0.01)
+    _poll(drives)
+    counts = link.counters
+    assert counts.injected_delayed >= 2 * N and counts.queued_behind_delayed > 0  # the heartbeat, its syncs
+    rejected = drives.counters.rejected
+    assert rejected.rejected == 0 and rejected.counter_gaps == 0 and rejected.resyncs == 0  # the syncs moved nothing
+    assert drives.target == pytest.approx(np.full(N, commanded[-1]), abs=2e-5)
+    assert rejected.accepted >= sent * N
 
 
 def test_an_old_sync_replayed_changes_nothing(rig):
