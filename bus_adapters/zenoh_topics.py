@@ -211,6 +211,9 @@ def role_access(prefix: str = DEFAULT_PREFIX, gateway_inputs: tuple[str, ...] = 
                          {"rules": ["rig-keys-but-gateway-inputs", "controller-keys"], "subjects": ["ros"]}]}
 
 
+TX_QUEUE_BATCHES = 16  # Zenoh's data-priority transmit queue (see loopback_config)
+
+
 def loopback_config(listen_port: int, connect_ports: tuple[int, ...] = (), mode: str = "peer",
                     auth: SessionAuth | None = None, prefix: str = DEFAULT_PREFIX,
                     gateway_inputs: tuple[str, ...] = ()) -> zenoh.Config:
@@ -223,6 +226,10 @@ def loopback_config(listen_port: int, connect_ports: tuple[int, ...] = (), mode:
     config.insert_json5("scouting/gossip/enabled", "false")
     config.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{listen_port}"]))
     config.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{p}" for p in connect_ports]))
+    # room for a tick's samples (up to 6 express puts, a batch each) while the transmit thread waits for
+    # a CPU: with Zenoh's default of 2 batches the third put waits for it, and a rig topic (congestion
+    # control DROP) drops after wait_before_drop (1 ms) on a loaded machine; batches are allocated lazily
+    config.insert_json5("transport/link/tx/queue/size/data", str(TX_QUEUE_BATCHES))
     if auth is not None:
         config.insert_json5("transport/auth/usrpwd", json.dumps(
             {"user": auth.user, "password": auth.password, "dictionary_file": str(auth.dictionary_file)}))

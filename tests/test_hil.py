@@ -23,6 +23,7 @@ import pytest
 from grapple.cli.common import ensure_fmu
 from grapple.records.run_record import PHASES
 from grapple.spec.scenario import ScenarioError, load_scenario
+from tests.busy_machine import busy_cpus
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = ROOT / "hil_scenarios" / "paper_exp4_moving_target.toml"
@@ -219,22 +220,12 @@ def test_a_transport_from_outside_plugs_in_by_an_entry_point_and_a_scenario_key(
     assert counts["rig"]["imu"] > 1000 and counts["rig"]["marker_pose"] > 100
 
 
-def _hogs(n: int) -> list[subprocess.Popen]:
-    """`n` processes that keep a CPU busy at normal priority (stopped by their PIDs by the caller)."""
-    return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
-
-
 def test_a_realtime_rehearsal_keeps_its_deadlines_with_both_cores_busy(tmp_path):
     """Two busy processes per core, at normal priority: at --realtime (SCHED_FIFO, memory locked, each
     process on its own CPU) the rehearsal captures with no deadline missed and no safe stop, both
     processes saying what they were granted."""
-    hogs = _hogs(2 * len(os.sched_getaffinity(0)))
-    try:
+    with busy_cpus(2):
         run = rehearse(tmp_path, pin=True, options=["--realtime"])
-    finally:
-        for hog in hogs:
-            os.kill(hog.pid, signal.SIGKILL)
-            hog.wait()
     summary = run.summary
     granted = summary["timing"]["realtime"]
     if granted["policy"] != "SCHED_FIFO":  # a machine that refuses it says so, and that is all this test can see

@@ -14,6 +14,7 @@ import xxhash
 
 from bus_adapters import ros2_graph
 from bus_adapters import zenoh_topics as zt
+from tests.busy_machine import busy_cpus
 
 DOMAIN = 3
 
@@ -74,6 +75,20 @@ def _tokens(session, domain: int, expected: int, timeout_s: float = 5.0) -> list
         time.sleep(0.1)
 
 
+def _publish_ticks(sensors, ticks: int) -> None:
+    """`ticks` of the rig's samples 10 ms apart, each tick's put at once as the emulator puts them."""
+    for k in range(ticks):
+        now = time.time()
+        sensors.marker_pose(now, [0.1, 0.0, 0.5], [0, 0, 0, 1])
+        sensors.marker_twist(now, [0.0, 0.0, 0.0], [0, 0, 0])
+        sensors.empty_frame(now)
+        sensors.imu(now, [0, 0, 0, 1], [0, 0, 0.1])
+        sensors.global_pose(now, [1.5, 0, 0], [0, 0, 0, 1])
+        sensors.send_prepared()
+        sensors.truth("truth", {"k": k})
+        time.sleep(0.01)
+
+
 def test_a_subscriber_written_from_the_design_finds_and_reads_every_rig_topic():
     """The rig's side (RigPublishers, rmw_zenoh keys): the design subscriber discovers the node and its
     publishers from the liveliness tokens alone, builds each data key from a token's fields, and gets
@@ -100,32 +115,20 @@ def test_a_subscriber_written_from_the_design_finds_and_reads_every_rig_topic():
                                        lambda s, topic=topic: got[topic].append((s.payload.to_bytes(), s.attachment)))
                 for topic, f in publishers.items()]
         time.sleep(0.5)
-        for k in range(20):
-            now = time.time()
-            sensors.marker_pose(now, [0.1, 0.0, 0.5], [0, 0, 0, 1])
-            sensors.marker_twist(now, [0.0, 0.0, 0.0], [0, 0, 0])
-            sensors.empty_frame(now)
-            sensors.imu(now, [0, 0, 0, 1], [0, 0, 0.1])
-            sensors.global_pose(now, [1.5, 0, 0], [0, 0, 0, 1])
-            sensors.send_prepared()
-            sensors.truth("truth", {"k": k})
-            time.sleep(0.01)
+        with busy_cpus(2):  # the rig's machine loaded: no sample may drop for it
+            _publish_ticks(sensors, 20)
         time.sleep(0.5)
         store = zt.typestore()
         for topic, f in publishers.items():
             samples = got[topic]
-            # the rig's samples drop rather than wait when Zenoh cannot send them at once (congestion
-            # control DROP: stale by the next tick), as on a loaded machine it sometimes cannot: each
-            # publication has its number all the same, so what arrives is numbered in order, with a gap
-            # for each one dropped
-            assert len(samples) >= 10, (topic, len(samples))
+            # none dropped, though the rig's topics are congestion control DROP: the transmit queue holds
+            # a tick's samples while Zenoh's thread waits for a CPU (zt.TX_QUEUE_BATCHES)
+            assert len(samples) == 20, (topic, len(samples))
             token = "/".join(f)
-            last = 0
-            for payload, attached in samples:
+            for sequence_expected, (payload, attached) in enumerate(samples, start=1):
                 raw = attached.to_bytes()
                 sequence, stamp_ns, length = struct.unpack_from("<qqB", raw)
-                assert (len(raw), length) == (33, 16) and last < sequence <= 20, (topic, last, sequence)
-                last = sequence
+                assert (len(raw), length, sequence) == (33, 16, sequence_expected), (topic, sequence)
                 assert abs(stamp_ns / 1e9 - time.time()) < 10
                 assert raw[17:] == xxhash.xxh3_128(token.encode()).digest()[::-1]
                 ros_type = zt.TOPICS[next(k for k, v in zt.TOPICS.items() if f"/grapple/{v[0]}" == topic)][1]
