@@ -585,7 +585,10 @@ def main(argv: list[str] | None = None) -> int:
                   f"{cad_p50:.3f} / {cad_p99:.3f} (camera sample every 10 ms, rig sessions)",
                   f"{secoc['pose_to_command_latency_p50_ms'] / cad_p50:.1f} / {secoc['pose_to_command_latency_p99_ms'] / cad_p99:.1f}",
                   "")
-    row("  of it, pose arrival to command (p99, ms)", "pose_arrival_to_command_p99_ms", zen_p99, "Zenoh one-way")
+    # the two legs of the latency: the rig's sends and Zenoh in the rehearsal (no work of the bridge's), then the bridge's
+    row("  of it, pose stamp to arrival: the rig's sends and Zenoh (p99, ms)", "pose_transport_p99_ms", zen_p99,
+        "Zenoh one-way")
+    row("  of it, pose arrival to command: the bridge (p99, ms)", "pose_arrival_to_command_p99_ms", zen_p99, "Zenoh one-way")
     row("control-period jitter, p99 (ms)", "period_jitter_p99_ms", goal=f"<= {GOAL_JITTER_P99_MS}")
     table.add_row("command frame, one-way (p50 / p99, ms)", *("" for _ in columns), f"{can_p50:.3f} / {can_p99:.3f} (CAN link)",
                   "", "")
