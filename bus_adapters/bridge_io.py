@@ -250,12 +250,15 @@ class JointLink:
 
     def enable(self, on: bool = True) -> None:
         """Enable (or disable) every drive; enabling starts the run, so state failures before it (a
-        bridge that joined a running bus before its first StateSync) are not held against it."""
+        bridge that joined a running bus before its first StateSync) are not held against it. A
+        disable ends the run: the frames still delayed go out first, in order, and the disable last."""
         if on:
             self.state_failures.clear()
         now = time.monotonic()
         for frame in self.signer.enable_frames(ENABLE if on else DISABLE):
             self._send(frame, now)
+        if not on:
+            self.flush_delayed(float("inf"))
         self._note_counters()
 
     def _note_counters(self) -> None:

@@ -288,6 +288,12 @@ def test_delayed_commands_keep_their_order_with_the_heartbeat_and_sync_behind_th
     assert rejected.rejected == 0 and rejected.counter_gaps == 0 and rejected.resyncs == 0  # the syncs moved nothing
     assert drives.target == pytest.approx(np.full(N, commanded[-1]), abs=2e-5)
     assert rejected.accepted >= sent * N
+    link.faults[0].end_s = float("inf")  # a run that ends within the window: its disable waits for no one
+    link.send_commands(np.zeros(N), np.zeros(N), False)
+    link.enable(False)
+    _poll(drives)
+    assert not drives.joint_enabled.any() and drives.target == pytest.approx(np.zeros(N), abs=2e-5)
+    assert drives.counters.rejected.rejected == 0
 
 
 def test_an_old_sync_replayed_changes_nothing(rig):
