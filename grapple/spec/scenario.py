@@ -197,7 +197,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "start_s": _nonneg("Start of the fault window", 0.0),
         "end_s": _positive("End of the fault window", required=True),
         "probability": _probability("can_loss, can_corrupt: fraction of command frames hit"),
-        "delay_s": _nonneg("can_delay: how late command frames are sent", 0.0),
+        "delay_s": _nonneg("can_delay: how late the bridge's frames are sent (its transmit queue held back: the "
+                           "commands, and the heartbeats and syncs behind them, in order)", 0.0),
         "joint": Key(int, 1, minimum=1, maximum=6, doc="drive_silent: which joint's drive stops answering"),
         "rate_hz": Key(float, 20000.0, minimum=1.0, maximum=100000.0,
                        doc="can_flood: frames per second of a foreign identifier put on the rig's bus"),
