@@ -596,6 +596,8 @@ def main(argv: list[str] | None = None) -> int:
     table.add_row("deadline misses (cycles over a period / gaps of two)",
                   *(f"{timing[c]['deadline_misses']} ({timing[c]['cycles_over_period']} / {timing[c]['gaps_over_two_periods']})"
                     for c in columns), "", "", "0")
+    table.add_row("  cycles without their tick's samples (none within 3 ms: the last tick's taken)",
+                  *(str(timing[c]["ticks_without_samples"]) for c in columns), "", "", "")
     table.add_row("  the rig emulator's late ticks (a tick or more)", *(str(runs[c]["emulator"]["overruns"]) for c in columns),
                   "", "", "")
     table.add_row("command frames lost or rejected", *(str(lost[c]) for c in columns), "", "", "0")

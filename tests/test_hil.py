@@ -276,6 +276,7 @@ def test_rehearsal_captures_the_moving_target_without_contact(tmp_path):
     t = summary["timing"]
     assert t["cycles"] > 1000 and t["pose_samples"] > 100
     assert t["deadline_misses"] == t["cycles_over_period"] + t["gaps_over_two_periods"]
+    assert t["ticks_without_samples"] <= t["cycles"] // 100, t  # the tick's gyro sample nearly always within 3 ms
     from grapple.hil.bridge import STAGES
 
     stages = t["stages_us"]  # the cycle's budget: every stage measured, each within the cycle

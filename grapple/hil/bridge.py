@@ -60,6 +60,9 @@ class LoopTiming:
     waits: list = field(default_factory=list)  # pose arrival to that command (s): the bridge's own share
     transport: list = field(default_factory=list)  # pose stamp to its arrival (s): Zenoh's share
     missed_syncs: int = 0
+    # cycles that had their joint states but not their tick's gyro sample within FRAME_GRACE_S: they ran
+    # on the last tick's samples (a camera frame of that tick reaches the FMU a period late)
+    ticks_without_samples: int = 0
     stages: np.ndarray | None = None  # a row per cycle: the seconds of each of STAGES (preallocated)
 
     def stage_budget(self, cycles: int) -> dict:
@@ -92,7 +95,7 @@ class LoopTiming:
                 # a miss is the bridge's own (its cycle longer than a period) or the tick's (two periods
                 # or more between cycles: the rig's states late, or the loop kept from its CPU)
                 "deadline_misses": overruns + skipped, "cycles_over_period": overruns, "gaps_over_two_periods": skipped,
-                "missed_syncs": self.missed_syncs,
+                "missed_syncs": self.missed_syncs, "ticks_without_samples": self.ticks_without_samples,
                 "stages_us": self.stage_budget(len(self.starts))}
 
 
@@ -263,7 +266,8 @@ class HilBridge:
             self.states_due = None  # learnt again from the next states that come
         timing.starts.append(start)
         self.last_start = start
-        inbox.wait_for_tick(start - 0.5 * period)
+        if not inbox.wait_for_tick(start - 0.5 * period) and synced:
+            timing.ticks_without_samples += 1
         samples_in = time.perf_counter()
         vision, vision_seq, imu, global_pose, global_seq, truth = inbox.snapshot()
         reason = link.health(start, *self.health_limits) or self.operator.reason
