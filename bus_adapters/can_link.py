@@ -29,7 +29,9 @@ emulator, or `grapple rig-key`).
 
 from __future__ import annotations
 
+import array
 import errno
+import fcntl
 import hashlib
 import hmac
 import os
@@ -41,6 +43,7 @@ import socket
 import stat
 import struct
 import tempfile
+import termios
 import threading
 import time
 from dataclasses import dataclass
@@ -447,6 +450,25 @@ class CanLinkServer:
             written = len(records) // RECORD
             self.counters.frames_out += written
             return written
+
+    def let_inbound_in(self, patience_s: float) -> None:
+        """Yield this thread's CPU until the client's records waiting in the kernel have been read and
+        filed on the channel, for at most `patience_s`: a caller at the serving thread's SCHED_FIFO
+        priority is not preempted by it, and one yield may pass to another thread first."""
+        with self._lock:
+            client = self._client
+        if client is None:
+            return
+        deadline = time.monotonic() + patience_s
+        waiting = array.array("i", [0])
+        while True:
+            os.sched_yield()
+            try:
+                fcntl.ioctl(client, termios.FIONREAD, waiting)
+            except OSError:
+                return  # the client has gone
+            if not waiting[0] or time.monotonic() > deadline:
+                return
 
     def send(self, frames: np.ndarray) -> bool:
         """Frames of this process's own nodes (the emulated drives; a frame array) to the client, written

@@ -225,6 +225,12 @@ class PlainDriveSide:
         core.counters.update(self.receiver.last_counter)
         self.receiver.last_counter = core.counters
 
+    def state_mark(self) -> None:
+        """What making state frames uses up (nothing: plain states carry no freshness)."""
+
+    def rewind_states(self, mark: None) -> None:
+        """Back to `mark`, for unsent state frames made again."""
+
     def echo(self, joint: int) -> int:
         return self.receiver.last_counter.get(JOINT_COMMAND_BASE + joint, 0)
 

@@ -89,6 +89,7 @@ class DriveSet:
         self._next_heartbeat = 0.0
         self._heartbeat_counter = 0
         self._prepared: np.ndarray | None = None  # the next instant's frames
+        self._unsent: tuple = ()  # what making them took: the heartbeat's time and counter, the side's state mark
 
     @property
     def enabled(self) -> bool:
@@ -163,9 +164,15 @@ class DriveSet:
         self.send_prepared()
 
     def prepare(self, now: float, q: np.ndarray, qd: np.ndarray, gripper_closed: float, grasped: bool = False) -> None:
-        """publish's frames of the instant `now`, made now and sent by send_prepared."""
-        errors = self.side.counts.rejected + self.side.counts.counter_gaps
+        """publish's frames of the instant `now`, made now and sent by send_prepared. Made again before
+        they were sent (a rig stalled since: its states are to echo the commands taken meanwhile), they
+        replace the unsent frames under the same freshness values and heartbeat."""
         side = self.side
+        if self._prepared is not None:
+            self._next_heartbeat, self._heartbeat_counter, mark = self._unsent
+            side.rewind_states(mark)
+        self._unsent = (self._next_heartbeat, self._heartbeat_counter, side.state_mark())
+        errors = side.counts.rejected + side.counts.counter_gaps
         items = []  # the tick's frames, made by the frame core in one call
         beat = now >= self._next_heartbeat
         if beat:  # first: a bridge that has just started learns the challenges (secoc)
@@ -195,6 +202,11 @@ class DriveSet:
         self.counters.frames_sent += len(frames)
 
 
+# how long a poll waits at most for the link's thread to file the frames that came (s): after a stall
+# of the rig's loop, a period's worth or more
+INBOUND_PATIENCE_S = 0.002
+
+
 class CanDrives(DriveSet):
     """The rig's drives as the emulator opens them (bus_adapters/can_joints.py open_rig): with what
     serves their bus (the loopback link) and the can_flood fault, closed by the rig's stack."""
@@ -217,6 +229,14 @@ class CanDrives(DriveSet):
         self.flood = CanFlood(settings.bus, floods, rig.clock) if floods else None
         if self.flood is not None:
             rig.stack.callback(self.flood.close)
+
+    def poll(self, now: float) -> None:
+        """On a served link, every frame the bridge has written is filed first: the link's thread, at the
+        loop's SCHED_FIFO priority, does not preempt it, and states made before it ran (after a stall, with
+        many frames waiting) would echo commands older than those on the wire."""
+        if self.server is not None:
+            self.server.let_inbound_in(INBOUND_PATIENCE_S)
+        super().poll(now)
 
     def _send(self, frames: np.ndarray) -> None:
         """On a served link straight to the bridge, at once (on the channel they would wait for the link's

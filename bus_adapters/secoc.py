@@ -425,6 +425,22 @@ class SecocDrives:
     def encoder(self) -> MessageEncoder:
         return self.codec.encoder
 
+    def state_mark(self) -> tuple[dict[int, int], dict[int, int]]:
+        """What making state frames uses up: each node's state freshness (under its challenge)."""
+        return dict(self.sent), dict(self.challenges)
+
+    def rewind_states(self, mark: tuple[dict[int, int], dict[int, int]]) -> None:
+        """Back to `mark`, for unsent state frames made again: the freshness values they took are taken
+        again, except a node's whose challenge has changed since (its freshness began anew)."""
+        sent, challenges = mark
+        for node in list(self.sent):
+            if self.challenges.get(node) != challenges.get(node):
+                continue
+            if node in sent:
+                self.sent[node] = sent[node]
+            else:
+                del self.sent[node]
+
     def _next_state_freshness(self, node: int) -> int:
         self._challenge(node)
         self.sent[node] = self.sent.get(node, 0) + 1

@@ -8,6 +8,7 @@ import contextlib
 import csv
 import json
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -98,11 +99,11 @@ def rehearse(tmp_path: Path, faults: str = "", signal_after: tuple[str, signal.S
                 time.sleep(0.1)
             time.sleep(seconds)
             os.kill(proc.pid, sig)
-        if during is not None:  # once the bridge's loop runs: `during(scenario file)`, in this process
+        if during is not None:  # once the bridge's loop runs: `during(scenario file, processes)`, in this process
             deadline = time.monotonic() + 60
             while not list(tmp_path.glob(f".{bridge_dir.name}.partial-*/timeseries.csv")) and time.monotonic() < deadline:
                 time.sleep(0.1)
-            during(scenario)
+            during(scenario, {"emulator": emulator, "bridge": bridge})
         bridge_out, _ = bridge.communicate(timeout=PROCESS_LIMIT_S)
         emulator_out, _ = emulator.communicate(timeout=30)
     finally:
@@ -714,6 +715,32 @@ def test_symlinks_planted_for_the_lock_and_the_truth_file_are_refused(tmp_path):
     assert victim.read_text() == "precious\n"
 
 
+def test_a_rig_stalled_for_90_ms_at_a_time_echoes_the_commands_sent_meanwhile_and_captures(tmp_path):
+    """The emulator's process stopped for 90 ms, 12 times at any phase of its tick, as a host that takes
+    its CPU away does (once in CI): the bridge keeps its period without the rig's states, and when the
+    rig runs again its drives take the commands sent meanwhile before their states go out, states made
+    before the stall made again. Before, such a state echoed a command 6 frames old, and the bridge's lag
+    check stopped the run ("joint 1 drive is 6 command frames behind")."""
+    def stall(scenario: Path, processes: dict) -> None:
+        rng = random.Random(7)
+        time.sleep(1.0)
+        for _ in range(12):
+            time.sleep(0.3 + 0.2 * rng.random())
+            os.kill(processes["emulator"].pid, signal.SIGSTOP)
+            try:
+                time.sleep(0.09)
+            finally:
+                os.kill(processes["emulator"].pid, signal.SIGCONT)
+
+    run = rehearse(tmp_path, during=stall, pin=True, options=["--realtime"])
+    summary = run.summary
+    assert summary["captured"] and not summary["safe_stop"], summary["stop_reason"]
+    assert summary["emulator"]["overruns"] >= 12 and summary["timing"]["missed_syncs"] >= 12 * 4, summary["timing"]
+    drives = summary["drives"]
+    assert drives["counter_gaps"] == drives["rejected_bad_mac"] == drives["rejected_stale_counter"] == 0, drives
+    assert summary["can"]["frames_rejected"] == 0, summary["can"]
+
+
 def test_huge_zenoh_samples_on_any_rig_key_neither_stall_the_loop_nor_reach_the_record(tmp_path):
     """A process with the rig's credentials publishes one 10 MB sample on a key the bridge never reads,
     then 1 MB samples on it and on the marker pose for 3 s: each is counted and dropped before its
@@ -724,7 +751,7 @@ def test_huge_zenoh_samples_on_any_rig_key_neither_stall_the_loop_nor_reach_the_
     from bus_adapters import zenoh_topics as zt
     from bus_adapters.can_link import default_key_path, load_or_create_key
 
-    def flood(scenario: Path) -> None:
+    def flood(scenario: Path, _processes: dict) -> None:
         ports = {line.split("=")[0].strip(): int(line.split("=")[1]) for line in scenario.read_text().splitlines()
                  if line.startswith("zenoh_")}
         auth = zt.rig_auth(load_or_create_key(default_key_path()), zt.RIG_USER, tmp_path / "outsider")
@@ -774,7 +801,7 @@ def test_a_rehearsal_on_rmw_zenoh_keys_is_a_ros_2_graph_that_carries_the_records
     latched: list[bytes] = []
     held: dict = {}
 
-    def join(scenario: Path) -> None:
+    def join(scenario: Path, _processes: dict) -> None:
         ports = {line.split("=")[0].strip(): int(line.split("=")[1]) for line in scenario.read_text().splitlines()
                  if line.startswith("zenoh_")}
         config = zt.gateway_config(load_or_create_key(default_key_path()), tmp_path / "gateway",
@@ -859,7 +886,7 @@ def test_a_live_view_serves_the_record_as_it_is_written_to_a_viewer_with_the_tok
                         seen["messages"][by_subscription[sub_id]].append((t, message[13:]))
 
     viewer = threading.Thread(target=lambda: asyncio.run(view()))
-    run = rehearse(tmp_path, bridge_options=["--live-view", str(port)], during=lambda scenario: viewer.start())
+    run = rehearse(tmp_path, bridge_options=["--live-view", str(port)], during=lambda scenario, _processes: viewer.start())
     viewer.join(30)
     summary = run.summary
     assert summary["captured"] and not summary["contact_before_capture"], summary["stop_reason"]

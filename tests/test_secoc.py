@@ -247,6 +247,33 @@ def test_a_bridge_that_lost_100_ticks_of_states_resynchronises_at_the_next_heart
     assert link.signer.rejected.resyncs == N + 1 and link.signer.rejected.counter_gaps >= 100 * (N + 1)  # a tick per node
 
 
+def test_states_made_again_before_they_are_sent_echo_the_newer_command_under_the_same_freshness(rig):
+    """A stalled rig makes its unsent states again after taking the commands that came meanwhile: the
+    frames sent echo the newest command, carry the freshness values and the heartbeat of the frames they
+    replace, and the bridge counts no gap; its next tick follows on."""
+    link, drives, _ = rig
+    link.enable(True)
+    _poll(drives)
+    q = np.array([0.11, -0.21, 0.31])
+    for t in (0.02, 0.03):  # past the fixture's tick: both ticks' states reach the bridge
+        drives.publish(t, q, np.zeros(N), 0.0)
+        link.wait_for_states(time.monotonic() - 0.01, time.monotonic() + 0.5)
+    sent_before = dict(drives.side.sent)
+    drives.prepare(0.1, q, np.zeros(N), 0.0)  # a heartbeat's tick, made before the stall
+    link.send_commands(np.full(N, 0.2), np.zeros(N), False)  # the bridge goes on meanwhile
+    _poll(drives)
+    drives.prepare(0.1, q, np.zeros(N), 0.0)  # made again at the instant
+    drives.send_prepared()
+    assert {node: sent - sent_before[node] for node, sent in drives.side.sent.items()} == dict.fromkeys(sent_before, 1)
+    assert link.wait_for_states(time.monotonic() - 0.01, time.monotonic() + 0.5)
+    echo = link.core.counter_echo
+    assert list(echo) == [link.signer.last_counter(j) for j in range(1, N + 1)]  # the newest command, in every drive
+    drives.publish(0.11, q, np.zeros(N), 0.0)
+    assert link.wait_for_states(time.monotonic() - 0.01, time.monotonic() + 0.5)
+    assert link.signer.rejected.counter_gaps == 0 and link.signer.rejected.rejected == 0
+    assert drives._next_heartbeat > 0.1  # the heartbeat went out with the frames made again, not a tick later
+
+
 def test_drives_that_lost_1000_commands_resynchronise_at_the_bridges_next_sync(rig):
     link, drives, _ = rig
     link.enable(True)

@@ -35,6 +35,7 @@ TRUTH_FILE = "emulator_truth.jsonl"
 # the drives take the commands and make the next instant's states this long before it (s), at most this
 # share of the tick: the bridge's commands of the last period came long before
 PREPARE_LEAD_S, PREPARE_LEAD_SHARE = 0.002, 0.25
+STALLED_SHARE = 0.5  # of a tick: frames made this long before their instant were made before a stall
 
 
 def _faults(scenario: Scenario, kind: str) -> list[dict]:
@@ -151,6 +152,8 @@ class RigEmulator:
         if self.stop.reason is not None:
             return False
         now = time.monotonic()
+        if now - self.drives_prepared > STALLED_SHARE * tick:  # stalled since the drives made their frames:
+            self._prepare_drives()  # made again, echoing the commands that came meanwhile, as a drive's would
         # the tick's instant: what was made before it goes out, the drives' state frames (of the plant as
         # the last tick left it, echoing the last command accepted) and then the samples, the longer route:
         # the bridge takes the states while the samples are on their way; the physics runs after, off their path
@@ -212,7 +215,8 @@ class RigEmulator:
     def _prepare_drives(self) -> None:
         """Shortly before the next instant, the drives take the commands that came (the bridge sent them
         a period ago) and make that instant's state frames, so the instant only sends them."""
-        self.drives.poll(time.monotonic())
+        self.drives_prepared = time.monotonic()  # before the poll: a stall after it leaves the echoes old
+        self.drives.poll(self.drives_prepared)
         self.drives.prepare(*self.measured)
 
     def _prepare(self, instant: float) -> None:
