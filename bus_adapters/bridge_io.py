@@ -575,6 +575,7 @@ class PoseInbox:
         steps = (*zt.STEP_TOPICS.values(), *zt.LATCHED_TOPICS) if self.step_topics else ()
         self._publishers = zt.Publishers(self.session, k, "hil_bridge", ("status", *steps), reads=zt.RIG_TOPICS)
         self._status = self._publishers.pubs["status"]
+        zt.make_serializers()  # the status the loop publishes, before the loop
         self._steps = {channel: self._publishers.pubs[topic] for channel, topic in zt.STEP_TOPICS.items() if topic in steps}
 
     def describe(self) -> str:

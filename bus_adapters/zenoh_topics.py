@@ -312,6 +312,19 @@ def _types():
     return typestore().types
 
 
+def make_serializers() -> None:
+    """rosbags makes a message type's serializer on its first use (2-6 ms each on these machines, the
+    store's first 60 ms): each type a loop puts is made here, before the loop, so no tick pays for it.
+    Made in the loop, they cost the rig emulator 12 ms in its first tick (the first truth record) and
+    13 ms in the tick of its first camera frame: six periods at 500 Hz."""
+    zeros, unit = np.zeros(3), (0.0, 0.0, 0.0, 1.0)
+    encode_pose(0.0, CAMERA_FRAME, zeros, unit)  # the payloads are thrown away: the serializers were wanted
+    encode_twist(0.0, CAMERA_FRAME, zeros, zeros)
+    encode_imu(0.0, unit, zeros)
+    encode_header(0.0, CAMERA_FRAME)
+    encode_status("grapple", 0, "", {"t": 0.0})
+
+
 def _header(stamp: float, frame_id: str):
     t = _types()
     sec = int(np.floor(stamp))
@@ -460,6 +473,7 @@ class RigPublishers:
         publishers = Publishers(session, keys, "rig_emulator", RIG_TOPICS, reads=("status",))
         stack.callback(publishers.close)
         self.pubs = publishers.pubs
+        make_serializers()
         self.bridge_finished = False
         self._prepared: list[tuple[zenoh.Publisher, bytes]] = []
         status = session.declare_subscriber(keys.status, self._on_status)

@@ -205,6 +205,35 @@ def test_a_zenoh_config_file_that_is_missing_or_malformed_says_which_and_why(tmp
     assert zt.load_config(good, default) is not default
 
 
+def test_both_sides_make_the_serializers_of_what_their_loops_put_before_the_loops(monkeypatch):
+    """A serializer made on first use cost the rig 12-13 ms in a tick; both sides make theirs when
+    their Zenoh side opens (rosbags keeps each made type in its store's cache)."""
+    import contextlib
+
+    from rosbags.typesys import Stores, get_typestore
+
+    from bus_adapters.bridge_io import PoseInbox
+
+    looped = {"geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/TwistStamped", "sensor_msgs/msg/Imu",
+              "std_msgs/msg/Header", "diagnostic_msgs/msg/DiagnosticStatus"}
+    rig_port, bridge_port = _free_port(), _free_port()
+    rig = zt.open_session(zt.loopback_config(rig_port))
+    bridge = zt.open_session(zt.loopback_config(bridge_port, (rig_port,)))
+    try:
+        for side in ("rig", "bridge"):
+            store = get_typestore(Stores.ROS2_HUMBLE)  # a store that has made nothing yet
+            monkeypatch.setattr(zt, "typestore", lambda store=store: store)
+            with contextlib.ExitStack() as stack:
+                if side == "rig":
+                    zt.RigPublishers(rig, zt.Keys("grapple_made"), stack)
+                else:
+                    PoseInbox(bridge, zt.Keys("grapple_made")).close()
+            assert looped <= set(store.cache), side
+    finally:
+        rig.close()
+        bridge.close()
+
+
 def test_samples_from_the_future_are_rejected_like_stale_ones():
     from bus_adapters.bridge_io import PoseInbox
 
