@@ -296,6 +296,9 @@ def test_rehearsal_captures_the_moving_target_without_contact(tmp_path):
     assert summary["can"]["frames_sent"] > 4000 and summary["can"]["frames_received"] > 4000
     truth = [json.loads(line) for line in (emu_dir / "emulator_truth.jsonl").read_text().splitlines()]
     assert truth[-1]["final"] and truth[-1]["captured"] and len(truth[-1]["interface_quat"]) == 4
+    # written by the truth thread in the order made, a record per 0.1 s of the plant's clock, none dropped
+    running = np.array([r["t"] for r in truth[:-1]])
+    assert not truth[-1]["truth_records_dropped"] and np.allclose(np.diff(running), 0.1, atol=0.011), running
     assert summary["max_joint_accel_ratio_after_capture"] is not None  # the grasp's impulse, apart from the limiter's
     assert summary["max_joint_accel_ratio"] == max(summary["max_joint_accel_ratio_before_capture"],
                                                    summary["max_joint_accel_ratio_after_capture"])

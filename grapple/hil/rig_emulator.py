@@ -3,8 +3,9 @@
 Joint drives answer on CAN (bus_adapters.drives), the hand-eye camera, the gyros and the global
 camera publish on Zenoh (bus_adapters.zenoh_topics), the gripper closes on command. The plant stands
 still until the bridge enables the drives. Ground truth (contacts, capture, poses) goes to
-`emulator_truth.jsonl` (one flushed line per 0.1 s, so a killed emulator loses nothing written) and to
-the truth topic, from which the bridge takes the outcome. Ends at the scenario's duration, when the
+`emulator_truth.jsonl` (a line per 0.1 s, flushed when written, so a killed emulator loses at most the
+line of its last tick) and to the truth topic, from which the bridge takes the outcome; a thread of
+its own writes and puts them, off the tick. Ends at the scenario's duration, when the
 bridge says it has finished, or on SIGINT/SIGTERM, cleanly in each case.
 """
 
@@ -104,7 +105,7 @@ class RigEmulator:
         if os.path.lexists(self.out_dir / TRUTH_FILE):  # but a link planted in its place is refused now, not then
             os.close(open_no_follow(self.out_dir / TRUTH_FILE, os.O_RDONLY))
         self.counts = {"ticks": 0, "overruns": 0, "poses_published": 0, "poses_dropped": 0, "poses_stale": 0,
-                       "bridge_lost": False, "stopped_by_signal": False}
+                       "bridge_lost": False, "stopped_by_signal": False, "truth_records_dropped": 0}
         self.started_tick = 0
         # a row per tick from the drives' enabling on: the seconds of each of TICK_STAGES (preallocated)
         self.tick_stages = np.zeros((int((scenario.duration_s + hil["settle_s"]) / tick * 1.2) + 100, len(TICK_STAGES)))
@@ -119,6 +120,10 @@ class RigEmulator:
         # first), a third of a 500 Hz tick, and once delayed the drives' echoes past the bridge's limit
         self.printer = WriterThread(capacity=64, name="rig-status")
         self.stack.callback(self.printer.drain)
+        # the truth records' encoding (JSON, CDR) and put cost 0.3 ms, a sixth of a 500 Hz tick: a thread
+        # of their own writes them. Started here: a thread's start in the loop cost 5 ms (its stack locked)
+        self.truth_writer = WriterThread(capacity=16, name="rig-truth")
+        self.stack.callback(self.truth_writer.drain)
         self._prepare(self.wall0)  # what the rig measures at its first tick
         self._prepare_drives()
         loop_begins()  # until close
@@ -128,6 +133,13 @@ class RigEmulator:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.truth_file = self.stack.enter_context(os.fdopen(open_no_follow(
             self.out_dir / TRUTH_FILE, os.O_WRONLY | os.O_CREAT | os.O_TRUNC), "w"))
+        self.stack.callback(self.truth_writer.drain)  # before the file closes
+
+    def _write_truth(self, message: str, record: dict) -> None:
+        """On the truth thread: the record's line in the truth file, flushed, and on the truth topic."""
+        self.truth_file.write(json.dumps(record) + "\n")
+        self.truth_file.flush()
+        self.sensors.truth(message, record)
 
     def truth_record(self, final: bool = False) -> dict:
         plant, truth = self.plant, self.plant.truth()
@@ -175,7 +187,7 @@ class RigEmulator:
         drives.silent = {f["joint"] for f in self.silent_faults if f["start_s"] <= t < f["end_s"]}
         if self.started is not None:
             if _active(self.crash, t):
-                self.truth_file.flush()
+                self.truth_writer.drain()  # what the emulator wrote before it died is in the file
                 os._exit(3)  # the rehearsal's "emulator dies": no cleanup, like a crash
             plant.command(drives.step(now, tick), drives.close_gripper)
             plant.advance(tick)
@@ -190,10 +202,7 @@ class RigEmulator:
                      f"{plant.contact_count}, rejected frames {drives.rejected_frames()}")
         if self.truth_file is not None and plant.time >= self.next_truth:
             self.next_truth += TRUTH_PERIOD_S
-            record = self.truth_record()
-            self.truth_file.write(json.dumps(record) + "\n")
-            self.truth_file.flush()
-            self.sensors.truth("running", record)
+            self.truth_writer.submit(self._write_truth, "running", self.truth_record())
         counts["ticks"] += 1
         if self.sensors.bridge_finished or plant.time >= self.scenario.duration_s + hil["settle_s"]:
             return False
@@ -208,7 +217,9 @@ class RigEmulator:
         if delay > 0:
             wait_until(self.next_tick, hil["tick_lead_s"])  # the instant itself: what goes out at it is stamped with it
         elif delay < -tick:
-            counts["overruns"] += 1
+            # late by a tick or more: counted from the drives' enabling on (before it, the bridge's
+            # connecting made one or two in every rehearsal), as the tick statistics are
+            counts["overruns"] += self.started is not None
             self.next_tick = time.monotonic()
         return True
 
@@ -265,6 +276,9 @@ class RigEmulator:
             self.log(f"rig emulator: {self.stop.reason}; the drives hold")
         time.sleep(0.05)
         self.drives.poll(time.monotonic())  # the bridge's last frames, so the counts are complete
+        if self.truth_file is not None:
+            self.truth_writer.drain()  # the running records, before the final one
+            self.counts["truth_records_dropped"] = self.truth_writer.dropped
         final = self.truth_record(final=True)
         if self.truth_file is not None:
             self.truth_file.write(json.dumps(final) + "\n")
