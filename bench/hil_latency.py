@@ -493,8 +493,9 @@ def stage_table(timing: dict) -> Table:
 
 def emulator_table(runs: dict) -> Table:
     """The rig emulator's tick, stage by stage (summary.json emulator.tick_stages_us): the rig's own
-    share of the latency, from the tick's instant to its samples on their way."""
-    table = Table(title="the rig emulator's tick by stage, p50 / p99 (us), from its instant: the rig's share of the latency")
+    share of the latency, from the tick's instant to its samples on their way, then its work to its sleep."""
+    table = Table(title="the rig emulator's tick by stage, p50 / p99 (us), from its instant: the rig's share of the "
+                  "latency, then its work to the tick's sleep")
     columns = [key for key in runs if runs[key]["emulator"].get("tick_stages_us")]
     for col in ("stage", *(f"{profile} {1 / period:.0f} Hz" for profile, period in columns)):
         table.add_column(col, justify="right")

@@ -289,7 +289,7 @@ def test_rehearsal_captures_the_moving_target_without_contact(tmp_path):
 
     ticks = summary["emulator"]["tick_stages_us"]  # the rig's share: each send measured, within the tick
     assert tuple(ticks) == TICK_STAGES and all(0 <= v["p50"] <= v["p99"] < 1e4 for v in ticks.values()), ticks
-    assert ticks["send the joint states"]["p50"] > 0 and ticks["put the samples and yield"]["p50"] > 0, ticks
+    assert all(ticks[stage]["p50"] > 0 for stage in TICK_STAGES[1:]), ticks
     drives = summary["drives"]
     assert drives["rejected_bad_mac"] == drives["rejected_no_session"] == drives["counter_gaps"] == 0
     assert drives["accepted"] > 4000 and "plain" not in run.logs["bridge"]  # the authenticated profile, by default

@@ -49,8 +49,10 @@ def _active(faults: list[dict], t: float) -> bool:
 
 # the tick's instant, stage by stage (the final truth record's tick_stages_us, bench/hil_latency.py's
 # table): how late the tick began its sends, then each transport's send, as the rig's own share of
-# the bridge's pose-to-command latency
-TICK_STAGES = ("late at the instant", "send the joint states", "put the samples and yield")
+# the bridge's pose-to-command latency; then the work after them up to the tick's sleep, which must fit
+# in a period less the drives' lead (1.5 ms at 500 Hz)
+TICK_STAGES = ("late at the instant", "send the joint states", "put the samples and yield",
+               "the tick's work (physics, next samples, truth)")
 WARMUP_TICKS = 10  # left out of the tick statistics, as the bridge leaves out its first cycles
 
 
@@ -172,8 +174,10 @@ class RigEmulator:
         drives.send_prepared()
         states_sent = time.monotonic()
         self.sensors.send_prepared()
-        if self.started is not None and (k := counts["ticks"] - self.started_tick) < len(self.tick_stages):
-            self.tick_stages[k] = (now - self.next_tick, states_sent - now, time.monotonic() - states_sent)
+        samples_put = time.monotonic()
+        row = counts["ticks"] - self.started_tick if self.started is not None else -1
+        if 0 <= row < len(self.tick_stages):
+            self.tick_stages[row, :3] = (now - self.next_tick, states_sent - now, samples_put - states_sent)
         if self.started is None:
             if drives.enabled:
                 self.started, self.started_tick = now, counts["ticks"] + 1  # this tick's sends were before it
@@ -210,6 +214,8 @@ class RigEmulator:
             self.printer.submit(self.log, "rig emulator: the bridge has gone quiet; the drives hold and the run ends")
             counts["bridge_lost"] = True
             return False
+        if 0 <= row < len(self.tick_stages):
+            self.tick_stages[row, 3] = time.monotonic() - samples_put
         if (early := self.next_tick - min(PREPARE_LEAD_S, PREPARE_LEAD_SHARE * tick) - time.monotonic()) > 0:
             time.sleep(early)
         self._prepare_drives()
